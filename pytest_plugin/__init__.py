@@ -1,0 +1,1 @@
+"""pytest plugin for worldmodel-audit (kept outside the library package, as Hypothesis does)."""

@@ -1,0 +1,339 @@
+"""The audit set on disk: a manifest plus, per task, a ManiSkill trajectory pair `<EnvId>.h5` + `<EnvId>.json`.
+
+The layout is `RecordEpisode`'s (`traj_<i>/actions, obs, env_states, success, terminated, truncated`), so
+`python -m mani_skill.trajectory.replay_trajectory --traj-path <set>/<EnvId>.h5 -b physx_cpu` replays it.
+Each episode entry also carries the audit fields (unit_id, role, operator, family, params, split, ...).
+Loading validates the schema, every trajectory's data hash and the set's content hash.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import shutil
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import h5py
+import numpy as np
+
+from worldmodel_audit import AUDIT_SET_SCHEMA
+from worldmodel_audit.errors import AuditSetError
+from worldmodel_audit.rollout import Rollout
+
+MANIFEST = "manifest.json"
+REFERENCE_SET = Path(__file__).parent / "data" / "reference"
+ROLES = ("positive", "negative", "random_failure")
+SPLITS = ("train", "val", "test")
+# Manifest keys that are not part of the content hash (they do not change the data or its labels).
+UNHASHED_MANIFEST_KEYS = ("content_hash", "versions", "created", "build_host")
+_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
+_MIN_COMPRESSED_BYTES = 1024
+
+
+def canonical_json(obj: Any) -> bytes:
+    """Deterministic JSON bytes (sorted keys, no whitespace) for hashing."""
+    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=True).encode()
+
+
+def rollout_arrays(rollout: Rollout) -> dict[str, np.ndarray]:
+    """Flatten a rollout into the trajectory group's datasets (slash-separated keys)."""
+    arrays = {"actions": rollout.actions, "obs": rollout.obs, "success": rollout.success,
+              "terminated": rollout.terminated, "truncated": rollout.truncated}
+    arrays.update({f"env_states/{k}": v for k, v in rollout.env_states.items()})
+    arrays.update({f"predicates/{k}": v for k, v in rollout.predicates.items()})
+    return arrays
+
+
+def data_sha256(arrays: Mapping[str, np.ndarray]) -> str:
+    """Hash of a trajectory's arrays: names, dtypes, shapes and bytes, in sorted name order."""
+    h = hashlib.sha256()
+    for key in sorted(arrays):
+        a = np.ascontiguousarray(arrays[key])
+        h.update(canonical_json([key, a.dtype.str, list(a.shape)]))
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def content_hash(manifest: Mapping[str, Any], episodes: Mapping[str, list[dict]]) -> str:
+    """Hash over the data and metadata: hashed manifest fields plus every episode entry (with its data hash)."""
+    hashed = {k: v for k, v in manifest.items() if k not in UNHASHED_MANIFEST_KEYS}
+    return hashlib.sha256(canonical_json({"manifest": hashed, "episodes": episodes})).hexdigest()
+
+
+@dataclass(frozen=True)
+class Branch:
+    """One recorded branch of a contrast unit (or a random failure) with its arrays."""
+
+    env_id: str
+    meta: Mapping[str, Any]
+    arrays: Mapping[str, np.ndarray] = field(repr=False)
+
+    @property
+    def episode_id(self) -> int:
+        return int(self.meta["episode_id"])
+
+    @property
+    def unit_id(self) -> str:
+        return str(self.meta["unit_id"])
+
+    @property
+    def role(self) -> str:
+        return str(self.meta["role"])
+
+    @property
+    def operator(self) -> str | None:
+        return self.meta["operator"]
+
+    @property
+    def family(self) -> str | None:
+        return self.meta["family"]
+
+    @property
+    def params(self) -> dict[str, int]:
+        return dict(self.meta["params"])
+
+    @property
+    def split(self) -> str:
+        return str(self.meta["split"])
+
+    @property
+    def seed(self) -> int:
+        return int(self.meta["episode_seed"])
+
+    @property
+    def success(self) -> bool:
+        return bool(self.meta["success"])
+
+    @property
+    def goal(self) -> np.ndarray:
+        return np.asarray(self.meta["goal"], dtype=np.float32)
+
+    @property
+    def actions(self) -> np.ndarray:
+        return self.arrays["actions"]
+
+    @property
+    def obs(self) -> np.ndarray:
+        return self.arrays["obs"]
+
+    @property
+    def predicates(self) -> dict[str, np.ndarray]:
+        return {k.split("/", 1)[1]: v for k, v in self.arrays.items() if k.startswith("predicates/")}
+
+
+@dataclass(frozen=True)
+class ContrastUnit:
+    """Task, seed, initial state and goal fixed; one verified positive and its verified-failing branches."""
+
+    unit_id: str
+    env_id: str
+    seed: int
+    split: str
+    positive: Branch
+    negatives: tuple[Branch, ...]
+
+    @property
+    def families(self) -> set[str]:
+        return {b.family for b in self.negatives if b.family}
+
+
+class AuditSet:
+    """A loaded, validated audit set."""
+
+    def __init__(self, path: Path, manifest: dict[str, Any], branches: list[Branch]):
+        self.path = path
+        self.manifest = manifest
+        self.branches = branches
+        self.units = _group_units(branches)
+        self.random_failures = [b for b in branches if b.role == "random_failure"]
+
+    @property
+    def content_hash(self) -> str:
+        return str(self.manifest["content_hash"])
+
+    @property
+    def env_ids(self) -> list[str]:
+        return list(self.manifest["files"])
+
+    def select(self, split: str | None = None, task: str | None = None,
+               family: str | None = None) -> list[ContrastUnit]:
+        """Units filtered by split, task (env id) and negative family."""
+        return [u for u in self.units.values()
+                if (split is None or u.split == split) and (task is None or u.env_id == task)
+                and (family is None or family in u.families)]
+
+    @classmethod
+    def load(cls, path: str | os.PathLike, verify: bool = True) -> AuditSet:
+        """Load and validate; raises AuditSetError naming the file and what is wrong."""
+        return load(path, verify=verify)
+
+
+def _group_units(branches: Iterable[Branch]) -> dict[str, ContrastUnit]:
+    positives = {b.unit_id: b for b in branches if b.role == "positive"}
+    negatives: dict[str, list[Branch]] = {}
+    for b in branches:
+        if b.role == "negative":
+            negatives.setdefault(b.unit_id, []).append(b)
+    return {uid: ContrastUnit(uid, p.env_id, p.seed, p.split, p, tuple(negatives.get(uid, ())))
+            for uid, p in positives.items()}
+
+
+# ---- writing -----------------------------------------------------------------------------------
+
+
+def trajectory_json(env_id: str, env_kwargs: Mapping[str, Any], max_episode_steps: int,
+                    episodes: list[dict]) -> dict[str, Any]:
+    """The `<EnvId>.json` document in ManiSkill's trajectory layout."""
+    return {"env_info": {"env_id": env_id, "env_kwargs": dict(env_kwargs), "max_episode_steps": max_episode_steps},
+            "commit_info": None, "source_type": "worldmodel-audit",
+            "source_desc": "simulator-verified paired action-intervention contrast units", "episodes": episodes}
+
+
+def _write_h5(path: Path, trajectories: Iterable[tuple[int, Mapping[str, np.ndarray]]]) -> None:
+    # HDF5 1.10+ object headers and single-chunk indexes: half the size of the default (1.8-compatible) layout.
+    with h5py.File(path, "w", libver=("v110", "latest"), track_order=True) as f:
+        for episode_id, arrays in trajectories:
+            group = f.create_group(f"traj_{episode_id}")
+            for key, a in arrays.items():
+                kw = _COMPRESSION if a.nbytes >= _MIN_COMPRESSED_BYTES else {}
+                group.create_dataset(key, data=a, **kw)
+
+
+def _write_json(path: Path, obj: Any) -> None:
+    path.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
+
+
+def write(out: str | os.PathLike, manifest: dict[str, Any],
+          tasks: Mapping[str, tuple[dict[str, Any], list[tuple[dict, Mapping[str, np.ndarray]]]]]) -> Path:
+    """Write a complete set atomically: into a sibling temp dir, then swapped into place.
+
+    `tasks` maps env id -> (env_info document without episodes, [(episode meta, arrays)]). Episode metas
+    get their `data_sha256`; the manifest gets `files`, `schema` and the `content_hash`.
+    """
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        all_episodes: dict[str, list[dict]] = {}
+        files = {}
+        for env_id, (doc, items) in tasks.items():
+            metas = []
+            for meta, arrays in items:
+                metas.append({**meta, "data_sha256": data_sha256(arrays)})
+            _write_h5(tmp / f"{env_id}.h5", ((m["episode_id"], a) for m, (_, a) in zip(metas, items, strict=True)))
+            _write_json(tmp / f"{env_id}.json", {**doc, "episodes": metas})
+            all_episodes[env_id] = metas
+            files[env_id] = {"h5": f"{env_id}.h5", "json": f"{env_id}.json", "episodes": len(metas)}
+        manifest = {"schema": AUDIT_SET_SCHEMA, **manifest, "files": files}
+        manifest["content_hash"] = content_hash(manifest, all_episodes)
+        _write_json(tmp / MANIFEST, manifest)  # written last: a set without it never loads
+        _swap_into_place(tmp, out)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return out
+
+
+def _swap_into_place(tmp: Path, out: Path) -> None:
+    """Replace `out` by `tmp` with renames, so a reader sees the old set or the new one, never a mix."""
+    if not out.exists():
+        os.replace(tmp, out)
+        return
+    old = out.with_name(f".{out.name}.old-{os.getpid()}")
+    os.replace(out, old)
+    os.replace(tmp, out)
+    shutil.rmtree(old, ignore_errors=True)
+
+
+# ---- loading -----------------------------------------------------------------------------------
+
+
+def _read_json(path: Path) -> Any:
+    if not path.is_file():
+        raise AuditSetError(f"{path}: file is missing")
+    try:
+        return json.loads(path.read_text())
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise AuditSetError(f"{path}: not valid JSON ({exc}); the file is corrupted or truncated") from exc
+
+
+def _read_group(group: h5py.Group, prefix: str = "") -> Iterator[tuple[str, np.ndarray]]:
+    for key, item in group.items():
+        if isinstance(item, h5py.Group):
+            yield from _read_group(item, f"{prefix}{key}/")
+        else:
+            yield f"{prefix}{key}", item[()]
+
+
+def _require(cond: bool, path: Path, what: str) -> None:
+    if not cond:
+        raise AuditSetError(f"{path}: {what}")
+
+
+def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], verify: bool) -> tuple[list[dict], list[Branch]]:
+    json_path, h5_path = root / entry["json"], root / entry["h5"]
+    doc = _read_json(json_path)
+    _require(isinstance(doc, dict) and isinstance(doc.get("episodes"), list), json_path, "no `episodes` list")
+    _require(doc.get("env_info", {}).get("env_id") == env_id, json_path, f"env_info.env_id is not {env_id}")
+    episodes = doc["episodes"]
+    _require(len(episodes) == entry["episodes"], json_path,
+             f"{len(episodes)} episodes, the manifest says {entry['episodes']} (truncated or mismatched)")
+    if not h5_path.is_file():
+        raise AuditSetError(f"{h5_path}: file is missing")
+    branches = []
+    try:
+        with h5py.File(h5_path, "r") as f:
+            for meta in episodes:
+                key = f"traj_{meta['episode_id']}"
+                _require(key in f, h5_path, f"{key} is missing (truncated or mismatched with {json_path.name})")
+                arrays = dict(_read_group(f[key]))
+                if verify and data_sha256(arrays) != meta.get("data_sha256"):
+                    raise AuditSetError(f"{h5_path}: {key} does not match its data hash (corrupted or edited)")
+                branches.append(Branch(env_id, meta, arrays))
+    except OSError as exc:
+        raise AuditSetError(f"{h5_path}: cannot read HDF5 ({exc}); the file is corrupted or truncated") from exc
+    return episodes, branches
+
+
+def load(path: str | os.PathLike, verify: bool = True) -> AuditSet:
+    """Load an audit set directory; with `verify`, check every data hash and the content hash."""
+    root = Path(path)
+    if not root.is_dir():
+        raise AuditSetError(f"{root}: no audit set here (not a directory)")
+    manifest_path = root / MANIFEST
+    if not manifest_path.is_file():
+        partial = root.with_name(root.name + ".partial")
+        hint = f"; an unfinished build is in {partial}, re-run `wmaudit build` to finish it" if partial.exists() else ""
+        raise AuditSetError(f"{manifest_path}: file is missing (not a complete audit set){hint}")
+    manifest = _read_json(manifest_path)
+    _require(isinstance(manifest, dict), manifest_path, "not a JSON object")
+    _require(manifest.get("schema") == AUDIT_SET_SCHEMA, manifest_path,
+             f"schema {manifest.get('schema')!r}, this version reads schema {AUDIT_SET_SCHEMA}")
+    for key in ("files", "content_hash", "counts"):
+        _require(key in manifest, manifest_path, f"missing key {key!r}")
+    all_episodes, branches = {}, []
+    for env_id, entry in manifest["files"].items():
+        episodes, task_branches = _load_task(root, env_id, entry, verify)
+        all_episodes[env_id] = episodes
+        branches.extend(task_branches)
+    if verify and content_hash(manifest, all_episodes) != manifest["content_hash"]:
+        raise AuditSetError(f"{manifest_path}: content hash mismatch: the manifest or an episode entry was edited")
+    _check_splits(manifest_path, branches)
+    return AuditSet(root, manifest, branches)
+
+
+def _check_splits(path: Path, branches: list[Branch]) -> None:
+    """Every branch of a unit shares its split; random failures are train-only."""
+    unit_split: dict[str, str] = {}
+    for b in branches:
+        _require(b.role in ROLES, path, f"episode {b.unit_id}/{b.episode_id} has unknown role {b.role!r}")
+        _require(b.split in SPLITS, path, f"episode {b.unit_id}/{b.episode_id} has unknown split {b.split!r}")
+        if b.role == "random_failure":
+            _require(b.split == "train", path, f"random failure {b.unit_id}/{b.episode_id} is not in train")
+            continue
+        _require(unit_split.setdefault(b.unit_id, b.split) == b.split, path, f"unit {b.unit_id} crosses splits")

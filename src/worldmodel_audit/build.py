@@ -1,0 +1,424 @@
+"""The builder: expert → operators → simulator replay → admission → splits → audit set on disk.
+
+Work is independent per (task, seed), runs in worker processes (the CPU backend allows one env per
+process), and every finished unit is saved as a shard in `<out>.partial/`, so a killed build resumes
+where it stopped. The set is assembled and swapped into place only when every unit is done.
+"""
+
+from __future__ import annotations
+
+import json
+import multiprocessing as mp
+import os
+import shutil
+import sys
+import time
+import zlib
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import asdict, dataclass, field
+from importlib.metadata import PackageNotFoundError, version
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm import tqdm
+
+from worldmodel_audit import __version__, admission
+from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.admission import Candidate, Exclusion, UnitDecision
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.operators import get_operator
+from worldmodel_audit.plan import Plan
+from worldmodel_audit.rollout import Rollout
+from worldmodel_audit.summary import summarize
+from worldmodel_audit.tasks import Task, get_task
+
+DEFAULT_TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1")
+SPLIT_FRACTIONS = (0.70, 0.16, 0.14)  # 50 bases per task -> 35/8/7 units
+RANDOM_ATTEMPTS = 5
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    """Everything that determines the data of a build (the worker count does not)."""
+
+    tasks: tuple[str, ...] = DEFAULT_TASKS
+    bases_per_task: int = 50
+    first_seed: int = 0
+    split_fractions: tuple[float, float, float] = SPLIT_FRACTIONS
+    random_failures_per_task: int | None = None  # default: one per base
+    sim_backend: str = "cpu"
+
+    def __post_init__(self) -> None:
+        if self.bases_per_task < 1:
+            raise AuditError("--bases-per-task must be at least 1")
+        if len(self.split_fractions) != 3 or abs(sum(self.split_fractions) - 1.0) > 1e-9:
+            raise AuditError("split fractions must be three numbers summing to 1")
+        for env_id in self.tasks:
+            get_task(env_id)
+
+    @property
+    def random_failures(self) -> int:
+        n = self.random_failures_per_task
+        return self.bases_per_task if n is None else n
+
+    def to_json(self) -> dict[str, Any]:
+        """The hashed build record, including each applicable operator's build grid."""
+        operators = {name: [dict(p) for p in get_operator(name).build_grid]
+                     for env_id in self.tasks for name in get_task(env_id).operators}
+        return {**asdict(self), "tasks": list(self.tasks), "split_fractions": list(self.split_fractions),
+                "random_failures_per_task": self.random_failures, "operators": operators}
+
+
+# ---- shards: one small file per finished job, written atomically ------------------------------
+
+
+def _save_shard(path: Path, meta: dict[str, Any], branches: list[dict[str, np.ndarray]]) -> None:
+    arrays = {f"{i}/{k}": v for i, b in enumerate(branches) for k, v in b.items()}
+    arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    with open(tmp, "wb") as f:
+        np.savez(f, **arrays)
+    os.replace(tmp, path)
+
+
+def _load_shard(path: Path) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]] | None:
+    """A finished shard, or None when it is missing or unreadable (then the job runs again)."""
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            meta = json.loads(z["__meta__"].tobytes())
+            branches: list[dict[str, np.ndarray]] = [{} for _ in meta["branches"]]
+            for key in z.files:
+                if key != "__meta__":
+                    i, name = key.split("/", 1)
+                    branches[int(i)][name] = z[key]
+    except (OSError, ValueError, KeyError, json.JSONDecodeError, zlib.error, EOFError):
+        return None
+    return meta, branches
+
+
+# ---- jobs (run in worker processes) ------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Job:
+    kind: str  # "unit" | "random"
+    env_id: str
+    seed: int
+    index: int = 0  # which random failure of this seed
+    sim_backend: str = "cpu"
+
+    def shard(self, root: Path) -> Path:
+        name = f"seed_{self.seed:06d}" + (f"_r{self.index}" if self.kind == "random" else "")
+        return root / ("units" if self.kind == "unit" else "random") / self.env_id / f"{name}.npz"
+
+
+_SIMULATORS: dict[tuple[str, str], Any] = {}
+
+
+def _simulator(env_id: str, backend: str) -> Any:
+    from worldmodel_audit.sim import Simulator
+
+    key = (env_id, backend)
+    if key not in _SIMULATORS:
+        _SIMULATORS[key] = Simulator(get_task(env_id), sim_backend=backend)
+    return _SIMULATORS[key]
+
+
+def _init_worker() -> None:
+    from worldmodel_audit.sim import limit_threads
+
+    limit_threads()
+
+
+def _branch_meta(role: str, rollout: Rollout, operator: str | None = None, family: str | None = None,
+                 params: dict | None = None, plan: Plan | None = None) -> dict[str, Any]:
+    return {"role": role, "operator": operator, "family": family, "params": dict(params or {}),
+            "success": rollout.succeeded, "init_state_sha256": rollout.init_state_sha256,
+            "goal": [float(x) for x in rollout.goal], "phases": plan.to_json() if plan else None}
+
+
+def run_unit(sim: Any, task: Task, seed: int) -> tuple[UnitDecision, Plan]:
+    """Expert plan, positive replay, the trivial-base check, then every operator over its build grid."""
+    plan = sim.run_expert(seed)
+    positive = sim.replay(seed, plan.actions)
+    null = sim.replay(seed, task.null_actions()) if positive.succeeded else None
+    decision = admission.decide_base(task.env_id, seed, positive, null)
+    if decision.positive is None:
+        return decision, plan
+    candidates = []
+    for name in task.operators:
+        op = get_operator(name)
+        for params in op.build_grid:
+            if not op.applies_to(plan):
+                decision.exclusions.append(Exclusion(task.env_id, seed, admission.NOT_APPLICABLE, name, params))
+                continue
+            rollout = sim.replay(seed, op.apply(plan, params, positive.obs[0], positive.goal))
+            candidates.append(Candidate(name, op.family, dict(params), rollout))
+    return admission.admit_candidates(decision, candidates), plan
+
+
+def random_actions(task: Task, seed: int, index: int, attempt: int) -> np.ndarray:
+    """Uniform random actions, seeded explicitly by (task, seed, index, attempt)."""
+    rng = np.random.default_rng([zlib.crc32(task.env_id.encode()), seed, index, attempt])
+    return rng.uniform(-1.0, 1.0, (task.horizon, task.action_dim)).astype(np.float32)
+
+
+def _run_job(job: Job, root: Path) -> tuple[Job, int]:
+    """Run one job and save its shard; returns the job and the simulator steps it took."""
+    sim = _simulator(job.env_id, job.sim_backend)
+    before = sim.steps_taken
+    task = get_task(job.env_id)
+    metas, arrays, exclusions = [], [], []
+    if job.kind == "unit":
+        decision, plan = run_unit(sim, task, job.seed)
+        exclusions = decision.exclusions
+        if decision.admitted:
+            metas.append(_branch_meta("positive", decision.positive, plan=plan))
+            arrays.append(fmt.rollout_arrays(decision.positive))
+            for c in decision.negatives:
+                metas.append(_branch_meta("negative", c.rollout, c.operator, c.family, dict(c.params)))
+                arrays.append(fmt.rollout_arrays(c.rollout))
+    else:
+        for attempt in range(RANDOM_ATTEMPTS):
+            rollout = sim.replay(job.seed, random_actions(task, job.seed, job.index, attempt))
+            if not rollout.succeeded:
+                metas.append(_branch_meta("random_failure", rollout, params={"attempt": attempt}))
+                arrays.append(fmt.rollout_arrays(rollout))
+                break
+            exclusions.append(Exclusion(job.env_id, job.seed, admission.RANDOM_SUCCEEDED, None, {"attempt": attempt}))
+    meta = {"job": asdict(job), "branches": metas, "exclusions": [e.to_json() for e in exclusions]}
+    _save_shard(job.shard(root), meta, arrays)
+    return job, sim.steps_taken - before
+
+
+def _run_job_star(args: tuple[Job, Path]) -> tuple[Job, int]:
+    return _run_job(*args)
+
+
+# ---- orchestration -----------------------------------------------------------------------------
+
+
+@dataclass
+class BuildStats:
+    """What a build did: simulator steps taken now, shards reused from an earlier run, wall time."""
+
+    steps: int = 0
+    jobs_run: int = 0
+    jobs_reused: int = 0
+    seconds: float = 0.0
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def steps_per_second(self) -> float:
+        return self.steps / self.seconds if self.seconds else 0.0
+
+
+class Builder:
+    """Runs a build into `<out>.partial/`, then assembles and swaps the finished set into `out`."""
+
+    def __init__(self, config: BuildConfig, out: str | os.PathLike, workers: int = 1, progress: bool | None = None):
+        self.config = config
+        self.out = Path(out)
+        self.partial = self.out.with_name(self.out.name + ".partial")
+        self.workers = max(1, int(workers))
+        self.progress = progress
+        self.stats = BuildStats()
+        self._shards: dict[Job, tuple[dict, list]] = {}
+
+    def run(self) -> Path:
+        start = time.perf_counter()
+        self._prepare_partial()
+        with Executor(self.workers) as execute:
+            bases = self._collect_bases(execute)
+            splits = self._assign_splits(bases)
+            randoms = self._collect_random(execute, bases, splits)
+        self._assemble(bases, splits, randoms)
+        shutil.rmtree(self.partial, ignore_errors=True)
+        self.stats.seconds = time.perf_counter() - start
+        return self.out
+
+    # -- setup
+
+    def _prepare_partial(self) -> None:
+        config_path = self.partial / "config.json"
+        wanted = self.config.to_json()
+        if config_path.exists():
+            if json.loads(config_path.read_text()) != wanted:
+                raise AuditError(f"{self.partial} holds an unfinished build with other settings; "
+                                 "re-run with the same arguments, or delete that folder to start over")
+            return
+        self.partial.mkdir(parents=True, exist_ok=True)
+        tmp = config_path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(wanted, indent=1))
+        os.replace(tmp, config_path)
+
+    # -- running jobs
+
+    def _run_all(self, execute: Executor, jobs: list[Job], bar: tqdm) -> None:
+        todo = []
+        for job in jobs:
+            shard = _load_shard(job.shard(self.partial))
+            if shard is None:
+                todo.append(job)
+            else:
+                self._shards[job] = shard
+                self.stats.jobs_reused += 1
+                bar.update()
+        for job, steps in execute.map(_run_job_star, [(j, self.partial) for j in todo]):
+            shard = _load_shard(job.shard(self.partial))
+            if shard is None:
+                raise AuditError(f"a worker finished {job} but its shard cannot be read back")
+            self._shards[job] = shard
+            self.stats.steps += steps
+            self.stats.jobs_run += 1
+            bar.update()
+
+    def _bar(self, desc: str, total: int) -> tqdm:
+        disable = None if self.progress is None else not self.progress
+        return tqdm(total=total, desc=desc, unit="job", disable=disable, file=sys.stderr, dynamic_ncols=True)
+
+    def _collect_bases(self, execute: Executor) -> dict[str, list[int]]:
+        """Schedule seeds in waves until each task has `bases_per_task` admitted, distinct bases."""
+        cfg = self.config
+        next_seed = dict.fromkeys(cfg.tasks, cfg.first_seed)
+        chosen: dict[str, list[int]] = {}
+        with self._bar("build units", cfg.bases_per_task * len(cfg.tasks)) as bar:
+            while True:
+                chosen = {t: self._chosen(t, next_seed[t]) for t in cfg.tasks}
+                missing = {t: cfg.bases_per_task - len(c) for t, c in chosen.items() if len(c) < cfg.bases_per_task}
+                if not missing:
+                    break
+                wave = []
+                for t, n in missing.items():
+                    extra = n + max(1, n // 8)
+                    wave += [Job("unit", t, s, sim_backend=cfg.sim_backend)
+                             for s in range(next_seed[t], next_seed[t] + extra)]
+                    next_seed[t] += extra
+                bar.total = max(bar.total, bar.n + len(wave))
+                self._run_all(execute, wave, bar)
+        return chosen
+
+    def _chosen(self, env_id: str, end_seed: int) -> list[int]:
+        """The first `bases_per_task` admitted bases with distinct initial states among seeds < end_seed."""
+        admitted = []
+        for seed in range(self.config.first_seed, end_seed):
+            meta, _ = self._shards[Job("unit", env_id, seed, sim_backend=self.config.sim_backend)]
+            if meta["branches"]:
+                admitted.append((seed, meta["branches"][0]["init_state_sha256"]))
+        kept, _ = admission.first_of_each_start(admitted)
+        return kept[: self.config.bases_per_task]
+
+    def _assign_splits(self, bases: dict[str, list[int]]) -> dict[str, dict[int, str]]:
+        return {t: admission.assign_splits(seeds, self.config.split_fractions, zlib.crc32(t.encode()))
+                for t, seeds in bases.items()}
+
+    def _collect_random(self, execute: Executor, bases: dict[str, list[int]],
+                        splits: dict[str, dict[int, str]]) -> dict[str, list[Job]]:
+        """Random failures from the train units' seeds, round robin, `random_failures_per_task` per task."""
+        jobs: dict[str, list[Job]] = {}
+        for t, seeds in bases.items():
+            train = [s for s in seeds if splits[t][s] == "train"]
+            n = self.config.random_failures if train else 0
+            jobs[t] = [Job("random", t, train[i % len(train)], i // len(train), self.config.sim_backend)
+                       for i in range(n)]
+        flat = [j for js in jobs.values() for j in js]
+        with self._bar("random failures", len(flat)) as bar:
+            self._run_all(execute, flat, bar)
+        return jobs
+
+    # -- assembly
+
+    def _considered_exclusions(self, env_id: str, bases: list[int]) -> list[dict]:
+        """Exclusions among all seeds up to the last chosen base (later seeds were not needed)."""
+        last = max(bases)
+        out = []
+        admitted = []
+        for seed in range(self.config.first_seed, last + 1):
+            meta, _ = self._shards[Job("unit", env_id, seed, sim_backend=self.config.sim_backend)]
+            out += meta["exclusions"]
+            if meta["branches"]:
+                admitted.append((seed, meta["branches"][0]["init_state_sha256"]))
+        _, repeated = admission.first_of_each_start(admitted)
+        out += [Exclusion(env_id, s, admission.B_SPLIT).to_json() for s in repeated]
+        return out
+
+    def _assemble(self, bases: dict[str, list[int]], splits: dict[str, dict[int, str]],
+                  randoms: dict[str, list[Job]]) -> None:
+        from worldmodel_audit.sim import Simulator
+
+        tasks_out, excluded = {}, []
+        for env_id in self.config.tasks:
+            task = get_task(env_id)
+            items: list[tuple[dict, dict]] = []
+            for seed in bases[env_id]:
+                meta, arrays = self._shards[Job("unit", env_id, seed, sim_backend=self.config.sim_backend)]
+                for b, a in zip(meta["branches"], arrays, strict=True):
+                    items.append((self._episode(task, seed, splits[env_id][seed], b, len(items)), a))
+            for job in randoms[env_id]:
+                meta, arrays = self._shards[job]
+                excluded += meta["exclusions"]
+                for b, a in zip(meta["branches"], arrays, strict=True):
+                    items.append((self._episode(task, job.seed, "train", b, len(items)), a))
+            excluded += self._considered_exclusions(env_id, bases[env_id])
+            env_kwargs = Simulator(task, sim_backend=self.config.sim_backend).env_kwargs
+            tasks_out[env_id] = (fmt.trajectory_json(env_id, env_kwargs, task.horizon, []), items)
+        manifest = {"complete": True, "build": self.config.to_json(), "versions": library_versions(),
+                    **summarize([m for _, items in tasks_out.values() for m, _ in items], excluded)}
+        fmt.write(self.out, manifest, {t: (doc, items) for t, (doc, items) in tasks_out.items()})
+
+    @staticmethod
+    def _episode(task: Task, seed: int, split: str, branch: dict, episode_id: int) -> dict[str, Any]:
+        role = branch["role"]
+        return {"episode_id": episode_id, "episode_seed": seed, "control_mode": task.control_mode,
+                "elapsed_steps": task.horizon, "reset_kwargs": {"seed": seed, "options": None},
+                "success": branch["success"], "unit_id": unit_id(task.env_id, seed), "role": role,
+                "operator": branch["operator"], "family": branch["family"], "params": branch["params"],
+                "split": split, "init_state_sha256": branch["init_state_sha256"], "goal": branch["goal"],
+                "phases": branch["phases"]}
+
+
+def unit_id(env_id: str, seed: int) -> str:
+    """Readable, stable unit id, e.g. StackCube-v1-seed0042."""
+    return f"{env_id}-seed{seed:04d}"
+
+
+def library_versions() -> dict[str, str]:
+    out = {"worldmodel_audit": __version__, "python": sys.version.split()[0]}
+    for dist in ("mani_skill", "sapien", "torch", "numpy", "h5py"):
+        try:
+            out[dist] = version(dist)
+        except PackageNotFoundError:
+            out[dist] = "not installed"
+    return out
+
+
+class Executor:
+    """Maps a top-level function over items in-process (one worker) or on a spawn-started process pool.
+
+    Results arrive as items finish (unordered with a pool). One simulator env per worker process.
+    """
+
+    def __init__(self, workers: int):
+        self.workers = workers
+        self._pool: Any = None
+
+    def __enter__(self) -> Executor:
+        if self.workers > 1:
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker)
+        return self
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+        if self._pool is None:
+            yield from map(fn, items)
+        else:
+            yield from self._pool.imap_unordered(fn, list(items))
+
+    def __exit__(self, exc_type: Any, *exc: object) -> None:
+        if self._pool is not None:
+            if exc_type is None:
+                self._pool.close()
+            else:
+                self._pool.terminate()
+            self._pool.join()

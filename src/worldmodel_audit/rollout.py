@@ -1,0 +1,32 @@
+"""A simulator rollout as plain arrays: what replay returns and what the audit set stores."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Rollout:
+    """Replay of `actions` from reset(seed): per-step observations, env states, success and predicates."""
+
+    seed: int
+    actions: np.ndarray  # [T, A] float32
+    obs: np.ndarray  # [T+1, D] float32; obs[0] is the observation after reset(seed)
+    env_states: dict[str, np.ndarray]  # "actors/cube" -> [T+1, 13] float32 (ManiSkill state-dict layout)
+    success: np.ndarray  # [T] bool
+    terminated: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [T] bool, as env.step returns
+    truncated: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))  # [T] bool
+    predicates: dict[str, np.ndarray] = field(default_factory=dict)  # name -> [T] bool
+    init_state_sha256: str = ""
+    goal: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+
+    @property
+    def succeeded(self) -> bool:
+        """The branch label: success at the final step of the horizon."""
+        return bool(self.success[-1]) if len(self.success) else False
+
+    @property
+    def steps(self) -> int:
+        return int(self.actions.shape[0])

@@ -1,0 +1,71 @@
+"""Table II-like summaries of an audit set, as text and as JSON."""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from typing import Any
+
+from worldmodel_audit.audit_set import SPLITS, AuditSet
+
+
+def summarize(episodes: list[dict], excluded: list[dict]) -> dict[str, Any]:
+    """Table II-like counts from episode entries and exclusion records."""
+    positives = [e for e in episodes if e["role"] == "positive"]
+    negatives = [e for e in episodes if e["role"] == "negative"]
+    randoms = [e for e in episodes if e["role"] == "random_failure"]
+    per_task: dict[str, dict[str, Any]] = {}
+    for e in episodes:
+        env_id = e["unit_id"].rsplit("-seed", 1)[0]
+        row = per_task.setdefault(env_id, {"bases": 0, "negatives": 0, "random_failures": 0})
+        row[{"positive": "bases", "negative": "negatives", "random_failure": "random_failures"}[e["role"]]] += 1
+    excluded = sorted(excluded, key=lambda x: (x["env_id"], x["seed"], x["operator"] or "", json.dumps(x["params"])))
+    return {
+        "counts": {"bases": len(positives), "negatives": len(negatives), "random_failures": len(randoms)},
+        "per_task": per_task,
+        "per_family": dict(sorted(Counter(e["family"] for e in negatives).items())),
+        "per_operator": dict(sorted(Counter(e["operator"] for e in negatives).items())),
+        "splits": {s: sum(e["split"] == s for e in positives) for s in SPLITS},
+        "negatives_per_split": {s: sum(e["split"] == s for e in negatives) for s in SPLITS},
+        "exclusions": dict(sorted(Counter(x["reason"] for x in excluded).items())),
+        "excluded": excluded,
+    }
+
+
+
+def summary_json(aset: AuditSet) -> dict[str, Any]:
+    """Counts recomputed from the loaded episodes; exclusions from the build record."""
+    counts = summarize([b.meta for b in aset.branches], aset.manifest.get("excluded", []))
+    counts.pop("excluded")
+    return {"path": str(aset.path), "content_hash": aset.content_hash, **counts,
+            "sim_backend": aset.manifest.get("build", {}).get("sim_backend", "unknown")}
+
+
+def _short(env_id: str) -> str:
+    return env_id.removesuffix("-v1")
+
+
+def summary_text(aset: AuditSet) -> str:
+    s = summary_json(aset)
+    c, sp, nsp = s["counts"], s["splits"], s["negatives_per_split"]
+    per_task = s["per_task"]
+    bases = sorted({r["bases"] for r in per_task.values()})
+    excl = ", ".join(f"{k} {v}" for k, v in s["exclusions"].items()) or "none"
+    rows = [
+        ("Tasks", str(len(per_task)), ", ".join(_short(t) for t in per_task)),
+        ("Valid bases", str(c["bases"]), f"{'/'.join(map(str, bases))} per task"),
+        ("Paired invalid branches", str(c["negatives"]), "simulator-failed"),
+        ("Random failures", str(c["random_failures"]), "train-only"),
+        ("Unit splits", f"{sp['train']}/{sp['val']}/{sp['test']}", "train/val/test"),
+        ("Invalid split branches", f"{nsp['train']}/{nsp['val']}/{nsp['test']}", "train/val/test"),
+        ("Excluded", str(sum(s["exclusions"].values())), excl),
+    ]
+    width = max(len(r[0]) for r in rows)
+    lines = [f"Audit set {s['path']}", f"content hash {s['content_hash']}  (physics: {s['sim_backend']})", ""]
+    lines += [f"{name:<{width}}  {count:>9}  {note}" for name, count, note in rows]
+    lines += ["", "Paired negatives per family:"]
+    lines += [f"  {fam:<26} {n:>5}" for fam, n in s["per_family"].items()]
+    lines += ["", "Per task (bases / negatives / random failures):"]
+    lines += [f"  {t:<14} {r['bases']:>4} / {r['negatives']:>4} / {r['random_failures']:>4}"
+              for t, r in per_task.items()]
+    return "\n".join(lines)

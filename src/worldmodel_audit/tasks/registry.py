@@ -1,0 +1,33 @@
+"""Task lookup: the built-in tasks plus any registered through the `worldmodel_audit.tasks` entry points."""
+
+from __future__ import annotations
+
+from functools import cache
+from importlib.metadata import entry_points
+
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.tasks import pick_cube, push_cube, stack_cube
+from worldmodel_audit.tasks.base import Task
+
+BUILTIN_TASKS: tuple[Task, ...] = (pick_cube.TASK, stack_cube.TASK, push_cube.TASK)
+ENTRY_POINT_GROUP = "worldmodel_audit.tasks"
+
+
+@cache
+def all_tasks() -> dict[str, Task]:
+    """Every known task by env id: built-ins first, then entry-point tasks."""
+    tasks = {t.env_id: t for t in BUILTIN_TASKS}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        task = ep.load()
+        if not isinstance(task, Task):
+            raise AuditError(f"entry point {ep.name!r} in {ENTRY_POINT_GROUP} is not a worldmodel_audit Task")
+        tasks.setdefault(task.env_id, task)
+    return tasks
+
+
+def get_task(env_id: str) -> Task:
+    """The task for a ManiSkill env id, or a clear error listing the known ones."""
+    tasks = all_tasks()
+    if env_id not in tasks:
+        raise AuditError(f"unknown task {env_id!r}; known tasks: {', '.join(tasks)}")
+    return tasks[env_id]

@@ -1,0 +1,75 @@
+"""Shared fixtures: synthetic rollouts and audit sets (no simulator), and a tiny simulator-built set."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.rollout import Rollout
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_rollout(seed: int = 0, success: bool = True, digest: str = "a" * 64, goal=(0.1, 0.2, 0.3),
+                 horizon: int = 5, value: float = 0.0) -> Rollout:
+    """A small synthetic rollout whose final success is `success`."""
+    succ = np.zeros(horizon, dtype=bool)
+    succ[-1] = success
+    return Rollout(seed=seed, actions=np.full((horizon, 4), value, np.float32),
+                   obs=np.arange((horizon + 1) * 3, dtype=np.float32).reshape(horizon + 1, 3) + value,
+                   env_states={"actors/cube": np.ones((horizon + 1, 13), np.float32) * value},
+                   success=succ, terminated=succ.copy(), truncated=np.zeros(horizon, bool),
+                   predicates={"is_grasped": succ.copy()}, init_state_sha256=digest,
+                   goal=np.asarray(goal, np.float32))
+
+
+def synthetic_set(out: Path, units: int = 3, negatives: int = 2) -> Path:
+    """Write a small, valid audit set with one synthetic task."""
+    items = []
+    for u in range(units):
+        split = ("train", "val", "test")[u % 3]
+        uid = f"Fake-v1-seed{u:04d}"
+        base = {"episode_seed": u, "control_mode": "pd_ee_delta_pos", "elapsed_steps": 5,
+                "reset_kwargs": {"seed": u, "options": None}, "unit_id": uid, "split": split,
+                "init_state_sha256": f"{u:064d}", "goal": [0.1, 0.2, 0.3], "phases": None}
+        items.append(({**base, "episode_id": len(items), "success": True, "role": "positive", "operator": None,
+                       "family": None, "params": {}}, fmt.rollout_arrays(make_rollout(u, True, value=u))))
+        for k in range(negatives):
+            items.append(({**base, "episode_id": len(items), "success": False, "role": "negative",
+                           "operator": f"op{k}", "family": "contact", "params": {"x": k + 1}},
+                          fmt.rollout_arrays(make_rollout(u, False, value=u + 0.5 * k))))
+    doc = fmt.trajectory_json("Fake-v1", {"obs_mode": "state"}, 5, [])
+    manifest = {"complete": True, "build": {"sim_backend": "cpu"}, "versions": {},
+                "counts": {"bases": units, "negatives": units * negatives, "random_failures": 0}}
+    return fmt.write(out, manifest, {"Fake-v1": (doc, items)})
+
+
+@pytest.fixture
+def fake_set(tmp_path: Path) -> Path:
+    return synthetic_set(tmp_path / "set")
+
+
+def wmaudit(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProcess:
+    """Run the CLI in a subprocess, as a user would."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    return subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], capture_output=True, text=True,
+                          timeout=timeout, env=env, **kw)
+
+
+def simulator_available() -> bool:
+    try:
+        from worldmodel_audit.sim import _maniskill
+
+        _maniskill()
+    except Exception:
+        return False
+    return True
+
+
+requires_sim = pytest.mark.skipif(not simulator_available(), reason="ManiSkill/SAPIEN unavailable here")

@@ -1,0 +1,67 @@
+"""Every exclusion reason, split assignment and initial-state de-duplication (no simulator)."""
+
+from __future__ import annotations
+
+import pytest
+from conftest import make_rollout
+
+from worldmodel_audit import admission as adm
+from worldmodel_audit.admission import Candidate
+
+
+def cand(rollout, op: str = "op") -> Candidate:
+    return Candidate(op, "contact", {"x": 1}, rollout)
+
+
+def test_failing_positive_is_b_pos() -> None:
+    d = adm.decide_base("T", 3, make_rollout(success=False), make_rollout(success=False))
+    assert d.positive is None and [e.reason for e in d.exclusions] == [adm.B_POS]
+
+
+def test_base_solved_by_holding_still_is_trivial() -> None:
+    d = adm.decide_base("T", 3, make_rollout(success=True), make_rollout(success=True))
+    assert d.positive is None and [e.reason for e in d.exclusions] == [adm.TRIVIAL]
+
+
+def test_candidates_are_admitted_only_when_they_fail_from_the_same_start() -> None:
+    pos = make_rollout(success=True)
+    d = adm.decide_base("T", 3, pos, make_rollout(success=False))
+    d = adm.admit_candidates(d, [
+        cand(make_rollout(success=False), "ok"),
+        cand(make_rollout(success=True), "still-succeeds"),
+        cand(make_rollout(success=False, digest="b" * 64), "other-start"),
+        cand(make_rollout(success=False, goal=(0.1, 0.2, 0.31)), "other-goal"),
+    ])
+    assert d.admitted and [c.operator for c in d.negatives] == ["ok"]
+    reasons = {e.operator: e.reason for e in d.exclusions}
+    assert reasons == {"still-succeeds": adm.B_NEG, "other-start": adm.B_RESET, "other-goal": adm.B_GOAL}
+
+
+def test_base_without_any_verified_negative_is_excluded() -> None:
+    d = adm.decide_base("T", 3, make_rollout(success=True), None)
+    d = adm.admit_candidates(d, [cand(make_rollout(success=True))])
+    assert not d.admitted and d.positive is None
+    assert [e.reason for e in d.exclusions] == [adm.B_NEG, adm.NO_NEGATIVE]
+
+
+def test_repeated_initial_state_is_b_split() -> None:
+    kept, repeated = adm.first_of_each_start([(0, "a"), (1, "b"), (2, "a"), (3, "c"), (4, "b")])
+    assert kept == [0, 1, 3] and repeated == [2, 4]
+
+
+@pytest.mark.parametrize(("n", "expected"), [(50, (35, 8, 7)), (1, (1, 0, 0)), (10, (7, 2, 1))])
+def test_split_counts(n: int, expected: tuple[int, int, int]) -> None:
+    assert adm.split_counts(n, (0.70, 0.16, 0.14)) == expected
+
+
+def test_assign_splits_is_deterministic_and_a_partition() -> None:
+    seeds = list(range(100, 150))
+    a = adm.assign_splits(seeds, (0.70, 0.16, 0.14), salt=7)
+    assert a == adm.assign_splits(seeds, (0.70, 0.16, 0.14), salt=7)
+    assert sorted(a) == seeds
+    assert sorted(a.values()).count("train") == 35 and list(a.values()).count("test") == 7
+    assert a != adm.assign_splits(seeds, (0.70, 0.16, 0.14), salt=8)
+
+
+def test_every_reason_is_named_once() -> None:
+    assert len(set(adm.REASONS)) == len(adm.REASONS)

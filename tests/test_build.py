@@ -1,0 +1,84 @@
+"""Real ManiSkill builds on one seed per task: determinism, agreement with the shipped set, resume, verify."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import requires_sim, wmaudit
+
+from worldmodel_audit import audit_set as fmt
+
+pytestmark = [requires_sim, pytest.mark.sim]
+TINY = ("--bases-per-task", "1")
+
+
+def build(out: Path, *extra: str) -> fmt.AuditSet:
+    res = wmaudit("build", *TINY, "--out", str(out), *extra)
+    assert res.returncode == 0, res.stderr[-2000:]
+    return fmt.load(out)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> fmt.AuditSet:
+    return build(tmp_path_factory.mktemp("tiny") / "set")
+
+
+def test_tiny_build_has_units_for_every_task(tiny: fmt.AuditSet) -> None:
+    assert sorted(u.env_id for u in tiny.units.values()) == ["PickCube-v1", "PushCube-v1", "StackCube-v1"]
+    assert tiny.manifest["counts"]["random_failures"] == 3
+    assert not tiny.path.with_name(tiny.path.name + ".partial").exists()
+
+
+def test_rebuild_with_two_workers_has_the_same_content_hash(tiny: fmt.AuditSet, tmp_path: Path) -> None:
+    again = build(tmp_path / "again", "--workers", "2")
+    assert again.content_hash == tiny.content_hash
+
+
+def test_units_are_bit_identical_to_the_shipped_set(tiny: fmt.AuditSet) -> None:
+    ref = fmt.load(fmt.REFERENCE_SET)
+    for unit_id, unit in tiny.units.items():
+        shipped = ref.units[unit_id]
+        assert unit.positive.meta["data_sha256"] == shipped.positive.meta["data_sha256"]
+        ours = {(b.operator, json.dumps(b.params)): b.meta["data_sha256"] for b in unit.negatives}
+        theirs = {(b.operator, json.dumps(b.params)): b.meta["data_sha256"] for b in shipped.negatives}
+        assert ours == theirs
+
+
+def test_killed_build_resumes_to_the_same_hash(tiny: fmt.AuditSet, tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    partial = out.with_name("killed.partial")
+    proc = subprocess.Popen([sys.executable, "-m", "worldmodel_audit.cli", "build", *TINY, "--out", str(out)],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.monotonic() + 300
+    while len(list(partial.glob("units/*/*.npz"))) < 2 and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert len(list(partial.glob("units/*/*.npz"))) >= 2, "the build did not get far enough to be killed mid-way"
+    with pytest.raises(fmt.AuditSetError):
+        fmt.load(out)  # never loads as complete
+    resumed = build(out)
+    assert resumed.content_hash == tiny.content_hash
+
+
+def test_partial_build_with_other_settings_is_refused(tmp_path: Path) -> None:
+    partial = tmp_path / "x.partial"
+    partial.mkdir()
+    (partial / "config.json").write_text(json.dumps({"bases_per_task": 99}))
+    res = wmaudit("build", *TINY, "--out", str(tmp_path / "x"))
+    assert res.returncode == 2 and "unfinished build with other settings" in res.stderr
+
+
+def test_verify_reports_full_agreement(tiny: fmt.AuditSet) -> None:
+    res = wmaudit("verify", str(tiny.path), "--json")
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads(res.stdout)
+    assert report["branches"] == len(tiny.branches)
+    assert report["label_agreement"] == 1.0 and report["data_agreement"] == 1.0

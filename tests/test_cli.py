@@ -1,0 +1,35 @@
+"""CLI error handling: one readable line and exit code 2 for bad input, no traceback."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from conftest import wmaudit
+
+
+def test_show_on_a_wrong_path(tmp_path: Path) -> None:
+    res = wmaudit("show", str(tmp_path / "missing"))
+    assert res.returncode == 2
+    assert "not a directory" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_show_on_a_corrupted_set(fake_set: Path) -> None:
+    (fake_set / "Fake-v1.h5").write_bytes(b"garbage")
+    res = wmaudit("show", str(fake_set))
+    assert res.returncode == 2
+    assert "Fake-v1.h5" in res.stderr and "Traceback" not in res.stderr
+
+
+def test_show_counts_come_from_the_data(fake_set: Path) -> None:
+    res = wmaudit("show", str(fake_set), "--json")
+    assert res.returncode == 0, res.stderr
+    out = json.loads(res.stdout)
+    assert out["counts"] == {"bases": 3, "negatives": 6, "random_failures": 0}
+    assert out["splits"] == {"train": 1, "val": 1, "test": 1}
+    assert out["per_family"] == {"contact": 6} and out["exclusions"] == {}
+
+
+def test_build_rejects_unknown_task(tmp_path: Path) -> None:
+    res = wmaudit("build", "--tasks", "Nope-v1", "--out", str(tmp_path / "x"))
+    assert res.returncode == 2 and "unknown task 'Nope-v1'" in res.stderr

@@ -1,0 +1,39 @@
+"""ManiSkill's own replay tool replays a task file of the shipped set and reproduces its labels."""
+
+from __future__ import annotations
+
+import json
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import requires_sim
+
+from worldmodel_audit import audit_set as fmt
+
+pytestmark = [requires_sim, pytest.mark.sim]
+COUNT = 16  # a prefix of the file keeps the test short; benchmarks/replay_shipped_set.py replays it all
+
+
+def test_replay_trajectory_reproduces_labels(tmp_path: Path) -> None:
+    for suffix in (".h5", ".json"):
+        shutil.copy(fmt.REFERENCE_SET / f"PushCube-v1{suffix}", tmp_path)
+    cmd = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
+           str(tmp_path / "PushCube-v1.h5"), "-b", "physx_cpu", "--save-traj", "--allow-failure",
+           "--count", str(COUNT)]
+    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, res.stderr[-2000:]
+    episodes = json.loads((tmp_path / "PushCube-v1.json").read_text())["episodes"][:COUNT]
+    out = tmp_path / "PushCube-v1.state.pd_ee_delta_pos.physx_cpu.h5"
+    with h5py.File(out) as replayed, h5py.File(tmp_path / "PushCube-v1.h5") as stored:
+        assert len(replayed) == COUNT
+        for i, ep in enumerate(episodes):
+            assert bool(replayed[f"traj_{i}/success"][-1]) == ep["success"], ep["unit_id"]
+            np.testing.assert_array_equal(replayed[f"traj_{i}/env_states/actors/cube"][()],
+                                          stored[f"traj_{ep['episode_id']}/env_states/actors/cube"][()])
+    roles = {ep["role"] for ep in episodes}
+    assert {"positive", "negative"} <= roles
