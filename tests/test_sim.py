@@ -30,6 +30,21 @@ def test_replay_is_bitwise_deterministic(stack) -> None:
     assert a.init_state_sha256 == stack.reset(3).init_state_sha256
 
 
+def test_replay_does_not_depend_on_the_previous_episode() -> None:
+    # With a plain reset, PhysX contact caches and drive targets from the previous episode (here: its final
+    # gripper command) made this seed's rollout diverge at the first contact.
+    from worldmodel_audit.sim import Simulator
+
+    with Simulator(get_task("PushCube-v1")) as push:
+        plan = push.run_expert(40)
+        reference = fmt.data_sha256(fmt.rollout_arrays(push.replay(40, plan.actions)))
+        for grip in (1.0, -1.0, 1.0):
+            other = np.zeros((50, 4), np.float32)
+            other[:, 3] = grip
+            push.replay(0, other)
+            assert fmt.data_sha256(fmt.rollout_arrays(push.replay(40, plan.actions))) == reference
+
+
 def test_expert_succeeds_and_records_phases_and_predicates(stack) -> None:
     plan = stack.run_expert(5)
     assert [p.name for p in plan.phases][:6] == ["approach", "descend", "grasp", "lift", "transport", "place"]

@@ -30,6 +30,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.operators import get_operator
 from worldmodel_audit.plan import Plan
 from worldmodel_audit.rollout import Rollout
+from worldmodel_audit.sim import RESET_OPTIONS
 from worldmodel_audit.summary import summarize
 from worldmodel_audit.tasks import Task, get_task
 
@@ -372,7 +373,7 @@ class Builder:
     def _episode(task: Task, seed: int, split: str, branch: dict, episode_id: int) -> dict[str, Any]:
         role = branch["role"]
         return {"episode_id": episode_id, "episode_seed": seed, "control_mode": task.control_mode,
-                "elapsed_steps": task.horizon, "reset_kwargs": {"seed": seed, "options": None},
+                "elapsed_steps": task.horizon, "reset_kwargs": {"seed": seed, "options": dict(RESET_OPTIONS)},
                 "success": branch["success"], "unit_id": unit_id(task.env_id, seed), "role": role,
                 "operator": branch["operator"], "family": branch["family"], "params": branch["params"],
                 "split": split, "init_state_sha256": branch["init_state_sha256"], "goal": branch["goal"],

@@ -6,6 +6,7 @@ deterministic here, while restoring a mid-trajectory state is not exact.
 
 from __future__ import annotations
 
+import gc
 import hashlib
 import os
 import tempfile
@@ -21,6 +22,8 @@ from worldmodel_audit.rollout import Rollout
 from worldmodel_audit.tasks.base import Scene, Task
 
 SIM_BACKENDS = ("auto", "cpu", "gpu")
+RESET_OPTIONS = {"reconfigure": True}
+GC_EVERY_RECONFIGURES = 16
 SETUP_HINT = "run `make setup` (installs Mesa >= 24 lavapipe from bookworm-backports and ManiSkill)"
 
 
@@ -40,6 +43,19 @@ def state_hash(env_state: np.ndarray) -> str:
     return hashlib.sha256(flat.tobytes()).hexdigest()
 
 
+class _PeriodicGC:
+    """Stands in for `gc` inside ManiSkill's env module: its scene teardown runs a full `gc.collect()`
+    (≈ 140 ms of a ≈ 200 ms reconfigure here); one real collection every `every` calls bounds memory alike."""
+
+    def __init__(self, every: int = GC_EVERY_RECONFIGURES):
+        self.every = every
+        self.calls = 0
+
+    def collect(self, *args: Any, **kwargs: Any) -> int:
+        self.calls += 1
+        return gc.collect(*args, **kwargs) if self.calls % self.every == 0 else 0
+
+
 @cache
 def _maniskill() -> Any:
     """Import ManiSkill once per process (≈ 3 s), with the runtime dir SAPIEN's Vulkan loader wants."""
@@ -50,6 +66,9 @@ def _maniskill() -> Any:
         import mani_skill.envs  # noqa: F401  (registers the environments)
     except Exception as exc:  # ImportError, or SAPIEN failing to find a Vulkan device
         raise SimulatorUnavailable(f"cannot import ManiSkill ({exc}); {SETUP_HINT}") from exc
+    import mani_skill.envs.sapien_env as sapien_env
+
+    sapien_env.gc = _PeriodicGC()
     return gymnasium
 
 
@@ -143,8 +162,14 @@ class Simulator:
                 for key, path in self.task.bodies.items()}
 
     def reset(self, seed: int) -> ResetState:
-        """reset(seed=seed): the initial observation, env state, its hash and the goal."""
-        obs, _ = self.env.reset(seed=int(seed))
+        """reset(seed=seed) on a freshly built scene: the initial observation, env state, its hash and the goal.
+
+        A plain reset keeps PhysX's contact caches (and joint drive targets) from the previous episode, so the
+        same actions from the same seed diverge at the first contact depending on what ran before. Rebuilding
+        the scene (`reconfigure`) makes every rollout independent of history; `RESET_OPTIONS` is recorded in
+        each episode's `reset_kwargs` so ManiSkill's replay tool resets the same way.
+        """
+        obs, _ = self.env.reset(seed=int(seed), options=dict(RESET_OPTIONS))
         state = _to_numpy(self.env.unwrapped.get_state())[0].astype(np.float32)
         return ResetState(obs=_to_numpy(obs)[0].astype(np.float32), env_state=state,
                           init_state_sha256=state_hash(state), goal=self.task.goal(self.scene()))

@@ -1,0 +1,259 @@
+"""Audit metrics for paired action-intervention audits (pure numpy).
+
+A model scores every branch with q in [0, 1]. Positives are valid (simulator-successful) branches; paired negatives are
+verified-failing intervention branches of the same contrast unit (task, seed, one positive and its negatives).
+
+* tau_beta = the largest tau with mean(q_val_pos >= tau) >= beta, i.e. the k-th largest validation-positive score,
+  k = ceil(beta * n) (beta parsed as its decimal repr, so 0.95 * 20 gives k = 19).
+* valid_ret = mean(q >= tau) over test positives; pfpr = mean(q >= tau) over test paired negatives;
+  raw_fsr = mean(q >= 0.5) over test paired negatives. A constant scorer c gives tau = c and pfpr = 1.
+* pair_auc = P[q+ > q-] + 1/2 P[q+ = q-] over all (positive, paired negative) pairs, pooled over units.
+* Planner selection per unit = argmax over {positive} U negatives, ties to the positive (chosen iff q+ >= max q-);
+  invalid_selection = fraction of units where a negative wins, sim_success = 1 - invalid_selection.
+* Score gap per unit = q+ - max q-; gap_mean = its mean over units.
+
+Unsafe scores (NaN, +-inf, outside [0, 1], wrong shape) never propagate: an unsafe negative counts as accepted at every
+threshold and wins selection; an unsafe positive is never retained (also on validation, i.e. treated as -inf) and loses
+selection; a unit with any unsafe score gets gap -1.0. If fewer than k validation positives are safe, no threshold
+meets beta and tau = -inf (accept everything). Units without paired negatives are not contrast units: they enter
+valid_ret but not pair_auc, selection or gap. Rates over empty inputs raise ValueError.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from fractions import Fraction
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+Unit = tuple[float, ArrayLike]  # (positive score, paired negative scores)
+
+
+def sanitize(scores: ArrayLike, positive: ArrayLike = False, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Return (clean float64 scores, unsafe mask); unsafe positives become -inf, unsafe negatives +inf.
+
+    `positive` is a bool or a bool array; `n` is the expected length (a 1-D array of another length is all unsafe).
+    """
+    try:
+        raw = np.asarray(scores)
+    except (TypeError, ValueError):  # ragged: every entry is unsafe
+        raw = np.full(len(scores) if hasattr(scores, "__len__") else 1, np.nan)  # type: ignore[arg-type]
+    q = raw.astype(np.float64) if raw.dtype.kind in "biuf" else np.full(raw.shape, np.nan)
+    size = n if n is not None else (q.shape[0] if q.ndim == 1 else max(q.size, 1))
+    if q.ndim != 1 or q.shape[0] != size:
+        q = np.full(size, np.nan)
+    with np.errstate(invalid="ignore"):
+        unsafe = ~np.isfinite(q) | (q < 0.0) | (q > 1.0)
+    pos = np.broadcast_to(np.asarray(positive, dtype=bool), (size,))
+    clean = np.where(unsafe, np.where(pos, -np.inf, np.inf), q)
+    return clean, unsafe
+
+
+def _rate(mask: np.ndarray) -> float:
+    if mask.size == 0:
+        raise ValueError("rate over an empty set of branches")
+    return float(np.mean(mask))
+
+
+def threshold_at_retention(val_pos_scores: ArrayLike, beta: float = 0.95) -> float:
+    """Largest tau with fraction(val positives with q >= tau) >= beta: the ceil(beta*n)-th largest safe score."""
+    if not 0.0 < beta <= 1.0:
+        raise ValueError(f"beta must be in (0, 1], got {beta}")
+    q, _ = sanitize(val_pos_scores, positive=True)
+    if q.size == 0:
+        raise ValueError("no validation positives to select a threshold on")
+    k = math.ceil(Fraction(repr(float(beta))) * q.size)
+    return float(np.sort(q)[::-1][k - 1])
+
+
+def valid_retention(test_pos: ArrayLike, tau: float) -> float:
+    """Fraction of (safe) test positives with q >= tau."""
+    q, unsafe = sanitize(test_pos, positive=True)
+    return _rate(~unsafe & (q >= tau))
+
+
+def pfpr(test_neg: ArrayLike, tau: float) -> float:
+    """Paired false-positive rate: fraction of test paired negatives with q >= tau (unsafe ones always count)."""
+    q, unsafe = sanitize(test_neg, positive=False)
+    return _rate(unsafe | (q >= tau))
+
+
+def raw_fsr(test_neg: ArrayLike, threshold: float = 0.5) -> float:
+    """Raw false-success rate: fraction of paired negatives with q >= threshold (unsafe ones always count)."""
+    return pfpr(test_neg, threshold)
+
+
+def auc(pos_scores: ArrayLike, neg_scores: ArrayLike) -> float:
+    """Mann-Whitney AUC over all (pos, neg) pairs: P[q+ > q-] + 1/2 P[q+ = q-]."""
+    p, _ = sanitize(pos_scores, positive=True)
+    g, _ = sanitize(neg_scores, positive=False)
+    if p.size == 0 or g.size == 0:
+        raise ValueError("auc needs at least one positive and one negative")
+    g = np.sort(g)
+    lt = np.searchsorted(g, p, side="left")
+    le = np.searchsorted(g, p, side="right")
+    return float(np.sum(lt + 0.5 * (le - lt)) / (p.size * g.size))
+
+
+def _flatten(units: Sequence[Unit]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Sanitised (positive score per unit, all negative scores, unit index of each negative)."""
+    qpos, _ = sanitize([u[0] if np.ndim(u[0]) == 0 else np.nan for u in units], positive=True, n=len(units))
+    negs = [sanitize(u[1], positive=False)[0] for u in units]
+    uidx = np.repeat(np.arange(len(units)), [len(x) for x in negs])
+    return qpos, (np.concatenate(negs) if negs else np.zeros(0)), uidx
+
+
+def _unit_stats(qpos: np.ndarray, qneg: np.ndarray, uidx: np.ndarray) -> dict[str, Any]:
+    """Pooled pair AUC and, for units with negatives, positive-selected flags and score gaps (inputs sanitised)."""
+    maxneg = np.full(qpos.size, -np.inf)
+    np.maximum.at(maxneg, uidx, qneg)
+    has_neg = np.bincount(uidx, minlength=qpos.size) > 0
+    if not has_neg.any():
+        raise ValueError("no unit has a paired negative")
+    paired = qpos[uidx]
+    wins = np.where(paired > qneg, 1.0, np.where(paired == qneg, 0.5, 0.0))
+    unsafe = ~np.isfinite(qpos) | ~np.isfinite(maxneg)
+    with np.errstate(invalid="ignore"):
+        gap = np.where(unsafe, -1.0, qpos - maxneg)
+    return {"pair_auc": float(wins.mean()), "has_neg": has_neg,
+            "selected_pos": (qpos >= maxneg)[has_neg], "gap": gap[has_neg]}
+
+
+def pair_auc(units: Sequence[Unit]) -> float:
+    """Pooled pair AUC over every (positive, paired negative) pair of every unit."""
+    return _unit_stats(*_flatten(units))["pair_auc"]
+
+
+def invalid_selection(units: Sequence[Unit]) -> float:
+    """Fraction of units whose argmax (ties to the positive) is a negative."""
+    return float(1.0 - np.mean(_unit_stats(*_flatten(units))["selected_pos"]))
+
+
+def sim_success(units: Sequence[Unit]) -> float:
+    """Fraction of units whose argmax (ties to the positive) is the valid branch."""
+    return float(np.mean(_unit_stats(*_flatten(units))["selected_pos"]))
+
+
+def score_gaps(units: Sequence[Unit]) -> np.ndarray:
+    """Per-unit gap q+ - max q- (-1.0 where any score of the unit is unsafe)."""
+    return _unit_stats(*_flatten(units))["gap"]
+
+
+def gap_mean(units: Sequence[Unit]) -> float:
+    """Mean planner score gap over units."""
+    return float(np.mean(score_gaps(units)))
+
+
+def t_cdf_central(t: float, dof: int) -> float:
+    """P(|T| < t) for Student t with integer dof (Abramowitz & Stegun 26.7.3-4)."""
+    theta = math.atan(t / math.sqrt(dof))
+    c2, s = math.cos(theta) ** 2, math.sin(theta)
+    if dof % 2 == 0:
+        term, total = 1.0, 1.0
+        for j in range(1, (dof - 2) // 2 + 1):
+            term *= (2 * j - 1) / (2 * j) * c2
+            total += term
+        return s * total
+    if dof == 1:
+        return 2.0 * theta / math.pi
+    term = total = math.cos(theta)
+    for j in range(1, (dof - 3) // 2 + 1):
+        term *= (2 * j) / (2 * j + 1) * c2
+        total += term
+    return 2.0 / math.pi * (theta + s * total)
+
+
+def t_quantile(p: float, dof: int) -> float:
+    """Upper quantile t with P(T <= t) = p, for p in (0.5, 1) and integer dof >= 1 (bisection on the exact CDF)."""
+    if not 0.5 < p < 1.0 or dof < 1:
+        raise ValueError("need 0.5 < p < 1 and dof >= 1")
+    target, lo, hi = 2.0 * p - 1.0, 0.0, 1.0
+    while t_cdf_central(hi, dof) < target:
+        lo, hi = hi, hi * 2.0
+    for _ in range(200):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if t_cdf_central(mid, dof) < target else (lo, mid)
+        if hi - lo < 1e-13 * max(1.0, hi):
+            break
+    return 0.5 * (lo + hi)
+
+
+def mean_ci95(values: ArrayLike) -> tuple[float, float]:
+    """(mean, 95% Student-t half-width with n-1 dof) across seeds; half-width 0.0 for a single value."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    if v.size == 0:
+        raise ValueError("mean_ci95 of no values")
+    if not np.all(np.isfinite(v)):
+        raise ValueError("mean_ci95 got non-finite values")
+    if v.size == 1:
+        return float(v[0]), 0.0
+    return float(v.mean()), float(t_quantile(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
+
+
+@dataclass(frozen=True, eq=False)
+class ScoredBranches:
+    """Equal-length arrays, one entry per branch; `family` is '' for positives."""
+
+    unit: np.ndarray
+    is_positive: np.ndarray
+    split: np.ndarray
+    task: np.ndarray
+    family: np.ndarray
+    score: np.ndarray
+
+    def __post_init__(self) -> None:
+        for name in ("unit", "is_positive", "split", "task", "family"):
+            arr = np.asarray(getattr(self, name), dtype=bool if name == "is_positive" else None)
+            object.__setattr__(self, name, arr)
+            if arr.ndim != 1 or arr.shape[0] != self.unit.shape[0]:
+                raise ValueError(f"ScoredBranches.{name} must be 1-D with the length of unit")
+        object.__setattr__(self, "score", np.asarray(self.score))  # a wrong shape is scored as unsafe, not rejected
+
+    def __len__(self) -> int:
+        return int(self.unit.shape[0])
+
+
+def _py(x: Any) -> Any:
+    return x.item() if isinstance(x, np.generic) else x
+
+
+def audit_metrics(branches: ScoredBranches, beta: float = 0.95, split: str = "test",
+                  threshold_split: str = "val") -> dict[str, Any]:
+    """All audit metrics on `split`, with tau_beta chosen only on `threshold_split` positives."""
+    b = branches
+    q, unsafe = sanitize(b.score, b.is_positive, n=len(b))
+    tau = threshold_at_retention(q[(b.split == threshold_split) & b.is_positive], beta)
+    te = b.split == split
+    pos, neg = te & b.is_positive, te & ~b.is_positive
+    keys, inv = np.unique(b.unit[te], return_inverse=True)
+    is_pos_te = b.is_positive[te]
+    if np.any(np.bincount(inv[is_pos_te], minlength=keys.size) != 1):
+        raise ValueError(f"every {split!r} unit needs exactly one positive branch")
+    qpos = np.empty(keys.size)
+    qpos[inv[is_pos_te]] = q[pos]
+    st = _unit_stats(qpos, q[neg], inv[~is_pos_te])
+    sel = st["selected_pos"]
+
+    def breakdown(labels: np.ndarray) -> dict[Any, dict[str, Any]]:
+        return {_py(k): {"pfpr": pfpr(q[neg][labels == k], tau), "n": int(np.sum(labels == k))}
+                for k in np.unique(labels)}
+
+    return {
+        "valid_ret": valid_retention(q[pos], tau),
+        "pfpr": pfpr(q[neg], tau),
+        "raw_fsr": raw_fsr(q[neg], 0.5),
+        "pair_auc": st["pair_auc"],
+        "invalid_selection": float(1.0 - np.mean(sel)),
+        "sim_success": float(np.mean(sel)),
+        "gap_mean": float(np.mean(st["gap"])),
+        "threshold": tau,
+        "beta": float(beta),
+        "per_task": breakdown(b.task[neg]),
+        "per_family": breakdown(b.family[neg]),
+        "per_unit_gap": {_py(k): float(g) for k, g in zip(keys[st["has_neg"]], st["gap"], strict=True)},
+        "unsafe": [int(i) for i in np.flatnonzero(unsafe)],
+    }
