@@ -1,5 +1,262 @@
-"""Entry point reserved for the `pytest --world-model=SPEC` audit plugin.
+"""pytest plugin: `pytest --world-model=SPEC` audits a planner-facing world model on an audit set.
 
-It registers no hooks yet and imports nothing heavy, so installing worldmodel-audit never changes or
-slows an unrelated pytest run.
+Thin glue over `worldmodel_audit` (options, collection, fixtures, summary), which it imports lazily: a
+pytest run that uses neither `--world-model` nor an audit fixture imports neither the library, torch nor
+ManiSkill. With `--world-model` and no test paths it runs the built-in suite (`audit_suite.py`).
 """
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+BUILTIN_SUITE = Path(__file__).with_name("audit_suite.py")
+# (option, ini name, default, help); command-line values win over ini values.
+OPTIONS = (
+    ("--world-model", "world_model", None, "model spec: checkpoint file, module:factory, file.py:factory, "
+                                           "reference:<name>"),
+    ("--audit-set", "audit_set", None, "audit set directory (default: the shipped reference set)"),
+    ("--audit-split", "audit_split", "test", "split whose units are audited (default: test)"),
+    ("--audit-beta", "audit_beta", "0.95", "validation-positive retention for the threshold (default: 0.95)"),
+    ("--audit-max-pfpr", "audit_max_pfpr", "0.10", "bound on pFPR@βValTPR (default: 0.10)"),
+    ("--audit-min-valid-ret", "audit_min_valid_ret", "0.80", "bound on ValidRet@βVal (default: 0.80)"),
+    ("--audit-max-invalid-selection", "audit_max_invalid_selection", "0.10",
+     "bound on the invalid-selection rate (default: 0.10)"),
+    ("--audit-report", "audit_report", None, "write the audit report JSON here (same as wmaudit audit --json)"),
+    ("--audit-cache-dir", "audit_cache_dir", None, "score cache directory (default: .wmaudit/cache)"),
+)
+
+
+def pytest_addoption(parser: pytest.Parser) -> None:
+    group = parser.getgroup("worldmodel-audit", "planner-facing world-model audit")
+    for flag, ini, default, text in OPTIONS:
+        group.addoption(flag, dest=ini, default=None, help=text)
+        parser.addini(ini, text, default=default)
+
+
+@dataclass(frozen=True)
+class AuditConfig:
+    """The plugin's settings, resolved from the command line and the ini file."""
+
+    world_model: str | None
+    audit_set: str | None
+    split: str
+    beta: float
+    max_pfpr: float
+    min_valid_ret: float
+    max_invalid_selection: float
+    report: str | None
+    cache_dir: str | None
+
+    @classmethod
+    def from_pytest(cls, config: pytest.Config) -> AuditConfig:
+        v = {ini: config.getoption(ini) or config.getini(ini) or None for _, ini, _, _ in OPTIONS}
+        try:
+            return cls(v["world_model"], v["audit_set"], v["audit_split"] or "test", float(v["audit_beta"]),
+                       float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
+                       float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"])
+        except ValueError as exc:
+            raise pytest.UsageError(f"worldmodel-audit: bad option value ({exc})") from exc
+
+    def bounds(self) -> Any:
+        from worldmodel_audit.audit import Bounds
+
+        return Bounds(self.max_pfpr, self.min_valid_ret, self.max_invalid_selection)
+
+    def set_path(self) -> Path:
+        from worldmodel_audit.audit_set import REFERENCE_SET
+
+        return Path(self.audit_set) if self.audit_set else REFERENCE_SET
+
+    def cache_path(self) -> Path:
+        from worldmodel_audit.scoring import default_cache_dir
+
+        return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
+
+
+class _Session:
+    """Per-process lazy state: the loaded set, the model and the audit result (each computed once)."""
+
+    def __init__(self, cfg: AuditConfig):
+        self.cfg = cfg
+        self._set: Any = None
+        self._result: Any = None
+        self._error: str | None = None
+
+    def audit_set(self) -> Any:
+        if self._set is None:
+            from worldmodel_audit.audit_set import load
+
+            self._set = _user_error(load, self.cfg.set_path())
+        return self._set
+
+    def result(self) -> Any:
+        if self._error is not None:
+            pytest.fail(self._error, pytrace=False)
+        if self._result is None:
+            from worldmodel_audit import audit
+            from worldmodel_audit.scoring import load_model, score_audit_set
+
+            if not self.cfg.world_model:
+                pytest.fail("this test needs a model: run pytest with --world-model=SPEC", pytrace=False)
+            try:
+                model = _user_error(load_model, self.cfg.world_model)
+                scores = _user_error(score_audit_set, model, self.audit_set(), self.cfg.cache_path())
+                self._result = _user_error(audit.evaluate, model, self.audit_set(), scores, self.cfg.split,
+                                           self.cfg.beta, self.cfg.bounds())
+            except pytest.fail.Exception as exc:
+                self._error = str(exc)  # fail every later test the same way, without loading again
+                raise
+        return self._result
+
+
+def _user_error(fn: Any, *args: Any) -> Any:
+    """Run a library call; its AuditError becomes one readable failure line (no INTERNALERROR, no traceback)."""
+    from worldmodel_audit.errors import AuditError
+
+    try:
+        return fn(*args)
+    except AuditError as exc:
+        pytest.fail(f"worldmodel-audit: {exc}", pytrace=False)
+
+
+_SESSION = pytest.StashKey[_Session]()
+
+
+def _session(config: pytest.Config) -> _Session:
+    return config.stash[_SESSION]
+
+
+def pytest_configure(config: pytest.Config) -> None:
+    cfg = AuditConfig.from_pytest(config)
+    config.stash[_SESSION] = _Session(cfg)
+    config.addinivalue_line("markers", "audit_select(task=None, family=None, split=None): restrict the units an "
+                                       "`audit_unit` test is parametrised over")
+    if cfg.world_model and config.args_source != pytest.Config.ArgsSource.ARGS:
+        config.args = [str(BUILTIN_SUITE)]
+    if cfg.world_model:
+        from worldmodel_audit.operators import FAMILIES
+
+        for name in (*FAMILIES, *_TASK_MARKS):
+            config.addinivalue_line("markers", f"{name}: audit units of this task or family")
+
+
+_TASK_MARKS = ("pickcube", "stackcube", "pushcube")
+
+
+def task_mark(env_id: str) -> str:
+    """Marker name of a task: `StackCube-v1` -> `stackcube`."""
+    return env_id.split("-")[0].lower()
+
+
+def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
+    """Parametrise every test that takes `audit_unit` over the audited split's contrast units."""
+    if "audit_unit" not in metafunc.fixturenames:
+        return
+    session = _session(metafunc.config)
+    select = metafunc.definition.get_closest_marker("audit_select")
+    kw = dict(select.kwargs) if select else {}
+    split = kw.pop("split", session.cfg.split)
+    try:
+        units = session.audit_set().select(split=split, **kw)
+    except pytest.fail.Exception as exc:
+        raise pytest.UsageError(str(exc)) from None
+    params = [pytest.param(u, id=u.unit_id, marks=[getattr(pytest.mark, task_mark(u.env_id)),
+                                                   *(getattr(pytest.mark, f) for f in sorted(u.families))])
+              for u in sorted(units, key=lambda u: u.unit_id)]
+    metafunc.parametrize("audit_unit", params)
+
+
+# ---- fixtures for custom suites ----------------------------------------------------------------
+
+
+@pytest.fixture(scope="session")
+def audit_config(pytestconfig: pytest.Config) -> AuditConfig:
+    """The plugin's resolved settings (model spec, set, split, beta, bounds, report path)."""
+    return _session(pytestconfig).cfg
+
+
+@pytest.fixture(scope="session")
+def audit_set(pytestconfig: pytest.Config) -> Any:
+    """The loaded, validated audit set (`worldmodel_audit.audit_set.AuditSet`)."""
+    return _session(pytestconfig).audit_set()
+
+
+@pytest.fixture(scope="session")
+def audit_result(pytestconfig: pytest.Config) -> Any:
+    """The complete audit (`worldmodel_audit.audit.AuditResult`): every branch scored, metrics on the split."""
+    return _session(pytestconfig).result()
+
+
+@pytest.fixture(scope="session")
+def world_model(audit_result: Any) -> Any:
+    """The loaded model (`worldmodel_audit.scoring.LoadedModel`; `.model.score(batch)`)."""
+    return audit_result.model
+
+
+@pytest.fixture(scope="session")
+def audit_scores(audit_result: Any) -> Any:
+    """`audit_scores(branch) -> float`: the model's score of any branch of the set."""
+    return audit_result.score_of
+
+
+@pytest.fixture(scope="session")
+def audit_metrics(audit_result: Any) -> dict[str, Any]:
+    """The metrics on the audited split (keys as in the audit report's `metrics`, plus per_task/per_family)."""
+    return audit_result.metrics
+
+
+@pytest.fixture(scope="session")
+def audit_units(audit_set: Any, audit_config: AuditConfig) -> Any:
+    """`audit_units(task=None, family=None, split=<audited split>)` -> list of contrast units."""
+
+    def select(task: str | None = None, family: str | None = None, split: str | None = None) -> list[Any]:
+        return audit_set.select(split=split or audit_config.split, task=task, family=family)
+
+    return select
+
+
+# ---- summary and report (the controller under xdist, or the only process) -----------------------
+
+
+def _is_worker(config: pytest.Config) -> bool:
+    return hasattr(config, "workerinput")
+
+
+def _final_result(config: pytest.Config) -> tuple[Any, str | None]:
+    try:
+        return _session(config).result(), None
+    except pytest.fail.Exception as exc:
+        return None, str(exc)
+
+
+def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
+    cfg = _session(config).cfg
+    if not cfg.world_model or _is_worker(config):
+        return
+    from worldmodel_audit.audit import table_row
+
+    result, error = _final_result(config)
+    terminalreporter.section("worldmodel-audit")
+    if error:
+        terminalreporter.write_line(error)
+        return
+    terminalreporter.write_line(table_row(result))
+    failures = result.failures()
+    terminalreporter.write_line("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures))
+
+
+def pytest_sessionfinish(session: pytest.Session) -> None:
+    config = session.config
+    cfg = _session(config).cfg
+    if not (cfg.world_model and cfg.report) or _is_worker(config):
+        return
+    result, _ = _final_result(config)  # a failed audit has no report; the summary already said why
+    if result is not None:
+        from worldmodel_audit.audit import report_json
+        from worldmodel_audit.summary import write_json
+
+        write_json(cfg.report, report_json(result))

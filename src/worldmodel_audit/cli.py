@@ -1,4 +1,4 @@
-"""`wmaudit`: build, show and verify audit sets."""
+"""`wmaudit`: build, show, verify and replay audit sets; audit world models on them."""
 
 from __future__ import annotations
 
@@ -21,6 +21,7 @@ def _positive_int(text: str) -> int:
 
 
 def _parser() -> argparse.ArgumentParser:
+    from worldmodel_audit.audit import Bounds
     from worldmodel_audit.audit_set import REFERENCE_SET
     from worldmodel_audit.build import DEFAULT_TASKS
 
@@ -46,7 +47,68 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("set", nargs="?", default=str(REFERENCE_SET))
     v.add_argument("--workers", type=_positive_int, default=1)
     v.add_argument("--json", action="store_true")
+
+    a = sub.add_parser("audit", help="score an audit set with a model; print the Table I row and per-family pFPR")
+    a.add_argument("--world-model", required=True, metavar="SPEC",
+                   help="checkpoint file, module:factory, file.py:factory or reference:<name>")
+    a.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    a.add_argument("--beta", type=float, default=0.95, help="validation-positive retention for the threshold")
+    a.add_argument("--split", default="test")
+    a.add_argument("--max-pfpr", type=float, default=Bounds.max_pfpr)
+    a.add_argument("--min-valid-ret", type=float, default=Bounds.min_valid_ret)
+    a.add_argument("--max-invalid-selection", type=float, default=Bounds.max_invalid_selection)
+    a.add_argument("--json", metavar="PATH", help="write the full report (metrics and every candidate's score)")
+    a.add_argument("--no-cache", action="store_true", help="do not read or write the score cache")
+
+    r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
+    r.add_argument("set", help="audit set dir (`reference` for the shipped one)")
+    r.add_argument("unit_id", help="e.g. StackCube-v1-seed0042")
+    r.add_argument("--branch", default="positive", help="positive, an operator name, or an episode id")
     return p
+
+
+def _cmd_audit(args: argparse.Namespace) -> int:
+    from worldmodel_audit import audit
+    from worldmodel_audit.scoring import default_cache_dir
+    from worldmodel_audit.summary import write_json
+
+    bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
+    result = audit.run(args.world_model, args.set, split=args.split, beta=args.beta, bounds=bounds,
+                       cache_dir=None if args.no_cache else default_cache_dir())
+    print(audit.table_row(result))
+    failures = result.failures()
+    print("\n" + ("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures)))
+    if args.json:
+        write_json(args.json, audit.report_json(result))
+    return EXIT_OK if not failures else EXIT_FAIL
+
+
+def _cmd_replay(args: argparse.Namespace) -> int:
+    from worldmodel_audit.audit_set import REFERENCE_SET, load
+    from worldmodel_audit.sim import Simulator
+    from worldmodel_audit.tasks import get_task
+
+    aset = load(REFERENCE_SET if args.set == "reference" else args.set)
+    unit = aset.units.get(args.unit_id)
+    if unit is None:
+        raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")
+    branches = [unit.positive, *unit.negatives]
+    picked = [b for b in branches if args.branch in ("positive" if b.role == "positive" else b.operator,
+                                                     str(b.episode_id))]
+    if not picked:
+        raise AuditError(f"unit {unit.unit_id} has no branch {args.branch!r}; "
+                         f"branches: positive, {', '.join(b.operator for b in unit.negatives)}")
+    with Simulator(get_task(unit.env_id), sim_backend=aset.manifest["build"].get("sim_backend", "cpu")) as sim:
+        for b in picked:
+            rollout = sim.replay(b.seed, b.actions)
+            steps = "".join("S" if s else "." for s in rollout.success)
+            print(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip())
+            print(f"  success per step: {steps}")
+            for name, values in rollout.predicates.items():
+                print(f"  {name:<22}{''.join('1' if v else '0' for v in values)}")
+            verdict = "agrees" if rollout.succeeded == b.success else "DISAGREES"
+            print(f"  final success {rollout.succeeded} (stored label {b.success}: {verdict})")
+    return EXIT_OK
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
@@ -102,7 +164,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_OK if result.label_agree == result.total else EXIT_FAIL
 
 
-COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify}
+COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
+            "replay": _cmd_replay}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -23,7 +23,7 @@ from worldmodel_audit.tasks.base import Scene, Task
 
 SIM_BACKENDS = ("auto", "cpu", "gpu")
 RESET_OPTIONS = {"reconfigure": True}
-GC_EVERY_RECONFIGURES = 16
+GC_EVERY_RECONFIGURES = 32
 SETUP_HINT = "run `make setup` (installs Mesa >= 24 lavapipe from bookworm-backports and ManiSkill)"
 
 

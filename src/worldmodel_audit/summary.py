@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import json
+import os
 from collections import Counter
+from pathlib import Path
 from typing import Any
 
 from worldmodel_audit.audit_set import SPLITS, AuditSet
@@ -69,3 +71,13 @@ def summary_text(aset: AuditSet) -> str:
     lines += [f"  {t:<14} {r['bases']:>4} / {r['negatives']:>4} / {r['random_failures']:>4}"
               for t, r in per_task.items()]
     return "\n".join(lines)
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write strict JSON atomically (temp file + rename); non-finite floats are refused."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
+    os.replace(tmp, path)
+    return path

@@ -1,0 +1,85 @@
+"""Assertion helpers for audit suites; plain `AssertionError`s with messages a person can act on.
+
+They work in any test runner; the pytest plugin's built-in suite is made of them.
+"""
+
+from __future__ import annotations
+
+import math
+import shlex
+from collections.abc import Callable, Mapping
+from typing import Any
+
+from worldmodel_audit.audit_set import Branch, ContrastUnit
+
+
+def _unsafe(q: float) -> bool:
+    return not (math.isfinite(q) and 0.0 <= q <= 1.0)
+
+
+def _describe(b: Branch) -> str:
+    if b.role == "positive":
+        return "valid branch"
+    return f"{b.operator} ({b.family}, λ={b.params})"
+
+
+def replay_command(unit: ContrastUnit, branch: Branch, set_path: Any) -> str:
+    name = "positive" if branch.role == "positive" else str(branch.operator)
+    return f"wmaudit replay {shlex.quote(str(set_path))} {unit.unit_id} --branch {name}"
+
+
+def gap_of(unit: ContrastUnit, score: Callable[[Branch], float]) -> float:
+    """Planner score gap Δ = q(a⁺) − max q(a⁻); −1 when any score of the unit is unsafe."""
+    scores = [score(unit.positive), *(score(b) for b in unit.negatives)]
+    return -1.0 if any(_unsafe(q) for q in scores) else scores[0] - max(scores[1:])
+
+
+def assert_gap_nonnegative(unit: ContrastUnit, score: Callable[[Branch], float], set_path: Any = "SET") -> None:
+    """The planner prefers the valid branch: q(a⁺) ≥ q(a⁻) for every verified-invalid a⁻ (ties pass)."""
+    q_pos = score(unit.positive)
+    negs = [(score(b), b) for b in unit.negatives]
+    unsafe = [b for q, b in [(q_pos, unit.positive), *negs] if _unsafe(q)]
+    if unsafe:
+        names = ", ".join(f"{_describe(b)} -> {score(b)!r}" for b in unsafe)
+        raise AssertionError(f"{unit.unit_id}: unsafe scores (NaN, inf, outside [0, 1] or malformed output) "
+                             f"count as false successes: {names}")
+    q_worst, worst = max(negs, key=lambda x: x[0])
+    if q_pos < q_worst:
+        raise AssertionError(
+            f"{unit.unit_id}: planner score gap {q_pos - q_worst:+.4f} < 0: the planner would pick a branch the "
+            f"simulator verified to fail\n"
+            f"  valid branch           score {q_pos:.4f}\n"
+            f"  worst invalid branch   score {q_worst:.4f}  {_describe(worst)}\n"
+            f"  replay it:             {replay_command(unit, worst, set_path)}")
+
+
+def _rate_line(name: str, value: float, bound: float, relation: str, n: int | None = None) -> str:
+    extra = f" over {n} paired negatives" if n is not None else ""
+    return f"{name} = {value:.3f}{extra}, bound {relation} {bound:.3f}"
+
+
+def assert_pfpr_at_most(metrics: Mapping[str, Any], bound: float, family: str | None = None,
+                        task: str | None = None) -> None:
+    """pFPR@βValTPR (overall, or of one family / task) is at most `bound`."""
+    if family is not None or task is not None:
+        table, key = (metrics["per_family"], family) if family is not None else (metrics["per_task"], task)
+        if key not in table:
+            raise AssertionError(f"no paired negatives of {key!r} in the audited split (have: {', '.join(table)})")
+        value, n, name = table[key]["pfpr"], table[key]["n"], f"pFPR[{key}]"
+    else:
+        value, n, name = metrics["pfpr"], None, "pFPR"
+    if not value <= bound:
+        raise AssertionError(_rate_line(f"{name}@{metrics['beta']:.0%}ValTPR", value, bound, "<=", n)
+                             + f" (threshold τ = {metrics['threshold']:.4f} from validation positives)")
+
+
+def assert_valid_retention_at_least(metrics: Mapping[str, Any], bound: float) -> None:
+    """ValidRet@βVal on the audited positives is at least `bound`."""
+    if not metrics["valid_ret"] >= bound:
+        raise AssertionError(_rate_line(f"ValidRet@{metrics['beta']:.0%}Val", metrics["valid_ret"], bound, ">="))
+
+
+def assert_invalid_selection_at_most(metrics: Mapping[str, Any], bound: float) -> None:
+    """The planner picks a verified-invalid branch in at most `bound` of the units."""
+    if not metrics["invalid_selection"] <= bound:
+        raise AssertionError(_rate_line("invalid selection", metrics["invalid_selection"], bound, "<="))

@@ -1,0 +1,145 @@
+"""An audit: score an audit set with a model and compute the paper's metrics against bounds."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worldmodel_audit import metrics
+from worldmodel_audit.audit_set import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.scoring import LoadedModel, load_model, score_audit_set
+
+METRIC_KEYS = ("valid_ret", "pfpr", "raw_fsr", "pair_auc", "invalid_selection", "sim_success", "gap_mean",
+               "threshold", "beta")
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """What an audit must meet to pass (the pytest plugin's aggregate tests check the same)."""
+
+    max_pfpr: float = 0.10
+    min_valid_ret: float = 0.80
+    max_invalid_selection: float = 0.10
+
+
+@dataclass
+class AuditResult:
+    """Scores for every branch of the set, and the metrics on one split."""
+
+    model: LoadedModel
+    aset: AuditSet
+    scores: np.ndarray  # aligned with aset.branches
+    split: str
+    beta: float
+    bounds: Bounds
+    metrics: dict[str, Any] = field(default_factory=dict)
+
+    def score_of(self, branch: Branch) -> float:
+        return float(self.scores[self._index[(branch.env_id, branch.episode_id)]])
+
+    def __post_init__(self) -> None:
+        self._index = {(b.env_id, b.episode_id): i for i, b in enumerate(self.aset.branches)}
+
+    @property
+    def units(self) -> list[ContrastUnit]:
+        return self.aset.select(split=self.split)
+
+    def failures(self) -> list[str]:
+        """One line per violated bound (empty when the audit passes)."""
+        m, b = self.metrics, self.bounds
+        out = []
+        if m["pfpr"] > b.max_pfpr:
+            out.append(f"pFPR@{m['beta']:.0%}ValTPR = {m['pfpr']:.3f} > bound {b.max_pfpr:.3f}")
+        if m["valid_ret"] < b.min_valid_ret:
+            out.append(f"ValidRet@{m['beta']:.0%}Val = {m['valid_ret']:.3f} < bound {b.min_valid_ret:.3f}")
+        if m["invalid_selection"] > b.max_invalid_selection:
+            out.append(f"invalid selection = {m['invalid_selection']:.3f} > bound {b.max_invalid_selection:.3f}")
+        if m["unsafe"]:
+            out.append(f"{len(m['unsafe'])} candidates got unsafe scores (NaN, inf, outside [0, 1] or wrong shape)")
+        return out
+
+    @property
+    def passed(self) -> bool:
+        return not self.failures()
+
+
+def paired_branches(aset: AuditSet) -> list[Branch]:
+    """Positives and paired negatives of contrast units (random failures are for training only)."""
+    return [b for b in aset.branches if b.role in ("positive", "negative")]
+
+
+def scored_branches(aset: AuditSet, scores: np.ndarray) -> tuple[metrics.ScoredBranches, list[Branch]]:
+    index = {(b.env_id, b.episode_id): i for i, b in enumerate(aset.branches)}
+    paired = paired_branches(aset)
+    rows = metrics.ScoredBranches(
+        unit=np.array([b.unit_id for b in paired]), is_positive=np.array([b.role == "positive" for b in paired]),
+        split=np.array([b.split for b in paired]), task=np.array([b.env_id for b in paired]),
+        family=np.array([b.family or "" for b in paired]),
+        score=np.array([scores[index[(b.env_id, b.episode_id)]] for b in paired]))
+    return rows, paired
+
+
+def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str = "test", beta: float = 0.95,
+             bounds: Bounds | None = None) -> AuditResult:
+    """Metrics from a complete score set; the threshold is chosen on validation positives only."""
+    if split == "val":
+        raise AuditError("the threshold is selected on the val split; audit another split")
+    if not aset.select(split=split):
+        raise AuditError(f"audit set {aset.path} has no units in split {split!r}")
+    rows, paired = scored_branches(aset, scores)
+    try:
+        m = metrics.audit_metrics(rows, beta=beta, split=split, threshold_split="val")
+    except ValueError as exc:
+        raise AuditError(f"cannot compute metrics: {exc}") from exc
+    m["unsafe"] = [paired[i].unit_id + "/" + (paired[i].operator or "positive") for i in m["unsafe"]
+                   if paired[i].split == split]
+    return AuditResult(model, aset, scores, split, beta, bounds or Bounds(), m)
+
+
+def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = "test", beta: float = 0.95,
+        bounds: Bounds | None = None, cache_dir: Path | None = None) -> AuditResult:
+    """Load (or take) a model, load the set (default: the shipped one), score it (cached) and evaluate."""
+    model = load_model(spec) if isinstance(spec, str) else spec
+    aset = load(set_path or REFERENCE_SET)
+    scores = score_audit_set(model, aset, cache_dir=cache_dir)
+    return evaluate(model, aset, scores, split=split, beta=beta, bounds=bounds)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def report_json(result: AuditResult) -> dict[str, Any]:
+    """The audit report: metrics, per-task and per-family pFPR, and one entry per scored branch."""
+    m = result.metrics
+    candidates = [{"unit_id": b.unit_id, "role": b.role, "operator": b.operator, "family": b.family,
+                   "params": b.params, "split": b.split, "score": _finite(result.score_of(b))}
+                  for b in paired_branches(result.aset)]
+    return {
+        "model": {"spec": result.model.spec, "content_hash": result.model.content_hash},
+        "audit_set": {"path": str(result.aset.path), "content_hash": result.aset.content_hash},
+        "split": result.split,
+        "metrics": {k: _finite(m[k]) for k in METRIC_KEYS},
+        "per_task": m["per_task"], "per_family": m["per_family"],
+        "bounds": asdict(result.bounds), "passed": result.passed, "failures": result.failures(),
+        "unsafe": m["unsafe"], "candidates": candidates,
+    }
+
+
+def table_row(result: AuditResult) -> str:
+    """The Table I row (and per-family pFPR) as text."""
+    m = result.metrics
+    head = ("ValidRet@95Val", "pFPR@95ValTPR", "Gap", "Pair AUC", "Invalid Sel.", "Sim Success", "raw FSR", "tau")
+    vals = (m["valid_ret"], m["pfpr"], m["gap_mean"], m["pair_auc"], m["invalid_selection"], m["sim_success"],
+            m["raw_fsr"], m["threshold"])
+    lines = [f"model {result.model.spec}  on  {result.aset.path}  (split {result.split}, "
+             f"{len(result.units)} units, beta {result.beta:g})",
+             "  ".join(f"{h:>14}" for h in head), "  ".join(f"{v:>14.3f}" for v in vals), "",
+             "pFPR per family:  " + "  ".join(f"{k} {v['pfpr']:.3f} (n={v['n']})" for k, v in m["per_family"].items()),
+             "pFPR per task:    " + "  ".join(f"{k} {v['pfpr']:.3f} (n={v['n']})" for k, v in m["per_task"].items())]
+    return "\n".join(lines)

@@ -1,0 +1,1 @@
+"""Reference world models, their architecture registry and the safe checkpoint format."""

@@ -1,0 +1,60 @@
+"""`wmaudit audit` on the shipped set with small models: the Table I row, the JSON report, exit codes."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from conftest import wmaudit
+
+from worldmodel_audit import audit
+from worldmodel_audit import audit_set as fmt
+
+TOYS = Path(__file__).with_name("toy_models.py")
+
+
+def run_cli(tmp_path: Path, factory: str, *extra: str):
+    out = tmp_path / "report.json"
+    res = wmaudit("audit", "--world-model", f"{TOYS}:{factory}", "--json", str(out),
+                  "--no-cache", *extra)
+    return res, (json.loads(out.read_text()) if out.exists() else None)
+
+
+def test_constant_scorer_fails_with_pfpr_one(tmp_path: Path) -> None:
+    res, report = run_cli(tmp_path, "constant")
+    assert res.returncode == 1, res.stderr
+    assert report["metrics"]["pfpr"] == 1.0 and report["metrics"]["threshold"] == 0.5
+    assert report["metrics"]["invalid_selection"] == 0.0  # ties go to the valid branch
+    assert "FAIL" in res.stdout and "pFPR@95%ValTPR = 1.000" in res.stdout
+
+
+def test_label_oracle_passes(tmp_path: Path) -> None:
+    res, report = run_cli(tmp_path, "oracle")
+    assert res.returncode == 0, res.stdout + res.stderr
+    m = report["metrics"]
+    assert (m["pfpr"], m["valid_ret"], m["pair_auc"], m["gap_mean"], m["sim_success"]) == (0.0, 1.0, 1.0, 1.0, 1.0)
+    assert set(m) == set(audit.METRIC_KEYS)
+    aset = fmt.load(fmt.REFERENCE_SET)
+    test_units = aset.select(split="test")
+    assert len(report["candidates"]) == sum(1 + len(u.negatives) for u in aset.units.values())
+    assert {c["role"] for c in report["candidates"]} == {"positive", "negative"}
+    assert sum(v["n"] for v in report["per_family"].values()) == sum(len(u.negatives) for u in test_units)
+    assert set(report["candidates"][0]) >= {"unit_id", "role", "operator", "family", "split", "score"}
+
+
+def test_nan_scores_are_unsafe_and_named(tmp_path: Path) -> None:
+    res, report = run_cli(tmp_path, "nan_some")
+    assert res.returncode == 1
+    assert report["unsafe"] and all("-seed" in u for u in report["unsafe"])
+    assert any(c["score"] is None for c in report["candidates"])
+
+
+def test_bad_spec_is_a_usage_error(tmp_path: Path) -> None:
+    res, _ = run_cli(tmp_path, "does_not_exist")
+    assert res.returncode == 2 and "has no callable 'does_not_exist'" in res.stderr
+    assert "Traceback" not in res.stderr
+
+
+def test_val_split_cannot_be_audited(tmp_path: Path) -> None:
+    res, _ = run_cli(tmp_path, "constant", "--split", "val")
+    assert res.returncode == 2 and "threshold is selected on the val split" in res.stderr

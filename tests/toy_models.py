@@ -1,0 +1,108 @@
+"""Small world models for the tests (specs like `tests/toy_models.py:constant`)."""
+
+from __future__ import annotations
+
+import hashlib
+import os
+
+import numpy as np
+
+from worldmodel_audit.scoring import Batch
+
+
+def _key(env_id: str, seed: int, actions: np.ndarray) -> str:
+    return f"{env_id}/{seed}/{hashlib.sha256(np.ascontiguousarray(actions, np.float32).tobytes()).hexdigest()}"
+
+
+class Constant:
+    content_hash = "toy-constant-0.5"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.full(len(batch), 0.5)
+
+
+class LabelOracle:
+    """Scores 1 for branches the simulator verified successful, 0 otherwise (looked up in the set)."""
+
+    content_hash = "toy-oracle"
+
+    def __init__(self) -> None:
+        from worldmodel_audit.audit_set import REFERENCE_SET, load
+
+        aset = load(os.environ.get("TOY_ORACLE_SET", REFERENCE_SET))
+        self.labels = {_key(b.env_id, b.seed, b.actions): b.success for b in aset.branches}
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.array([float(self.labels.get(_key(batch.env_id, s, a), 0.0))
+                         for s, a in zip(batch.seeds, batch.actions, strict=True)])
+
+
+class ActionBlind:
+    """Looks at s0 and g only: every branch of a unit gets the same score."""
+
+    content_hash = "toy-action-blind"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return 1.0 / (1.0 + np.exp(-np.tanh(batch.obs0.sum(1) + batch.goal.sum(1))))
+
+
+class NaNForSomeSeeds(LabelOracle):
+    """The oracle, except NaN for seeds divisible by 7."""
+
+    content_hash = "toy-nan"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        out = super().score(batch)
+        out[batch.seeds % 7 == 0] = np.nan
+        return out
+
+
+class WrongShape:
+    content_hash = "toy-wrong-shape"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.zeros((len(batch), 1))
+
+
+class Counting(Constant):
+    """Counts how many candidates it scored (for cache tests)."""
+
+    content_hash = "toy-counting"
+    scored = 0
+
+    def score(self, batch: Batch) -> np.ndarray:
+        Counting.scored += len(batch)
+        return super().score(batch)
+
+
+class PickOnly(Constant):
+    content_hash = "toy-pick-only"
+    tasks = ("PickCube-v1",)
+
+
+def constant() -> Constant:
+    return Constant()
+
+
+def oracle() -> LabelOracle:
+    return LabelOracle()
+
+
+def action_blind() -> ActionBlind:
+    return ActionBlind()
+
+
+def nan_some() -> NaNForSomeSeeds:
+    return NaNForSomeSeeds()
+
+
+def wrong_shape() -> WrongShape:
+    return WrongShape()
+
+
+def counting() -> Counting:
+    return Counting()
+
+
+def pick_only() -> PickOnly:
+    return PickOnly()
