@@ -90,7 +90,8 @@ class _Session:
         if self._set is None:
             from worldmodel_audit.audit_set import load
 
-            self._set = _user_error(load, self.cfg.set_path())
+            # Content hash checked; trajectories are read lazily (`wmaudit verify` checks every data hash).
+            self._set = _user_error(load, self.cfg.set_path(), False)
         return self._set
 
     def result(self) -> Any:

@@ -119,13 +119,34 @@ def test_wrong_schema(fake_set: Path) -> None:
 
 
 def test_a_unit_crossing_splits_is_refused(tmp_path: Path, monkeypatch) -> None:
+    real_write = fmt.write
+
+    def cross(out, manifest, tasks):  # a negative of a train unit labelled test, with valid hashes
+        doc, items = tasks["Fake-v1"]
+        items[1] = ({**items[1][0], "split": "test"}, items[1][1])
+        return real_write(out, manifest, {"Fake-v1": (doc, items)})
+
+    monkeypatch.setattr(fmt, "write", cross)
     path = synthetic_set(tmp_path / "s")
-    doc_path = path / "Fake-v1.json"
-    doc = json.loads(doc_path.read_text())
-    doc["episodes"][1]["split"] = "test"  # a negative of a train unit
-    doc_path.write_text(json.dumps(doc))
     with pytest.raises(AuditSetError, match="crosses splits"):
-        fmt.load(path, verify=False)
+        fmt.load(path)
+
+
+def test_lazy_load_reads_the_rest_on_first_use(fake_set: Path) -> None:
+    lazy, full = fmt.load(fake_set, verify=False), fmt.load(fake_set)
+    a, b = lazy.units["Fake-v1-seed0002"].negatives[1], full.units["Fake-v1-seed0002"].negatives[1]
+    assert set(a.loaded) == {"actions", "obs"}
+    assert fmt.data_sha256(a.arrays) == fmt.data_sha256(b.arrays) == a.meta["data_sha256"]
+    np.testing.assert_array_equal(a.predicates["is_grasped"], b.predicates["is_grasped"])
+
+
+def test_lazy_load_still_checks_the_content_hash(fake_set: Path) -> None:
+    path = fake_set / "Fake-v1.json"
+    doc = json.loads(path.read_text())
+    doc["episodes"][2]["operator"] = "renamed"
+    path.write_text(json.dumps(doc))
+    with pytest.raises(AuditSetError, match="content hash mismatch"):
+        fmt.load(fake_set, verify=False)
 
 
 def test_rewrite_replaces_atomically_and_leaves_no_temp_dirs(tmp_path: Path) -> None:

@@ -65,13 +65,30 @@ def content_hash(manifest: Mapping[str, Any], episodes: Mapping[str, list[dict]]
     return hashlib.sha256(canonical_json({"manifest": hashed, "episodes": episodes})).hexdigest()
 
 
+CORE_ARRAYS = ("actions", "obs")  # what scoring needs; the rest is read on first use unless verified at load
+
+
 @dataclass(frozen=True)
 class Branch:
     """One recorded branch of a contrast unit (or a random failure) with its arrays."""
 
     env_id: str
     meta: Mapping[str, Any]
-    arrays: Mapping[str, np.ndarray] = field(repr=False)
+    loaded: dict[str, np.ndarray] = field(repr=False)
+    source: tuple[Path, str] | None = field(default=None, repr=False)  # (h5 file, group) for lazy reads
+
+    @property
+    def arrays(self) -> Mapping[str, np.ndarray]:
+        """Every dataset of the trajectory group (read from the file on first use)."""
+        if self.source is not None and not self.loaded.get("__complete__"):
+            path, key = self.source
+            try:
+                with h5py.File(path, "r") as f:
+                    self.loaded.update(_read_group(f[key]))
+            except (OSError, KeyError) as exc:
+                raise AuditSetError(f"{path}: cannot read {key} ({exc})") from exc
+            self.loaded["__complete__"] = np.ones(1, bool)
+        return {k: v for k, v in self.loaded.items() if k != "__complete__"}
 
     @property
     def episode_id(self) -> int:
@@ -115,11 +132,11 @@ class Branch:
 
     @property
     def actions(self) -> np.ndarray:
-        return self.arrays["actions"]
+        return self.loaded["actions"]
 
     @property
     def obs(self) -> np.ndarray:
-        return self.arrays["obs"]
+        return self.loaded["obs"]
 
     @property
     def predicates(self) -> dict[str, np.ndarray]:
@@ -291,17 +308,26 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], verify: bool) 
             for meta in episodes:
                 key = f"traj_{meta['episode_id']}"
                 _require(key in f, h5_path, f"{key} is missing (truncated or mismatched with {json_path.name})")
-                arrays = dict(_read_group(f[key]))
-                if verify and data_sha256(arrays) != meta.get("data_sha256"):
-                    raise AuditSetError(f"{h5_path}: {key} does not match its data hash (corrupted or edited)")
-                branches.append(Branch(env_id, meta, arrays))
+                if verify:
+                    arrays = dict(_read_group(f[key]))
+                    if data_sha256(arrays) != meta.get("data_sha256"):
+                        raise AuditSetError(f"{h5_path}: {key} does not match its data hash (corrupted or edited)")
+                    arrays["__complete__"] = np.ones(1, bool)
+                else:
+                    arrays = {name: f[key][name][()] for name in CORE_ARRAYS if name in f[key]}
+                    _require(len(arrays) == len(CORE_ARRAYS), h5_path, f"{key} lacks {CORE_ARRAYS}")
+                branches.append(Branch(env_id, meta, arrays, (h5_path, key)))
     except OSError as exc:
         raise AuditSetError(f"{h5_path}: cannot read HDF5 ({exc}); the file is corrupted or truncated") from exc
     return episodes, branches
 
 
 def load(path: str | os.PathLike, verify: bool = True) -> AuditSet:
-    """Load an audit set directory; with `verify`, check every data hash and the content hash."""
+    """Load an audit set directory and check its content hash over data hashes and metadata.
+
+    With `verify`, every trajectory is read and checked against its data hash (≈ 3 s for the reference set);
+    without, only actions and observations are read now (≈ 0.5 s) and the rest on first use.
+    """
     root = Path(path)
     if not root.is_dir():
         raise AuditSetError(f"{root}: no audit set here (not a directory)")
@@ -321,7 +347,7 @@ def load(path: str | os.PathLike, verify: bool = True) -> AuditSet:
         episodes, task_branches = _load_task(root, env_id, entry, verify)
         all_episodes[env_id] = episodes
         branches.extend(task_branches)
-    if verify and content_hash(manifest, all_episodes) != manifest["content_hash"]:
+    if content_hash(manifest, all_episodes) != manifest["content_hash"]:
         raise AuditSetError(f"{manifest_path}: content hash mismatch: the manifest or an episode entry was edited")
     _check_splits(manifest_path, branches)
     return AuditSet(root, manifest, branches)

@@ -1,0 +1,74 @@
+"""Plugin overhead and scoring throughput, measured side by side in one run.
+
+  python benchmarks/bench_plugin.py [--repeats 3]
+
+* wall time of `pytest --world-model=<small MLP checkpoint>` on the shipped set (cold and warm score cache)
+  ÷ bare pytest running the same number of trivial parametrised tests;
+* batched scoring throughput of the same small torch model (candidates/s).
+"""
+
+from __future__ import annotations
+
+import argparse
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from worldmodel_audit.audit_set import REFERENCE_SET, load
+from worldmodel_audit.models import checkpoint
+from worldmodel_audit.models.mlp import MLPScorer
+from worldmodel_audit.scoring import LoadedModel, score_branches
+
+DIMS = {"PickCube-v1": 42, "StackCube-v1": 48, "PushCube-v1": 35}
+
+
+def small_checkpoint(folder: Path) -> Path:
+    torch.manual_seed(0)
+    config = {"hidden": 64, "tasks": {t: {"obs_dim": d, "goal_dim": 3, "horizon": 50, "action_dim": 4}
+                                      for t, d in DIMS.items()}}
+    return checkpoint.save(folder / "mlp.safetensors", "mlp", config, MLPScorer(config).state_dict())
+
+
+def timed(cmd: list[str], cwd: Path) -> float:
+    start = time.perf_counter()
+    subprocess.run(cmd, cwd=cwd, capture_output=True, check=False)
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--repeats", type=int, default=3)
+    args = p.parse_args()
+    tmp = Path(tempfile.mkdtemp(prefix="wmaudit-bench-"))
+    ckpt = small_checkpoint(tmp)
+    n_tests = len(load(REFERENCE_SET, verify=False).select(split="test")) + 5
+    (tmp / "test_trivial.py").write_text(
+        f"import pytest\n\n@pytest.mark.parametrize('i', range({n_tests}))\ndef test_trivial(i):\n    assert i >= 0\n")
+    pytest = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"]
+    bare, cold, warm = [], [], []
+    for r in range(args.repeats):
+        bare.append(timed([*pytest, "test_trivial.py"], tmp))
+        cold.append(timed([*pytest, f"--world-model={ckpt}", f"--audit-cache-dir={tmp / f'cache{r}'}"], tmp))
+        warm.append(timed([*pytest, f"--world-model={ckpt}", f"--audit-cache-dir={tmp / f'cache{r}'}"], tmp))
+    b, c, w = (statistics.median(x) for x in (bare, cold, warm))
+    print(f"bare pytest, {n_tests} trivial tests     : {b:6.2f} s")
+    print(f"pytest --world-model (cold cache) : {c:6.2f} s   ratio {c / b:.2f}  (target <= 5)")
+    print(f"pytest --world-model (warm cache) : {w:6.2f} s   ratio {w / b:.2f}")
+
+    aset = load(REFERENCE_SET, verify=False)
+    model = LoadedModel(checkpoint.load(ckpt), str(ckpt), "bench")
+    for batch_size in (64, 256, 1024):
+        start = time.perf_counter()
+        score_branches(model, aset.branches, batch_size=batch_size)
+        dt = time.perf_counter() - start
+        print(f"scoring throughput, batch {batch_size:4d}     : {len(aset.branches) / dt:8.0f} candidates/s "
+              f"({len(aset.branches)} candidates, torch threads {torch.get_num_threads()})")
+
+
+if __name__ == "__main__":
+    main()
