@@ -65,3 +65,50 @@ def test_assign_splits_is_deterministic_and_a_partition() -> None:
 
 def test_every_reason_is_named_once() -> None:
     assert len(set(adm.REASONS)) == len(adm.REASONS)
+
+
+class _ScriptedSim:
+    """Stands in for the simulator in builder-logic tests: fixed plan, fixed replay outcomes."""
+
+    def __init__(self, plan, succeed: bool) -> None:
+        self.plan, self.succeed, self.steps_taken = plan, succeed, 0
+
+    def run_expert(self, seed: int):
+        return self.plan
+
+    def replay(self, seed: int, actions):
+        return make_rollout(seed, success=self.succeed or bool((actions == self.plan.actions).all()))
+
+
+def test_operator_whose_phase_the_plan_lacks_is_b_not_applicable() -> None:
+    import numpy as np
+
+    from worldmodel_audit.build import run_unit
+    from worldmodel_audit.plan import Plan
+    from worldmodel_audit.tasks import get_task
+
+    actions = np.full((50, 4), 0.25, np.float32)  # replaying the plan succeeds, any other actions fail
+    plan = Plan.from_labels(actions, ["approach"] * 50)  # the expert never reached the grasp
+    decision, _ = run_unit(_ScriptedSim(plan, succeed=False), get_task("PickCube-v1"), 3)
+    reasons = {e.operator: e.reason for e in decision.exclusions}
+    assert reasons["open-lift"] == adm.NOT_APPLICABLE and reasons["goal-shift"] == adm.NOT_APPLICABLE
+    assert "late-jitter" not in reasons  # it edits the last steps, whatever the phases
+    assert [c.operator for c in decision.negatives] == ["late-jitter"]
+
+
+def test_random_candidate_that_succeeds_is_b_random_success(tmp_path) -> None:
+    import numpy as np
+
+    from worldmodel_audit import build
+    from worldmodel_audit.plan import Plan
+
+    sim = _ScriptedSim(Plan.from_labels(np.zeros((50, 4), np.float32), ["approach"] * 50), succeed=True)
+    build._SIMULATORS[("PushCube-v1", "cpu")] = sim
+    try:
+        job = build.Job("random", "PushCube-v1", 5, 0)
+        build._run_job(job, tmp_path)
+        meta, branches = build._load_shard(job.shard(tmp_path))
+    finally:
+        del build._SIMULATORS[("PushCube-v1", "cpu")]
+    assert meta["branches"] == [] and branches == []
+    assert [e["reason"] for e in meta["exclusions"]] == [adm.RANDOM_SUCCEEDED] * build.RANDOM_ATTEMPTS

@@ -101,6 +101,11 @@ def test_custom_suite_with_fixtures_and_helpers(pytester: pytest.Pytester) -> No
             assert audit_unit.env_id == "PushCube-v1"
             assert 0.0 <= audit_scores(audit_unit.positive) <= 1.0
 
+        def test_plain_audits_need_no_simulator(audit_result):
+            import sys
+            assert audit_result.metrics["pfpr"] == 0.0
+            assert not {"mani_skill", "sapien"} & set(sys.modules)
+
         def test_unit_selection(audit_units, world_model, audit_set):
             units = audit_units(task="StackCube-v1", family="release_support")
             assert units and all(u.env_id == "StackCube-v1" for u in units)
@@ -108,7 +113,7 @@ def test_custom_suite_with_fixtures_and_helpers(pytester: pytest.Pytester) -> No
             assert audit_set.content_hash
     """)
     result = pytester.runpytest_subprocess(f"--world-model={TOYS}:oracle", "test_custom.py")
-    result.assert_outcomes(passed=2 + 7)
+    result.assert_outcomes(passed=3 + 7)
 
 
 def test_bad_model_spec_is_one_readable_error(pytester: pytest.Pytester) -> None:
