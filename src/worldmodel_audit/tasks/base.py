@@ -8,7 +8,7 @@ from typing import Protocol
 
 import numpy as np
 
-from worldmodel_audit.plan import GRIPPER_OPEN, METRES_PER_ACTION_UNIT
+from worldmodel_audit.plan import GRIPPER_CLOSED, GRIPPER_OPEN, METRES_PER_ACTION_UNIT
 
 # Positions (metres, world frame) of the task's named bodies at one step.
 Scene = Mapping[str, np.ndarray]
@@ -79,3 +79,21 @@ class PhaseMachine:
         if done and self.steps_in_phase >= min_steps and self.index < len(self.phases) - 1:
             self.index += 1
             self.steps_in_phase = 0
+
+
+def grasp_from_above(phase: PhaseMachine, tcp: np.ndarray, obj: np.ndarray, hover: float) -> np.ndarray | None:
+    """The approach / descend / grasp phases shared by pick-and-place experts; None once past them."""
+    name = phase.name
+    if name == "approach":
+        target = obj + up(hover)
+        action = move_towards(tcp, target, GRIPPER_OPEN)
+        phase.advance_if(np.linalg.norm(target - tcp) < 0.01)
+    elif name == "descend":
+        action = move_towards(tcp, obj, GRIPPER_OPEN)
+        phase.advance_if(np.linalg.norm(obj - tcp) < 0.005)
+    elif name == "grasp":
+        action = move_towards(tcp, obj, GRIPPER_CLOSED)
+        phase.advance_if(True, min_steps=4)
+    else:
+        return None
+    return action

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from worldmodel_audit.plan import GRIPPER_CLOSED, GRIPPER_OPEN
-from worldmodel_audit.tasks.base import PhaseMachine, Scene, Task, move_towards, up
+from worldmodel_audit.plan import GRIPPER_CLOSED
+from worldmodel_audit.tasks.base import PhaseMachine, Scene, Task, grasp_from_above, move_towards, up
 
 PHASES = ("approach", "descend", "grasp", "lift", "transport", "hold")
 HOVER = 0.06  # metres above the cube before descending
@@ -22,17 +22,13 @@ class PickCubeExpert:
     def act(self, scene: Scene) -> tuple[np.ndarray, str]:
         tcp, cube, goal = scene["tcp"], scene["cube"], scene["goal"]
         name = self.phase.name
-        if name == "approach":
-            target = cube + up(HOVER)
-            action = move_towards(tcp, target, GRIPPER_OPEN)
-            self.phase.advance_if(np.linalg.norm(target - tcp) < 0.01)
-        elif name == "descend":
-            action = move_towards(tcp, cube, GRIPPER_OPEN)
-            self.phase.advance_if(np.linalg.norm(cube - tcp) < 0.005)
-        elif name == "grasp":
-            action = move_towards(tcp, cube, GRIPPER_CLOSED)
-            self.phase.advance_if(True, min_steps=4)
-        elif name == "lift":
+        action = grasp_from_above(self.phase, tcp, cube, HOVER)
+        if action is None:
+            action = self._after_grasp(name, tcp, goal)
+        return action, name
+
+    def _after_grasp(self, name: str, tcp: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        if name == "lift":
             if self.lift_target is None:
                 self.lift_target = tcp + up(LIFT)
             action = move_towards(tcp, self.lift_target, GRIPPER_CLOSED)
@@ -43,7 +39,7 @@ class PickCubeExpert:
         else:
             action = move_towards(tcp, goal, GRIPPER_CLOSED, gain=0.5)
             self.phase.advance_if(False)
-        return action, name
+        return action
 
 
 TASK = Task(

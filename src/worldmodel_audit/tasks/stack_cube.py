@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from worldmodel_audit.plan import GRIPPER_CLOSED, GRIPPER_OPEN
-from worldmodel_audit.tasks.base import PhaseMachine, Scene, Task, move_towards, up
+from worldmodel_audit.tasks.base import PhaseMachine, Scene, Task, grasp_from_above, move_towards, up
 
 PHASES = ("approach", "descend", "grasp", "lift", "transport", "place", "release", "retreat")
 HOVER = 0.06
@@ -22,17 +22,13 @@ class StackCubeExpert:
         tcp, cube_a, cube_b = scene["tcp"], scene["cubeA"], scene["cubeB"]
         place = cube_b + up(CUBE_SIZE)
         name = self.phase.name
-        if name == "approach":
-            target = cube_a + up(HOVER)
-            action = move_towards(tcp, target, GRIPPER_OPEN)
-            self.phase.advance_if(np.linalg.norm(target - tcp) < 0.01)
-        elif name == "descend":
-            action = move_towards(tcp, cube_a, GRIPPER_OPEN)
-            self.phase.advance_if(np.linalg.norm(cube_a - tcp) < 0.005)
-        elif name == "grasp":
-            action = move_towards(tcp, cube_a, GRIPPER_CLOSED)
-            self.phase.advance_if(True, min_steps=4)
-        elif name == "lift":
+        action = grasp_from_above(self.phase, tcp, cube_a, HOVER)
+        if action is None:
+            action = self._after_grasp(name, tcp, place, cube_b)
+        return action, name
+
+    def _after_grasp(self, name: str, tcp: np.ndarray, place: np.ndarray, cube_b: np.ndarray) -> np.ndarray:
+        if name == "lift":
             target = np.array([tcp[0], tcp[1], cube_b[2] + 0.10])
             action = move_towards(tcp, target, GRIPPER_CLOSED)
             self.phase.advance_if(tcp[2] > cube_b[2] + 0.07)
@@ -49,7 +45,7 @@ class StackCubeExpert:
         else:
             action = move_towards(tcp, place + up(HOVER), GRIPPER_OPEN)
             self.phase.advance_if(False)
-        return action, name
+        return action
 
 
 TASK = Task(
