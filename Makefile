@@ -1,8 +1,10 @@
 # The two commands of the README. Each runs the idempotent setup first.
 .PHONY: audit test setup lint bench
 
-audit: setup  ## the main job on the embedded default: the shipped reference audit set's counts
+audit: setup  ## the main job on the embedded default: the shipped set's counts, then both shipped models audited
 	.venv/bin/wmaudit show
+	-.venv/bin/python -m pytest -q --tb=line -p no:cacheprovider --world-model=reference:rssm-lite-success-only
+	-.venv/bin/python -m pytest -q --tb=line -p no:cacheprovider --world-model=reference:rssm-lite-pairwise-rank
 
 test: setup  ## the test suite (simulator tests included; 2 xdist workers)
 	.venv/bin/python -m pytest -n 2 tests

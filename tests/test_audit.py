@@ -58,3 +58,12 @@ def test_bad_spec_is_a_usage_error(tmp_path: Path) -> None:
 def test_val_split_cannot_be_audited(tmp_path: Path) -> None:
     res, _ = run_cli(tmp_path, "constant", "--split", "val")
     assert res.returncode == 2 and "threshold is selected on the val split" in res.stderr
+
+
+def test_shipped_reference_models_audit_as_documented(tmp_path: Path) -> None:
+    weak = audit.run("reference:rssm-lite-success-only", cache_dir=tmp_path)
+    strong = audit.run("reference:rssm-lite-pairwise-rank", cache_dir=tmp_path)
+    assert not weak.passed and weak.metrics["pfpr"] > 0.5 and weak.metrics["invalid_selection"] > 0.5
+    assert strong.metrics["invalid_selection"] == 0.0 and strong.metrics["pair_auc"] == 1.0
+    assert strong.metrics["pfpr"] < weak.metrics["pfpr"]
+    assert set(strong.model.tasks) == {"PickCube-v1", "StackCube-v1", "PushCube-v1"}

@@ -36,6 +36,7 @@ def gap_of(unit: ContrastUnit, score: Callable[[Branch], float]) -> float:
 
 def assert_gap_nonnegative(unit: ContrastUnit, score: Callable[[Branch], float], set_path: Any = "SET") -> None:
     """The planner prefers the valid branch: q(a⁺) ≥ q(a⁻) for every verified-invalid a⁻ (ties pass)."""
+    __tracebackhide__ = True  # pytest shows the failing test, not this helper
     q_pos = score(unit.positive)
     negs = [(score(b), b) for b in unit.negatives]
     unsafe = [b for q, b in [(q_pos, unit.positive), *negs] if _unsafe(q)]
@@ -61,6 +62,7 @@ def _rate_line(name: str, value: float, bound: float, relation: str, n: int | No
 def assert_pfpr_at_most(metrics: Mapping[str, Any], bound: float, family: str | None = None,
                         task: str | None = None) -> None:
     """pFPR@βValTPR (overall, or of one family / task) is at most `bound`."""
+    __tracebackhide__ = True  # pytest shows the failing test, not this helper
     if family is not None or task is not None:
         table, key = (metrics["per_family"], family) if family is not None else (metrics["per_task"], task)
         if key not in table:
@@ -75,11 +77,13 @@ def assert_pfpr_at_most(metrics: Mapping[str, Any], bound: float, family: str | 
 
 def assert_valid_retention_at_least(metrics: Mapping[str, Any], bound: float) -> None:
     """ValidRet@βVal on the audited positives is at least `bound`."""
+    __tracebackhide__ = True  # pytest shows the failing test, not this helper
     if not metrics["valid_ret"] >= bound:
         raise AssertionError(_rate_line(f"ValidRet@{metrics['beta']:.0%}Val", metrics["valid_ret"], bound, ">="))
 
 
 def assert_invalid_selection_at_most(metrics: Mapping[str, Any], bound: float) -> None:
     """The planner picks a verified-invalid branch in at most `bound` of the units."""
+    __tracebackhide__ = True  # pytest shows the failing test, not this helper
     if not metrics["invalid_selection"] <= bound:
         raise AssertionError(_rate_line("invalid selection", metrics["invalid_selection"], bound, "<="))

@@ -60,11 +60,38 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--json", metavar="PATH", help="write the full report (metrics and every candidate's score)")
     a.add_argument("--no-cache", action="store_true", help="do not read or write the score cache")
 
+    t = sub.add_parser("train", help="train a reference world model (GRU or RSSM-lite) on the set's train split")
+    t.add_argument("--model", default="rssm-lite", choices=("gru", "rssm-lite"))
+    t.add_argument("--regime", default="pairwise-rank",
+                   choices=("success-only", "random-fail", "action-interv", "pairwise-rank"))
+    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: the model's)")
+    t.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    t.add_argument("--holdout-operators", default="", help="comma-separated operators left out of training")
+    t.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
+
     r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
     r.add_argument("set", help="audit set dir (`reference` for the shipped one)")
     r.add_argument("unit_id", help="e.g. StackCube-v1-seed0042")
     r.add_argument("--branch", default="positive", help="positive, an operator name, or an episode id")
     return p
+
+
+def _cmd_train(args: argparse.Namespace) -> int:
+    from worldmodel_audit.audit_set import REFERENCE_SET, load
+    from worldmodel_audit.models import train as tr
+
+    aset = load(args.set or REFERENCE_SET, verify=False)
+    holdout = tuple(x for x in args.holdout_operators.split(",") if x)
+    defaults = tr.default_config(args.model, args.regime)
+    cfg = tr.TrainConfig(**{**defaults.__dict__, "seed": args.seed, "holdout_operators": holdout,
+                            **({"steps": args.steps} if args.steps else {})})
+    result = tr.train(aset, cfg)
+    path = tr.save(result, args.out)
+    print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {cfg.steps} steps in {result.seconds:.1f} s, "
+          f"final loss {result.history[-1]['loss']:.4f}; open-loop rollout MSE on test positives "
+          f"{tr.rollout_mse(result.model, aset):.4f}; wrote {path}")
+    return EXIT_OK
 
 
 def _cmd_audit(args: argparse.Namespace) -> int:
@@ -165,7 +192,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
-            "replay": _cmd_replay}
+            "replay": _cmd_replay, "train": _cmd_train}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -12,4 +12,16 @@ def _mlp(config: dict[str, Any]) -> Any:
     return build(config)
 
 
-ARCHITECTURES: dict[str, Callable[[dict[str, Any]], Any]] = {"mlp": _mlp}
+def _gru(config: dict[str, Any]) -> Any:
+    from worldmodel_audit.models.gru import build
+
+    return build(config)
+
+
+def _rssm_lite(config: dict[str, Any]) -> Any:
+    from worldmodel_audit.models.rssm import build
+
+    return build(config)
+
+
+ARCHITECTURES: dict[str, Callable[[dict[str, Any]], Any]] = {"mlp": _mlp, "gru": _gru, "rssm-lite": _rssm_lite}

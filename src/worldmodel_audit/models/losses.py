@@ -1,0 +1,41 @@
+"""Loss terms: L = L_dyn + λ_cls·L_cls + λ_pair·L_pair."""
+
+from __future__ import annotations
+
+import torch
+from torch.distributions import Normal, kl_divergence
+from torch.nn import functional as F
+
+
+def masked_mse(pred: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Mean squared error over the real (unpadded) observation entries; mask broadcasts over time."""
+    mask = mask[:, None, :].expand_as(pred)
+    return ((pred - target) ** 2 * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def masked_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
+    """Binary cross-entropy over the predicates each task has; mask [B, P] broadcasts over time."""
+    mask = mask[:, None, :].expand_as(logits)
+    loss = F.binary_cross_entropy_with_logits(logits, target, reduction="none")
+    return (loss * mask).sum() / mask.sum().clamp(min=1.0)
+
+
+def balanced_kl(posts: list[Normal], priors: list[Normal], alpha: float = 0.8, free_nats: float = 1.0) -> torch.Tensor:
+    """KL balancing (DreamerV2): α·KL(sg(q)‖p) + (1−α)·KL(q‖sg(p)), each clipped below at `free_nats` per step."""
+    total = torch.zeros(())
+    for q, p in zip(posts, priors, strict=True):
+        q_sg, p_sg = Normal(q.mean.detach(), q.stddev.detach()), Normal(p.mean.detach(), p.stddev.detach())
+        lhs = kl_divergence(q_sg, p).sum(-1).mean().clamp(min=free_nats)
+        rhs = kl_divergence(q, p_sg).sum(-1).mean().clamp(min=free_nats)
+        total = total + alpha * lhs + (1 - alpha) * rhs
+    return total / max(len(posts), 1)
+
+
+def success_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
+    """L_cls: success classification on the final step."""
+    return F.binary_cross_entropy_with_logits(logits, labels)
+
+
+def pair_margin(z_pos: torch.Tensor, z_neg: torch.Tensor, margin: float = 1.0) -> torch.Tensor:
+    """L_pair = mean [m − z(x⁺) + z(x⁻)]₊ over verified (positive, paired negative) pairs."""
+    return F.relu(margin - z_pos + z_neg).mean()

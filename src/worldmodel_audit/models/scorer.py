@@ -1,0 +1,34 @@
+"""The WorldModel face of a reference torch model: batches in, success scores out (open-loop from s0)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from worldmodel_audit.scoring import Batch
+
+
+class TorchScorer(nn.Module):
+    """Base for reference models: `forward(task, obs0, goal, actions) -> {"success_logit": [B], ...}`."""
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__()
+        self.config = config
+
+    @property
+    def tasks(self) -> tuple[str, ...]:
+        return self.adapter.layout.tasks
+
+    def batch_tensors(self, batch: Batch) -> tuple[torch.Tensor, ...]:
+        task = torch.full((len(batch),), self.adapter.layout.task_index(batch.env_id), dtype=torch.long)
+        obs0 = torch.from_numpy(self.adapter.pad(batch.env_id, batch.obs0))
+        return task, obs0, torch.from_numpy(batch.goal), torch.from_numpy(batch.actions)
+
+    @torch.no_grad()
+    def score(self, batch: Batch) -> np.ndarray:
+        self.eval()
+        logits = self(*self.batch_tensors(batch))["success_logit"]
+        return torch.sigmoid(logits).double().numpy()

@@ -1,0 +1,248 @@
+"""Training the reference models on an audit set's train split, under the paper's four regimes.
+
+Regimes are cumulative: `success-only` (successful rollouts), `random-fail` (+ train-only random failures as
+classification negatives), `action-interv` (+ paired negatives as classification negatives), `pairwise-rank`
+(+ the margin ranking loss over verified (positive, paired negative) pairs). Only the train split is used;
+thresholds are chosen later, on validation positives only.
+"""
+
+from __future__ import annotations
+
+import random
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+from worldmodel_audit.audit_set import AuditSet, Branch
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.models import checkpoint, losses
+from worldmodel_audit.models.layout import TaskLayout
+from worldmodel_audit.models.registry import ARCHITECTURES
+
+REGIMES = ("success-only", "random-fail", "action-interv", "pairwise-rank")
+MODELS = ("gru", "rssm-lite")
+DEFAULTS: dict[str, dict[str, Any]] = {"gru": {"steps": 400}, "rssm-lite": {"steps": 600, "hidden": 64}}
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    model: str = "rssm-lite"
+    regime: str = "pairwise-rank"
+    seed: int = 0
+    steps: int = 300
+    batch_size: int = 64
+    lr: float = 1e-3
+    hidden: int = 128
+    latent: int = 16
+    lambda_cls: float = 1.0
+    lambda_pair: float = 1.0
+    margin: float = 1.0
+    kl_scale: float = 0.1
+    holdout_operators: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        if self.model not in MODELS:
+            raise AuditError(f"unknown model {self.model!r}; choose from {', '.join(MODELS)}")
+        if self.regime not in REGIMES:
+            raise AuditError(f"unknown regime {self.regime!r}; choose from {', '.join(REGIMES)}")
+
+
+def default_config(model: str, regime: str) -> TrainConfig:
+    """The settings the shipped checkpoints were trained with (chosen on validation metrics only)."""
+    return TrainConfig(model=model, regime=regime, **DEFAULTS.get(model, {}))
+
+
+def layout_of(aset: AuditSet) -> TaskLayout:
+    first = {}
+    for b in aset.branches:
+        first.setdefault(b.env_id, b)
+    tasks = tuple(first)
+    return TaskLayout(tasks, tuple(first[t].obs.shape[-1] for t in tasks),
+                      tuple(tuple(sorted(first[t].predicates)) for t in tasks))
+
+
+@dataclass
+class Tensors:
+    """Padded training tensors for a list of branches."""
+
+    task: torch.Tensor
+    obs: torch.Tensor  # [N, H+1, W] raw, padded
+    goal: torch.Tensor
+    actions: torch.Tensor
+    predicates: torch.Tensor  # [N, H, P] union layout
+    success: torch.Tensor  # [N] final label
+    obs_mask: torch.Tensor  # [N, W]
+    pred_mask: torch.Tensor  # [N, P]
+    pairs: torch.Tensor = field(default_factory=lambda: torch.zeros(0, 2, dtype=torch.long))
+
+    def __len__(self) -> int:
+        return int(self.task.shape[0])
+
+
+def tensors(branches: Sequence[Branch], layout: TaskLayout, with_predicates: bool = True) -> Tensors:
+    names = layout.predicate_names
+    width = layout.obs_width
+    n = len(branches)
+    obs = np.zeros((n, layout.horizon + 1, width), np.float32)
+    preds = np.zeros((n, layout.horizon, len(names)), np.float32)
+    for i, b in enumerate(branches):
+        obs[i, :, : b.obs.shape[-1]] = b.obs
+        if with_predicates:
+            for name, values in b.predicates.items():
+                preds[i, :, names.index(name)] = values
+    task = np.array([layout.task_index(b.env_id) for b in branches])
+    return Tensors(task=torch.from_numpy(task), obs=torch.from_numpy(obs),
+                   goal=torch.from_numpy(np.stack([b.goal for b in branches])),
+                   actions=torch.from_numpy(np.stack([b.actions for b in branches])),
+                   predicates=torch.from_numpy(preds),
+                   success=torch.tensor([float(b.success) for b in branches]),
+                   obs_mask=torch.from_numpy(layout.obs_mask()[task]).float(),
+                   pred_mask=torch.from_numpy(layout.predicate_mask()[task]).float())
+
+
+def regime_branches(aset: AuditSet, regime: str, holdout: Sequence[str] = ()) -> list[Branch]:
+    """The train-split branches a regime learns from."""
+    roles = {"success-only": {"positive"}, "random-fail": {"positive", "random_failure"}}.get(
+        regime, {"positive", "random_failure", "negative"})
+    return [b for b in aset.branches if b.split == "train" and b.role in roles and b.operator not in holdout]
+
+
+def pair_indices(branches: Sequence[Branch]) -> torch.Tensor:
+    """(positive, paired negative) index pairs within the same unit."""
+    pos = {b.unit_id: i for i, b in enumerate(branches) if b.role == "positive"}
+    pairs = [(pos[b.unit_id], i) for i, b in enumerate(branches) if b.role == "negative" and b.unit_id in pos]
+    return torch.tensor(pairs, dtype=torch.long).reshape(-1, 2)
+
+
+def _obs_statistics(data: Tensors, layout: TaskLayout) -> tuple[np.ndarray, np.ndarray]:
+    mean = np.zeros((len(layout.tasks), layout.obs_width), np.float32)
+    std = np.ones_like(mean)
+    for t in range(len(layout.tasks)):
+        rows = data.obs[data.task == t].reshape(-1, layout.obs_width).numpy()
+        if len(rows):
+            mean[t], std[t] = rows.mean(0), rows.std(0)
+    return mean, std
+
+
+def _cat(parts: Sequence[Tensors]) -> Tensors:
+    return Tensors(*(torch.cat([getattr(p, f) for p in parts]) for f in
+                     ("task", "obs", "goal", "actions", "predicates", "success", "obs_mask", "pred_mask")))
+
+
+def loss_terms(model: Any, cfg: TrainConfig, batch: Tensors, pair_batch: tuple[Tensors, Tensors] | None
+               ) -> dict[str, torch.Tensor]:
+    """Each term of L for one minibatch (the pair term only in the pairwise-rank regime).
+
+    Open-loop rollouts of the batch and of the pair members run as one batched call.
+    """
+    n = len(batch)
+    both = _cat([batch, *pair_batch]) if pair_batch is not None else batch
+    target = model.adapter.normalise(batch.obs[:, 1:], batch.task)
+    open_loop = model(both.task, both.obs[:, 0], both.goal, both.actions)
+    terms: dict[str, torch.Tensor] = {}
+    if cfg.model == "gru":
+        terms["dyn"] = losses.masked_mse(open_loop["obs_pred"][:n], target, batch.obs_mask)
+        terms["cls"] = losses.success_bce(open_loop["success_logit"][:n], batch.success)
+    else:
+        post = model.rollout(batch.task, batch.obs[:, 0], batch.goal, batch.actions, obs=batch.obs)
+        terms["dyn"] = (losses.masked_mse(post["obs_pred"], target, batch.obs_mask)
+                        + cfg.kl_scale * losses.balanced_kl(post["posteriors"], post["priors"])
+                        + losses.masked_bce(post["predicate_logits"], batch.predicates, batch.pred_mask)
+                        + losses.masked_bce(open_loop["predicate_logits"][:n], batch.predicates, batch.pred_mask))
+        terms["cls"] = 0.5 * (losses.success_bce(open_loop["success_logit"][:n], batch.success)
+                              + losses.success_bce(post["success_logit"], batch.success))
+    if pair_batch is not None:
+        k = len(pair_batch[0])
+        z = open_loop["success_logit"][n:]
+        terms["pair"] = losses.pair_margin(z[:k], z[k:], cfg.margin)
+    return terms
+
+
+def _take(data: Tensors, idx: torch.Tensor) -> Tensors:
+    return Tensors(*(getattr(data, f)[idx] for f in ("task", "obs", "goal", "actions", "predicates", "success",
+                                                     "obs_mask", "pred_mask")))
+
+
+def seed_everything(seed: int) -> torch.Generator:
+    random.seed(seed)
+    np.random.seed(seed)
+    torch.manual_seed(seed)
+    return torch.Generator().manual_seed(seed)
+
+
+@dataclass
+class TrainResult:
+    model: Any
+    config: TrainConfig
+    history: list[dict[str, float]]
+    seconds: float
+
+
+def train(aset: AuditSet, cfg: TrainConfig, progress: bool | None = None) -> TrainResult:
+    """Train one model deterministically (for a seed, on this machine) on the set's train split.
+
+    Runs on one torch thread: these models are small enough that extra threads only add overhead (and two
+    training processes on two cores slowed each other down tenfold with the default thread count).
+    """
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        return _train(aset, cfg, progress)
+    finally:
+        torch.set_num_threads(threads)
+
+
+def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None) -> TrainResult:
+    gen = seed_everything(cfg.seed)
+    layout = layout_of(aset)
+    branches = regime_branches(aset, cfg.regime, cfg.holdout_operators)
+    data = tensors(branches, layout)
+    pairs = pair_indices(branches) if cfg.regime == "pairwise-rank" else torch.zeros(0, 2, dtype=torch.long)
+    model_config = {"layout": layout.to_json(), "hidden": cfg.hidden, "latent": cfg.latent}
+    model = ARCHITECTURES[cfg.model](model_config)
+    model.adapter.set_statistics(*_obs_statistics(data, layout))
+    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
+    history, start = [], time.perf_counter()
+    disable = None if progress is None else not progress
+    for _ in tqdm(range(cfg.steps), desc=f"train {cfg.model} {cfg.regime} s{cfg.seed}", disable=disable):
+        idx = torch.randint(len(data), (min(cfg.batch_size, len(data)),), generator=gen)
+        pair_batch = None
+        if len(pairs):
+            p = pairs[torch.randint(len(pairs), (min(cfg.batch_size, len(pairs)),), generator=gen)]
+            pair_batch = (_take(data, p[:, 0]), _take(data, p[:, 1]))
+        terms = loss_terms(model, cfg, _take(data, idx), pair_batch)
+        loss = terms["dyn"] + cfg.lambda_cls * terms["cls"] + cfg.lambda_pair * terms.get("pair", torch.zeros(()))
+        opt.zero_grad()
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
+        opt.step()
+        history.append({k: float(v.detach()) for k, v in terms.items()} | {"loss": float(loss.detach())})
+    model.eval()
+    return TrainResult(model, cfg, history, time.perf_counter() - start)
+
+
+@torch.no_grad()
+def rollout_mse(model: Any, aset: AuditSet, split: str = "test") -> float:
+    """Open-loop next-observation MSE (raw units, real dims) on a split's valid rollouts."""
+    layout = model.adapter.layout
+    branches = [b for b in aset.branches if b.split == split and b.role == "positive"]
+    data = tensors(branches, layout, with_predicates=False)
+    out = model(data.task, data.obs[:, 0], data.goal, data.actions)
+    std = model.adapter.obs_std[data.task][:, None]
+    mean = model.adapter.obs_mean[data.task][:, None]
+    pred = out["obs_pred"] * std + mean
+    return float(losses.masked_mse(pred, data.obs[:, 1:], data.obs_mask))
+
+
+def save(result: TrainResult, path: str | Path) -> Path:
+    cfg = result.config
+    config = dict(result.model.config) | {"trained": {
+        "regime": cfg.regime, "seed": cfg.seed, "steps": cfg.steps,
+        "holdout_operators": list(cfg.holdout_operators)}}
+    return checkpoint.save(path, cfg.model, config, result.model.state_dict())
