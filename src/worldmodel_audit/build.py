@@ -118,7 +118,7 @@ class Job:
 _SIMULATORS: dict[tuple[str, str], Any] = {}
 
 
-def _simulator(env_id: str, backend: str) -> Any:
+def simulator_for(env_id: str, backend: str) -> Any:
     from worldmodel_audit.sim import Simulator
 
     key = (env_id, backend)
@@ -168,7 +168,7 @@ def random_actions(task: Task, seed: int, index: int, attempt: int) -> np.ndarra
 
 def _run_job(job: Job, root: Path) -> tuple[Job, int]:
     """Run one job and save its shard; returns the job and the simulator steps it took."""
-    sim = _simulator(job.env_id, job.sim_backend)
+    sim = simulator_for(job.env_id, job.sim_backend)
     before = sim.steps_taken
     task = get_task(job.env_id)
     metas, arrays, exclusions = [], [], []

@@ -6,7 +6,7 @@ from dataclasses import dataclass, field
 
 from worldmodel_audit import audit_set as fmt
 from worldmodel_audit.audit_set import AuditSet
-from worldmodel_audit.build import Executor, _simulator
+from worldmodel_audit.build import Executor, simulator_for
 
 
 @dataclass
@@ -29,7 +29,7 @@ class Verification:
 
 def _replay_one(item: tuple[str, str, int, int, object]) -> tuple[str, int, bool, str]:
     env_id, backend, episode_id, seed, actions = item
-    rollout = _simulator(env_id, backend).replay(seed, actions)
+    rollout = simulator_for(env_id, backend).replay(seed, actions)
     return env_id, episode_id, rollout.succeeded, fmt.data_sha256(fmt.rollout_arrays(rollout))
 
 
