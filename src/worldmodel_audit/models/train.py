@@ -54,7 +54,7 @@ class TrainConfig:
 
 
 def default_config(model: str, regime: str) -> TrainConfig:
-    """The settings the shipped checkpoints were trained with (chosen on validation metrics only)."""
+    """The settings the shipped checkpoints were trained with (picked for training time; not tuned)."""
     return TrainConfig(model=model, regime=regime, **DEFAULTS.get(model, {}))
 
 
