@@ -80,29 +80,6 @@ class PickOnly(Constant):
     tasks = ("PickCube-v1",)
 
 
-def constant() -> Constant:
-    return Constant()
-
-
-def oracle() -> LabelOracle:
-    return LabelOracle()
-
-
-def action_blind() -> ActionBlind:
-    return ActionBlind()
-
-
-def nan_some() -> NaNForSomeSeeds:
-    return NaNForSomeSeeds()
-
-
-def wrong_shape() -> WrongShape:
-    return WrongShape()
-
-
-def counting() -> Counting:
-    return Counting()
-
-
-def pick_only() -> PickOnly:
-    return PickOnly()
+# A spec's factory is any callable returning a model, so the classes serve directly.
+constant, oracle, action_blind, nan_some = Constant, LabelOracle, ActionBlind, NaNForSomeSeeds
+wrong_shape, counting, pick_only = WrongShape, Counting, PickOnly
