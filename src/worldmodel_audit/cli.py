@@ -24,6 +24,7 @@ def _parser() -> argparse.ArgumentParser:
     from worldmodel_audit.audit import Bounds
     from worldmodel_audit.audit_set import REFERENCE_SET
     from worldmodel_audit.build import DEFAULT_TASKS
+    from worldmodel_audit.reproduce import QUICK_STEPS
 
     p = argparse.ArgumentParser(prog="wmaudit", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
@@ -70,6 +71,13 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--holdout-operators", default="", help="comma-separated operators left out of training")
     t.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
 
+    rp = sub.add_parser("reproduce", help="train 2 models x 4 regimes x N seeds, audit each: Table I, Fig. 1, held-out")
+    rp.add_argument("--seeds", type=_positive_int, default=5)
+    rp.add_argument("--quick", action="store_true", help=f"one seed, {QUICK_STEPS} steps per run: a pipeline check")
+    rp.add_argument("--workers", type=_positive_int, default=2, help="training processes (one torch thread each)")
+    rp.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    rp.add_argument("--out", required=True, help="output dir (finished runs in OUT/runs are reused on re-run)")
+
     r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
     r.add_argument("set", help="audit set dir (`reference` for the shipped one)")
     r.add_argument("unit_id", help="e.g. StackCube-v1-seed0042")
@@ -108,6 +116,23 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, audit.report_json(result))
     return EXIT_OK if not failures else EXIT_FAIL
+
+
+def _cmd_reproduce(args: argparse.Namespace) -> int:
+    from worldmodel_audit import reproduce as rp
+
+    start = time.perf_counter()
+    try:
+        result = rp.reproduce(args.out, seeds=args.seeds, quick=args.quick, workers=args.workers, set_path=args.set)
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished runs are kept in {args.out}/runs; re-run the same command to resume",
+              file=sys.stderr)
+        return 130
+    print(rp.table1_markdown(result["table"]))
+    print(rp.heldout_markdown(result["heldout"]))
+    print(f"{len(result['runs'])} runs in {time.perf_counter() - start:.0f} s; wrote table1.md, table1.json, "
+          f"heldout.md, heldout.json and fig1.png to {args.out}")
+    return EXIT_OK
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
@@ -192,7 +217,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
-            "replay": _cmd_replay, "train": _cmd_train}
+            "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -73,11 +73,16 @@ def summary_text(aset: AuditSet) -> str:
     return "\n".join(lines)
 
 
-def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write strict JSON atomically (temp file + rename); non-finite floats are refused."""
+def write_text(path: str | os.PathLike, text: str) -> Path:
+    """Write a text file atomically (temp file + rename), creating its folder."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(obj, indent=1, allow_nan=False) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
     return path
+
+
+def write_json(path: str | os.PathLike, obj: Any) -> Path:
+    """Write strict JSON atomically; non-finite floats are refused."""
+    return write_text(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")

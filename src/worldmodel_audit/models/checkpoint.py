@@ -25,6 +25,7 @@ def save(path: str | os.PathLike, architecture: str, config: dict[str, Any], sta
     from safetensors.torch import save_file
 
     path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
     meta = json.dumps({"format": FORMAT_VERSION, "architecture": architecture, "config": config}, sort_keys=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     save_file({k: v.detach().contiguous() for k, v in state_dict.items()}, str(tmp), metadata={METADATA_KEY: meta})

@@ -20,15 +20,14 @@ def masked_bce(logits: torch.Tensor, target: torch.Tensor, mask: torch.Tensor) -
     return (loss * mask).sum() / mask.sum().clamp(min=1.0)
 
 
-def balanced_kl(posts: list[Normal], priors: list[Normal], alpha: float = 0.8, free_nats: float = 1.0) -> torch.Tensor:
-    """KL balancing (DreamerV2): α·KL(sg(q)‖p) + (1−α)·KL(q‖sg(p)), each clipped below at `free_nats` per step."""
-    total = torch.zeros(())
-    for q, p in zip(posts, priors, strict=True):
-        q_sg, p_sg = Normal(q.mean.detach(), q.stddev.detach()), Normal(p.mean.detach(), p.stddev.detach())
-        lhs = kl_divergence(q_sg, p).sum(-1).mean().clamp(min=free_nats)
-        rhs = kl_divergence(q, p_sg).sum(-1).mean().clamp(min=free_nats)
-        total = total + alpha * lhs + (1 - alpha) * rhs
-    return total / max(len(posts), 1)
+def balanced_kl(post: Normal, prior: Normal, alpha: float = 0.8, free_nats: float = 1.0) -> torch.Tensor:
+    """KL balancing (DreamerV2): α·KL(sg(q)‖p) + (1−α)·KL(q‖sg(p)) over [B, H, latent] Gaussians, each term
+    summed over the latent, averaged over the batch and clipped below at `free_nats` per step."""
+    def per_step(q: Normal, p: Normal) -> torch.Tensor:
+        return kl_divergence(q, p).sum(-1).mean(0).clamp(min=free_nats).mean()
+
+    q_sg, p_sg = Normal(post.mean.detach(), post.stddev.detach()), Normal(prior.mean.detach(), prior.stddev.detach())
+    return alpha * per_step(q_sg, prior) + (1 - alpha) * per_step(post, p_sg)
 
 
 def success_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:

@@ -17,7 +17,13 @@ MIN_STD = 0.1
 
 def _gaussian(params: torch.Tensor) -> Normal:
     mean, raw = params.chunk(2, dim=-1)
-    return Normal(mean, nn.functional.softplus(raw) + MIN_STD)
+    return Normal(mean, nn.functional.softplus(raw) + MIN_STD, validate_args=False)
+
+
+def _sample(params: torch.Tensor) -> torch.Tensor:
+    """A reparameterised draw from the Gaussian `params` encode (what `_gaussian(params).rsample()` gives)."""
+    mean, raw = params.chunk(2, dim=-1)
+    return mean + (nn.functional.softplus(raw) + MIN_STD) * torch.randn_like(mean)
 
 
 class RSSMLite(TorchScorer):
@@ -48,27 +54,31 @@ class RSSMLite(TorchScorer):
         return emb, h, torch.zeros(obs0.shape[0], self.latent, device=obs0.device)
 
     def rollout(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor, actions: torch.Tensor,
-                obs: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
-        """Open-loop with the prior mean (obs None) or filtered with sampled posteriors (obs [B, H+1, W])."""
+                obs: torch.Tensor | None = None, filtered: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
+        """Roll rows open-loop on the prior mean, or (rows where `filtered`, given `obs` [B, H+1, W]) filtered on
+        sampled posteriors; one batched loop serves both, so training runs each step's cell once."""
         emb, h, z = self._start(task, obs0, goal)
-        targets = self.adapter.normalise(obs[:, 1:], task) if obs is not None else None
+        rows = torch.zeros(0, dtype=torch.long)
+        if obs is not None:
+            rows = torch.arange(len(task)) if filtered is None else filtered.nonzero().squeeze(-1)
+            evidence = self.obs_encoder(self.adapter.normalise(obs[rows, 1:], task[rows]))
+        inputs = torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1)
         feats, priors, posts = [], [], []
         for t in range(actions.shape[1]):
-            h = self.cell(torch.cat([z, actions[:, t], emb], dim=-1), h)
-            prior = _gaussian(self.prior(h))
-            if targets is None:
-                z = prior.mean
-            else:
-                post = _gaussian(self.posterior(torch.cat([h, self.obs_encoder(targets[:, t])], dim=-1)))
-                z = post.rsample()
-                priors.append(prior)
+            h = self.cell(torch.cat([z, inputs[:, t]], dim=-1), h)
+            prior = self.prior(h)
+            z = prior[:, : self.latent]
+            if len(rows):
+                post = self.posterior(torch.cat([h[rows], evidence[:, t]], dim=-1))
+                z = z.index_copy(0, rows, _sample(post))
+                priors.append(prior[rows])
                 posts.append(post)
             feats.append(torch.cat([h, z], dim=-1))
         f = torch.stack(feats, dim=1)
         out = {"obs_pred": self.obs_head(f), "predicate_logits": self.predicate_head(f),
                "success_logit": self.success_head(f[:, -1]).squeeze(-1)}
-        if targets is not None:
-            out["priors"], out["posteriors"] = priors, posts
+        if len(rows):
+            out["priors"], out["posteriors"] = _gaussian(torch.stack(priors, 1)), _gaussian(torch.stack(posts, 1))
         return out
 
     def forward(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,

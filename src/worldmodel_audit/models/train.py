@@ -142,24 +142,28 @@ def loss_terms(model: Any, cfg: TrainConfig, batch: Tensors, pair_batch: tuple[T
     Open-loop rollouts of the batch and of the pair members run as one batched call.
     """
     n = len(batch)
-    both = _cat([batch, *pair_batch]) if pair_batch is not None else batch
     target = model.adapter.normalise(batch.obs[:, 1:], batch.task)
-    open_loop = model(both.task, both.obs[:, 0], both.goal, both.actions)
     terms: dict[str, torch.Tensor] = {}
     if cfg.model == "gru":
-        terms["dyn"] = losses.masked_mse(open_loop["obs_pred"][:n], target, batch.obs_mask)
-        terms["cls"] = losses.success_bce(open_loop["success_logit"][:n], batch.success)
+        both = _cat([batch, *pair_batch]) if pair_batch is not None else batch
+        out = model(both.task, both.obs[:, 0], both.goal, both.actions)
+        terms["dyn"] = losses.masked_mse(out["obs_pred"][:n], target, batch.obs_mask)
+        terms["cls"] = losses.success_bce(out["success_logit"][:n], batch.success)
     else:
-        post = model.rollout(batch.task, batch.obs[:, 0], batch.goal, batch.actions, obs=batch.obs)
+        # Rows: the batch open-loop, the pair members open-loop, then the batch again filtered on posteriors.
+        both = _cat([batch, *(pair_batch or ()), batch])
+        filtered = torch.arange(len(both)) >= len(both) - n
+        out = model.rollout(both.task, both.obs[:, 0], both.goal, both.actions, obs=both.obs, filtered=filtered)
+        post = {k: out[k][-n:] for k in ("obs_pred", "predicate_logits", "success_logit")}
         terms["dyn"] = (losses.masked_mse(post["obs_pred"], target, batch.obs_mask)
-                        + cfg.kl_scale * losses.balanced_kl(post["posteriors"], post["priors"])
+                        + cfg.kl_scale * losses.balanced_kl(out["posteriors"], out["priors"])
                         + losses.masked_bce(post["predicate_logits"], batch.predicates, batch.pred_mask)
-                        + losses.masked_bce(open_loop["predicate_logits"][:n], batch.predicates, batch.pred_mask))
-        terms["cls"] = 0.5 * (losses.success_bce(open_loop["success_logit"][:n], batch.success)
+                        + losses.masked_bce(out["predicate_logits"][:n], batch.predicates, batch.pred_mask))
+        terms["cls"] = 0.5 * (losses.success_bce(out["success_logit"][:n], batch.success)
                               + losses.success_bce(post["success_logit"], batch.success))
     if pair_batch is not None:
         k = len(pair_batch[0])
-        z = open_loop["success_logit"][n:]
+        z = out["success_logit"][n:n + 2 * k]
         terms["pair"] = losses.pair_margin(z[:k], z[k:], cfg.margin)
     return terms
 
