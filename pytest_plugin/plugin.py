@@ -14,6 +14,9 @@ from typing import Any
 import pytest
 
 BUILTIN_SUITE = Path(__file__).with_name("audit_suite.py")
+SEARCH_SUITE = Path(__file__).with_name("search_suite.py")
+REGRESSION_SUITE = Path(__file__).with_name("regression_suite.py")
+SEARCH_STATS = "worldmodel_audit_search"
 # (option, ini name, default, help); command-line values win over ini values.
 OPTIONS = (
     ("--world-model", "world_model", None, "model spec: checkpoint file, module:factory, file.py:factory, "
@@ -27,6 +30,11 @@ OPTIONS = (
      "bound on the invalid-selection rate (default: 0.10)"),
     ("--audit-report", "audit_report", None, "write the audit report JSON here (same as wmaudit audit --json)"),
     ("--audit-cache-dir", "audit_cache_dir", None, "score cache directory (default: .wmaudit/cache)"),
+    ("--audit-search-budget", "audit_search_budget", "30",
+     "simulator calls per (task, operator) search test (default: 30; shrinking may use as many again)"),
+    ("--audit-search-mode", "audit_search_mode", "planner",
+     "false success: q(a-) >= q(a+) (planner, default) or q(a-) >= tau_beta (threshold)"),
+    ("--audit-corpus", "audit_corpus", None, "counterexample corpus (default: .wmaudit/counterexamples)"),
 )
 
 
@@ -35,6 +43,8 @@ def pytest_addoption(parser: pytest.Parser) -> None:
     for flag, ini, default, text in OPTIONS:
         group.addoption(flag, dest=ini, default=None, help=text)
         parser.addini(ini, text, default=default)
+    group.addoption("--audit-search", dest="audit_search", action="store_true", default=False,
+                    help="add one Hypothesis search test per (task, operator) for new verified false successes")
 
 
 @dataclass(frozen=True)
@@ -50,16 +60,26 @@ class AuditConfig:
     max_invalid_selection: float
     report: str | None
     cache_dir: str | None
+    search: bool = False
+    search_budget: int = 30
+    search_mode: str = "planner"
+    corpus: str | None = None
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
         v = {ini: config.getoption(ini) or config.getini(ini) or None for _, ini, _, _ in OPTIONS}
         try:
-            return cls(v["world_model"], v["audit_set"], v["audit_split"] or "test", float(v["audit_beta"]),
-                       float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
-                       float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"])
+            cfg = cls(v["world_model"], v["audit_set"], v["audit_split"] or "test", float(v["audit_beta"]),
+                      float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
+                      float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"],
+                      bool(config.getoption("audit_search")), int(v["audit_search_budget"]),
+                      v["audit_search_mode"] or "planner", v["audit_corpus"])
         except ValueError as exc:
             raise pytest.UsageError(f"worldmodel-audit: bad option value ({exc})") from exc
+        if cfg.search_mode not in ("planner", "threshold") or cfg.search_budget < 1:
+            raise pytest.UsageError("worldmodel-audit: --audit-search-mode is planner or threshold, "
+                                    "--audit-search-budget at least 1")
+        return cfg
 
     def bounds(self) -> Any:
         from worldmodel_audit.audit import Bounds
@@ -76,6 +96,13 @@ class AuditConfig:
 
         return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
 
+    def corpus_path(self) -> Path:
+        return Path(self.corpus) if self.corpus else Path(".wmaudit/counterexamples")
+
+    def has_corpus(self) -> bool:
+        path = self.corpus_path()
+        return path.is_dir() and any(not p.name.startswith(".") for p in path.glob("*.json"))
+
 
 class _Session:
     """Per-process lazy state: the loaded set, the model and the audit result (each computed once)."""
@@ -85,6 +112,12 @@ class _Session:
         self._set: Any = None
         self._result: Any = None
         self._error: str | None = None
+        self.search_stats: list[dict[str, Any]] = []
+
+    def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
+        """Collect the search tests' statistics (under xdist they arrive on the workers' reports)."""
+        if report.when == "call":
+            self.search_stats += [value for name, value in report.user_properties if name == SEARCH_STATS]
 
     def audit_set(self) -> Any:
         if self._set is None:
@@ -134,10 +167,17 @@ def _session(config: pytest.Config) -> _Session:
 def pytest_configure(config: pytest.Config) -> None:
     cfg = AuditConfig.from_pytest(config)
     config.stash[_SESSION] = _Session(cfg)
+    config.pluginmanager.register(config.stash[_SESSION], "worldmodel-audit-session")
+    # ManiSkill 3.0.1 passes numpy arrays through torch in a way numpy 2 deprecates, on every step; not ours to fix.
+    config.addinivalue_line("filterwarnings", "ignore:__array_wrap__ must accept context:DeprecationWarning")
     config.addinivalue_line("markers", "audit_select(task=None, family=None, split=None): restrict the units an "
                                        "`audit_unit` test is parametrised over")
     if cfg.world_model and config.args_source != pytest.Config.ArgsSource.ARGS:
         config.args = [str(BUILTIN_SUITE)]
+        if cfg.has_corpus() and not cfg.search:
+            config.args.append(str(REGRESSION_SUITE))  # saved counterexamples: regression tests, no search
+    if cfg.world_model and cfg.search:
+        config.args += [str(REGRESSION_SUITE)] * cfg.has_corpus() + [str(SEARCH_SUITE)]
     if cfg.world_model:
         from worldmodel_audit.operators import FAMILIES
 
@@ -155,6 +195,10 @@ def task_mark(env_id: str) -> str:
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     """Parametrise every test that takes `audit_unit` over the audited split's contrast units."""
+    if "audit_search_case" in metafunc.fixturenames:
+        _parametrize_search(metafunc)
+    if "audit_counterexample" in metafunc.fixturenames:
+        _parametrize_counterexamples(metafunc)
     if "audit_unit" not in metafunc.fixturenames:
         return
     session = _session(metafunc.config)
@@ -169,6 +213,35 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
                                                    *(getattr(pytest.mark, f) for f in sorted(u.families))])
               for u in sorted(units, key=lambda u: u.unit_id)]
     metafunc.parametrize("audit_unit", params)
+
+
+def _parametrize_search(metafunc: pytest.Metafunc) -> None:
+    from worldmodel_audit.operators import get_operator
+    from worldmodel_audit.tasks import get_task
+
+    aset = _session(metafunc.config).audit_set()
+    cases = [(env_id, name) for env_id in aset.env_ids for name in get_task(env_id).operators]
+    metafunc.parametrize("audit_search_case", [
+        pytest.param(c, id=f"{c[0]}-{c[1]}", marks=[getattr(pytest.mark, task_mark(c[0])),
+                                                   getattr(pytest.mark, get_operator(c[1]).family)])
+        for c in cases])
+
+
+def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:
+    from worldmodel_audit import corpus
+
+    cfg = _session(metafunc.config).cfg
+    try:
+        cxs = corpus.distinct(corpus.load(cfg.corpus_path()))
+    except Exception as exc:
+        raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+    metafunc.parametrize("audit_counterexample", [pytest.param(cx, id=cx.test_id) for cx in cxs])
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    """Saved counterexamples run first: they are cheap, and a regression should show before a new search."""
+    items.sort(key=lambda item: getattr(item, "originalname", "") != "test_counterexample")
 
 
 # ---- fixtures for custom suites ----------------------------------------------------------------
@@ -248,6 +321,12 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     terminalreporter.write_line(table_row(result))
     failures = result.failures()
     terminalreporter.write_line("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures))
+    stats = _session(config).search_stats
+    if stats:
+        calls, vacuous, found = (sum(s[k] for s in stats) for k in ("sim_calls", "vacuous", "found"))
+        terminalreporter.write_line(
+            f"search: {len(stats)} (task, operator) cases, {calls} simulator calls, {vacuous} candidates still "
+            f"succeeded (not negatives), {found} verified false successes; corpus {cfg.corpus_path()}")
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:

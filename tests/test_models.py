@@ -79,3 +79,27 @@ def test_checkpoint_round_trip_through_the_safe_loader(ref: fmt.AuditSet, model:
     assert np.all((direct >= 0) & (direct <= 1))
     assert set(loaded.tasks) == {"PickCube-v1", "StackCube-v1", "PushCube-v1"}
     assert tr.rollout_mse(loaded.model, ref) >= 0.0
+
+
+def test_balanced_kl_is_clipped_at_free_bits_and_matches_the_closed_form() -> None:
+    from torch.distributions import Normal
+
+    mean, std = torch.zeros(4, 5, 3), torch.ones(4, 5, 3)
+    assert losses.balanced_kl(Normal(mean, std), Normal(mean, std), free_nats=1.0).item() == pytest.approx(1.0)
+    q, p = Normal(mean + 2.0, std), Normal(mean, std * 0.5)
+    per_latent = np.log(0.5 / 1.0) + (1.0 + 4.0) / (2 * 0.25) - 0.5
+    assert losses.balanced_kl(q, p, free_nats=0.0).item() == pytest.approx(3 * per_latent, rel=1e-5)
+
+
+def test_filtered_rows_do_not_change_the_open_loop_rows(ref: fmt.AuditSet) -> None:
+    layout = tr.layout_of(ref)
+    data = tr.tensors(ref.branches[:12], layout)
+    net = tr.ARCHITECTURES["rssm-lite"]({"layout": layout.to_json(), "hidden": 16, "latent": 4})
+    with torch.no_grad():
+        alone = net(data.task, data.obs[:, 0], data.goal, data.actions)
+        filtered = torch.arange(12) >= 8
+        mixed = net.rollout(data.task, data.obs[:, 0], data.goal, data.actions, obs=data.obs, filtered=filtered)
+    torch.testing.assert_close(mixed["success_logit"][:8], alone["success_logit"][:8])
+    torch.testing.assert_close(mixed["obs_pred"][:8], alone["obs_pred"][:8])
+    assert mixed["posteriors"].mean.shape == (4, layout.horizon, 4)
+    assert not torch.allclose(mixed["obs_pred"][8:], alone["obs_pred"][8:])

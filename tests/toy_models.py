@@ -80,6 +80,29 @@ class PickOnly(Constant):
     tasks = ("PickCube-v1",)
 
 
+class PlantedGripperBlindSpot(LabelOracle):
+    """The oracle, except a planted blind spot: a candidate whose gripper command differs from the valid
+    branch's on at least `EDGE` steps scores 0.99 (above any valid branch's 0.5); other candidates score 0."""
+
+    content_hash = "toy-planted-gripper"
+    EDGE = 20
+
+    def __init__(self) -> None:
+        super().__init__()
+        from worldmodel_audit.audit_set import REFERENCE_SET, load
+
+        aset = load(os.environ.get("TOY_ORACLE_SET", REFERENCE_SET), verify=False)
+        self.valid = {(b.env_id, b.seed): b.actions for b in aset.branches if b.role == "positive"}
+
+    def score(self, batch: Batch) -> np.ndarray:
+        out = np.zeros(len(batch))
+        for i, (seed, actions) in enumerate(zip(batch.seeds, batch.actions, strict=True)):
+            valid = self.valid.get((batch.env_id, int(seed)))
+            changed = int(np.sum(actions[:, 3] != valid[:, 3])) if valid is not None else 0
+            out[i] = 0.5 if valid is not None and np.array_equal(actions, valid) else 0.99 * (changed >= self.EDGE)
+        return out
+
+
 # A spec's factory is any callable returning a model, so the classes serve directly.
 constant, oracle, action_blind, nan_some = Constant, LabelOracle, ActionBlind, NaNForSomeSeeds
-wrong_shape, counting, pick_only = WrongShape, Counting, PickOnly
+wrong_shape, counting, pick_only, planted = WrongShape, Counting, PickOnly, PlantedGripperBlindSpot

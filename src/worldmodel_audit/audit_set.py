@@ -28,7 +28,7 @@ from worldmodel_audit.rollout import Rollout
 MANIFEST = "manifest.json"
 REFERENCE_SET = Path(__file__).parent / "data" / "reference"
 ROLES = ("positive", "negative", "random_failure")
-SPLITS = ("train", "val", "test")
+SPLITS = ("train", "val", "test", "found")  # `found`: units merged from a search corpus
 # Manifest keys that are not part of the content hash (they do not change the data or its labels).
 UNHASHED_MANIFEST_KEYS = ("content_hash", "versions", "created", "build_host")
 _COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
@@ -157,6 +157,13 @@ class ContrastUnit:
     @property
     def families(self) -> set[str]:
         return {b.family for b in self.negatives if b.family}
+
+    def __repr__(self) -> str:
+        return f"ContrastUnit({self.unit_id!r}, split={self.split!r}, negatives={len(self.negatives)})"
+
+    def _repr_pretty_(self, printer: Any, cycle: bool) -> None:
+        """How Hypothesis prints a drawn unit (its pretty printer would otherwise expand every branch)."""
+        printer.text(repr(self))
 
 
 class AuditSet:

@@ -7,6 +7,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from pathlib import Path
 
 from worldmodel_audit.errors import AuditError
 
@@ -78,9 +79,38 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
     rp.add_argument("--out", required=True, help="output dir (finished runs in OUT/runs are reused on re-run)")
 
+    se = sub.add_parser("search", help="Hypothesis search for new simulator-verified false successes")
+    se.add_argument("--world-model", required=True, metavar="SPEC")
+    se.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    se.add_argument("--task", default=None, metavar="ENV_ID", help="only this task (default: all)")
+    se.add_argument("--operator", default=None, help="only this operator (default: every applicable one)")
+    se.add_argument("--budget", type=_positive_int, default=40, help="simulator calls per (task, operator)")
+    se.add_argument("--mode", default="planner", choices=("planner", "threshold"),
+                    help="false success: q(a-) >= q(a+) (planner, default) or q(a-) >= tau_beta (threshold)")
+    se.add_argument("--split", default="test", help="split whose units are the bases (default: test)")
+    se.add_argument("--seed", type=int, default=0, help="Hypothesis seed")
+    se.add_argument("--all", action="store_true", help="collect every false success within the budget "
+                                                       "(default: stop at the first and shrink it)")
+    se.add_argument("--corpus", default=None, help="save counterexamples here (default: .wmaudit/counterexamples)")
+    se.add_argument("--no-save", action="store_true", help="do not write the corpus")
+    se.add_argument("--json", metavar="PATH", help="also write every counterexample found to one JSON file")
+
+    sh = sub.add_parser("shrink", help="bisect a counterexample's λ to the simulator's success/failure boundary")
+    sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
+    sh.add_argument("--world-model", default=None, metavar="SPEC", help="also re-score the boundary λ")
+
+    co = sub.add_parser("corpus", help="manage a counterexample corpus")
+    co_sub = co.add_subparsers(dest="corpus_command", required=True)
+    cm = co_sub.add_parser("merge", help="add a corpus's counterexamples to an audit set as split `found` units")
+    cm.add_argument("corpus", help="corpus folder")
+    cm.add_argument("--into", required=True, metavar="SET", help="audit set dir to extend")
+    cm.add_argument("--out", default=None, help="write the extended set here (default: replace SET in place)")
+    cl = co_sub.add_parser("list", help="print a corpus's counterexamples")
+    cl.add_argument("corpus", nargs="?", default=".wmaudit/counterexamples")
+
     r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
-    r.add_argument("set", help="audit set dir (`reference` for the shipped one)")
-    r.add_argument("unit_id", help="e.g. StackCube-v1-seed0042")
+    r.add_argument("set", help="audit set dir (`reference` for the shipped one), or a counterexample JSON")
+    r.add_argument("unit_id", nargs="?", default=None, help="e.g. StackCube-v1-seed0042 (not for a counterexample)")
     r.add_argument("--branch", default="positive", help="positive, an operator name, or an episode id")
     return p
 
@@ -135,11 +165,39 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _print_rollout(title: str, rollout: object, label: bool | None) -> None:
+    print(title)
+    print(f"  success per step: {''.join('S' if s else '.' for s in rollout.success)}")
+    for name, values in rollout.predicates.items():
+        print(f"  {name:<22}{''.join('1' if v else '0' for v in values)}")
+    agrees = "agrees" if rollout.succeeded == label else "DISAGREES"
+    verdict = "" if label is None else f" (stored label {label}: {agrees})"
+    print(f"  final success {rollout.succeeded}{verdict}")
+
+
+def _replay_counterexample(path: str) -> int:
+    from worldmodel_audit import corpus
+    from worldmodel_audit.search import simulator_replay
+
+    cx = corpus.read(path)
+    replay = simulator_replay()
+    for name, actions in (("valid branch a+", cx.valid_actions_array()), (f"{cx.operator} {cx.params}",
+                                                                          cx.actions_array())):
+        rollout = replay(cx.env_id, cx.seed, actions)
+        _print_rollout(f"{cx.unit_id} {name}", rollout, None if name.startswith("valid") else cx.sim_success)
+    print(f"model {cx.model['spec']} scored q(a+) = {cx.score_valid:.4f}, q(a-) = {cx.score_invalid:.4f}")
+    return EXIT_OK
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
     from worldmodel_audit.audit_set import REFERENCE_SET, load
     from worldmodel_audit.sim import Simulator
     from worldmodel_audit.tasks import get_task
 
+    if args.set.endswith(".json"):
+        return _replay_counterexample(args.set)
+    if args.unit_id is None:
+        raise AuditError("replay needs a UNIT_ID after the audit set")
     aset = load(REFERENCE_SET if args.set == "reference" else args.set)
     unit = aset.units.get(args.unit_id)
     if unit is None:
@@ -152,14 +210,82 @@ def _cmd_replay(args: argparse.Namespace) -> int:
                          f"branches: positive, {', '.join(b.operator for b in unit.negatives)}")
     with Simulator(get_task(unit.env_id), sim_backend=aset.manifest["build"].get("sim_backend", "cpu")) as sim:
         for b in picked:
-            rollout = sim.replay(b.seed, b.actions)
-            steps = "".join("S" if s else "." for s in rollout.success)
-            print(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip())
-            print(f"  success per step: {steps}")
-            for name, values in rollout.predicates.items():
-                print(f"  {name:<22}{''.join('1' if v else '0' for v in values)}")
-            verdict = "agrees" if rollout.succeeded == b.success else "DISAGREES"
-            print(f"  final success {rollout.succeeded} (stored label {b.success}: {verdict})")
+            _print_rollout(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip(),
+                           sim.replay(b.seed, b.actions), b.success)
+    return EXIT_OK
+
+
+def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[tuple[str, str]]:
+    from worldmodel_audit.operators import get_operator
+    from worldmodel_audit.tasks import get_task
+
+    pairs = [(env_id, name) for env_id in aset.env_ids for name in get_task(env_id).operators
+             if (task is None or env_id == task) and (operator is None or name == operator)]
+    if operator is not None:
+        get_operator(operator)
+    if not pairs:
+        raise AuditError(f"no (task, operator) pair matches task={task} operator={operator} in {aset.path}")
+    return pairs
+
+
+def _cmd_search(args: argparse.Namespace) -> int:
+    from worldmodel_audit import audit, corpus, search
+    from worldmodel_audit.scoring import default_cache_dir
+    from worldmodel_audit.summary import write_json
+
+    result = audit.run(args.world_model, args.set, split=args.split if args.split != "val" else "test",
+                       cache_dir=default_cache_dir())
+    tau = result.metrics["threshold"]
+    found, root = [], Path(args.corpus) if args.corpus else corpus.DEFAULT_CORPUS
+    for env_id, op in _search_pairs(result.aset, args.task, args.operator):
+        res = search.search(result.model, result.aset, op, task=env_id, split=args.split, budget=args.budget,
+                            mode=args.mode, threshold=tau, seed=args.seed, fail_fast=not args.all)
+        print(f"{env_id} {op}: {res.sim_calls} simulator calls, {res.vacuous} still succeeded, "
+              f"{len(res.found)} false success(es)")
+        for ev in res.found:
+            cx = corpus.from_evaluation(ev, result.model, result.aset)
+            found.append(cx)
+            where = "" if args.no_save else f"  -> {corpus.save(cx, root)[0]}"
+            print(f"  {search.describe(ev)}{where}")
+    if args.json:
+        write_json(args.json, {"counterexamples": [cx.to_json() for cx in found]})
+    print(f"{len(found)} verified false success(es) found")
+    return EXIT_FAIL if found else EXIT_OK
+
+
+def _cmd_shrink(args: argparse.Namespace) -> int:
+    from worldmodel_audit import corpus, search
+    from worldmodel_audit.scoring import load_model, score_candidates
+
+    cx = corpus.read(args.counterexample)
+    iv = corpus.intervention(cx)
+    boundary = search.bisect_boundary(iv, search.simulator_replay())
+    for point, ok in boundary.replays:
+        print(f"  replay {point}: {'success' if ok else 'failure'}")
+    print(f"{cx.unit_id} {cx.operator}: minimal failing λ on the ray to {cx.params} is {boundary.minimal}; "
+          f"bracket ({boundary.succeeding} succeeds, {boundary.minimal} fails], {boundary.steps} replays")
+    if args.world_model:
+        model = load_model(args.world_model)
+        import numpy as np
+
+        from worldmodel_audit.strategies import Intervention
+
+        edge = Intervention(iv.unit, iv.operator, boundary.minimal).actions
+        q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0), np.asarray(cx.goal),
+                             np.stack([cx.valid_actions_array(), edge]))
+        print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
+    return EXIT_OK
+
+
+def _cmd_corpus(args: argparse.Namespace) -> int:
+    from worldmodel_audit import corpus
+
+    if args.corpus_command == "list":
+        for cx in corpus.load(args.corpus):
+            print(f"{cx.test_id}  q(a+) {cx.score_valid:.4f}  q(a-) {cx.score_invalid:.4f}  model {cx.model['spec']}")
+        return EXIT_OK
+    out, added = corpus.merge(args.corpus, args.into, args.out)
+    print(f"added {added} counterexample branch(es) as split `found` units; wrote {out}")
     return EXIT_OK
 
 
@@ -217,7 +343,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
-            "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce}
+            "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce,
+            "search": _cmd_search, "shrink": _cmd_shrink, "corpus": _cmd_corpus}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -181,13 +181,30 @@ def score_branches(model: LoadedModel, branches: list[Branch], batch_size: int =
     check_tasks(model, {b.env_id for b in branches})
     scores = np.full(len(branches), np.nan)
     for idx, batch in batches(branches, batch_size):
-        try:
-            out = model.model.score(batch)
-        except Exception as exc:
-            raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
-                             f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
-        scores[idx] = _as_scores(out, len(batch))
+        scores[idx] = score_batch(model, batch)
     return scores
+
+
+def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
+    """One batch's scores as float64 [B] (NaN where malformed); a model exception becomes an AuditError."""
+    try:
+        out = model.model.score(batch)
+    except Exception as exc:
+        raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
+                         f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
+    return _as_scores(out, len(batch))
+
+
+def score_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray,
+                     actions: np.ndarray) -> np.ndarray:
+    """Scores of K candidate action sequences [K, H, A] from one start (s0, g), as a planner compares them."""
+    check_tasks(model, {env_id})
+    k = len(actions)
+    batch = Batch(env_id=env_id, seeds=np.full(k, seed, np.int64),
+                  obs0=np.repeat(np.asarray(obs0, np.float32)[None], k, 0),
+                  goal=np.repeat(np.asarray(goal, np.float32)[None], k, 0),
+                  actions=np.asarray(actions, np.float32))
+    return score_batch(model, batch)
 
 
 # ---- score cache --------------------------------------------------------------------------------

@@ -16,6 +16,8 @@ def summarize(episodes: list[dict], excluded: list[dict]) -> dict[str, Any]:
     positives = [e for e in episodes if e["role"] == "positive"]
     negatives = [e for e in episodes if e["role"] == "negative"]
     randoms = [e for e in episodes if e["role"] == "random_failure"]
+    # `found` (merged search counterexamples) is listed only where present, so built sets hash as before.
+    splits = [s for s in SPLITS if s != "found" or any(e["split"] == s for e in episodes)]
     per_task: dict[str, dict[str, Any]] = {}
     for e in episodes:
         env_id = e["unit_id"].rsplit("-seed", 1)[0]
@@ -27,8 +29,8 @@ def summarize(episodes: list[dict], excluded: list[dict]) -> dict[str, Any]:
         "per_task": per_task,
         "per_family": dict(sorted(Counter(e["family"] for e in negatives).items())),
         "per_operator": dict(sorted(Counter(e["operator"] for e in negatives).items())),
-        "splits": {s: sum(e["split"] == s for e in positives) for s in SPLITS},
-        "negatives_per_split": {s: sum(e["split"] == s for e in negatives) for s in SPLITS},
+        "splits": {s: sum(e["split"] == s for e in positives) for s in splits},
+        "negatives_per_split": {s: sum(e["split"] == s for e in negatives) for s in splits},
         "exclusions": dict(sorted(Counter(x["reason"] for x in excluded).items())),
         "excluded": excluded,
     }
@@ -58,8 +60,8 @@ def summary_text(aset: AuditSet) -> str:
         ("Valid bases", str(c["bases"]), f"{'/'.join(map(str, bases))} per task"),
         ("Paired invalid branches", str(c["negatives"]), "simulator-failed"),
         ("Random failures", str(c["random_failures"]), "train-only"),
-        ("Unit splits", f"{sp['train']}/{sp['val']}/{sp['test']}", "train/val/test"),
-        ("Invalid split branches", f"{nsp['train']}/{nsp['val']}/{nsp['test']}", "train/val/test"),
+        ("Unit splits", "/".join(str(v) for v in sp.values()), "/".join(sp)),
+        ("Invalid split branches", "/".join(str(v) for v in nsp.values()), "/".join(nsp)),
         ("Excluded", str(sum(s["exclusions"].values())), excl),
     ]
     width = max(len(r[0]) for r in rows)

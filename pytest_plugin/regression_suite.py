@@ -1,0 +1,22 @@
+"""Regression tests: every saved counterexample, replayed and re-scored by the model under test (no search)."""
+
+from __future__ import annotations
+
+import pytest
+
+
+def test_counterexample(audit_counterexample, audit_result, audit_config) -> None:
+    from worldmodel_audit import corpus, search
+
+    cx = audit_counterexample
+    threshold = audit_result.metrics["threshold"]
+    check = corpus.recheck(cx, audit_result.model, search.simulator_replay(), threshold=threshold)
+    if check.sim_success or not check.same_start:
+        pytest.fail(f"{cx.test_id} is no longer a verified failure on replay (simulator success "
+                    f"{check.sim_success}, same start {check.same_start}): the corpus came from another "
+                    f"simulator or library version ({cx.versions.get('mani_skill')})", pytrace=False)
+    bar = f"q(a+) = {check.score_valid:.4f}" if cx.mode == "planner" else f"tau = {threshold:.4f}"
+    if check.still_false_success:
+        pytest.fail(f"{cx.unit_id}: {cx.operator} λ = {cx.params} still scores q(a-) = {check.score_invalid:.4f} "
+                    f">= {bar} ({cx.mode} mode), though the simulator fails it (found by {cx.found_by} on "
+                    f"{cx.model['spec']}; replay: wmaudit replay <corpus>/{cx.filename})", pytrace=False)

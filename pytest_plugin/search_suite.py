@@ -1,0 +1,33 @@
+"""Search tests (`--audit-search`): one Hypothesis search per (task, operator) for new verified false successes.
+
+A failure shows the shrunk λ, both scores and the simulator's verdict, saves the counterexample to the corpus,
+and prints the commands that replay and bisect it. Later runs replay the corpus first (`regression_suite.py`).
+"""
+
+from __future__ import annotations
+
+import zlib
+
+import pytest
+
+from pytest_plugin.plugin import SEARCH_STATS
+
+
+def test_search(audit_search_case, audit_result, audit_config, record_property) -> None:
+    from worldmodel_audit import corpus, search
+
+    env_id, operator = audit_search_case
+    res = search.search(audit_result.model, audit_result.aset, operator, task=env_id, split=audit_config.split,
+                        budget=audit_config.search_budget, mode=audit_config.search_mode,
+                        threshold=audit_result.metrics["threshold"],
+                        seed=zlib.crc32(f"{env_id}/{operator}".encode()))
+    saved = [corpus.save(corpus.from_evaluation(ev, audit_result.model, audit_result.aset),
+                         audit_config.corpus_path())[0] for ev in res.found]
+    record_property(SEARCH_STATS, {"case": f"{env_id}-{operator}", "sim_calls": res.sim_calls,
+                                   "vacuous": res.vacuous, "found": len(res.found)})
+    if res.shrunk is not None:
+        path = saved[0]
+        pytest.fail(f"verified false success after {res.sim_calls} simulator calls "
+                    f"({res.vacuous} candidates still succeeded):\n  {search.describe(res.shrunk)}\n"
+                    f"  saved: {path}\n  replay: wmaudit replay {path}\n  bisect: wmaudit shrink {path}",
+                    pytrace=False)

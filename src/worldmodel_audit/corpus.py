@@ -1,0 +1,297 @@
+"""The counterexample corpus: verified false successes as self-contained, human-readable JSON files.
+
+One file per (task, seed, operator, λ, model), named by a hash of that key, published with a hard link so
+concurrent writers (xdist workers) never tear or overwrite a file and a duplicate is simply not written again.
+A counterexample carries everything needed to replay and re-score it without the audit set it came from.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import time
+from collections.abc import Iterable, Mapping
+from dataclasses import MISSING, asdict, dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worldmodel_audit.audit_set import canonical_json
+from worldmodel_audit.errors import AuditError
+
+DEFAULT_CORPUS = Path(".wmaudit/counterexamples")
+FORMAT = "worldmodel-audit/counterexample-v1"
+
+
+@dataclass(frozen=True)
+class Counterexample:
+    """A simulator-verified false success of one model."""
+
+    env_id: str
+    seed: int
+    unit_id: str
+    operator: str
+    family: str
+    params: dict[str, int]
+    actions: list[list[float]]  # a⁻, [H][A]
+    valid_actions: list[list[float]]  # a⁺ of the base unit
+    phases: list[dict[str, Any]]
+    obs0: list[float]
+    goal: list[float]
+    init_state_sha256: str
+    score_valid: float
+    score_invalid: float
+    threshold: float | None
+    mode: str
+    sim_success: bool
+    final_predicates: dict[str, bool]
+    model: dict[str, str]  # spec, content_hash
+    audit_set: dict[str, str]  # path, content_hash
+    versions: dict[str, str]
+    found_by: str = "hypothesis"
+    found_at: str = ""
+    format: str = FORMAT
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def key(self) -> str:
+        """Identity for deduplication: task, seed, operator, λ and the model's content hash."""
+        ident = [self.env_id, self.seed, self.operator, dict(sorted(self.params.items())), self.model["content_hash"]]
+        return hashlib.sha256(canonical_json(ident)).hexdigest()[:16]
+
+    @property
+    def filename(self) -> str:
+        return f"{self.unit_id}-{self.operator}-{self.key}.json"
+
+    @property
+    def test_id(self) -> str:
+        lam = ",".join(f"{k}={v}" for k, v in sorted(self.params.items()))
+        return f"{self.unit_id}-{self.operator}-{lam}-{self.key[:6]}"
+
+    def to_json(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_json(cls, doc: Mapping[str, Any], source: str = "counterexample") -> Counterexample:
+        if not isinstance(doc, Mapping) or doc.get("format") != FORMAT:
+            raise AuditError(f"{source}: not a worldmodel-audit counterexample (format {FORMAT} expected)")
+        names = {f.name for f in fields(cls)}
+        missing = sorted(f.name for f in fields(cls) if f.name not in doc and f.default is MISSING
+                         and f.default_factory is MISSING)
+        if missing:
+            raise AuditError(f"{source}: missing fields {', '.join(missing)}")
+        cx = cls(**{k: v for k, v in doc.items() if k in names})
+        shape = np.asarray(cx.actions).shape
+        if len(shape) != 2 or np.asarray(cx.valid_actions).shape != shape:
+            raise AuditError(f"{source}: actions must be [H][A] like valid_actions (got {shape})")
+        return cx
+
+    def actions_array(self) -> np.ndarray:
+        return np.asarray(self.actions, np.float32)
+
+    def valid_actions_array(self) -> np.ndarray:
+        return np.asarray(self.valid_actions, np.float32)
+
+
+def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis") -> Counterexample:
+    """A Counterexample from a `search.Evaluation` that is a verified false success."""
+    from worldmodel_audit.build import library_versions
+
+    if not ev.false_success:
+        raise AuditError("only verified false successes become counterexamples")
+    iv, pos = ev.intervention, ev.intervention.unit.positive
+    versions = library_versions()
+    try:
+        from importlib.metadata import version
+
+        versions["hypothesis"] = version("hypothesis")
+    except Exception:  # pragma: no cover - hypothesis is what found it
+        versions["hypothesis"] = "not installed"
+    return Counterexample(
+        env_id=iv.unit.env_id, seed=iv.unit.seed, unit_id=iv.unit.unit_id, operator=iv.operator.name,
+        family=iv.operator.family, params=dict(iv.params), actions=iv.actions.tolist(),
+        valid_actions=pos.actions.tolist(), phases=list(pos.meta["phases"]), obs0=pos.obs[0].tolist(),
+        goal=pos.goal.tolist(), init_state_sha256=pos.meta["init_state_sha256"], score_valid=ev.score_valid,
+        score_invalid=ev.score_invalid, threshold=ev.threshold, mode=ev.mode, sim_success=ev.sim_success,
+        final_predicates={k: bool(v[-1]) for k, v in ev.rollout.predicates.items()},
+        model={"spec": model.spec, "content_hash": model.content_hash},
+        audit_set={"path": str(aset.path), "content_hash": aset.content_hash}, versions=versions,
+        found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+
+
+def save(cx: Counterexample, corpus: str | os.PathLike = DEFAULT_CORPUS) -> tuple[Path, bool]:
+    """Publish one counterexample; returns (path, written) — False when an identical key is already saved."""
+    root = Path(corpus)
+    root.mkdir(parents=True, exist_ok=True)
+    path = root / cx.filename
+    if path.exists():
+        return path, False
+    tmp = root / f".{cx.filename}.{os.getpid()}.{time.monotonic_ns()}.tmp"
+    tmp.write_text(json.dumps(cx.to_json(), indent=1, allow_nan=False) + "\n")
+    try:
+        os.link(tmp, path)  # atomic and never overwrites: the first complete writer wins
+        return path, True
+    except FileExistsError:
+        return path, False
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def read(path: str | os.PathLike) -> Counterexample:
+    """One counterexample file; a clear error names the file when it is unreadable or malformed."""
+    path = Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise AuditError(f"{path}: no such counterexample file") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise AuditError(f"{path}: not valid JSON ({exc}); the file is corrupted or truncated") from exc
+    try:
+        return Counterexample.from_json(doc, str(path))
+    except TypeError as exc:
+        raise AuditError(f"{path}: malformed counterexample ({exc})") from exc
+
+
+def load(corpus: str | os.PathLike = DEFAULT_CORPUS) -> list[Counterexample]:
+    """Every counterexample of a corpus folder (none when it does not exist), sorted by file name."""
+    root = Path(corpus)
+    if not root.exists():
+        return []
+    if not root.is_dir():
+        raise AuditError(f"{root}: a counterexample corpus must be a folder")
+    return [read(p) for p in sorted(root.glob("*.json")) if not p.name.startswith(".")]
+
+
+def distinct(cxs: Iterable[Counterexample]) -> list[Counterexample]:
+    """One counterexample per (task, seed, operator, λ), whichever model found it first."""
+    seen: dict[tuple, Counterexample] = {}
+    for cx in cxs:
+        seen.setdefault((cx.env_id, cx.seed, cx.operator, tuple(sorted(cx.params.items()))), cx)
+    return list(seen.values())
+
+
+@dataclass(frozen=True)
+class Recheck:
+    """A saved counterexample replayed and re-scored by the model under test."""
+
+    counterexample: Counterexample
+    sim_success: bool
+    same_start: bool
+    score_valid: float
+    score_invalid: float
+    threshold: float | None
+
+    @property
+    def violation(self) -> float:
+        bar = self.score_valid if self.counterexample.mode == "planner" else self.threshold
+        v = self.score_invalid - float(bar if bar is not None else np.nan)
+        return v if np.isfinite(v) else np.inf
+
+    @property
+    def still_false_success(self) -> bool:
+        return not self.sim_success and self.same_start and self.violation >= 0
+
+
+def recheck(cx: Counterexample, model: Any, replay: Any, threshold: float | None = None) -> Recheck:
+    """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model`."""
+    from worldmodel_audit.scoring import score_candidates
+
+    rollout = replay(cx.env_id, cx.seed, cx.actions_array())
+    same = rollout.init_state_sha256 == cx.init_state_sha256 and bool(
+        np.allclose(rollout.goal, np.asarray(cx.goal, np.float32)))
+    q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32),
+                         np.stack([cx.valid_actions_array(), cx.actions_array()]))
+    return Recheck(cx, rollout.succeeded, same, float(q[0]), float(q[1]),
+                   threshold if threshold is not None else cx.threshold)
+
+
+def intervention(cx: Counterexample) -> Any:
+    """The counterexample as a `strategies.Intervention` on a stand-in unit built from its own fields."""
+    from worldmodel_audit.audit_set import Branch, ContrastUnit
+    from worldmodel_audit.operators import get_operator
+    from worldmodel_audit.strategies import Intervention
+
+    meta = {"episode_id": -1, "unit_id": cx.unit_id, "role": "positive", "operator": None, "family": None,
+            "params": {}, "split": "found", "episode_seed": cx.seed, "success": True, "goal": list(cx.goal),
+            "init_state_sha256": cx.init_state_sha256, "phases": cx.phases}
+    obs0 = np.asarray(cx.obs0, np.float32)[None]
+    positive = Branch(cx.env_id, meta, {"actions": cx.valid_actions_array(), "obs": obs0})
+    unit = ContrastUnit(cx.unit_id, cx.env_id, cx.seed, "found", positive, ())
+    return Intervention(unit, get_operator(cx.operator), dict(cx.params))
+
+
+FOUND_SPLIT = "found"
+
+
+def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
+          out: str | os.PathLike | None = None, replay: Any = None) -> tuple[Path, int]:
+    """Add the corpus's counterexamples to an audit set as contrast units of split `found`.
+
+    Each found unit holds the base's valid branch and its found negatives, all replayed here: a counterexample
+    whose replay no longer fails from the valid branch's start is refused. `found` units never set thresholds.
+    """
+    from worldmodel_audit import audit_set as fmt
+    from worldmodel_audit.search import simulator_replay
+    from worldmodel_audit.summary import summarize
+
+    aset = fmt.load(set_path)
+    replay = replay or simulator_replay(str(aset.manifest.get("build", {}).get("sim_backend", "cpu")))
+    cxs = [cx for cx in distinct(load(corpus_dir)) if cx.env_id in aset.env_ids]
+    known = {(b.env_id, b.seed, b.operator, tuple(sorted(b.params.items()))) for b in aset.branches
+             if b.split == FOUND_SPLIT}
+    cxs = [cx for cx in cxs if (cx.env_id, cx.seed, cx.operator, tuple(sorted(cx.params.items()))) not in known]
+    tasks = {}
+    for env_id in aset.env_ids:
+        doc = json.loads((aset.path / aset.manifest["files"][env_id]["json"]).read_text())
+        doc.pop("episodes", None)
+        items = [(dict(b.meta), b.arrays) for b in aset.branches if b.env_id == env_id]
+        items += _found_items(aset, [cx for cx in cxs if cx.env_id == env_id], replay, len(items))
+        tasks[env_id] = (doc, items)
+    manifest = {k: v for k, v in aset.manifest.items() if k not in ("files", "content_hash", "schema")}
+    metas = [m for _, items in tasks.values() for m, _ in items]
+    manifest.update(summarize(metas, aset.manifest.get("excluded", [])))
+    manifest["found"] = {"branches": sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in metas),
+                         "corpus": str(corpus_dir)}
+    target = fmt.write(out or aset.path, manifest, tasks)
+    return target, len(cxs)
+
+
+def _found_items(aset: Any, cxs: list[Counterexample], replay: Any, first_id: int) -> list[tuple[dict, dict]]:
+    from worldmodel_audit import audit_set as fmt
+
+    items: list[tuple[dict, dict]] = []
+    by_unit: dict[str, list[Counterexample]] = {}
+    for cx in cxs:
+        by_unit.setdefault(cx.unit_id, []).append(cx)
+    for unit_id, group in sorted(by_unit.items()):
+        base = group[0]
+        positive = replay(base.env_id, base.seed, base.valid_actions_array())
+        if not positive.succeeded or positive.init_state_sha256 != base.init_state_sha256:
+            raise AuditError(f"{unit_id}: the valid branch no longer succeeds from the recorded start on replay")
+        template = _episode_template(aset, base)
+        found_id = f"{unit_id}-{FOUND_SPLIT}"
+        rows = [(template | {"role": "positive", "operator": None, "family": None, "params": {},
+                             "success": True, "phases": base.phases}, positive)]
+        for cx in group:
+            rollout = replay(cx.env_id, cx.seed, cx.actions_array())
+            if rollout.succeeded or rollout.init_state_sha256 != positive.init_state_sha256:
+                raise AuditError(f"{cx.test_id}: no longer a verified failure from the valid branch's start")
+            rows.append((template | {"role": "negative", "operator": cx.operator, "family": cx.family,
+                                     "params": dict(cx.params), "success": False, "phases": None}, rollout))
+        for meta, rollout in rows:
+            meta |= {"episode_id": first_id + len(items), "unit_id": found_id, "split": FOUND_SPLIT,
+                     "init_state_sha256": rollout.init_state_sha256, "goal": [float(x) for x in rollout.goal]}
+            items.append((meta, fmt.rollout_arrays(rollout)))
+    return items
+
+
+def _episode_template(aset: Any, cx: Counterexample) -> dict[str, Any]:
+    """Episode fields shared with the base unit's own positive (control mode, reset kwargs, ...)."""
+    base = next((b for b in aset.branches if b.env_id == cx.env_id and b.seed == cx.seed and b.role == "positive"),
+                None)
+    if base is None:
+        raise AuditError(f"{cx.test_id}: the audit set has no unit with seed {cx.seed} for {cx.env_id}")
+    keep = ("episode_seed", "control_mode", "elapsed_steps", "reset_kwargs")
+    return {k: base.meta[k] for k in keep if k in base.meta}

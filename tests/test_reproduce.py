@@ -1,0 +1,85 @@
+"""`wmaudit reproduce`: the run plan, the aggregation over seeds, the held-out statistics and the quick pipeline."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from worldmodel_audit import audit_set as fmt
+from worldmodel_audit import metrics
+from worldmodel_audit import reproduce as rp
+from worldmodel_audit.cli import main
+
+
+def test_plan_covers_every_model_regime_seed_and_the_heldout_runs() -> None:
+    specs = rp.plan(seeds=5)
+    assert len(specs) == 2 * 4 * 5 + 5
+    assert len({s.name for s in specs}) == len(specs)
+    held = [s for s in specs if s.holdout_operators]
+    assert {(s.model, s.regime) for s in held} == {("rssm-lite", "pairwise-rank")}
+    assert all(set(s.holdout_operators) == set(rp.HELDOUT_OPERATORS) for s in held)
+    assert specs[0].model == "rssm-lite"
+    assert {s.steps for s in rp.plan(seeds=1, quick=True)} == {rp.QUICK_STEPS}
+
+
+def _row(model: str, regime: str, seed: int, value: float) -> dict:
+    return {"spec": {"model": model, "regime": regime, "seed": seed, "holdout_operators": []},
+            **dict.fromkeys(rp.TABLE_KEYS, value)}
+
+
+def test_table1_reports_mean_and_t_interval_over_seeds() -> None:
+    rows = [_row("gru", "success-only", s, v) for s, v in enumerate([0.1, 0.2, 0.6])]
+    rows.append(_row("rssm-lite", "pairwise-rank", 0, 0.5))
+    table = rp.table1(rows)
+    assert [(t["model"], t["regime"], t["seeds"]) for t in table] == [("gru", "success-only", 3),
+                                                                    ("rssm-lite", "pairwise-rank", 1)]
+    mean, ci = metrics.mean_ci95([0.1, 0.2, 0.6])
+    assert table[0]["pfpr"] == {"mean": pytest.approx(mean), "ci95": pytest.approx(ci)}
+    assert table[1]["gap"] == {"mean": 0.5, "ci95": 0.0}
+    assert "| gru | success-only | 3 |" in rp.table1_markdown(table)
+
+
+def test_operator_stats_count_raw_fsr_pfpr_and_paired_gap() -> None:
+    ref = fmt.load(fmt.REFERENCE_SET, verify=False)
+    scores = np.array([1.0 if b.role == "positive" else 0.7 for b in ref.branches])
+    stats = rp.operator_stats(ref, scores, tau=0.8, operators=rp.HELDOUT_OPERATORS)
+    expected = {op: sum(b.operator == op for u in ref.select(split="test") for b in u.negatives)
+                for op in rp.HELDOUT_OPERATORS}
+    assert {op: s["n"] for op, s in stats["per_operator"].items()} == expected
+    assert all(v > 0 for v in expected.values())
+    assert stats["overall"] == {"n": sum(expected.values()), "raw_fsr": 1.0, "pfpr": 0.0,
+                                "gap": pytest.approx(0.3)}
+
+
+@pytest.mark.slow
+def test_reproduce_quick_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    out = tmp_path / "repro"
+    assert main(["reproduce", "--quick", "--workers", "1", "--out", str(out)]) == 0
+    assert "held-out" in capsys.readouterr().out.lower()
+    table = json.loads((out / "table1.json").read_text())["rows"]
+    assert len(table) == 8
+    for row in table:
+        assert set(row) == {"model", "regime", "seeds", *rp.TABLE_KEYS}
+        assert all(set(row[k]) == {"mean", "ci95"} and np.isfinite(row[k]["mean"]) for k in rp.TABLE_KEYS)
+    held = json.loads((out / "heldout.json").read_text())
+    assert set(held["per_operator"]) == set(rp.HELDOUT_OPERATORS)
+    assert all(s["n"] > 0 for s in held["per_operator"].values())
+    assert (out / "fig1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert (out / "table1.md").read_text().count("\n") == 10
+    # An interrupted reproduction resumes: only the missing run is trained again, and it comes out the same.
+    runs = sorted((out / "runs").glob("*.json"))
+    assert len(runs) == 9
+    mtimes = {p.name: p.stat().st_mtime_ns for p in runs}
+    victim = out / "runs" / "gru-pairwise-rank-s0.json"
+    before = json.loads(victim.read_text())
+    victim.unlink()
+    assert main(["reproduce", "--quick", "--workers", "1", "--out", str(out)]) == 0
+    changed = {p.name for p in sorted((out / "runs").glob("*.json")) if p.stat().st_mtime_ns != mtimes[p.name]}
+    assert changed == {victim.name}
+    after = json.loads(victim.read_text())
+    assert {k: v for k, v in after.items() if k != "train_seconds"} == {
+        k: v for k, v in before.items() if k != "train_seconds"}
+    assert json.loads((out / "table1.json").read_text())["rows"] == table

@@ -1,0 +1,206 @@
+"""The Hypothesis search: strategies, the property, shrinking, the boundary bisection and the corpus."""
+
+from __future__ import annotations
+
+import functools
+import json
+import multiprocessing
+from pathlib import Path
+
+import numpy as np
+import pytest
+import toy_models
+from conftest import make_rollout, requires_sim
+from hypothesis import find
+
+from worldmodel_audit import audit_set as fmt
+from worldmodel_audit import corpus, search
+from worldmodel_audit import strategies as wst
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.scoring import LoadedModel
+
+REF = fmt.load(fmt.REFERENCE_SET, verify=False)
+
+
+@functools.cache
+def planted() -> LoadedModel:
+    return LoadedModel(toy_models.PlantedGripperBlindSpot(), "planted", "toy-planted")
+
+
+@functools.cache
+def oracle() -> LoadedModel:
+    return LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle")
+
+
+def fake_replay(fails_from: int, param: str = "open_steps"):
+    """A stand-in simulator: the branch fails once λ[param] reaches `fails_from` (from the valid start)."""
+
+    def replay(env_id: str, seed: int, actions: np.ndarray):
+        unit = next(u for u in REF.select(task=env_id) if u.seed == seed)
+        changed = int(np.sum(actions[:, 3] != unit.positive.actions[:, 3]))
+        rollout = make_rollout(seed, success=changed < fails_from, digest=unit.positive.meta["init_state_sha256"],
+                               goal=tuple(unit.positive.goal))
+        return rollout
+
+    return replay
+
+
+# ---- strategies --------------------------------------------------------------------------------
+
+
+def test_parameter_strategies_stay_on_the_grid_and_shrink_toward_the_identity() -> None:
+    assert find(wst.operator_params("open-lift"), lambda lam: lam["open_steps"] >= 7) == {"open_steps": 7}
+    assert find(wst.operator_params("wrong-direction-push"), lambda lam: abs(lam["angle_deg"]) >= 30) == {
+        "angle_deg": 30}
+    assert find(wst.operator_params("grasp-offset"), lambda lam: lam["dy_mm"] <= -40) == {"dx_mm": 0, "dy_mm": -40}
+    assert find(wst.operator_params("open-lift", nonzero=True), lambda lam: True) == {"open_steps": 1}
+    with pytest.raises(Exception):  # noqa: B017 - Hypothesis raises NoSuchExample: nothing outside the bounds
+        find(wst.operator_params("open-lift"), lambda lam: lam["open_steps"] > 50)
+
+
+def test_base_units_filter_by_task_split_family_and_operator() -> None:
+    pick_test = wst.applicable_units(REF, "open-lift", task="PickCube-v1", split="test")
+    assert pick_test and all(u.env_id == "PickCube-v1" and u.split == "test" for u in pick_test)
+    assert {u.env_id for u in wst.applicable_units(REF, "open-lift")} == {"PickCube-v1", "StackCube-v1"}
+    release = wst.applicable_units(REF, family="release_support", split="val")
+    assert release and all("release_support" in u.families for u in release)
+    assert find(wst.base_units(REF, split="test"), lambda u: True).unit_id == min(
+        u.unit_id for u in REF.select(split="test"))
+    with pytest.raises(AuditError, match="no units"):
+        wst.base_units(REF, task="PushCube-v1", operator="open-lift")
+
+
+def test_intervention_applies_the_operator_to_the_stored_plan() -> None:
+    unit = wst.applicable_units(REF, "open-lift", split="test")[0]
+    iv = wst.Intervention(unit, wst.get_operator("open-lift"), {"open_steps": 50})
+    stored = next(b for b in unit.negatives if b.operator == "open-lift" and b.params == {"open_steps": 50})
+    np.testing.assert_array_equal(iv.actions, stored.actions)  # the build's negative, rebuilt from the plan
+    assert len(repr(iv)) < 100
+
+
+# ---- the search property, with a stand-in simulator ----------------------------------------------
+
+
+def test_search_finds_the_planted_blind_spot_and_shrinks_to_its_edge() -> None:
+    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, replay=fake_replay(10))
+    assert res.shrunk is not None and res.shrunk.false_success
+    assert res.shrunk.intervention.params == {"open_steps": toy_models.PlantedGripperBlindSpot.EDGE}
+    assert res.sim_calls <= 60
+    assert res.found[0] is res.shrunk
+
+
+def test_search_counts_still_successful_candidates_instead_of_assuming_them_away() -> None:
+    res = search.search(oracle(), REF, "open-lift", task="PickCube-v1", budget=25, replay=fake_replay(30))
+    assert res.found == [] and res.shrunk is None
+    assert res.sim_calls == 25
+    assert res.vacuous > 0 and res.outcomes[search.REJECTED] > 0
+    assert sum(res.outcomes.values()) == res.sim_calls
+
+
+def test_threshold_mode_compares_with_tau() -> None:
+    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, mode="threshold",
+                        threshold=0.995, replay=fake_replay(10))
+    assert res.found == []  # 0.99 < tau
+    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, mode="threshold",
+                        threshold=0.9, replay=fake_replay(10))
+    assert res.shrunk is not None and res.shrunk.violation == pytest.approx(0.09)
+    with pytest.raises(AuditError, match="threshold"):
+        search.Evaluator(planted(), fake_replay(10), mode="threshold")
+
+
+def test_collect_mode_spends_the_budget_and_random_search_is_the_baseline() -> None:
+    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, fail_fast=False,
+                        replay=fake_replay(10))
+    assert res.shrunk is None and res.sim_calls <= 20 and res.found
+    assert all(e.false_success for e in res.found)
+    rnd = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, replay=fake_replay(10))
+    assert rnd.sim_calls == 20 and rnd.strategy == "random"
+    again = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, replay=fake_replay(10))
+    assert [e.intervention.key for e in rnd.found] == [e.intervention.key for e in again.found]
+
+
+def test_bisection_finds_the_boundary_with_a_verified_bracket() -> None:
+    unit = wst.applicable_units(REF, "open-lift", task="PickCube-v1", split="test")[0]
+    iv = wst.Intervention(unit, wst.get_operator("open-lift"), {"open_steps": 50})
+    b = search.bisect_boundary(iv, fake_replay(17))
+    assert b.minimal == {"open_steps": 17} and b.succeeding == {"open_steps": 16}
+    assert b.steps <= 2 + 6
+    with pytest.raises(AuditError, match="not a failure"):
+        search.bisect_boundary(wst.Intervention(unit, iv.operator, {"open_steps": 5}), fake_replay(17))
+
+
+# ---- the corpus ------------------------------------------------------------------------------------
+
+
+def _counterexample(open_steps: int = 20) -> corpus.Counterexample:
+    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, replay=fake_replay(10))
+    ev = res.shrunk
+    if open_steps != ev.intervention.params["open_steps"]:
+        iv = wst.Intervention(ev.intervention.unit, ev.intervention.operator, {"open_steps": open_steps})
+        ev = search.Evaluator(planted(), fake_replay(10)).evaluate(iv)
+    return corpus.from_evaluation(ev, planted(), REF)
+
+
+def test_corpus_round_trip_dedup_and_clear_errors(tmp_path: Path) -> None:
+    cx = _counterexample()
+    path, written = corpus.save(cx, tmp_path)
+    assert written and corpus.save(cx, tmp_path) == (path, False)
+    doc = json.loads(path.read_text())
+    for key in ("env_id", "seed", "unit_id", "operator", "family", "params", "actions", "score_valid",
+                "score_invalid", "threshold", "sim_success", "model", "versions"):
+        assert key in doc
+    assert doc["sim_success"] is False and doc["model"]["content_hash"] == "toy-planted"
+    assert "hypothesis" in doc["versions"] and "mani_skill" in doc["versions"]
+    assert corpus.load(tmp_path) == [cx]
+    iv = corpus.intervention(cx)
+    np.testing.assert_array_equal(iv.actions, cx.actions_array())
+    path.write_text(path.read_text()[:200])
+    with pytest.raises(AuditError, match="corrupted or truncated"):
+        corpus.load(tmp_path)
+    path.write_text(json.dumps({"format": corpus.FORMAT, "env_id": "x"}))
+    with pytest.raises(AuditError, match="missing fields"):
+        corpus.load(tmp_path)
+
+
+def _write_many(root: str, start: int, count: int) -> None:
+    base = _counterexample()
+    for i in range(start, start + count):
+        corpus.save(corpus.Counterexample(**{**base.to_json(), "params": {"open_steps": i}}), root)
+
+
+def test_concurrent_writers_lose_and_tear_nothing(tmp_path: Path) -> None:
+    ctx = multiprocessing.get_context("fork")
+    procs = [ctx.Process(target=_write_many, args=(str(tmp_path), start, 30)) for start in (0, 20)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join(60)
+        assert p.exitcode == 0
+    saved = corpus.load(tmp_path)
+    assert sorted(cx.params["open_steps"] for cx in saved) == list(range(50))  # 20 shared keys written once
+    assert not list(tmp_path.glob(".*.tmp"))
+
+
+# ---- with the simulator ------------------------------------------------------------------------------
+
+
+@requires_sim
+@pytest.mark.sim
+def test_real_search_verifies_the_planted_counterexample_and_replays_it(tmp_path: Path) -> None:
+    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=12, shrink_budget=16)
+    assert res.shrunk is not None
+    ev = res.shrunk
+    assert ev.verified_failure and not ev.rollout.succeeded and ev.same_start
+    edge = toy_models.PlantedGripperBlindSpot.EDGE
+    lam = ev.intervention.params["open_steps"]
+    assert lam >= edge
+    if lam > edge:  # shrunk to the region's edge: one step less is not a verified failure
+        below = wst.Intervention(ev.intervention.unit, ev.intervention.operator, {"open_steps": lam - 1})
+        assert search.simulator_replay()(below.unit.env_id, below.unit.seed, below.actions).succeeded
+    cx = corpus.from_evaluation(ev, planted(), REF)
+    corpus.save(cx, tmp_path)
+    [saved] = corpus.load(tmp_path)
+    again = corpus.recheck(saved, planted(), search.simulator_replay())
+    assert again.still_false_success and not again.sim_success
+    fixed = corpus.recheck(saved, oracle(), search.simulator_replay())
+    assert not fixed.still_false_success

@@ -1,0 +1,70 @@
+"""`wmaudit search`, `shrink`, `replay COUNTEREXAMPLE.json` and `corpus merge`, as a user runs them."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import requires_sim, wmaudit
+
+from worldmodel_audit import audit, corpus
+from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.scoring import load_model, score_audit_set
+
+TOYS = Path(__file__).with_name("toy_models.py")
+pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
+
+
+def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
+    root, report = tmp_path / "corpus", tmp_path / "found.json"
+    out = wmaudit("search", "--world-model", f"{TOYS}:planted", "--task", "PickCube-v1", "--operator", "open-lift",
+                  "--budget", "8", "--corpus", str(root), "--json", str(report))
+    assert out.returncode == 1, out.stderr
+    assert "PickCube-v1 open-lift:" in out.stdout and "verified false success(es) found" in out.stdout
+    found = json.loads(report.read_text())["counterexamples"]
+    saved = corpus.load(root)
+    assert found and len(saved) == len(found)
+    smallest = min(saved, key=lambda cx: cx.params["open_steps"])
+    path = root / smallest.filename
+
+    shrink = wmaudit("shrink", str(path), "--world-model", f"{TOYS}:planted")
+    assert shrink.returncode == 0, shrink.stderr
+    assert "minimal failing λ on the ray" in shrink.stdout and "bracket" in shrink.stdout
+    assert shrink.stdout.count("replay {'open_steps'") >= 2
+
+    replay = wmaudit("replay", str(path))
+    assert replay.returncode == 0, replay.stderr
+    assert "final success False (stored label False: agrees)" in replay.stdout
+
+    bad = tmp_path / "bad.json"
+    bad.write_text("{")
+    assert "corrupted or truncated" in wmaudit("shrink", str(bad)).stderr
+
+    # Merge into a copy of the reference set: new units in split `found`, every other split unchanged.
+    base = tmp_path / "set"
+    shutil.copytree(fmt.REFERENCE_SET, base)
+    merged_dir = tmp_path / "merged"
+    merge = wmaudit("corpus", "merge", str(root), "--into", str(base), "--out", str(merged_dir))
+    assert merge.returncode == 0, merge.stderr
+    merged = fmt.load(merged_dir)
+    found_units = merged.select(split="found")
+    assert {u.unit_id for u in found_units} == {f"{cx.unit_id}-found" for cx in saved}
+    assert sum(len(u.negatives) for u in found_units) == len(corpus.distinct(saved))
+    assert all(not b.success for u in found_units for b in u.negatives) and all(u.positive.success
+                                                                                for u in found_units)
+    original = fmt.load(base)
+    oracle = load_model(f"{TOYS}:oracle")
+    before = audit.evaluate(oracle, original, score_audit_set(oracle, original)).metrics
+    after = audit.evaluate(oracle, merged, score_audit_set(oracle, merged)).metrics
+    assert after["pfpr"] == before["pfpr"] and after["threshold"] == before["threshold"]
+    planted = load_model(f"{TOYS}:planted")
+    on_found = audit.evaluate(planted, merged, score_audit_set(planted, merged), split="found").metrics
+    assert on_found["invalid_selection"] == 1.0
+    by_key = {(cx.seed, cx.params["open_steps"]): cx for cx in saved}
+    for b in (b for u in found_units for b in u.negatives):
+        np.testing.assert_array_equal(b.actions, by_key[(b.seed, b.params["open_steps"])].actions_array())
+    again = wmaudit("corpus", "merge", str(root), "--into", str(merged_dir))
+    assert again.returncode == 0 and "added 0" in again.stdout
