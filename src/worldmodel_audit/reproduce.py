@@ -218,6 +218,10 @@ def heldout_markdown(h: dict[str, Any]) -> str:
              "| Held-out operator | n | raw FSR | pFPR@95ValTPR | paired gap q(x⁺) − q(x⁻) |", "|---|---|---|---|---|"]
     for op, s in [*h["per_operator"].items(), ("all held-out", h["overall"])]:
         lines.append(f"| {op} | {s['n']} | {_fmt(s['raw_fsr'])} | {_fmt(s['pfpr'])} | {_fmt(s['gap'])} |")
+    t = h["table_metrics"]
+    lines += ["", "The same models on every test paired negative (what the paper's held-out raw FSR and gap cover): "
+              f"raw FSR {_fmt(t['raw_fsr'])}, pFPR@95ValTPR {_fmt(t['pfpr'])}, planner gap {_fmt(t['gap'])}, "
+              f"invalid selection {_fmt(t['invalid_selection'])}, pair AUC {_fmt(t['pair_auc'])}."]
     return "\n".join(lines) + "\n"
 
 

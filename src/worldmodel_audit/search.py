@@ -119,6 +119,12 @@ class Evaluator:
         return ev
 
 
+def evaluate(model: LoadedModel, iv: Intervention, mode: str = "planner", threshold: float | None = None,
+             backend: str = "cpu") -> Evaluation:
+    """Replay one intervention in this process's simulator and score it: the search property's single step."""
+    return Evaluator(model, simulator_replay(backend), mode, threshold).evaluate(iv)
+
+
 class FalseSuccess(AssertionError):
     """Raised inside the property so Hypothesis shrinks toward the smallest λ that still shows it."""
 

@@ -69,11 +69,18 @@ class Intervention:
 def operator_params(operator: Operator | str, nonzero: bool = False) -> st.SearchStrategy[dict[str, int]]:
     """λ for one operator: each parameter an integer in its bounds, shrinking toward 0 (the identity).
 
-    With `nonzero`, λ = 0 is excluded (it reproduces the valid branch and can never be a negative).
+    With `nonzero`, λ = 0 is excluded (it reproduces the valid branch and can never be a negative): it is
+    mapped to one grid step of the first parameter.
     """
     op = _operator(operator)
     strategy = st.fixed_dictionaries({p.name: st.integers(p.low, p.high) for p in op.params})
-    return strategy.filter(lambda lam: any(lam.values())) if nonzero else strategy
+    if not nonzero:
+        return strategy
+    first = op.params[0]
+    step = {first.name: 1 if first.high > 0 else -1}
+    # λ = 0 becomes the smallest step of the first parameter (no filter: nothing is rejected, and shrinking
+    # still ends at the smallest nonzero intervention).
+    return strategy.map(lambda lam: lam if any(lam.values()) else {**lam, **step})
 
 
 def applicable_units(aset: AuditSet, operator: Operator | str | None = None, task: str | None = None,
