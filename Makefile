@@ -1,16 +1,19 @@
 # The two commands of the README. Each runs the idempotent setup first.
-.PHONY: audit test setup lint bench
+.PHONY: audit test setup setup-test lint bench
 
 audit: setup  ## the main job on the embedded default: the shipped set's counts, then both shipped models audited
 	.venv/bin/wmaudit show
 	-.venv/bin/python -m pytest -q --tb=line -p no:cacheprovider --world-model=reference:rssm-lite-success-only
 	-.venv/bin/python -m pytest -q --tb=line -p no:cacheprovider --world-model=reference:rssm-lite-pairwise-rank
 
-test: setup  ## the test suite (simulator tests included; 2 xdist workers)
+test: setup-test  ## the test suite (simulator and browser tests included; 2 xdist workers)
 	.venv/bin/python -m pytest -n 2 tests
 
 setup:
 	@scripts/setup.sh
+
+setup-test:  ## the same, plus chromium for the report's browser test
+	@scripts/setup.sh --with-browser
 
 lint: setup
 	.venv/bin/ruff check src pytest_plugin tests benchmarks

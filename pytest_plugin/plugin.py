@@ -30,6 +30,7 @@ OPTIONS = (
      "bound on the invalid-selection rate (default: 0.10)"),
     ("--audit-report", "audit_report", None, "write the audit report JSON here (same as wmaudit audit --json)"),
     ("--audit-cache-dir", "audit_cache_dir", None, "score cache directory (default: .wmaudit/cache)"),
+    ("--audit-html", "audit_html", None, "write the self-contained HTML report here (same as wmaudit audit --html)"),
     ("--audit-search-budget", "audit_search_budget", "30",
      "simulator calls per (task, operator) search test (default: 30; shrinking may use as many again)"),
     ("--audit-search-mode", "audit_search_mode", "planner",
@@ -60,6 +61,7 @@ class AuditConfig:
     max_invalid_selection: float
     report: str | None
     cache_dir: str | None
+    html: str | None = None
     search: bool = False
     search_budget: int = 30
     search_mode: str = "planner"
@@ -72,7 +74,7 @@ class AuditConfig:
             cfg = cls(v["world_model"], v["audit_set"], v["audit_split"] or "test", float(v["audit_beta"]),
                       float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
                       float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"],
-                      bool(config.getoption("audit_search")), int(v["audit_search_budget"]),
+                      v["audit_html"], bool(config.getoption("audit_search")), int(v["audit_search_budget"]),
                       v["audit_search_mode"] or "planner", v["audit_corpus"])
         except ValueError as exc:
             raise pytest.UsageError(f"worldmodel-audit: bad option value ({exc})") from exc
@@ -332,11 +334,17 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
 def pytest_sessionfinish(session: pytest.Session) -> None:
     config = session.config
     cfg = _session(config).cfg
-    if not (cfg.world_model and cfg.report) or _is_worker(config):
+    if not (cfg.world_model and (cfg.report or cfg.html)) or _is_worker(config):
         return
     result, _ = _final_result(config)  # a failed audit has no report; the summary already said why
-    if result is not None:
+    if result is None:
+        return
+    if cfg.report:
         from worldmodel_audit.audit import report_json
         from worldmodel_audit.summary import write_json
 
         write_json(cfg.report, report_json(result))
+    if cfg.html:
+        from worldmodel_audit import corpus, report
+
+        report.write_html(result, cfg.html, corpus.distinct(corpus.load(cfg.corpus_path())))

@@ -61,6 +61,10 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--max-invalid-selection", type=float, default=Bounds.max_invalid_selection)
     a.add_argument("--json", metavar="PATH", help="write the full report (metrics and every candidate's score)")
     a.add_argument("--no-cache", action="store_true", help="do not read or write the score cache")
+    a.add_argument("--html", metavar="PATH", help="write the self-contained HTML report (with filmstrips)")
+    a.add_argument("--no-render", action="store_true", help="HTML report without filmstrips (no simulator)")
+    a.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report "
+                                                  "(default: .wmaudit/counterexamples, if present)")
 
     t = sub.add_parser("train", help="train a reference world model (GRU or RSSM-lite) on the set's train split")
     t.add_argument("--model", default="rssm-lite", choices=("gru", "rssm-lite"))
@@ -108,6 +112,15 @@ def _parser() -> argparse.ArgumentParser:
     cl = co_sub.add_parser("list", help="print a corpus's counterexamples")
     cl.add_argument("corpus", nargs="?", default=".wmaudit/counterexamples")
 
+    rd = sub.add_parser("render", help="render a unit's branches (or a counterexample) side by side")
+    rd.add_argument("set", help="audit set dir (`reference` for the shipped one), or a counterexample JSON")
+    rd.add_argument("unit_id", nargs="?", default=None, help="e.g. StackCube-v1-seed0042 (not for a counterexample)")
+    rd.add_argument("--branch", default="all", help="positive, an operator name (beside the valid branch), or all")
+    rd.add_argument("--out", required=True, help="FILE.gif, FILE.mp4 (every --stride-th step) or FILE.png (filmstrip)")
+    rd.add_argument("--width", type=_positive_int, default=None, help="panel width in pixels (default: the camera's)")
+    rd.add_argument("--stride", type=_positive_int, default=1, help="render every N-th step (GIF/MP4)")
+    rd.add_argument("--fps", type=_positive_int, default=10)
+
     r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
     r.add_argument("set", help="audit set dir (`reference` for the shipped one), or a counterexample JSON")
     r.add_argument("unit_id", nargs="?", default=None, help="e.g. StackCube-v1-seed0042 (not for a counterexample)")
@@ -145,6 +158,11 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     print("\n" + ("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures)))
     if args.json:
         write_json(args.json, audit.report_json(result))
+    if args.html:
+        from worldmodel_audit import corpus, report
+
+        cxs = corpus.distinct(corpus.load(args.corpus or corpus.DEFAULT_CORPUS))
+        print(f"wrote {report.write_html(result, args.html, cxs, render=not args.no_render)}")
     return EXIT_OK if not failures else EXIT_FAIL
 
 
@@ -186,6 +204,32 @@ def _replay_counterexample(path: str) -> int:
         rollout = replay(cx.env_id, cx.seed, actions)
         _print_rollout(f"{cx.unit_id} {name}", rollout, None if name.startswith("valid") else cx.sim_success)
     print(f"model {cx.model['spec']} scored q(a+) = {cx.score_valid:.4f}, q(a-) = {cx.score_invalid:.4f}")
+    return EXIT_OK
+
+
+def _cmd_render(args: argparse.Namespace) -> int:
+    from worldmodel_audit import render
+    from worldmodel_audit.audit_set import REFERENCE_SET, load
+
+    if args.set.endswith(".json"):
+        from worldmodel_audit import corpus
+
+        cx = corpus.read(args.set)
+        env_id, seed, backend = cx.env_id, cx.seed, "cpu"
+        branches = [("valid", cx.valid_actions_array()), (f"{cx.operator} {render.params_text(cx.params)}",
+                                                          cx.actions_array())]
+    else:
+        if args.unit_id is None:
+            raise AuditError("render needs a UNIT_ID after the audit set")
+        aset = load(REFERENCE_SET if args.set == "reference" else args.set, verify=False)
+        unit = aset.units.get(args.unit_id)
+        if unit is None:
+            raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")
+        env_id, seed = unit.env_id, unit.seed
+        backend = aset.manifest.get("build", {}).get("sim_backend", "cpu")
+        branches = render.branch_choices(unit, args.branch)
+    out = render.render_to(args.out, env_id, seed, branches, backend, args.width, args.stride, args.fps)
+    print(f"rendered {len(branches)} branch(es) of {env_id} seed {seed} to {out}")
     return EXIT_OK
 
 
@@ -344,7 +388,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
             "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce,
-            "search": _cmd_search, "shrink": _cmd_shrink, "corpus": _cmd_corpus}
+            "search": _cmd_search, "render": _cmd_render, "shrink": _cmd_shrink, "corpus": _cmd_corpus}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

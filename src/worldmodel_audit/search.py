@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from worldmodel_audit.audit_set import AuditSet
 from worldmodel_audit.errors import AuditError
@@ -164,7 +165,7 @@ def _settings(max_examples: int, seed: int, shrink: bool) -> Callable[[Any], Any
 def search(model: LoadedModel, aset: AuditSet, operator: str | Operator, *, task: str | None = None,
            split: str = "test", budget: int = 40, shrink_budget: int | None = None, mode: str = "planner",
            threshold: float | None = None, seed: int = 0, fail_fast: bool = True, replay: Replay | None = None,
-           ) -> SearchResult:
+           progress: bool | None = None) -> SearchResult:
     """Hypothesis search over (base unit, λ) for one operator within `budget` simulator calls.
 
     `fail_fast` (what a test wants) stops at the first false success and shrinks it within `shrink_budget`
@@ -176,6 +177,8 @@ def search(model: LoadedModel, aset: AuditSet, operator: str | Operator, *, task
     ev_of = Evaluator(model, replay or simulator_replay(_backend(aset)), mode, threshold)
     limit = budget + ((budget if shrink_budget is None else shrink_budget) if fail_fast else 0)
     found: dict[Any, Evaluation] = {}
+    bar = tqdm(total=limit, desc=f"search {task or ''} {op.name}".replace("  ", " "), unit="replay",
+               disable=None if progress is None else not progress)
 
     @_settings(budget, seed, shrink=fail_fast)
     @given(interventions(aset, op, task=task, split=split))
@@ -183,7 +186,9 @@ def search(model: LoadedModel, aset: AuditSet, operator: str | Operator, *, task
         if ev_of.cached(iv) is None and ev_of.calls >= limit:
             event(BUDGET_SPENT)  # answered as "no failure": shrinking stops here, and the final replay is memoised
             return
+        before = ev_of.calls
         ev = ev_of.evaluate(iv)
+        bar.update(ev_of.calls - before)
         event(ev.outcome)
         if not ev.verified_failure:
             return
@@ -198,6 +203,8 @@ def search(model: LoadedModel, aset: AuditSet, operator: str | Operator, *, task
         prop()
     except FalseSuccess as exc:
         shrunk = exc.evaluation
+    finally:
+        bar.close()
     first = shrunk.intervention.key if shrunk else None
     ordered = ([shrunk] if shrunk else []) + [e for k, e in found.items() if k != first]
     return SearchResult(op.name, task, "hypothesis", budget, ev_of.calls, dict(ev_of.outcomes), ordered, shrunk)

@@ -10,6 +10,7 @@ import gc
 import hashlib
 import os
 import tempfile
+from collections.abc import Sequence
 from dataclasses import dataclass
 from functools import cache
 from typing import Any
@@ -213,6 +214,26 @@ class Simulator:
             predicates={k: np.array(v, dtype=bool) for k, v in predicates.items()},
             init_state_sha256=start.init_state_sha256, goal=start.goal,
         )
+
+    def frames(self, seed: int, actions: np.ndarray, at: Sequence[int] | None = None) -> tuple[np.ndarray, bool]:
+        """Replay from reset(seed), rendering RGB frames after the steps in `at` (0 = the initial state; default:
+        every step); returns (frames [K, H, W, 3] uint8, final success). Needs `render=True`."""
+        if not self.render:
+            raise AuditError("this simulator was created without rendering (Simulator(..., render=True))")
+        actions = np.asarray(actions, dtype=np.float32)
+        wanted = set(range(len(actions) + 1) if at is None else at)
+        self.reset(seed)
+        frames, success = [self._frame()] if 0 in wanted else [], False
+        for t, action in enumerate(actions, start=1):
+            _, _, _, _, info = self.env.step(action)
+            self.steps_taken += 1
+            success = _flag(info["success"])
+            if t in wanted:
+                frames.append(self._frame())
+        return np.stack(frames), success
+
+    def _frame(self) -> np.ndarray:
+        return _to_numpy(self.env.render())[0].astype(np.uint8)
 
     def _state_dict(self) -> dict[str, np.ndarray]:
         return _flatten_state_dict(self.env.unwrapped.get_state_dict())

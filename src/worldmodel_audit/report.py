@@ -1,0 +1,275 @@
+"""The HTML audit report: one self-contained file (figures inlined as PNG data, no network, no scripts).
+
+It shows the Table I row and the bounds, per-task and per-family pFPR, the score histograms of valid and paired
+invalid branches with the τ_β line, the per-unit planner gap distribution, the worst units with filmstrips of
+the valid branch and the branch the planner would pick, and any counterexamples found by search.
+"""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+import os
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worldmodel_audit.audit import AuditResult
+from worldmodel_audit.summary import write_text
+
+WORST_UNITS = 3
+VALID_COLOR, INVALID_COLOR = "#2b8a3e", "#c92a2a"
+
+
+def _png(fig: Any) -> str:
+    from matplotlib import pyplot as plt
+
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _image_png(image: np.ndarray) -> str:
+    from PIL import Image
+
+    buf = io.BytesIO()
+    Image.fromarray(image).save(buf, format="PNG", optimize=True)
+    return "data:image/png;base64," + base64.b64encode(buf.getvalue()).decode()
+
+
+def _pyplot() -> Any:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from matplotlib import pyplot as plt
+
+    return plt
+
+
+def _split_scores(result: AuditResult) -> tuple[np.ndarray, np.ndarray]:
+    units = result.units
+    pos = np.array([result.score_of(u.positive) for u in units])
+    neg = np.array([result.score_of(b) for u in units for b in u.negatives])
+    return pos, neg
+
+
+def score_histogram(result: AuditResult) -> str:
+    plt = _pyplot()
+    pos, neg = _split_scores(result)
+    tau = result.metrics["threshold"]
+    fig, ax = plt.subplots(figsize=(7, 3.2))
+    bins = np.linspace(0, 1, 41)
+    ax.hist(np.clip(np.nan_to_num(neg, nan=1.0), 0, 1), bins=bins, alpha=0.65, color=INVALID_COLOR,
+            label=f"paired invalid branches (n={len(neg)})")
+    ax.hist(np.clip(np.nan_to_num(pos, nan=0.0), 0, 1), bins=bins, alpha=0.65, color=VALID_COLOR,
+            label=f"valid branches (n={len(pos)})")
+    ax.axvline(tau, color="black", ls="--", lw=1.2, label=f"τ_β = {tau:.3f} (keeps {result.beta:.0%} of val positives)")
+    ax.set(xlabel="success score q", ylabel="branches", title=f"Scores on the {result.split} split")
+    ax.legend(fontsize=8, loc="upper center")
+    return _png(fig)
+
+
+def gap_histogram(result: AuditResult) -> str:
+    plt = _pyplot()
+    gaps = np.array(list(result.metrics["per_unit_gap"].values()))
+    fig, ax = plt.subplots(figsize=(7, 3.0))
+    ax.hist(gaps, bins=np.linspace(-1, 1, 41), color=["#495057"][0])
+    ax.axvline(0, color=INVALID_COLOR, lw=1.2, label="Δ = 0: below it the planner picks an invalid branch")
+    ax.set(xlabel="planner score gap Δ = q(a⁺) − max q(a⁻)", ylabel="units",
+           title=f"Per-unit planner gap ({int(np.sum(gaps < 0))} of {len(gaps)} units below 0)")
+    ax.legend(fontsize=8)
+    return _png(fig)
+
+
+def breakdown_chart(result: AuditResult) -> str:
+    plt = _pyplot()
+    m = result.metrics
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.2), gridspec_kw={"width_ratios": [3, 7]})
+    for ax, key, title in ((axes[0], "per_task", "pFPR per task"), (axes[1], "per_family", "pFPR per family")):
+        names = list(m[key])
+        vals = [m[key][k]["pfpr"] for k in names]
+        ax.bar(range(len(names)), vals, color="#5c7cfa")
+        ax.axhline(result.bounds.max_pfpr, color=INVALID_COLOR, ls="--", lw=1)
+        ax.set_xticks(range(len(names)), [n.replace("-v1", "").replace("_", " ") for n in names], rotation=30,
+                      ha="right", fontsize=8)
+        ax.set(ylim=(0, 1.05), title=title)
+    axes[0].set_ylabel("pFPR@βValTPR")
+    return _png(fig)
+
+
+def worst_units(result: AuditResult, k: int = WORST_UNITS) -> list[dict[str, Any]]:
+    """The k units with the smallest planner gap, each with the invalid branch the planner would pick."""
+    rows = []
+    for uid, gap in sorted(result.metrics["per_unit_gap"].items(), key=lambda kv: kv[1])[:k]:
+        unit = result.aset.units[uid]
+        chosen = max(unit.negatives, key=lambda b: np.nan_to_num(result.score_of(b), nan=np.inf))
+        rows.append({"unit": unit, "gap": gap, "chosen": chosen, "q_valid": result.score_of(unit.positive),
+                     "q_invalid": result.score_of(chosen)})
+    return rows
+
+
+def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], backend: str) -> str:
+    from worldmodel_audit import render
+
+    clips = render.render_clips(env_id, seed, branches, render.filmstrip_steps(len(branches[0][1])), backend)
+    return _image_png(render.filmstrip(clips, width=150))
+
+
+def _esc(x: Any) -> str:
+    return html.escape(str(x))
+
+
+def _figure(fig_id: str, src: str, caption: str) -> str:
+    return (f'<figure class="wm-figure" id="{fig_id}"><img alt="{_esc(caption)}" src="{src}">'
+            f"<figcaption>{caption}</figcaption></figure>")
+
+
+CSS = """
+body{font-family:system-ui,-apple-system,Segoe UI,Roboto,sans-serif;margin:0 auto;max-width:1100px;padding:24px;
+color:#212529;line-height:1.45}
+h1{font-size:1.6em;margin-bottom:.2em}h2{margin-top:1.8em;border-bottom:1px solid #dee2e6;padding-bottom:.2em}
+table{border-collapse:collapse;margin:.6em 0;font-size:.92em}td,th{border:1px solid #dee2e6;padding:4px 9px;
+text-align:right}th{background:#f1f3f5}td.l,th.l{text-align:left}.pass{color:#2b8a3e;font-weight:600}
+.fail{color:#c92a2a;font-weight:600}.meta{color:#495057;font-size:.9em}figure{margin:1em 0}
+figure img{max-width:100%;border:1px solid #e9ecef}figcaption{font-size:.88em;color:#495057}
+code{background:#f1f3f5;padding:1px 4px;border-radius:3px;font-size:.9em}.box{background:#f8f9fa;
+border-left:4px solid #5c7cfa;padding:8px 14px;margin:1em 0}
+"""
+
+
+def _metrics_table(result: AuditResult) -> str:
+    m, b = result.metrics, result.bounds
+    cells = [("ValidRet@95Val", m["valid_ret"], f"≥ {b.min_valid_ret:.2f}", m["valid_ret"] >= b.min_valid_ret),
+             ("pFPR@95ValTPR", m["pfpr"], f"≤ {b.max_pfpr:.2f}", m["pfpr"] <= b.max_pfpr),
+             ("Gap", m["gap_mean"], "", None), ("Pair AUC", m["pair_auc"], "", None),
+             ("Invalid Sel.", m["invalid_selection"], f"≤ {b.max_invalid_selection:.2f}",
+              m["invalid_selection"] <= b.max_invalid_selection),
+             ("Sim Success", m["sim_success"], "", None), ("raw FSR", m["raw_fsr"], "", None),
+             ("τ_β", m["threshold"], "", None)]
+    head = "".join(f"<th>{_esc(n)}</th>" for n, *_ in cells)
+    vals = "".join(f'<td class="{"" if ok is None else "pass" if ok else "fail"}">{v:.3f}</td>'
+                   for _, v, _, ok in cells)
+    bounds = "".join(f"<td>{_esc(bd)}</td>" for _, _, bd, _ in cells)
+    return (f'<table id="table1"><tr>{head}</tr><tr>{vals}</tr><tr class="meta">{bounds}</tr></table>')
+
+
+def _breakdown_table(result: AuditResult) -> str:
+    rows = []
+    for key, label in (("per_task", "task"), ("per_family", "family")):
+        for name, v in result.metrics[key].items():
+            rows.append(f'<tr><td class="l">{label}</td><td class="l">{_esc(name)}</td><td>{v["n"]}</td>'
+                        f'<td>{v["pfpr"]:.3f}</td></tr>')
+    return ('<table id="breakdown"><tr><th class="l"></th><th class="l">name</th><th>paired negatives</th>'
+            f'<th>pFPR</th></tr>{"".join(rows)}</table>')
+
+
+def _worst_section(result: AuditResult, rows: list[dict[str, Any]], render: bool, backend: str) -> str:
+    parts = []
+    for i, r in enumerate(rows):
+        u, c = r["unit"], r["chosen"]
+        verdict = "the planner picks the invalid branch" if r["gap"] < 0 else "the valid branch still wins"
+        cmd = f"wmaudit render {result.aset.path} {u.unit_id} --branch {c.operator} --out {u.unit_id}.gif"
+        caption = (f"<b>{_esc(u.unit_id)}</b> ({u.split}): valid q(a⁺) = {r['q_valid']:.3f}, "
+                   f"<b>{_esc(c.operator)}</b> {_esc(c.params)} ({_esc(c.family)}) q(a⁻) = {r['q_invalid']:.3f}, "
+                   f"Δ = {r['gap']:+.3f}: {verdict}. The simulator fails the invalid branch. "
+                   f"Animate it: <code>{_esc(cmd)}</code>")
+        if render:
+            src = _filmstrip(u.env_id, u.seed, [("valid", u.positive.actions),
+                                                (f"{c.operator} (planner's pick)" if r["gap"] < 0 else c.operator,
+                                                 c.actions)], backend)
+            parts.append(_figure(f"fig-worst-{i}", src, caption))
+        else:
+            parts.append(f"<p>{caption}</p>")
+    return "".join(parts)
+
+
+def _counterexample_section(cxs: Sequence[Any], render: bool, limit: int = 3) -> str:
+    if not cxs:
+        return ("<p>No search counterexamples are attached. Run <code>pytest --world-model=SPEC --audit-search</code>"
+                " or <code>wmaudit search</code> to look for verified false successes beyond the set's build grid."
+                "</p>")
+    rows = "".join(
+        f'<tr><td class="l">{_esc(cx.unit_id)}</td><td class="l">{_esc(cx.operator)}</td><td class="l">'
+        f'{_esc(cx.params)}</td><td>{cx.score_valid:.3f}</td><td>{cx.score_invalid:.3f}</td>'
+        f'<td class="l">{_esc(cx.mode)}</td><td class="l">{_esc(cx.model["spec"])}</td></tr>' for cx in cxs)
+    table = ('<table id="counterexamples"><tr><th class="l">unit</th><th class="l">operator</th><th class="l">λ</th>'
+             f'<th>q(a⁺)</th><th>q(a⁻)</th><th class="l">mode</th><th class="l">found on</th></tr>{rows}</table>')
+    figs = ""
+    if render:
+        for i, cx in enumerate(cxs[:limit]):
+            src = _filmstrip(cx.env_id, cx.seed, [("valid", cx.valid_actions_array()),
+                                                  (f"{cx.operator} {cx.params}", cx.actions_array())], "cpu")
+            figs += _figure(f"fig-cx-{i}", src, f"Counterexample {_esc(cx.test_id)}: q(a⁻) = {cx.score_invalid:.3f}"
+                            f" ≥ q(a⁺) = {cx.score_valid:.3f}, yet the simulator fails it.")
+    return table + figs
+
+
+HOW_TO_READ = """
+<div class="box" id="how-to-read"><b>How to read this report.</b> Every contrast unit fixes a task, a seed (the
+serialized initial state) and a goal, and holds one simulator-verified successful action sequence a⁺ and
+invalid branches a⁻: small interventions on a⁺ (keep the gripper open, never release, push the wrong way, ...)
+that replay verified to <i>fail</i>. A planner that maximises your model's score picks the highest-scoring
+candidate, so what matters is whether the valid branch outranks every invalid one.
+<ul>
+<li><b>τ_β</b> is the score threshold that keeps β (95 %) of the <i>validation</i> valid branches; no test data
+picks it. <b>ValidRet</b> is the share of test valid branches at or above τ_β, <b>pFPR</b> the share of test invalid
+branches at or above it: false successes a threshold-based check would accept.</li>
+<li><b>Gap</b> Δ = q(a⁺) − max q(a⁻) per unit. Δ &lt; 0 means the planner picks an invalid branch
+(<b>Invalid Sel.</b>), and <b>Sim Success</b> is how often the branch it picks really succeeds. <b>Pair AUC</b>
+is the probability that a valid branch outranks one of its own invalid branches.</li>
+<li><b>raw FSR</b> is the share of invalid branches scoring ≥ 0.5. It can look safe when a model's scores
+collapse, which is why the gates use τ_β.</li></ul></div>
+"""
+
+
+def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render: bool = True,
+                worst: int = WORST_UNITS) -> str:
+    """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer)."""
+    m = result.metrics
+    failures = result.failures()
+    status = ('<p class="pass" id="status">PASS: every bound holds</p>' if not failures else
+              '<p class="fail" id="status">FAIL: ' + _esc("; ".join(failures)) + "</p>")
+    backend = str(result.aset.manifest.get("build", {}).get("sim_backend", "cpu"))
+    rows = worst_units(result, worst)
+    n_neg = sum(len(u.negatives) for u in result.units)
+    return f"""<!DOCTYPE html>
+<html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width,initial-scale=1">
+<title>worldmodel-audit: {_esc(result.model.spec)}</title><style>{CSS}</style></head><body>
+<h1>World-model audit: <code>{_esc(result.model.spec)}</code></h1>
+<p class="meta">model content hash <code>{_esc(result.model.content_hash[:16])}</code> · audit set
+<code>{_esc(result.aset.path)}</code> (<code>{_esc(result.aset.content_hash[:16])}</code>) · split
+<b>{_esc(result.split)}</b>: {len(result.units)} units, {n_neg} paired invalid branches · β = {result.beta:g}</p>
+{status}
+{HOW_TO_READ}
+<h2>Table I row</h2>
+{_metrics_table(result)}
+<h2>Where the false successes are</h2>
+{_figure("fig-breakdown", breakdown_chart(result), "pFPR@βValTPR per task and per intervention family; the dashed "
+         f"line is the gate ({result.bounds.max_pfpr:.2f}).")}
+{_breakdown_table(result)}
+<h2>Scores of valid and invalid branches</h2>
+{_figure("fig-scores", score_histogram(result), "Test-split scores. Invalid branches right of the τ_β line are "
+         f"false successes at the validation threshold (pFPR = {m['pfpr']:.3f}).")}
+<h2>Planner score gap per unit</h2>
+{_figure("fig-gaps", gap_histogram(result), "One value per test unit: the valid branch's score minus the best "
+         f"invalid branch's. Mean Δ = {m['gap_mean']:+.3f}; invalid selection = {m['invalid_selection']:.3f}.")}
+<h2>The {len(rows)} worst units</h2>
+<p>Each filmstrip replays the valid branch (top) and the invalid branch the model scores highest (bottom) from
+<code>reset(seed)</code>, at six evenly spaced steps of the 50-step horizon.</p>
+{_worst_section(result, rows, render, backend)}
+<h2>Counterexamples found by search</h2>
+{_counterexample_section(counterexamples, render)}
+<p class="meta">Generated by worldmodel-audit. Reproduce the figures with <code>wmaudit audit --world-model
+{_esc(result.model.spec)} --json report.json</code>.</p>
+</body></html>
+"""
+
+
+def write_html(result: AuditResult, path: str | os.PathLike, counterexamples: Sequence[Any] = (),
+               render: bool = True) -> Path:
+    """Write the report atomically."""
+    return write_text(path, html_report(result, counterexamples, render))
