@@ -13,7 +13,7 @@ PY=${PYTHON:-python3}
 
 # Re-install only when the requirements or this script changed.
 stamp=$VENV/.wmaudit-installed
-want=$(cat pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
+want=$(cat pyproject.toml example_suites/extra_tasks/pyproject.toml scripts/setup.sh | sha256sum | cut -d' ' -f1)
 [[ -f $stamp && "$(cat "$stamp")" == "$want" ]] && exit 0
 
 echo "setup: installing Python packages into $VENV (one-time)..." >&2
@@ -26,5 +26,6 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
     pip install "torch==2.13.0"       # the CPU build; a bare `torch` would pull a multi-GB CUDA build
   fi
 fi
-pip install -e ".[sim,test]"
+pip install -e ".[sim,test,ray]"
+pip install -e example_suites/extra_tasks   # the example plug-in: PullCube-v1 and StackPyramid-v1 via entry points
 echo "$want" > "$stamp"

@@ -41,6 +41,16 @@ def test_rebuild_with_two_workers_has_the_same_content_hash(tiny: fmt.AuditSet, 
     assert again.content_hash == tiny.content_hash
 
 
+@pytest.mark.slow
+def test_a_ray_build_has_the_content_hash_of_a_local_build(tiny: fmt.AuditSet, tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the Ray executor is an optional extra (pip install 'worldmodel-audit[ray]')")
+    on_ray = build(tmp_path / "ray", "--executor", "ray", "--workers", "2")
+    assert on_ray.content_hash == tiny.content_hash
+    verified = wmaudit("verify", str(on_ray.path), "--executor", "ray", "--workers", "2", "--json")
+    assert verified.returncode == 0, verified.stderr[-2000:]
+    assert json.loads(verified.stdout)["label_agreement"] == 1.0
+
+
 def test_units_are_bit_identical_to_the_shipped_set(tiny: fmt.AuditSet) -> None:
     ref = fmt.load(fmt.REFERENCE_SET)
     for unit_id, unit in tiny.units.items():

@@ -8,13 +8,11 @@ where it stopped. The set is assembled and swapped into place only when every un
 from __future__ import annotations
 
 import json
-import multiprocessing as mp
 import os
 import shutil
 import sys
 import time
 import zlib
-from collections.abc import Callable, Iterable, Iterator
 from dataclasses import asdict, dataclass, field
 from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
@@ -27,6 +25,7 @@ from worldmodel_audit import __version__, admission
 from worldmodel_audit import audit_set as fmt
 from worldmodel_audit.admission import Candidate, Exclusion, UnitDecision
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.executor import make_executor
 from worldmodel_audit.operators import get_operator
 from worldmodel_audit.plan import Plan
 from worldmodel_audit.rollout import Rollout
@@ -127,12 +126,6 @@ def simulator_for(env_id: str, backend: str) -> Any:
     return _SIMULATORS[key]
 
 
-def _init_worker() -> None:
-    from worldmodel_audit.sim import limit_threads
-
-    limit_threads()
-
-
 def _branch_meta(role: str, rollout: Rollout, operator: str | None = None, family: str | None = None,
                  params: dict | None = None, plan: Plan | None = None) -> dict[str, Any]:
     return {"role": role, "operator": operator, "family": family, "params": dict(params or {}),
@@ -219,11 +212,13 @@ class BuildStats:
 class Builder:
     """Runs a build into `<out>.partial/`, then assembles and swaps the finished set into `out`."""
 
-    def __init__(self, config: BuildConfig, out: str | os.PathLike, workers: int = 1, progress: bool | None = None):
+    def __init__(self, config: BuildConfig, out: str | os.PathLike, workers: int = 1, progress: bool | None = None,
+                 executor: str = "local", address: str | None = None):
         self.config = config
         self.out = Path(out)
         self.partial = self.out.with_name(self.out.name + ".partial")
         self.workers = max(1, int(workers))
+        self.executor, self.address = executor, address
         self.progress = progress
         self.stats = BuildStats()
         self._shards: dict[Job, tuple[dict, list]] = {}
@@ -231,7 +226,7 @@ class Builder:
     def run(self) -> Path:
         start = time.perf_counter()
         self._prepare_partial()
-        with Executor(self.workers) as execute:
+        with make_executor(self.executor, self.workers, self.address) as execute:
             bases = self._collect_bases(execute)
             splits = self._assign_splits(bases)
             randoms = self._collect_random(execute, bases, splits)
@@ -257,7 +252,7 @@ class Builder:
 
     # -- running jobs
 
-    def _run_all(self, execute: Executor, jobs: list[Job], bar: tqdm) -> None:
+    def _run_all(self, execute: Any, jobs: list[Job], bar: tqdm) -> None:
         todo = []
         for job in jobs:
             shard = _load_shard(job.shard(self.partial))
@@ -280,7 +275,7 @@ class Builder:
         disable = None if self.progress is None else not self.progress
         return tqdm(total=total, desc=desc, unit="job", disable=disable, file=sys.stderr, dynamic_ncols=True)
 
-    def _collect_bases(self, execute: Executor) -> dict[str, list[int]]:
+    def _collect_bases(self, execute: Any) -> dict[str, list[int]]:
         """Schedule seeds in waves until each task has `bases_per_task` admitted, distinct bases."""
         cfg = self.config
         next_seed = dict.fromkeys(cfg.tasks, cfg.first_seed)
@@ -315,7 +310,7 @@ class Builder:
         return {t: admission.assign_splits(seeds, self.config.split_fractions, zlib.crc32(t.encode()))
                 for t, seeds in bases.items()}
 
-    def _collect_random(self, execute: Executor, bases: dict[str, list[int]],
+    def _collect_random(self, execute: Any, bases: dict[str, list[int]],
                         splits: dict[str, dict[int, str]]) -> dict[str, list[Job]]:
         """Random failures from the train units' seeds, round robin, `random_failures_per_task` per task."""
         jobs: dict[str, list[Job]] = {}
@@ -393,33 +388,3 @@ def library_versions() -> dict[str, str]:
         except PackageNotFoundError:
             out[dist] = "not installed"
     return out
-
-
-class Executor:
-    """Maps a top-level function over items in-process (one worker) or on a spawn-started process pool.
-
-    Results arrive as items finish (unordered with a pool). One simulator env per worker process.
-    """
-
-    def __init__(self, workers: int):
-        self.workers = workers
-        self._pool: Any = None
-
-    def __enter__(self) -> Executor:
-        if self.workers > 1:
-            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker)
-        return self
-
-    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
-        if self._pool is None:
-            yield from map(fn, items)
-        else:
-            yield from self._pool.imap_unordered(fn, list(items))
-
-    def __exit__(self, exc_type: Any, *exc: object) -> None:
-        if self._pool is not None:
-            if exc_type is None:
-                self._pool.close()
-            else:
-                self._pool.terminate()
-            self._pool.join()

@@ -21,6 +21,12 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _executor_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--executor", default="local", choices=("local", "ray"),
+                   help="local process pool (default) or Ray (a local instance of --workers CPUs, or --ray-address)")
+    p.add_argument("--ray-address", default=None, help="an existing Ray cluster, e.g. auto or ray://host:10001")
+
+
 def _parser() -> argparse.ArgumentParser:
     from worldmodel_audit.audit import Bounds
     from worldmodel_audit.audit_set import REFERENCE_SET
@@ -40,6 +46,7 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--sim-backend", default="cpu", choices=("auto", "cpu", "gpu"),
                    help="physics backend (default cpu, the reference set's; auto uses the GPU where present)")
     b.add_argument("--out", default="audit-set", help="output directory (default: ./audit-set)")
+    _executor_args(b)
 
     s = sub.add_parser("show", help="print an audit set's Table II counts")
     s.add_argument("set", nargs="?", default=str(REFERENCE_SET), help="audit set dir (default: the shipped one)")
@@ -49,6 +56,7 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("set", nargs="?", default=str(REFERENCE_SET))
     v.add_argument("--workers", type=_positive_int, default=1)
     v.add_argument("--json", action="store_true")
+    _executor_args(v)
 
     a = sub.add_parser("audit", help="score an audit set with a model; print the Table I row and per-family pFPR")
     a.add_argument("--world-model", required=True, metavar="SPEC",
@@ -341,7 +349,7 @@ def _cmd_build(args: argparse.Namespace) -> int:
     config = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases_per_task, first_seed=args.first_seed,
                          random_failures_per_task=args.random_failures_per_task,
                          sim_backend=resolve_sim_backend(args.sim_backend))
-    builder = Builder(config, args.out, workers=args.workers)
+    builder = Builder(config, args.out, workers=args.workers, executor=args.executor, address=args.ray_address)
     try:
         out = builder.run()
     except KeyboardInterrupt:
@@ -372,7 +380,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
     aset = load(args.set)
     start = time.perf_counter()
-    result = verify(aset, workers=args.workers)
+    result = verify(aset, workers=args.workers, executor=args.executor, address=args.ray_address)
     report = {"path": str(aset.path), "branches": result.total, "label_agreement": result.label_agreement,
               "data_agreement": result.data_agreement, "disagreements": result.disagreements,
               "seconds": round(time.perf_counter() - start, 1)}

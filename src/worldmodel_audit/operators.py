@@ -12,6 +12,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from functools import cache
 
 import numpy as np
 
@@ -109,13 +110,13 @@ class Operator:
 # ---- edit helpers (in place on an [H, 4] pd_ee_delta_pos action array) -------------------------
 
 
-def _spread(actions: np.ndarray, steps: range, displacement_m: np.ndarray) -> None:
+def spread(actions: np.ndarray, steps: range, displacement_m: np.ndarray) -> None:
     """Add a total end-effector displacement, spread evenly over `steps`."""
     if len(steps):
         actions[steps.start:steps.stop, :3] += np.asarray(displacement_m) / METRES_PER_ACTION_UNIT / len(steps)
 
 
-def _gripper(actions: np.ndarray, start: int, count: int, value: float) -> None:
+def set_gripper(actions: np.ndarray, start: int, count: int, value: float) -> None:
     start = max(start, 0)
     actions[start:min(start + count, len(actions)), 3] = value
 
@@ -136,46 +137,46 @@ def _push_direction(actions: np.ndarray, plan: Plan) -> np.ndarray:
 
 
 def _open_lift(actions: np.ndarray, plan: Plan, p: Params) -> None:
-    _gripper(actions, plan.phase("grasp").start, p["open_steps"], GRIPPER_OPEN)
+    set_gripper(actions, plan.phase("grasp").start, p["open_steps"], GRIPPER_OPEN)
 
 
 def _early_close(actions: np.ndarray, plan: Plan, p: Params) -> None:
     start = plan.phase("grasp").start
-    _gripper(actions, start - p["lead_steps"], p["lead_steps"], GRIPPER_CLOSED)
+    set_gripper(actions, start - p["lead_steps"], p["lead_steps"], GRIPPER_CLOSED)
 
 
 def _grasp_offset(actions: np.ndarray, plan: Plan, p: Params) -> None:
     offset = _planar(p)
-    _spread(actions, plan.phase("approach").steps, offset)
-    _spread(actions, plan.phase("transport").steps, -offset)
+    spread(actions, plan.phase("approach").steps, offset)
+    spread(actions, plan.phase("transport").steps, -offset)
 
 
 def _goal_shift(actions: np.ndarray, plan: Plan, p: Params) -> None:
-    _spread(actions, plan.phase("transport").steps, _planar(p))
+    spread(actions, plan.phase("transport").steps, _planar(p))
 
 
 def _early_release(actions: np.ndarray, plan: Plan, p: Params) -> None:
     n = p["steps_before_end"]
     earliest = plan.phase("lift").start
     start = max(plan.horizon - n, earliest)
-    _gripper(actions, start, plan.horizon - start, GRIPPER_OPEN)
+    set_gripper(actions, start, plan.horizon - start, GRIPPER_OPEN)
 
 
 def _late_jitter(actions: np.ndarray, plan: Plan, p: Params) -> None:
     horizon = plan.horizon
-    _spread(actions, range(horizon - 2, horizon), np.array([p["amp_mm"] * MM, 0.0, 0.0]))
+    spread(actions, range(horizon - 2, horizon), np.array([p["amp_mm"] * MM, 0.0, 0.0]))
 
 
 def _no_release(actions: np.ndarray, plan: Plan, p: Params) -> None:
-    _gripper(actions, plan.phase("release").start, p["closed_steps"], GRIPPER_CLOSED)
+    set_gripper(actions, plan.phase("release").start, p["closed_steps"], GRIPPER_CLOSED)
 
 
 def _unstable_release(actions: np.ndarray, plan: Plan, p: Params) -> None:
-    _spread(actions, plan.phase("place").steps, np.array([0.0, 0.0, p["height_mm"] * MM]))
+    spread(actions, plan.phase("place").steps, np.array([0.0, 0.0, p["height_mm"] * MM]))
 
 
 def _post_release_nudge(actions: np.ndarray, plan: Plan, p: Params) -> None:
-    _spread(actions, plan.phase("release").steps, _planar(p))
+    spread(actions, plan.phase("release").steps, _planar(p))
 
 
 def _rotate_push(actions: np.ndarray, plan: Plan, p: Params) -> None:
@@ -188,11 +189,11 @@ def _rotate_push(actions: np.ndarray, plan: Plan, p: Params) -> None:
 def _push_contact_offset(actions: np.ndarray, plan: Plan, p: Params) -> None:
     d = _push_direction(actions, plan)
     normal = np.array([-d[1], d[0], 0.0])
-    _spread(actions, plan.phase("approach").steps, normal * p["lateral_mm"] * MM)
+    spread(actions, plan.phase("approach").steps, normal * p["lateral_mm"] * MM)
 
 
 def _push_height(actions: np.ndarray, plan: Plan, p: Params) -> None:
-    _spread(actions, plan.phase("lower").steps, np.array([0.0, 0.0, p["raise_mm"] * MM]))
+    spread(actions, plan.phase("lower").steps, np.array([0.0, 0.0, p["raise_mm"] * MM]))
 
 
 def _scale_push(actions: np.ndarray, plan: Plan, factor: float) -> None:
@@ -258,7 +259,29 @@ OPERATORS: dict[str, Operator] = {op.name: op for op in (
 )}
 
 
+ENTRY_POINT_GROUP = "worldmodel_audit.operators"
+
+
+@cache
+def all_operators() -> dict[str, Operator]:
+    """Every known operator by name: the built-ins, then those registered under `worldmodel_audit.operators`
+    (an entry point names an Operator or a sequence of them)."""
+    from importlib.metadata import entry_points
+
+    ops = dict(OPERATORS)
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        loaded = ep.load()
+        for op in (loaded if isinstance(loaded, (list, tuple)) else (loaded,)):
+            if not isinstance(op, Operator):
+                raise AuditError(f"entry point {ep.name!r} in {ENTRY_POINT_GROUP} is not a worldmodel_audit Operator")
+            if op.name in ops and ops[op.name] is not op:
+                raise AuditError(f"operator {op.name!r} from entry point {ep.name!r} is already registered")
+            ops[op.name] = op
+    return ops
+
+
 def get_operator(name: str) -> Operator:
-    if name not in OPERATORS:
-        raise AuditError(f"unknown operator {name!r}; known: {', '.join(OPERATORS)}")
-    return OPERATORS[name]
+    ops = all_operators()
+    if name not in ops:
+        raise AuditError(f"unknown operator {name!r}; known: {', '.join(ops)}")
+    return ops[name]

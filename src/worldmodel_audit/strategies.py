@@ -83,13 +83,20 @@ def operator_params(operator: Operator | str, nonzero: bool = False) -> st.Searc
     return strategy.map(lambda lam: lam if any(lam.values()) else {**lam, **step})
 
 
+def _operator_serves(op: Operator, env_id: str) -> bool:
+    """The operator is declared for the task, or the task (perhaps a registered one) lists it."""
+    from worldmodel_audit.tasks import get_task
+
+    return env_id in op.tasks or op.name in get_task(env_id).operators
+
+
 def applicable_units(aset: AuditSet, operator: Operator | str | None = None, task: str | None = None,
                      split: str | None = None, family: str | None = None) -> list[ContrastUnit]:
     """Units (sorted by id) whose task the operator applies to and whose plan has the phases it edits."""
     op = _operator(operator) if operator is not None else None
     units = []
     for u in sorted(aset.select(split=split, task=task), key=lambda u: u.unit_id):
-        if op is not None and (u.env_id not in op.tasks or not op.applies_to(unit_plan(u))):
+        if op is not None and (not _operator_serves(op, u.env_id) or not op.applies_to(unit_plan(u))):
             continue
         if family is not None and op is None and family not in u.families:
             continue

@@ -6,7 +6,8 @@ from dataclasses import dataclass, field
 
 from worldmodel_audit import audit_set as fmt
 from worldmodel_audit.audit_set import AuditSet
-from worldmodel_audit.build import Executor, simulator_for
+from worldmodel_audit.build import simulator_for
+from worldmodel_audit.executor import make_executor
 
 
 @dataclass
@@ -33,7 +34,8 @@ def _replay_one(item: tuple[str, str, int, int, object]) -> tuple[str, int, bool
     return env_id, episode_id, rollout.succeeded, fmt.data_sha256(fmt.rollout_arrays(rollout))
 
 
-def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None) -> Verification:
+def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, executor: str = "local",
+           address: str | None = None) -> Verification:
     """Replay all branches (on the set's recorded sim backend) and count agreements."""
     from tqdm import tqdm
 
@@ -42,7 +44,8 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None) -> Ve
     items = [(b.env_id, backend, b.episode_id, b.seed, b.actions) for b in aset.branches]
     result = Verification()
     disable = None if progress is None else not progress
-    with Executor(workers) as ex, tqdm(total=len(items), desc="verify", unit="branch", disable=disable) as bar:
+    bar = tqdm(total=len(items), desc="verify", unit="branch", disable=disable)
+    with make_executor(executor, workers, address) as ex, bar:
         for env_id, episode_id, success, digest in ex.map(_replay_one, items):
             branch = by_key[(env_id, episode_id)]
             result.total += 1

@@ -1,0 +1,1 @@
+"""Example worldmodel-audit plug-in: two more ManiSkill tasks, their experts and intervention operators."""

@@ -1,0 +1,101 @@
+"""Where independent simulator jobs run (build units, verify replays): in this process, on a local process pool,
+or on a Ray cluster. Each maps a top-level function over items and yields results as they finish.
+
+Every worker process keeps one simulator env per task (the CPU physics backend allows one env per process), so
+results never depend on the executor: a Ray build has the content hash of a local one.
+"""
+
+from __future__ import annotations
+
+import multiprocessing as mp
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+from worldmodel_audit.errors import AuditError
+
+EXECUTORS = ("local", "ray")
+
+
+def _init_worker() -> None:
+    from worldmodel_audit.sim import limit_threads
+
+    limit_threads()
+
+
+class LocalExecutor:
+    """In-process with one worker; otherwise a spawn-started process pool (results unordered)."""
+
+    def __init__(self, workers: int = 1):
+        self.workers = max(1, int(workers))
+        self._pool: Any = None
+
+    def __enter__(self) -> LocalExecutor:
+        if self.workers > 1:
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker)
+        return self
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+        if self._pool is None:
+            yield from map(fn, items)
+        else:
+            yield from self._pool.imap_unordered(fn, list(items))
+
+    def __exit__(self, exc_type: Any, *exc: object) -> None:
+        if self._pool is not None:
+            if exc_type is None:
+                self._pool.close()
+            else:
+                self._pool.terminate()
+            self._pool.join()
+
+
+def _ray_call(fn: Callable[[Any], Any], item: Any) -> Any:
+    _init_worker()
+    return fn(item)
+
+
+class RayExecutor:
+    """Ray tasks, one CPU each: an existing cluster (`address`, e.g. "auto") or a local instance of `workers` CPUs.
+
+    Ray reuses its worker processes, so each keeps its simulator envs across tasks, as a pool worker does.
+    """
+
+    def __init__(self, workers: int = 1, address: str | None = None):
+        self.workers = max(1, int(workers))
+        self.address = address
+        self._started = False
+
+    def __enter__(self) -> RayExecutor:
+        try:
+            import ray
+        except ImportError as exc:
+            raise AuditError("the Ray executor needs Ray: pip install 'worldmodel-audit[ray]'") from exc
+        if not ray.is_initialized():
+            kwargs: dict[str, Any] = {"address": self.address} if self.address else {"num_cpus": self.workers}
+            ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kwargs)
+            self._started = True
+        self._remote = ray.remote(num_cpus=1)(_ray_call)
+        return self
+
+    def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
+        import ray
+
+        pending = [self._remote.remote(fn, item) for item in items]
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            yield ray.get(done[0])
+
+    def __exit__(self, *exc: object) -> None:
+        if self._started:
+            import ray
+
+            ray.shutdown()
+
+
+def make_executor(kind: str = "local", workers: int = 1, address: str | None = None) -> LocalExecutor | RayExecutor:
+    """An executor by name: `local` (process pool) or `ray`."""
+    if kind == "local":
+        return LocalExecutor(workers)
+    if kind == "ray":
+        return RayExecutor(workers, address)
+    raise AuditError(f"unknown executor {kind!r}; choose from {', '.join(EXECUTORS)}")
