@@ -28,9 +28,10 @@ class StackPyramidExpert:
     def act(self, scene: Scene) -> tuple[np.ndarray, str]:
         tcp, a, b, c = scene["tcp"], scene["cubeA"], scene["cubeB"], scene["cubeC"]
         if self.beside is None:
-            offset = (a - b)[:2]
-            offset = offset / max(float(np.linalg.norm(offset)), 1e-6) * BESIDE
-            self.beside = np.array([b[0] + offset[0], b[1] + offset[1], b[2]])
+            # Along y, on A's side of B: the fingers close along x, so neither finger ever sits between A and B.
+            side = 1.0 if a[1] >= b[1] else -1.0
+            self.beside = np.array([b[0], b[1] + side * BESIDE, b[2]])
+
         name = self.phase.name
         if name == "retreat":
             action = move_towards(tcp, np.array([tcp[0], tcp[1], 0.15]), GRIPPER_OPEN)
