@@ -68,3 +68,16 @@ def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
         np.testing.assert_array_equal(b.actions, by_key[(b.seed, b.params["open_steps"])].actions_array())
     again = wmaudit("corpus", "merge", str(root), "--into", str(merged_dir))
     assert again.returncode == 0 and "added 0" in again.stdout
+
+
+def test_search_cases_spread_over_ray_find_what_a_local_run_finds(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="the Ray executor is an optional extra (pip install 'worldmodel-audit[ray]')")
+    found = {}
+    for name, extra in (("local", ()), ("ray", ("--executor", "ray", "--workers", "2"))):
+        report = tmp_path / f"{name}.json"
+        out = wmaudit("search", "--world-model", f"{TOYS}:planted", "--task", "PickCube-v1", "--budget", "4",
+                      "--no-save", "--json", str(report), *extra)
+        assert out.returncode == 1, out.stderr[-2000:]
+        found[name] = sorted((cx["unit_id"], cx["operator"], json.dumps(cx["params"]))
+                             for cx in json.loads(report.read_text())["counterexamples"])
+    assert found["local"] and found["ray"] == found["local"]

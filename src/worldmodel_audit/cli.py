@@ -106,6 +106,8 @@ def _parser() -> argparse.ArgumentParser:
     se.add_argument("--corpus", default=None, help="save counterexamples here (default: .wmaudit/counterexamples)")
     se.add_argument("--no-save", action="store_true", help="do not write the corpus")
     se.add_argument("--json", metavar="PATH", help="also write every counterexample found to one JSON file")
+    se.add_argument("--workers", type=_positive_int, default=1, help="(task, operator) cases run in parallel")
+    _executor_args(se)
 
     sh = sub.add_parser("shrink", help="bisect a counterexample's λ to the simulator's success/failure boundary")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
@@ -282,23 +284,24 @@ def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[
 
 def _cmd_search(args: argparse.Namespace) -> int:
     from worldmodel_audit import audit, corpus, search
+    from worldmodel_audit.executor import make_executor
     from worldmodel_audit.scoring import default_cache_dir
     from worldmodel_audit.summary import write_json
 
     result = audit.run(args.world_model, args.set, split=args.split if args.split != "val" else "test",
                        cache_dir=default_cache_dir())
-    tau = result.metrics["threshold"]
+    jobs = [search.SearchJob(args.world_model, str(result.aset.path), env_id, op, args.split, args.budget,
+                             args.mode, result.metrics["threshold"], args.seed, not args.all)
+            for env_id, op in _search_pairs(result.aset, args.task, args.operator)]
     found, root = [], Path(args.corpus) if args.corpus else corpus.DEFAULT_CORPUS
-    for env_id, op in _search_pairs(result.aset, args.task, args.operator):
-        res = search.search(result.model, result.aset, op, task=env_id, split=args.split, budget=args.budget,
-                            mode=args.mode, threshold=tau, seed=args.seed, fail_fast=not args.all)
-        print(f"{env_id} {op}: {res.sim_calls} simulator calls, {res.vacuous} still succeeded, "
-              f"{len(res.found)} false success(es)")
-        for ev in res.found:
-            cx = corpus.from_evaluation(ev, result.model, result.aset)
-            found.append(cx)
-            where = "" if args.no_save else f"  -> {corpus.save(cx, root)[0]}"
-            print(f"  {search.describe(ev)}{where}")
+    with make_executor(args.executor, args.workers, args.ray_address) as ex:
+        for out in ex.map(search.run_job, jobs):  # as cases finish; the corpus is written here, by one writer
+            print(f"{out['env_id']} {out['operator']}: {out['sim_calls']} simulator calls, {out['vacuous']} still "
+                  f"succeeded, {len(out['counterexamples'])} false success(es)")
+            for doc, text in zip(out["counterexamples"], out["described"], strict=True):
+                cx = corpus.Counterexample.from_json(doc)
+                found.append(cx)
+                print(f"  {text}" + ("" if args.no_save else f"  -> {corpus.save(cx, root)[0]}"))
     if args.json:
         write_json(args.json, {"counterexamples": [cx.to_json() for cx in found]})
     print(f"{len(found)} verified false success(es) found")

@@ -233,6 +233,43 @@ def random_search(model: LoadedModel, aset: AuditSet, operator: str | Operator, 
     return SearchResult(op.name, task, "random", budget, ev_of.calls, dict(ev_of.outcomes), list(found.values()))
 
 
+@dataclass(frozen=True)
+class SearchJob:
+    """One (task, operator) search, described by plain values so any executor can ship it to a worker."""
+
+    spec: str  # model spec, loaded in the worker
+    set_path: str
+    env_id: str
+    operator: str
+    split: str = "test"
+    budget: int = 40
+    mode: str = "planner"
+    threshold: float | None = None
+    seed: int = 0
+    fail_fast: bool = True
+
+
+_WORKER_STATE: dict[tuple[str, str], tuple[LoadedModel, AuditSet]] = {}
+
+
+def run_job(job: SearchJob) -> dict[str, Any]:
+    """Run one search job (in a worker: the model and set are loaded once per process) and return plain data:
+    the outcome counts and each verified false success as a counterexample document."""
+    from worldmodel_audit import corpus
+    from worldmodel_audit.audit_set import load
+    from worldmodel_audit.scoring import load_model
+
+    key = (job.spec, job.set_path)
+    if key not in _WORKER_STATE:
+        _WORKER_STATE[key] = (load_model(job.spec), load(job.set_path, verify=False))
+    model, aset = _WORKER_STATE[key]
+    res = search(model, aset, job.operator, task=job.env_id, split=job.split, budget=job.budget, mode=job.mode,
+                 threshold=job.threshold, seed=job.seed, fail_fast=job.fail_fast, progress=False)
+    return {"env_id": job.env_id, "operator": job.operator, "sim_calls": res.sim_calls, "vacuous": res.vacuous,
+            "outcomes": res.outcomes, "described": [describe(e) for e in res.found],
+            "counterexamples": [corpus.from_evaluation(e, model, aset).to_json() for e in res.found]}
+
+
 def _backend(aset: AuditSet) -> str:
     return str(aset.manifest.get("build", {}).get("sim_backend", "cpu"))
 
