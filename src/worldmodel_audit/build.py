@@ -380,9 +380,10 @@ def unit_id(env_id: str, seed: int) -> str:
     return f"{env_id}-seed{seed:04d}"
 
 
-def library_versions() -> dict[str, str]:
+def library_versions(extra: tuple[str, ...] = ()) -> dict[str, str]:
+    """Versions of the libraries whose behaviour a record depends on (plus `extra` distributions)."""
     out = {"worldmodel_audit": __version__, "python": sys.version.split()[0]}
-    for dist in ("mani_skill", "sapien", "torch", "numpy", "h5py"):
+    for dist in ("mani_skill", "sapien", "torch", "numpy", "h5py", *extra):
         try:
             out[dist] = version(dist)
         except PackageNotFoundError:

@@ -102,13 +102,7 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
     if not ev.false_success:
         raise AuditError("only verified false successes become counterexamples")
     iv, pos = ev.intervention, ev.intervention.unit.positive
-    versions = library_versions()
-    try:
-        from importlib.metadata import version
-
-        versions["hypothesis"] = version("hypothesis")
-    except Exception:  # pragma: no cover - hypothesis is what found it
-        versions["hypothesis"] = "not installed"
+    versions = library_versions(("hypothesis",))
     return Counterexample(
         env_id=iv.unit.env_id, seed=iv.unit.seed, unit_id=iv.unit.unit_id, operator=iv.operator.name,
         family=iv.operator.family, params=dict(iv.params), actions=iv.actions.tolist(),
@@ -185,9 +179,9 @@ class Recheck:
 
     @property
     def violation(self) -> float:
-        bar = self.score_valid if self.counterexample.mode == "planner" else self.threshold
-        v = self.score_invalid - float(bar if bar is not None else np.nan)
-        return v if np.isfinite(v) else np.inf
+        from worldmodel_audit.search import violation
+
+        return violation(self.score_invalid, self.score_valid, self.threshold, self.counterexample.mode)
 
     @property
     def still_false_success(self) -> bool:

@@ -48,6 +48,13 @@ def simulator_replay(backend: str = "cpu") -> Replay:
     return replay
 
 
+def violation(score_invalid: float, score_valid: float, threshold: float | None, mode: str) -> float:
+    """How far q(a⁻) beats the bar, q(a⁺) or τ_β (≥ 0 is a false success); +inf when a score is not finite."""
+    bar = score_valid if mode == "planner" else threshold
+    v = score_invalid - float(bar if bar is not None else math.nan)
+    return v if math.isfinite(v) else math.inf
+
+
 @dataclass(frozen=True, eq=False)
 class Evaluation:
     """One intervention replayed and scored."""
@@ -70,10 +77,7 @@ class Evaluation:
 
     @property
     def violation(self) -> float:
-        """How far a⁻ beats the bar (≥ 0 is a false success); +inf when a score is not finite."""
-        bar = self.score_valid if self.mode == "planner" else self.threshold
-        v = self.score_invalid - float(bar if bar is not None else math.nan)
-        return v if math.isfinite(v) else math.inf
+        return violation(self.score_invalid, self.score_valid, self.threshold, self.mode)
 
     @property
     def false_success(self) -> bool:
