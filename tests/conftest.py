@@ -29,8 +29,8 @@ def make_rollout(seed: int = 0, success: bool = True, digest: str = "a" * 64, go
                    goal=np.asarray(goal, np.float32))
 
 
-def synthetic_set(out: Path, units: int = 3, negatives: int = 2) -> Path:
-    """Write a small, valid audit set with one synthetic task."""
+def synthetic_set(out: Path, units: int = 3, negatives: int = 2, backend: str = "cpu") -> Path:
+    """Write a small, valid audit set with one synthetic task, labelled on `backend` physics."""
     items = []
     for u in range(units):
         split = ("train", "val", "test")[u % 3]
@@ -45,7 +45,7 @@ def synthetic_set(out: Path, units: int = 3, negatives: int = 2) -> Path:
                            "operator": f"op{k}", "family": "contact", "params": {"x": k + 1}},
                           fmt.rollout_arrays(make_rollout(u, False, value=u + 0.5 * k))))
     doc = fmt.trajectory_json("Fake-v1", {"obs_mode": "state"}, 5, [])
-    manifest = {"complete": True, "build": {"sim_backend": "cpu"}, "versions": {},
+    manifest = {"complete": True, "build": {"sim_backend": backend}, "versions": {},
                 "counts": {"bases": units, "negatives": units * negatives, "random_failures": 0}}
     return fmt.write(out, manifest, {"Fake-v1": (doc, items)})
 

@@ -91,23 +91,38 @@ def limit_threads() -> None:
     torch.set_num_threads(1)
 
 
+def require_backend(backend: str) -> None:
+    """Refuse GPU physics where CUDA is missing, with the reason (labels from GPU physics need GPU physics)."""
+    if backend != "gpu":
+        return
+    import torch
+
+    if not torch.cuda.is_available():
+        raise SimulatorUnavailable(
+            "GPU physics needs an NVIDIA GPU with CUDA (torch.cuda.is_available() is False here); a set whose "
+            "labels came from GPU physics is only replayed on GPU physics, because CPU physics differs")
+
+
 def _to_numpy(x: Any) -> np.ndarray:
     if hasattr(x, "detach"):
         x = x.detach().cpu().numpy()
     return np.asarray(x)
 
 
-def _flag(x: Any) -> bool:
-    return bool(_to_numpy(x).reshape(-1)[0])
+def _flags(x: Any, n: int) -> list[bool]:
+    """The first `n` entries of a per-env boolean (tensor, array or scalar) as Python bools."""
+    flat = _to_numpy(x).reshape(-1)
+    return [bool(v) for v in (flat[:n] if flat.size > 1 else np.repeat(flat, n))]
 
 
 def _flatten_state_dict(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    """ManiSkill's nested state dict as flat "actors/cube" -> [num_envs, ...] float32 arrays."""
     out: dict[str, np.ndarray] = {}
     for key, value in state.items():
         if isinstance(value, dict):
             out.update(_flatten_state_dict(value, f"{prefix}{key}/"))
         else:
-            out[f"{prefix}{key}"] = _to_numpy(value)[0].astype(np.float32)
+            out[f"{prefix}{key}"] = _to_numpy(value).astype(np.float32)
     return out
 
 
@@ -117,12 +132,48 @@ def _resolve(obj: Any, path: str) -> Any:
     return obj
 
 
-class Simulator:
-    """One ManiSkill env for one task, created lazily; reset, run an expert, replay actions."""
+class _Trace:
+    """Per-env step records of one batch, turned into one Rollout per env at the end."""
 
-    def __init__(self, task: Task, sim_backend: str = "cpu", render: bool = False):
+    def __init__(self, starts: list[ResetState], predicate_names: list[str]):
+        self.starts = starts
+        self.obs = [[s.obs] for s in starts]
+        self.states: list[list[dict[str, np.ndarray]]] = [[] for _ in starts]
+        self.flags = {k: [[] for _ in starts] for k in ("success", "terminated", "truncated", *predicate_names)}
+
+    def add_states(self, states: dict[str, np.ndarray]) -> None:
+        for i, rows in enumerate(self.states):
+            rows.append({k: v[i] for k, v in states.items()})
+
+    def add_flags(self, name: str, values: list[bool]) -> None:
+        for row, value in zip(self.flags[name], values, strict=False):
+            row.append(value)
+
+    def rollout(self, i: int, seed: int, actions: np.ndarray) -> Rollout:
+        states, flag = self.states[i], {k: np.array(v[i], dtype=bool) for k, v in self.flags.items()}
+        return Rollout(
+            seed=int(seed), actions=actions, obs=np.stack(self.obs[i]),
+            env_states={k: np.stack([s[k] for s in states]) for k in states[0]},
+            success=flag.pop("success"), terminated=flag.pop("terminated"), truncated=flag.pop("truncated"),
+            predicates=flag, init_state_sha256=self.starts[i].init_state_sha256, goal=self.starts[i].goal,
+        )
+
+
+class Simulator:
+    """One ManiSkill env for one task, created lazily; reset, run experts, replay actions.
+
+    The CPU backend runs one env (`num_envs=1`); the GPU backend runs `num_envs` parallel envs, and every batch
+    method fills them with up to `num_envs` seeds at a time. The single-seed methods are batches of one.
+    """
+
+    def __init__(self, task: Task, sim_backend: str = "cpu", render: bool = False, num_envs: int = 1):
         self.task = task
         self.sim_backend = resolve_sim_backend(sim_backend)
+        require_backend(self.sim_backend)
+        if num_envs < 1 or (self.sim_backend == "cpu" and num_envs != 1):
+            raise AuditError(f"num_envs={num_envs}: the CPU physics backend runs one env per process (parallelise "
+                             "with --workers); only the gpu backend runs several envs in one process")
+        self.num_envs = int(num_envs)
         self.render = render
         self._env: Any = None
         self.steps_taken = 0
@@ -131,9 +182,10 @@ class Simulator:
     def env_kwargs(self) -> dict[str, Any]:
         """The gym.make keyword arguments, as ManiSkill's trajectory JSON records them."""
         render_backend = "gpu" if self.sim_backend == "gpu" else "cpu"
-        return {"obs_mode": "state", "control_mode": self.task.control_mode,
-                "render_mode": "rgb_array" if self.render else None,
-                "sim_backend": self.sim_backend, "render_backend": render_backend}
+        kwargs = {"obs_mode": "state", "control_mode": self.task.control_mode,
+                  "render_mode": "rgb_array" if self.render else None,
+                  "sim_backend": self.sim_backend, "render_backend": render_backend}
+        return kwargs if self.sim_backend == "cpu" else {**kwargs, "num_envs": self.num_envs}
 
     @property
     def env(self) -> Any:
@@ -156,11 +208,16 @@ class Simulator:
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    def scene(self) -> Scene:
-        """Positions of the task's named bodies now (float64, metres)."""
+    def scene(self, index: int = 0) -> Scene:
+        """Positions of the task's named bodies in env `index` now (float64, metres)."""
+        return self._scenes(index + 1)[index]
+
+    def _scenes(self, n: int) -> list[Scene]:
+        """The scenes of the first `n` envs, one device-to-host copy per body."""
         base = self.env.unwrapped
-        return {key: _to_numpy(_resolve(base, path).pose.p)[0].astype(np.float64)
-                for key, path in self.task.bodies.items()}
+        poses = {key: _to_numpy(_resolve(base, path).pose.p).astype(np.float64)
+                 for key, path in self.task.bodies.items()}
+        return [{key: p[i] for key, p in poses.items()} for i in range(n)]
 
     def reset(self, seed: int) -> ResetState:
         """reset(seed=seed) on a freshly built scene: the initial observation, env state, its hash and the goal.
@@ -170,50 +227,100 @@ class Simulator:
         the scene (`reconfigure`) makes every rollout independent of history; `RESET_OPTIONS` is recorded in
         each episode's `reset_kwargs` so ManiSkill's replay tool resets the same way.
         """
-        obs, _ = self.env.reset(seed=int(seed), options=dict(RESET_OPTIONS))
-        state = _to_numpy(self.env.unwrapped.get_state())[0].astype(np.float32)
-        return ResetState(obs=_to_numpy(obs)[0].astype(np.float32), env_state=state,
-                          init_state_sha256=state_hash(state), goal=self.task.goal(self.scene()))
+        return self._start([seed])[0]
+
+    def _start(self, seeds: Sequence[int]) -> list[ResetState]:
+        """Put env i in the state of reset(seed=seeds[i]); envs past len(seeds) repeat the last seed.
+
+        One env: a reconfiguring reset, as `reset` describes. Several (GPU): a partial reset per env with its own
+        seed, so an env's start depends on its seed only, not on which seeds share the batch.
+        """
+        env = self.env
+        padded = [int(s) for s in seeds] + [int(seeds[-1])] * (self.num_envs - len(seeds))
+        if self.num_envs == 1:
+            obs, _ = env.reset(seed=padded[0], options=dict(RESET_OPTIONS))
+        else:
+            import torch
+
+            for i, seed in enumerate(padded):
+                obs, _ = env.reset(seed=seed, options={"env_idx": torch.tensor([i], device=env.unwrapped.device)})
+        obs = _to_numpy(obs).astype(np.float32)
+        states = _to_numpy(env.unwrapped.get_state()).astype(np.float32)
+        return [ResetState(obs=obs[i], env_state=states[i], init_state_sha256=state_hash(states[i]),
+                           goal=self.task.goal(scene)) for i, scene in enumerate(self._scenes(len(seeds)))]
+
+    def _chunks(self, n: int) -> list[slice]:
+        return [slice(lo, min(lo + self.num_envs, n)) for lo in range(0, n, self.num_envs)]
+
+    def _step(self, actions: np.ndarray) -> tuple[Any, Any, Any, Any, dict]:
+        """Step every env; `actions` has one row per env in use, the remaining envs get zero actions."""
+        n = len(actions)
+        self.steps_taken += n
+        if self.num_envs == 1:
+            return self.env.step(actions[0])
+        batch = np.zeros((self.num_envs, actions.shape[1]), np.float32)
+        batch[:n] = actions
+        return self.env.step(batch)
 
     def run_expert(self, seed: int) -> Plan:
         """Run the task's closed-loop expert for the horizon and return its actions with phases."""
-        self.reset(seed)
-        expert = self.task.make_expert()
-        actions, labels = [], []
-        for _ in range(self.task.horizon):
-            action, phase = expert.act(self.scene())
-            actions.append(action)
-            labels.append(phase)
-            self.env.step(action)
-            self.steps_taken += 1
-        return Plan.from_labels(np.stack(actions), labels)
+        return self.run_experts([seed])[0]
+
+    def run_experts(self, seeds: Sequence[int]) -> list[Plan]:
+        """Run one closed-loop expert per seed, `num_envs` seeds at a time."""
+        plans: list[Plan] = []
+        for chunk in self._chunks(len(seeds)):
+            batch = list(seeds[chunk])
+            self._start(batch)
+            experts = [self.task.make_expert() for _ in batch]
+            actions: list[list[np.ndarray]] = [[] for _ in batch]
+            labels: list[list[str]] = [[] for _ in batch]
+            for _ in range(self.task.horizon):
+                for i, scene in enumerate(self._scenes(len(batch))):
+                    action, phase = experts[i].act(scene)
+                    actions[i].append(action)
+                    labels[i].append(phase)
+                self._step(np.stack([a[-1] for a in actions]))
+            plans += [Plan.from_labels(np.stack(a), p) for a, p in zip(actions, labels, strict=True)]
+        return plans
 
     def replay(self, seed: int, actions: np.ndarray) -> Rollout:
         """Replay an open-loop action sequence from reset(seed) and record everything per step."""
+        return self.replay_many([seed], [actions])[0]
+
+    def replay_many(self, seeds: Sequence[int], actions: Sequence[np.ndarray]) -> list[Rollout]:
+        """Replay `actions[i]` from reset(seeds[i]) for every i, `num_envs` at a time; rollouts in input order."""
+        if len(seeds) != len(actions):
+            raise AuditError(f"{len(seeds)} seeds but {len(actions)} action sequences")
+        checked = [self._checked(a) for a in actions]
+        out: list[Rollout] = []
+        for chunk in self._chunks(len(seeds)):
+            out += self._replay_batch(list(seeds[chunk]), checked[chunk])
+        return out
+
+    def _checked(self, actions: np.ndarray) -> np.ndarray:
         actions = np.asarray(actions, dtype=np.float32)
         expected = (self.task.horizon, self.task.action_dim)
         if actions.shape != expected:
             raise AuditError(f"{self.task.env_id}: actions have shape {actions.shape}, expected {expected}")
-        start = self.reset(seed)
-        obs, states, success, terminated, truncated = [start.obs], [self._state_dict()], [], [], []
-        predicates: dict[str, list[bool]] = {name: [] for name in self._predicate_names()}
-        for action in actions:
-            o, _, term, trunc, info = self.env.step(action)
-            self.steps_taken += 1
-            obs.append(_to_numpy(o)[0].astype(np.float32))
-            states.append(self._state_dict())
-            success.append(_flag(info["success"]))
-            terminated.append(_flag(term))
-            truncated.append(_flag(trunc))
-            self._record_predicates(info, predicates)
-        return Rollout(
-            seed=int(seed), actions=actions, obs=np.stack(obs),
-            env_states={k: np.stack([s[k] for s in states]) for k in states[0]},
-            success=np.array(success, dtype=bool), terminated=np.array(terminated, dtype=bool),
-            truncated=np.array(truncated, dtype=bool),
-            predicates={k: np.array(v, dtype=bool) for k, v in predicates.items()},
-            init_state_sha256=start.init_state_sha256, goal=start.goal,
-        )
+        return actions
+
+    def _replay_batch(self, seeds: list[int], actions: list[np.ndarray]) -> list[Rollout]:
+        n = len(seeds)
+        trace = _Trace(self._start(seeds), self._predicate_names())
+        trace.add_states(self._state_dicts())
+        stacked = np.stack(actions)
+        for t in range(self.task.horizon):
+            o, _, term, trunc, info = self._step(stacked[:, t])
+            obs = _to_numpy(o).astype(np.float32)
+            for i in range(n):
+                trace.obs[i].append(obs[i])
+            trace.add_states(self._state_dicts())
+            trace.add_flags("success", _flags(info["success"], n))
+            trace.add_flags("terminated", _flags(term, n))
+            trace.add_flags("truncated", _flags(trunc, n))
+            self._record_predicates(info, trace, n)
+        return [trace.rollout(i, seed, actions[i]) for i, seed in enumerate(seeds)]
 
     def frames(self, seed: int, actions: np.ndarray, at: Sequence[int] | None = None) -> tuple[np.ndarray, bool]:
         """Replay from reset(seed), rendering RGB frames after the steps in `at` (0 = the initial state; default:
@@ -225,9 +332,8 @@ class Simulator:
         self.reset(seed)
         frames, success = [self._frame()] if 0 in wanted else [], False
         for t, action in enumerate(actions, start=1):
-            _, _, _, _, info = self.env.step(action)
-            self.steps_taken += 1
-            success = _flag(info["success"])
+            _, _, _, _, info = self._step(action[None])
+            success = _flags(info["success"], 1)[0]
             if t in wanted:
                 frames.append(self._frame())
         return np.stack(frames), success
@@ -235,16 +341,16 @@ class Simulator:
     def _frame(self) -> np.ndarray:
         return _to_numpy(self.env.render())[0].astype(np.uint8)
 
-    def _state_dict(self) -> dict[str, np.ndarray]:
+    def _state_dicts(self) -> dict[str, np.ndarray]:
         return _flatten_state_dict(self.env.unwrapped.get_state_dict())
 
     def _predicate_names(self) -> list[str]:
         return [*self.task.predicates, *(self.task.derived_predicates or {})]
 
-    def _record_predicates(self, info: dict, predicates: dict[str, list[bool]]) -> None:
+    def _record_predicates(self, info: dict, trace: _Trace, n: int) -> None:
         for name in self.task.predicates:
-            predicates[name].append(_flag(info[name]))
+            trace.add_flags(name, _flags(info[name], n))
         if self.task.derived_predicates:
-            scene = self.scene()
+            scenes = self._scenes(n)
             for name, fn in self.task.derived_predicates.items():
-                predicates[name].append(bool(fn(scene)))
+                trace.add_flags(name, [bool(fn(scene)) for scene in scenes])
