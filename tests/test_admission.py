@@ -73,11 +73,12 @@ class _ScriptedSim:
     def __init__(self, plan, succeed: bool) -> None:
         self.plan, self.succeed, self.steps_taken = plan, succeed, 0
 
-    def run_expert(self, seed: int):
-        return self.plan
+    def run_experts(self, seeds):
+        return [self.plan for _ in seeds]
 
-    def replay(self, seed: int, actions):
-        return make_rollout(seed, success=self.succeed or bool((actions == self.plan.actions).all()))
+    def replay_many(self, seeds, actions):
+        return [make_rollout(s, success=self.succeed or bool((a == self.plan.actions).all()))
+                for s, a in zip(seeds, actions, strict=True)]
 
 
 def test_operator_whose_phase_the_plan_lacks_is_b_not_applicable() -> None:
@@ -103,12 +104,12 @@ def test_random_candidate_that_succeeds_is_b_random_success(tmp_path) -> None:
     from worldmodel_audit.plan import Plan
 
     sim = _ScriptedSim(Plan.from_labels(np.zeros((50, 4), np.float32), ["approach"] * 50), succeed=True)
-    build._SIMULATORS[("PushCube-v1", "cpu")] = sim
+    build._SIMULATORS[("PushCube-v1", "cpu", 1)] = sim
     try:
         job = build.Job("random", "PushCube-v1", 5, 0)
         build._run_job(job, tmp_path)
         meta, branches = build._load_shard(job.shard(tmp_path))
     finally:
-        del build._SIMULATORS[("PushCube-v1", "cpu")]
+        del build._SIMULATORS[("PushCube-v1", "cpu", 1)]
     assert meta["branches"] == [] and branches == []
     assert [e["reason"] for e in meta["exclusions"]] == [adm.RANDOM_SUCCEEDED] * build.RANDOM_ATTEMPTS

@@ -92,3 +92,29 @@ def test_verify_reports_full_agreement(tiny: fmt.AuditSet) -> None:
     report = json.loads(res.stdout)
     assert report["branches"] == len(tiny.branches)
     assert report["label_agreement"] == 1.0 and report["data_agreement"] == 1.0
+
+
+def test_a_job_group_gives_the_shards_of_single_jobs(tmp_path: Path) -> None:
+    # What a GPU batch does (one simulator stage for several seeds), here on the CPU backend's one env.
+    import numpy as np
+
+    from worldmodel_audit import build as b
+
+    units = (b.Job("unit", "PushCube-v1", 0), b.Job("unit", "PushCube-v1", 1))
+    randoms = (b.Job("random", "PushCube-v1", 0, 0), b.Job("random", "PushCube-v1", 0, 1))
+    for group in (units, randoms):
+        b._run_jobs(group, tmp_path / "grouped")
+        for job in group:
+            b._run_job(job, tmp_path / "single")
+            (meta_g, arr_g), (meta_s, arr_s) = (b._load_shard(job.shard(tmp_path / d)) for d in ("grouped", "single"))
+            assert meta_g == meta_s and len(arr_g) == len(arr_s) > 0
+            assert all(a.keys() == c.keys() and all(np.array_equal(a[k], c[k]) for k in a)
+                       for a, c in zip(arr_g, arr_s, strict=True))
+
+
+def test_job_groups_keep_one_kind_and_task_per_group() -> None:
+    from worldmodel_audit.build import Job, job_groups
+
+    jobs = [Job("unit", "A", s) for s in range(5)] + [Job("unit", "B", 0), Job("random", "B", 0)]
+    assert [len(g) for g in job_groups(jobs, 2)] == [2, 2, 1, 1, 1]
+    assert [len(g) for g in job_groups(jobs, 1)] == [1] * 7

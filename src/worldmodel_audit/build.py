@@ -36,6 +36,7 @@ from worldmodel_audit.tasks import Task, get_task
 DEFAULT_TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1")
 SPLIT_FRACTIONS = (0.70, 0.16, 0.14)  # 50 bases per task -> 35/8/7 units
 RANDOM_ATTEMPTS = 5
+DEFAULT_GPU_ENVS = 128  # parallel envs per GPU simulator: one replay batch
 
 
 @dataclass(frozen=True)
@@ -114,15 +115,22 @@ class Job:
         return root / ("units" if self.kind == "unit" else "random") / self.env_id / f"{name}.npz"
 
 
-_SIMULATORS: dict[tuple[str, str], Any] = {}
+_SIMULATORS: dict[tuple[str, str, int], Any] = {}
 
 
-def simulator_for(env_id: str, backend: str) -> Any:
+def simulator_for(env_id: str, backend: str, num_envs: int = 1) -> Any:
+    """This process's simulator for (task, backend, num_envs), created on first use.
+
+    A GPU simulator holds device memory for all its envs, so a process keeps one: asking for another closes it.
+    """
     from worldmodel_audit.sim import Simulator
 
-    key = (env_id, backend)
+    key = (env_id, backend, num_envs)
     if key not in _SIMULATORS:
-        _SIMULATORS[key] = Simulator(get_task(env_id), sim_backend=backend)
+        if backend == "gpu":
+            for old in [k for k in _SIMULATORS if k[1] == "gpu"]:
+                _SIMULATORS.pop(old).close()
+        _SIMULATORS[key] = Simulator(get_task(env_id), sim_backend=backend, num_envs=num_envs)
     return _SIMULATORS[key]
 
 
@@ -135,22 +143,34 @@ def _branch_meta(role: str, rollout: Rollout, operator: str | None = None, famil
 
 def run_unit(sim: Any, task: Task, seed: int) -> tuple[UnitDecision, Plan]:
     """Expert plan, positive replay, the trivial-base check, then every operator over its build grid."""
-    plan = sim.run_expert(seed)
-    positive = sim.replay(seed, plan.actions)
-    null = sim.replay(seed, task.null_actions()) if positive.succeeded else None
-    decision = admission.decide_base(task.env_id, seed, positive, null)
-    if decision.positive is None:
-        return decision, plan
-    candidates = []
-    for name in task.operators:
-        op = get_operator(name)
-        for params in op.build_grid:
-            if not op.applies_to(plan):
-                decision.exclusions.append(Exclusion(task.env_id, seed, admission.NOT_APPLICABLE, name, params))
-                continue
-            rollout = sim.replay(seed, op.apply(plan, params, positive.obs[0], positive.goal))
-            candidates.append(Candidate(name, op.family, dict(params), rollout))
-    return admission.admit_candidates(decision, candidates), plan
+    return run_units(sim, task, [seed])[0]
+
+
+def run_units(sim: Any, task: Task, seeds: list[int]) -> list[tuple[UnitDecision, Plan]]:
+    """`run_unit` for several seeds, each simulator stage replayed as one batch (the GPU backend's parallel envs)."""
+    plans = sim.run_experts(seeds)
+    positives = sim.replay_many(seeds, [p.actions for p in plans])
+    ok = [i for i, r in enumerate(positives) if r.succeeded]
+    nulls = dict(zip(ok, sim.replay_many([seeds[i] for i in ok], [task.null_actions() for _ in ok]), strict=True))
+    decisions = [admission.decide_base(task.env_id, seed, positives[i], nulls.get(i)) for i, seed in enumerate(seeds)]
+    pending: list[tuple[int, str, str, dict, np.ndarray]] = []
+    for i, (seed, decision, plan) in enumerate(zip(seeds, decisions, plans, strict=True)):
+        if decision.positive is None:
+            continue
+        for name in task.operators:
+            op = get_operator(name)
+            for params in op.build_grid:
+                if not op.applies_to(plan):
+                    decision.exclusions.append(Exclusion(task.env_id, seed, admission.NOT_APPLICABLE, name, params))
+                    continue
+                pending.append((i, name, op.family, dict(params),
+                                op.apply(plan, params, positives[i].obs[0], positives[i].goal)))
+    rollouts = sim.replay_many([seeds[p[0]] for p in pending], [p[4] for p in pending])
+    candidates: dict[int, list[Candidate]] = {i: [] for i in range(len(seeds))}
+    for (i, name, family, params, _), rollout in zip(pending, rollouts, strict=True):
+        candidates[i].append(Candidate(name, family, params, rollout))
+    return [(admission.admit_candidates(d, candidates[i]) if d.positive is not None else d, plan)
+            for i, (d, plan) in enumerate(zip(decisions, plans, strict=True))]
 
 
 def random_actions(task: Task, seed: int, index: int, attempt: int) -> np.ndarray:
@@ -159,36 +179,79 @@ def random_actions(task: Task, seed: int, index: int, attempt: int) -> np.ndarra
     return rng.uniform(-1.0, 1.0, (task.horizon, task.action_dim)).astype(np.float32)
 
 
-def _run_job(job: Job, root: Path) -> tuple[Job, int]:
-    """Run one job and save its shard; returns the job and the simulator steps it took."""
-    sim = simulator_for(job.env_id, job.sim_backend)
-    before = sim.steps_taken
-    task = get_task(job.env_id)
-    metas, arrays, exclusions = [], [], []
-    if job.kind == "unit":
-        decision, plan = run_unit(sim, task, job.seed)
-        exclusions = decision.exclusions
-        if decision.admitted:
-            metas.append(_branch_meta("positive", decision.positive, plan=plan))
-            arrays.append(fmt.rollout_arrays(decision.positive))
-            for c in decision.negatives:
-                metas.append(_branch_meta("negative", c.rollout, c.operator, c.family, dict(c.params)))
-                arrays.append(fmt.rollout_arrays(c.rollout))
-    else:
-        for attempt in range(RANDOM_ATTEMPTS):
-            rollout = sim.replay(job.seed, random_actions(task, job.seed, job.index, attempt))
-            if not rollout.succeeded:
+def run_randoms(sim: Any, task: Task, jobs: list[Job]) -> list[tuple[list[dict], list[dict], list[Exclusion]]]:
+    """Up to RANDOM_ATTEMPTS random action sequences per job until one fails; every attempt round is one batch."""
+    out: list[tuple[list[dict], list[dict], list[Exclusion]]] = [([], [], []) for _ in jobs]
+    waiting = list(range(len(jobs)))
+    for attempt in range(RANDOM_ATTEMPTS):
+        rollouts = sim.replay_many([jobs[i].seed for i in waiting],
+                                   [random_actions(task, jobs[i].seed, jobs[i].index, attempt) for i in waiting])
+        still = []
+        for i, rollout in zip(waiting, rollouts, strict=True):
+            metas, arrays, exclusions = out[i]
+            if rollout.succeeded:
+                exclusions.append(Exclusion(task.env_id, jobs[i].seed, admission.RANDOM_SUCCEEDED, None,
+                                            {"attempt": attempt}))
+                still.append(i)
+            else:
                 metas.append(_branch_meta("random_failure", rollout, params={"attempt": attempt}))
                 arrays.append(fmt.rollout_arrays(rollout))
-                break
-            exclusions.append(Exclusion(job.env_id, job.seed, admission.RANDOM_SUCCEEDED, None, {"attempt": attempt}))
-    meta = {"job": asdict(job), "branches": metas, "exclusions": [e.to_json() for e in exclusions]}
-    _save_shard(job.shard(root), meta, arrays)
-    return job, sim.steps_taken - before
+        waiting = still
+        if not waiting:
+            break
+    return out
 
 
-def _run_job_star(args: tuple[Job, Path]) -> tuple[Job, int]:
-    return _run_job(*args)
+def _unit_shard(decision: UnitDecision, plan: Plan) -> tuple[list[dict], list[dict], list[Exclusion]]:
+    metas, arrays = [], []
+    if decision.admitted:
+        metas.append(_branch_meta("positive", decision.positive, plan=plan))
+        arrays.append(fmt.rollout_arrays(decision.positive))
+        for c in decision.negatives:
+            metas.append(_branch_meta("negative", c.rollout, c.operator, c.family, dict(c.params)))
+            arrays.append(fmt.rollout_arrays(c.rollout))
+    return metas, arrays, decision.exclusions
+
+
+def _run_jobs(jobs: tuple[Job, ...], root: Path, num_envs: int = 1) -> tuple[tuple[Job, ...], int]:
+    """Run a group of jobs of one kind and task, batched on one simulator, and save one shard per job;
+    returns the jobs and the simulator steps they took."""
+    env_id, kind = jobs[0].env_id, jobs[0].kind
+    if any(j.env_id != env_id or j.kind != kind for j in jobs):
+        raise AuditError("a job group must share its task and kind")
+    sim = simulator_for(env_id, jobs[0].sim_backend, num_envs)
+    before = sim.steps_taken
+    task = get_task(env_id)
+    if kind == "unit":
+        shards = [_unit_shard(d, plan) for d, plan in run_units(sim, task, [j.seed for j in jobs])]
+    else:
+        shards = run_randoms(sim, task, list(jobs))
+    for job, (metas, arrays, exclusions) in zip(jobs, shards, strict=True):
+        meta = {"job": asdict(job), "branches": metas, "exclusions": [e.to_json() for e in exclusions]}
+        _save_shard(job.shard(root), meta, arrays)
+    return jobs, sim.steps_taken - before
+
+
+def _run_job(job: Job, root: Path) -> tuple[Job, int]:
+    """Run one job and save its shard; returns the job and the simulator steps it took."""
+    jobs, steps = _run_jobs((job,), root)
+    return jobs[0], steps
+
+
+def _run_jobs_star(args: tuple[tuple[Job, ...], Path, int]) -> tuple[tuple[Job, ...], int]:
+    return _run_jobs(*args)
+
+
+def job_groups(jobs: list[Job], size: int) -> list[tuple[Job, ...]]:
+    """Consecutive jobs of one (kind, task), at most `size` to a group: one simulator batch each."""
+    groups: list[list[Job]] = []
+    for job in jobs:
+        last = groups[-1] if groups else None
+        if last and len(last) < size and (last[0].kind, last[0].env_id) == (job.kind, job.env_id):
+            last.append(job)
+        else:
+            groups.append([job])
+    return [tuple(g) for g in groups]
 
 
 # ---- orchestration -----------------------------------------------------------------------------
@@ -213,8 +276,9 @@ class Builder:
     """Runs a build into `<out>.partial/`, then assembles and swaps the finished set into `out`."""
 
     def __init__(self, config: BuildConfig, out: str | os.PathLike, workers: int = 1, progress: bool | None = None,
-                 executor: str = "local", address: str | None = None):
+                 executor: str = "local", address: str | None = None, num_envs: int | None = None):
         self.config = config
+        self.num_envs = batch_size(config.sim_backend, num_envs)
         self.out = Path(out)
         self.partial = self.out.with_name(self.out.name + ".partial")
         self.workers = max(1, int(workers))
@@ -262,14 +326,16 @@ class Builder:
                 self._shards[job] = shard
                 self.stats.jobs_reused += 1
                 bar.update()
-        for job, steps in execute.map(_run_job_star, [(j, self.partial) for j in todo]):
-            shard = _load_shard(job.shard(self.partial))
-            if shard is None:
-                raise AuditError(f"a worker finished {job} but its shard cannot be read back")
-            self._shards[job] = shard
+        groups = [(g, self.partial, self.num_envs) for g in job_groups(todo, self.num_envs)]
+        for done, steps in execute.map(_run_jobs_star, groups):
+            for job in done:
+                shard = _load_shard(job.shard(self.partial))
+                if shard is None:
+                    raise AuditError(f"a worker finished {job} but its shard cannot be read back")
+                self._shards[job] = shard
+                self.stats.jobs_run += 1
+                bar.update()
             self.stats.steps += steps
-            self.stats.jobs_run += 1
-            bar.update()
 
     def _bar(self, desc: str, total: int) -> tqdm:
         disable = None if self.progress is None else not self.progress
@@ -358,7 +424,7 @@ class Builder:
                 for b, a in zip(meta["branches"], arrays, strict=True):
                     items.append((self._episode(task, job.seed, "train", b, len(items)), a))
             excluded += self._considered_exclusions(env_id, bases[env_id])
-            env_kwargs = Simulator(task, sim_backend=self.config.sim_backend).env_kwargs
+            env_kwargs = Simulator(task, sim_backend=self.config.sim_backend, num_envs=self.num_envs).env_kwargs
             tasks_out[env_id] = (fmt.trajectory_json(env_id, env_kwargs, task.horizon, []), items)
         manifest = {"complete": True, "build": self.config.to_json(), "versions": library_versions(),
                     **summarize([m for _, items in tasks_out.values() for m, _ in items], excluded)}
@@ -373,6 +439,22 @@ class Builder:
                 "operator": branch["operator"], "family": branch["family"], "params": branch["params"],
                 "split": split, "init_state_sha256": branch["init_state_sha256"], "goal": branch["goal"],
                 "phases": branch["phases"]}
+
+
+def batch_size(backend: str, num_envs: int | None = None) -> int:
+    """Envs per simulator: 1 on the CPU backend; on the GPU backend `num_envs` (default DEFAULT_GPU_ENVS).
+    Checks here, before any work starts, that the backend can run on this machine."""
+    from worldmodel_audit.sim import require_backend
+
+    require_backend(backend)
+    if backend != "gpu":
+        if num_envs not in (None, 1):
+            raise AuditError(f"--num-envs {num_envs}: the CPU physics backend runs one env per process; "
+                             "parallelise with --workers, or use --sim-backend gpu")
+        return 1
+    if num_envs is not None and num_envs < 1:
+        raise AuditError("--num-envs must be at least 1")
+    return DEFAULT_GPU_ENVS if num_envs is None else int(num_envs)
 
 
 def unit_id(env_id: str, seed: int) -> str:

@@ -5,8 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from worldmodel_audit import audit_set as fmt
-from worldmodel_audit.audit_set import AuditSet
-from worldmodel_audit.build import simulator_for
+from worldmodel_audit.audit_set import AuditSet, Branch
+from worldmodel_audit.build import batch_size, simulator_for
 from worldmodel_audit.executor import make_executor
 
 
@@ -27,33 +27,46 @@ class Verification:
     def data_agreement(self) -> float:
         return self.data_agree / self.total if self.total else 1.0
 
+    def add(self, branch: Branch, success: bool, digest: str) -> None:
+        """Count one replayed branch against its stored label and data hash."""
+        self.total += 1
+        self.label_agree += success == branch.success
+        self.data_agree += digest == branch.meta["data_sha256"]
+        if success != branch.success or digest != branch.meta["data_sha256"]:
+            self.disagreements.append({"env_id": branch.env_id, "episode_id": branch.episode_id,
+                                       "unit_id": branch.unit_id, "role": branch.role, "operator": branch.operator,
+                                       "stored_success": branch.success, "replayed_success": success})
 
-def _replay_one(item: tuple[str, str, int, int, object]) -> tuple[str, int, bool, str]:
-    env_id, backend, episode_id, seed, actions = item
-    rollout = simulator_for(env_id, backend).replay(seed, actions)
-    return env_id, episode_id, rollout.succeeded, fmt.data_sha256(fmt.rollout_arrays(rollout))
+
+def _replay_chunk(item: tuple[str, str, int, list[tuple[int, int, object]]]) -> list[tuple[str, int, bool, str]]:
+    """Replay one batch of (episode_id, seed, actions) of one task; (env_id, episode_id, success, data hash)."""
+    env_id, backend, num_envs, branches = item
+    rollouts = simulator_for(env_id, backend, num_envs).replay_many([b[1] for b in branches], [b[2] for b in branches])
+    return [(env_id, b[0], r.succeeded, fmt.data_sha256(fmt.rollout_arrays(r)))
+            for b, r in zip(branches, rollouts, strict=True)]
 
 
 def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, executor: str = "local",
-           address: str | None = None) -> Verification:
-    """Replay all branches (on the set's recorded sim backend) and count agreements."""
+           address: str | None = None, num_envs: int | None = None) -> Verification:
+    """Replay all branches on the physics backend the set's labels came from, and count agreements.
+
+    GPU sets replay `num_envs` branches per batch; a set is never verified on another backend than its own.
+    """
     from tqdm import tqdm
 
-    backend = aset.manifest.get("build", {}).get("sim_backend", "cpu")
+    backend = aset.sim_backend
+    size = batch_size(backend, num_envs)
     by_key = {(b.env_id, b.episode_id): b for b in aset.branches}
-    items = [(b.env_id, backend, b.episode_id, b.seed, b.actions) for b in aset.branches]
+    items = []
+    for env_id in aset.env_ids:
+        rows = [(b.episode_id, b.seed, b.actions) for b in aset.branches if b.env_id == env_id]
+        items += [(env_id, backend, size, rows[lo:lo + size]) for lo in range(0, len(rows), size)]
     result = Verification()
     disable = None if progress is None else not progress
-    bar = tqdm(total=len(items), desc="verify", unit="branch", disable=disable)
+    bar = tqdm(total=len(by_key), desc="verify", unit="branch", disable=disable)
     with make_executor(executor, workers, address) as ex, bar:
-        for env_id, episode_id, success, digest in ex.map(_replay_one, items):
-            branch = by_key[(env_id, episode_id)]
-            result.total += 1
-            result.label_agree += success == branch.success
-            result.data_agree += digest == branch.meta["data_sha256"]
-            if success != branch.success or digest != branch.meta["data_sha256"]:
-                result.disagreements.append({"env_id": env_id, "episode_id": episode_id, "unit_id": branch.unit_id,
-                                             "role": branch.role, "operator": branch.operator,
-                                             "stored_success": branch.success, "replayed_success": success})
-            bar.update()
+        for chunk in ex.map(_replay_chunk, items):
+            for env_id, episode_id, success, digest in chunk:
+                result.add(by_key[(env_id, episode_id)], success, digest)
+                bar.update()
     return result
