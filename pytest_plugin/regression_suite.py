@@ -10,7 +10,7 @@ def test_counterexample(audit_counterexample, audit_result, audit_config) -> Non
 
     cx = audit_counterexample
     threshold = audit_result.metrics["threshold"]
-    check = corpus.recheck(cx, audit_result.model, search.simulator_replay(), threshold=threshold)
+    check = corpus.recheck(cx, audit_result.model, search.simulator_replay(cx.sim_backend), threshold=threshold)
     if check.sim_success or not check.same_start:
         pytest.fail(f"{cx.test_id} is no longer a verified failure on replay (simulator success "
                     f"{check.sim_success}, same start {check.same_start}): the corpus came from another "

@@ -119,6 +119,30 @@ def test_collect_mode_spends_the_budget_and_random_search_is_the_baseline() -> N
     assert [e.intervention.key for e in rnd.found] == [e.intervention.key for e in again.found]
 
 
+class _BatchReplay:
+    """`fake_replay` with a `many` method, as the GPU simulator's replays have: records each batch's size."""
+
+    def __init__(self, fails_from: int):
+        self.single, self.batches = fake_replay(fails_from), []
+
+    def __call__(self, env_id: str, seed: int, actions: np.ndarray):
+        return self.single(env_id, seed, actions)
+
+    def many(self, env_id: str, seeds: list[int], actions: list[np.ndarray]):
+        self.batches.append(len(seeds))
+        return [self.single(env_id, s, a) for s, a in zip(seeds, actions, strict=True)]
+
+
+def test_random_search_replays_its_draws_as_one_batch() -> None:
+    batched = _BatchReplay(10)
+    rnd = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, replay=batched)
+    one_by_one = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20,
+                                      replay=fake_replay(10))
+    assert batched.batches == [20] and rnd.sim_calls == 20
+    assert [e.intervention.key for e in rnd.found] == [e.intervention.key for e in one_by_one.found]
+    assert rnd.outcomes == one_by_one.outcomes
+
+
 def test_bisection_finds_the_boundary_with_a_verified_bracket() -> None:
     unit = wst.applicable_units(REF, "open-lift", task="PickCube-v1", split="test")[0]
     iv = wst.Intervention(unit, wst.get_operator("open-lift"), {"open_steps": 50})
@@ -160,6 +184,17 @@ def test_corpus_round_trip_dedup_and_clear_errors(tmp_path: Path) -> None:
     path.write_text(json.dumps({"format": corpus.FORMAT, "env_id": "x"}))
     with pytest.raises(AuditError, match="missing fields"):
         corpus.load(tmp_path)
+
+
+def test_counterexamples_record_their_physics_and_merge_only_into_a_set_of_the_same(tmp_path: Path) -> None:
+    cx = _counterexample()
+    assert cx.sim_backend == REF.sim_backend == "cpu"
+    older = {k: v for k, v in cx.to_json().items() if k != "sim_backend"}  # written before the field existed
+    assert corpus.Counterexample.from_json(older).sim_backend == "cpu"
+    corpus.save(corpus.Counterexample(**{**cx.to_json(), "sim_backend": "gpu"}), tmp_path / "gpu")
+    with pytest.raises(AuditError, match=r"verified on gpu physics, but .* labelled on cpu physics"):
+        corpus.merge(tmp_path / "gpu", REF.path, out=tmp_path / "merged", replay=fake_replay(10))
+    assert not (tmp_path / "merged").exists()
 
 
 def _write_many(root: str, start: int, count: int) -> None:

@@ -184,6 +184,11 @@ class AuditSet:
     def env_ids(self) -> list[str]:
         return list(self.manifest["files"])
 
+    @property
+    def sim_backend(self) -> str:
+        """The physics backend the labels came from (`cpu` or `gpu`); replays of this set use the same one."""
+        return str(self.manifest.get("build", {}).get("sim_backend", "cpu"))
+
     def select(self, split: str | None = None, task: str | None = None,
                family: str | None = None) -> list[ContrastUnit]:
         """Units filtered by split, task (env id) and negative family."""

@@ -21,6 +21,11 @@ def _positive_int(text: str) -> int:
     return value
 
 
+def _num_envs_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--num-envs", type=_positive_int, default=None,
+                   help="parallel envs per simulator on the gpu backend (default 128); the cpu backend runs one")
+
+
 def _executor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--executor", default="local", choices=("local", "ray"),
                    help="local process pool (default) or Ray (a local instance of --workers CPUs, or --ray-address)")
@@ -47,6 +52,7 @@ def _parser() -> argparse.ArgumentParser:
                    help="physics backend (default cpu, the reference set's; auto uses the GPU where present)")
     b.add_argument("--out", default="audit-set", help="output directory (default: ./audit-set)")
     _executor_args(b)
+    _num_envs_arg(b)
 
     s = sub.add_parser("show", help="print an audit set's Table II counts")
     s.add_argument("set", nargs="?", default=str(REFERENCE_SET), help="audit set dir (default: the shipped one)")
@@ -57,6 +63,7 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--workers", type=_positive_int, default=1)
     v.add_argument("--json", action="store_true")
     _executor_args(v)
+    _num_envs_arg(v)
 
     a = sub.add_parser("audit", help="score an audit set with a model; print the Table I row and per-family pFPR")
     a.add_argument("--world-model", required=True, metavar="SPEC",
@@ -208,7 +215,7 @@ def _replay_counterexample(path: str) -> int:
     from worldmodel_audit.search import simulator_replay
 
     cx = corpus.read(path)
-    replay = simulator_replay()
+    replay = simulator_replay(cx.sim_backend)
     for name, actions in (("valid branch a+", cx.valid_actions_array()), (f"{cx.operator} {cx.params}",
                                                                           cx.actions_array())):
         rollout = replay(cx.env_id, cx.seed, actions)
@@ -225,7 +232,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         from worldmodel_audit import corpus
 
         cx = corpus.read(args.set)
-        env_id, seed, backend = cx.env_id, cx.seed, "cpu"
+        env_id, seed, backend = cx.env_id, cx.seed, cx.sim_backend
         branches = [("valid", cx.valid_actions_array()), (f"{cx.operator} {render.params_text(cx.params)}",
                                                           cx.actions_array())]
     else:
@@ -236,7 +243,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         if unit is None:
             raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")
         env_id, seed = unit.env_id, unit.seed
-        backend = aset.manifest.get("build", {}).get("sim_backend", "cpu")
+        backend = aset.sim_backend
         branches = render.branch_choices(unit, args.branch)
     out = render.render_to(args.out, env_id, seed, branches, backend, args.width, args.stride, args.fps)
     print(f"rendered {len(branches)} branch(es) of {env_id} seed {seed} to {out}")
@@ -262,7 +269,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if not picked:
         raise AuditError(f"unit {unit.unit_id} has no branch {args.branch!r}; "
                          f"branches: positive, {', '.join(b.operator for b in unit.negatives)}")
-    with Simulator(get_task(unit.env_id), sim_backend=aset.manifest["build"].get("sim_backend", "cpu")) as sim:
+    with Simulator(get_task(unit.env_id), sim_backend=aset.sim_backend) as sim:
         for b in picked:
             _print_rollout(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip(),
                            sim.replay(b.seed, b.actions), b.success)
@@ -314,7 +321,7 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
 
     cx = corpus.read(args.counterexample)
     iv = corpus.intervention(cx)
-    boundary = search.bisect_boundary(iv, search.simulator_replay())
+    boundary = search.bisect_boundary(iv, search.simulator_replay(cx.sim_backend))
     for point, ok in boundary.replays:
         print(f"  replay {point}: {'success' if ok else 'failure'}")
     print(f"{cx.unit_id} {cx.operator}: minimal failing λ on the ray to {cx.params} is {boundary.minimal}; "
@@ -352,7 +359,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
     config = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases_per_task, first_seed=args.first_seed,
                          random_failures_per_task=args.random_failures_per_task,
                          sim_backend=resolve_sim_backend(args.sim_backend))
-    builder = Builder(config, args.out, workers=args.workers, executor=args.executor, address=args.ray_address)
+    builder = Builder(config, args.out, workers=args.workers, executor=args.executor, address=args.ray_address,
+                      num_envs=args.num_envs)
     try:
         out = builder.run()
     except KeyboardInterrupt:
@@ -383,14 +391,17 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
     aset = load(args.set)
     start = time.perf_counter()
-    result = verify(aset, workers=args.workers, executor=args.executor, address=args.ray_address)
-    report = {"path": str(aset.path), "branches": result.total, "label_agreement": result.label_agreement,
+    result = verify(aset, workers=args.workers, executor=args.executor, address=args.ray_address,
+                    num_envs=args.num_envs)
+    report = {"path": str(aset.path), "sim_backend": aset.sim_backend, "branches": result.total,
+              "label_agreement": result.label_agreement,
               "data_agreement": result.data_agreement, "disagreements": result.disagreements,
               "seconds": round(time.perf_counter() - start, 1)}
     if args.json:
         print(json.dumps(report, indent=1))
     else:
-        print(f"{result.total} branches replayed in {report['seconds']} s: labels agree {result.label_agreement:.1%}, "
+        print(f"{result.total} branches replayed on {aset.sim_backend} physics in {report['seconds']} s: "
+              f"labels agree {result.label_agreement:.1%}, "
               f"trajectories bitwise equal {result.data_agreement:.1%}")
         for d in result.disagreements[:20]:
             print(f"  disagrees: {d}")

@@ -50,6 +50,7 @@ class Counterexample:
     model: dict[str, str]  # spec, content_hash
     audit_set: dict[str, str]  # path, content_hash
     versions: dict[str, str]
+    sim_backend: str = "cpu"  # the physics its verdict came from; it is replayed on the same
     found_by: str = "hypothesis"
     found_at: str = ""
     format: str = FORMAT
@@ -112,7 +113,7 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
         final_predicates={k: bool(v[-1]) for k, v in ev.rollout.predicates.items()},
         model={"spec": model.spec, "content_hash": model.content_hash},
         audit_set={"path": str(aset.path), "content_hash": aset.content_hash}, versions=versions,
-        found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
 
 
 def save(cx: Counterexample, corpus: str | os.PathLike = DEFAULT_CORPUS) -> tuple[Path, bool]:
@@ -231,8 +232,12 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     from worldmodel_audit.summary import summarize
 
     aset = fmt.load(set_path)
-    replay = replay or simulator_replay(str(aset.manifest.get("build", {}).get("sim_backend", "cpu")))
+    replay = replay or simulator_replay(aset.sim_backend)
     cxs = [cx for cx in distinct(load(corpus_dir)) if cx.env_id in aset.env_ids]
+    other = sorted({cx.sim_backend for cx in cxs} - {aset.sim_backend})
+    if other:
+        raise AuditError(f"{corpus_dir} holds counterexamples verified on {', '.join(other)} physics, but "
+                         f"{aset.path} was labelled on {aset.sim_backend} physics; merge each into a set of its own")
     known = {(b.env_id, b.seed, b.operator, tuple(sorted(b.params.items()))) for b in aset.branches
              if b.split == FOUND_SPLIT}
     cxs = [cx for cx in cxs if (cx.env_id, cx.seed, cx.operator, tuple(sorted(cx.params.items()))) not in known]

@@ -233,7 +233,7 @@ def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render
     failures = result.failures()
     status = ('<p class="pass" id="status">PASS: every bound holds</p>' if not failures else
               '<p class="fail" id="status">FAIL: ' + _esc("; ".join(failures)) + "</p>")
-    backend = str(result.aset.manifest.get("build", {}).get("sim_backend", "cpu"))
+    backend = result.aset.sim_backend
     rows = worst_units(result, worst)
     n_neg = sum(len(u.negatives) for u in result.units)
     return f"""<!DOCTYPE html>

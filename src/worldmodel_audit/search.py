@@ -37,15 +37,29 @@ BUDGET_SPENT = "simulator budget spent"
 Replay = Callable[[str, int, np.ndarray], Rollout]
 
 
-def simulator_replay(backend: str = "cpu") -> Replay:
-    """Replay through this process's one env per task (created on first use)."""
+class SimulatorReplay:
+    """Replays through this process's simulators: single calls on a one-env simulator, `many` in batches of
+    `num_envs` (on the GPU backend; the CPU backend always runs one env)."""
 
-    def replay(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
+    def __init__(self, backend: str = "cpu", num_envs: int | None = None):
+        from worldmodel_audit.build import batch_size
+
+        self.backend, self.num_envs = backend, batch_size(backend, num_envs)
+
+    def __call__(self, env_id: str, seed: int, actions: np.ndarray) -> Rollout:
         from worldmodel_audit.build import simulator_for
 
-        return simulator_for(env_id, backend).replay(seed, actions)
+        return simulator_for(env_id, self.backend).replay(seed, actions)
 
-    return replay
+    def many(self, env_id: str, seeds: list[int], actions: list[np.ndarray]) -> list[Rollout]:
+        from worldmodel_audit.build import simulator_for
+
+        return simulator_for(env_id, self.backend, self.num_envs).replay_many(seeds, actions)
+
+
+def simulator_replay(backend: str = "cpu", num_envs: int | None = None) -> Replay:
+    """Replay through this process's one env per task (created on first use)."""
+    return SimulatorReplay(backend, num_envs)
 
 
 def violation(score_invalid: float, score_valid: float, threshold: float | None, mode: str) -> float:
@@ -109,10 +123,29 @@ class Evaluator:
         return self._memo.get(iv.key)
 
     def evaluate(self, iv: Intervention) -> Evaluation:
-        if (hit := self._memo.get(iv.key)) is not None:
-            return hit
+        return self.evaluate_many([iv])[0]
+
+    def evaluate_many(self, ivs: list[Intervention]) -> list[Evaluation]:
+        """Evaluate interventions, replaying the uncached ones of each task as one batch where the replay has
+        a `many` method (the simulator's parallel envs), one by one otherwise."""
+        new: dict[Any, Intervention] = {}
+        for iv in ivs:
+            if iv.key not in self._memo:
+                new.setdefault(iv.key, iv)
+        for env_id in dict.fromkeys(iv.unit.env_id for iv in new.values()):
+            group = [iv for iv in new.values() if iv.unit.env_id == env_id]
+            for iv, rollout in zip(group, self._replay_group(env_id, group), strict=True):
+                self._record(iv, rollout)
+        return [self._memo[iv.key] for iv in ivs]
+
+    def _replay_group(self, env_id: str, group: list[Intervention]) -> list[Rollout]:
+        many = getattr(self.replay, "many", None)
+        if many is not None and len(group) > 1:
+            return many(env_id, [iv.unit.seed for iv in group], [iv.actions for iv in group])
+        return [self.replay(env_id, iv.unit.seed, iv.actions) for iv in group]
+
+    def _record(self, iv: Intervention, rollout: Rollout) -> None:
         unit, pos = iv.unit, iv.unit.positive
-        rollout = self.replay(unit.env_id, unit.seed, iv.actions)
         self.calls += 1
         same = rollout.init_state_sha256 == pos.meta["init_state_sha256"] and bool(
             np.array_equal(rollout.goal, pos.goal))
@@ -121,7 +154,6 @@ class Evaluator:
         ev = Evaluation(iv, rollout, same, float(q_valid), float(q_invalid), self.threshold, self.mode)
         self._memo[iv.key] = ev
         self.outcomes[ev.outcome] += 1
-        return ev
 
 
 def evaluate(model: LoadedModel, iv: Intervention, mode: str = "planner", threshold: float | None = None,
@@ -178,7 +210,7 @@ def search(model: LoadedModel, aset: AuditSet, operator: str | Operator, *, task
     from hypothesis import event, given, target
 
     op = get_operator(operator) if isinstance(operator, str) else operator
-    ev_of = Evaluator(model, replay or simulator_replay(_backend(aset)), mode, threshold)
+    ev_of = Evaluator(model, replay or simulator_replay(aset.sim_backend), mode, threshold)
     limit = budget + ((budget if shrink_budget is None else shrink_budget) if fail_fast else 0)
     found: dict[Any, Evaluation] = {}
     bar = tqdm(total=limit, desc=f"search {task or ''} {op.name}".replace("  ", " "), unit="replay",
@@ -217,23 +249,23 @@ def search(model: LoadedModel, aset: AuditSet, operator: str | Operator, *, task
 def random_search(model: LoadedModel, aset: AuditSet, operator: str | Operator, *, task: str | None = None,
                   split: str = "test", budget: int = 40, mode: str = "planner", threshold: float | None = None,
                   seed: int = 0, replay: Replay | None = None) -> SearchResult:
-    """The baseline: uniform units and uniform λ on the grid (λ = 0 redrawn), `budget` simulator calls."""
+    """The baseline: uniform units and uniform λ on the grid (λ = 0 redrawn), `budget` distinct simulator calls,
+    drawn first and then replayed as one batch per task."""
     op = get_operator(operator) if isinstance(operator, str) else operator
-    ev_of = Evaluator(model, replay or simulator_replay(_backend(aset)), mode, threshold)
+    ev_of = Evaluator(model, replay or simulator_replay(aset.sim_backend), mode, threshold)
     units = applicable_units(aset, op, task, split)
     if not units:
         raise AuditError(f"operator {op.name} applies to no {split} unit of {aset.path}")
     rng = np.random.default_rng(seed)
-    found: dict[Any, Evaluation] = {}
+    draws: dict[Any, Intervention] = {}
     for _ in range(budget * 20):
-        if ev_of.calls >= budget:
+        if len(draws) >= budget:
             break
         params = {p.name: int(rng.integers(p.low, p.high + 1)) for p in op.params}
-        if not any(params.values()):
-            continue
-        ev = ev_of.evaluate(Intervention(units[int(rng.integers(len(units)))], op, params))
-        if ev.false_success:
-            found.setdefault(ev.intervention.key, ev)
+        if any(params.values()):
+            iv = Intervention(units[int(rng.integers(len(units)))], op, params)
+            draws.setdefault(iv.key, iv)
+    found = {ev.intervention.key: ev for ev in ev_of.evaluate_many(list(draws.values())) if ev.false_success}
     return SearchResult(op.name, task, "random", budget, ev_of.calls, dict(ev_of.outcomes), list(found.values()))
 
 
@@ -272,10 +304,6 @@ def run_job(job: SearchJob) -> dict[str, Any]:
     return {"env_id": job.env_id, "operator": job.operator, "sim_calls": res.sim_calls, "vacuous": res.vacuous,
             "outcomes": res.outcomes, "described": [describe(e) for e in res.found],
             "counterexamples": [corpus.from_evaluation(e, model, aset).to_json() for e in res.found]}
-
-
-def _backend(aset: AuditSet) -> str:
-    return str(aset.manifest.get("build", {}).get("sim_backend", "cpu"))
 
 
 # ---- the simulator boundary along λ's ray ------------------------------------------------------

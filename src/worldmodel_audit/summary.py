@@ -42,7 +42,7 @@ def summary_json(aset: AuditSet) -> dict[str, Any]:
     counts = summarize([b.meta for b in aset.branches], aset.manifest.get("excluded", []))
     counts.pop("excluded")
     return {"path": str(aset.path), "content_hash": aset.content_hash, **counts,
-            "sim_backend": aset.manifest.get("build", {}).get("sim_backend", "unknown")}
+            "sim_backend": aset.sim_backend}
 
 
 def _short(env_id: str) -> str:
