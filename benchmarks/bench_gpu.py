@@ -12,14 +12,26 @@ from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import sys
 import tempfile
 import time
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
+from typing import Any, TypeVar
 
 from worldmodel_audit.audit_set import load
 from worldmodel_audit.build import BuildConfig, Builder
 from worldmodel_audit.verify import verify
+
+T = TypeVar("T")
+
+
+def in_fresh_process(fn: Callable[..., T], *args: Any) -> T:
+    """Run fn(*args) in a new spawned process: SAPIEN enables GPU PhysX only before any other PhysX use."""
+    with ProcessPoolExecutor(1, mp_context=mp.get_context("spawn")) as pool:
+        return pool.submit(fn, *args).result()
 
 
 def build(config: BuildConfig, out: Path, num_envs: int | None) -> dict:
@@ -56,15 +68,16 @@ def main() -> int:
     rows: dict = {"device": torch.cuda.get_device_name(0), "bases_per_task": args.bases, "tasks": args.tasks}
     with tempfile.TemporaryDirectory() as tmp:
         cpu = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases)
-        rows["cpu"] = build(cpu, Path(tmp) / "cpu", None)
+        rows["cpu"] = in_fresh_process(build, cpu, Path(tmp) / "cpu", None)
         print(f"cpu, 1 env: {rows['cpu']['steps_per_s']:.0f} steps/s", flush=True)
         gpu = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases, sim_backend="gpu")
         rows["gpu"] = []
         for n in args.num_envs:
             out = Path(tmp) / f"gpu{n}"
-            row = build(gpu, out, n)
+            row = in_fresh_process(build, gpu, out, n)
             row["ratio_vs_cpu"] = round(row["steps_per_s"] / rows["cpu"]["steps_per_s"], 2)
-            row["verify"] = check_verify(out, args.num_envs[0] if n != args.num_envs[0] else args.num_envs[-1])
+            row["verify"] = in_fresh_process(check_verify, out, args.num_envs[0] if n != args.num_envs[0]
+                                             else args.num_envs[-1])
             row["same_hash_as_first_gpu_build"] = row["content_hash"] == (rows["gpu"] or [row])[0]["content_hash"]
             rows["gpu"].append(row)
             print(f"gpu, {n} envs: {row['steps_per_s']:.0f} steps/s = {row['ratio_vs_cpu']:.1f}x cpu; verified "
