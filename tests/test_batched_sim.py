@@ -75,8 +75,11 @@ TOY = Task(env_id="Toy-v1", bodies={"cube": "cube", "goal": "goal_site"}, goal_b
 
 
 def toy_simulator(num_envs: int) -> Simulator:
+    """num_envs = 1: the CPU path (one env, full resets); more: what Simulator(TOY, "gpu", num_envs) would hold."""
     sim = Simulator(TOY)
-    sim.num_envs, sim._env = num_envs, ToyVecEnv(num_envs)  # what Simulator(..., "gpu", num_envs) would hold
+    sim.num_envs, sim._env = num_envs, ToyVecEnv(num_envs)
+    if num_envs > 1:
+        sim.sim_backend = "gpu"
     return sim
 
 

@@ -225,19 +225,20 @@ class Simulator:
         A plain reset keeps PhysX's contact caches (and joint drive targets) from the previous episode, so the
         same actions from the same seed diverge at the first contact depending on what ran before. Rebuilding
         the scene (`reconfigure`) makes every rollout independent of history; `RESET_OPTIONS` is recorded in
-        each episode's `reset_kwargs` so ManiSkill's replay tool resets the same way.
+        each episode's `reset_kwargs` so ManiSkill's replay tool resets the same way. (GPU: see `_start`.)
         """
         return self._start([seed])[0]
 
     def _start(self, seeds: Sequence[int]) -> list[ResetState]:
         """Put env i in the state of reset(seed=seeds[i]); envs past len(seeds) repeat the last seed.
 
-        One env: a reconfiguring reset, as `reset` describes. Several (GPU): a partial reset per env with its own
-        seed, so an env's start depends on its seed only, not on which seeds share the batch.
+        CPU: a reconfiguring reset of its one env, as `reset` describes. GPU: a partial reset per env with its own
+        seed (rebuilding the GPU scene would cost far more than the replay), so an env's start depends on its
+        seed only, not on which seeds share the batch.
         """
         env = self.env
         padded = [int(s) for s in seeds] + [int(seeds[-1])] * (self.num_envs - len(seeds))
-        if self.num_envs == 1:
+        if self.sim_backend == "cpu":
             obs, _ = env.reset(seed=padded[0], options=dict(RESET_OPTIONS))
         else:
             import torch
