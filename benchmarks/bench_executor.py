@@ -13,8 +13,8 @@ import argparse
 import tempfile
 from pathlib import Path
 
-from worldmodel_audit.audit_set import load
-from worldmodel_audit.build import BuildConfig, Builder
+from worldmodel_audit.dataset.build import BuildConfig, Builder
+from worldmodel_audit.dataset.format import load
 
 
 def run(config: BuildConfig, out: Path, executor: str, workers: int) -> tuple[float, str]:

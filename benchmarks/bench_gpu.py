@@ -21,9 +21,9 @@ from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 from typing import Any, TypeVar
 
-from worldmodel_audit.audit_set import load
-from worldmodel_audit.build import BuildConfig, Builder
-from worldmodel_audit.verify import verify
+from worldmodel_audit.dataset.build import BuildConfig, Builder
+from worldmodel_audit.dataset.format import load
+from worldmodel_audit.dataset.verify import verify
 
 T = TypeVar("T")
 

@@ -19,10 +19,11 @@ from pathlib import Path
 
 import torch
 
-from worldmodel_audit.audit_set import REFERENCE_SET, load
+from worldmodel_audit.dataset.format import REFERENCE_SET, load
 from worldmodel_audit.models import checkpoint
 from worldmodel_audit.models.mlp import MLPScorer
-from worldmodel_audit.scoring import LoadedModel, score_branches
+from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.models.scoring import score_branches
 
 DIMS = {"PickCube-v1": 42, "StackCube-v1": 48, "PushCube-v1": 35}
 

@@ -14,8 +14,9 @@ import json
 import time
 from pathlib import Path
 
-from worldmodel_audit import audit_set, search
-from worldmodel_audit.scoring import load_model
+from worldmodel_audit import search
+from worldmodel_audit.dataset import format as audit_set
+from worldmodel_audit.models.spec import load_model
 
 CASES = (("PickCube-v1", "open-lift"), ("PickCube-v1", "grasp-offset"), ("PickCube-v1", "goal-shift"),
          ("StackCube-v1", "no-release-stack"), ("StackCube-v1", "place-offset"),
@@ -29,15 +30,15 @@ def grid_steps(params: dict[str, int]) -> int:
 
 def run_case(model, aset, env_id: str, op: str, budget: int, seed: int) -> dict:
     t0 = time.perf_counter()
-    hyp = search.search(model, aset, op, task=env_id, budget=budget, fail_fast=False, seed=seed)
+    hyp = search.search(model, aset, search.SearchConfig(op, task=env_id, budget=budget, fail_fast=False, seed=seed))
     t1 = time.perf_counter()
-    rnd = search.random_search(model, aset, op, task=env_id, budget=budget, seed=seed)
+    rnd = search.random_search(model, aset, search.SearchConfig(op, task=env_id, budget=budget, seed=seed))
     t2 = time.perf_counter()
     row = {"task": env_id, "operator": op, "budget": budget, "hypothesis_found": len(hyp.found),
            "random_found": len(rnd.found), "hypothesis_calls": hyp.sim_calls, "random_calls": rnd.sim_calls,
            "hypothesis_vacuous": hyp.vacuous, "random_vacuous": rnd.vacuous,
            "hypothesis_s": round(t1 - t0, 1), "random_s": round(t2 - t1, 1)}
-    shrunk = search.search(model, aset, op, task=env_id, budget=budget, seed=seed).shrunk
+    shrunk = search.search(model, aset, search.SearchConfig(op, task=env_id, budget=budget, seed=seed)).shrunk
     if shrunk is not None:
         boundary = search.bisect_boundary(shrunk.intervention, search.simulator_replay())
         row |= {"shrunk": shrunk.intervention.params, "boundary": boundary.minimal,

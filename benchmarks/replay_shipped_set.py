@@ -16,7 +16,7 @@ from pathlib import Path
 
 import h5py
 
-from worldmodel_audit.audit_set import REFERENCE_SET
+from worldmodel_audit.dataset.format import REFERENCE_SET
 
 
 def main() -> None:

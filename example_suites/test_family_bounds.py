@@ -2,8 +2,8 @@
 
 import pytest
 
-from worldmodel_audit.assertions import assert_pfpr_at_most
-from worldmodel_audit.operators import FAMILIES
+from worldmodel_audit.evaluation.assertions import assert_pfpr_at_most
+from worldmodel_audit.interventions import FAMILIES
 
 # Tighter where a false success is most costly on the robot (the object falls or is carried away).
 BOUNDS = {family: 0.10 for family in FAMILIES} | {"release_support": 0.05, "grasp_timing": 0.05}

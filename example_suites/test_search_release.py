@@ -11,7 +11,7 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from worldmodel_audit import search
-from worldmodel_audit import strategies as wst
+from worldmodel_audit.search import strategies as wst
 
 
 @settings(max_examples=6, deadline=None, database=None, suppress_health_check=[HealthCheck.too_slow])

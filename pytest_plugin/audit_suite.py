@@ -6,7 +6,7 @@ the complete score set, so `-k`, `-x` and xdist scheduling never change them.
 
 from __future__ import annotations
 
-from worldmodel_audit.assertions import (
+from worldmodel_audit.evaluation.assertions import (
     assert_gap_nonnegative,
     assert_invalid_selection_at_most,
     assert_pfpr_at_most,

@@ -84,17 +84,17 @@ class AuditConfig:
         return cfg
 
     def bounds(self) -> Any:
-        from worldmodel_audit.audit import Bounds
+        from worldmodel_audit.evaluation.audit import Bounds
 
         return Bounds(self.max_pfpr, self.min_valid_ret, self.max_invalid_selection)
 
     def set_path(self) -> Path:
-        from worldmodel_audit.audit_set import REFERENCE_SET
+        from worldmodel_audit.dataset.format import REFERENCE_SET
 
         return Path(self.audit_set) if self.audit_set else REFERENCE_SET
 
     def cache_path(self) -> Path:
-        from worldmodel_audit.scoring import default_cache_dir
+        from worldmodel_audit.models.scoring import default_cache_dir
 
         return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
 
@@ -123,7 +123,7 @@ class _Session:
 
     def audit_set(self) -> Any:
         if self._set is None:
-            from worldmodel_audit.audit_set import load
+            from worldmodel_audit.dataset.format import load
 
             # Content hash checked; trajectories are read lazily (`wmaudit verify` checks every data hash).
             self._set = _user_error(load, self.cfg.set_path(), False)
@@ -133,8 +133,9 @@ class _Session:
         if self._error is not None:
             pytest.fail(self._error, pytrace=False)
         if self._result is None:
-            from worldmodel_audit import audit
-            from worldmodel_audit.scoring import load_model, score_audit_set
+            from worldmodel_audit.evaluation import audit
+            from worldmodel_audit.models.scoring import score_audit_set
+            from worldmodel_audit.models.spec import load_model
 
             if not self.cfg.world_model:
                 pytest.fail("this test needs a model: run pytest with --world-model=SPEC", pytrace=False)
@@ -181,7 +182,7 @@ def pytest_configure(config: pytest.Config) -> None:
     if cfg.world_model and cfg.search:
         config.args += [str(REGRESSION_SUITE)] * cfg.has_corpus() + [str(SEARCH_SUITE)]
     if cfg.world_model:
-        from worldmodel_audit.operators import FAMILIES
+        from worldmodel_audit.interventions import FAMILIES
 
         for name in (*FAMILIES, *_TASK_MARKS):
             config.addinivalue_line("markers", f"{name}: audit units of this task or family")
@@ -218,7 +219,7 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
 
 
 def _parametrize_search(metafunc: pytest.Metafunc) -> None:
-    from worldmodel_audit.operators import get_operator
+    from worldmodel_audit.interventions import get_operator
     from worldmodel_audit.tasks import get_task
 
     aset = _session(metafunc.config).audit_set()
@@ -230,7 +231,7 @@ def _parametrize_search(metafunc: pytest.Metafunc) -> None:
 
 
 def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:
-    from worldmodel_audit import corpus
+    from worldmodel_audit.search import corpus
 
     cfg = _session(metafunc.config).cfg
     try:
@@ -257,19 +258,19 @@ def audit_config(pytestconfig: pytest.Config) -> AuditConfig:
 
 @pytest.fixture(scope="session")
 def audit_set(pytestconfig: pytest.Config) -> Any:
-    """The loaded, validated audit set (`worldmodel_audit.audit_set.AuditSet`)."""
+    """The loaded, validated audit set (`worldmodel_audit.dataset.format.AuditSet`)."""
     return _session(pytestconfig).audit_set()
 
 
 @pytest.fixture(scope="session")
 def audit_result(pytestconfig: pytest.Config) -> Any:
-    """The complete audit (`worldmodel_audit.audit.AuditResult`): every branch scored, metrics on the split."""
+    """The complete audit (`worldmodel_audit.evaluation.audit.AuditResult`): every branch scored, metrics on the split."""
     return _session(pytestconfig).result()
 
 
 @pytest.fixture(scope="session")
 def world_model(audit_result: Any) -> Any:
-    """The loaded model (`worldmodel_audit.scoring.LoadedModel`; `.model.score(batch)`)."""
+    """The loaded model (`worldmodel_audit.models.scoring.LoadedModel`; `.model.score(batch)`)."""
     return audit_result.model
 
 
@@ -313,7 +314,7 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     cfg = _session(config).cfg
     if not cfg.world_model or _is_worker(config):
         return
-    from worldmodel_audit.audit import table_row
+    from worldmodel_audit.evaluation.audit import table_row
 
     result, error = _final_result(config)
     terminalreporter.section("worldmodel-audit")
@@ -340,11 +341,12 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
     if result is None:
         return
     if cfg.report:
-        from worldmodel_audit.audit import report_json
-        from worldmodel_audit.summary import write_json
+        from worldmodel_audit.evaluation.audit import report_json
+        from worldmodel_audit.fileio import write_json
 
         write_json(cfg.report, report_json(result))
     if cfg.html:
-        from worldmodel_audit import corpus, report
+        from worldmodel_audit.present import report
+        from worldmodel_audit.search import corpus
 
         report.write_html(result, cfg.html, corpus.distinct(corpus.load(cfg.corpus_path())))

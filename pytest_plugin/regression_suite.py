@@ -6,7 +6,8 @@ import pytest
 
 
 def test_counterexample(audit_counterexample, audit_result, audit_config) -> None:
-    from worldmodel_audit import corpus, search
+    from worldmodel_audit import search
+    from worldmodel_audit.search import corpus
 
     cx = audit_counterexample
     threshold = audit_result.metrics["threshold"]

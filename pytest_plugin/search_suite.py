@@ -14,13 +14,14 @@ from pytest_plugin.plugin import SEARCH_STATS
 
 
 def test_search(audit_search_case, audit_result, audit_config, record_property) -> None:
-    from worldmodel_audit import corpus, search
+    from worldmodel_audit import search
+    from worldmodel_audit.search import corpus
 
     env_id, operator = audit_search_case
-    res = search.search(audit_result.model, audit_result.aset, operator, task=env_id, split=audit_config.split,
-                        budget=audit_config.search_budget, mode=audit_config.search_mode,
-                        threshold=audit_result.metrics["threshold"],
-                        seed=zlib.crc32(f"{env_id}/{operator}".encode()))
+    config = search.SearchConfig(operator, task=env_id, split=audit_config.split, budget=audit_config.search_budget,
+                                 mode=audit_config.search_mode, threshold=audit_result.metrics["threshold"],
+                                 seed=zlib.crc32(f"{env_id}/{operator}".encode()))
+    res = search.search(audit_result.model, audit_result.aset, config)
     saved = [corpus.save(corpus.from_evaluation(ev, audit_result.model, audit_result.aset),
                          audit_config.corpus_path())[0] for ev in res.found]
     record_property(SEARCH_STATS, {"case": f"{env_id}-{operator}", "sim_calls": res.sim_calls,

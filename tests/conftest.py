@@ -10,8 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit.rollout import Rollout
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.sim.rollout import Rollout
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -64,7 +64,7 @@ def wmaudit(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProce
 
 def simulator_available() -> bool:
     try:
-        from worldmodel_audit.sim import _maniskill
+        from worldmodel_audit.sim.simulator import _maniskill
 
         _maniskill()
     except Exception:

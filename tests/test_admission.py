@@ -5,8 +5,8 @@ from __future__ import annotations
 import pytest
 from conftest import make_rollout
 
-from worldmodel_audit import admission as adm
-from worldmodel_audit.admission import Candidate
+from worldmodel_audit.dataset import admission as adm
+from worldmodel_audit.dataset.admission import Candidate
 
 
 def cand(rollout, op: str = "op") -> Candidate:
@@ -84,9 +84,9 @@ class _ScriptedSim:
 def test_operator_whose_phase_the_plan_lacks_is_b_not_applicable() -> None:
     import numpy as np
 
-    from worldmodel_audit.build import run_unit
-    from worldmodel_audit.plan import Plan
+    from worldmodel_audit.dataset.build import run_unit
     from worldmodel_audit.tasks import get_task
+    from worldmodel_audit.tasks.plan import Plan
 
     actions = np.full((50, 4), 0.25, np.float32)  # replaying the plan succeeds, any other actions fail
     plan = Plan.from_labels(actions, ["approach"] * 50)  # the expert never reached the grasp
@@ -100,8 +100,8 @@ def test_operator_whose_phase_the_plan_lacks_is_b_not_applicable() -> None:
 def test_random_candidate_that_succeeds_is_b_random_success(tmp_path) -> None:
     import numpy as np
 
-    from worldmodel_audit import build
-    from worldmodel_audit.plan import Plan
+    from worldmodel_audit.dataset import build
+    from worldmodel_audit.tasks.plan import Plan
 
     sim = _ScriptedSim(Plan.from_labels(np.zeros((50, 4), np.float32), ["approach"] * 50), succeed=True)
     build._SIMULATORS[("PushCube-v1", "cpu", 1)] = sim

@@ -7,8 +7,8 @@ from pathlib import Path
 
 from conftest import wmaudit
 
-from worldmodel_audit import audit
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.evaluation import audit
 
 TOYS = Path(__file__).with_name("toy_models.py")
 

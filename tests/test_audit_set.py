@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from conftest import synthetic_set
 
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.errors import AuditSetError
 
 
@@ -136,7 +136,7 @@ def test_lazy_load_reads_the_rest_on_first_use(fake_set: Path) -> None:
     lazy, full = fmt.load(fake_set, verify=False), fmt.load(fake_set)
     a, b = lazy.units["Fake-v1-seed0002"].negatives[1], full.units["Fake-v1-seed0002"].negatives[1]
     assert set(a.loaded) == {"actions", "obs"}
-    assert fmt.data_sha256(a.arrays) == fmt.data_sha256(b.arrays) == a.meta["data_sha256"]
+    assert fmt.data_sha256(a.arrays) == fmt.data_sha256(b.arrays) == a.data_sha256
     np.testing.assert_array_equal(a.predicates["is_grasped"], b.predicates["is_grasped"])
 
 

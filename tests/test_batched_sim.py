@@ -13,9 +13,9 @@ import numpy as np
 import pytest
 import torch
 
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.errors import AuditError, SimulatorUnavailable
-from worldmodel_audit.sim import Simulator
+from worldmodel_audit.sim.simulator import Simulator
 from worldmodel_audit.tasks.base import Task, move_towards
 
 HORIZON = 8
@@ -136,8 +136,8 @@ def test_cpu_backend_runs_one_env() -> None:
 def test_gpu_backend_without_cuda_is_a_clear_error(tmp_path) -> None:
     from conftest import synthetic_set, wmaudit
 
-    from worldmodel_audit.build import BuildConfig, Builder
-    from worldmodel_audit.verify import verify
+    from worldmodel_audit.dataset.build import BuildConfig, Builder
+    from worldmodel_audit.dataset.verify import verify
 
     with pytest.raises(SimulatorUnavailable, match="GPU physics needs an NVIDIA GPU"):
         Simulator(TOY, sim_backend="gpu")
@@ -153,7 +153,7 @@ def test_gpu_backend_without_cuda_is_a_clear_error(tmp_path) -> None:
 
 
 def test_num_envs_is_refused_on_the_cpu_backend() -> None:
-    from worldmodel_audit.build import batch_size
+    from worldmodel_audit.sim.pool import batch_size
 
     assert batch_size("cpu") == 1
     with pytest.raises(AuditError, match="--num-envs 8: the CPU physics backend"):

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from conftest import requires_sim, wmaudit
 
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
 
 pytestmark = [requires_sim, pytest.mark.sim]
 TINY = ("--bases-per-task", "1")
@@ -55,9 +55,9 @@ def test_units_are_bit_identical_to_the_shipped_set(tiny: fmt.AuditSet) -> None:
     ref = fmt.load(fmt.REFERENCE_SET)
     for unit_id, unit in tiny.units.items():
         shipped = ref.units[unit_id]
-        assert unit.positive.meta["data_sha256"] == shipped.positive.meta["data_sha256"]
-        ours = {(b.operator, json.dumps(b.params)): b.meta["data_sha256"] for b in unit.negatives}
-        theirs = {(b.operator, json.dumps(b.params)): b.meta["data_sha256"] for b in shipped.negatives}
+        assert unit.positive.data_sha256 == shipped.positive.data_sha256
+        ours = {(b.operator, json.dumps(b.params)): b.data_sha256 for b in unit.negatives}
+        theirs = {(b.operator, json.dumps(b.params)): b.data_sha256 for b in shipped.negatives}
         assert ours == theirs
 
 
@@ -98,7 +98,7 @@ def test_a_job_group_gives_the_shards_of_single_jobs(tmp_path: Path) -> None:
     # What a GPU batch does (one simulator stage for several seeds), here on the CPU backend's one env.
     import numpy as np
 
-    from worldmodel_audit import build as b
+    from worldmodel_audit.dataset import build as b
 
     units = (b.Job("unit", "PushCube-v1", 0), b.Job("unit", "PushCube-v1", 1))
     randoms = (b.Job("random", "PushCube-v1", 0, 0), b.Job("random", "PushCube-v1", 0, 1))
@@ -113,7 +113,7 @@ def test_a_job_group_gives_the_shards_of_single_jobs(tmp_path: Path) -> None:
 
 
 def test_job_groups_keep_one_kind_and_task_per_group() -> None:
-    from worldmodel_audit.build import Job, job_groups
+    from worldmodel_audit.dataset.build import Job, job_groups
 
     jobs = [Job("unit", "A", s) for s in range(5)] + [Job("unit", "B", 0), Job("random", "B", 0)]
     assert [len(g) for g in job_groups(jobs, 2)] == [2, 2, 1, 1, 1]

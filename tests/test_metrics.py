@@ -1,4 +1,4 @@
-"""Tests for worldmodel_audit.metrics (pure numpy; sklearn only as an oracle)."""
+"""Tests for worldmodel_audit.evaluation.metrics (pure numpy; sklearn only as an oracle)."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 from sklearn.metrics import roc_auc_score, roc_curve
 
-from worldmodel_audit import metrics as M
+from worldmodel_audit.evaluation import metrics as M
 
 RNG_SEEDS = range(8)
 

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 import torch
 
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.models import losses
 from worldmodel_audit.models import train as tr
-from worldmodel_audit.scoring import load_model, score_branches
+from worldmodel_audit.models.scoring import score_branches
+from worldmodel_audit.models.spec import load_model
 
 TINY = {"steps": 3, "hidden": 16, "latent": 4, "batch_size": 8}
 
@@ -72,7 +73,7 @@ def test_checkpoint_round_trip_through_the_safe_loader(ref: fmt.AuditSet, model:
     path = tr.save(result, tmp_path / f"{model}.safetensors")
     loaded = load_model(str(path))
     branches = ref.branches[::40]
-    from worldmodel_audit.scoring import LoadedModel
+    from worldmodel_audit.models.protocol import LoadedModel
 
     direct = score_branches(LoadedModel(result.model, "direct", "x"), branches)
     np.testing.assert_array_equal(score_branches(loaded, branches), direct)

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.operators import FAMILIES, OPERATORS, Param, get_operator
-from worldmodel_audit.plan import Plan
+from worldmodel_audit.interventions import FAMILIES, Param, get_operator
+from worldmodel_audit.interventions.operators import BUILTIN_OPERATORS
 from worldmodel_audit.tasks import all_tasks
+from worldmodel_audit.tasks.plan import Plan
 
 
 def plan_for(env_id: str) -> Plan:
@@ -67,12 +68,12 @@ def test_parameters_are_validated() -> None:
 
 
 def test_all_seven_families_and_named_operators_are_covered() -> None:
-    assert {op.family for op in OPERATORS.values()} == set(FAMILIES)
+    assert {op.family for op in BUILTIN_OPERATORS} == set(FAMILIES)
     for name in ("open-lift", "no-release-stack", "wrong-direction-push", "unstable-release"):
-        assert name in OPERATORS
-    for env_id, task in all_tasks().items():
+        assert name in {op.name for op in BUILTIN_OPERATORS}
+    for task in all_tasks().values():
         for name in task.operators:
-            assert env_id in get_operator(name).tasks
+            assert get_operator(name).name == name  # every operator a task lists is registered
 
 
 def test_unknown_operator_is_a_clear_error() -> None:

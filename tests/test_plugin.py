@@ -91,7 +91,7 @@ def test_xdist_and_serial_reports_are_identical(pytester: pytest.Pytester, tmp_p
 def test_custom_suite_with_fixtures_and_helpers(pytester: pytest.Pytester) -> None:
     pytester.makepyfile(test_custom="""
         import pytest
-        from worldmodel_audit.assertions import assert_pfpr_at_most
+        from worldmodel_audit.evaluation.assertions import assert_pfpr_at_most
 
         def test_release_family_bound(audit_metrics):
             assert_pfpr_at_most(audit_metrics, 0.5, family="release_support")

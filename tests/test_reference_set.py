@@ -8,8 +8,8 @@ from collections import Counter
 import pytest
 from conftest import wmaudit
 
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit.operators import FAMILIES
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.interventions import FAMILIES
 
 
 @pytest.fixture(scope="module")
@@ -40,9 +40,9 @@ def test_units_are_paired_and_never_cross_splits(ref: fmt.AuditSet) -> None:
         for b in unit.negatives:
             assert not b.success
             assert b.split == unit.split
-            assert b.meta["init_state_sha256"] == unit.positive.meta["init_state_sha256"]
+            assert b.init_state_sha256 == unit.positive.init_state_sha256
             assert b.meta["goal"] == unit.positive.meta["goal"]
-        assert starts.setdefault(unit.positive.meta["init_state_sha256"], unit.split) == unit.split
+        assert starts.setdefault(unit.positive.init_state_sha256, unit.split) == unit.split
 
 
 def test_random_failures_are_train_only_and_failing(ref: fmt.AuditSet) -> None:

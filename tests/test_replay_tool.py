@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from conftest import requires_sim
 
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
 
 pytestmark = [requires_sim, pytest.mark.sim]
 COUNT = 16  # a prefix of the file keeps the test short; benchmarks/replay_shipped_set.py replays it all

@@ -12,9 +12,13 @@ import pytest
 import toy_models
 from conftest import requires_sim
 
-from worldmodel_audit import audit, corpus, report, search
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit.scoring import LoadedModel, score_audit_set
+from worldmodel_audit import search
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.evaluation import audit
+from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.models.scoring import score_audit_set
+from worldmodel_audit.present import report
+from worldmodel_audit.search import corpus
 
 TOYS = Path(__file__).with_name("toy_models.py")
 CHROMIUM = shutil.which("chromium")
@@ -60,10 +64,11 @@ def test_report_opens_in_a_headless_browser_with_every_figure_drawn(pytester: py
         from conftest import make_rollout
 
         unit = next(u for u in ref.select(task=env_id) if u.seed == seed)
-        return make_rollout(seed, success=False, digest=unit.positive.meta["init_state_sha256"],
+        return make_rollout(seed, success=False, digest=unit.positive.init_state_sha256,
                             goal=tuple(unit.positive.goal))
 
-    found = search.search(model, ref, "open-lift", task="PickCube-v1", budget=10, replay=fake).shrunk
+    found = search.search(model, ref, search.SearchConfig("open-lift", task="PickCube-v1", budget=10),
+                          replay=fake).shrunk
     corpus.save(corpus.from_evaluation(found, model, ref), pytester.path / "corpus")
     run = pytester.runpytest_subprocess(f"--world-model={TOYS}:planted", "-p", "no:cacheprovider", "-k", "pfpr",
                                         "--audit-corpus", "corpus", "--audit-html", "report.html")

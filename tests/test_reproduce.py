@@ -8,10 +8,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit import metrics
-from worldmodel_audit import reproduce as rp
 from worldmodel_audit.cli import main
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.evaluation import metrics
+from worldmodel_audit.evaluation import reproduce as rp
 
 
 def test_plan_covers_every_model_regime_seed_and_the_heldout_runs() -> None:

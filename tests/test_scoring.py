@@ -9,10 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint
-from worldmodel_audit.scoring import Batch, batches, load_model, score_audit_set, score_branches
+from worldmodel_audit.models.protocol import Batch
+from worldmodel_audit.models.scoring import batches, score_audit_set, score_branches
+from worldmodel_audit.models.spec import load_model
 
 TOYS = Path(__file__).with_name("toy_models.py")
 DIMS = {"PickCube-v1": 42, "StackCube-v1": 48, "PushCube-v1": 35}

@@ -13,11 +13,12 @@ import toy_models
 from conftest import make_rollout, requires_sim
 from hypothesis import find
 
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit import corpus, search
-from worldmodel_audit import strategies as wst
+from worldmodel_audit import search
+from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.scoring import LoadedModel
+from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.search import corpus
+from worldmodel_audit.search import strategies as wst
 
 REF = fmt.load(fmt.REFERENCE_SET, verify=False)
 
@@ -38,7 +39,7 @@ def fake_replay(fails_from: int, param: str = "open_steps"):
     def replay(env_id: str, seed: int, actions: np.ndarray):
         unit = next(u for u in REF.select(task=env_id) if u.seed == seed)
         changed = int(np.sum(actions[:, 3] != unit.positive.actions[:, 3]))
-        rollout = make_rollout(seed, success=changed < fails_from, digest=unit.positive.meta["init_state_sha256"],
+        rollout = make_rollout(seed, success=changed < fails_from, digest=unit.positive.init_state_sha256,
                                goal=tuple(unit.positive.goal))
         return rollout
 
@@ -82,7 +83,8 @@ def test_intervention_applies_the_operator_to_the_stored_plan() -> None:
 
 
 def test_search_finds_the_planted_blind_spot_and_shrinks_to_its_edge() -> None:
-    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, replay=fake_replay(10))
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30),
+                        replay=fake_replay(10))
     assert res.shrunk is not None and res.shrunk.false_success
     assert res.shrunk.intervention.params == {"open_steps": toy_models.PlantedGripperBlindSpot.EDGE}
     assert res.sim_calls <= 60
@@ -90,7 +92,8 @@ def test_search_finds_the_planted_blind_spot_and_shrinks_to_its_edge() -> None:
 
 
 def test_search_counts_still_successful_candidates_instead_of_assuming_them_away() -> None:
-    res = search.search(oracle(), REF, "open-lift", task="PickCube-v1", budget=25, replay=fake_replay(30))
+    res = search.search(oracle(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=25),
+                        replay=fake_replay(30))
     assert res.found == [] and res.shrunk is None
     assert res.sim_calls == 25
     assert res.vacuous > 0 and res.outcomes[search.REJECTED] > 0
@@ -98,24 +101,26 @@ def test_search_counts_still_successful_candidates_instead_of_assuming_them_away
 
 
 def test_threshold_mode_compares_with_tau() -> None:
-    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, mode="threshold",
-                        threshold=0.995, replay=fake_replay(10))
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30, mode="threshold", threshold=0.995),
+                        replay=fake_replay(10))
     assert res.found == []  # 0.99 < tau
-    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, mode="threshold",
-                        threshold=0.9, replay=fake_replay(10))
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30, mode="threshold", threshold=0.9),
+                        replay=fake_replay(10))
     assert res.shrunk is not None and res.shrunk.violation == pytest.approx(0.09)
     with pytest.raises(AuditError, match="threshold"):
         search.Evaluator(planted(), fake_replay(10), mode="threshold")
 
 
 def test_collect_mode_spends_the_budget_and_random_search_is_the_baseline() -> None:
-    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, fail_fast=False,
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=20, fail_fast=False),
                         replay=fake_replay(10))
     assert res.shrunk is None and res.sim_calls <= 20 and res.found
     assert all(e.false_success for e in res.found)
-    rnd = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, replay=fake_replay(10))
+    rnd = search.random_search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=20),
+                               replay=fake_replay(10))
     assert rnd.sim_calls == 20 and rnd.strategy == "random"
-    again = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, replay=fake_replay(10))
+    again = search.random_search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=20),
+                                 replay=fake_replay(10))
     assert [e.intervention.key for e in rnd.found] == [e.intervention.key for e in again.found]
 
 
@@ -135,8 +140,9 @@ class _BatchReplay:
 
 def test_random_search_replays_its_draws_as_one_batch() -> None:
     batched = _BatchReplay(10)
-    rnd = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20, replay=batched)
-    one_by_one = search.random_search(planted(), REF, "open-lift", task="PickCube-v1", budget=20,
+    rnd = search.random_search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=20),
+                               replay=batched)
+    one_by_one = search.random_search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=20),
                                       replay=fake_replay(10))
     assert batched.batches == [20] and rnd.sim_calls == 20
     assert [e.intervention.key for e in rnd.found] == [e.intervention.key for e in one_by_one.found]
@@ -157,7 +163,8 @@ def test_bisection_finds_the_boundary_with_a_verified_bracket() -> None:
 
 
 def _counterexample(open_steps: int = 20) -> corpus.Counterexample:
-    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=30, replay=fake_replay(10))
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30),
+                        replay=fake_replay(10))
     ev = res.shrunk
     if open_steps != ev.intervention.params["open_steps"]:
         iv = wst.Intervention(ev.intervention.unit, ev.intervention.operator, {"open_steps": open_steps})
@@ -222,7 +229,7 @@ def test_concurrent_writers_lose_and_tear_nothing(tmp_path: Path) -> None:
 @requires_sim
 @pytest.mark.sim
 def test_real_search_verifies_the_planted_counterexample_and_replays_it(tmp_path: Path) -> None:
-    res = search.search(planted(), REF, "open-lift", task="PickCube-v1", budget=12, shrink_budget=16)
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=12, shrink_budget=16))
     assert res.shrunk is not None
     ev = res.shrunk
     assert ev.verified_failure and not ev.rollout.succeeded and ev.same_start

@@ -10,9 +10,11 @@ import numpy as np
 import pytest
 from conftest import requires_sim, wmaudit
 
-from worldmodel_audit import audit, corpus
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit.scoring import load_model, score_audit_set
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.evaluation import audit
+from worldmodel_audit.models.scoring import score_audit_set
+from worldmodel_audit.models.spec import load_model
+from worldmodel_audit.search import corpus
 
 TOYS = Path(__file__).with_name("toy_models.py")
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import requires_sim
 
-from worldmodel_audit import audit_set as fmt
+from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.tasks import get_task
 
@@ -15,7 +15,7 @@ pytestmark = [requires_sim, pytest.mark.sim]
 
 @pytest.fixture(scope="module")
 def stack():
-    from worldmodel_audit.sim import Simulator
+    from worldmodel_audit.sim.simulator import Simulator
 
     with Simulator(get_task("StackCube-v1")) as sim:
         yield sim
@@ -33,7 +33,7 @@ def test_replay_is_bitwise_deterministic(stack) -> None:
 def test_replay_does_not_depend_on_the_previous_episode() -> None:
     # With a plain reset, PhysX contact caches and drive targets from the previous episode (here: its final
     # gripper command) made this seed's rollout diverge at the first contact.
-    from worldmodel_audit.sim import Simulator
+    from worldmodel_audit.sim.simulator import Simulator
 
     with Simulator(get_task("PushCube-v1")) as push:
         plan = push.run_expert(40)
@@ -56,7 +56,7 @@ def test_expert_succeeds_and_records_phases_and_predicates(stack) -> None:
 
 
 def test_no_release_fails_while_grasped(stack) -> None:
-    from worldmodel_audit.operators import get_operator
+    from worldmodel_audit.interventions import get_operator
 
     plan = stack.run_expert(5)
     r = stack.replay(5, get_operator("no-release-stack").apply(plan, {"closed_steps": 50}))
@@ -69,7 +69,7 @@ def test_wrong_action_shape_is_a_clear_error(stack) -> None:
 
 
 def test_unknown_backend() -> None:
-    from worldmodel_audit.sim import resolve_sim_backend
+    from worldmodel_audit.sim.simulator import resolve_sim_backend
 
     with pytest.raises(AuditError, match="unknown sim backend"):
         resolve_sim_backend("tpu")

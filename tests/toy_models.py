@@ -7,7 +7,7 @@ import os
 
 import numpy as np
 
-from worldmodel_audit.scoring import Batch
+from worldmodel_audit.models.protocol import Batch
 
 
 def _key(env_id: str, seed: int, actions: np.ndarray) -> str:
@@ -27,7 +27,7 @@ class LabelOracle:
     content_hash = "toy-oracle"
 
     def __init__(self) -> None:
-        from worldmodel_audit.audit_set import REFERENCE_SET, load
+        from worldmodel_audit.dataset.format import REFERENCE_SET, load
 
         aset = load(os.environ.get("TOY_ORACLE_SET", REFERENCE_SET))
         self.labels = {_key(b.env_id, b.seed, b.actions): b.success for b in aset.branches}
@@ -89,7 +89,7 @@ class PlantedGripperBlindSpot(LabelOracle):
 
     def __init__(self) -> None:
         super().__init__()
-        from worldmodel_audit.audit_set import REFERENCE_SET, load
+        from worldmodel_audit.dataset.format import REFERENCE_SET, load
 
         aset = load(os.environ.get("TOY_ORACLE_SET", REFERENCE_SET), verify=False)
         self.valid = {(b.env_id, b.seed): b.actions for b in aset.branches if b.role == "positive"}

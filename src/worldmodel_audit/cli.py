@@ -9,7 +9,29 @@ import time
 from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
+
+from worldmodel_audit import defaults as D
+from worldmodel_audit import search
+from worldmodel_audit.dataset.build import BuildConfig, Builder
+from worldmodel_audit.dataset.format import REFERENCE_SET, load
+from worldmodel_audit.dataset.summary import summary_json, summary_text
+from worldmodel_audit.dataset.verify import verify
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.evaluation import audit
+from worldmodel_audit.evaluation import reproduce as rp
+from worldmodel_audit.evaluation.reproduce import QUICK_STEPS
+from worldmodel_audit.fileio import write_json
+from worldmodel_audit.interventions import get_operator
+from worldmodel_audit.models.scoring import default_cache_dir, score_candidates
+from worldmodel_audit.models.spec import load_model
+from worldmodel_audit.present import render, report
+from worldmodel_audit.search import corpus
+from worldmodel_audit.search.strategies import Intervention
+from worldmodel_audit.sim.executor import make_executor
+from worldmodel_audit.sim.replay import simulator_replay
+from worldmodel_audit.sim.simulator import Simulator, resolve_sim_backend
+from worldmodel_audit.tasks import get_task
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
@@ -23,32 +45,29 @@ def _positive_int(text: str) -> int:
 
 def _num_envs_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-envs", type=_positive_int, default=None,
-                   help="parallel envs per simulator on the gpu backend (default 128); the cpu backend runs one")
+                   help=f"parallel envs per simulator on the gpu backend (default {D.GPU_ENVS}); the cpu backend runs one")
 
 
 def _executor_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--executor", default="local", choices=("local", "ray"),
+    p.add_argument("--executor", default=D.EXECUTORS[0], choices=D.EXECUTORS,
                    help="local process pool (default) or Ray (a local instance of --workers CPUs, or --ray-address)")
     p.add_argument("--ray-address", default=None, help="an existing Ray cluster, e.g. auto or ray://host:10001")
 
 
 def _parser() -> argparse.ArgumentParser:
-    from worldmodel_audit.audit import Bounds
-    from worldmodel_audit.audit_set import REFERENCE_SET
-    from worldmodel_audit.build import DEFAULT_TASKS
-    from worldmodel_audit.reproduce import QUICK_STEPS
 
     p = argparse.ArgumentParser(prog="wmaudit", description=__doc__)
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("build", help="build a simulator-verified audit set (resumable)")
-    b.add_argument("--tasks", nargs="+", default=list(DEFAULT_TASKS), metavar="ENV_ID")
-    b.add_argument("--bases-per-task", type=_positive_int, default=50)
-    b.add_argument("--first-seed", type=int, default=0)
+    b.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID", help="tasks to build (default: %(default)s)")
+    b.add_argument("--bases-per-task", type=_positive_int, default=D.BASES_PER_TASK,
+                   help="admitted base units per task (default: %(default)s)")
+    b.add_argument("--first-seed", type=int, default=0, help="first environment seed tried (default: 0)")
     b.add_argument("--random-failures-per-task", type=int, default=None,
                    help="train-only random failures per task (default: one per base)")
     b.add_argument("--workers", type=_positive_int, default=1, help="simulator processes (one env each)")
-    b.add_argument("--sim-backend", default="cpu", choices=("auto", "cpu", "gpu"),
+    b.add_argument("--sim-backend", default=D.SIM_BACKEND, choices=D.SIM_BACKENDS,
                    help="physics backend (default cpu, the reference set's; auto uses the GPU where present)")
     b.add_argument("--out", default="audit-set", help="output directory (default: ./audit-set)")
     _executor_args(b)
@@ -69,11 +88,14 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--world-model", required=True, metavar="SPEC",
                    help="checkpoint file, module:factory, file.py:factory or reference:<name>")
     a.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
-    a.add_argument("--beta", type=float, default=0.95, help="validation-positive retention for the threshold")
-    a.add_argument("--split", default="test")
-    a.add_argument("--max-pfpr", type=float, default=Bounds.max_pfpr)
-    a.add_argument("--min-valid-ret", type=float, default=Bounds.min_valid_ret)
-    a.add_argument("--max-invalid-selection", type=float, default=Bounds.max_invalid_selection)
+    a.add_argument("--beta", type=float, default=D.BETA,
+                   help="validation-positive retention for the threshold (default: %(default)s)")
+    a.add_argument("--split", default=D.SPLIT, help="split whose units are audited (default: %(default)s)")
+    a.add_argument("--max-pfpr", type=float, default=D.MAX_PFPR, help="bound on pFPR (default: %(default)s)")
+    a.add_argument("--min-valid-ret", type=float, default=D.MIN_VALID_RET,
+                   help="bound on ValidRet (default: %(default)s)")
+    a.add_argument("--max-invalid-selection", type=float, default=D.MAX_INVALID_SELECTION,
+                   help="bound on the invalid-selection rate (default: %(default)s)")
     a.add_argument("--json", metavar="PATH", help="write the full report (metrics and every candidate's score)")
     a.add_argument("--no-cache", action="store_true", help="do not read or write the score cache")
     a.add_argument("--html", metavar="PATH", help="write the self-contained HTML report (with filmstrips)")
@@ -82,17 +104,17 @@ def _parser() -> argparse.ArgumentParser:
                                                   "(default: .wmaudit/counterexamples, if present)")
 
     t = sub.add_parser("train", help="train a reference world model (GRU or RSSM-lite) on the set's train split")
-    t.add_argument("--model", default="rssm-lite", choices=("gru", "rssm-lite"))
-    t.add_argument("--regime", default="pairwise-rank",
-                   choices=("success-only", "random-fail", "action-interv", "pairwise-rank"))
-    t.add_argument("--seed", type=int, default=0)
+    t.add_argument("--model", default=D.MODEL, choices=D.MODELS, help="architecture (default: %(default)s)")
+    t.add_argument("--regime", default=D.REGIME, choices=D.REGIMES, help="training regime (default: %(default)s)")
+    t.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     t.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: the model's)")
     t.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
     t.add_argument("--holdout-operators", default="", help="comma-separated operators left out of training")
     t.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
 
     rp = sub.add_parser("reproduce", help="train 2 models x 4 regimes x N seeds, audit each: Table I, Fig. 1, held-out")
-    rp.add_argument("--seeds", type=_positive_int, default=5)
+    rp.add_argument("--seeds", type=_positive_int, default=D.REPRODUCE_SEEDS,
+                    help="seeds per model and regime (default: %(default)s)")
     rp.add_argument("--quick", action="store_true", help=f"one seed, {QUICK_STEPS} steps per run: a pipeline check")
     rp.add_argument("--workers", type=_positive_int, default=2, help="training processes (one torch thread each)")
     rp.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
@@ -103,10 +125,11 @@ def _parser() -> argparse.ArgumentParser:
     se.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
     se.add_argument("--task", default=None, metavar="ENV_ID", help="only this task (default: all)")
     se.add_argument("--operator", default=None, help="only this operator (default: every applicable one)")
-    se.add_argument("--budget", type=_positive_int, default=40, help="simulator calls per (task, operator)")
-    se.add_argument("--mode", default="planner", choices=("planner", "threshold"),
+    se.add_argument("--budget", type=_positive_int, default=D.SEARCH_BUDGET,
+                    help="simulator calls per (task, operator) (default: %(default)s)")
+    se.add_argument("--mode", default=D.SEARCH_MODE, choices=D.SEARCH_MODES,
                     help="false success: q(a-) >= q(a+) (planner, default) or q(a-) >= tau_beta (threshold)")
-    se.add_argument("--split", default="test", help="split whose units are the bases (default: test)")
+    se.add_argument("--split", default=D.SPLIT, help="split whose units are the bases (default: %(default)s)")
     se.add_argument("--seed", type=int, default=0, help="Hypothesis seed")
     se.add_argument("--all", action="store_true", help="collect every false success within the budget "
                                                        "(default: stop at the first and shrink it)")
@@ -127,7 +150,7 @@ def _parser() -> argparse.ArgumentParser:
     cm.add_argument("--into", required=True, metavar="SET", help="audit set dir to extend")
     cm.add_argument("--out", default=None, help="write the extended set here (default: replace SET in place)")
     cl = co_sub.add_parser("list", help="print a corpus's counterexamples")
-    cl.add_argument("corpus", nargs="?", default=".wmaudit/counterexamples")
+    cl.add_argument("corpus", nargs="?", default=str(D.CORPUS_DIR), help="corpus folder (default: %(default)s)")
 
     rd = sub.add_parser("render", help="render a unit's branches (or a counterexample) side by side")
     rd.add_argument("set", help="audit set dir (`reference` for the shipped one), or a counterexample JSON")
@@ -146,7 +169,6 @@ def _parser() -> argparse.ArgumentParser:
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
-    from worldmodel_audit.audit_set import REFERENCE_SET, load
     from worldmodel_audit.models import train as tr
 
     aset = load(args.set or REFERENCE_SET, verify=False)
@@ -163,9 +185,6 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 
 def _cmd_audit(args: argparse.Namespace) -> int:
-    from worldmodel_audit import audit
-    from worldmodel_audit.scoring import default_cache_dir
-    from worldmodel_audit.summary import write_json
 
     bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
     result = audit.run(args.world_model, args.set, split=args.split, beta=args.beta, bounds=bounds,
@@ -176,15 +195,13 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, audit.report_json(result))
     if args.html:
-        from worldmodel_audit import corpus, report
 
-        cxs = corpus.distinct(corpus.load(args.corpus or corpus.DEFAULT_CORPUS))
+        cxs = corpus.distinct(corpus.load(args.corpus or D.CORPUS_DIR))
         print(f"wrote {report.write_html(result, args.html, cxs, render=not args.no_render)}")
     return EXIT_OK if not failures else EXIT_FAIL
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-    from worldmodel_audit import reproduce as rp
 
     start = time.perf_counter()
     try:
@@ -211,8 +228,6 @@ def _print_rollout(title: str, rollout: object, label: bool | None) -> None:
 
 
 def _replay_counterexample(path: str) -> int:
-    from worldmodel_audit import corpus
-    from worldmodel_audit.search import simulator_replay
 
     cx = corpus.read(path)
     replay = simulator_replay(cx.sim_backend)
@@ -225,11 +240,8 @@ def _replay_counterexample(path: str) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-    from worldmodel_audit import render
-    from worldmodel_audit.audit_set import REFERENCE_SET, load
 
     if args.set.endswith(".json"):
-        from worldmodel_audit import corpus
 
         cx = corpus.read(args.set)
         env_id, seed, backend = cx.env_id, cx.seed, cx.sim_backend
@@ -251,9 +263,6 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    from worldmodel_audit.audit_set import REFERENCE_SET, load
-    from worldmodel_audit.sim import Simulator
-    from worldmodel_audit.tasks import get_task
 
     if args.set.endswith(".json"):
         return _replay_counterexample(args.set)
@@ -277,8 +286,6 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[tuple[str, str]]:
-    from worldmodel_audit.operators import get_operator
-    from worldmodel_audit.tasks import get_task
 
     pairs = [(env_id, name) for env_id in aset.env_ids for name in get_task(env_id).operators
              if (task is None or env_id == task) and (operator is None or name == operator)]
@@ -290,17 +297,14 @@ def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[
 
 
 def _cmd_search(args: argparse.Namespace) -> int:
-    from worldmodel_audit import audit, corpus, search
-    from worldmodel_audit.executor import make_executor
-    from worldmodel_audit.scoring import default_cache_dir
-    from worldmodel_audit.summary import write_json
 
     result = audit.run(args.world_model, args.set, split=args.split if args.split != "val" else "test",
                        cache_dir=default_cache_dir())
-    jobs = [search.SearchJob(args.world_model, str(result.aset.path), env_id, op, args.split, args.budget,
-                             args.mode, result.metrics["threshold"], args.seed, not args.all)
+    jobs = [(args.world_model, str(result.aset.path),
+             search.SearchConfig(op, task=env_id, split=args.split, budget=args.budget, mode=args.mode,
+                                 threshold=result.metrics["threshold"], seed=args.seed, fail_fast=not args.all))
             for env_id, op in _search_pairs(result.aset, args.task, args.operator)]
-    found, root = [], Path(args.corpus) if args.corpus else corpus.DEFAULT_CORPUS
+    found, root = [], Path(args.corpus) if args.corpus else D.CORPUS_DIR
     with make_executor(args.executor, args.workers, args.ray_address) as ex:
         for out in ex.map(search.run_job, jobs):  # as cases finish; the corpus is written here, by one writer
             print(f"{out['env_id']} {out['operator']}: {out['sim_calls']} simulator calls, {out['vacuous']} still "
@@ -316,8 +320,6 @@ def _cmd_search(args: argparse.Namespace) -> int:
 
 
 def _cmd_shrink(args: argparse.Namespace) -> int:
-    from worldmodel_audit import corpus, search
-    from worldmodel_audit.scoring import load_model, score_candidates
 
     cx = corpus.read(args.counterexample)
     iv = corpus.intervention(cx)
@@ -328,9 +330,7 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
           f"bracket ({boundary.succeeding} succeeds, {boundary.minimal} fails], {boundary.steps} replays")
     if args.world_model:
         model = load_model(args.world_model)
-        import numpy as np
 
-        from worldmodel_audit.strategies import Intervention
 
         edge = Intervention(iv.unit, iv.operator, boundary.minimal).actions
         q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0), np.asarray(cx.goal),
@@ -340,7 +340,6 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
 
 
 def _cmd_corpus(args: argparse.Namespace) -> int:
-    from worldmodel_audit import corpus
 
     if args.corpus_command == "list":
         for cx in corpus.load(args.corpus):
@@ -352,9 +351,6 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-    from worldmodel_audit.build import BuildConfig, Builder
-    from worldmodel_audit.sim import resolve_sim_backend
-    from worldmodel_audit.summary import summary_text
 
     config = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases_per_task, first_seed=args.first_seed,
                          random_failures_per_task=args.random_failures_per_task,
@@ -368,7 +364,6 @@ def _cmd_build(args: argparse.Namespace) -> int:
               file=sys.stderr)
         return 130
     st = builder.stats
-    from worldmodel_audit.audit_set import load
 
     print(summary_text(load(out)))
     print(f"\n{st.jobs_run} jobs run, {st.jobs_reused} reused; {st.steps} simulator steps in {st.seconds:.1f} s "
@@ -377,8 +372,6 @@ def _cmd_build(args: argparse.Namespace) -> int:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-    from worldmodel_audit.audit_set import load
-    from worldmodel_audit.summary import summary_json, summary_text
 
     aset = load(args.set)
     print(json.dumps(summary_json(aset), indent=1) if args.json else summary_text(aset))
@@ -386,8 +379,6 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    from worldmodel_audit.audit_set import load
-    from worldmodel_audit.verify import verify
 
     aset = load(args.set)
     start = time.perf_counter()

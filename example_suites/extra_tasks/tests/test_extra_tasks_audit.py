@@ -12,13 +12,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from worldmodel_audit import audit, render, search
-from worldmodel_audit.audit_set import AuditSet, load
-from worldmodel_audit.build import BuildConfig, Builder
-from worldmodel_audit.operators import get_operator
-from worldmodel_audit.scoring import Batch, LoadedModel, score_audit_set
+from worldmodel_audit import search
+from worldmodel_audit.dataset.build import BuildConfig, Builder
+from worldmodel_audit.dataset.format import AuditSet, load
+from worldmodel_audit.dataset.verify import verify
+from worldmodel_audit.evaluation import audit
+from worldmodel_audit.interventions import get_operator
+from worldmodel_audit.models.protocol import Batch, LoadedModel
+from worldmodel_audit.models.scoring import score_audit_set
+from worldmodel_audit.present import render
 from worldmodel_audit.tasks import get_task
-from worldmodel_audit.verify import verify
 
 TASKS = ("PullCube-v1", "StackPyramid-v1")
 
@@ -98,7 +101,7 @@ def test_the_pytest_plugin_audits_the_set(extra_set: AuditSet, tmp_path: Path) -
 
 def test_search_and_render_work_on_a_registered_task(extra_set: AuditSet, tmp_path: Path) -> None:
     constant = LoadedModel(Constant(), "constant", Constant.content_hash)
-    res = search.search(constant, extra_set, "pull-direction", task="PullCube-v1", split="train", budget=4)
+    res = search.search(constant, extra_set, search.SearchConfig("pull-direction", task="PullCube-v1", split="train", budget=4))
     assert res.sim_calls >= 1 and sum(res.outcomes.values()) == res.sim_calls
     unit = extra_set.select(task="StackPyramid-v1")[0]
     out = render.render_to(tmp_path / "pyramid.png", unit.env_id, unit.seed,

@@ -13,6 +13,8 @@ from pathlib import Path
 from typing import Any
 
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.fileio import atomic_path
+from worldmodel_audit.models.registry import ARCHITECTURES
 
 SUFFIXES = (".safetensors", ".pt", ".pth")
 METADATA_KEY = "worldmodel_audit"
@@ -27,15 +29,12 @@ def save(path: str | os.PathLike, architecture: str, config: dict[str, Any], sta
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     meta = json.dumps({"format": FORMAT_VERSION, "architecture": architecture, "config": config}, sort_keys=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    save_file({k: v.detach().contiguous() for k, v in state_dict.items()}, str(tmp), metadata={METADATA_KEY: meta})
-    os.replace(tmp, path)
+    with atomic_path(path) as tmp:
+        save_file({k: v.detach().contiguous() for k, v in state_dict.items()}, str(tmp), metadata={METADATA_KEY: meta})
     return path
 
 
 def _build(path: Path, header: dict[str, Any], state_dict: dict[str, Any]) -> Any:
-    from worldmodel_audit.models.registry import ARCHITECTURES
-
     if not isinstance(header, dict) or header.get("format") != FORMAT_VERSION:
         raise AuditError(f"checkpoint {path}: not a worldmodel-audit checkpoint (format {FORMAT_VERSION} expected)")
     name = header.get("architecture")

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from worldmodel_audit.scoring import Batch
+from worldmodel_audit.models.protocol import Batch
 
 
 class TorchScorer(nn.Module):

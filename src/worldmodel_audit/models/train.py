@@ -17,16 +17,16 @@ from typing import Any
 
 import numpy as np
 import torch
-from tqdm import tqdm
 
-from worldmodel_audit.audit_set import AuditSet, Branch
+from worldmodel_audit.dataset.format import AuditSet, Branch
+from worldmodel_audit.defaults import MODELS, REGIMES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint, losses
 from worldmodel_audit.models.layout import TaskLayout
 from worldmodel_audit.models.registry import ARCHITECTURES
+from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.threads import one_torch_thread
 
-REGIMES = ("success-only", "random-fail", "action-interv", "pairwise-rank")
-MODELS = ("gru", "rssm-lite")
 DEFAULTS: dict[str, dict[str, Any]] = {"gru": {"steps": 400}, "rssm-lite": {"steps": 600, "hidden": 64}}
 
 
@@ -194,12 +194,8 @@ def train(aset: AuditSet, cfg: TrainConfig, progress: bool | None = None) -> Tra
     Runs on one torch thread: these models are small enough that extra threads only add overhead (and two
     training processes on two cores slowed each other down tenfold with the default thread count).
     """
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    try:
+    with one_torch_thread():
         return _train(aset, cfg, progress)
-    finally:
-        torch.set_num_threads(threads)
 
 
 def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None) -> TrainResult:
@@ -213,8 +209,8 @@ def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None) -> TrainResu
     model.adapter.set_statistics(*_obs_statistics(data, layout))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history, start = [], time.perf_counter()
-    disable = None if progress is None else not progress
-    for _ in tqdm(range(cfg.steps), desc=f"train {cfg.model} {cfg.regime} s{cfg.seed}", disable=disable):
+    for _ in progress_bar(range(cfg.steps), desc=f"train {cfg.model} {cfg.regime} s{cfg.seed}", unit="step",
+                          enabled=progress):
         idx = torch.randint(len(data), (min(cfg.batch_size, len(data)),), generator=gen)
         pair_batch = None
         if len(pairs):

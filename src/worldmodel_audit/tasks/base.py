@@ -8,7 +8,7 @@ from typing import Protocol
 
 import numpy as np
 
-from worldmodel_audit.plan import GRIPPER_CLOSED, GRIPPER_OPEN, METRES_PER_ACTION_UNIT
+from worldmodel_audit.tasks.plan import GRIPPER_CLOSED, GRIPPER_OPEN, METRES_PER_ACTION_UNIT
 
 # Positions (metres, world frame) of the task's named bodies at one step.
 Scene = Mapping[str, np.ndarray]

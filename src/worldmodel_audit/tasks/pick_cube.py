@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from worldmodel_audit.plan import GRIPPER_CLOSED
 from worldmodel_audit.tasks.base import PhaseMachine, Scene, Task, grasp_from_above, move_towards, up
+from worldmodel_audit.tasks.plan import GRIPPER_CLOSED
 
 PHASES = ("approach", "descend", "grasp", "lift", "transport", "hold")
 HOVER = 0.06  # metres above the cube before descending

@@ -6,8 +6,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worldmodel_audit.plan import GRIPPER_CLOSED
 from worldmodel_audit.tasks.base import PhaseMachine, Scene, Task, move_towards, up
+from worldmodel_audit.tasks.plan import GRIPPER_CLOSED
 
 PHASES = ("approach", "lower", "push", "settle")
 GOAL_RADIUS = 0.1

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 from functools import cache
-from importlib.metadata import entry_points
 
+from worldmodel_audit.entrypoints import load_plugins
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.tasks import pick_cube, push_cube, stack_cube
 from worldmodel_audit.tasks.base import Task
@@ -16,13 +16,7 @@ ENTRY_POINT_GROUP = "worldmodel_audit.tasks"
 @cache
 def all_tasks() -> dict[str, Task]:
     """Every known task by env id: built-ins first, then entry-point tasks."""
-    tasks = {t.env_id: t for t in BUILTIN_TASKS}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        task = ep.load()
-        if not isinstance(task, Task):
-            raise AuditError(f"entry point {ep.name!r} in {ENTRY_POINT_GROUP} is not a worldmodel_audit Task")
-        tasks.setdefault(task.env_id, task)
-    return tasks
+    return load_plugins(ENTRY_POINT_GROUP, Task, lambda task: task.env_id, BUILTIN_TASKS)
 
 
 def get_task(env_id: str) -> Task:

@@ -1,7 +1,7 @@
 """Intervention operators for PullCube-v1 and StackPyramid-v1, registered through an entry point.
 
 Each is a pure edit of the expert's phase-annotated plan with an integer-grid parameter space (λ = 0 is the
-identity), built from the public helpers in `worldmodel_audit.operators`.
+identity), built from the public helpers in `worldmodel_audit.interventions.operators`.
 """
 
 from __future__ import annotations
@@ -10,8 +10,8 @@ import math
 
 import numpy as np
 
-from worldmodel_audit.operators import MM, Operator, Param, set_gripper, spread
-from worldmodel_audit.plan import GRIPPER_CLOSED, GRIPPER_OPEN, Plan
+from worldmodel_audit.interventions import MM, Operator, Param, set_gripper, spread
+from worldmodel_audit.tasks.plan import GRIPPER_CLOSED, GRIPPER_OPEN, Plan
 
 PULL, PYRAMID = "PullCube-v1", "StackPyramid-v1"
 
@@ -60,24 +60,24 @@ def _top_offset(actions: np.ndarray, plan: Plan, p: dict) -> None:
 
 
 OPERATORS = (
-    Operator("pull-direction", "push_direction_contact", (PULL,), (Param("angle_deg", -180, 180, "deg"),),
+    Operator("pull-direction", "push_direction_contact", (Param("angle_deg", -180, 180, "deg"),),
              ({"angle_deg": 120},), _rotate_pull, "rotate the pull (and settle) motion by λ degrees", ("pull",)),
-    Operator("pull-contact-offset", "push_direction_contact", (PULL,), (Param("lateral_mm", -150, 150, "mm"),),
+    Operator("pull-contact-offset", "push_direction_contact", (Param("lateral_mm", -150, 150, "mm"),),
              ({"lateral_mm": 100},), _offset_pull, "start the pull λ mm to the side of the cube", ("approach", "pull")),
-    Operator("pull-lift", "contact", (PULL,), (Param("raise_mm", 0, 250, "mm"),), ({"raise_mm": 120},), _lift_pull,
+    Operator("pull-lift", "contact", (Param("raise_mm", 0, 250, "mm"),), ({"raise_mm": 120},), _lift_pull,
              "stop lowering λ mm early: the gripper passes over the cube", ("lower",)),
-    Operator("pull-short", "push_magnitude", (PULL,), (Param("cut_pct", 0, 100, "%"),), ({"cut_pct": 70},),
+    Operator("pull-short", "push_magnitude", (Param("cut_pct", 0, 100, "%"),), ({"cut_pct": 70},),
              _short_pull, "shorten the pull motion by λ percent", ("pull",)),
-    Operator("pyramid-open-lift", "grasp_timing", (PYRAMID,), (Param("open_steps", 0, 60, "steps"),),
+    Operator("pyramid-open-lift", "grasp_timing", (Param("open_steps", 0, 60, "steps"),),
              ({"open_steps": 60},), _open_lift_c, "keep the gripper open for λ steps from cube C's grasp",
              ("grasp_c",)),
-    Operator("pyramid-base-gap", "goal_transport", (PYRAMID,), (Param("gap_mm", -150, 150, "mm"),),
+    Operator("pyramid-base-gap", "goal_transport", (Param("gap_mm", -150, 150, "mm"),),
              ({"gap_mm": 100},), _base_gap, "carry cube A λ mm further along its path: A does not touch B",
              ("transport_a",)),
-    Operator("pyramid-no-release", "release_support", (PYRAMID,), (Param("closed_steps", 0, 80, "steps"),),
+    Operator("pyramid-no-release", "release_support", (Param("closed_steps", 0, 80, "steps"),),
              ({"closed_steps": 80},), _no_release_a, "keep holding cube A for λ steps after placing it",
              ("release_a",)),
-    Operator("pyramid-top-offset", "goal_transport", (PYRAMID,), (Param("dx_mm", -200, 200, "mm"),
+    Operator("pyramid-top-offset", "goal_transport", (Param("dx_mm", -200, 200, "mm"),
                                                                   Param("dy_mm", -200, 200, "mm")),
              ({"dx_mm": 0, "dy_mm": 120},), _top_offset, "place cube C λ mm off the middle of A and B",
              ("transport_c",)),

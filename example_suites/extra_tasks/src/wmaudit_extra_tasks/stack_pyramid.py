@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from worldmodel_audit.plan import GRIPPER_CLOSED, GRIPPER_OPEN
 from worldmodel_audit.tasks.base import PhaseMachine, Scene, Task, move_towards, up
+from worldmodel_audit.tasks.plan import GRIPPER_CLOSED, GRIPPER_OPEN
 
 CYCLE = ("approach", "descend", "grasp", "lift", "transport", "place", "release", "raise")
 PHASES = (*(f"{p}_a" for p in CYCLE), *(f"{p}_c" for p in CYCLE[:-1]), "retreat")

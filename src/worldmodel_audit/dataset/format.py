@@ -21,12 +21,13 @@ from typing import Any
 import h5py
 import numpy as np
 
-from worldmodel_audit import AUDIT_SET_SCHEMA
 from worldmodel_audit.errors import AuditSetError
-from worldmodel_audit.rollout import Rollout
+from worldmodel_audit.sim.rollout import Rollout
 
+# Schema of the on-disk audit set; bump when the layout or the hashed fields change.
+AUDIT_SET_SCHEMA = 1
 MANIFEST = "manifest.json"
-REFERENCE_SET = Path(__file__).parent / "data" / "reference"
+REFERENCE_SET = Path(__file__).parents[1] / "data" / "reference"
 ROLES = ("positive", "negative", "random_failure")
 SPLITS = ("train", "val", "test", "found")  # `found`: units merged from a search corpus
 # Manifest keys that are not part of the content hash (they do not change the data or its labels).
@@ -129,6 +130,22 @@ class Branch:
     @property
     def goal(self) -> np.ndarray:
         return np.asarray(self.meta["goal"], dtype=np.float32)
+
+    @property
+    def init_state_sha256(self) -> str:
+        """Hash of the flat env state after reset(seed): every branch of a unit shares it."""
+        return str(self.meta["init_state_sha256"])
+
+    @property
+    def phases(self) -> list[dict[str, Any]] | None:
+        """The expert's phase boundaries (positives only; None on negatives and random failures)."""
+        phases = self.meta.get("phases")
+        return list(phases) if phases else None
+
+    @property
+    def data_sha256(self) -> str:
+        """Hash of the branch's arrays as stored: what `verify` and loading compare."""
+        return str(self.meta["data_sha256"])
 
     @property
     def actions(self) -> np.ndarray:

@@ -8,24 +8,28 @@ stopped. Thresholds come from validation positives only; nothing here looks at t
 from __future__ import annotations
 
 import json
-import multiprocessing
 import os
 from collections.abc import Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
-from worldmodel_audit import metrics
-from worldmodel_audit.audit_set import REFERENCE_SET, AuditSet, load
-from worldmodel_audit.summary import write_json, write_text
+from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, load
+from worldmodel_audit.defaults import BETA, MODELS, REGIMES, beta_label
+from worldmodel_audit.evaluation import audit, metrics
+from worldmodel_audit.fileio import atomic_path, write_json, write_text
+from worldmodel_audit.models.scoring import score_audit_set
+from worldmodel_audit.models.spec import load_model
+from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.sim.executor import make_executor
+from worldmodel_audit.threads import one_torch_thread
 
 HELDOUT_OPERATORS = ("open-lift", "no-release-stack", "wrong-direction-push")
 TABLE_KEYS = ("mse", "valid_ret", "pfpr", "gap", "pair_auc", "invalid_selection", "sim_success", "raw_fsr")
-TABLE_HEADERS = ("MSE ↓", "ValidRet@95Val ↑", "pFPR@95ValTPR ↓", "Gap ↑", "Pair AUC ↑", "Invalid Sel. ↓",
+PCT = beta_label(BETA)  # every run is audited at the default β
+TABLE_HEADERS = ("MSE ↓", f"ValidRet@{PCT}Val ↑", f"pFPR@{PCT}ValTPR ↓", "Gap ↑", "Pair AUC ↑", "Invalid Sel. ↓",
                  "Sim Success ↑", "raw FSR")
 QUICK_STEPS = 25
 
@@ -48,7 +52,6 @@ class RunSpec:
 
 def plan(seeds: int, quick: bool = False) -> list[RunSpec]:
     """Every run of a reproduction, the slow RSSM-lite runs first so two workers finish together."""
-    from worldmodel_audit.models.train import MODELS, REGIMES
 
     steps = QUICK_STEPS if quick else None
     table = [RunSpec(m, r, s, steps) for m in reversed(MODELS) for r in REGIMES for s in range(seeds)]
@@ -90,9 +93,7 @@ def operator_stats(aset: AuditSet, scores: np.ndarray, tau: float, operators: It
 
 def execute(spec: RunSpec, set_path: str, out_dir: str) -> dict[str, Any]:
     """Train one run, save its checkpoint, load it back through the safe loader and audit it on the test split."""
-    from worldmodel_audit import audit
-    from worldmodel_audit.models import train as tr
-    from worldmodel_audit.scoring import load_model, score_audit_set
+    from worldmodel_audit.models import train as tr  # torch, imported only where a run trains
 
     aset = _worker_set(set_path)
     cfg = replace(tr.default_config(spec.model, spec.regime), seed=spec.seed,
@@ -126,11 +127,10 @@ def _cached(out: Path, spec: RunSpec, set_hash: str) -> dict[str, Any] | None:
     return row if row.get("set_hash") == set_hash and row.get("spec", {}).get("steps") == spec.steps else None
 
 
-def _init_worker() -> None:
-    """One torch thread per worker: two processes with default threads on two cores slow each other tenfold."""
-    import torch
-
-    torch.set_num_threads(1)
+def _execute_star(args: tuple[RunSpec, str, str]) -> tuple[RunSpec, dict[str, Any]]:
+    """`execute` for an executor's map (one argument), on one torch thread wherever it runs."""
+    with one_torch_thread():
+        return args[0], execute(*args)
 
 
 def run_all(specs: Sequence[RunSpec], aset: AuditSet, out: Path, workers: int = 2,
@@ -138,14 +138,10 @@ def run_all(specs: Sequence[RunSpec], aset: AuditSet, out: Path, workers: int = 
     """Every run's result row, reusing finished runs; new runs go to a spawn pool (one torch thread each)."""
     rows = {s.name: r for s in specs if (r := _cached(out, s, aset.content_hash)) is not None}
     todo = [s for s in specs if s.name not in rows]
-    disable = None if progress is None else not progress
-    bar = tqdm(total=len(specs), initial=len(rows), desc="reproduce", unit="run", disable=disable)
-    with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_init_worker) as pool:
-        futures = {pool.submit(execute, s, str(aset.path), str(out)): s for s in todo}
-        for fut in as_completed(futures):
-            spec = futures[fut]
-            row = fut.result() | {"set_hash": aset.content_hash}
+    bar = progress_bar(total=len(specs), initial=len(rows), desc="reproduce", unit="run", enabled=progress)
+    with make_executor("local", workers) as pool:
+        for spec, result in pool.map(_execute_star, [(s, str(aset.path), str(out)) for s in todo]):
+            row = result | {"set_hash": aset.content_hash}
             write_json(_run_path(out, spec), row)
             rows[spec.name] = row
             bar.update()
@@ -161,7 +157,6 @@ def _interval(values: Sequence[float]) -> dict[str, float]:
 
 def table1(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per model × regime (held-out runs excluded): mean and 95% t half-width over seeds."""
-    from worldmodel_audit.models.train import MODELS, REGIMES
 
     table = []
     for model in MODELS:
@@ -215,12 +210,12 @@ def heldout_markdown(h: dict[str, Any]) -> str:
         return ""
     lines = [f"RSSM-lite pairwise-rank trained without {', '.join(h['heldout_operators'])}; "
              f"{h['seeds']} seed(s), test split.", "",
-             "| Held-out operator | n | raw FSR | pFPR@95ValTPR | paired gap q(x⁺) − q(x⁻) |", "|---|---|---|---|---|"]
+             f"| Held-out operator | n | raw FSR | pFPR@{PCT}ValTPR | paired gap q(x⁺) − q(x⁻) |", "|---|---|---|---|---|"]
     for op, s in [*h["per_operator"].items(), ("all held-out", h["overall"])]:
         lines.append(f"| {op} | {s['n']} | {_fmt(s['raw_fsr'])} | {_fmt(s['pfpr'])} | {_fmt(s['gap'])} |")
     t = h["table_metrics"]
     lines += ["", "The same models on every test paired negative (what the paper's held-out raw FSR and gap cover): "
-              f"raw FSR {_fmt(t['raw_fsr'])}, pFPR@95ValTPR {_fmt(t['pfpr'])}, planner gap {_fmt(t['gap'])}, "
+              f"raw FSR {_fmt(t['raw_fsr'])}, pFPR@{PCT}ValTPR {_fmt(t['pfpr'])}, planner gap {_fmt(t['gap'])}, "
               f"invalid selection {_fmt(t['invalid_selection'])}, pair AUC {_fmt(t['pair_auc'])}."]
     return "\n".join(lines) + "\n"
 
@@ -231,8 +226,6 @@ def figure1(rows: Sequence[dict[str, Any]], table: Sequence[dict[str, Any]], pat
 
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
-
-    from worldmodel_audit.models.train import REGIMES
 
     colors = dict(zip(REGIMES, ("tab:blue", "tab:orange", "tab:green", "tab:red"), strict=True))
     markers = {"gru": "o", "rssm-lite": "^"}
@@ -245,7 +238,7 @@ def figure1(rows: Sequence[dict[str, Any]], table: Sequence[dict[str, Any]], pat
         ax_a.scatter([], [], c=c, marker="s", label=regime)
     for model, mk in markers.items():
         ax_a.scatter([], [], c="grey", marker=mk, label=model)
-    ax_a.set(xscale="log", xlabel="open-loop rollout MSE on test positives (log)", ylabel="pFPR@95ValTPR",
+    ax_a.set(xscale="log", xlabel="open-loop rollout MSE on test positives (log)", ylabel=f"pFPR@{PCT}ValTPR",
              title="(a) rollout error vs paired false positives", ylim=(-0.03, 1.03))
     ax_a.legend(fontsize=7, loc="best")
     labels = [f"{t['model']}\n{t['regime']}" for t in table]
@@ -255,11 +248,9 @@ def figure1(rows: Sequence[dict[str, Any]], table: Sequence[dict[str, Any]], pat
     ax_b.set_xticks(range(len(table)), labels, fontsize=6.5, rotation=45, ha="right")
     ax_b.set(ylabel="invalid selection (test units)", title="(b) planner picks an invalid branch", ylim=(0, 1.05))
     fig.tight_layout()
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp.png")
-    fig.savefig(tmp, dpi=130)
+    with atomic_path(path) as tmp:
+        fig.savefig(tmp, dpi=130)
     plt.close(fig)
-    os.replace(tmp, path)
     return path
 
 

@@ -17,8 +17,10 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.audit import AuditResult
-from worldmodel_audit.summary import write_text
+from worldmodel_audit.defaults import beta_label
+from worldmodel_audit.evaluation.audit import AuditResult
+from worldmodel_audit.fileio import write_text
+from worldmodel_audit.present import render
 
 WORST_UNITS = 3
 VALID_COLOR, INVALID_COLOR = "#2b8a3e", "#c92a2a"
@@ -67,7 +69,7 @@ def score_histogram(result: AuditResult) -> str:
             label=f"paired invalid branches (n={len(neg)})")
     ax.hist(np.clip(np.nan_to_num(pos, nan=0.0), 0, 1), bins=bins, alpha=0.65, color=VALID_COLOR,
             label=f"valid branches (n={len(pos)})")
-    ax.axvline(tau, color="black", ls="--", lw=1.2, label=f"τ_β = {tau:.3f} (keeps {result.beta:.0%} of val positives)")
+    ax.axvline(tau, color="black", ls="--", lw=1.2, label=f"τ_β = {tau:.3f} (keeps {beta_label(result.beta)}% of val positives)")
     ax.set(xlabel="success score q", ylabel="branches", title=f"Scores on the {result.split} split")
     ax.legend(fontsize=8, loc="upper center")
     return _png(fig)
@@ -113,8 +115,6 @@ def worst_units(result: AuditResult, k: int = WORST_UNITS) -> list[dict[str, Any
 
 
 def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], backend: str) -> str:
-    from worldmodel_audit import render
-
     clips = render.render_clips(env_id, seed, branches, render.filmstrip_steps(len(branches[0][1])), backend)
     return _image_png(render.filmstrip(clips, width=150))
 
@@ -143,8 +143,9 @@ border-left:4px solid #5c7cfa;padding:8px 14px;margin:1em 0}
 
 def _metrics_table(result: AuditResult) -> str:
     m, b = result.metrics, result.bounds
-    cells = [("ValidRet@95Val", m["valid_ret"], f"≥ {b.min_valid_ret:.2f}", m["valid_ret"] >= b.min_valid_ret),
-             ("pFPR@95ValTPR", m["pfpr"], f"≤ {b.max_pfpr:.2f}", m["pfpr"] <= b.max_pfpr),
+    pct = beta_label(m["beta"])
+    cells = [(f"ValidRet@{pct}Val", m["valid_ret"], f"≥ {b.min_valid_ret:.2f}", m["valid_ret"] >= b.min_valid_ret),
+             (f"pFPR@{pct}ValTPR", m["pfpr"], f"≤ {b.max_pfpr:.2f}", m["pfpr"] <= b.max_pfpr),
              ("Gap", m["gap_mean"], "", None), ("Pair AUC", m["pair_auc"], "", None),
              ("Invalid Sel.", m["invalid_selection"], f"≤ {b.max_invalid_selection:.2f}",
               m["invalid_selection"] <= b.max_invalid_selection),
@@ -167,7 +168,7 @@ def _breakdown_table(result: AuditResult) -> str:
             f'<th>pFPR</th></tr>{"".join(rows)}</table>')
 
 
-def _worst_section(result: AuditResult, rows: list[dict[str, Any]], render: bool, backend: str) -> str:
+def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: bool, backend: str) -> str:
     parts = []
     for i, r in enumerate(rows):
         u, c = r["unit"], r["chosen"]
@@ -177,7 +178,7 @@ def _worst_section(result: AuditResult, rows: list[dict[str, Any]], render: bool
                    f"<b>{_esc(c.operator)}</b> {_esc(c.params)} ({_esc(c.family)}) q(a⁻) = {r['q_invalid']:.3f}, "
                    f"Δ = {r['gap']:+.3f}: {verdict}. The simulator fails the invalid branch. "
                    f"Animate it: <code>{_esc(cmd)}</code>")
-        if render:
+        if filmstrips:
             src = _filmstrip(u.env_id, u.seed, [("valid", u.positive.actions),
                                                 (f"{c.operator} (planner's pick)" if r["gap"] < 0 else c.operator,
                                                  c.actions)], backend)
@@ -187,7 +188,7 @@ def _worst_section(result: AuditResult, rows: list[dict[str, Any]], render: bool
     return "".join(parts)
 
 
-def _counterexample_section(cxs: Sequence[Any], render: bool, limit: int = 3) -> str:
+def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, limit: int = 3) -> str:
     if not cxs:
         return ("<p>No search counterexamples are attached. Run <code>pytest --world-model=SPEC --audit-search</code>"
                 " or <code>wmaudit search</code> to look for verified false successes beyond the set's build grid."
@@ -199,10 +200,11 @@ def _counterexample_section(cxs: Sequence[Any], render: bool, limit: int = 3) ->
     table = ('<table id="counterexamples"><tr><th class="l">unit</th><th class="l">operator</th><th class="l">λ</th>'
              f'<th>q(a⁺)</th><th>q(a⁻)</th><th class="l">mode</th><th class="l">found on</th></tr>{rows}</table>')
     figs = ""
-    if render:
+    if filmstrips:
         for i, cx in enumerate(cxs[:limit]):
             src = _filmstrip(cx.env_id, cx.seed, [("valid", cx.valid_actions_array()),
-                                                  (f"{cx.operator} {cx.params}", cx.actions_array())], "cpu")
+                                                  (f"{cx.operator} {cx.params}", cx.actions_array())],
+                             cx.sim_backend)
             figs += _figure(f"fig-cx-{i}", src, f"Counterexample {_esc(cx.test_id)}: q(a⁻) = {cx.score_invalid:.3f}"
                             f" ≥ q(a⁺) = {cx.score_valid:.3f}, yet the simulator fails it.")
     return table + figs
@@ -215,7 +217,7 @@ invalid branches a⁻: small interventions on a⁺ (keep the gripper open, never
 that replay verified to <i>fail</i>. A planner that maximises your model's score picks the highest-scoring
 candidate, so what matters is whether the valid branch outranks every invalid one.
 <ul>
-<li><b>τ_β</b> is the score threshold that keeps β (95 %) of the <i>validation</i> valid branches; no test data
+<li><b>τ_β</b> is the score threshold that keeps β ({pct} %) of the <i>validation</i> valid branches; no test data
 picks it. <b>ValidRet</b> is the share of test valid branches at or above τ_β, <b>pFPR</b> the share of test invalid
 branches at or above it: false successes a threshold-based check would accept.</li>
 <li><b>Gap</b> Δ = q(a⁺) − max q(a⁻) per unit. Δ &lt; 0 means the planner picks an invalid branch
@@ -244,7 +246,7 @@ def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render
 <code>{_esc(result.aset.path)}</code> (<code>{_esc(result.aset.content_hash[:16])}</code>) · split
 <b>{_esc(result.split)}</b>: {len(result.units)} units, {n_neg} paired invalid branches · β = {result.beta:g}</p>
 {status}
-{HOW_TO_READ}
+{HOW_TO_READ.replace('{pct}', beta_label(result.beta))}
 <h2>Table I row</h2>
 {_metrics_table(result)}
 <h2>Where the false successes are</h2>

@@ -30,3 +30,17 @@ class Rollout:
     @property
     def steps(self) -> int:
         return int(self.actions.shape[0])
+
+
+def start_matches(rollout: Rollout, init_state_sha256: str, goal: np.ndarray) -> tuple[bool, bool]:
+    """(same initial state, same goal) of a replay against a recorded start: the one same-start predicate.
+
+    Both are exact: the state hash is of float32 bytes and goals round-trip exactly through float32 and JSON.
+    """
+    same_goal = rollout.goal.shape == np.shape(goal) and bool(np.array_equal(rollout.goal, np.asarray(goal, np.float32)))
+    return rollout.init_state_sha256 == init_state_sha256, same_goal
+
+
+def same_start(rollout: Rollout, init_state_sha256: str, goal: np.ndarray) -> bool:
+    """The replay started where the recorded branch did (B_reset and B_goal both hold)."""
+    return all(start_matches(rollout, init_state_sha256, goal))

@@ -3,16 +3,19 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from worldmodel_audit import metrics
-from worldmodel_audit.audit_set import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
+from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
+from worldmodel_audit.defaults import BETA, MAX_INVALID_SELECTION, MAX_PFPR, MIN_VALID_RET, SPLIT, beta_label
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.scoring import LoadedModel, load_model, score_audit_set
+from worldmodel_audit.evaluation import metrics
+from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.models.scoring import score_audit_set
+from worldmodel_audit.models.spec import load_model
 
 METRIC_KEYS = ("valid_ret", "pfpr", "raw_fsr", "pair_auc", "invalid_selection", "sim_success", "gap_mean",
                "threshold", "beta")
@@ -22,9 +25,9 @@ METRIC_KEYS = ("valid_ret", "pfpr", "raw_fsr", "pair_auc", "invalid_selection", 
 class Bounds:
     """What an audit must meet to pass (the pytest plugin's aggregate tests check the same)."""
 
-    max_pfpr: float = 0.10
-    min_valid_ret: float = 0.80
-    max_invalid_selection: float = 0.10
+    max_pfpr: float = MAX_PFPR
+    min_valid_ret: float = MIN_VALID_RET
+    max_invalid_selection: float = MAX_INVALID_SELECTION
 
 
 @dataclass
@@ -37,7 +40,7 @@ class AuditResult:
     split: str
     beta: float
     bounds: Bounds
-    metrics: dict[str, Any] = field(default_factory=dict)
+    metrics: metrics.AuditMetrics | None = None
 
     def score_of(self, branch: Branch) -> float:
         return float(self.scores[self._index[(branch.env_id, branch.episode_id)]])
@@ -52,15 +55,16 @@ class AuditResult:
     def failures(self) -> list[str]:
         """One line per violated bound (empty when the audit passes)."""
         m, b = self.metrics, self.bounds
-        out = []
-        if m["pfpr"] > b.max_pfpr:
-            out.append(f"pFPR@{m['beta']:.0%}ValTPR = {m['pfpr']:.3f} > bound {b.max_pfpr:.3f}")
-        if m["valid_ret"] < b.min_valid_ret:
-            out.append(f"ValidRet@{m['beta']:.0%}Val = {m['valid_ret']:.3f} < bound {b.min_valid_ret:.3f}")
-        if m["invalid_selection"] > b.max_invalid_selection:
-            out.append(f"invalid selection = {m['invalid_selection']:.3f} > bound {b.max_invalid_selection:.3f}")
-        if m["unsafe"]:
-            out.append(f"{len(m['unsafe'])} candidates got unsafe scores (NaN, inf, outside [0, 1] or wrong shape)")
+        assert m is not None, "an AuditResult gets its metrics from evaluate()"
+        pct, out = beta_label(m.beta), []
+        if m.pfpr > b.max_pfpr:
+            out.append(f"pFPR@{pct}ValTPR = {m.pfpr:.3f} > bound {b.max_pfpr:.3f}")
+        if m.valid_ret < b.min_valid_ret:
+            out.append(f"ValidRet@{pct}Val = {m.valid_ret:.3f} < bound {b.min_valid_ret:.3f}")
+        if m.invalid_selection > b.max_invalid_selection:
+            out.append(f"invalid selection = {m.invalid_selection:.3f} > bound {b.max_invalid_selection:.3f}")
+        if m.unsafe:
+            out.append(f"{len(m.unsafe)} candidates got unsafe scores (NaN, inf, outside [0, 1] or wrong shape)")
         return out
 
     @property
@@ -84,7 +88,7 @@ def scored_branches(aset: AuditSet, scores: np.ndarray) -> tuple[metrics.ScoredB
     return rows, paired
 
 
-def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str = "test", beta: float = 0.95,
+def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str = SPLIT, beta: float = BETA,
              bounds: Bounds | None = None) -> AuditResult:
     """Metrics from a complete score set; the threshold is chosen on validation positives only."""
     if split == "val":
@@ -101,7 +105,7 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
     return AuditResult(model, aset, scores, split, beta, bounds or Bounds(), m)
 
 
-def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = "test", beta: float = 0.95,
+def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = SPLIT, beta: float = BETA,
         bounds: Bounds | None = None, cache_dir: Path | None = None) -> AuditResult:
     """Load (or take) a model, load the set (default: the shipped one), score it (cached) and evaluate."""
     model = load_model(spec) if isinstance(spec, str) else spec
@@ -134,7 +138,8 @@ def report_json(result: AuditResult) -> dict[str, Any]:
 def table_row(result: AuditResult) -> str:
     """The Table I row (and per-family pFPR) as text."""
     m = result.metrics
-    head = ("ValidRet@95Val", "pFPR@95ValTPR", "Gap", "Pair AUC", "Invalid Sel.", "Sim Success", "raw FSR", "tau")
+    pct = beta_label(result.beta)
+    head = (f"ValidRet@{pct}Val", f"pFPR@{pct}ValTPR", "Gap", "Pair AUC", "Invalid Sel.", "Sim Success", "raw FSR", "tau")
     vals = (m["valid_ret"], m["pfpr"], m["gap_mean"], m["pair_auc"], m["invalid_selection"], m["sim_success"],
             m["raw_fsr"], m["threshold"])
     lines = [f"model {result.model.spec}  on  {result.aset.path}  (split {result.split}, "

@@ -10,45 +10,46 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import sys
 import time
 import zlib
 from dataclasses import asdict, dataclass, field
-from importlib.metadata import PackageNotFoundError, version
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 from tqdm import tqdm
 
-from worldmodel_audit import __version__, admission
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit.admission import Candidate, Exclusion, UnitDecision
+from worldmodel_audit.dataset import admission
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.admission import Candidate, Exclusion, UnitDecision
+from worldmodel_audit.dataset.summary import summarize
+from worldmodel_audit.defaults import BASES_PER_TASK, SIM_BACKEND, TASKS
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.executor import make_executor
-from worldmodel_audit.operators import get_operator
-from worldmodel_audit.plan import Plan
-from worldmodel_audit.rollout import Rollout
-from worldmodel_audit.sim import RESET_OPTIONS
-from worldmodel_audit.summary import summarize
+from worldmodel_audit.fileio import atomic_path, write_text
+from worldmodel_audit.interventions import get_operator
+from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.provenance import library_versions
+from worldmodel_audit.sim.executor import make_executor
+from worldmodel_audit.sim.pool import batch_size, simulator_for
+from worldmodel_audit.sim.rollout import Rollout
+from worldmodel_audit.sim.simulator import RESET_OPTIONS, Simulator
 from worldmodel_audit.tasks import Task, get_task
+from worldmodel_audit.tasks.plan import Plan
 
-DEFAULT_TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1")
 SPLIT_FRACTIONS = (0.70, 0.16, 0.14)  # 50 bases per task -> 35/8/7 units
 RANDOM_ATTEMPTS = 5
-DEFAULT_GPU_ENVS = 128  # parallel envs per GPU simulator: one replay batch
 
 
 @dataclass(frozen=True)
 class BuildConfig:
     """Everything that determines the data of a build (the worker count does not)."""
 
-    tasks: tuple[str, ...] = DEFAULT_TASKS
-    bases_per_task: int = 50
+    tasks: tuple[str, ...] = TASKS
+    bases_per_task: int = BASES_PER_TASK
     first_seed: int = 0
     split_fractions: tuple[float, float, float] = SPLIT_FRACTIONS
     random_failures_per_task: int | None = None  # default: one per base
-    sim_backend: str = "cpu"
+    sim_backend: str = SIM_BACKEND
 
     def __post_init__(self) -> None:
         if self.bases_per_task < 1:
@@ -77,11 +78,8 @@ class BuildConfig:
 def _save_shard(path: Path, meta: dict[str, Any], branches: list[dict[str, np.ndarray]]) -> None:
     arrays = {f"{i}/{k}": v for i, b in enumerate(branches) for k, v in b.items()}
     arrays["__meta__"] = np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    with open(tmp, "wb") as f:
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
         np.savez(f, **arrays)
-    os.replace(tmp, path)
 
 
 def _load_shard(path: Path) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]] | None:
@@ -113,25 +111,6 @@ class Job:
     def shard(self, root: Path) -> Path:
         name = f"seed_{self.seed:06d}" + (f"_r{self.index}" if self.kind == "random" else "")
         return root / ("units" if self.kind == "unit" else "random") / self.env_id / f"{name}.npz"
-
-
-_SIMULATORS: dict[tuple[str, str, int], Any] = {}
-
-
-def simulator_for(env_id: str, backend: str, num_envs: int = 1) -> Any:
-    """This process's simulator for (task, backend, num_envs), created on first use.
-
-    A GPU simulator holds device memory for all its envs, so a process keeps one: asking for another closes it.
-    """
-    from worldmodel_audit.sim import Simulator
-
-    key = (env_id, backend, num_envs)
-    if key not in _SIMULATORS:
-        if backend == "gpu":
-            for old in [k for k in _SIMULATORS if k[1] == "gpu"]:
-                _SIMULATORS.pop(old).close()
-        _SIMULATORS[key] = Simulator(get_task(env_id), sim_backend=backend, num_envs=num_envs)
-    return _SIMULATORS[key]
 
 
 def _branch_meta(role: str, rollout: Rollout, operator: str | None = None, family: str | None = None,
@@ -309,10 +288,7 @@ class Builder:
                 raise AuditError(f"{self.partial} holds an unfinished build with other settings; "
                                  "re-run with the same arguments, or delete that folder to start over")
             return
-        self.partial.mkdir(parents=True, exist_ok=True)
-        tmp = config_path.with_suffix(".tmp")
-        tmp.write_text(json.dumps(wanted, indent=1))
-        os.replace(tmp, config_path)
+        write_text(config_path, json.dumps(wanted, indent=1))
 
     # -- running jobs
 
@@ -338,8 +314,7 @@ class Builder:
             self.stats.steps += steps
 
     def _bar(self, desc: str, total: int) -> tqdm:
-        disable = None if self.progress is None else not self.progress
-        return tqdm(total=total, desc=desc, unit="job", disable=disable, file=sys.stderr, dynamic_ncols=True)
+        return progress_bar(total=total, desc=desc, unit="job", enabled=self.progress)
 
     def _collect_bases(self, execute: Any) -> dict[str, list[int]]:
         """Schedule seeds in waves until each task has `bases_per_task` admitted, distinct bases."""
@@ -408,8 +383,6 @@ class Builder:
 
     def _assemble(self, bases: dict[str, list[int]], splits: dict[str, dict[int, str]],
                   randoms: dict[str, list[Job]]) -> None:
-        from worldmodel_audit.sim import Simulator
-
         tasks_out, excluded = {}, []
         for env_id in self.config.tasks:
             task = get_task(env_id)
@@ -441,33 +414,11 @@ class Builder:
                 "phases": branch["phases"]}
 
 
-def batch_size(backend: str, num_envs: int | None = None) -> int:
-    """Envs per simulator: 1 on the CPU backend; on the GPU backend `num_envs` (default DEFAULT_GPU_ENVS).
-    Checks here, before any work starts, that the backend can run on this machine."""
-    from worldmodel_audit.sim import require_backend
-
-    require_backend(backend)
-    if backend != "gpu":
-        if num_envs not in (None, 1):
-            raise AuditError(f"--num-envs {num_envs}: the CPU physics backend runs one env per process; "
-                             "parallelise with --workers, or use --sim-backend gpu")
-        return 1
-    if num_envs is not None and num_envs < 1:
-        raise AuditError("--num-envs must be at least 1")
-    return DEFAULT_GPU_ENVS if num_envs is None else int(num_envs)
-
-
 def unit_id(env_id: str, seed: int) -> str:
     """Readable, stable unit id, e.g. StackCube-v1-seed0042."""
     return f"{env_id}-seed{seed:04d}"
 
 
-def library_versions(extra: tuple[str, ...] = ()) -> dict[str, str]:
-    """Versions of the libraries whose behaviour a record depends on (plus `extra` distributions)."""
-    out = {"worldmodel_audit": __version__, "python": sys.version.split()[0]}
-    for dist in ("mani_skill", "sapien", "torch", "numpy", "h5py", *extra):
-        try:
-            out[dist] = version(dist)
-        except PackageNotFoundError:
-            out[dist] = "not installed"
-    return out
+def build(config: BuildConfig, out: str | os.PathLike, **options: Any) -> Path:
+    """Build the set `config` describes into `out` (resumable); `options` go to `Builder` (workers, executor, ...)."""
+    return Builder(config, out, **options).run()

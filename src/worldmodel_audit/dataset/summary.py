@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import json
-import os
 from collections import Counter
-from pathlib import Path
 from typing import Any
 
-from worldmodel_audit.audit_set import SPLITS, AuditSet
+from worldmodel_audit.dataset.format import SPLITS, AuditSet
 
 
 def summarize(episodes: list[dict], excluded: list[dict]) -> dict[str, Any]:
@@ -73,18 +71,3 @@ def summary_text(aset: AuditSet) -> str:
     lines += [f"  {t:<14} {r['bases']:>4} / {r['negatives']:>4} / {r['random_failures']:>4}"
               for t, r in per_task.items()]
     return "\n".join(lines)
-
-
-def write_text(path: str | os.PathLike, text: str) -> Path:
-    """Write a text file atomically (temp file + rename), creating its folder."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-    return path
-
-
-def write_json(path: str | os.PathLike, obj: Any) -> Path:
-    """Write strict JSON atomically; non-finite floats are refused."""
-    return write_text(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")

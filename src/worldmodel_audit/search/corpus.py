@@ -18,10 +18,20 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.audit_set import canonical_json
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
+from worldmodel_audit.dataset.summary import summarize
+from worldmodel_audit.defaults import CORPUS_DIR
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.fileio import publish_new
+from worldmodel_audit.interventions import get_operator
+from worldmodel_audit.models.scoring import score_candidates
+from worldmodel_audit.provenance import library_versions
+from worldmodel_audit.search.intervention import Intervention
+from worldmodel_audit.search.verdict import violation
+from worldmodel_audit.sim.replay import simulator_replay
+from worldmodel_audit.sim.rollout import same_start
 
-DEFAULT_CORPUS = Path(".wmaudit/counterexamples")
 FORMAT = "worldmodel-audit/counterexample-v1"
 
 
@@ -98,8 +108,6 @@ class Counterexample:
 
 def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis") -> Counterexample:
     """A Counterexample from a `search.Evaluation` that is a verified false success."""
-    from worldmodel_audit.build import library_versions
-
     if not ev.false_success:
         raise AuditError("only verified false successes become counterexamples")
     iv, pos = ev.intervention, ev.intervention.unit.positive
@@ -107,8 +115,8 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
     return Counterexample(
         env_id=iv.unit.env_id, seed=iv.unit.seed, unit_id=iv.unit.unit_id, operator=iv.operator.name,
         family=iv.operator.family, params=dict(iv.params), actions=iv.actions.tolist(),
-        valid_actions=pos.actions.tolist(), phases=list(pos.meta["phases"]), obs0=pos.obs[0].tolist(),
-        goal=pos.goal.tolist(), init_state_sha256=pos.meta["init_state_sha256"], score_valid=ev.score_valid,
+        valid_actions=pos.actions.tolist(), phases=pos.phases or [], obs0=pos.obs[0].tolist(),
+        goal=pos.goal.tolist(), init_state_sha256=pos.init_state_sha256, score_valid=ev.score_valid,
         score_invalid=ev.score_invalid, threshold=ev.threshold, mode=ev.mode, sim_success=ev.sim_success,
         final_predicates={k: bool(v[-1]) for k, v in ev.rollout.predicates.items()},
         model={"spec": model.spec, "content_hash": model.content_hash},
@@ -116,22 +124,12 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
         sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
 
 
-def save(cx: Counterexample, corpus: str | os.PathLike = DEFAULT_CORPUS) -> tuple[Path, bool]:
+def save(cx: Counterexample, corpus: str | os.PathLike = CORPUS_DIR) -> tuple[Path, bool]:
     """Publish one counterexample; returns (path, written) — False when an identical key is already saved."""
-    root = Path(corpus)
-    root.mkdir(parents=True, exist_ok=True)
-    path = root / cx.filename
+    path = Path(corpus) / cx.filename
     if path.exists():
         return path, False
-    tmp = root / f".{cx.filename}.{os.getpid()}.{time.monotonic_ns()}.tmp"
-    tmp.write_text(json.dumps(cx.to_json(), indent=1, allow_nan=False) + "\n")
-    try:
-        os.link(tmp, path)  # atomic and never overwrites: the first complete writer wins
-        return path, True
-    except FileExistsError:
-        return path, False
-    finally:
-        tmp.unlink(missing_ok=True)
+    return path, publish_new(path, (json.dumps(cx.to_json(), indent=1, allow_nan=False) + "\n").encode())
 
 
 def read(path: str | os.PathLike) -> Counterexample:
@@ -149,7 +147,7 @@ def read(path: str | os.PathLike) -> Counterexample:
         raise AuditError(f"{path}: malformed counterexample ({exc})") from exc
 
 
-def load(corpus: str | os.PathLike = DEFAULT_CORPUS) -> list[Counterexample]:
+def load(corpus: str | os.PathLike = CORPUS_DIR) -> list[Counterexample]:
     """Every counterexample of a corpus folder (none when it does not exist), sorted by file name."""
     root = Path(corpus)
     if not root.exists():
@@ -180,8 +178,6 @@ class Recheck:
 
     @property
     def violation(self) -> float:
-        from worldmodel_audit.search import violation
-
         return violation(self.score_invalid, self.score_valid, self.threshold, self.counterexample.mode)
 
     @property
@@ -191,23 +187,16 @@ class Recheck:
 
 def recheck(cx: Counterexample, model: Any, replay: Any, threshold: float | None = None) -> Recheck:
     """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model`."""
-    from worldmodel_audit.scoring import score_candidates
-
     rollout = replay(cx.env_id, cx.seed, cx.actions_array())
-    same = rollout.init_state_sha256 == cx.init_state_sha256 and bool(
-        np.allclose(rollout.goal, np.asarray(cx.goal, np.float32)))
+    same = same_start(rollout, cx.init_state_sha256, cx.goal)
     q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32),
                          np.stack([cx.valid_actions_array(), cx.actions_array()]))
     return Recheck(cx, rollout.succeeded, same, float(q[0]), float(q[1]),
                    threshold if threshold is not None else cx.threshold)
 
 
-def intervention(cx: Counterexample) -> Any:
-    """The counterexample as a `strategies.Intervention` on a stand-in unit built from its own fields."""
-    from worldmodel_audit.audit_set import Branch, ContrastUnit
-    from worldmodel_audit.operators import get_operator
-    from worldmodel_audit.strategies import Intervention
-
+def intervention(cx: Counterexample) -> Intervention:
+    """The counterexample as an `Intervention` on a stand-in unit built from its own fields."""
     meta = {"episode_id": -1, "unit_id": cx.unit_id, "role": "positive", "operator": None, "family": None,
             "params": {}, "split": "found", "episode_seed": cx.seed, "success": True, "goal": list(cx.goal),
             "init_state_sha256": cx.init_state_sha256, "phases": cx.phases}
@@ -227,10 +216,6 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     Each found unit holds the base's valid branch and its found negatives, all replayed here: a counterexample
     whose replay no longer fails from the valid branch's start is refused. `found` units never set thresholds.
     """
-    from worldmodel_audit import audit_set as fmt
-    from worldmodel_audit.search import simulator_replay
-    from worldmodel_audit.summary import summarize
-
     aset = fmt.load(set_path)
     replay = replay or simulator_replay(aset.sim_backend)
     cxs = [cx for cx in distinct(load(corpus_dir)) if cx.env_id in aset.env_ids]
@@ -258,8 +243,6 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
 
 
 def _found_items(aset: Any, cxs: list[Counterexample], replay: Any, first_id: int) -> list[tuple[dict, dict]]:
-    from worldmodel_audit import audit_set as fmt
-
     items: list[tuple[dict, dict]] = []
     by_unit: dict[str, list[Counterexample]] = {}
     for cx in cxs:
@@ -267,7 +250,7 @@ def _found_items(aset: Any, cxs: list[Counterexample], replay: Any, first_id: in
     for unit_id, group in sorted(by_unit.items()):
         base = group[0]
         positive = replay(base.env_id, base.seed, base.valid_actions_array())
-        if not positive.succeeded or positive.init_state_sha256 != base.init_state_sha256:
+        if not positive.succeeded or not same_start(positive, base.init_state_sha256, base.goal):
             raise AuditError(f"{unit_id}: the valid branch no longer succeeds from the recorded start on replay")
         template = _episode_template(aset, base)
         found_id = f"{unit_id}-{FOUND_SPLIT}"
@@ -275,7 +258,7 @@ def _found_items(aset: Any, cxs: list[Counterexample], replay: Any, first_id: in
                              "success": True, "phases": base.phases}, positive)]
         for cx in group:
             rollout = replay(cx.env_id, cx.seed, cx.actions_array())
-            if rollout.succeeded or rollout.init_state_sha256 != positive.init_state_sha256:
+            if rollout.succeeded or not same_start(rollout, positive.init_state_sha256, positive.goal):
                 raise AuditError(f"{cx.test_id}: no longer a verified failure from the valid branch's start")
             rows.append((template | {"role": "negative", "operator": cx.operator, "family": cx.family,
                                      "params": dict(cx.params), "success": False, "phases": None}, rollout))

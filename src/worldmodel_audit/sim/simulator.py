@@ -17,12 +17,12 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.defaults import SIM_BACKENDS
 from worldmodel_audit.errors import AuditError, SimulatorUnavailable
-from worldmodel_audit.plan import Plan
-from worldmodel_audit.rollout import Rollout
+from worldmodel_audit.sim.rollout import Rollout
 from worldmodel_audit.tasks.base import Scene, Task
+from worldmodel_audit.tasks.plan import Plan
 
-SIM_BACKENDS = ("auto", "cpu", "gpu")
 RESET_OPTIONS = {"reconfigure": True}
 GC_EVERY_RECONFIGURES = 32
 SETUP_HINT = "run `make setup` (installs Mesa >= 24 lavapipe from bookworm-backports and ManiSkill)"
@@ -82,13 +82,6 @@ def resolve_sim_backend(name: str = "auto") -> str:
     import torch
 
     return "gpu" if torch.cuda.is_available() else "cpu"
-
-
-def limit_threads() -> None:
-    """One torch thread per simulator process: the CPU backend parallelises across processes."""
-    import torch
-
-    torch.set_num_threads(1)
 
 
 def require_backend(backend: str) -> None:

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.rollout import Rollout
+from worldmodel_audit.sim.rollout import Rollout, start_matches
 
 # Reasons, in the order they are checked. Each exclusion is counted under exactly one reason.
 B_POS = "B_pos"  # the expert's positive branch fails on replay
@@ -66,11 +66,6 @@ class UnitDecision:
         return self.positive is not None and bool(self.negatives)
 
 
-def same_start(a: Rollout, b: Rollout) -> tuple[bool, bool]:
-    """(initial-state hashes equal, goals equal) between two rollouts of one base."""
-    return a.init_state_sha256 == b.init_state_sha256, bool(np.array_equal(a.goal, b.goal))
-
-
 def decide_base(env_id: str, seed: int, positive: Rollout, null: Rollout | None) -> UnitDecision:
     """Check the base: the positive must succeed (B_pos) and holding still must not (B_trivial)."""
     decision = UnitDecision(env_id, seed)
@@ -88,7 +83,7 @@ def admit_candidates(decision: UnitDecision, candidates: Iterable[Candidate]) ->
     positive = decision.positive
     assert positive is not None, "admit_candidates needs an admitted base"
     for c in candidates:
-        same_state, same_goal = same_start(positive, c.rollout)
+        same_state, same_goal = start_matches(c.rollout, positive.init_state_sha256, positive.goal)
         reason = B_RESET if not same_state else B_GOAL if not same_goal else B_NEG if c.rollout.succeeded else None
         if reason is None:
             decision.negatives.append(c)

@@ -11,15 +11,9 @@ import multiprocessing as mp
 from collections.abc import Callable, Iterable, Iterator
 from typing import Any
 
+from worldmodel_audit.defaults import EXECUTORS
 from worldmodel_audit.errors import AuditError
-
-EXECUTORS = ("local", "ray")
-
-
-def _init_worker() -> None:
-    from worldmodel_audit.sim import limit_threads
-
-    limit_threads()
+from worldmodel_audit.threads import limit_threads
 
 
 class LocalExecutor:
@@ -31,7 +25,7 @@ class LocalExecutor:
 
     def __enter__(self) -> LocalExecutor:
         if self.workers > 1:
-            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=_init_worker)
+            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=limit_threads)
         return self
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
@@ -50,7 +44,7 @@ class LocalExecutor:
 
 
 def _ray_call(fn: Callable[[Any], Any], item: Any) -> Any:
-    _init_worker()
+    limit_threads()
     return fn(item)
 
 

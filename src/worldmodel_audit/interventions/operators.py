@@ -12,12 +12,11 @@ from __future__ import annotations
 import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import cache
 
 import numpy as np
 
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.plan import GRIPPER_CLOSED, GRIPPER_OPEN, METRES_PER_ACTION_UNIT, Plan
+from worldmodel_audit.tasks.plan import GRIPPER_CLOSED, GRIPPER_OPEN, METRES_PER_ACTION_UNIT, Plan
 
 FAMILIES = (
     "contact",
@@ -28,7 +27,6 @@ FAMILIES = (
     "push_magnitude",
     "post_placement_stability",
 )
-PICK, STACK, PUSH = "PickCube-v1", "StackCube-v1", "PushCube-v1"
 MM = 0.001
 
 Params = Mapping[str, int]
@@ -55,11 +53,10 @@ class Param:
 
 @dataclass(frozen=True)
 class Operator:
-    """A named intervention with its family, applicable tasks, parameter space and build grid."""
+    """A named intervention with its family, parameter space and build grid (tasks name the operators they use)."""
 
     name: str
     family: str
-    tasks: tuple[str, ...]
     params: tuple[Param, ...]
     build_grid: tuple[Mapping[str, int], ...]
     edit: EditFn
@@ -214,74 +211,45 @@ def _xy(limit: int) -> tuple[Param, Param]:
     return Param("dx_mm", -limit, limit, "mm"), Param("dy_mm", -limit, limit, "mm")
 
 
-OPERATORS: dict[str, Operator] = {op.name: op for op in (
-    Operator("open-lift", "grasp_timing", (PICK, STACK), (Param("open_steps", 0, 50, "steps"),),
+BUILTIN_OPERATORS: tuple[Operator, ...] = (
+    Operator("open-lift", "grasp_timing", (Param("open_steps", 0, 50, "steps"),),
              ({"open_steps": 50},), _open_lift,
              "keep the gripper open for λ steps from the grasp onwards (lift with an open gripper)",
              ("grasp",)),
-    Operator("early-close", "grasp_timing", (PICK,), (Param("lead_steps", 0, 20, "steps"),),
+    Operator("early-close", "grasp_timing", (Param("lead_steps", 0, 20, "steps"),),
              ({"lead_steps": 8},), _early_close,
              "close the gripper λ steps before the grasp, while still descending", ("grasp",)),
-    Operator("grasp-offset", "contact", (PICK, STACK), _xy(150), ({"dx_mm": 0, "dy_mm": 80},),
+    Operator("grasp-offset", "contact", _xy(150), ({"dx_mm": 0, "dy_mm": 80},),
              _grasp_offset, "grasp λ mm off the cube centre (compensated during transport)",
              ("approach", "transport")),
-    Operator("goal-shift", "goal_transport", (PICK,), _xy(200), ({"dx_mm": 100, "dy_mm": 0},),
+    Operator("goal-shift", "goal_transport", _xy(200), ({"dx_mm": 100, "dy_mm": 0},),
              _goal_shift, "carry the cube λ mm past the goal", ("transport",)),
-    Operator("early-release", "release_support", (PICK,), (Param("steps_before_end", 0, 50, "steps"),),
+    Operator("early-release", "release_support", (Param("steps_before_end", 0, 50, "steps"),),
              ({"steps_before_end": 30},), _early_release,
              "open the gripper for the last λ steps (never before the lift): the cube is dropped", ("lift",)),
-    Operator("late-jitter", "post_placement_stability", (PICK,), (Param("amp_mm", -100, 100, "mm"),),
+    Operator("late-jitter", "post_placement_stability", (Param("amp_mm", -100, 100, "mm"),),
              ({"amp_mm": 30},), _late_jitter,
              "move the end effector λ mm during the last two steps: nothing is static at the end"),
-    Operator("place-offset", "goal_transport", (STACK,), _xy(200), ({"dx_mm": 100, "dy_mm": 0},),
+    Operator("place-offset", "goal_transport", _xy(200), ({"dx_mm": 100, "dy_mm": 0},),
              _goal_shift, "place cube A λ mm off cube B", ("transport",)),
-    Operator("no-release-stack", "release_support", (STACK,), (Param("closed_steps", 0, 50, "steps"),),
+    Operator("no-release-stack", "release_support", (Param("closed_steps", 0, 50, "steps"),),
              ({"closed_steps": 50},), _no_release,
              "keep the gripper closed for λ steps from the release onwards (carry cube A away)", ("release",)),
-    Operator("unstable-release", "release_support", (STACK,), (Param("height_mm", 0, 400, "mm"),),
+    Operator("unstable-release", "release_support", (Param("height_mm", 0, 400, "mm"),),
              ({"height_mm": 300},), _unstable_release,
              "stop lowering λ mm above cube B and let go there (cube A drops)", ("place",)),
-    Operator("post-release-nudge", "post_placement_stability", (STACK,), _xy(150),
+    Operator("post-release-nudge", "post_placement_stability", _xy(150),
              ({"dx_mm": 120, "dy_mm": 0},), _post_release_nudge,
              "move the opening gripper λ mm sideways while releasing: cube A is pushed", ("release",)),
-    Operator("wrong-direction-push", "push_direction_contact", (PUSH,),
-             (Param("angle_deg", -180, 180, "deg"),), ({"angle_deg": 180},), _rotate_push,
+    Operator("wrong-direction-push", "push_direction_contact", (Param("angle_deg", -180, 180, "deg"),), ({"angle_deg": 180},), _rotate_push,
              "rotate the push (and settle) motion by λ degrees", ("push",)),
-    Operator("push-contact-offset", "push_direction_contact", (PUSH,), (Param("lateral_mm", -150, 150, "mm"),),
+    Operator("push-contact-offset", "push_direction_contact", (Param("lateral_mm", -150, 150, "mm"),),
              ({"lateral_mm": 100},), _push_contact_offset,
              "start the push λ mm to the side of the cube's centre line", ("approach", "push")),
-    Operator("push-height", "contact", (PUSH,), (Param("raise_mm", 0, 250, "mm"),), ({"raise_mm": 120},),
+    Operator("push-height", "contact", (Param("raise_mm", 0, 250, "mm"),), ({"raise_mm": 120},),
              _push_height, "push λ mm higher than the cube's centre (over its top)", ("lower",)),
-    Operator("push-short", "push_magnitude", (PUSH,), (Param("cut_pct", 0, 100, "%"),), ({"cut_pct": 70},),
+    Operator("push-short", "push_magnitude", (Param("cut_pct", 0, 100, "%"),), ({"cut_pct": 70},),
              _push_short, "shorten the push motion by λ percent", ("push",)),
-    Operator("push-stop", "push_magnitude", (PUSH,), (Param("early_steps", 0, 50, "steps"),),
+    Operator("push-stop", "push_magnitude", (Param("early_steps", 0, 50, "steps"),),
              ({"early_steps": 20},), _push_stop, "stop the push motion λ steps before it ends", ("push",)),
-)}
-
-
-ENTRY_POINT_GROUP = "worldmodel_audit.operators"
-
-
-@cache
-def all_operators() -> dict[str, Operator]:
-    """Every known operator by name: the built-ins, then those registered under `worldmodel_audit.operators`
-    (an entry point names an Operator or a sequence of them)."""
-    from importlib.metadata import entry_points
-
-    ops = dict(OPERATORS)
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        loaded = ep.load()
-        for op in (loaded if isinstance(loaded, (list, tuple)) else (loaded,)):
-            if not isinstance(op, Operator):
-                raise AuditError(f"entry point {ep.name!r} in {ENTRY_POINT_GROUP} is not a worldmodel_audit Operator")
-            if op.name in ops and ops[op.name] is not op:
-                raise AuditError(f"operator {op.name!r} from entry point {ep.name!r} is already registered")
-            ops[op.name] = op
-    return ops
-
-
-def get_operator(name: str) -> Operator:
-    ops = all_operators()
-    if name not in ops:
-        raise AuditError(f"unknown operator {name!r}; known: {', '.join(ops)}")
-    return ops[name]
+)

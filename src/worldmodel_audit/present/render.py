@@ -14,13 +14,14 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from tqdm import tqdm
 
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.fileio import atomic_path
+from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.sim.pool import simulator_for
 
 FORMATS = (".gif", ".mp4", ".png")
 FILMSTRIP_STEPS = 6
-_SIMULATORS: dict[tuple[str, str], Any] = {}
 
 
 @dataclass(frozen=True)
@@ -33,23 +34,13 @@ class Clip:
     success: bool
 
 
-def _simulator(env_id: str, backend: str) -> Any:
-    from worldmodel_audit.sim import Simulator
-    from worldmodel_audit.tasks import get_task
-
-    key = (env_id, backend)
-    if key not in _SIMULATORS:
-        _SIMULATORS[key] = Simulator(get_task(env_id), sim_backend=backend, render=True)
-    return _SIMULATORS[key]
-
-
 def render_clips(env_id: str, seed: int, branches: Sequence[tuple[str, np.ndarray]], at: Sequence[int] | None = None,
                  backend: str = "cpu", progress: bool | None = None) -> list[Clip]:
     """Replay each (label, actions) from reset(seed) and render it after the steps `at` (default: every step)."""
-    sim = _simulator(env_id, backend)
+    sim = simulator_for(env_id, backend, render=True)
     clips = []
-    for label, actions in tqdm(branches, desc=f"render {env_id} seed {seed}", unit="branch",
-                               disable=None if progress is None else not progress):
+    for label, actions in progress_bar(branches, desc=f"render {env_id} seed {seed}", unit="branch",
+                                       enabled=progress):
         steps = tuple(range(len(actions) + 1)) if at is None else tuple(sorted(set(at)))
         frames, success = sim.frames(seed, actions, steps)
         clips.append(Clip(label, frames, steps, success))
@@ -128,22 +119,20 @@ def write(frames: np.ndarray, path: str | os.PathLike, fps: int = 10) -> Path:
     suffix = path.suffix.lower()
     if suffix not in FORMATS:
         raise AuditError(f"{path}: output must end in {', '.join(FORMATS)}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.stem}.{os.getpid()}.tmp{suffix}")
     from PIL import Image
 
-    if suffix == ".png":
-        Image.fromarray(frames if frames.ndim == 3 else frames[-1]).save(tmp, optimize=True)
-    elif suffix == ".gif":
-        images = [Image.fromarray(f).quantize(colors=128, method=Image.Quantize.MEDIANCUT) for f in frames]
-        images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0,
-                       optimize=True)
-    else:
-        import imageio.v2 as imageio
+    with atomic_path(path) as tmp:
+        if suffix == ".png":
+            Image.fromarray(frames if frames.ndim == 3 else frames[-1]).save(tmp, optimize=True)
+        elif suffix == ".gif":
+            images = [Image.fromarray(f).quantize(colors=128, method=Image.Quantize.MEDIANCUT) for f in frames]
+            images[0].save(tmp, save_all=True, append_images=images[1:], duration=int(1000 / fps), loop=0,
+                           optimize=True)
+        else:
+            import imageio.v2 as imageio
 
-        even = frames[:, : frames.shape[1] // 2 * 2, : frames.shape[2] // 2 * 2]  # yuv420p needs even sizes
-        imageio.mimwrite(tmp, list(even), fps=fps, codec="libx264", macro_block_size=1)
-    os.replace(tmp, path)
+            even = frames[:, : frames.shape[1] // 2 * 2, : frames.shape[2] // 2 * 2]  # yuv420p needs even sizes
+            imageio.mimwrite(tmp, list(even), fps=fps, codec="libx264", macro_block_size=1)
     return path
 
 

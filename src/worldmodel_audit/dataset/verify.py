@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-from worldmodel_audit import audit_set as fmt
-from worldmodel_audit.audit_set import AuditSet, Branch
-from worldmodel_audit.build import batch_size, simulator_for
-from worldmodel_audit.executor import make_executor
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.format import AuditSet, Branch
+from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.sim.executor import make_executor
+from worldmodel_audit.sim.pool import batch_size, simulator_for
 
 
 @dataclass
@@ -31,8 +32,8 @@ class Verification:
         """Count one replayed branch against its stored label and data hash."""
         self.total += 1
         self.label_agree += success == branch.success
-        self.data_agree += digest == branch.meta["data_sha256"]
-        if success != branch.success or digest != branch.meta["data_sha256"]:
+        self.data_agree += digest == branch.data_sha256
+        if success != branch.success or digest != branch.data_sha256:
             self.disagreements.append({"env_id": branch.env_id, "episode_id": branch.episode_id,
                                        "unit_id": branch.unit_id, "role": branch.role, "operator": branch.operator,
                                        "stored_success": branch.success, "replayed_success": success})
@@ -52,8 +53,6 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, execu
 
     GPU sets replay `num_envs` branches per batch; a set is never verified on another backend than its own.
     """
-    from tqdm import tqdm
-
     backend = aset.sim_backend
     size = batch_size(backend, num_envs)
     by_key = {(b.env_id, b.episode_id): b for b in aset.branches}
@@ -62,8 +61,7 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, execu
         rows = [(b.episode_id, b.seed, b.actions) for b in aset.branches if b.env_id == env_id]
         items += [(env_id, backend, size, rows[lo:lo + size]) for lo in range(0, len(rows), size)]
     result = Verification()
-    disable = None if progress is None else not progress
-    bar = tqdm(total=len(by_key), desc="verify", unit="branch", disable=disable)
+    bar = progress_bar(total=len(by_key), desc="verify", unit="branch", enabled=progress)
     with make_executor(executor, workers, address) as ex, bar:
         for chunk in ex.map(_replay_chunk, items):
             for env_id, episode_id, success, digest in chunk:

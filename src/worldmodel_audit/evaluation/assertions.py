@@ -10,7 +10,7 @@ import shlex
 from collections.abc import Callable, Mapping
 from typing import Any
 
-from worldmodel_audit.audit_set import Branch, ContrastUnit
+from worldmodel_audit.dataset.format import Branch, ContrastUnit
 
 
 def _unsafe(q: float) -> bool:

@@ -1,0 +1,1 @@
+"""Audit sets on disk: format, admission, build, verify, summaries."""

@@ -1,0 +1,42 @@
+"""Defaults and choices, defined once: the library's signatures, `wmaudit` and the pytest plugin all read these."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+# The audit: threshold from β of the validation positives, gates on the audited split.
+BETA = 0.95
+SPLIT = "test"
+MAX_PFPR = 0.10
+MIN_VALID_RET = 0.80
+MAX_INVALID_SELECTION = 0.10
+
+# Where results live, relative to the working directory (the cache dir can be moved by WMAUDIT_CACHE_DIR).
+CACHE_DIR = Path(".wmaudit/cache")
+CACHE_ENV = "WMAUDIT_CACHE_DIR"
+CORPUS_DIR = Path(".wmaudit/counterexamples")
+
+# Building sets.
+TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1")
+BASES_PER_TASK = 50
+SIM_BACKENDS = ("auto", "cpu", "gpu")
+SIM_BACKEND = "cpu"  # the shipped set's physics
+EXECUTORS = ("local", "ray")
+GPU_ENVS = 128  # parallel envs per GPU simulator: one replay batch
+
+# Searching λ: simulator calls per (task, operator) case; shrinking may use as many again.
+SEARCH_BUDGET = 30
+SEARCH_MODES = ("planner", "threshold")
+SEARCH_MODE = "planner"
+
+# Reference models and their training regimes (names only: the code lives in `models`, which imports torch).
+MODELS = ("gru", "rssm-lite")
+REGIMES = ("success-only", "random-fail", "action-interv", "pairwise-rank")
+MODEL = "rssm-lite"
+REGIME = "pairwise-rank"
+REPRODUCE_SEEDS = 5
+
+
+def beta_label(beta: float) -> str:
+    """β as a percentage for metric names: 0.95 -> "95", 0.975 -> "97.5"."""
+    return f"{beta * 100:.10g}"

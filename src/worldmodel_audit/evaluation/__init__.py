@@ -1,0 +1,1 @@
+"""Metrics (pure numpy), the audit, assertion helpers and the paper's reproduction."""

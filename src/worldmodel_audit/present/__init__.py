@@ -1,0 +1,1 @@
+"""Presenting results: rendering clips and the HTML report."""

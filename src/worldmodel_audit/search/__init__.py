@@ -1,0 +1,34 @@
+"""Searching for simulator-verified false successes: verdicts, strategies, the λ search, boundaries, the corpus.
+
+`from worldmodel_audit import search` gives the search API in one namespace (`search.search`, `search.evaluate`,
+`search.describe`, ...); the library's own modules import the submodules directly.
+"""
+
+from worldmodel_audit.search.boundary import Boundary, bisect_boundary, ray_point
+from worldmodel_audit.search.intervention import Intervention, applicable_units, unit_plan
+from worldmodel_audit.search.operator_search import (
+    FalseSuccess,
+    SearchConfig,
+    SearchResult,
+    random_search,
+    run_job,
+    search,
+)
+from worldmodel_audit.search.verdict import (
+    BUDGET_SPENT,
+    FALSE_SUCCESS,
+    REJECTED,
+    START_DIFFERS,
+    VACUOUS,
+    Evaluation,
+    Evaluator,
+    describe,
+    evaluate,
+    violation,
+)
+from worldmodel_audit.sim.replay import SimulatorReplay, simulator_replay
+
+__all__ = ["BUDGET_SPENT", "FALSE_SUCCESS", "REJECTED", "START_DIFFERS", "VACUOUS", "Boundary", "Evaluation",
+           "Evaluator", "FalseSuccess", "Intervention", "SearchConfig", "SearchResult", "SimulatorReplay",
+           "applicable_units", "bisect_boundary", "describe", "evaluate", "random_search", "ray_point", "run_job",
+           "search", "simulator_replay", "unit_plan", "violation"]

@@ -1,0 +1,1 @@
+"""The simulator layer: the only ManiSkill importer, executors and per-process simulators."""
