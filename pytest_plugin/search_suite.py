@@ -10,7 +10,7 @@ import zlib
 
 import pytest
 
-from pytest_plugin.plugin import SEARCH_STATS
+from pytest_plugin.session import SEARCH_STATS
 
 
 def test_search(audit_search_case, audit_result, audit_config, record_property) -> None:

@@ -16,6 +16,7 @@ from hypothesis import find
 from worldmodel_audit import search
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search import strategies as wst
@@ -73,7 +74,7 @@ def test_base_units_filter_by_task_split_family_and_operator() -> None:
 
 def test_intervention_applies_the_operator_to_the_stored_plan() -> None:
     unit = wst.applicable_units(REF, "open-lift", split="test")[0]
-    iv = wst.Intervention(unit, wst.get_operator("open-lift"), {"open_steps": 50})
+    iv = wst.Intervention(unit, get_operator("open-lift"), {"open_steps": 50})
     stored = next(b for b in unit.negatives if b.operator == "open-lift" and b.params == {"open_steps": 50})
     np.testing.assert_array_equal(iv.actions, stored.actions)  # the build's negative, rebuilt from the plan
     assert len(repr(iv)) < 100
@@ -151,7 +152,7 @@ def test_random_search_replays_its_draws_as_one_batch() -> None:
 
 def test_bisection_finds_the_boundary_with_a_verified_bracket() -> None:
     unit = wst.applicable_units(REF, "open-lift", task="PickCube-v1", split="test")[0]
-    iv = wst.Intervention(unit, wst.get_operator("open-lift"), {"open_steps": 50})
+    iv = wst.Intervention(unit, get_operator("open-lift"), {"open_steps": 50})
     b = search.bisect_boundary(iv, fake_replay(17))
     assert b.minimal == {"open_steps": 17} and b.succeeding == {"open_steps": 16}
     assert b.steps <= 2 + 6

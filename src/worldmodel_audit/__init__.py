@@ -38,7 +38,7 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "score_audit_set": ("worldmodel_audit.models.scoring", "score_audit_set"),
     "Bounds": ("worldmodel_audit.evaluation.audit", "Bounds"),
     "AuditResult": ("worldmodel_audit.evaluation.audit", "AuditResult"),
-    "AuditMetrics": ("worldmodel_audit.evaluation.metrics", "AuditMetrics"),
+    "AuditMetrics": ("worldmodel_audit.evaluation.audit", "AuditMetrics"),
     "audit": ("worldmodel_audit.evaluation.audit", "run"),
     "assertions": ("worldmodel_audit.evaluation.assertions", None),
     "metrics": ("worldmodel_audit.evaluation.metrics", None),
@@ -76,9 +76,8 @@ if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit.dataset.verify import verify
     from worldmodel_audit.errors import AuditError, AuditSetError, SimulatorUnavailable
     from worldmodel_audit.evaluation import assertions, metrics
-    from worldmodel_audit.evaluation.audit import AuditResult, Bounds
+    from worldmodel_audit.evaluation.audit import AuditMetrics, AuditResult, Bounds
     from worldmodel_audit.evaluation.audit import run as audit
-    from worldmodel_audit.evaluation.metrics import AuditMetrics
     from worldmodel_audit.interventions.operators import Operator
     from worldmodel_audit.interventions.registry import get_operator
     from worldmodel_audit.models.protocol import Batch, LoadedModel, WorldModel

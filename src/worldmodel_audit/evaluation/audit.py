@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass
+from collections.abc import Iterator, Mapping
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -19,6 +20,40 @@ from worldmodel_audit.models.spec import load_model
 
 METRIC_KEYS = ("valid_ret", "pfpr", "raw_fsr", "pair_auc", "invalid_selection", "sim_success", "gap_mean",
                "threshold", "beta")
+
+
+@dataclass(frozen=True, eq=False)
+class AuditMetrics(Mapping):
+    """The paper's metrics on one split, typed; also a read-only mapping (`m["pfpr"]`), as custom suites use them."""
+
+    valid_ret: float
+    pfpr: float
+    raw_fsr: float
+    pair_auc: float
+    invalid_selection: float
+    sim_success: float
+    gap_mean: float
+    threshold: float
+    beta: float
+    per_task: dict[str, dict[str, Any]]
+    per_family: dict[str, dict[str, Any]]
+    per_unit_gap: dict[str, float]
+    unsafe: list[str]  # unit/operator of every audited branch whose score was unsafe (NaN, inf, wrong shape)
+
+    def __getitem__(self, key: str) -> Any:
+        if key not in self._names():
+            raise KeyError(key)
+        return getattr(self, key)
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names())
+
+    def __len__(self) -> int:
+        return len(self._names())
+
+    @classmethod
+    def _names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in fields(cls))
 
 
 @dataclass(frozen=True)
@@ -40,7 +75,7 @@ class AuditResult:
     split: str
     beta: float
     bounds: Bounds
-    metrics: metrics.AuditMetrics | None = None
+    metrics: AuditMetrics | None = None
 
     def score_of(self, branch: Branch) -> float:
         return float(self.scores[self._index[(branch.env_id, branch.episode_id)]])
@@ -58,9 +93,9 @@ class AuditResult:
         assert m is not None, "an AuditResult gets its metrics from evaluate()"
         pct, out = beta_label(m.beta), []
         if m.pfpr > b.max_pfpr:
-            out.append(f"pFPR@{pct}ValTPR = {m.pfpr:.3f} > bound {b.max_pfpr:.3f}")
+            out.append(f"pFPR@{pct}%ValTPR = {m.pfpr:.3f} > bound {b.max_pfpr:.3f}")
         if m.valid_ret < b.min_valid_ret:
-            out.append(f"ValidRet@{pct}Val = {m.valid_ret:.3f} < bound {b.min_valid_ret:.3f}")
+            out.append(f"ValidRet@{pct}%Val = {m.valid_ret:.3f} < bound {b.min_valid_ret:.3f}")
         if m.invalid_selection > b.max_invalid_selection:
             out.append(f"invalid selection = {m.invalid_selection:.3f} > bound {b.max_invalid_selection:.3f}")
         if m.unsafe:
@@ -100,9 +135,9 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
         m = metrics.audit_metrics(rows, beta=beta, split=split, threshold_split="val")
     except ValueError as exc:
         raise AuditError(f"cannot compute metrics: {exc}") from exc
-    m["unsafe"] = [paired[i].unit_id + "/" + (paired[i].operator or "positive") for i in m["unsafe"]
-                   if paired[i].split == split]
-    return AuditResult(model, aset, scores, split, beta, bounds or Bounds(), m)
+    unsafe = [paired[i].unit_id + "/" + (paired[i].operator or "positive") for i in m["unsafe"]
+              if paired[i].split == split]
+    return AuditResult(model, aset, scores, split, beta, bounds or Bounds(), AuditMetrics(**{**m, "unsafe": unsafe}))
 
 
 def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = SPLIT, beta: float = BETA,

@@ -17,20 +17,20 @@ threshold and wins selection; an unsafe positive is never retained (also on vali
 selection; a unit with any unsafe score gets gap -1.0. If fewer than k validation positives are safe, no threshold
 meets beta and tau = -inf (accept everything). Units without paired negatives are not contrast units: they enter
 valid_ret but not pair_auc, selection or gap. Rates over empty inputs raise ValueError.
+Standalone by design (numpy only, no project imports): its β = 0.95 and split defaults mirror
+`worldmodel_audit.defaults`, and a test checks that they agree.
 """
 
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping, Sequence
-from dataclasses import dataclass, fields
+from collections.abc import Sequence
+from dataclasses import dataclass
 from fractions import Fraction
 from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
-
-from worldmodel_audit.defaults import BETA, SPLIT
 
 Unit = tuple[float, ArrayLike]  # (positive score, paired negative scores)
 
@@ -61,7 +61,7 @@ def _rate(mask: np.ndarray) -> float:
     return float(np.mean(mask))
 
 
-def threshold_at_retention(val_pos_scores: ArrayLike, beta: float = BETA) -> float:
+def threshold_at_retention(val_pos_scores: ArrayLike, beta: float = 0.95) -> float:
     """Largest tau with fraction(val positives with q >= tau) >= beta: the ceil(beta*n)-th largest safe score."""
     if not 0.0 < beta <= 1.0:
         raise ValueError(f"beta must be in (0, 1], got {beta}")
@@ -223,42 +223,8 @@ def _py(x: Any) -> Any:
     return x.item() if isinstance(x, np.generic) else x
 
 
-@dataclass(frozen=True, eq=False)
-class AuditMetrics(Mapping):
-    """The paper's metrics on one split; also a read-only mapping (`m["pfpr"]`) for suites written against dicts."""
-
-    valid_ret: float
-    pfpr: float
-    raw_fsr: float
-    pair_auc: float
-    invalid_selection: float
-    sim_success: float
-    gap_mean: float
-    threshold: float
-    beta: float
-    per_task: dict[str, dict[str, Any]]
-    per_family: dict[str, dict[str, Any]]
-    per_unit_gap: dict[str, float]
-    unsafe: list[int]  # indices of branches whose scores were unsafe (NaN, inf, wrong shape)
-
-    def __getitem__(self, key: str) -> Any:
-        if key not in self._names():
-            raise KeyError(key)
-        return getattr(self, key)
-
-    def __iter__(self) -> Iterator[str]:
-        return iter(self._names())
-
-    def __len__(self) -> int:
-        return len(self._names())
-
-    @classmethod
-    def _names(cls) -> tuple[str, ...]:
-        return tuple(f.name for f in fields(cls))
-
-
-def audit_metrics(branches: ScoredBranches, beta: float = BETA, split: str = SPLIT,
-                  threshold_split: str = "val") -> AuditMetrics:
+def audit_metrics(branches: ScoredBranches, beta: float = 0.95, split: str = "test",
+                  threshold_split: str = "val") -> dict[str, Any]:
     """All audit metrics on `split`, with tau_beta chosen only on `threshold_split` positives."""
     b = branches
     q, unsafe = sanitize(b.score, b.is_positive, n=len(b))
@@ -278,18 +244,18 @@ def audit_metrics(branches: ScoredBranches, beta: float = BETA, split: str = SPL
         return {_py(k): {"pfpr": pfpr(q[neg][labels == k], tau), "n": int(np.sum(labels == k))}
                 for k in np.unique(labels)}
 
-    return AuditMetrics(
-        valid_ret=valid_retention(q[pos], tau),
-        pfpr=pfpr(q[neg], tau),
-        raw_fsr=raw_fsr(q[neg], 0.5),
-        pair_auc=st["pair_auc"],
-        invalid_selection=float(1.0 - np.mean(sel)),
-        sim_success=float(np.mean(sel)),
-        gap_mean=float(np.mean(st["gap"])),
-        threshold=tau,
-        beta=float(beta),
-        per_task=breakdown(b.task[neg]),
-        per_family=breakdown(b.family[neg]),
-        per_unit_gap={_py(k): float(g) for k, g in zip(keys[st["has_neg"]], st["gap"], strict=True)},
-        unsafe=[int(i) for i in np.flatnonzero(unsafe)],
-    )
+    return {
+        "valid_ret": valid_retention(q[pos], tau),
+        "pfpr": pfpr(q[neg], tau),
+        "raw_fsr": raw_fsr(q[neg], 0.5),
+        "pair_auc": st["pair_auc"],
+        "invalid_selection": float(1.0 - np.mean(sel)),
+        "sim_success": float(np.mean(sel)),
+        "gap_mean": float(np.mean(st["gap"])),
+        "threshold": tau,
+        "beta": float(beta),
+        "per_task": breakdown(b.task[neg]),
+        "per_family": breakdown(b.family[neg]),
+        "per_unit_gap": {_py(k): float(g) for k, g in zip(keys[st["has_neg"]], st["gap"], strict=True)},
+        "unsafe": [int(i) for i in np.flatnonzero(unsafe)],
+    }

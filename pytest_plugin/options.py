@@ -1,0 +1,108 @@
+"""The plugin's options (command line and ini) and the settings they resolve to; defaults come from the library."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+# (option, ini name, name of its default in `worldmodel_audit.defaults` or None, help); command-line values win over
+# ini values. Defaults are read from the library only when auditing, so an unrelated pytest run imports nothing.
+OPTIONS = (
+    ("--world-model", "world_model", None, "model spec: checkpoint file, module:factory, file.py:factory, "
+                                           "reference:<name>"),
+    ("--audit-set", "audit_set", None, "audit set directory (default: the shipped reference set)"),
+    ("--audit-split", "audit_split", "SPLIT", "split whose units are audited"),
+    ("--audit-beta", "audit_beta", "BETA", "validation-positive retention for the threshold"),
+    ("--audit-max-pfpr", "audit_max_pfpr", "MAX_PFPR", "bound on pFPR@βValTPR"),
+    ("--audit-min-valid-ret", "audit_min_valid_ret", "MIN_VALID_RET", "bound on ValidRet@βVal"),
+    ("--audit-max-invalid-selection", "audit_max_invalid_selection", "MAX_INVALID_SELECTION",
+     "bound on the invalid-selection rate"),
+    ("--audit-report", "audit_report", None, "write the audit report JSON here (same as wmaudit audit --json)"),
+    ("--audit-cache-dir", "audit_cache_dir", None,
+     "score cache directory (default: $WMAUDIT_CACHE_DIR, else worldmodel_audit.defaults.CACHE_DIR)"),
+    ("--audit-html", "audit_html", None, "write the self-contained HTML report here (same as wmaudit audit --html)"),
+    ("--audit-search-budget", "audit_search_budget", "SEARCH_BUDGET",
+     "simulator calls per (task, operator) search test (shrinking may use as many again)"),
+    ("--audit-search-mode", "audit_search_mode", "SEARCH_MODE",
+     "false success: q(a-) >= q(a+) (planner) or q(a-) >= tau_beta (threshold)"),
+    ("--audit-corpus", "audit_corpus", "CORPUS_DIR", "counterexample corpus"),
+)
+
+
+def _help(text: str, default: str | None) -> str:
+    return f"{text} (default: worldmodel_audit.defaults.{default})" if default else text
+
+
+def add_options(parser: pytest.Parser) -> None:
+    """Register every option on the command line and in the ini file (command-line values win)."""
+    group = parser.getgroup("worldmodel-audit", "planner-facing world-model audit")
+    for flag, ini, default, text in OPTIONS:
+        group.addoption(flag, dest=ini, default=None, help=_help(text, default))
+        parser.addini(ini, _help(text, default), default=None)
+    group.addoption("--audit-search", dest="audit_search", action="store_true", default=False,
+                    help="add one Hypothesis search test per (task, operator) for new verified false successes")
+
+
+@dataclass(frozen=True)
+class AuditConfig:
+    """The plugin's settings, resolved from the command line and the ini file."""
+
+    world_model: str | None
+    audit_set: str | None
+    split: str
+    beta: float
+    max_pfpr: float
+    min_valid_ret: float
+    max_invalid_selection: float
+    report: str | None
+    cache_dir: str | None
+    html: str | None
+    search: bool
+    search_budget: int
+    search_mode: str
+    corpus: str
+
+    @classmethod
+    def from_pytest(cls, config: pytest.Config) -> AuditConfig:
+        """Command line, else ini, else the library's default; a bad value is a usage error."""
+        from worldmodel_audit import defaults as D
+
+        v = {ini: config.getoption(ini) or config.getini(ini) or (str(getattr(D, name)) if name else None)
+             for _, ini, name, _ in OPTIONS}
+        try:
+            cfg = cls(v["world_model"], v["audit_set"], v["audit_split"], float(v["audit_beta"]),
+                      float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
+                      float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"],
+                      v["audit_html"], bool(config.getoption("audit_search")), int(v["audit_search_budget"]),
+                      v["audit_search_mode"], v["audit_corpus"])
+        except ValueError as exc:
+            raise pytest.UsageError(f"worldmodel-audit: bad option value ({exc})") from exc
+        if cfg.search_mode not in D.SEARCH_MODES or cfg.search_budget < 1:
+            raise pytest.UsageError("worldmodel-audit: --audit-search-mode is planner or threshold, "
+                                    "--audit-search-budget at least 1")
+        return cfg
+
+    def bounds(self) -> Any:
+        from worldmodel_audit.evaluation.audit import Bounds
+
+        return Bounds(self.max_pfpr, self.min_valid_ret, self.max_invalid_selection)
+
+    def set_path(self) -> Path:
+        from worldmodel_audit.dataset.format import REFERENCE_SET
+
+        return Path(self.audit_set) if self.audit_set else REFERENCE_SET
+
+    def cache_path(self) -> Path:
+        from worldmodel_audit.models.scoring import default_cache_dir
+
+        return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
+
+    def corpus_path(self) -> Path:
+        return Path(self.corpus)
+
+    def has_corpus(self) -> bool:
+        path = self.corpus_path()
+        return path.is_dir() and any(not p.name.startswith(".") for p in path.glob("*.json"))

@@ -1,0 +1,97 @@
+"""Per-process plugin state: the audit set, the model and the audit result, each computed once; marker names."""
+
+from __future__ import annotations
+
+from functools import cached_property
+from typing import Any
+
+import pytest
+
+from pytest_plugin.options import AuditConfig
+
+SEARCH_STATS = "worldmodel_audit_search"
+
+
+class Session:
+    """Per-process lazy state: the settings, the loaded set, the model and the audit result (each computed once)."""
+
+    def __init__(self, config: pytest.Config):
+        self.config = config
+        self._set: Any = None
+        self._result: Any = None
+        self._error: str | None = None
+        self.search_stats: list[dict[str, Any]] = []
+
+    @cached_property
+    def cfg(self) -> AuditConfig:
+        """The settings, resolved on first use (only an audit reads the library's defaults)."""
+        return AuditConfig.from_pytest(self.config)
+
+    @property
+    def auditing(self) -> bool:
+        """A model was given (command line or ini): this run audits it."""
+        return bool(self.config.getoption("world_model") or self.config.getini("world_model"))
+
+    def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
+        """Collect the search tests' statistics (under xdist they arrive on the workers' reports)."""
+        if report.when == "call":
+            self.search_stats += [value for name, value in report.user_properties if name == SEARCH_STATS]
+
+    def audit_set(self) -> Any:
+        if self._set is None:
+            from worldmodel_audit.dataset.format import load
+
+            # Content hash checked; trajectories are read lazily (`wmaudit verify` checks every data hash).
+            self._set = user_error(load, self.cfg.set_path(), False)
+        return self._set
+
+    def result(self) -> Any:
+        if self._error is not None:
+            pytest.fail(self._error, pytrace=False)
+        if self._result is None:
+            from worldmodel_audit.evaluation import audit
+            from worldmodel_audit.models.scoring import score_audit_set
+            from worldmodel_audit.models.spec import load_model
+
+            if not self.cfg.world_model:
+                pytest.fail("this test needs a model: run pytest with --world-model=SPEC", pytrace=False)
+            try:
+                model = user_error(load_model, self.cfg.world_model)
+                scores = user_error(score_audit_set, model, self.audit_set(), self.cfg.cache_path())
+                self._result = user_error(audit.evaluate, model, self.audit_set(), scores, self.cfg.split,
+                                           self.cfg.beta, self.cfg.bounds())
+            except pytest.fail.Exception as exc:
+                self._error = str(exc)  # fail every later test the same way, without loading again
+                raise
+        return self._result
+
+
+def user_error(fn: Any, *args: Any) -> Any:
+    """Run a library call; its AuditError becomes one readable failure line (no INTERNALERROR, no traceback)."""
+    from worldmodel_audit.errors import AuditError
+
+    try:
+        return fn(*args)
+    except AuditError as exc:
+        pytest.fail(f"worldmodel-audit: {exc}", pytrace=False)
+
+
+SESSION = pytest.StashKey[Session]()
+
+
+def session_of(config: pytest.Config) -> Session:
+    """This process's session state."""
+    return config.stash[SESSION]
+
+
+def task_mark(env_id: str) -> str:
+    """Marker name of a task: `StackCube-v1` -> `stackcube`."""
+    return env_id.split("-")[0].lower()
+
+
+def marker_names() -> list[str]:
+    """A marker per registered task (built-in or plug-in) and per operator family."""
+    from worldmodel_audit.interventions import FAMILIES
+    from worldmodel_audit.tasks import all_tasks
+
+    return [*FAMILIES, *dict.fromkeys(task_mark(env_id) for env_id in all_tasks())]
