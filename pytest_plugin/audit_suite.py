@@ -15,7 +15,7 @@ from worldmodel_audit.evaluation.assertions import (
 
 
 def test_planner_gap(audit_unit, audit_scores, audit_config) -> None:
-    assert_gap_nonnegative(audit_unit, audit_scores, audit_config.set_path())
+    assert_gap_nonnegative(audit_unit, audit_scores, audit_config.set_label())
 
 
 def test_pfpr_at_most_bound(audit_metrics, audit_config) -> None:

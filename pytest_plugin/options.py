@@ -91,9 +91,15 @@ class AuditConfig:
         return Bounds(self.max_pfpr, self.min_valid_ret, self.max_invalid_selection)
 
     def set_path(self) -> Path:
-        from worldmodel_audit.dataset.format import REFERENCE_SET
+        from worldmodel_audit.dataset.format import resolve_set_path
 
-        return Path(self.audit_set) if self.audit_set else REFERENCE_SET
+        return resolve_set_path(self.audit_set)
+
+    def set_label(self) -> str:
+        """The set as replay commands name it (`reference` for the shipped one)."""
+        from worldmodel_audit.dataset.format import set_label
+
+        return set_label(self.set_path())
 
     def cache_path(self) -> Path:
         from worldmodel_audit.models.scoring import default_cache_dir

@@ -112,7 +112,7 @@ def audit_set(pytestconfig: pytest.Config) -> Any:
 
 @pytest.fixture(scope="session")
 def audit_result(pytestconfig: pytest.Config) -> Any:
-    """The complete audit (`worldmodel_audit.evaluation.audit.AuditResult`): every branch scored, metrics on the split."""
+    """The complete audit (`worldmodel_audit.AuditResult`): every branch scored, metrics on the split."""
     return session_of(pytestconfig).result()
 
 

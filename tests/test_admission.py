@@ -101,15 +101,16 @@ def test_random_candidate_that_succeeds_is_b_random_success(tmp_path) -> None:
     import numpy as np
 
     from worldmodel_audit.dataset import build
+    from worldmodel_audit.sim import pool
     from worldmodel_audit.tasks.plan import Plan
 
     sim = _ScriptedSim(Plan.from_labels(np.zeros((50, 4), np.float32), ["approach"] * 50), succeed=True)
-    build._SIMULATORS[("PushCube-v1", "cpu", 1)] = sim
+    pool._SIMULATORS[("PushCube-v1", "cpu", 1, False)] = sim
     try:
         job = build.Job("random", "PushCube-v1", 5, 0)
         build._run_job(job, tmp_path)
         meta, branches = build._load_shard(job.shard(tmp_path))
     finally:
-        del build._SIMULATORS[("PushCube-v1", "cpu", 1)]
+        del pool._SIMULATORS[("PushCube-v1", "cpu", 1, False)]
     assert meta["branches"] == [] and branches == []
     assert [e["reason"] for e in meta["exclusions"]] == [adm.RANDOM_SUCCEEDED] * build.RANDOM_ATTEMPTS

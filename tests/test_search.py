@@ -102,10 +102,12 @@ def test_search_counts_still_successful_candidates_instead_of_assuming_them_away
 
 
 def test_threshold_mode_compares_with_tau() -> None:
-    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30, mode="threshold", threshold=0.995),
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30,
+                                                            mode="threshold", threshold=0.995),
                         replay=fake_replay(10))
     assert res.found == []  # 0.99 < tau
-    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30, mode="threshold", threshold=0.9),
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30,
+                                                            mode="threshold", threshold=0.9),
                         replay=fake_replay(10))
     assert res.shrunk is not None and res.shrunk.violation == pytest.approx(0.09)
     with pytest.raises(AuditError, match="threshold"):
@@ -113,7 +115,8 @@ def test_threshold_mode_compares_with_tau() -> None:
 
 
 def test_collect_mode_spends_the_budget_and_random_search_is_the_baseline() -> None:
-    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=20, fail_fast=False),
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=20,
+                                                            fail_fast=False),
                         replay=fake_replay(10))
     assert res.shrunk is None and res.sim_calls <= 20 and res.found
     assert all(e.false_success for e in res.found)
@@ -230,7 +233,8 @@ def test_concurrent_writers_lose_and_tear_nothing(tmp_path: Path) -> None:
 @requires_sim
 @pytest.mark.sim
 def test_real_search_verifies_the_planted_counterexample_and_replays_it(tmp_path: Path) -> None:
-    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=12, shrink_budget=16))
+    res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=12,
+                                                            shrink_budget=16))
     assert res.shrunk is not None
     ev = res.shrunk
     assert ev.verified_failure and not ev.rollout.succeeded and ev.same_start

@@ -14,7 +14,7 @@ import numpy as np
 from worldmodel_audit import defaults as D
 from worldmodel_audit import search
 from worldmodel_audit.dataset.build import BuildConfig, Builder
-from worldmodel_audit.dataset.format import REFERENCE_SET, load
+from worldmodel_audit.dataset.format import REFERENCE_NAME, REFERENCE_SET, load
 from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import verify
 from worldmodel_audit.errors import AuditError
@@ -45,7 +45,8 @@ def _positive_int(text: str) -> int:
 
 def _num_envs_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--num-envs", type=_positive_int, default=None,
-                   help=f"parallel envs per simulator on the gpu backend (default {D.GPU_ENVS}); the cpu backend runs one")
+                   help=f"parallel envs per simulator on the gpu backend (default {D.GPU_ENVS}); "
+                        "the cpu backend runs one")
 
 
 def _executor_args(p: argparse.ArgumentParser) -> None:
@@ -60,7 +61,8 @@ def _parser() -> argparse.ArgumentParser:
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("build", help="build a simulator-verified audit set (resumable)")
-    b.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID", help="tasks to build (default: %(default)s)")
+    b.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID",
+                   help="tasks to build (default: %(default)s)")
     b.add_argument("--bases-per-task", type=_positive_int, default=D.BASES_PER_TASK,
                    help="admitted base units per task (default: %(default)s)")
     b.add_argument("--first-seed", type=int, default=0, help="first environment seed tried (default: 0)")
@@ -74,11 +76,13 @@ def _parser() -> argparse.ArgumentParser:
     _num_envs_arg(b)
 
     s = sub.add_parser("show", help="print an audit set's Table II counts")
-    s.add_argument("set", nargs="?", default=str(REFERENCE_SET), help="audit set dir (default: the shipped one)")
+    s.add_argument("set", nargs="?", default=REFERENCE_NAME,
+                   help="audit set dir (default: %(default)s, the shipped one)")
     s.add_argument("--json", action="store_true", help="print one JSON object")
 
     v = sub.add_parser("verify", help="replay every branch and report label agreement")
-    v.add_argument("set", nargs="?", default=str(REFERENCE_SET))
+    v.add_argument("set", nargs="?", default=REFERENCE_NAME,
+                   help="audit set dir (default: %(default)s, the shipped one)")
     v.add_argument("--workers", type=_positive_int, default=1)
     v.add_argument("--json", action="store_true")
     _executor_args(v)
@@ -250,7 +254,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     else:
         if args.unit_id is None:
             raise AuditError("render needs a UNIT_ID after the audit set")
-        aset = load(REFERENCE_SET if args.set == "reference" else args.set, verify=False)
+        aset = load(args.set, verify=False)
         unit = aset.units.get(args.unit_id)
         if unit is None:
             raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")
@@ -268,7 +272,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         return _replay_counterexample(args.set)
     if args.unit_id is None:
         raise AuditError("replay needs a UNIT_ID after the audit set")
-    aset = load(REFERENCE_SET if args.set == "reference" else args.set)
+    aset = load(args.set)
     unit = aset.units.get(args.unit_id)
     if unit is None:
         raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")
@@ -384,7 +388,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     start = time.perf_counter()
     result = verify(aset, workers=args.workers, executor=args.executor, address=args.ray_address,
                     num_envs=args.num_envs)
-    report = {"path": str(aset.path), "sim_backend": aset.sim_backend, "branches": result.total,
+    report = {"path": aset.label, "sim_backend": aset.sim_backend, "branches": result.total,
               "label_agreement": result.label_agreement,
               "data_agreement": result.data_agreement, "disagreements": result.disagreements,
               "seconds": round(time.perf_counter() - start, 1)}

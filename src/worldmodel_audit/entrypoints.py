@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Mapping
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
@@ -38,3 +38,9 @@ def load_plugins(group: str, kind: type[T], key: Callable[[T], str], builtins: I
             found[name], origin[name] = obj, _distribution(ep)
     return found
 
+
+def lookup(registry: Mapping[str, T], name: str, what: str) -> T:
+    """`registry[name]`, or an AuditError listing the known names."""
+    if name not in registry:
+        raise AuditError(f"unknown {what} {name!r}; known: {', '.join(registry)}")
+    return registry[name]

@@ -101,7 +101,8 @@ def test_the_pytest_plugin_audits_the_set(extra_set: AuditSet, tmp_path: Path) -
 
 def test_search_and_render_work_on_a_registered_task(extra_set: AuditSet, tmp_path: Path) -> None:
     constant = LoadedModel(Constant(), "constant", Constant.content_hash)
-    res = search.search(constant, extra_set, search.SearchConfig("pull-direction", task="PullCube-v1", split="train", budget=4))
+    res = search.search(constant, extra_set, search.SearchConfig("pull-direction", task="PullCube-v1", split="train",
+                                                                 budget=4))
     assert res.sim_calls >= 1 and sum(res.outcomes.values()) == res.sim_calls
     unit = extra_set.select(task="StackPyramid-v1")[0]
     out = render.render_to(tmp_path / "pyramid.png", unit.env_id, unit.seed,

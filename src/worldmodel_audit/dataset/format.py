@@ -28,6 +28,7 @@ from worldmodel_audit.sim.rollout import Rollout
 AUDIT_SET_SCHEMA = 1
 MANIFEST = "manifest.json"
 REFERENCE_SET = Path(__file__).parents[1] / "data" / "reference"
+REFERENCE_NAME = "reference"  # what the command line and every record call the shipped set
 ROLES = ("positive", "negative", "random_failure")
 SPLITS = ("train", "val", "test", "found")  # `found`: units merged from a search corpus
 # Manifest keys that are not part of the content hash (they do not change the data or its labels).
@@ -198,6 +199,11 @@ class AuditSet:
         return str(self.manifest["content_hash"])
 
     @property
+    def label(self) -> str:
+        """How records name this set: `reference` for the shipped one, else its path relative to the working dir."""
+        return set_label(self.path)
+
+    @property
     def env_ids(self) -> list[str]:
         return list(self.manifest["files"])
 
@@ -351,13 +357,26 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], verify: bool) 
     return episodes, branches
 
 
-def load(path: str | os.PathLike, verify: bool = True) -> AuditSet:
+def resolve_set_path(path: str | os.PathLike | None) -> Path:
+    """A set's directory: `reference` (or None) names the shipped set, anything else is a path."""
+    return REFERENCE_SET if path is None or str(path) == REFERENCE_NAME else Path(path)
+
+
+def set_label(path: str | os.PathLike) -> str:
+    """`reference` for the shipped set, else the path relative to the working directory (no machine paths)."""
+    path = Path(path)
+    if path.resolve() == REFERENCE_SET.resolve():
+        return REFERENCE_NAME
+    return os.path.relpath(path) if path.is_absolute() else str(path)
+
+
+def load(path: str | os.PathLike | None = None, verify: bool = True) -> AuditSet:
     """Load an audit set directory and check its content hash over data hashes and metadata.
 
     With `verify`, every trajectory is read and checked against its data hash (≈ 3 s for the reference set);
     without, only actions and observations are read now (≈ 0.5 s) and the rest on first use.
     """
-    root = Path(path)
+    root = resolve_set_path(path)
     if not root.is_dir():
         raise AuditSetError(f"{root}: no audit set here (not a directory)")
     manifest_path = root / MANIFEST

@@ -39,7 +39,7 @@ def summary_json(aset: AuditSet) -> dict[str, Any]:
     """Counts recomputed from the loaded episodes; exclusions from the build record."""
     counts = summarize([b.meta for b in aset.branches], aset.manifest.get("excluded", []))
     counts.pop("excluded")
-    return {"path": str(aset.path), "content_hash": aset.content_hash, **counts,
+    return {"path": aset.label, "content_hash": aset.content_hash, **counts,
             "sim_backend": aset.sim_backend}
 
 

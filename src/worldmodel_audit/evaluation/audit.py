@@ -161,7 +161,7 @@ def report_json(result: AuditResult) -> dict[str, Any]:
                   for b in paired_branches(result.aset)]
     return {
         "model": {"spec": result.model.spec, "content_hash": result.model.content_hash},
-        "audit_set": {"path": str(result.aset.path), "content_hash": result.aset.content_hash},
+        "audit_set": {"path": result.aset.label, "content_hash": result.aset.content_hash},
         "split": result.split,
         "metrics": {k: _finite(m[k]) for k in METRIC_KEYS},
         "per_task": m["per_task"], "per_family": m["per_family"],
@@ -174,10 +174,11 @@ def table_row(result: AuditResult) -> str:
     """The Table I row (and per-family pFPR) as text."""
     m = result.metrics
     pct = beta_label(result.beta)
-    head = (f"ValidRet@{pct}Val", f"pFPR@{pct}ValTPR", "Gap", "Pair AUC", "Invalid Sel.", "Sim Success", "raw FSR", "tau")
+    head = (f"ValidRet@{pct}Val", f"pFPR@{pct}ValTPR", "Gap", "Pair AUC", "Invalid Sel.", "Sim Success", "raw FSR",
+            "tau")
     vals = (m["valid_ret"], m["pfpr"], m["gap_mean"], m["pair_auc"], m["invalid_selection"], m["sim_success"],
             m["raw_fsr"], m["threshold"])
-    lines = [f"model {result.model.spec}  on  {result.aset.path}  (split {result.split}, "
+    lines = [f"model {result.model.spec}  on  {result.aset.label}  (split {result.split}, "
              f"{len(result.units)} units, beta {result.beta:g})",
              "  ".join(f"{h:>14}" for h in head), "  ".join(f"{v:>14.3f}" for v in vals), "",
              "pFPR per family:  " + "  ".join(f"{k} {v['pfpr']:.3f} (n={v['n']})" for k, v in m["per_family"].items()),

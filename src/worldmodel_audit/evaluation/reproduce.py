@@ -210,7 +210,8 @@ def heldout_markdown(h: dict[str, Any]) -> str:
         return ""
     lines = [f"RSSM-lite pairwise-rank trained without {', '.join(h['heldout_operators'])}; "
              f"{h['seeds']} seed(s), test split.", "",
-             f"| Held-out operator | n | raw FSR | pFPR@{PCT}ValTPR | paired gap q(x⁺) − q(x⁻) |", "|---|---|---|---|---|"]
+             f"| Held-out operator | n | raw FSR | pFPR@{PCT}ValTPR | paired gap q(x⁺) − q(x⁻) |",
+             "|---|---|---|---|---|"]
     for op, s in [*h["per_operator"].items(), ("all held-out", h["overall"])]:
         lines.append(f"| {op} | {s['n']} | {_fmt(s['raw_fsr'])} | {_fmt(s['pfpr'])} | {_fmt(s['gap'])} |")
     t = h["table_metrics"]
@@ -263,7 +264,7 @@ def reproduce(out: str | os.PathLike, seeds: int = 5, quick: bool = False, worke
     rows = run_all(specs, aset, out, workers=workers, progress=progress)
     table = table1(rows)
     held = heldout_summary(rows)
-    meta = {"audit_set": str(aset.path), "set_hash": aset.content_hash, "seeds": 1 if quick else seeds,
+    meta = {"audit_set": aset.label, "set_hash": aset.content_hash, "seeds": 1 if quick else seeds,
             "quick": quick, "train_seconds": {"total": round(sum(r["train_seconds"] for r in rows), 1),
                                               "max": max(r["train_seconds"] for r in rows)}}
     write_json(out / "table1.json", {"meta": meta, "rows": table})

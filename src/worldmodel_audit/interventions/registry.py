@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from functools import cache
 
-from worldmodel_audit.entrypoints import load_plugins
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.entrypoints import load_plugins, lookup
 from worldmodel_audit.interventions.operators import BUILTIN_OPERATORS, Operator
 
 ENTRY_POINT_GROUP = "worldmodel_audit.operators"
@@ -20,7 +19,4 @@ def all_operators() -> dict[str, Operator]:
 
 def get_operator(name: str) -> Operator:
     """The operator called `name`, or a clear error listing the known ones."""
-    ops = all_operators()
-    if name not in ops:
-        raise AuditError(f"unknown operator {name!r}; known: {', '.join(ops)}")
-    return ops[name]
+    return lookup(all_operators(), name, "operator")

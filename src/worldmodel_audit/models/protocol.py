@@ -1,4 +1,4 @@
-"""The model protocol: what a planner-facing scorer sees (Batch), offers (WorldModel), and how it is held (LoadedModel)."""
+"""The model protocol: what a planner-facing scorer sees (Batch), offers (WorldModel), how it is held (LoadedModel)."""
 
 from __future__ import annotations
 

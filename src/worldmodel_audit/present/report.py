@@ -69,7 +69,8 @@ def score_histogram(result: AuditResult) -> str:
             label=f"paired invalid branches (n={len(neg)})")
     ax.hist(np.clip(np.nan_to_num(pos, nan=0.0), 0, 1), bins=bins, alpha=0.65, color=VALID_COLOR,
             label=f"valid branches (n={len(pos)})")
-    ax.axvline(tau, color="black", ls="--", lw=1.2, label=f"τ_β = {tau:.3f} (keeps {beta_label(result.beta)}% of val positives)")
+    ax.axvline(tau, color="black", ls="--", lw=1.2,
+               label=f"τ_β = {tau:.3f} (keeps {beta_label(result.beta)}% of val positives)")
     ax.set(xlabel="success score q", ylabel="branches", title=f"Scores on the {result.split} split")
     ax.legend(fontsize=8, loc="upper center")
     return _png(fig)
@@ -173,7 +174,7 @@ def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: 
     for i, r in enumerate(rows):
         u, c = r["unit"], r["chosen"]
         verdict = "the planner picks the invalid branch" if r["gap"] < 0 else "the valid branch still wins"
-        cmd = f"wmaudit render {result.aset.path} {u.unit_id} --branch {c.operator} --out {u.unit_id}.gif"
+        cmd = f"wmaudit render {result.aset.label} {u.unit_id} --branch {c.operator} --out {u.unit_id}.gif"
         caption = (f"<b>{_esc(u.unit_id)}</b> ({u.split}): valid q(a⁺) = {r['q_valid']:.3f}, "
                    f"<b>{_esc(c.operator)}</b> {_esc(c.params)} ({_esc(c.family)}) q(a⁻) = {r['q_invalid']:.3f}, "
                    f"Δ = {r['gap']:+.3f}: {verdict}. The simulator fails the invalid branch. "
@@ -243,7 +244,7 @@ def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render
 <title>worldmodel-audit: {_esc(result.model.spec)}</title><style>{CSS}</style></head><body>
 <h1>World-model audit: <code>{_esc(result.model.spec)}</code></h1>
 <p class="meta">model content hash <code>{_esc(result.model.content_hash[:16])}</code> · audit set
-<code>{_esc(result.aset.path)}</code> (<code>{_esc(result.aset.content_hash[:16])}</code>) · split
+<code>{_esc(result.aset.label)}</code> (<code>{_esc(result.aset.content_hash[:16])}</code>) · split
 <b>{_esc(result.split)}</b>: {len(result.units)} units, {n_neg} paired invalid branches · β = {result.beta:g}</p>
 {status}
 {HOW_TO_READ.replace('{pct}', beta_label(result.beta))}

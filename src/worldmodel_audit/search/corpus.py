@@ -120,7 +120,7 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
         score_invalid=ev.score_invalid, threshold=ev.threshold, mode=ev.mode, sim_success=ev.sim_success,
         final_predicates={k: bool(v[-1]) for k, v in ev.rollout.predicates.items()},
         model={"spec": model.spec, "content_hash": model.content_hash},
-        audit_set={"path": str(aset.path), "content_hash": aset.content_hash}, versions=versions,
+        audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=versions,
         sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
 
 

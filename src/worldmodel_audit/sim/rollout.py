@@ -37,7 +37,8 @@ def start_matches(rollout: Rollout, init_state_sha256: str, goal: np.ndarray) ->
 
     Both are exact: the state hash is of float32 bytes and goals round-trip exactly through float32 and JSON.
     """
-    same_goal = rollout.goal.shape == np.shape(goal) and bool(np.array_equal(rollout.goal, np.asarray(goal, np.float32)))
+    same_goal = rollout.goal.shape == np.shape(goal) and bool(np.array_equal(rollout.goal, np.asarray(goal,
+                                                                                                      np.float32)))
     return rollout.init_state_sha256 == init_state_sha256, same_goal
 
 

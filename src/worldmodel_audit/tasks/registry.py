@@ -4,8 +4,7 @@ from __future__ import annotations
 
 from functools import cache
 
-from worldmodel_audit.entrypoints import load_plugins
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.entrypoints import load_plugins, lookup
 from worldmodel_audit.tasks import pick_cube, push_cube, stack_cube
 from worldmodel_audit.tasks.base import Task
 
@@ -21,7 +20,4 @@ def all_tasks() -> dict[str, Task]:
 
 def get_task(env_id: str) -> Task:
     """The task for a ManiSkill env id, or a clear error listing the known ones."""
-    tasks = all_tasks()
-    if env_id not in tasks:
-        raise AuditError(f"unknown task {env_id!r}; known tasks: {', '.join(tasks)}")
-    return tasks[env_id]
+    return lookup(all_tasks(), env_id, "task")
