@@ -42,6 +42,8 @@ def add_options(parser: pytest.Parser) -> None:
     for flag, ini, default, text in OPTIONS:
         group.addoption(flag, dest=ini, default=None, help=_help(text, default))
         parser.addini(ini, _help(text, default), default=None)
+    group.addoption("--audit-no-cache", dest="audit_no_cache", action="store_true", default=False,
+                    help="neither read nor write the score cache")
     group.addoption("--audit-search", dest="audit_search", action="store_true", default=False,
                     help="add one Hypothesis search test per (task, operator) for new verified false successes")
 
@@ -64,11 +66,14 @@ class AuditConfig:
     search_budget: int
     search_mode: str
     corpus: str
+    no_cache: bool = False
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
         """Command line, else ini, else the library's default; a bad value is a usage error."""
         from worldmodel_audit import defaults as D
+        from worldmodel_audit.errors import AuditError
+        from worldmodel_audit.evaluation.audit import check_beta
 
         v = {ini: config.getoption(ini) or config.getini(ini) or (str(getattr(D, name)) if name else None)
              for _, ini, name, _ in OPTIONS}
@@ -77,9 +82,13 @@ class AuditConfig:
                       float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
                       float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"],
                       v["audit_html"], bool(config.getoption("audit_search")), int(v["audit_search_budget"]),
-                      v["audit_search_mode"], v["audit_corpus"])
+                      v["audit_search_mode"], v["audit_corpus"], bool(config.getoption("audit_no_cache")))
+            cfg.bounds()
+            check_beta(cfg.beta)
         except ValueError as exc:
             raise pytest.UsageError(f"worldmodel-audit: bad option value ({exc})") from exc
+        except AuditError as exc:
+            raise pytest.UsageError(f"worldmodel-audit: {exc}".replace(" --", " --audit-")) from exc
         if cfg.search_mode not in D.SEARCH_MODES or cfg.search_budget < 1:
             raise pytest.UsageError("worldmodel-audit: --audit-search-mode is planner or threshold, "
                                     "--audit-search-budget at least 1")
@@ -101,9 +110,12 @@ class AuditConfig:
 
         return set_label(self.set_path())
 
-    def cache_path(self) -> Path:
+    def cache_path(self) -> Path | None:
+        """The score cache folder, or None with --audit-no-cache."""
         from worldmodel_audit.models.scoring import default_cache_dir
 
+        if self.no_cache:
+            return None
         return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
 
     def corpus_path(self) -> Path:

@@ -163,6 +163,7 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         return
     cfg = session_of(config).cfg
     from worldmodel_audit.evaluation.audit import table_row
+    from worldmodel_audit.models.scoring import uncached_reason
 
     result, error = _final_result(config)
     terminalreporter.section("worldmodel-audit")
@@ -170,6 +171,9 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         terminalreporter.write_line(error)
         return
     terminalreporter.write_line(table_row(result))
+    reason = uncached_reason(result.model, result.aset) if cfg.cache_path() else None
+    if reason:
+        terminalreporter.write_line(f"score cache: off ({reason})")
     failures = result.failures()
     terminalreporter.write_line("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures))
     stats = session_of(config).search_stats

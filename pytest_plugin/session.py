@@ -41,8 +41,8 @@ class Session:
         if self._set is None:
             from worldmodel_audit.dataset.format import load
 
-            # Content hash checked; trajectories are read lazily (`wmaudit verify` checks every data hash).
-            self._set = user_error(load, self.cfg.set_path(), False)
+            # Content and data hashes checked; an unchanged set is hashed once (a stamp in the cache folder).
+            self._set = user_error(load, self.cfg.set_path(), True, self.cfg.cache_path())
         return self._set
 
     def result(self) -> Any:

@@ -21,15 +21,16 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.evaluation import reproduce as rp
 from worldmodel_audit.evaluation.reproduce import QUICK_STEPS
-from worldmodel_audit.fileio import write_json
+from worldmodel_audit.fileio import check_output_file, write_json
 from worldmodel_audit.interventions import get_operator
-from worldmodel_audit.models.scoring import default_cache_dir, score_candidates
+from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, uncached_reason
 from worldmodel_audit.models.spec import load_model
 from worldmodel_audit.present import render, report
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.replay import simulator_replay
+from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.sim.simulator import Simulator, resolve_sim_backend
 from worldmodel_audit.tasks import get_task
 
@@ -191,9 +192,15 @@ def _cmd_train(args: argparse.Namespace) -> int:
 def _cmd_audit(args: argparse.Namespace) -> int:
 
     bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
+    for path in (args.json, args.html):
+        if path:
+            check_output_file(path)
     result = audit.run(args.world_model, args.set, split=args.split, beta=args.beta, bounds=bounds,
                        cache_dir=None if args.no_cache else default_cache_dir())
     print(audit.table_row(result))
+    reason = None if args.no_cache else uncached_reason(result.model, result.aset)
+    if reason:
+        print(f"score cache: off ({reason})")
     failures = result.failures()
     print("\n" + ("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures)))
     if args.json:
@@ -221,26 +228,31 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
-def _print_rollout(title: str, rollout: object, label: bool | None) -> None:
+def _print_rollout(title: str, rollout: Rollout, label: bool | None, start: tuple[str, np.ndarray]) -> bool:
+    """Print a replay; False when it did not start from the recorded start (state hash and goal)."""
     print(title)
+    same = same_start(rollout, *start)
     print(f"  success per step: {''.join('S' if s else '.' for s in rollout.success)}")
     for name, values in rollout.predicates.items():
         print(f"  {name:<22}{''.join('1' if v else '0' for v in values)}")
     agrees = "agrees" if rollout.succeeded == label else "DISAGREES"
     verdict = "" if label is None else f" (stored label {label}: {agrees})"
     print(f"  final success {rollout.succeeded}{verdict}")
+    print("  start: as recorded" if same else "  start: DIFFERS from the recorded start (state hash or goal)")
+    return same
 
 
 def _replay_counterexample(path: str) -> int:
 
     cx = corpus.read(path)
     replay = simulator_replay(cx.sim_backend)
-    for name, actions in (("valid branch a+", cx.valid_actions_array()), (f"{cx.operator} {cx.params}",
-                                                                          cx.actions_array())):
-        rollout = replay(cx.env_id, cx.seed, actions)
-        _print_rollout(f"{cx.unit_id} {name}", rollout, None if name.startswith("valid") else cx.sim_success)
+    start = (cx.init_state_sha256, np.asarray(cx.goal, np.float32))
+    same = [_print_rollout(f"{cx.unit_id} {name}", replay(cx.env_id, cx.seed, actions),
+                           None if name.startswith("valid") else cx.sim_success, start)
+            for name, actions in (("valid branch a+", cx.valid_actions_array()),
+                                  (f"{cx.operator} {cx.params}", cx.actions_array()))]
     print(f"model {cx.model['spec']} scored q(a+) = {cx.score_valid:.4f}, q(a-) = {cx.score_invalid:.4f}")
-    return EXIT_OK
+    return EXIT_OK if all(same) else EXIT_FAIL
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
@@ -283,10 +295,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
         raise AuditError(f"unit {unit.unit_id} has no branch {args.branch!r}; "
                          f"branches: positive, {', '.join(b.operator for b in unit.negatives)}")
     with Simulator(get_task(unit.env_id), sim_backend=aset.sim_backend) as sim:
-        for b in picked:
-            _print_rollout(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip(),
-                           sim.replay(b.seed, b.actions), b.success)
-    return EXIT_OK
+        same = [_print_rollout(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip(),
+                               sim.replay(b.seed, b.actions), b.success, (b.init_state_sha256, b.goal))
+                for b in picked]
+    return EXIT_OK if all(same) else EXIT_FAIL
 
 
 def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[tuple[str, str]]:
@@ -301,7 +313,8 @@ def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[
 
 
 def _cmd_search(args: argparse.Namespace) -> int:
-
+    if args.json:
+        check_output_file(args.json)
     result = audit.run(args.world_model, args.set, split=args.split if args.split != "val" else "test",
                        cache_dir=default_cache_dir())
     jobs = [(args.world_model, str(result.aset.path),

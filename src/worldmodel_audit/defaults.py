@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 # The audit: threshold from β of the validation positives, gates on the audited split.
@@ -40,3 +41,8 @@ REPRODUCE_SEEDS = 5
 def beta_label(beta: float) -> str:
     """β as a percentage for metric names: 0.95 -> "95", 0.975 -> "97.5"."""
     return f"{beta * 100:.10g}"
+
+
+def cache_dir() -> Path:
+    """Where derived data is cached (scores, verification stamps): $WMAUDIT_CACHE_DIR, else CACHE_DIR."""
+    return Path(os.environ.get(CACHE_ENV) or CACHE_DIR)

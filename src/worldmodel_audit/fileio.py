@@ -11,16 +11,31 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from worldmodel_audit.errors import AuditError
+
 
 def temp_path(path: Path) -> Path:
     """A hidden, unique sibling of `path` that keeps its suffix (some writers pick the format by suffix)."""
     return path.with_name(f".{path.stem}.{os.getpid()}.{time.monotonic_ns()}.tmp{path.suffix}")
 
 
+def check_output_file(path: str | os.PathLike) -> Path:
+    """Refuse, before any work, an output file path that is a folder or lies under a file."""
+    path = Path(path)
+    if path.is_dir():
+        raise AuditError(f"{path} is a folder; give a file name to write to")
+    for parent in path.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise AuditError(f"{path}: {parent} is a file, not a folder")
+            break
+    return path
+
+
 @contextmanager
 def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
     """Yield a temp path to write; on success it is renamed onto `path`, on error removed (nothing half-written)."""
-    path = Path(path)
+    path = check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
     try:

@@ -54,6 +54,10 @@ class BuildConfig:
     def __post_init__(self) -> None:
         if self.bases_per_task < 1:
             raise AuditError("--bases-per-task must be at least 1")
+        if self.first_seed < 0:
+            raise AuditError(f"--first-seed must be at least 0 (seeds are non-negative), got {self.first_seed}")
+        if self.random_failures_per_task is not None and self.random_failures_per_task < 0:
+            raise AuditError(f"--random-failures-per-task must be at least 0, got {self.random_failures_per_task}")
         if len(self.split_fractions) != 3 or abs(sum(self.split_fractions) - 1.0) > 1e-9:
             raise AuditError("split fractions must be three numbers summing to 1")
         for env_id in self.tasks:

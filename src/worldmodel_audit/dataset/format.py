@@ -21,8 +21,11 @@ from typing import Any
 import h5py
 import numpy as np
 
-from worldmodel_audit.errors import AuditSetError
+from worldmodel_audit.dataset import schema, stamps
+from worldmodel_audit.defaults import cache_dir
+from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.sim.rollout import Rollout
+from worldmodel_audit.validation import check_document
 
 # Schema of the on-disk audit set; bump when the layout or the hashed fields change.
 AUDIT_SET_SCHEMA = 1
@@ -187,8 +190,9 @@ class ContrastUnit:
 class AuditSet:
     """A loaded, validated audit set."""
 
-    def __init__(self, path: Path, manifest: dict[str, Any], branches: list[Branch]):
+    def __init__(self, path: Path, manifest: dict[str, Any], branches: list[Branch], verified: bool = False):
         self.path = path
+        self.verified = verified  # every trajectory matched its data hash (now, or per an unchanged stamp)
         self.manifest = manifest
         self.branches = branches
         self.units = _group_units(branches)
@@ -268,8 +272,11 @@ def write(out: str | os.PathLike, manifest: dict[str, Any],
     get their `data_sha256`; the manifest gets `files`, `schema` and the `content_hash`.
     """
     out = Path(out)
+    require_replaceable(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    _remove_stale_temps(out)
+    tmp = Path(tempfile.mkdtemp(prefix=f"{_temp_prefix(out)}{os.getpid()}-", dir=out.parent))
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; a set is as readable as any folder the user makes
     try:
         all_episodes: dict[str, list[dict]] = {}
         files = {}
@@ -289,6 +296,57 @@ def write(out: str | os.PathLike, manifest: dict[str, Any],
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out
+
+
+def _umask() -> int:
+    mask = os.umask(0)
+    os.umask(mask)
+    return mask
+
+
+def _temp_prefix(out: Path) -> str:
+    return f".{out.name}.tmp-"
+
+
+def _remove_stale_temps(out: Path) -> None:
+    """Remove temp folders that a killed writer of `out` left behind (their process no longer runs)."""
+    for tmp in out.parent.glob(f"{_temp_prefix(out)}*"):
+        pid = tmp.name[len(_temp_prefix(out)):].split("-", 1)[0]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            shutil.rmtree(tmp, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def is_audit_set(path: Path) -> bool:
+    """`path` holds a set of ours: a manifest with our schema number, files and content hash."""
+    try:
+        manifest = json.loads((path / MANIFEST).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(manifest, dict) and {"schema", "files", "content_hash"} <= set(manifest)
+
+
+def require_replaceable(out: Path) -> None:
+    """An output may be created, or replace an empty folder or an audit set of ours; anything else is refused."""
+    out = Path(out)
+    if not out.exists() and not out.is_symlink():
+        return
+    if out.is_symlink() or not out.is_dir():
+        raise AuditError(f"{out} exists and is not an audit set; refusing to replace it (pick another output path)")
+    if Path.cwd().resolve().is_relative_to(out.resolve()):
+        raise AuditError(f"{out} is the working directory or holds it; refusing to replace it")
+    if any(out.iterdir()) and not is_audit_set(out):
+        raise AuditError(f"{out} is a folder that is not an audit set and not empty; refusing to replace it "
+                         "(pick another output path, or empty it yourself)")
 
 
 def _swap_into_place(tmp: Path, out: Path) -> None:
@@ -327,14 +385,28 @@ def _require(cond: bool, path: Path, what: str) -> None:
         raise AuditSetError(f"{path}: {what}")
 
 
-def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], verify: bool) -> tuple[list[dict], list[Branch]]:
-    json_path, h5_path = root / entry["json"], root / entry["h5"]
+def _read_episodes(root: Path, env_id: str, entry: Mapping[str, Any]) -> list[dict]:
+    """A task's episode entries, with the document's shape checked (the entries themselves: `_check_episodes`)."""
+    json_path = root / entry["json"]
     doc = _read_json(json_path)
-    _require(isinstance(doc, dict) and isinstance(doc.get("episodes"), list), json_path, "no `episodes` list")
-    _require(doc.get("env_info", {}).get("env_id") == env_id, json_path, f"env_info.env_id is not {env_id}")
+    check_document({**doc, "episodes": []} if isinstance(doc, dict) else doc, schema.TRAJECTORY, str(json_path),
+                   AuditSetError)
+    _require(isinstance(doc["episodes"], list), json_path, "malformed at $.episodes: not a list")
+    _require(doc["env_info"]["env_id"] == env_id, json_path, f"env_info.env_id is not {env_id}")
     episodes = doc["episodes"]
     _require(len(episodes) == entry["episodes"], json_path,
              f"{len(episodes)} episodes, the manifest says {entry['episodes']} (truncated or mismatched)")
+    return episodes
+
+
+def _check_episodes(root: Path, entry: Mapping[str, Any], episodes: list[dict]) -> None:
+    check_document({"env_info": {"env_id": "", "env_kwargs": {}}, "episodes": episodes}, schema.TRAJECTORY,
+                   str(root / entry["json"]), AuditSetError)
+
+
+def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list[dict],
+               verify: bool) -> list[Branch]:
+    json_path, h5_path = root / entry["json"], root / entry["h5"]
     if not h5_path.is_file():
         raise AuditSetError(f"{h5_path}: file is missing")
     branches = []
@@ -354,7 +426,7 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], verify: bool) 
                 branches.append(Branch(env_id, meta, arrays, (h5_path, key)))
     except OSError as exc:
         raise AuditSetError(f"{h5_path}: cannot read HDF5 ({exc}); the file is corrupted or truncated") from exc
-    return episodes, branches
+    return branches
 
 
 def resolve_set_path(path: str | os.PathLike | None) -> Path:
@@ -370,11 +442,17 @@ def set_label(path: str | os.PathLike) -> str:
     return os.path.relpath(path) if path.is_absolute() else str(path)
 
 
-def load(path: str | os.PathLike | None = None, verify: bool = True) -> AuditSet:
+DEFAULT_STAMPS = Path("<the cache folder>")
+
+
+def load(path: str | os.PathLike | None = None, verify: bool = True,
+         stamp_cache: Path | None = DEFAULT_STAMPS) -> AuditSet:
     """Load an audit set directory and check its content hash over data hashes and metadata.
 
-    With `verify`, every trajectory is read and checked against its data hash (≈ 3 s for the reference set);
-    without, only actions and observations are read now (≈ 0.5 s) and the rest on first use.
+    With `verify` (the default), every trajectory file is checked against its data hashes (≈ 3 s for the reference
+    set) unless a verification stamp in `stamp_cache` (default: the cache folder; None: no stamps) shows the same
+    file was verified before (≈ 0.5 s). Without `verify`, data hashes are not checked and the set says so
+    (`AuditSet.verified`), so no score cache is keyed by it.
     """
     root = resolve_set_path(path)
     if not root.is_dir():
@@ -388,17 +466,26 @@ def load(path: str | os.PathLike | None = None, verify: bool = True) -> AuditSet
     _require(isinstance(manifest, dict), manifest_path, "not a JSON object")
     _require(manifest.get("schema") == AUDIT_SET_SCHEMA, manifest_path,
              f"schema {manifest.get('schema')!r}, this version reads schema {AUDIT_SET_SCHEMA}")
-    for key in ("files", "content_hash", "counts"):
-        _require(key in manifest, manifest_path, f"missing key {key!r}")
-    all_episodes, branches = {}, []
-    for env_id, entry in manifest["files"].items():
-        episodes, task_branches = _load_task(root, env_id, entry, verify)
-        all_episodes[env_id] = episodes
-        branches.extend(task_branches)
+    check_document(manifest, schema.MANIFEST, str(manifest_path), AuditSetError)
+    files = manifest["files"]
+    all_episodes = {env_id: _read_episodes(root, env_id, entry) for env_id, entry in files.items()}
     if content_hash(manifest, all_episodes) != manifest["content_hash"]:
         raise AuditSetError(f"{manifest_path}: content hash mismatch: the manifest or an episode entry was edited")
+    stamp_dir = cache_dir() if stamp_cache is DEFAULT_STAMPS else stamp_cache
+    stamp = stamps.read(stamp_dir, manifest["content_hash"])
+    if not stamp:  # a stamp exists only for entries that were checked, and the content hash says they are those
+        for env_id, entry in files.items():
+            _check_episodes(root, entry, all_episodes[env_id])
+    branches, verified = [], {}
+    for env_id, entry in files.items():
+        trusted = verify and stamps.already_verified(root / entry["h5"], stamp.get(entry["h5"]))
+        branches += _load_task(root, env_id, entry, all_episodes[env_id], verify and not trusted)
+        if verify:
+            verified[entry["h5"]] = stamp[entry["h5"]] if trusted else stamps.record(root / entry["h5"])
     _check_splits(manifest_path, branches)
-    return AuditSet(root, manifest, branches)
+    if verify and verified != stamp:
+        stamps.write(stamp_dir, manifest["content_hash"], verified)
+    return AuditSet(root, manifest, branches, verified=verify)
 
 
 def _check_splits(path: Path, branches: list[Branch]) -> None:

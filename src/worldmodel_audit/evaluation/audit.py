@@ -64,6 +64,23 @@ class Bounds:
     min_valid_ret: float = MIN_VALID_RET
     max_invalid_selection: float = MAX_INVALID_SELECTION
 
+    def __post_init__(self) -> None:
+        for name in ("max_pfpr", "min_valid_ret", "max_invalid_selection"):
+            check_rate(getattr(self, name), name.replace("_", "-"), low_open=False)
+
+
+def check_rate(value: Any, name: str, low_open: bool) -> float:
+    """A finite number in [0, 1] ((0, 1] when `low_open`), or an AuditError naming the option: NaN gates nothing."""
+    ok = isinstance(value, (int, float)) and not isinstance(value, bool) and math.isfinite(value)
+    if not ok or not (0 < value <= 1 if low_open else 0 <= value <= 1):
+        raise AuditError(f"--{name} must be a number in {'(0, 1]' if low_open else '[0, 1]'}, got {value!r}")
+    return float(value)
+
+
+def check_beta(beta: Any) -> float:
+    """β, the share of validation positives the threshold keeps: in (0, 1]."""
+    return check_rate(beta, "beta", low_open=True)
+
 
 @dataclass
 class AuditResult:
@@ -126,6 +143,7 @@ def scored_branches(aset: AuditSet, scores: np.ndarray) -> tuple[metrics.ScoredB
 def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str = SPLIT, beta: float = BETA,
              bounds: Bounds | None = None) -> AuditResult:
     """Metrics from a complete score set; the threshold is chosen on validation positives only."""
+    beta = check_beta(beta)
     if split == "val":
         raise AuditError("the threshold is selected on the val split; audit another split")
     if not aset.select(split=split):
@@ -143,6 +161,7 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
 def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = SPLIT, beta: float = BETA,
         bounds: Bounds | None = None, cache_dir: Path | None = None) -> AuditResult:
     """Load (or take) a model, load the set (default: the shipped one), score it (cached) and evaluate."""
+    beta, bounds = check_beta(beta), bounds or Bounds()
     model = load_model(spec) if isinstance(spec, str) else spec
     aset = load(set_path or REFERENCE_SET)
     scores = score_audit_set(model, aset, cache_dir=cache_dir)

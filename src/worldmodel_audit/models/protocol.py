@@ -40,7 +40,7 @@ class LoadedModel:
 
     model: Any
     spec: str
-    content_hash: str
+    content_hash: str | None  # None: the scores may change without notice, so they are never cached
 
     @property
     def tasks(self) -> Collection[str] | None:

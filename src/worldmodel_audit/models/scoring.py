@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import fcntl
-import os
+import hashlib
+import warnings
+import zipfile
 from collections.abc import Collection, Iterator
 from contextlib import contextmanager
 from pathlib import Path
@@ -12,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset.format import AuditSet, Branch
-from worldmodel_audit.defaults import CACHE_DIR, CACHE_ENV
+from worldmodel_audit.defaults import cache_dir
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.models.protocol import Batch, LoadedModel
@@ -39,12 +41,17 @@ def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE) -> Ite
 
 
 def _as_scores(out: Any, n: int) -> np.ndarray:
-    """The model's output as float64 [n]; anything malformed becomes NaN (unsafe), never an exception."""
+    """The model's output as float64 [n] of real numbers; anything else becomes NaN (unsafe), never an exception.
+
+    Strings, complex numbers and objects are malformed even when they would convert: a score is a real number.
+    """
     try:
-        arr = np.asarray(out.detach().cpu().numpy() if hasattr(out, "detach") else out, dtype=np.float64)
-    except (TypeError, ValueError):
+        arr = np.asarray(out.detach().cpu().numpy() if hasattr(out, "detach") else out)
+    except Exception:  # a broken __array__ is a malformed output, not a crash
         return np.full(n, np.nan)
-    return arr if arr.shape == (n,) else np.full(n, np.nan)
+    if arr.dtype.kind not in "biuf" or arr.shape != (n,):
+        return np.full(n, np.nan)
+    return arr.astype(np.float64)
 
 
 def check_tasks(model: LoadedModel, env_ids: Collection[str]) -> None:
@@ -67,7 +74,7 @@ def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
     """One batch's scores as float64 [B] (NaN where malformed); a model exception becomes an AuditError."""
     try:
         out = model.model.score(batch)
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:  # user code that exits is a broken model, not a finished run
         raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
                          f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
     return _as_scores(out, len(batch))
@@ -90,7 +97,7 @@ def score_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.ndarra
 
 def default_cache_dir() -> Path:
     """The score cache's folder: $WMAUDIT_CACHE_DIR, else `defaults.CACHE_DIR` under the working directory."""
-    return Path(os.environ.get(CACHE_ENV) or CACHE_DIR)
+    return cache_dir()
 
 
 @contextmanager
@@ -114,18 +121,46 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
 
     Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once.
     """
-    if cache_dir is None:
+    if cache_dir is None or uncached_reason(model, aset) is not None:
         return score_branches(model, aset.branches, batch_size)
-    path = cache_dir / f"{model.content_hash[:24]}-{aset.content_hash[:24]}.npz"
+    path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(aset.content_hash)}.npz"
     keys = _branch_keys(aset)
-    with _locked(path.with_suffix(".lock")):
-        cached = _read_cache(path, keys)
-        if cached is not None:
-            return cached
-        scores = score_branches(model, aset.branches, batch_size)
-        with atomic_path(path) as tmp, open(tmp, "wb") as f:
-            np.savez(f, keys=keys, scores=scores)
+    try:
+        with _locked(path.with_suffix(".lock")):
+            cached = _read_cache(path, keys)
+            if cached is not None:
+                return cached
+            scores = score_branches(model, aset.branches, batch_size)
+            with atomic_path(path) as tmp, open(tmp, "wb") as f:
+                np.savez(f, keys=keys, scores=scores)
+    except OSError as exc:  # a read-only or unusable cache folder: score without it
+        _warn_once(f"worldmodel-audit: the score cache {cache_dir} is unusable ({exc}); scoring without a cache")
+        return score_branches(model, aset.branches, batch_size)
     return scores
+
+
+def uncached_reason(model: LoadedModel, aset: AuditSet) -> str | None:
+    """Why these scores may not be cached (None when they may): the cache key must come from verified data."""
+    if model.content_hash is None:
+        return (f"{model.spec} has no content_hash, so its scores could change without notice; give the model a "
+                "`content_hash` attribute that changes with its weights and code to enable the cache")
+    if not aset.verified:
+        return f"{aset.label} was loaded without verifying its data hashes"
+    return None
+
+
+def _file_key(text: str) -> str:
+    """A cache file name part from any string (a model's own content_hash may hold anything, `../` included)."""
+    return text[:24] if text.isalnum() else hashlib.sha256(text.encode()).hexdigest()[:24]
+
+
+_WARNED: set[str] = set()
+
+
+def _warn_once(message: str) -> None:
+    if message not in _WARNED:
+        _WARNED.add(message)
+        warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
 def _read_cache(path: Path, keys: np.ndarray) -> np.ndarray | None:
@@ -133,6 +168,6 @@ def _read_cache(path: Path, keys: np.ndarray) -> np.ndarray | None:
         with np.load(path, allow_pickle=False) as z:
             if np.array_equal(z["keys"], keys):
                 return z["scores"]
-    except (OSError, ValueError, KeyError):
-        pass
+    except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
+        pass  # missing or damaged: scored again and rewritten
     return None

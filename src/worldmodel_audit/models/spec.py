@@ -13,7 +13,6 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.util
-import inspect
 import os
 import sys
 from pathlib import Path
@@ -39,7 +38,7 @@ def _import_target(target: str) -> Any:
         sys.modules[name] = module
         try:
             spec.loader.exec_module(module)  # type: ignore[union-attr]
-        except Exception as exc:
+        except (Exception, SystemExit) as exc:
             del sys.modules[name]
             raise AuditError(f"model spec: importing {path} failed ({type(exc).__name__}: {exc})") from exc
         return module
@@ -47,7 +46,7 @@ def _import_target(target: str) -> Any:
         return importlib.import_module(target)
     except ImportError as exc:
         raise AuditError(f"model spec: cannot import {target!r} ({exc})") from exc
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:
         raise AuditError(f"model spec: importing {target!r} failed ({type(exc).__name__}: {exc})") from exc
 
 
@@ -59,15 +58,12 @@ def _load_code_model(spec: str) -> LoadedModel:
         raise AuditError(f"model spec {spec!r}: {target} has no callable {factory_name!r}")
     try:
         model = factory()
-    except Exception as exc:
+    except (Exception, SystemExit) as exc:
         raise AuditError(f"model spec {spec!r}: the factory raised {type(exc).__name__}: {exc}") from exc
     if not callable(getattr(model, "score", None)):
         raise AuditError(f"model spec {spec!r}: the factory returned {type(model).__name__}, which has no score()")
-    digest = getattr(model, "content_hash", None)
-    if digest is None:
-        source = inspect.getsourcefile(module) or target
-        digest = hashlib.sha256(f"{sha256_file(Path(source))}:{factory_name}".encode()).hexdigest()
-    return LoadedModel(model, spec, str(digest))
+    digest = getattr(model, "content_hash", None)  # None: its own weights or imports could change its scores
+    return LoadedModel(model, spec, None if digest is None else str(digest))
 
 
 def load_model(spec: str) -> LoadedModel:

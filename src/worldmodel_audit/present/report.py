@@ -243,7 +243,7 @@ def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render
 <html lang="en"><head><meta charset="utf-8"><meta name="viewport" content="width=device-width,initial-scale=1">
 <title>worldmodel-audit: {_esc(result.model.spec)}</title><style>{CSS}</style></head><body>
 <h1>World-model audit: <code>{_esc(result.model.spec)}</code></h1>
-<p class="meta">model content hash <code>{_esc(result.model.content_hash[:16])}</code> · audit set
+<p class="meta">model content hash <code>{_esc((result.model.content_hash or "none")[:16])}</code> · audit set
 <code>{_esc(result.aset.label)}</code> (<code>{_esc(result.aset.content_hash[:16])}</code>) · split
 <b>{_esc(result.split)}</b>: {len(result.units)} units, {n_neg} paired invalid branches · β = {result.beta:g}</p>
 {status}

@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.dataset import build as _build
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
 from worldmodel_audit.dataset.summary import summarize
@@ -31,8 +32,31 @@ from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import violation
 from worldmodel_audit.sim.replay import simulator_replay
 from worldmodel_audit.sim.rollout import same_start
+from worldmodel_audit.tasks import get_task
+from worldmodel_audit.tasks.plan import Plan
+from worldmodel_audit.validation import check_document
 
 FORMAT = "worldmodel-audit/counterexample-v1"
+_NUMBER = {"type": "number"}
+_ACTIONS = {"type": "array", "minItems": 1, "items": {"type": "array", "minItems": 1, "items": _NUMBER}}
+_VECTOR = {"type": "array", "items": _NUMBER}
+SCHEMA: dict[str, Any] = {
+    "type": "object",
+    "required": ["env_id", "seed", "unit_id", "operator", "family", "params", "actions", "valid_actions", "phases",
+                 "obs0", "goal", "init_state_sha256", "score_valid", "score_invalid", "mode", "sim_success"],
+    "properties": {
+        "env_id": {"type": "string"}, "seed": {"type": "integer", "minimum": 0},
+        "unit_id": {"type": "string", "pattern": r"^[A-Za-z0-9_.+-]+$"},
+        "operator": {"type": "string"}, "family": {"type": "string"},
+        "params": {"type": "object", "additionalProperties": {"type": "integer"}},
+        "actions": _ACTIONS, "valid_actions": _ACTIONS, "obs0": _VECTOR, "goal": _VECTOR,
+        "phases": {"type": "array", "items": {"type": "object", "required": ["name", "start", "stop"]}},
+        "init_state_sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
+        "score_valid": _NUMBER, "score_invalid": _NUMBER, "threshold": {"type": ["number", "null"]},
+        "mode": {"enum": ["planner", "threshold"]}, "sim_success": {"type": "boolean"},
+        "sim_backend": {"enum": ["cpu", "gpu"]}, "model": {"type": "object"}, "audit_set": {"type": "object"},
+    },
+}
 
 
 @dataclass(frozen=True)
@@ -93,11 +117,29 @@ class Counterexample:
                          and f.default_factory is MISSING)
         if missing:
             raise AuditError(f"{source}: missing fields {', '.join(missing)}")
+        check_document(doc, SCHEMA, source)
         cx = cls(**{k: v for k, v in doc.items() if k in names})
-        shape = np.asarray(cx.actions).shape
-        if len(shape) != 2 or np.asarray(cx.valid_actions).shape != shape:
-            raise AuditError(f"{source}: actions must be [H][A] like valid_actions (got {shape})")
+        actions, valid = np.asarray(cx.actions, dtype=object), np.asarray(cx.valid_actions, dtype=object)
+        if actions.ndim != 2 or valid.shape != actions.shape:
+            raise AuditError(f"{source}: actions must be [H][A] like valid_actions (got ragged or mismatched rows)")
+        if not (np.all(np.isfinite(cx.actions_array())) and np.all(np.isfinite(cx.valid_actions_array()))):
+            raise AuditError(f"{source}: actions hold NaN or infinite values")
         return cx
+
+    def check_consistent(self, source: str) -> None:
+        """The record agrees with itself: a registered task and operator, the unit id of its seed, and λ applied
+        to the stored a⁺ gives the stored a⁻ (what a merge or a regression test relies on)."""
+        get_task(self.env_id)
+        op = get_operator(self.operator)
+        if op.family != self.family:
+            raise AuditError(f"{source}: operator {op.name} is of family {op.family}, not {self.family}")
+        if self.unit_id != _build.unit_id(self.env_id, self.seed):
+            raise AuditError(f"{source}: unit_id {self.unit_id!r} is not that of {self.env_id} seed {self.seed}")
+        derived = op.apply(Plan.from_json(self.valid_actions_array(), self.phases), self.params,
+                           np.asarray(self.obs0, np.float32), np.asarray(self.goal, np.float32))
+        if derived.shape != self.actions_array().shape or not np.array_equal(derived, self.actions_array()):
+            raise AuditError(f"{source}: {op.name} λ = {self.params} applied to the stored a⁺ does not give the "
+                             "stored a⁻ (edited, or made by another version of the operator)")
 
     def actions_array(self) -> np.ndarray:
         return np.asarray(self.actions, np.float32)
@@ -154,7 +196,8 @@ def load(corpus: str | os.PathLike = CORPUS_DIR) -> list[Counterexample]:
         return []
     if not root.is_dir():
         raise AuditError(f"{root}: a counterexample corpus must be a folder")
-    return [read(p) for p in sorted(root.glob("*.json")) if not p.name.startswith(".")]
+    # regular files only: a FIFO or device named *.json would block the read forever
+    return [read(p) for p in sorted(root.glob("*.json")) if not p.name.startswith(".") and p.is_file()]
 
 
 def distinct(cxs: Iterable[Counterexample]) -> list[Counterexample]:
@@ -217,8 +260,21 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     whose replay no longer fails from the valid branch's start is refused. `found` units never set thresholds.
     """
     aset = fmt.load(set_path)
+    if out is None and aset.label == fmt.REFERENCE_NAME:
+        raise AuditError("refusing to merge into the shipped reference set in place: it is package data; "
+                         "write the extended set elsewhere with --out DIR")
+    if out is not None:
+        fmt.require_replaceable(Path(out))
+    if not Path(corpus_dir).is_dir():
+        raise AuditError(f"{corpus_dir}: no such corpus folder")
     replay = replay or simulator_replay(aset.sim_backend)
-    cxs = [cx for cx in distinct(load(corpus_dir)) if cx.env_id in aset.env_ids]
+    cxs = distinct(load(corpus_dir))
+    for cx in cxs:
+        cx.check_consistent(f"{corpus_dir}/{cx.filename}")
+    foreign = sorted({cx.env_id for cx in cxs} - set(aset.env_ids))
+    if foreign:
+        raise AuditError(f"{corpus_dir} holds counterexamples of {', '.join(foreign)}, which {aset.label} does not "
+                         "cover; merge them into a set of that task")
     other = sorted({cx.sim_backend for cx in cxs} - {aset.sim_backend})
     if other:
         raise AuditError(f"{corpus_dir} holds counterexamples verified on {', '.join(other)} physics, but "
@@ -236,8 +292,8 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     manifest = {k: v for k, v in aset.manifest.items() if k not in ("files", "content_hash", "schema")}
     metas = [m for _, items in tasks.values() for m, _ in items]
     manifest.update(summarize(metas, aset.manifest.get("excluded", [])))
-    manifest["found"] = {"branches": sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in metas),
-                         "corpus": str(corpus_dir)}
+    # content only: where the corpus lay on this machine is not part of the set (it would change the hash)
+    manifest["found"] = {"branches": sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in metas)}
     target = fmt.write(out or aset.path, manifest, tasks)
     return target, len(cxs)
 
