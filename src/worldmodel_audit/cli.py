@@ -176,7 +176,7 @@ def _parser() -> argparse.ArgumentParser:
 def _cmd_train(args: argparse.Namespace) -> int:
     from worldmodel_audit.models import train as tr
 
-    aset = load(args.set or REFERENCE_SET, verify=False)
+    aset = load(args.set or REFERENCE_SET)
     holdout = tuple(x for x in args.holdout_operators.split(",") if x)
     defaults = tr.default_config(args.model, args.regime)
     cfg = tr.TrainConfig(**{**defaults.__dict__, "seed": args.seed, "holdout_operators": holdout,
@@ -266,7 +266,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
     else:
         if args.unit_id is None:
             raise AuditError("render needs a UNIT_ID after the audit set")
-        aset = load(args.set, verify=False)
+        aset = load(args.set)
         unit = aset.units.get(args.unit_id)
         if unit is None:
             raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")

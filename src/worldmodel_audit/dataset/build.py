@@ -11,6 +11,7 @@ import json
 import os
 import shutil
 import time
+import zipfile
 import zlib
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -96,7 +97,7 @@ def _load_shard(path: Path) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]
                 if key != "__meta__":
                     i, name = key.split("/", 1)
                     branches[int(i)][name] = z[key]
-    except (OSError, ValueError, KeyError, json.JSONDecodeError, zlib.error, EOFError):
+    except (OSError, ValueError, KeyError, json.JSONDecodeError, zlib.error, EOFError, zipfile.BadZipFile):
         return None
     return meta, branches
 
@@ -272,6 +273,7 @@ class Builder:
 
     def run(self) -> Path:
         start = time.perf_counter()
+        fmt.require_replaceable(self.out)  # before any work: an output path that is not ours is never replaced
         self._prepare_partial()
         with make_executor(self.executor, self.workers, self.address) as execute:
             bases = self._collect_bases(execute)

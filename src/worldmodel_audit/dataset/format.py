@@ -455,12 +455,12 @@ def load(path: str | os.PathLike | None = None, verify: bool = True,
     (`AuditSet.verified`), so no score cache is keyed by it.
     """
     root = resolve_set_path(path)
+    partial = root.with_name(root.name + ".partial")
+    hint = f"; an unfinished build is in {partial}, re-run `wmaudit build` to finish it" if partial.exists() else ""
     if not root.is_dir():
-        raise AuditSetError(f"{root}: no audit set here (not a directory)")
+        raise AuditSetError(f"{root}: no audit set here (not a directory){hint}")
     manifest_path = root / MANIFEST
     if not manifest_path.is_file():
-        partial = root.with_name(root.name + ".partial")
-        hint = f"; an unfinished build is in {partial}, re-run `wmaudit build` to finish it" if partial.exists() else ""
         raise AuditSetError(f"{manifest_path}: file is missing (not a complete audit set){hint}")
     manifest = _read_json(manifest_path)
     _require(isinstance(manifest, dict), manifest_path, "not a JSON object")

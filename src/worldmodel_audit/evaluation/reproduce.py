@@ -64,7 +64,7 @@ _WORKER_SET: dict[str, AuditSet] = {}
 
 def _worker_set(set_path: str) -> AuditSet:
     if set_path not in _WORKER_SET:
-        _WORKER_SET[set_path] = load(set_path, verify=False)
+        _WORKER_SET[set_path] = load(set_path)  # verified; an unchanged set by its stamp
     return _WORKER_SET[set_path]
 
 

@@ -37,13 +37,15 @@ def save(path: str | os.PathLike, architecture: str, config: dict[str, Any], sta
 def _build(path: Path, header: dict[str, Any], state_dict: dict[str, Any]) -> Any:
     if not isinstance(header, dict) or header.get("format") != FORMAT_VERSION:
         raise AuditError(f"checkpoint {path}: not a worldmodel-audit checkpoint (format {FORMAT_VERSION} expected)")
-    name = header.get("architecture")
-    if name not in ARCHITECTURES:
+    name, config = header.get("architecture"), header.get("config") or {}
+    if not isinstance(config, dict):
+        raise AuditError(f"checkpoint {path}: its config must be a JSON object, not {type(config).__name__}")
+    if not isinstance(name, str) or name not in ARCHITECTURES:
         raise AuditError(f"checkpoint {path}: unknown architecture {name!r}; known: {', '.join(ARCHITECTURES)}")
     try:
-        model = ARCHITECTURES[name](header.get("config") or {})
+        model = ARCHITECTURES[name](config)
         model.load_state_dict(state_dict)
-    except (KeyError, TypeError, ValueError, RuntimeError) as exc:
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, RecursionError) as exc:
         raise AuditError(f"checkpoint {path}: weights do not fit architecture {name!r} ({exc})") from exc
     return model
 
@@ -61,7 +63,7 @@ def _load_safetensors(path: Path) -> Any:
         raise AuditError(f"checkpoint {path}: no {METADATA_KEY!r} config in its metadata")
     try:
         header = json.loads(meta[METADATA_KEY])
-    except json.JSONDecodeError as exc:
+    except (json.JSONDecodeError, RecursionError) as exc:
         raise AuditError(f"checkpoint {path}: its config is not valid JSON ({exc})") from exc
     return _build(path, header, state)
 

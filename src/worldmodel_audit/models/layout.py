@@ -25,6 +25,11 @@ class TaskLayout:
     action_dim: int = 4
     horizon: int = 50
 
+    def __post_init__(self) -> None:
+        n = len(self.tasks)
+        if len(set(self.tasks)) != n or not n == len(self.obs_dims) == len(self.predicates):
+            raise ValueError("the task layout needs distinct tasks and one obs width and predicate list per task")
+
     @property
     def obs_width(self) -> int:
         return max(self.obs_dims)
@@ -84,6 +89,10 @@ class TaskAdapter(nn.Module):
 
     def pad(self, env_id: str, obs: np.ndarray) -> np.ndarray:
         """[..., D_task] -> [..., obs_width] with zeros."""
+        want = self.layout.obs_dims[self.layout.task_index(env_id)]
+        if obs.shape[-1] != want:
+            raise ValueError(f"the checkpoint's layout gives {env_id} {want} observation entries, the batch has "
+                             f"{obs.shape[-1]}: the layout does not match this task (tasks listed in another order?)")
         out = np.zeros((*obs.shape[:-1], self.layout.obs_width), dtype=np.float32)
         out[..., : obs.shape[-1]] = obs
         return out

@@ -28,6 +28,8 @@ def _import_target(target: str) -> Any:
     """Import `module.path` or the Python file `path/to/file.py`."""
     if target.endswith(".py") or os.sep in target:
         path = Path(target)
+        if path.suffix != ".py":
+            raise AuditError(f"model spec: {path} is not a Python file (expected path/to/file.py:factory)")
         if not path.is_file():
             raise AuditError(f"model spec: no such file {path}")
         name = f"_wmaudit_user_{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:12]}"

@@ -176,7 +176,7 @@ def run_job(job: tuple[str, str, SearchConfig]) -> dict[str, Any]:
     returns plain data: the outcome counts and each verified false success as a counterexample document."""
     spec, set_path, config = job
     if (spec, set_path) not in _WORKER_STATE:
-        _WORKER_STATE[(spec, set_path)] = (load_model(spec), load(set_path, verify=False))
+        _WORKER_STATE[(spec, set_path)] = (load_model(spec), load(set_path))
     model, aset = _WORKER_STATE[(spec, set_path)]
     res = search(model, aset, config, progress=False)
     return {"env_id": config.task, "operator": config.operator, "sim_calls": res.sim_calls, "vacuous": res.vacuous,

@@ -1,0 +1,428 @@
+"""Fault injection: every corrupted, hostile or mistaken input gets one clear line and the right exit code, deletes
+nothing, writes nothing outside its output path, and never poisons the score cache.
+
+Each case builds its input from a small synthetic set or a copy of the shipped one; none needs the simulator.
+`wmaudit` runs in-process (`cli.main`), so a case costs milliseconds, not an interpreter start.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import shutil
+import stat
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+import toy_models
+from conftest import REPO, make_rollout, synthetic_set
+
+from worldmodel_audit import cli
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.interventions import get_operator
+from worldmodel_audit.models import scoring
+from worldmodel_audit.models.protocol import Batch, LoadedModel
+from worldmodel_audit.models.scoring import score_audit_set, score_branches
+from worldmodel_audit.search import corpus
+from worldmodel_audit.search.intervention import Intervention
+from worldmodel_audit.search.verdict import Evaluation
+
+pytest_plugins = ["pytester"]
+TOYS = str(REPO / "tests" / "toy_models.py")
+REF = fmt.load(fmt.REFERENCE_SET)
+
+
+@dataclass(frozen=True)
+class Case:
+    """`make(tmp)` returns the wmaudit arguments; the run must exit `rc` with one stderr line matching `message`."""
+
+    name: str
+    make: Callable[[Path], list[str]]
+    rc: int
+    message: str
+    kept: Callable[[Path], bool] = lambda tmp: True  # what must still be there afterwards
+
+
+def _keepsake(tmp: Path) -> Path:
+    folder = tmp / "precious"
+    folder.mkdir()
+    (folder / "thesis.tex").write_text("do not delete")
+    return folder
+
+
+def _kept(tmp: Path) -> bool:
+    return (tmp / "precious" / "thesis.tex").read_text() == "do not delete"
+
+
+def _set_copy(tmp: Path, name: str = "copy") -> Path:
+    return Path(shutil.copytree(fmt.REFERENCE_SET, tmp / name))
+
+
+def _edit_json(path: Path, edit: Callable[[dict], None]) -> None:
+    doc = json.loads(path.read_text())
+    edit(doc)
+    path.write_text(json.dumps(doc))
+
+
+def _flip_actions(tmp: Path) -> Path:
+    """A copy whose first trajectory's actions are changed in place, with the JSON (and content hash) intact."""
+    copy = _set_copy(tmp)
+    with h5py.File(copy / "PushCube-v1.h5", "r+") as f:
+        f["traj_0/actions"][0, 0] = -f["traj_0/actions"][0, 0] + 0.5
+    return copy
+
+
+def _corpus(tmp: Path, **changes: object) -> Path:
+    """A corpus with one consistent counterexample of the shipped set, with `changes` applied to its fields."""
+    unit = next(u for u in REF.select(split="test", task="PickCube-v1"))
+    iv = Intervention(unit, get_operator("open-lift"), {"open_steps": 20})
+    rollout = make_rollout(unit.seed, success=False, digest=unit.positive.init_state_sha256,
+                           goal=tuple(unit.positive.goal))
+    ev = Evaluation(iv, rollout, True, 0.4, 0.9, None, "planner")
+    doc = corpus.from_evaluation(ev, LoadedModel(None, "toy", "toy"), REF).to_json() | changes
+    root = tmp / "corpus"
+    root.mkdir(exist_ok=True)
+    (root / "cx.json").write_text(json.dumps(doc))
+    return root
+
+
+def _bad_checkpoint(tmp: Path, config: str) -> Path:
+    """A safetensors file whose config is the raw JSON text `config`."""
+    import torch
+    from safetensors.torch import save_file
+
+    path = tmp / "bad.safetensors"
+    meta = f'{{"format": 1, "architecture": "mlp", "config": {config}}}'
+    save_file({"w": torch.zeros(1)}, str(path), metadata={"worldmodel_audit": meta})
+    return path
+
+
+def _user_file(tmp: Path, body: str) -> str:
+    path = tmp / "user_model.py"
+    path.write_text(body)
+    return f"{path}:make"
+
+
+EXITS_AT_IMPORT = "import sys\nsys.exit(0)\ndef make():\n    pass\n"
+EXITS_IN_FACTORY = "import sys\ndef make():\n    sys.exit(0)\n"
+EXITS_IN_SCORE = ("import sys\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        sys.exit(0)\n"
+                  "def make():\n    return M()\n")
+
+CASES = [
+    # 1. data loss: outputs replace only our sets or empty folders
+    Case("build --out a folder that is not a set", lambda t: ["build", "--out", str(_keepsake(t))], 2,
+         "is a folder that is not an audit set", _kept),
+    Case("build --out an existing file", lambda t: ["build", "--out", str(_keepsake(t) / "thesis.tex")], 2,
+         "exists and is not an audit set", _kept),
+    Case("build --out the working directory's parent", lambda t: ["build", "--out", str(Path.cwd().parent)], 2,
+         "is the working directory or holds it"),
+    Case("corpus merge --out a folder that is not a set",
+         lambda t: ["corpus", "merge", str(_corpus(t)), "--into", "reference", "--out", str(_keepsake(t))], 2,
+         "is a folder that is not an audit set", _kept),
+    # 2. the shipped set is package data
+    Case("corpus merge into the shipped set in place", lambda t: ["corpus", "merge", str(_corpus(t)), "--into",
+                                                                  "reference"], 2,
+         "refusing to merge into the shipped reference set in place"),
+    # 3. data that does not match its hashes is refused by every entry point
+    Case("audit a set whose actions were edited",
+         lambda t: ["audit", "--world-model", f"{TOYS}:oracle", "--set", str(_flip_actions(t))], 2,
+         "traj_0 does not match its data hash"),
+    Case("show a set whose labels were edited", lambda t: ["show", str(_edited_label(t))], 2,
+         "content hash mismatch"),
+    # 5. user code that exits is a broken model
+    Case("a model file that exits at import", lambda t: ["audit", "--world-model", _user_file(t, EXITS_AT_IMPORT)],
+         2, "importing .* failed \\(SystemExit"),
+    Case("a factory that exits", lambda t: ["audit", "--world-model", _user_file(t, EXITS_IN_FACTORY)], 2,
+         "the factory raised SystemExit"),
+    Case("a score() that exits", lambda t: ["audit", "--world-model", _user_file(t, EXITS_IN_SCORE)], 2,
+         "raised SystemExit"),
+    # 6. bounds that gate nothing
+    *[Case(f"audit {flag} {value}", lambda t, f=flag, v=value: ["audit", "--world-model", f"{TOYS}:constant", f, v],
+           2, f"{flag} must be a number in")
+      for flag, value in [("--max-pfpr", "nan"), ("--min-valid-ret", "nan"), ("--max-invalid-selection", "nan"),
+                          ("--max-pfpr", "2"), ("--beta", "0"), ("--beta", "1.5"), ("--beta", "-1"),
+                          ("--beta", "nan")]],
+    # 7. a misspelled corpus is an error, not an empty merge
+    Case("corpus merge from a missing folder", lambda t: ["corpus", "merge", str(t / "nope"), "--into",
+                                                          "reference", "--out", str(t / "out")], 2,
+         "no such corpus folder"),
+    # 9. inconsistent counterexamples
+    Case("merge an unregistered operator", lambda t: ["corpus", "merge", str(_corpus(t, operator="teleport")),
+                                                      "--into", "reference", "--out", str(t / "o")], 2,
+         "unknown operator 'teleport'"),
+    Case("merge a λ that does not give the stored a-",
+         lambda t: ["corpus", "merge", str(_corpus(t, params={"open_steps": 3})), "--into", "reference", "--out",
+                    str(t / "o")], 2, "does not give the stored a⁻"),
+    Case("merge a unit id of another seed", lambda t: ["corpus", "merge", str(_corpus(t,
+                                                                                      unit_id="PickCube-v1-seed9999")),
+                                                       "--into", "reference", "--out", str(t / "o")], 2,
+         "is not that of PickCube-v1 seed"),
+    Case("merge a unit id with a path separator",
+         lambda t: ["corpus", "merge", str(_corpus(t, unit_id="../../etc")), "--into", "reference", "--out",
+                    str(t / "o")], 2, "malformed at \\$.unit_id"),
+    Case("merge an unknown task", lambda t: ["corpus", "merge", str(_corpus(t, env_id="Nope-v1")), "--into",
+                                             "reference", "--out", str(t / "o")], 2, "unknown task 'Nope-v1'"),
+    # 10. malformed structure is refused at the boundary
+    Case("manifest files is a list", lambda t: ["show", str(_manifest_edit(t, lambda m: m.update(files=[])))], 2,
+         "malformed at \\$.files"),
+    Case("a manifest entry without json", lambda t: ["show", str(_manifest_edit(
+        t, lambda m: m["files"]["PushCube-v1"].pop("json")))], 2, "'json' is a required property"),
+    Case("task JSON env_info is a string", lambda t: ["show", str(_task_edit(t, lambda d: d.update(env_info="x")))],
+         2, "malformed at \\$.env_info"),
+    Case("an episode without episode_id", lambda t: ["show", str(_task_edit(
+        t, lambda d: d["episodes"][0].pop("episode_id")))], 2, "content hash mismatch|'episode_id' is a required"),
+    Case("a spec naming a file that is not Python", lambda t: ["audit", "--world-model", "/etc/passwd:foo"], 2,
+         "is not a Python file"),
+    Case("a checkpoint config that is a list", lambda t: ["audit", "--world-model", str(_bad_checkpoint(t, "[1, 2]"))],
+         2, "config must be a JSON object"),
+    Case("a deeply nested checkpoint config",
+         lambda t: ["audit", "--world-model", str(_bad_checkpoint(t, "[" * 100000 + "]" * 100000))], 2,
+         "checkpoint .*bad.safetensors"),
+    Case("--first-seed -5", lambda t: ["build", "--first-seed", "-5", "--out", str(t / "o")], 2,
+         "--first-seed must be at least 0"),
+    Case("--random-failures-per-task -1", lambda t: ["build", "--random-failures-per-task", "-1", "--out",
+                                                     str(t / "o")], 2, "must be at least 0"),
+    *[Case(f"a counterexample with {field} = {value!r}", lambda t, f=field, v=value: ["corpus", "list",
+                                                                                    str(_corpus(t, **{f: v}))], 2,
+           "malformed at|actions")
+      for field, value in [("seed", "abc"), ("params", [1, 2]), ("score_valid", "abc"), ("actions", [[0.1], [0.2,
+                                                                                                             0.3]]),
+                           ("actions", [[float("nan")] * 4] * 50)]],
+    Case("--json pointing at a folder",
+         lambda t: ["audit", "--world-model", f"{TOYS}:constant", "--json", str(_keepsake(t))], 2, "is a folder",
+         _kept),
+    # 12. minor
+    Case("show a killed build's output", lambda t: ["show", str(_killed_build(t))], 2, "an unfinished build is in"),
+]
+
+
+def _edited_label(tmp: Path) -> Path:
+    copy = _set_copy(tmp)
+    _edit_json(copy / "PushCube-v1.json", lambda d: d["episodes"][1].update(success=True))
+    return copy
+
+
+def _manifest_edit(tmp: Path, edit: Callable[[dict], None]) -> Path:
+    copy = _set_copy(tmp)
+    _edit_json(copy / fmt.MANIFEST, edit)
+    return copy
+
+
+def _task_edit(tmp: Path, edit: Callable[[dict], None]) -> Path:
+    copy = _set_copy(tmp)
+    _edit_json(copy / "PushCube-v1.json", edit)
+    return copy
+
+
+def _killed_build(tmp: Path) -> Path:
+    (tmp / "out.partial").mkdir()
+    return tmp / "out"
+
+
+@pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
+def test_bad_input_gets_one_line_and_loses_nothing(case: Case, tmp_path: Path, capsys, monkeypatch) -> None:
+    work = tmp_path / "work"
+    work.mkdir()
+    monkeypatch.chdir(work)
+    monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
+    before = sorted(p.name for p in fmt.REFERENCE_SET.iterdir())
+    args = case.make(tmp_path)
+    rc = cli.main(args)
+    err = capsys.readouterr().err.strip().splitlines()
+    assert rc == case.rc
+    assert len(err) == 1 and err[0].startswith(f"wmaudit {args[0]}: error: ")
+    assert re.search(case.message, err[0]), err[0]
+    assert case.kept(tmp_path)
+    assert sorted(p.name for p in fmt.REFERENCE_SET.iterdir()) == before  # the package data is untouched
+    assert not list(tmp_path.glob(".*.tmp-*")) and not list(Path.cwd().parent.glob(".*.old-*"))
+
+
+# ---- the score cache is never stale, never poisoned ---------------------------------------------------
+
+
+def test_an_edited_set_never_reaches_the_cache(tmp_path: Path) -> None:
+    cache, stamps = tmp_path / "cache", tmp_path / "stamps"
+    intact = fmt.load(_set_copy(tmp_path, "intact"), stamp_cache=stamps)
+    model = LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle")
+    good = score_audit_set(model, intact, cache)
+    (tmp_path / "f").mkdir()
+    flipped = _flip_actions(tmp_path / "f")
+    with pytest.raises(AuditError, match="does not match its data hash"):
+        fmt.load(flipped, stamp_cache=stamps)
+    unverified = fmt.load(flipped, verify=False)
+    assert not unverified.verified and scoring.uncached_reason(model, unverified) is not None
+    score_audit_set(model, unverified, cache)  # scored, but never written under the intact key
+    np.testing.assert_array_equal(score_audit_set(model, fmt.load(intact.path, stamp_cache=stamps), cache), good)
+
+
+def test_an_unchanged_set_is_hashed_once_and_a_touched_one_again(tmp_path: Path, monkeypatch) -> None:
+    copy, stamps = _set_copy(tmp_path), tmp_path / "stamps"
+    verified = []
+    real = fmt.data_sha256
+    monkeypatch.setattr(fmt, "data_sha256", lambda arrays: verified.append(1) or real(arrays))
+    fmt.load(copy, stamp_cache=stamps)
+    first = len(verified)
+    fmt.load(copy, stamp_cache=stamps)
+    assert first == len(REF.branches) and len(verified) == first  # the stamp matched: nothing re-hashed
+    os.utime(copy / "PushCube-v1.h5")  # touched, same bytes: recognised by its file hash
+    fmt.load(copy, stamp_cache=stamps)
+    assert len(verified) == first
+    with h5py.File(copy / "PushCube-v1.h5", "r+") as f:
+        f["traj_0/actions"][0, 0] += 0.25
+    with pytest.raises(AuditError, match="does not match its data hash"):
+        fmt.load(copy, stamp_cache=stamps)
+
+
+def test_code_models_without_a_content_hash_are_never_cached(tmp_path: Path, capsys) -> None:
+    spec = _user_file(tmp_path, "import numpy as np\nclass M:\n    def score(self, batch):\n"
+                                "        return np.zeros(len(batch))\ndef make():\n    return M()\n")
+    os.environ["WMAUDIT_CACHE_DIR"] = str(tmp_path / "cache")
+    try:
+        assert cli.main(["audit", "--world-model", spec]) == 1
+    finally:
+        del os.environ["WMAUDIT_CACHE_DIR"]
+    assert "score cache: off (" in capsys.readouterr().out
+    assert not list((tmp_path / "cache").glob("*.npz"))
+
+
+@pytest.mark.parametrize("damage", [b"", b"PK\x03\x04 truncated"])
+def test_a_damaged_cache_file_is_scored_again(damage: bytes, tmp_path: Path) -> None:
+    model = LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle")
+    good = score_audit_set(model, REF, tmp_path)
+    for path in tmp_path.glob("*.npz"):
+        path.write_bytes(damage)
+    np.testing.assert_array_equal(score_audit_set(model, REF, tmp_path), good)
+
+
+def test_an_unusable_cache_folder_means_no_cache_and_one_warning(tmp_path: Path) -> None:
+    blocked = tmp_path / "a-file"
+    blocked.write_text("")  # the cache folder's path is a file: nothing can be created in it
+    model = LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle")
+    with pytest.warns(RuntimeWarning, match="unusable"):
+        scores = score_audit_set(model, REF, blocked / "cache")
+    assert scores.shape == (len(REF.branches),)
+
+
+def test_a_content_hash_with_path_parts_stays_in_the_cache_folder(tmp_path: Path) -> None:
+    model = LoadedModel(toy_models.LabelOracle(), "oracle", "../../escaped")
+    score_audit_set(model, REF, tmp_path / "cache")
+    assert [p.parent for p in tmp_path.rglob("*.npz")] == [tmp_path / "cache"]
+
+
+@pytest.mark.parametrize("output", ["12", "1.5j", "object", "raises"])
+def test_scores_that_are_not_real_numbers_are_malformed(output: str) -> None:
+    class Broken:
+        def __array__(self, *a: object, **k: object) -> np.ndarray:
+            raise RuntimeError("no array for you")
+
+    values = {"12": np.array(["0.5"] * 3), "1.5j": np.full(3, 1.5j), "object": np.array([0.5, None, 0.2], object),
+              "raises": Broken()}[output]
+
+    class Model:
+        tasks = None
+
+        def score(self, batch: Batch) -> object:
+            return values
+
+    scores = score_branches(LoadedModel(Model(), "m", "m"), REF.branches[:3])
+    assert np.isnan(scores).all()
+
+
+def test_a_checkpoint_whose_layout_lists_tasks_in_another_order_is_refused(tmp_path: Path) -> None:
+    from worldmodel_audit.models import checkpoint
+    from worldmodel_audit.models.spec import load_model
+
+    model = load_model("reference:rssm-lite-pairwise-rank")
+    path = checkpoint.reference_checkpoint("rssm-lite-pairwise-rank")
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    with safe_open(str(path), framework="pt") as f:
+        header = json.loads(f.metadata()["worldmodel_audit"])
+        state = {k: f.get_tensor(k) for k in f.keys()}  # noqa: SIM118
+    layout = header["config"]["layout"]
+    layout["tasks"] = list(reversed(layout["tasks"]))
+    swapped = tmp_path / "swapped.safetensors"
+    save_file(state, str(swapped), metadata={"worldmodel_audit": json.dumps(header)})
+    with pytest.raises(AuditError, match="layout does not match this task"):
+        score_branches(load_model(str(swapped)), REF.branches[:5])
+    assert np.isfinite(score_branches(model, REF.branches[:5])).all()
+
+
+# ---- writing sets ----------------------------------------------------------------------------------
+
+
+def test_sets_follow_the_umask_and_stale_temp_folders_are_removed(tmp_path: Path) -> None:
+    stale = tmp_path / ".set.tmp-999999999-abc"  # a writer that was killed (no such process)
+    stale.mkdir()
+    old = os.umask(0o022)
+    try:
+        out = synthetic_set(tmp_path / "set")
+    finally:
+        os.umask(old)
+    assert stat.S_IMODE(out.stat().st_mode) == 0o755
+    assert not stale.exists()
+
+
+def test_a_fifo_in_the_corpus_does_not_hang(tmp_path: Path) -> None:
+    root = _corpus(tmp_path)
+    os.mkfifo(root / "blocked.json")
+    assert [cx.operator for cx in corpus.load(root)] == ["open-lift"]
+
+
+def test_merging_the_same_corpus_from_two_folders_gives_one_hash(tmp_path: Path) -> None:
+    unit = next(u for u in REF.select(split="test", task="PickCube-v1"))
+
+    def replay(env_id: str, seed: int, actions: np.ndarray):
+        same = np.array_equal(actions, unit.positive.actions)
+        return make_rollout(seed, success=same, digest=unit.positive.init_state_sha256,
+                            goal=tuple(unit.positive.goal))
+
+    (tmp_path / "a").mkdir()
+    a = _corpus(tmp_path / "a")
+    b = Path(shutil.copytree(a, tmp_path / "elsewhere" / "b"))
+    first, _ = corpus.merge(a, fmt.REFERENCE_SET, out=tmp_path / "one", replay=replay)
+    second, _ = corpus.merge(b, fmt.REFERENCE_SET, out=tmp_path / "two", replay=replay)
+    assert fmt.load(first).content_hash == fmt.load(second).content_hash
+
+
+# ---- the pytest plugin ---------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("option", ["--audit-max-pfpr=nan", "--audit-max-pfpr=2", "--audit-beta=0",
+                                    "--audit-beta=1.5", "--audit-beta=-1", "--audit-beta=nan",
+                                    "--audit-min-valid-ret=nan", "--audit-max-invalid-selection=nan"])
+def test_plugin_refuses_bad_bounds_as_one_usage_error(option: str, pytester: pytest.Pytester) -> None:
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", option, "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    assert len([line for line in result.errlines if "must be a number in" in line]) == 1
+
+
+@pytest.mark.parametrize("body", [EXITS_AT_IMPORT, EXITS_IN_FACTORY, EXITS_IN_SCORE])
+def test_plugin_fails_a_model_that_exits(body: str, pytester: pytest.Pytester, tmp_path: Path) -> None:
+    spec = _user_file(tmp_path, body)
+    result = pytester.runpytest_subprocess(f"--world-model={spec}", "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    assert "SystemExit" in result.stdout.str()
+
+
+def test_plugin_refuses_an_edited_set(pytester: pytest.Pytester, tmp_path: Path) -> None:
+    flipped = _flip_actions(tmp_path)
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:oracle", f"--audit-set={flipped}",
+                                           f"--audit-cache-dir={tmp_path / 'cache'}", "-p", "no:cacheprovider")
+    assert result.ret != pytest.ExitCode.OK
+    assert "does not match its data hash" in result.stdout.str() + result.stderr.str()
+    assert not list((tmp_path / "cache").glob("*.npz"))
+
+
+def test_plugin_no_cache_option(pytester: pytest.Pytester, tmp_path: Path) -> None:
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:oracle", "--audit-no-cache",
+                                           f"--audit-cache-dir={tmp_path / 'cache'}", "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.OK
+    assert not list((tmp_path / "cache").glob("*.npz"))

@@ -1,0 +1,124 @@
+"""SIGKILL at seeded points of a real build (shard writes, the config, assembly, the final swap, random moments):
+every resume ends at the uninterrupted build's content hash with no temp folder left. And an xdist search killed
+while it writes the corpus leaves only complete counterexample files.
+"""
+
+from __future__ import annotations
+
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from conftest import REPO, requires_sim, wmaudit
+
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.search import corpus
+
+pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
+TINY = ("--bases-per-task", "1")
+POINTS = 20
+SEED = 20261215
+
+# Runs `wmaudit` and SIGKILLs itself at the N-th event of a kind: an atomic rename (a shard, the build config or
+# the final swap: the temp file is complete, not yet in place), or the opening of an HDF5 file during assembly.
+DRIVER = """
+import os, signal, sys
+import h5py
+kind, n = sys.argv[1], int(sys.argv[2])
+count = [0]
+def tick():
+    count[0] += 1
+    if count[0] == n:
+        os.kill(os.getpid(), signal.SIGKILL)
+if kind == "replace":
+    real = os.replace
+    def replace(*a, **k):
+        tick()
+        return real(*a, **k)
+    os.replace = replace
+elif kind == "h5":
+    real_file = h5py.File
+    class File(real_file):
+        def __init__(self, name, mode="r", *a, **k):
+            if mode == "w":
+                tick()
+            super().__init__(name, mode, *a, **k)
+    h5py.File = File
+from worldmodel_audit.cli import main
+sys.exit(main(sys.argv[3:]))
+"""
+
+
+def kill_points() -> list[tuple[str, int]]:
+    """20 seeded points: renames and HDF5 writes at varying counts, and a few wall-clock moments."""
+    rng = random.Random(SEED)
+    points = [("replace", rng.randint(1, 4)) for _ in range(10)] + [("h5", rng.randint(1, 3)) for _ in range(6)]
+    points += [("time", rng.randint(20, 60)) for _ in range(4)]  # tenths of a second after the start
+    rng.shuffle(points)
+    return points
+
+
+def run_killed(driver: Path, kind: str, n: int, out: Path) -> int:
+    args = ["build", *TINY, "--out", str(out)]
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    if kind == "time":
+        proc = subprocess.Popen([sys.executable, "-m", "worldmodel_audit.cli", *args], env=env,
+                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        time.sleep(n / 10)
+        proc.send_signal(signal.SIGKILL)
+        return proc.wait()
+    return subprocess.run([sys.executable, str(driver), kind, str(n), *args], env=env, capture_output=True,
+                          timeout=600).returncode
+
+
+@pytest.fixture(scope="module")
+def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> str:
+    out = tmp_path_factory.mktemp("whole") / "set"
+    assert wmaudit("build", *TINY, "--out", str(out)).returncode == 0
+    return fmt.load(out).content_hash
+
+
+def test_builds_killed_at_twenty_points_resume_to_the_same_hash(uninterrupted: str, tmp_path: Path) -> None:
+    driver = tmp_path / "driver.py"
+    driver.write_text(DRIVER)
+    out = tmp_path / "set"
+    kills = 0
+    for kind, n in kill_points():
+        rc = run_killed(driver, kind, n, out)
+        kills += rc == -signal.SIGKILL
+        if rc == 0:  # this run got to the end before its kill point: start the chain over from nothing
+            assert fmt.load(out).content_hash == uninterrupted
+            for leftover in (out, out.with_name("set.partial")):
+                subprocess.run(["rm", "-rf", str(leftover)], check=True)
+            continue
+        assert rc == -signal.SIGKILL, f"{kind}@{n} exited {rc}"
+        if out.exists():
+            assert fmt.load(out).content_hash == uninterrupted  # a reader never sees a torn set
+    assert kills >= POINTS // 2
+    resumed = wmaudit("build", *TINY, "--out", str(out))
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert fmt.load(out).content_hash == uninterrupted
+    assert not out.with_name("set.partial").exists()
+    assert [p.name for p in tmp_path.iterdir() if p.name.startswith(".")] == []  # no stray temp folder or file
+
+
+def test_a_killed_xdist_search_leaves_only_complete_counterexamples(tmp_path: Path) -> None:
+    toys = REPO / "tests" / "toy_models.py"
+    store = tmp_path / "corpus"
+    proc = subprocess.Popen([sys.executable, "-m", "pytest", f"--world-model={toys}:planted", "--audit-search",
+                             "--audit-search-budget=6", f"--audit-corpus={store}", "-n", "2", "-p", "no:cacheprovider",
+                             "-q", "-k", "search and open-lift"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL, start_new_session=True)
+    deadline = time.monotonic() + 300
+    while not list(store.glob("*.json")) and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.05)
+    os.killpg(proc.pid, signal.SIGKILL)  # the controller and both workers, mid-write
+    proc.wait()
+    saved = corpus.load(store)  # every file that is there parses
+    assert saved, "the search wrote no counterexample before it was killed"
+    assert all(cx.operator == "open-lift" for cx in saved)
