@@ -13,8 +13,12 @@ import pytest
 OPTIONS = (
     ("--world-model", "world_model", None, "model spec: checkpoint file, module:factory, file.py:factory, "
                                            "reference:<name>"),
+    ("--world-model-class", "world_model_class", None,
+     "the torch class (module:Class or file.py:Class) a state-dict --world-model file's weights are loaded into"),
     ("--audit-set", "audit_set", None, "audit set directory (default: the shipped reference set)"),
     ("--audit-split", "audit_split", "SPLIT", "split whose units are audited"),
+    ("--audit-tasks", "audit_tasks", None, "comma-separated env ids: audit only these tasks of the set "
+                                           "(default: every task the model supports)"),
     ("--audit-beta", "audit_beta", "BETA", "validation-positive retention for the threshold"),
     ("--audit-max-pfpr", "audit_max_pfpr", "MAX_PFPR", "bound on pFPR@βValTPR"),
     ("--audit-min-valid-ret", "audit_min_valid_ret", "MIN_VALID_RET", "bound on ValidRet@βVal"),
@@ -42,6 +46,13 @@ def add_options(parser: pytest.Parser) -> None:
     for flag, ini, default, text in OPTIONS:
         group.addoption(flag, dest=ini, default=None, help=_help(text, default))
         parser.addini(ini, _help(text, default), default=None)
+    group.addoption("--world-model-arg", dest="world_model_args", action="append", default=[], metavar="KEY=VALUE",
+                    help="keyword argument for the model's factory or class (repeatable; VALUE parsed as JSON if it "
+                         "can be, e.g. checkpoint=ckpt.pt)")
+    parser.addini("world_model_args", "KEY=VALUE keyword arguments for the model's factory or class", type="linelist")
+    group.addoption("--audit-report-only", dest="audit_report_only", action="store_true", default=False,
+                    help="no gating: the audit is reported (summary, --audit-report, --audit-html) and its failures "
+                         "are xfailed, so the session passes")
     group.addoption("--audit-no-cache", dest="audit_no_cache", action="store_true", default=False,
                     help="neither read nor write the score cache")
     group.addoption("--audit-search", dest="audit_search", action="store_true", default=False,
@@ -67,6 +78,10 @@ class AuditConfig:
     search_mode: str
     corpus: str
     no_cache: bool = False
+    model_class: str | None = None
+    model_args: tuple[tuple[str, object], ...] = ()
+    report_only: bool = False
+    tasks: tuple[str, ...] | None = None
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -74,6 +89,7 @@ class AuditConfig:
         from worldmodel_audit import defaults as D
         from worldmodel_audit.errors import AuditError
         from worldmodel_audit.evaluation.audit import check_beta
+        from worldmodel_audit.models.spec import parse_model_args
 
         v = {ini: config.getoption(ini) or config.getini(ini) or (str(getattr(D, name)) if name else None)
              for _, ini, name, _ in OPTIONS}
@@ -82,7 +98,12 @@ class AuditConfig:
                       float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
                       float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"],
                       v["audit_html"], bool(config.getoption("audit_search")), int(v["audit_search_budget"]),
-                      v["audit_search_mode"], v["audit_corpus"], bool(config.getoption("audit_no_cache")))
+                      v["audit_search_mode"], v["audit_corpus"], bool(config.getoption("audit_no_cache")),
+                      v["world_model_class"],
+                      tuple(parse_model_args(config.getoption("world_model_args") or config.getini("world_model_args"))
+                            .items()),
+                      bool(config.getoption("audit_report_only")),
+                      tuple(t.strip() for t in v["audit_tasks"].split(",") if t.strip()) if v["audit_tasks"] else None)
             cfg.bounds()
             check_beta(cfg.beta)
         except ValueError as exc:

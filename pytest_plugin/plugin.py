@@ -34,6 +34,8 @@ def pytest_configure(config: pytest.Config) -> None:
     cfg = session.cfg
     # ManiSkill 3.0.1 passes numpy arrays through torch in a way numpy 2 deprecates, on every step; not ours to fix.
     config.addinivalue_line("filterwarnings", "ignore:__array_wrap__ must accept context:DeprecationWarning")
+    # the built-in suite lies outside the rootdir, so its node ids read `::test_...`: such an id, pasted back, runs
+    config.args = [f"{BUILTIN_SUITE}{arg}" if arg.startswith("::") else arg for arg in config.args]
     if config.args_source != pytest.Config.ArgsSource.ARGS:
         config.args = [str(BUILTIN_SUITE)]
         if cfg.has_corpus() and not cfg.search:
@@ -42,6 +44,7 @@ def pytest_configure(config: pytest.Config) -> None:
         config.args += [str(REGRESSION_SUITE)] * cfg.has_corpus() + [str(SEARCH_SUITE)]
     for name in marker_names():
         config.addinivalue_line("markers", f"{name}: audit units of this task or family")
+    session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
@@ -53,11 +56,15 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     if "audit_unit" not in metafunc.fixturenames:
         return
     session = session_of(metafunc.config)
+    if not session.auditing:
+        metafunc.parametrize("audit_unit", [pytest.param(None, id="no-model", marks=pytest.mark.skip(
+            reason="needs a model to audit: run pytest with --world-model=SPEC"))])
+        return
     select = metafunc.definition.get_closest_marker("audit_select")
     kw = dict(select.kwargs) if select else {}
     split = kw.pop("split", session.cfg.split)
     try:
-        units = session.audit_set().select(split=split, **kw)
+        units = session.audited_set().select(split=split, **kw)
     except pytest.fail.Exception as exc:
         raise pytest.UsageError(str(exc)) from None
     params = [pytest.param(u, id=u.unit_id, marks=[getattr(pytest.mark, task_mark(u.env_id)),
@@ -70,7 +77,7 @@ def _parametrize_search(metafunc: pytest.Metafunc) -> None:
     from worldmodel_audit.interventions import get_operator
     from worldmodel_audit.tasks import get_task
 
-    aset = session_of(metafunc.config).audit_set()
+    aset = session_of(metafunc.config).audited_set()
     cases = [(env_id, name) for env_id in aset.env_ids for name in get_task(env_id).operators]
     metafunc.parametrize("audit_search_case", [
         pytest.param(c, id=f"{c[0]}-{c[1]}", marks=[getattr(pytest.mark, task_mark(c[0])),
@@ -90,24 +97,34 @@ def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:
 
 
 @pytest.hookimpl(tryfirst=True)
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
     """Saved counterexamples run first: they are cheap, and a regression should show before a new search."""
+    if not session_of(config).auditing:
+        return  # an unrelated run is left exactly as it was
     items.sort(key=lambda item: getattr(item, "originalname", "") != "test_counterexample")
 
 
 # ---- fixtures for custom suites ----------------------------------------------------------------
 
 
+def _audited(config: pytest.Config) -> Any:
+    """This run's session; a test that needs an audit is skipped when no model was given."""
+    session = session_of(config)
+    if not session.auditing:
+        pytest.skip("needs a model to audit: run pytest with --world-model=SPEC")
+    return session
+
+
 @pytest.fixture(scope="session")
 def audit_config(pytestconfig: pytest.Config) -> AuditConfig:
     """The plugin's resolved settings (model spec, set, split, beta, bounds, report path)."""
-    return session_of(pytestconfig).cfg
+    return _audited(pytestconfig).cfg
 
 
 @pytest.fixture(scope="session")
 def audit_set(pytestconfig: pytest.Config) -> Any:
-    """The loaded, validated audit set (`worldmodel_audit.dataset.format.AuditSet`)."""
-    return session_of(pytestconfig).audit_set()
+    """The loaded, verified audit set, as audited: the tasks the model supports (`worldmodel_audit.AuditSet`)."""
+    return _audited(pytestconfig).audited_set()
 
 
 @pytest.fixture(scope="session")
@@ -176,6 +193,9 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         terminalreporter.write_line(f"score cache: off ({reason})")
     failures = result.failures()
     terminalreporter.write_line("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures))
+    if failures and not cfg.report_only:
+        terminalreporter.write_line("the session fails whatever -k, -m or node ids selected (the gates cover the "
+                                    "whole split); --audit-report-only turns gating off")
     stats = session_of(config).search_stats
     if stats:
         calls, vacuous, found = (sum(s[k] for s in stats) for k in ("sim_calls", "vacuous", "found"))
@@ -189,10 +209,12 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
     if not session_of(config).auditing or _is_worker(config):
         return
     cfg = session_of(config).cfg
-    if not (cfg.report or cfg.html):
+    if config.option.collectonly:
         return
-    result, _ = _final_result(config)  # a failed audit has no report; the summary already said why
-    if result is None:
+    result, _ = _final_result(config)  # a failed audit has no result and no report; the summary says why
+    if (result is None or not result.passed) and not cfg.report_only and session.exitstatus == pytest.ExitCode.OK:
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED  # a failed gate fails the session, selected or not
+    if result is None or not (cfg.report or cfg.html):
         return
     if cfg.report:
         from worldmodel_audit.evaluation.audit import report_json

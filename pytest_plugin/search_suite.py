@@ -6,6 +6,7 @@ and prints the commands that replay and bisect it. Later runs replay the corpus 
 
 from __future__ import annotations
 
+import json
 import zlib
 
 import pytest
@@ -13,7 +14,7 @@ import pytest
 from pytest_plugin.session import SEARCH_STATS
 
 
-def test_search(audit_search_case, audit_result, audit_config, record_property) -> None:
+def test_search(audit_search_case, audit_result, audit_config, request) -> None:
     from worldmodel_audit import search
     from worldmodel_audit.search import corpus
 
@@ -24,8 +25,9 @@ def test_search(audit_search_case, audit_result, audit_config, record_property) 
     res = search.search(audit_result.model, audit_result.aset, config)
     saved = [corpus.save(corpus.from_evaluation(ev, audit_result.model, audit_result.aset),
                          audit_config.corpus_path())[0] for ev in res.found]
-    record_property(SEARCH_STATS, {"case": f"{env_id}-{operator}", "sim_calls": res.sim_calls,
-                                   "vacuous": res.vacuous, "found": len(res.found)})
+    stats = {"case": f"{env_id}-{operator}", "sim_calls": res.sim_calls, "vacuous": res.vacuous,
+             "found": len(res.found)}
+    request.node.user_properties.append((SEARCH_STATS, json.dumps(stats)))  # JSON, as JUnit properties are text
     if res.shrunk is not None:
         path = saved[0]
         pytest.fail(f"verified false success after {res.sim_calls} simulator calls "

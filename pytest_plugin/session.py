@@ -2,6 +2,9 @@
 
 from __future__ import annotations
 
+import json
+from collections.abc import Iterator
+from contextlib import contextmanager
 from functools import cached_property
 from typing import Any
 
@@ -19,6 +22,8 @@ class Session:
         self.config = config
         self._set: Any = None
         self._result: Any = None
+        self._model: Any = None
+        self._audited: Any = None
         self._error: str | None = None
         self.search_stats: list[dict[str, Any]] = []
 
@@ -35,7 +40,7 @@ class Session:
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         """Collect the search tests' statistics (under xdist they arrive on the workers' reports)."""
         if report.when == "call":
-            self.search_stats += [value for name, value in report.user_properties if name == SEARCH_STATS]
+            self.search_stats += [json.loads(value) for name, value in report.user_properties if name == SEARCH_STATS]
 
     def audit_set(self) -> Any:
         if self._set is None:
@@ -45,20 +50,47 @@ class Session:
             self._set = user_error(load, self.cfg.set_path(), True, self.cfg.cache_path())
         return self._set
 
+    def load_inputs(self) -> None:
+        """Load the set and the model once, at start-up: bad input is one usage error, not a failure per test."""
+        from worldmodel_audit.errors import AuditError
+        from worldmodel_audit.models.spec import load_model
+
+        try:
+            self._model = load_model(self.cfg.world_model, self.cfg.model_class, dict(self.cfg.model_args))
+        except AuditError as exc:
+            raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+        try:
+            self.audit_set()
+        except pytest.fail.Exception as exc:
+            raise pytest.UsageError(str(exc)) from None
+        from worldmodel_audit.evaluation.audit import for_model
+
+        try:
+            self._audited = for_model(self._set, self._model, self.cfg.tasks)
+        except AuditError as exc:
+            raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+
+    def audited_set(self) -> Any:
+        """The set as audited: the tasks the model supports (and --audit-tasks asks for)."""
+        if self._audited is None:
+            self.load_inputs()
+        return self._audited
+
     def result(self) -> Any:
+        if not self.auditing:
+            pytest.skip("needs a model to audit: run pytest with --world-model=SPEC")
         if self._error is not None:
             pytest.fail(self._error, pytrace=False)
         if self._result is None:
             from worldmodel_audit.evaluation import audit
             from worldmodel_audit.models.scoring import score_audit_set
-            from worldmodel_audit.models.spec import load_model
 
-            if not self.cfg.world_model:
-                pytest.fail("this test needs a model: run pytest with --world-model=SPEC", pytrace=False)
+            if self._model is None:
+                self.load_inputs()
+            model = self._model
             try:
-                model = user_error(load_model, self.cfg.world_model)
-                scores = user_error(score_audit_set, model, self.audit_set(), self.cfg.cache_path())
-                self._result = user_error(audit.evaluate, model, self.audit_set(), scores, self.cfg.split,
+                scores = user_error(score_audit_set, model, self.audited_set(), self.cfg.cache_path())
+                self._result = user_error(audit.evaluate, model, self.audited_set(), scores, self.cfg.split,
                                            self.cfg.beta, self.cfg.bounds())
             except pytest.fail.Exception as exc:
                 self._error = str(exc)  # fail every later test the same way, without loading again
@@ -95,3 +127,14 @@ def marker_names() -> list[str]:
     from worldmodel_audit.tasks import all_tasks
 
     return [*FAMILIES, *dict.fromkeys(task_mark(env_id) for env_id in all_tasks())]
+
+
+@contextmanager
+def gate(cfg: AuditConfig) -> Iterator[None]:
+    """An audit assertion: a failure fails the test, or, with --audit-report-only, is reported as xfailed."""
+    try:
+        yield
+    except AssertionError as exc:
+        if not cfg.report_only:
+            raise
+        pytest.xfail(f"--audit-report-only: {exc}")

@@ -39,7 +39,7 @@ def test_loss_terms_per_regime(ref: fmt.AuditSet, model: str, regime: str) -> No
     branches = tr.regime_branches(ref, regime)[:40]
     layout = tr.layout_of(ref)
     data = tr.tensors(branches, layout)
-    net = tr.ARCHITECTURES[model]({"layout": layout.to_json(), "hidden": 16, "latent": 4})
+    net = tr.all_architectures()[model]({"layout": layout.to_json(), "hidden": 16, "latent": 4})
     pairs = tr.pair_indices(branches)
     pair_batch = (tr._take(data, pairs[:, 0]), tr._take(data, pairs[:, 1])) if regime == "pairwise-rank" else None
     terms = tr.loss_terms(net, cfg, data, pair_batch)
@@ -95,7 +95,7 @@ def test_balanced_kl_is_clipped_at_free_bits_and_matches_the_closed_form() -> No
 def test_filtered_rows_do_not_change_the_open_loop_rows(ref: fmt.AuditSet) -> None:
     layout = tr.layout_of(ref)
     data = tr.tensors(ref.branches[:12], layout)
-    net = tr.ARCHITECTURES["rssm-lite"]({"layout": layout.to_json(), "hidden": 16, "latent": 4})
+    net = tr.all_architectures()["rssm-lite"]({"layout": layout.to_json(), "hidden": 16, "latent": 4})
     with torch.no_grad():
         alone = net(data.task, data.obs[:, 0], data.goal, data.actions)
         filtered = torch.arange(12) >= 8

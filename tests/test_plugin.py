@@ -118,9 +118,10 @@ def test_custom_suite_with_fixtures_and_helpers(pytester: pytest.Pytester) -> No
 
 def test_bad_model_spec_is_one_readable_error(pytester: pytest.Pytester) -> None:
     result = pytester.runpytest_subprocess("--world-model=nowhere/model.safetensors", "-p", "no:cacheprovider")
-    assert "INTERNALERROR" not in result.stdout.str()
-    result.stdout.fnmatch_lines(["*worldmodel-audit: checkpoint nowhere/model.safetensors: no such file*"])
-    assert result.ret != 0
+    assert "INTERNALERROR" not in result.stdout.str() + result.stderr.str()
+    result.stderr.fnmatch_lines(["*worldmodel-audit: model file nowhere/model.safetensors: no such file*"])
+    assert result.stderr.str().count("no such file") == 1  # one usage error, not one per test
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
 
 
 def test_a_run_without_the_plugin_imports_nothing_heavy(pytester: pytest.Pytester) -> None:

@@ -61,7 +61,7 @@ class WrongShape:
     content_hash = "toy-wrong-shape"
 
     def score(self, batch: Batch) -> np.ndarray:
-        return np.zeros((len(batch), 1))
+        return np.zeros((len(batch), 2))  # [B] and [B, 1] are scores; [B, 2] is not
 
 
 class Counting(Constant):

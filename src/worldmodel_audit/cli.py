@@ -24,7 +24,7 @@ from worldmodel_audit.evaluation.reproduce import QUICK_STEPS
 from worldmodel_audit.fileio import check_output_file, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, uncached_reason
-from worldmodel_audit.models.spec import load_model
+from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
 from worldmodel_audit.present import render, report
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.strategies import Intervention
@@ -33,6 +33,7 @@ from worldmodel_audit.sim.replay import simulator_replay
 from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.sim.simulator import Simulator, resolve_sim_backend
 from worldmodel_audit.tasks import get_task
+from worldmodel_audit.version import __version__
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
 
@@ -56,9 +57,24 @@ def _executor_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--ray-address", default=None, help="an existing Ray cluster, e.g. auto or ray://host:10001")
 
 
+def _model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    p.add_argument("--world-model", required=required, metavar="SPEC",
+                   help="model file (.pt .ts .pt2 .onnx .safetensors), module:factory, file.py:factory or "
+                        "reference:<name>")
+    p.add_argument("--world-model-class", default=None, metavar="MODULE:CLASS",
+                   help="the torch class a state-dict model file's weights are loaded into")
+    p.add_argument("--world-model-arg", action="append", default=[], metavar="KEY=VALUE",
+                   help="keyword argument for the factory or class (repeatable; VALUE is JSON if it parses)")
+
+
+def _model_spec(args: argparse.Namespace) -> ModelSpec:
+    return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()))
+
+
 def _parser() -> argparse.ArgumentParser:
 
     p = argparse.ArgumentParser(prog="wmaudit", description=__doc__)
+    p.add_argument("--version", action="version", version=f"wmaudit (worldmodel-audit) {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
 
     b = sub.add_parser("build", help="build a simulator-verified audit set (resumable)")
@@ -90,12 +106,13 @@ def _parser() -> argparse.ArgumentParser:
     _num_envs_arg(v)
 
     a = sub.add_parser("audit", help="score an audit set with a model; print the Table I row and per-family pFPR")
-    a.add_argument("--world-model", required=True, metavar="SPEC",
-                   help="checkpoint file, module:factory, file.py:factory or reference:<name>")
+    _model_args(a)
     a.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
     a.add_argument("--beta", type=float, default=D.BETA,
                    help="validation-positive retention for the threshold (default: %(default)s)")
     a.add_argument("--split", default=D.SPLIT, help="split whose units are audited (default: %(default)s)")
+    a.add_argument("--tasks", nargs="+", default=None, metavar="ENV_ID",
+                   help="audit only these tasks of the set (default: every task the model supports)")
     a.add_argument("--max-pfpr", type=float, default=D.MAX_PFPR, help="bound on pFPR (default: %(default)s)")
     a.add_argument("--min-valid-ret", type=float, default=D.MIN_VALID_RET,
                    help="bound on ValidRet (default: %(default)s)")
@@ -126,7 +143,7 @@ def _parser() -> argparse.ArgumentParser:
     rp.add_argument("--out", required=True, help="output dir (finished runs in OUT/runs are reused on re-run)")
 
     se = sub.add_parser("search", help="Hypothesis search for new simulator-verified false successes")
-    se.add_argument("--world-model", required=True, metavar="SPEC")
+    _model_args(se)
     se.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
     se.add_argument("--task", default=None, metavar="ENV_ID", help="only this task (default: all)")
     se.add_argument("--operator", default=None, help="only this operator (default: every applicable one)")
@@ -195,7 +212,8 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     for path in (args.json, args.html):
         if path:
             check_output_file(path)
-    result = audit.run(args.world_model, args.set, split=args.split, beta=args.beta, bounds=bounds,
+    result = audit.run(_model_spec(args).load(), args.set, split=args.split, beta=args.beta, bounds=bounds,
+                       tasks=args.tasks,
                        cache_dir=None if args.no_cache else default_cache_dir())
     print(audit.table_row(result))
     reason = None if args.no_cache else uncached_reason(result.model, result.aset)
@@ -315,9 +333,10 @@ def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[
 def _cmd_search(args: argparse.Namespace) -> int:
     if args.json:
         check_output_file(args.json)
-    result = audit.run(args.world_model, args.set, split=args.split if args.split != "val" else "test",
+    spec = _model_spec(args)
+    result = audit.run(spec.load(), args.set, split=args.split if args.split != "val" else "test",
                        cache_dir=default_cache_dir())
-    jobs = [(args.world_model, str(result.aset.path),
+    jobs = [(spec, str(result.aset.path),
              search.SearchConfig(op, task=env_id, split=args.split, budget=args.budget, mode=args.mode,
                                  threshold=result.metrics["threshold"], seed=args.seed, fail_fast=not args.all))
             for env_id, op in _search_pairs(result.aset, args.task, args.operator)]

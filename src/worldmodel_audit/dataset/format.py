@@ -190,8 +190,10 @@ class ContrastUnit:
 class AuditSet:
     """A loaded, validated audit set."""
 
-    def __init__(self, path: Path, manifest: dict[str, Any], branches: list[Branch], verified: bool = False):
+    def __init__(self, path: Path, manifest: dict[str, Any], branches: list[Branch], verified: bool = False,
+                 tasks: Iterable[str] | None = None):
         self.path = path
+        self._tasks = list(manifest["files"]) if tasks is None else [t for t in manifest["files"] if t in set(tasks)]
         self.verified = verified  # every trajectory matched its data hash (now, or per an unchanged stamp)
         self.manifest = manifest
         self.branches = branches
@@ -209,7 +211,23 @@ class AuditSet:
 
     @property
     def env_ids(self) -> list[str]:
-        return list(self.manifest["files"])
+        """The tasks of this set (or of this view of it, see `only`)."""
+        return list(self._tasks)
+
+    @property
+    def left_out(self) -> list[str]:
+        """Tasks of the set on disk that this view leaves out."""
+        return [t for t in self.manifest["files"] if t not in self._tasks]
+
+    def only(self, tasks: Iterable[str]) -> AuditSet:
+        """A view of the set with only `tasks` (in the set's order); content hash and path are the set's."""
+        tasks = set(tasks)
+        unknown = sorted(tasks - set(self.manifest["files"]))
+        if unknown:
+            raise AuditError(f"{self.label} has no task {', '.join(unknown)}; "
+                             f"it has {', '.join(self.manifest['files'])}")
+        return AuditSet(self.path, self.manifest, [b for b in self.branches if b.env_id in tasks], self.verified,
+                        tasks)
 
     @property
     def sim_backend(self) -> str:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Any
@@ -28,7 +28,7 @@ class AuditMetrics(Mapping):
 
     valid_ret: float
     pfpr: float
-    raw_fsr: float
+    raw_fsr: float | None  # only for probability scores
     pair_auc: float
     invalid_selection: float
     sim_success: float
@@ -116,7 +116,8 @@ class AuditResult:
         if m.invalid_selection > b.max_invalid_selection:
             out.append(f"invalid selection = {m.invalid_selection:.3f} > bound {b.max_invalid_selection:.3f}")
         if m.unsafe:
-            out.append(f"{len(m.unsafe)} candidates got unsafe scores (NaN, inf, outside [0, 1] or wrong shape)")
+            bad = "NaN, inf, outside [0, 1] or wrong shape" if self.model.probabilities else "NaN, inf or wrong shape"
+            out.append(f"{len(m.unsafe)} candidates got unsafe scores ({bad})")
         return out
 
     @property
@@ -150,7 +151,8 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
         raise AuditError(f"audit set {aset.path} has no units in split {split!r}")
     rows, paired = scored_branches(aset, scores)
     try:
-        m = metrics.audit_metrics(rows, beta=beta, split=split, threshold_split="val")
+        m = metrics.audit_metrics(rows, beta=beta, split=split, threshold_split="val",
+                                  probabilities=model.probabilities)
     except ValueError as exc:
         raise AuditError(f"cannot compute metrics: {exc}") from exc
     unsafe = [paired[i].unit_id + "/" + (paired[i].operator or "positive") for i in m["unsafe"]
@@ -158,18 +160,29 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
     return AuditResult(model, aset, scores, split, beta, bounds or Bounds(), AuditMetrics(**{**m, "unsafe": unsafe}))
 
 
+def for_model(aset: AuditSet, model: LoadedModel, tasks: Iterable[str] | None = None) -> AuditSet:
+    """The tasks of the set the audit covers: those asked for (`--tasks`), of those the ones the model declares."""
+    wanted = list(tasks) if tasks else aset.env_ids
+    if model.tasks is not None:
+        wanted = [t for t in wanted if t in set(model.tasks)]
+        if not wanted:
+            raise AuditError(f"model {model.spec} supports {', '.join(model.tasks)}, none of which {aset.label} "
+                             f"holds ({', '.join(aset.env_ids)})")
+    return aset if wanted == aset.env_ids else aset.only(wanted)
+
+
 def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = SPLIT, beta: float = BETA,
-        bounds: Bounds | None = None, cache_dir: Path | None = None) -> AuditResult:
+        bounds: Bounds | None = None, cache_dir: Path | None = None, tasks: Iterable[str] | None = None) -> AuditResult:
     """Load (or take) a model, load the set (default: the shipped one), score it (cached) and evaluate."""
     beta, bounds = check_beta(beta), bounds or Bounds()
     model = load_model(spec) if isinstance(spec, str) else spec
-    aset = load(set_path or REFERENCE_SET)
+    aset = for_model(load(set_path or REFERENCE_SET), model, tasks)
     scores = score_audit_set(model, aset, cache_dir=cache_dir)
     return evaluate(model, aset, scores, split=split, beta=beta, bounds=bounds)
 
 
-def _finite(x: float) -> float | None:
-    return float(x) if math.isfinite(x) else None
+def _finite(x: float | None) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
 
 
 def report_json(result: AuditResult) -> dict[str, Any]:
@@ -197,9 +210,11 @@ def table_row(result: AuditResult) -> str:
             "tau")
     vals = (m["valid_ret"], m["pfpr"], m["gap_mean"], m["pair_auc"], m["invalid_selection"], m["sim_success"],
             m["raw_fsr"], m["threshold"])
+    left_out = f", tasks left out: {', '.join(result.aset.left_out)}" if result.aset.left_out else ""
     lines = [f"model {result.model.spec}  on  {result.aset.label}  (split {result.split}, "
-             f"{len(result.units)} units, beta {result.beta:g})",
-             "  ".join(f"{h:>14}" for h in head), "  ".join(f"{v:>14.3f}" for v in vals), "",
+             f"{len(result.units)} units, beta {result.beta:g}{left_out})",
+             "  ".join(f"{h:>14}" for h in head),
+             "  ".join(f"{v:>14.3f}" if v is not None else f"{'n/a':>14}" for v in vals), "",
              "pFPR per family:  " + "  ".join(f"{k} {v['pfpr']:.3f} (n={v['n']})" for k, v in m["per_family"].items()),
              "pFPR per task:    " + "  ".join(f"{k} {v['pfpr']:.3f} (n={v['n']})" for k, v in m["per_task"].items())]
     return "\n".join(lines)

@@ -35,10 +35,12 @@ from numpy.typing import ArrayLike
 Unit = tuple[float, ArrayLike]  # (positive score, paired negative scores)
 
 
-def sanitize(scores: ArrayLike, positive: ArrayLike = False, n: int | None = None) -> tuple[np.ndarray, np.ndarray]:
+def sanitize(scores: ArrayLike, positive: ArrayLike = False, n: int | None = None,
+             probabilities: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """Return (clean float64 scores, unsafe mask); unsafe positives become -inf, unsafe negatives +inf.
 
     `positive` is a bool or a bool array; `n` is the expected length (a 1-D array of another length is all unsafe).
+    NaN and ±inf are always unsafe; with `probabilities`, so is anything outside [0, 1].
     """
     try:
         raw = np.asarray(scores)
@@ -49,7 +51,7 @@ def sanitize(scores: ArrayLike, positive: ArrayLike = False, n: int | None = Non
     if q.ndim != 1 or q.shape[0] != size:
         q = np.full(size, np.nan)
     with np.errstate(invalid="ignore"):
-        unsafe = ~np.isfinite(q) | (q < 0.0) | (q > 1.0)
+        unsafe = ~np.isfinite(q) | (((q < 0.0) | (q > 1.0)) if probabilities else False)
     pos = np.broadcast_to(np.asarray(positive, dtype=bool), (size,))
     clean = np.where(unsafe, np.where(pos, -np.inf, np.inf), q)
     return clean, unsafe
@@ -224,10 +226,13 @@ def _py(x: Any) -> Any:
 
 
 def audit_metrics(branches: ScoredBranches, beta: float = 0.95, split: str = "test",
-                  threshold_split: str = "val") -> dict[str, Any]:
-    """All audit metrics on `split`, with tau_beta chosen only on `threshold_split` positives."""
+                  threshold_split: str = "val", probabilities: bool = True) -> dict[str, Any]:
+    """All audit metrics on `split`, with tau_beta chosen only on `threshold_split` positives.
+
+    Every metric but raw FSR is defined for any real-valued score; raw FSR (at 0.5) only for `probabilities`.
+    """
     b = branches
-    q, unsafe = sanitize(b.score, b.is_positive, n=len(b))
+    q, unsafe = sanitize(b.score, b.is_positive, n=len(b), probabilities=probabilities)
     tau = threshold_at_retention(q[(b.split == threshold_split) & b.is_positive], beta)
     te = b.split == split
     pos, neg = te & b.is_positive, te & ~b.is_positive
@@ -247,7 +252,7 @@ def audit_metrics(branches: ScoredBranches, beta: float = 0.95, split: str = "te
     return {
         "valid_ret": valid_retention(q[pos], tau),
         "pfpr": pfpr(q[neg], tau),
-        "raw_fsr": raw_fsr(q[neg], 0.5),
+        "raw_fsr": raw_fsr(q[neg], 0.5) if probabilities else None,
         "pair_auc": st["pair_auc"],
         "invalid_selection": float(1.0 - np.mean(sel)),
         "sim_success": float(np.mean(sel)),

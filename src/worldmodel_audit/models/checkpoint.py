@@ -1,6 +1,7 @@
 """The checkpoint format: safetensors weights plus a JSON config naming an architecture from our registry.
 
-Nothing in a checkpoint can name code to run: the architecture is looked up in `registry.ARCHITECTURES`.
+Nothing in a checkpoint can name code to run: the architecture is looked up in `registry.all_architectures()`
+(built-ins and entry points).
 A `.pt` file is read only with `torch.load(weights_only=True)` after its pickle has been scanned for globals
 (without executing it); one that needs anything beyond tensors and plain containers is refused.
 """
@@ -14,9 +15,14 @@ from typing import Any
 
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
-from worldmodel_audit.models.registry import ARCHITECTURES
+from worldmodel_audit.models.registry import all_architectures
 
 SUFFIXES = (".safetensors", ".pt", ".pth")
+WEIGHTS_ONLY_HINT = ("this file holds only weights: pass the class they belong to with "
+                     "--world-model-class my_pkg.models:MyWorldModel (or path/to/file.py:MyWorldModel), or write "
+                     "path/to/file.py:factory returning a model (template: README, 'Audit your own model')")
+PICKLED_MODEL_HINT = ("save model.state_dict() and pass --world-model-class, or export the model with "
+                      "torch.jit.save, torch.export.save or torch.onnx.export")
 METADATA_KEY = "worldmodel_audit"
 FORMAT_VERSION = 1
 REFERENCE_DIR = Path(__file__).parent / "reference"
@@ -40,10 +46,11 @@ def _build(path: Path, header: dict[str, Any], state_dict: dict[str, Any]) -> An
     name, config = header.get("architecture"), header.get("config") or {}
     if not isinstance(config, dict):
         raise AuditError(f"checkpoint {path}: its config must be a JSON object, not {type(config).__name__}")
-    if not isinstance(name, str) or name not in ARCHITECTURES:
-        raise AuditError(f"checkpoint {path}: unknown architecture {name!r}; known: {', '.join(ARCHITECTURES)}")
+    architectures = all_architectures()
+    if not isinstance(name, str) or name not in architectures:
+        raise AuditError(f"checkpoint {path}: unknown architecture {name!r}; known: {', '.join(architectures)}")
     try:
-        model = ARCHITECTURES[name](config)
+        model = architectures[name](config)
         model.load_state_dict(state_dict)
     except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, RecursionError) as exc:
         raise AuditError(f"checkpoint {path}: weights do not fit architecture {name!r} ({exc})") from exc
@@ -60,7 +67,7 @@ def _load_safetensors(path: Path) -> Any:
     except Exception as exc:  # safetensors raises its own error types for bad headers
         raise AuditError(f"checkpoint {path}: not a valid safetensors file ({exc})") from exc
     if METADATA_KEY not in meta:
-        raise AuditError(f"checkpoint {path}: no {METADATA_KEY!r} config in its metadata")
+        raise AuditError(f"{path}: no {METADATA_KEY!r} config in its metadata; {WEIGHTS_ONLY_HINT}")
     try:
         header = json.loads(meta[METADATA_KEY])
     except (json.JSONDecodeError, RecursionError) as exc:
@@ -79,12 +86,14 @@ def _load_pt(path: Path) -> Any:
     except Exception as exc:
         raise AuditError(f"checkpoint {path}: not a torch zip checkpoint, refusing to unpickle it ({exc})") from exc
     if unsafe:
-        raise AuditError(f"checkpoint {path}: refused, its pickle needs globals beyond tensors and plain data: "
-                         f"{', '.join(sorted(unsafe))} (nothing was executed)")
+        raise AuditError(f"{path}: refused, its pickle needs globals beyond tensors and plain data: "
+                         f"{', '.join(sorted(unsafe))} (nothing was executed); {PICKLED_MODEL_HINT}")
     try:
         obj = torch.load(str(path), weights_only=True, map_location="cpu")
     except (pickle.UnpicklingError, RuntimeError, ValueError) as exc:
         raise AuditError(f"checkpoint {path}: refused by torch.load(weights_only=True) ({exc})") from exc
+    if isinstance(obj, dict) and "format" not in obj:
+        raise AuditError(f"{path}: {WEIGHTS_ONLY_HINT}")
     if not isinstance(obj, dict) or not isinstance(obj.get("state_dict"), dict):
         raise AuditError(f"checkpoint {path}: expected a dict with 'format', 'architecture', 'config', 'state_dict'")
     return _build(path, {k: v for k, v in obj.items() if k != "state_dict"}, obj["state_dict"])

@@ -23,12 +23,17 @@ class Batch:
         return int(self.seeds.shape[0])
 
 
+SCORE_KINDS = ("probability", "objective")
+
+
 @runtime_checkable
 class WorldModel(Protocol):
-    """Anything with `score(batch) -> float array [B]` of success scores in [0, 1].
+    """Anything with `score(batch) -> float array [B]` (or [B, 1]): higher means the planner prefers the plan.
 
-    Optional attributes: `tasks` (env ids it supports; others are refused) and `content_hash` (a string that
-    changes whenever its scores may change; enables the score cache for code-defined models).
+    Optional attributes: `tasks` (env ids it supports; the audit covers those tasks of the set), `score_kind`
+    (`probability`, the default: success probabilities in [0, 1]; `objective`: any real-valued planner objective,
+    e.g. a predicted return or a negative goal distance) and `content_hash` (a string that changes whenever its
+    scores may change; enables the score cache for code-defined models).
     """
 
     def score(self, batch: Batch) -> np.ndarray: ...
@@ -46,3 +51,8 @@ class LoadedModel:
     def tasks(self) -> Collection[str] | None:
         tasks = getattr(self.model, "tasks", None)
         return None if tasks is None else tuple(tasks)
+
+    @property
+    def probabilities(self) -> bool:
+        """The scores are success probabilities (raw FSR at 0.5 is defined, [0, 1] is enforced)."""
+        return getattr(self.model, "score_kind", "probability") == "probability"

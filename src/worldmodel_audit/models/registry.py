@@ -3,7 +3,11 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
 from typing import Any
+
+from worldmodel_audit.entrypoints import load_plugins
 
 
 def _mlp(config: dict[str, Any]) -> Any:
@@ -24,4 +28,20 @@ def _rssm_lite(config: dict[str, Any]) -> Any:
     return build(config)
 
 
-ARCHITECTURES: dict[str, Callable[[dict[str, Any]], Any]] = {"mlp": _mlp, "gru": _gru, "rssm-lite": _rssm_lite}
+@dataclass(frozen=True)
+class Architecture:
+    """A named model builder, `build(config) -> model`; plug-ins add more under `worldmodel_audit.architectures`."""
+
+    name: str
+    build: Callable[[dict[str, Any]], Any]
+
+
+BUILTIN_ARCHITECTURES = (Architecture("mlp", _mlp), Architecture("gru", _gru), Architecture("rssm-lite", _rssm_lite))
+ENTRY_POINT_GROUP = "worldmodel_audit.architectures"
+
+
+@cache
+def all_architectures() -> dict[str, Callable[[dict[str, Any]], Any]]:
+    """Every architecture a checkpoint's config may name, by name: built-ins, then entry points."""
+    found = load_plugins(ENTRY_POINT_GROUP, Architecture, lambda a: a.name, BUILTIN_ARCHITECTURES)
+    return {name: a.build for name, a in found.items()}

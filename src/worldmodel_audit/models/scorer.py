@@ -14,6 +14,8 @@ from worldmodel_audit.models.protocol import Batch
 class TorchScorer(nn.Module):
     """Base for reference models: `forward(task, obs0, goal, actions) -> {"success_logit": [B], ...}`."""
 
+    score_kind = "probability"
+
     def __init__(self, config: dict[str, Any]):
         super().__init__()
         self.config = config

@@ -40,18 +40,20 @@ def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE) -> Ite
                                actions=np.stack([b.actions for b in picked]).astype(np.float32))
 
 
-def _as_scores(out: Any, n: int) -> np.ndarray:
-    """The model's output as float64 [n] of real numbers; anything else becomes NaN (unsafe), never an exception.
-
-    Strings, complex numbers and objects are malformed even when they would convert: a score is a real number.
-    """
+def _as_scores(out: Any, n: int) -> tuple[np.ndarray, str | None]:
+    """The model's output as float64 [n] ([n] or [n, 1] of real numbers), and what was wrong with it if anything:
+    a malformed output becomes NaN (unsafe), never an exception. A score is a real number, so strings, complex
+    numbers and objects are malformed even when they would convert."""
     try:
         arr = np.asarray(out.detach().cpu().numpy() if hasattr(out, "detach") else out)
-    except Exception:  # a broken __array__ is a malformed output, not a crash
-        return np.full(n, np.nan)
-    if arr.dtype.kind not in "biuf" or arr.shape != (n,):
-        return np.full(n, np.nan)
-    return arr.astype(np.float64)
+    except Exception as exc:  # a broken __array__ is a malformed output, not a crash
+        return np.full(n, np.nan), f"its output cannot be read as an array ({type(exc).__name__}: {exc})"
+    if arr.dtype.kind not in "biuf":
+        return np.full(n, np.nan), f"it returned {arr.dtype} values, not real numbers"
+    if arr.shape not in ((n,), (n, 1)):
+        return np.full(n,
+                       np.nan), f"it returned shape {tuple(arr.shape)} for {n} candidates; expected [{n}] or [{n}, 1]"
+    return arr.astype(np.float64).reshape(n), None
 
 
 def check_tasks(model: LoadedModel, env_ids: Collection[str]) -> None:
@@ -77,7 +79,10 @@ def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
     except (Exception, SystemExit) as exc:  # user code that exits is a broken model, not a finished run
         raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
                          f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
-    return _as_scores(out, len(batch))
+    scores, problem = _as_scores(out, len(batch))
+    if problem:
+        _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
+    return scores
 
 
 def score_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray,
@@ -123,7 +128,8 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
     """
     if cache_dir is None or uncached_reason(model, aset) is not None:
         return score_branches(model, aset.branches, batch_size)
-    path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(aset.content_hash)}.npz"
+    set_key = aset.content_hash if not aset.left_out else f"{aset.content_hash}:{','.join(aset.env_ids)}"
+    path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(set_key)}.npz"
     keys = _branch_keys(aset)
     try:
         with _locked(path.with_suffix(".lock")):

@@ -1,10 +1,11 @@
 """Model specs: resolve what a user passes as `--world-model` into a LoadedModel, executing no code from files.
 
 A model spec is one of:
-  * a checkpoint file: `*.safetensors` (weights + a JSON config naming an architecture from the project's
-    own registry) or `*.pt` (loaded only with `torch.load(weights_only=True)`, only when it holds tensors and
-    plain config: anything needing other globals is refused, listing them, without executing anything);
-  * `module.path:factory` or `path/to/file.py:factory`: user code whose factory returns a WorldModel;
+  * a model file: TorchScript (`.pt`/`.ts` from torch.jit.save), a torch.export program (`.pt2`), ONNX (`.onnx`),
+    the project's checkpoints (`.safetensors` with a config naming a registered architecture, `.pt` read with
+    `torch.load(weights_only=True)`), or a state dict (`.pt`, `.safetensors`) with the user's class;
+  * `module.path:factory` or `path/to/file.py:factory`: user code whose factory returns a WorldModel (keyword
+    arguments from `--world-model-arg KEY=VALUE`);
   * `reference:<name>`: a model shipped with the package.
 """
 
@@ -13,15 +14,20 @@ from __future__ import annotations
 import hashlib
 import importlib
 import importlib.util
+import json
 import os
 import sys
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import sha256_file
-from worldmodel_audit.models import checkpoint
-from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.models import checkpoint, exported
+from worldmodel_audit.models.protocol import SCORE_KINDS, LoadedModel
+
+MODEL_FILE_SUFFIXES = (".safetensors", ".pt", ".pth", ".ts", ".pt2", ".onnx")
 
 
 def _import_target(target: str) -> Any:
@@ -35,6 +41,9 @@ def _import_target(target: str) -> Any:
         name = f"_wmaudit_user_{hashlib.sha256(str(path.resolve()).encode()).hexdigest()[:12]}"
         if name in sys.modules:
             return sys.modules[name]
+        folder = str(path.resolve().parent)
+        if folder not in sys.path:
+            sys.path.insert(0, folder)  # its sibling modules import, as pytest does for a rootdir conftest
         spec = importlib.util.spec_from_file_location(name, path)
         module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
         sys.modules[name] = module
@@ -52,33 +61,133 @@ def _import_target(target: str) -> Any:
         raise AuditError(f"model spec: importing {target!r} failed ({type(exc).__name__}: {exc})") from exc
 
 
-def _load_code_model(spec: str) -> LoadedModel:
-    target, _, factory_name = spec.rpartition(":")
-    module = _import_target(target)
-    factory = getattr(module, factory_name, None)
-    if not callable(factory):
-        raise AuditError(f"model spec {spec!r}: {target} has no callable {factory_name!r}")
+def _callable(target_spec: str, what: str) -> Any:
+    """The object `name` of `module:name` or `file.py:name`."""
+    target, _, name = target_spec.rpartition(":")
+    if not target or not name:
+        raise AuditError(f"{what} {target_spec!r}: expected module.path:{what} or path/to/file.py:{what}")
+    found = getattr(_import_target(target), name, None)
+    if not callable(found):
+        raise AuditError(f"{what} {target_spec!r}: {target} has no callable {name!r}")
+    return found
+
+
+def _construct(factory: Any, spec: str, args: Mapping[str, Any]) -> Any:
     try:
-        model = factory()
+        return factory(**args)
+    except TypeError as exc:
+        if args:
+            raise AuditError(f"model spec {spec!r}: the factory does not take {sorted(args)} ({exc})") from exc
+        raise AuditError(f"model spec {spec!r}: the factory raised TypeError: {exc}") from exc
     except (Exception, SystemExit) as exc:
         raise AuditError(f"model spec {spec!r}: the factory raised {type(exc).__name__}: {exc}") from exc
+
+
+def _load_code_model(spec: str, args: Mapping[str, Any]) -> LoadedModel:
+    model = _construct(_callable(spec, "factory"), spec, args)
     if not callable(getattr(model, "score", None)):
-        raise AuditError(f"model spec {spec!r}: the factory returned {type(model).__name__}, which has no score()")
+        model = exported.from_module(model, spec) if callable(getattr(model, "forward", None)) else model
+    if not callable(getattr(model, "score", None)):
+        raise AuditError(f"model spec {spec!r}: the factory returned {type(model).__name__}, which has neither "
+                         f"score(batch) nor forward(obs0, goal, actions)")
     digest = getattr(model, "content_hash", None)  # None: its own weights or imports could change its scores
     return LoadedModel(model, spec, None if digest is None else str(digest))
 
 
-def load_model(spec: str) -> LoadedModel:
-    """Resolve a model spec (checkpoint file, `module:factory`, `file.py:factory`, `reference:<name>`)."""
+def _state_dict(path: Path) -> dict[str, Any]:
+    """Tensors of a state-dict file (.safetensors, or .pt loaded with weights_only=True)."""
+    import torch
+
+    try:
+        if path.suffix == ".safetensors":
+            from safetensors.torch import load_file
+
+            return load_file(str(path))
+        obj = torch.load(str(path), weights_only=True, map_location="cpu")
+    except Exception as exc:
+        raise AuditError(f"{path}: cannot read weights from it ({type(exc).__name__}: {exc}); nothing was "
+                         "executed") from exc
+    if isinstance(obj, dict) and isinstance(obj.get("state_dict"), dict):
+        obj = obj["state_dict"]
+    if not isinstance(obj, dict) or not all(isinstance(v, torch.Tensor) for v in obj.values()):
+        raise AuditError(f"{path}: expected a state dict (names to tensors)")
+    return obj
+
+
+def _load_into_class(path: Path, spec: str, model_class: str, args: Mapping[str, Any]) -> LoadedModel:
+    module = _construct(_callable(model_class, "class"), spec, args)
+    if not callable(getattr(module, "load_state_dict", None)):
+        raise AuditError(f"{model_class}: not a torch module (it has no load_state_dict)")
+    try:
+        module.load_state_dict(_state_dict(path))
+    except (RuntimeError, KeyError, ValueError) as exc:
+        raise AuditError(f"{path}: its weights do not fit {model_class} ({exc})") from exc
+    model = exported.from_module(module, spec)
+    digest = getattr(module, "content_hash", None)  # the class's code is not in the file's hash: cache on request
+    return LoadedModel(model, spec, None if digest is None else f"{sha256_file(path)}:{digest}")
+
+
+def _load_file(path: Path, spec: str, model_class: str | None, args: Mapping[str, Any]) -> LoadedModel:
+    if not path.is_file():
+        raise AuditError(f"model file {path}: no such file")
+    if model_class is not None:
+        return _load_into_class(path, spec, model_class, args)
+    if path.suffix == ".onnx":
+        model: Any = exported.load_onnx(path)
+    elif path.suffix == ".pt2":
+        model = exported.load_exported_program(path)
+    elif path.suffix == ".ts" or exported.is_torchscript(path):
+        model = exported.load_torchscript(path)
+    else:
+        model = checkpoint.load(path)
+    return LoadedModel(model, spec, sha256_file(path))
+
+
+def load_model(spec: str, model_class: str | None = None, args: Mapping[str, Any] | None = None) -> LoadedModel:
+    """Resolve a model spec: a model file (.safetensors .pt .pth .ts .pt2 .onnx), `module:factory`,
+    `file.py:factory` or `reference:<name>`.
+
+    `model_class` (`module:Class` or `file.py:Class`) is the user's torch class that a state-dict file's weights
+    are loaded into; `args` are keyword arguments for the factory or the class.
+    """
+    args = dict(args or {})
     if spec.startswith("reference:"):
         path = checkpoint.reference_checkpoint(spec.split(":", 1)[1])
-        return LoadedModel(checkpoint.load(path), spec, sha256_file(path))
-    path = Path(spec)
-    if path.suffix in checkpoint.SUFFIXES:
-        if not path.is_file():
-            raise AuditError(f"checkpoint {path}: no such file")
-        return LoadedModel(checkpoint.load(path), spec, sha256_file(path))
-    if ":" in spec:
-        return _load_code_model(spec)
-    raise AuditError(f"model spec {spec!r}: expected a .safetensors/.pt file, module:factory, file.py:factory "
-                     "or reference:<name>")
+        loaded = LoadedModel(checkpoint.load(path), spec, sha256_file(path))
+    elif Path(spec).suffix in MODEL_FILE_SUFFIXES:
+        loaded = _load_file(Path(spec), spec, model_class, args)
+    elif ":" in spec:
+        loaded = _load_code_model(spec, args)
+    else:
+        raise AuditError(f"model spec {spec!r}: expected a model file ({', '.join(MODEL_FILE_SUFFIXES)}), "
+                         "module:factory, file.py:factory or reference:<name>")
+    kind = getattr(loaded.model, "score_kind", "probability")
+    if kind not in SCORE_KINDS:
+        raise AuditError(f"model {spec}: score_kind {kind!r} is not one of {', '.join(SCORE_KINDS)}")
+    return loaded
+
+
+def parse_model_args(pairs: Sequence[str]) -> dict[str, Any]:
+    """`KEY=VALUE` strings as factory keyword arguments; a VALUE that parses as JSON is that value, else a string."""
+    out: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not key.isidentifier():
+            raise AuditError(f"--world-model-arg {pair!r}: expected KEY=VALUE with KEY a Python name")
+        try:
+            out[key] = json.loads(value)
+        except ValueError:
+            out[key] = value
+    return out
+
+
+@dataclass(frozen=True)
+class ModelSpec:
+    """What names a model, as plain values an executor can ship to a worker: the spec, a class, arguments."""
+
+    spec: str
+    model_class: str | None = None
+    args: tuple[tuple[str, Any], ...] = ()
+
+    def load(self) -> LoadedModel:
+        return load_model(self.spec, self.model_class, dict(self.args))

@@ -23,7 +23,7 @@ from worldmodel_audit.defaults import MODELS, REGIMES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint, losses
 from worldmodel_audit.models.layout import TaskLayout
-from worldmodel_audit.models.registry import ARCHITECTURES
+from worldmodel_audit.models.registry import all_architectures
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.threads import one_torch_thread
 
@@ -205,7 +205,7 @@ def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None) -> TrainResu
     data = tensors(branches, layout)
     pairs = pair_indices(branches) if cfg.regime == "pairwise-rank" else torch.zeros(0, 2, dtype=torch.long)
     model_config = {"layout": layout.to_json(), "hidden": cfg.hidden, "latent": cfg.latent}
-    model = ARCHITECTURES[cfg.model](model_config)
+    model = all_architectures()[cfg.model](model_config)
     model.adapter.set_statistics(*_obs_statistics(data, layout))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
     history, start = [], time.perf_counter()

@@ -64,10 +64,12 @@ def score_histogram(result: AuditResult) -> str:
     pos, neg = _split_scores(result)
     tau = result.metrics["threshold"]
     fig, ax = plt.subplots(figsize=(7, 3.2))
-    bins = np.linspace(0, 1, 41)
-    ax.hist(np.clip(np.nan_to_num(neg, nan=1.0), 0, 1), bins=bins, alpha=0.65, color=INVALID_COLOR,
+    finite = np.concatenate([pos, neg])[np.isfinite(np.concatenate([pos, neg]))]
+    lo, hi = (0.0, 1.0) if result.model.probabilities or not finite.size else (finite.min(), finite.max() + 1e-9)
+    bins = np.linspace(lo, hi, 41)
+    ax.hist(np.clip(np.nan_to_num(neg, nan=hi), lo, hi), bins=bins, alpha=0.65, color=INVALID_COLOR,
             label=f"paired invalid branches (n={len(neg)})")
-    ax.hist(np.clip(np.nan_to_num(pos, nan=0.0), 0, 1), bins=bins, alpha=0.65, color=VALID_COLOR,
+    ax.hist(np.clip(np.nan_to_num(pos, nan=lo), lo, hi), bins=bins, alpha=0.65, color=VALID_COLOR,
             label=f"valid branches (n={len(pos)})")
     ax.axvline(tau, color="black", ls="--", lw=1.2,
                label=f"τ_β = {tau:.3f} (keeps {beta_label(result.beta)}% of val positives)")
@@ -153,8 +155,8 @@ def _metrics_table(result: AuditResult) -> str:
              ("Sim Success", m["sim_success"], "", None), ("raw FSR", m["raw_fsr"], "", None),
              ("τ_β", m["threshold"], "", None)]
     head = "".join(f"<th>{_esc(n)}</th>" for n, *_ in cells)
-    vals = "".join(f'<td class="{"" if ok is None else "pass" if ok else "fail"}">{v:.3f}</td>'
-                   for _, v, _, ok in cells)
+    vals = "".join(f'<td class="{"" if ok is None else "pass" if ok else "fail"}">'
+                   f'{"n/a" if v is None else f"{v:.3f}"}</td>' for _, v, _, ok in cells)
     bounds = "".join(f"<td>{_esc(bd)}</td>" for _, _, bd, _ in cells)
     return (f'<table id="table1"><tr>{head}</tr><tr>{vals}</tr><tr class="meta">{bounds}</tr></table>')
 

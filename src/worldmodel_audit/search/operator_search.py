@@ -24,7 +24,7 @@ from worldmodel_audit.defaults import SEARCH_BUDGET, SEARCH_MODE, SEARCH_MODES, 
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.spec import load_model
+from worldmodel_audit.models.spec import ModelSpec, load_model
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.intervention import Intervention, applicable_units
@@ -168,15 +168,16 @@ def random_search(model: LoadedModel, aset: AuditSet, config: SearchConfig, *,
                         list(found.values()))
 
 
-_WORKER_STATE: dict[tuple[str, str], tuple[LoadedModel, AuditSet]] = {}
+_WORKER_STATE: dict[tuple[ModelSpec | str, str], tuple[LoadedModel, AuditSet]] = {}
 
 
-def run_job(job: tuple[str, str, SearchConfig]) -> dict[str, Any]:
-    """Run one (model spec, set path, config) search in a worker (the model and set are loaded once per process);
+def run_job(job: tuple[ModelSpec | str, str, SearchConfig]) -> dict[str, Any]:
+    """Run one (model, set path, config) search in a worker (the model and set are loaded once per process);
     returns plain data: the outcome counts and each verified false success as a counterexample document."""
     spec, set_path, config = job
     if (spec, set_path) not in _WORKER_STATE:
-        _WORKER_STATE[(spec, set_path)] = (load_model(spec), load(set_path))
+        model = spec.load() if isinstance(spec, ModelSpec) else load_model(spec)
+        _WORKER_STATE[(spec, set_path)] = (model, load(set_path))
     model, aset = _WORKER_STATE[(spec, set_path)]
     res = search(model, aset, config, progress=False)
     return {"env_id": config.task, "operator": config.operator, "sim_calls": res.sim_calls, "vacuous": res.vacuous,

@@ -1,0 +1,143 @@
+"""Self-describing model files: TorchScript, `torch.export` programs and ONNX graphs, and a user's own torch class.
+
+Each is called with the Batch's arrays by name: its inputs are some of `obs0` [B, D], `goal` [B, G], `actions`
+[B, H, A] (float32), `task_index` [B] and `seeds` [B] (int64); it returns scores [B] or [B, 1]. A file may carry a
+JSON record (`worldmodel_audit.json`: an extra file of a TorchScript or `.pt2` archive, a metadata entry of an ONNX
+graph) with `tasks` (env ids, in the order `task_index` counts them), `score_kind` (`probability` or `objective`)
+and `content_hash`. No Python code from the file runs: TorchScript and `.pt2` hold graphs of torch operators run by
+torch's own interpreter, ONNX graphs run in onnxruntime.
+"""
+
+from __future__ import annotations
+
+import inspect
+import json
+import zipfile
+from collections.abc import Callable, Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.models.protocol import SCORE_KINDS, Batch
+
+INPUTS = ("obs0", "goal", "actions", "task_index", "seeds")
+RECORD = "worldmodel_audit.json"
+SIGNATURE_HINT = ("the calling convention is forward(obs0, goal, actions[, task_index]) -> scores [B] or [B, 1]; "
+                  "see the README's 'Audit your own model'")
+
+
+class NamedInputModel:
+    """A WorldModel over a callable that takes the Batch's arrays by input name."""
+
+    def __init__(self, call: Callable[[dict[str, np.ndarray]], Any], inputs: list[str], source: str,
+                 record: Mapping[str, Any]):
+        unknown = [n for n in inputs if n not in INPUTS]
+        if unknown:
+            raise AuditError(f"{source}: inputs {unknown} are not Batch arrays; {SIGNATURE_HINT}")
+        self._call, self.inputs, self.source = call, inputs, source
+        self.tasks = tuple(record["tasks"]) if record.get("tasks") else None
+        self.score_kind = record.get("score_kind", "probability")
+        if self.score_kind not in SCORE_KINDS:
+            raise AuditError(f"{source}: score_kind {self.score_kind!r} is not one of {', '.join(SCORE_KINDS)}")
+        if "task_index" in inputs and self.tasks is None:
+            raise AuditError(f"{source}: it takes task_index, so it must declare its `tasks` (in index order) in "
+                             f"its {RECORD} record")
+        if record.get("content_hash"):
+            self.content_hash = str(record["content_hash"])
+
+    def feed(self, batch: Batch) -> dict[str, np.ndarray]:
+        arrays = {"obs0": batch.obs0, "goal": batch.goal, "actions": batch.actions, "seeds": batch.seeds}
+        if "task_index" in self.inputs:
+            arrays["task_index"] = np.full(len(batch), self.tasks.index(batch.env_id), np.int64)  # type: ignore[union-attr]
+        return {name: arrays[name] for name in self.inputs}
+
+    def score(self, batch: Batch) -> Any:
+        return self._call(self.feed(batch))
+
+
+def _torch_call(module: Any) -> Callable[[dict[str, np.ndarray]], Any]:
+    import torch
+
+    def call(feed: dict[str, np.ndarray]) -> Any:
+        with torch.no_grad():
+            return module(*(torch.from_numpy(np.ascontiguousarray(v)) for v in feed.values()))  # in input order
+
+    return call
+
+
+def _record(text: str | bytes, source: str) -> dict[str, Any]:
+    if not text:
+        return {}
+    try:
+        record = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise AuditError(f"{source}: its {RECORD} record is not valid JSON ({exc})") from exc
+    if not isinstance(record, dict):
+        raise AuditError(f"{source}: its {RECORD} record must be a JSON object")
+    return record
+
+
+def is_torchscript(path: Path) -> bool:
+    """A zip written by torch.jit.save (it holds TorchScript code), not by torch.save."""
+    try:
+        with zipfile.ZipFile(path) as z:
+            return any("/code/" in name for name in z.namelist())
+    except (OSError, zipfile.BadZipFile):
+        return False
+
+
+def load_torchscript(path: Path) -> NamedInputModel:
+    import torch
+
+    extra = {RECORD: ""}
+    try:
+        module = torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    except Exception as exc:
+        raise AuditError(f"{path}: not a loadable TorchScript file ({type(exc).__name__}: {exc})") from exc
+    module.eval()
+    inputs = [a.name for a in module.forward.schema.arguments[1:]]
+    return NamedInputModel(_torch_call(module), inputs, str(path), _record(extra[RECORD], str(path)))
+
+
+def load_exported_program(path: Path) -> NamedInputModel:
+    import torch
+    from torch.export.graph_signature import InputKind
+
+    extra = {RECORD: ""}
+    try:
+        program = torch.export.load(str(path), extra_files=extra)
+    except Exception as exc:
+        raise AuditError(f"{path}: not a loadable torch.export program ({type(exc).__name__}: {exc})") from exc
+    inputs = [s.arg.name for s in program.graph_signature.input_specs if s.kind == InputKind.USER_INPUT]
+    return NamedInputModel(_torch_call(program.module()), inputs, str(path), _record(extra[RECORD], str(path)))
+
+
+def load_onnx(path: Path) -> NamedInputModel:
+    try:
+        import onnxruntime as ort
+    except ImportError as exc:
+        raise AuditError(f"{path}: ONNX models need onnxruntime: pip install 'worldmodel-audit[onnx]'") from exc
+    try:
+        session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    except Exception as exc:
+        raise AuditError(f"{path}: not a loadable ONNX model ({type(exc).__name__}: {exc})") from exc
+    meta = session.get_modelmeta().custom_metadata_map
+    inputs = [i.name for i in session.get_inputs()]
+
+    def call(feed: dict[str, np.ndarray]) -> Any:
+        return session.run(None, feed)[0]
+
+    return NamedInputModel(call, inputs, str(path), _record(meta.get(RECORD, ""), str(path)))
+
+
+def from_module(module: Any, source: str) -> Any:
+    """A user's torch module as a WorldModel: its own `score(batch)` if it has one, else its forward by input name."""
+    if callable(getattr(module, "score", None)):
+        return module
+    if hasattr(module, "eval"):
+        module.eval()
+    inputs = [p for p in inspect.signature(module.forward).parameters if p != "self"]
+    record = {k: getattr(module, k) for k in ("tasks", "score_kind", "content_hash") if hasattr(module, k)}
+    return NamedInputModel(_torch_call(module), inputs, source, record)

@@ -1,0 +1,107 @@
+"""A plugin safe to gate CI on: gates cannot be deselected, one exit code per outcome, JUnit XML a dashboard reads,
+custom suites that skip without a model, no side effects when not auditing."""
+
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import pytest
+from conftest import REPO
+
+pytest_plugins = ["pytester"]
+TOYS = REPO / "tests" / "toy_models.py"
+
+
+def run(pytester: pytest.Pytester, model: str, *args: str) -> pytest.RunResult:
+    return pytester.runpytest_subprocess(f"--world-model={TOYS}:{model}", "-p", "no:cacheprovider",
+                                         f"--audit-cache-dir={pytester.path / 'cache'}", *args)
+
+
+def test_deselecting_the_gates_does_not_pass_a_failing_model(pytester: pytest.Pytester) -> None:
+    result = run(pytester, "constant", "-k", "PushCube")
+    outcomes = result.parseoutcomes()
+    assert outcomes.get("failed", 0) == 0 and outcomes["passed"] > 0  # every selected test passed ...
+    assert result.ret == pytest.ExitCode.TESTS_FAILED  # ... and the session fails: the pFPR gate did not hold
+    result.stdout.fnmatch_lines(["*FAIL: pFPR*", "*the session fails whatever -k*"])
+
+
+def test_report_only_turns_gating_off_and_still_reports(pytester: pytest.Pytester, tmp_path: Path) -> None:
+    report = tmp_path / "r.json"
+    result = run(pytester, "constant", "--audit-report-only", f"--audit-report={report}")
+    assert result.ret == pytest.ExitCode.OK
+    assert result.parseoutcomes().get("xfailed", 0) >= 1 and report.exists()
+    result.stdout.fnmatch_lines(["*FAIL: pFPR*"])
+
+
+def test_a_passing_model_passes(pytester: pytest.Pytester) -> None:
+    assert run(pytester, "oracle", "-k", "PushCube").ret == pytest.ExitCode.OK
+
+
+def test_bad_option_and_set_are_one_usage_error(pytester: pytest.Pytester, tmp_path: Path) -> None:
+    result = run(pytester, "oracle", f"--audit-set={tmp_path / 'missing'}")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    assert result.stderr.str().count("no audit set here") == 1
+
+
+def test_junit_xml_carries_the_unit_properties_without_warnings(pytester: pytest.Pytester, tmp_path: Path) -> None:
+    xml = tmp_path / "junit.xml"
+    result = run(pytester, "action_blind", f"--junitxml={xml}", "-k", "StackCube or bound", "-W",
+                 "error::pytest.PytestWarning")
+    assert "record_property" not in result.stdout.str()
+    cases = {c.get("name"): c for c in ET.parse(xml).getroot().iter("testcase")}
+    gap = next(c for name, c in cases.items() if name.startswith("test_planner_gap["))
+    props = {p.get("name"): p.get("value") for p in gap.iter("property")}
+    assert {"unit", "task", "gap", "q_valid", "worst_operator", "family", "params", "q_invalid"} <= set(props)
+    assert props["task"] == "StackCube-v1" and float(props["gap"]) == pytest.approx(0.0)
+
+
+def test_node_ids_from_the_summary_can_be_pasted_back(pytester: pytest.Pytester) -> None:
+    first = run(pytester, "oracle", "--collect-only", "-q")
+    node = next(line for line in first.stdout.lines if "test_planner_gap[" in line).strip()
+    again = run(pytester, "oracle", node)
+    again.assert_outcomes(passed=1)
+
+
+def test_custom_suites_skip_without_a_model(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_custom="""
+        def test_family(audit_metrics):
+            assert audit_metrics["pfpr"] <= 1
+
+        def test_units(audit_unit):
+            assert audit_unit
+
+        def test_plain():
+            assert True
+    """)
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider", "--strict-markers", "-rs", "test_custom.py")
+    result.assert_outcomes(passed=1, skipped=2)
+    result.stdout.fnmatch_lines(["*needs a model to audit*"])
+    assert result.ret == pytest.ExitCode.OK
+
+
+def test_an_unrelated_run_keeps_its_warning_filters(pytester: pytest.Pytester) -> None:
+    pytester.makepyfile(test_plain="""
+        import warnings
+
+        def test_warns():
+            warnings.warn("__array_wrap__ must accept context", DeprecationWarning)
+    """)
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider", "-W", "error::DeprecationWarning")
+    result.assert_outcomes(failed=1)  # the plugin's ManiSkill filter applies only when auditing
+
+
+def test_a_single_task_model_is_audited_on_its_task(pytester: pytest.Pytester) -> None:
+    result = run(pytester, "pick_only", "--collect-only", "-q")
+    gaps = [line for line in result.stdout.lines if "test_planner_gap[" in line]
+    assert gaps and all("PickCube-v1" in line for line in gaps)
+    summary = run(pytester, "pick_only", "-k", "bound")
+    summary.stdout.fnmatch_lines(["*tasks left out: StackCube-v1, PushCube-v1*"])
+
+
+def test_audit_tasks_narrows_any_audit(pytester: pytest.Pytester) -> None:
+    result = run(pytester, "oracle", "--audit-tasks=PushCube-v1", "--collect-only", "-q")
+    gaps = [line for line in result.stdout.lines if "test_planner_gap[" in line]
+    assert gaps and all("PushCube-v1" in line for line in gaps)
+    bad = run(pytester, "oracle", "--audit-tasks=Nope-v1")
+    assert bad.ret == pytest.ExitCode.USAGE_ERROR and "has no task Nope-v1" in bad.stderr.str()
