@@ -37,7 +37,9 @@ def pytest_configure(config: pytest.Config) -> None:
     # the built-in suite lies outside the rootdir, so its node ids read `::test_...`: such an id, pasted back, runs
     config.args = [f"{BUILTIN_SUITE}{arg}" if arg.startswith("::") else arg for arg in config.args]
     if config.args_source != pytest.Config.ArgsSource.ARGS:
-        config.args = [str(BUILTIN_SUITE)]
+        # --world-model on the command line with no paths: the built-in suite alone; `world_model` in the ini
+        # file: the built-in suite in addition to the user's own testpaths, which it must not replace
+        config.args = [str(BUILTIN_SUITE)] if config.getoption("world_model") else [*config.args, str(BUILTIN_SUITE)]
         if cfg.has_corpus() and not cfg.search:
             config.args.append(str(REGRESSION_SUITE))  # saved counterexamples: regression tests, no search
     if cfg.search:

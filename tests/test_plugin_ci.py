@@ -105,3 +105,11 @@ def test_audit_tasks_narrows_any_audit(pytester: pytest.Pytester) -> None:
     assert gaps and all("PushCube-v1" in line for line in gaps)
     bad = run(pytester, "oracle", "--audit-tasks=Nope-v1")
     assert bad.ret == pytest.ExitCode.USAGE_ERROR and "has no task Nope-v1" in bad.stderr.str()
+
+
+def test_world_model_in_the_ini_file_adds_the_audit_to_the_users_testpaths(pytester: pytest.Pytester) -> None:
+    pytester.makeini(f"[pytest]\ntestpaths = mine\nworld_model = {TOYS}:oracle\n")
+    pytester.mkdir("mine")
+    pytester.path.joinpath("mine", "test_own.py").write_text("def test_own():\n    assert True\n")
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider", "--collect-only", "-q")
+    result.stdout.fnmatch_lines(["*mine/test_own.py::test_own*", "*test_planner_gap[[]*"])
