@@ -404,12 +404,15 @@ def test_plugin_refuses_bad_bounds_as_one_usage_error(option: str, pytester: pyt
     assert len([line for line in result.errlines if "must be a number in" in line]) == 1
 
 
-@pytest.mark.parametrize("body", [EXITS_AT_IMPORT, EXITS_IN_FACTORY, EXITS_IN_SCORE])
-def test_plugin_fails_a_model_that_exits(body: str, pytester: pytest.Pytester, tmp_path: Path) -> None:
+@pytest.mark.parametrize("body, outcome", [(EXITS_AT_IMPORT, pytest.ExitCode.USAGE_ERROR),
+                                           (EXITS_IN_FACTORY, pytest.ExitCode.USAGE_ERROR),
+                                           (EXITS_IN_SCORE, pytest.ExitCode.TESTS_FAILED)])
+def test_plugin_fails_a_model_that_exits(body: str, outcome: int, pytester: pytest.Pytester, tmp_path: Path) -> None:
+    """Exiting while loading is bad input (one usage error); exiting while scoring fails the audit's tests."""
     spec = _user_file(tmp_path, body)
     result = pytester.runpytest_subprocess(f"--world-model={spec}", "-p", "no:cacheprovider")
-    assert result.ret == pytest.ExitCode.TESTS_FAILED
-    assert "SystemExit" in result.stdout.str()
+    assert result.ret == outcome
+    assert "SystemExit" in result.stdout.str() + result.stderr.str()
 
 
 def test_plugin_refuses_an_edited_set(pytester: pytest.Pytester, tmp_path: Path) -> None:
