@@ -7,6 +7,7 @@ ManiSkill. With `--world-model` and no test paths it runs the built-in suite (`a
 
 from __future__ import annotations
 
+import contextlib
 from pathlib import Path
 from typing import Any
 
@@ -47,6 +48,19 @@ def pytest_configure(config: pytest.Config) -> None:
     for name in marker_names():
         config.addinivalue_line("markers", f"{name}: audit units of this task or family")
     session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
+
+
+def pytest_collection_finish(session: pytest.Session) -> None:
+    """Score before the first test, saying so: a cold run is otherwise silent while the model scores every branch."""
+    state = session_of(session.config)
+    if not state.auditing or _is_worker(session.config) or session.config.option.collectonly or not session.items:
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None:
+        reporter.write_line(f"worldmodel-audit: scoring {len(state.audited_set().branches)} candidates with "
+                            f"{state.cfg.world_model} (cached scores are reused)")
+    with contextlib.suppress(pytest.fail.Exception, pytest.skip.Exception):
+        state.result()  # an error here fails the tests that need the result, with its message
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:

@@ -251,3 +251,20 @@ def test_real_search_verifies_the_planted_counterexample_and_replays_it(tmp_path
     assert again.still_false_success and not again.sim_success
     fixed = corpus.recheck(saved, oracle(), search.simulator_replay())
     assert not fixed.still_false_success
+
+
+def test_the_search_honours_the_loaded_hypothesis_profile_but_owns_its_budget() -> None:
+    from hypothesis import Verbosity, settings
+
+    from worldmodel_audit.search.operator_search import search_settings
+
+    settings.register_profile("wmaudit-test-verbose", verbosity=Verbosity.verbose, max_examples=1000, deadline=5)
+    previous = settings.default
+    settings.load_profile("wmaudit-test-verbose")
+    try:
+        s = search_settings(max_examples=7, shrink=False)
+    finally:
+        settings.load_profile("default")
+    assert s.verbosity == Verbosity.verbose  # the profile's choice
+    assert s.max_examples == 7 and s.deadline is None and s.database is None  # the search's own
+    assert previous is not None and settings.get_profile("wmaudit-ci").deadline is None

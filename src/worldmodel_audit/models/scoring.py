@@ -18,6 +18,7 @@ from worldmodel_audit.defaults import cache_dir
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.models.protocol import Batch, LoadedModel
+from worldmodel_audit.progress import progress_bar
 
 DEFAULT_BATCH_SIZE = 256
 
@@ -67,8 +68,10 @@ def score_branches(model: LoadedModel, branches: list[Branch], batch_size: int =
     """Scores aligned with `branches` (NaN where the model's output was malformed)."""
     check_tasks(model, {b.env_id for b in branches})
     scores = np.full(len(branches), np.nan)
-    for idx, batch in batches(branches, batch_size):
-        scores[idx] = score_batch(model, batch)
+    with progress_bar(total=len(branches), desc=f"score {model.spec}", unit="candidate") as bar:
+        for idx, batch in batches(branches, batch_size):
+            scores[idx] = score_batch(model, batch)
+            bar.update(len(idx))
     return scores
 
 

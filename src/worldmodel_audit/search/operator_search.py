@@ -89,10 +89,22 @@ class SearchConfig:
         return self.budget + (shrink if self.fail_fast else 0)
 
 
-def _settings(max_examples: int, seed: int, shrink: bool) -> Callable[[Any], Any]:
+# Registered for users who run the search under a profile of their own making (`--hypothesis-profile=wmaudit-ci`).
+settings.register_profile("wmaudit-ci", deadline=None, database=None, suppress_health_check=list(HealthCheck),
+                          print_blob=False, report_multiple_bugs=False)
+
+
+def search_settings(max_examples: int, shrink: bool) -> settings:
+    """The loaded Hypothesis profile's settings, with what the search owns set here: the example budget (one
+    simulator call each), the phases, no deadline (a replay takes ~0.2 s), no example database (the corpus is
+    ours, and runs stay reproducible for a seed) and no health checks on the slow property."""
     phases = (Phase.generate, Phase.target, *((Phase.shrink,) if shrink else ()))
-    configure = settings(max_examples=max_examples, deadline=None, report_multiple_bugs=False, database=None,
-                         phases=phases, suppress_health_check=list(HealthCheck), print_blob=False)
+    return settings(settings.default, max_examples=max_examples, deadline=None, report_multiple_bugs=False,
+                    database=None, phases=phases, suppress_health_check=list(HealthCheck))
+
+
+def _settings(max_examples: int, seed: int, shrink: bool) -> Callable[[Any], Any]:
+    configure = search_settings(max_examples, shrink)
     return lambda fn: hseed(seed)(configure(fn))
 
 
