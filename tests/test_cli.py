@@ -33,3 +33,23 @@ def test_show_counts_come_from_the_data(fake_set: Path) -> None:
 def test_build_rejects_unknown_task(tmp_path: Path) -> None:
     res = wmaudit("build", "--tasks", "Nope-v1", "--out", str(tmp_path / "x"))
     assert res.returncode == 2 and "unknown task 'Nope-v1'" in res.stderr
+
+
+def test_every_option_has_help_and_there_is_a_version() -> None:
+    import argparse
+
+    from worldmodel_audit.cli import _parser
+
+    def missing(p: argparse.ArgumentParser, path: str) -> list[str]:
+        out = []
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    out += missing(sub, f"{path} {name}")
+            elif not action.help and action.dest != "help":
+                out.append(f"{path} {action.option_strings or action.dest}")
+        return out
+
+    assert missing(_parser(), "wmaudit") == []
+    res = wmaudit("--version")
+    assert res.returncode == 0 and res.stdout.startswith("wmaudit (worldmodel-audit) ")

@@ -74,3 +74,15 @@ def test_unknown_backend() -> None:
     with pytest.raises(AuditError, match="unknown sim backend"):
         resolve_sim_backend("tpu")
     assert resolve_sim_backend("cpu") == "cpu"
+
+
+def test_the_observation_layout_covers_every_stored_observation_entry() -> None:
+    from worldmodel_audit.dataset import format as fmt
+    from worldmodel_audit.sim.pool import simulator_for
+
+    ref = fmt.load(fmt.REFERENCE_SET)
+    for env_id in ref.env_ids:
+        parts = simulator_for(env_id).observation_layout()
+        assert [lo for _, lo, _ in parts][1:] == [hi for _, _, hi in parts][:-1]  # contiguous slices
+        width = next(b for b in ref.branches if b.env_id == env_id).obs.shape[1]
+        assert parts[-1][2] == width and parts[0][:2] == ("agent/qpos", 0)

@@ -29,6 +29,7 @@ from worldmodel_audit.present import render, report
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.sim.executor import make_executor
+from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.replay import simulator_replay
 from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.sim.simulator import Simulator, resolve_sim_backend
@@ -96,12 +97,14 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("set", nargs="?", default=REFERENCE_NAME,
                    help="audit set dir (default: %(default)s, the shipped one)")
     s.add_argument("--json", action="store_true", help="print one JSON object")
+    s.add_argument("--layout", action="store_true",
+                   help="print each task's observation, goal and action layout (what an adapter needs; simulates)")
 
     v = sub.add_parser("verify", help="replay every branch and report label agreement")
     v.add_argument("set", nargs="?", default=REFERENCE_NAME,
                    help="audit set dir (default: %(default)s, the shipped one)")
-    v.add_argument("--workers", type=_positive_int, default=1)
-    v.add_argument("--json", action="store_true")
+    v.add_argument("--workers", type=_positive_int, default=1, help="simulator processes (one env each)")
+    v.add_argument("--json", action="store_true", help="print one JSON object")
     _executor_args(v)
     _num_envs_arg(v)
 
@@ -181,7 +184,7 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--out", required=True, help="FILE.gif, FILE.mp4 (every --stride-th step) or FILE.png (filmstrip)")
     rd.add_argument("--width", type=_positive_int, default=None, help="panel width in pixels (default: the camera's)")
     rd.add_argument("--stride", type=_positive_int, default=1, help="render every N-th step (GIF/MP4)")
-    rd.add_argument("--fps", type=_positive_int, default=10)
+    rd.add_argument("--fps", type=_positive_int, default=10, help="frames per second of a GIF or MP4 (default: 10)")
 
     r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
     r.add_argument("set", help="audit set dir (`reference` for the shipped one), or a counterexample JSON")
@@ -407,9 +410,26 @@ def _cmd_build(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _layout_text(env_id: str) -> str:
+    """A task's Batch layout: the named slices of obs0, the goal and the action dimensions."""
+    task, sim = get_task(env_id), simulator_for(env_id)
+    parts = sim.observation_layout()
+    width = max(stop for _, _, stop in parts)
+    lines = [f"{env_id}  (horizon {task.horizon}, control {task.control_mode})",
+             f"  obs0 float32[B, {width}]  (the reference models zero-pad it to the widest task's width)"]
+    lines += [f"    [{lo:>2}:{hi:<2}] {name}" for name, lo, hi in parts]
+    lines += [f"  goal float32[B, 3]  the initial position of {task.goal_body!r} (world frame, metres)",
+              f"  actions float32[B, {task.horizon}, {task.action_dim}]  in [-1, 1]: dx, dy, dz of the end-effector "
+              "target (x 0.1 m, robot root frame), gripper (+1 open, -1 closed)"]
+    return "\n".join(lines)
+
+
 def _cmd_show(args: argparse.Namespace) -> int:
 
     aset = load(args.set)
+    if args.layout:
+        print("\n\n".join(_layout_text(env_id) for env_id in aset.env_ids))
+        return EXIT_OK
     print(json.dumps(summary_json(aset), indent=1) if args.json else summary_text(aset))
     return EXIT_OK
 

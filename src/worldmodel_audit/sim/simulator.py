@@ -119,6 +119,13 @@ def _flatten_state_dict(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
     return out
 
 
+def _named_leaves(d: dict, prefix: str = "") -> list[tuple[str, Any]]:
+    out = []
+    for key, value in d.items():
+        out += _named_leaves(value, f"{prefix}{key}/") if isinstance(value, dict) else [(f"{prefix}{key}", value)]
+    return out
+
+
 def _resolve(obj: Any, path: str) -> Any:
     for part in path.split("."):
         obj = getattr(obj, part)
@@ -200,6 +207,18 @@ class Simulator:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+    def observation_layout(self) -> list[tuple[str, int, int]]:
+        """(name, start, stop) of each part of the flat state observation after reset: ManiSkill flattens its
+        state_dict observation (agent, then extra) in order, so these are the slices of `Batch.obs0`."""
+        self.reset(0)
+        base = self.env.unwrapped
+        layout, start = [], 0
+        for name, value in _named_leaves(base._get_obs_state_dict(base.get_info())):
+            width = int(np.prod(tuple(value.shape)[1:])) if len(value.shape) > 1 else 1
+            layout.append((name, start, start + width))
+            start += width
+        return layout
 
     def scene(self, index: int = 0) -> Scene:
         """Positions of the task's named bodies in env `index` now (float64, metres)."""
