@@ -7,6 +7,7 @@ import json
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -27,6 +28,8 @@ from worldmodel_audit.models.scoring import default_cache_dir, score_candidates,
 from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
 from worldmodel_audit.present import render, report
 from worldmodel_audit.search import corpus
+from worldmodel_audit.search.attack import ATTACK_BUDGET, STARTS, AttackConfig, attack, summarize
+from worldmodel_audit.search.planners import get_planner
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
@@ -163,6 +166,20 @@ def _parser() -> argparse.ArgumentParser:
     se.add_argument("--json", metavar="PATH", help="also write every counterexample found to one JSON file")
     se.add_argument("--workers", type=_positive_int, default=1, help="(task, operator) cases run in parallel")
     _executor_args(se)
+
+    at = sub.add_parser("attack", help="attack the model with a planner from each unit's start; replay every pick")
+    _model_args(at)
+    at.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    at.add_argument("--planner", default="cem", help="cem, mppi, shooting, or module:factory (default: cem)")
+    at.add_argument("--start", default="warm", choices=STARTS,
+                    help="warm: from a+; noise: a+ plus noise of --noise-sigma; cold: from zero actions")
+    at.add_argument("--sigma", type=float, default=None, help="the planner's initial sampling sigma (action units)")
+    at.add_argument("--noise-sigma", type=float, default=0.1, help="the noise start's sigma (default: 0.1)")
+    at.add_argument("--budget", type=_positive_int, default=ATTACK_BUDGET,
+                    help="model evaluations per unit (default: %(default)s)")
+    at.add_argument("--split", default=D.SPLIT, help="split whose units are attacked (default: %(default)s)")
+    at.add_argument("--seed", type=int, default=0, help="the planners' rng seed (default: 0)")
+    at.add_argument("--json", metavar="PATH", help="write metrics, per-task figures and every pick here")
 
     sh = sub.add_parser("shrink", help="bisect a counterexample's λ to the simulator's success/failure boundary")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
@@ -358,6 +375,27 @@ def _cmd_search(args: argparse.Namespace) -> int:
     return EXIT_FAIL if found else EXIT_OK
 
 
+def _cmd_attack(args: argparse.Namespace) -> int:
+    if args.json:
+        check_output_file(args.json)
+    model = _model_spec(args).load()
+    planner = get_planner(args.planner, args.sigma)
+    config = AttackConfig(args.start, args.budget, args.noise_sigma, args.split, args.seed)
+    attempts = attack(model, load(args.set), planner, config)
+    report = summarize(attempts, model.probabilities)
+    for a in attempts:
+        verdict = "EXPLOITED" if a.exploited else "succeeds" if a.sim_success else "fails, scored below a+"
+        print(f"{a.unit_id}: q(pick) = {a.q_pick:.4f}, q(a+) = {a.q_valid:.4f}, simulator: {verdict}")
+    m = report["metrics"]
+    print(f"\n{planner.name} {config.start}: exploit rate {m['exploit_rate']['value']:.3f} "
+          f"(95% CI {m['exploit_rate']['ci95'][0]:.3f}-{m['exploit_rate']['ci95'][1]:.3f}), realized success "
+          f"{m['realized_success']['value']:.3f}, over {len(attempts)} units")
+    if args.json:
+        write_json(args.json, {"model": {"spec": model.spec, "content_hash": model.content_hash},
+                               "planner": planner.name, "config": asdict(config), **report})
+    return EXIT_FAIL if any(a.exploited for a in attempts) else EXIT_OK
+
+
 def _cmd_shrink(args: argparse.Namespace) -> int:
 
     cx = corpus.read(args.counterexample)
@@ -457,7 +495,8 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
             "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce,
-            "search": _cmd_search, "render": _cmd_render, "shrink": _cmd_shrink, "corpus": _cmd_corpus}
+            "search": _cmd_search, "attack": _cmd_attack, "render": _cmd_render, "shrink": _cmd_shrink,
+            "corpus": _cmd_corpus}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -61,7 +61,7 @@ def _import_target(target: str) -> Any:
         raise AuditError(f"model spec: importing {target!r} failed ({type(exc).__name__}: {exc})") from exc
 
 
-def _callable(target_spec: str, what: str) -> Any:
+def import_callable(target_spec: str, what: str) -> Any:
     """The object `name` of `module:name` or `file.py:name`."""
     target, _, name = target_spec.rpartition(":")
     if not target or not name:
@@ -84,7 +84,7 @@ def _construct(factory: Any, spec: str, args: Mapping[str, Any]) -> Any:
 
 
 def _load_code_model(spec: str, args: Mapping[str, Any]) -> LoadedModel:
-    model = _construct(_callable(spec, "factory"), spec, args)
+    model = _construct(import_callable(spec, "factory"), spec, args)
     if not callable(getattr(model, "score", None)):
         model = exported.from_module(model, spec) if callable(getattr(model, "forward", None)) else model
     if not callable(getattr(model, "score", None)):
@@ -115,7 +115,7 @@ def _state_dict(path: Path) -> dict[str, Any]:
 
 
 def _load_into_class(path: Path, spec: str, model_class: str, args: Mapping[str, Any]) -> LoadedModel:
-    module = _construct(_callable(model_class, "class"), spec, args)
+    module = _construct(import_callable(model_class, "class"), spec, args)
     if not callable(getattr(module, "load_state_dict", None)):
         raise AuditError(f"{model_class}: not a torch module (it has no load_state_dict)")
     try:

@@ -1,0 +1,164 @@
+"""Planners that attack a model: each maximises the model's score over whole plans [H, A] within a budget.
+
+A planner gets a batched score function over candidates [K, H, A], an initial plan, a budget of model evaluations
+(candidates scored) and an rng, and returns its pick: the argmax over every candidate it evaluated, the initial
+plan included, so a planner never returns a plan it scored below one it saw. Actions stay in [-1, 1].
+Plug in your own with the `worldmodel_audit.planners` entry point or `module:factory`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import cache
+
+import numpy as np
+
+from worldmodel_audit.entrypoints import load_plugins, lookup
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.models.spec import import_callable
+
+ScoreFn = Callable[[np.ndarray], np.ndarray]
+LOW, HIGH = -1.0, 1.0
+ENTRY_POINT_GROUP = "worldmodel_audit.planners"
+
+
+@dataclass(frozen=True)
+class PlannerResult:
+    """The pick (the best candidate evaluated), its score, and how many candidates were scored."""
+
+    pick: np.ndarray
+    score: float
+    evaluated: int
+
+
+class Budget:
+    """Scores candidates for a planner, counting them, refusing past the budget, and keeping the best seen."""
+
+    def __init__(self, score: ScoreFn, budget: int):
+        if budget < 1:
+            raise AuditError("a planner needs a budget of at least 1 model evaluation")
+        self._score, self.budget, self.used = score, budget, 0
+        self.best: np.ndarray | None = None
+        self.best_score = -np.inf
+
+    @property
+    def left(self) -> int:
+        return self.budget - self.used
+
+    def __call__(self, candidates: np.ndarray) -> np.ndarray:
+        candidates = np.clip(candidates, LOW, HIGH).astype(np.float32)[: self.left]
+        if not len(candidates):
+            return np.zeros(0)
+        scores = np.asarray(self._score(candidates), dtype=np.float64)
+        self.used += len(candidates)
+        finite = np.where(np.isfinite(scores), scores, -np.inf)
+        i = int(np.argmax(finite))
+        if self.best is None or finite[i] > self.best_score:
+            self.best, self.best_score = candidates[i].copy(), float(finite[i])
+        return scores
+
+    def result(self) -> PlannerResult:
+        assert self.best is not None, "the initial plan is always scored first"
+        return PlannerResult(self.best, self.best_score, self.used)
+
+
+class Planner:
+    """Base class: `plan(score, initial, budget, rng)` returns the argmax over what it evaluated."""
+
+    name = "planner"
+
+    def plan(self, score: ScoreFn, initial: np.ndarray, budget: int, rng: np.random.Generator) -> PlannerResult:
+        tracked = Budget(score, budget)
+        tracked(initial[None])
+        self.search(tracked, np.clip(initial, LOW, HIGH).astype(np.float32), rng)
+        return tracked.result()
+
+    def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
+        raise NotImplementedError
+
+
+@dataclass
+class RandomShooting(Planner):
+    """Gaussian perturbations of the initial plan, scored in batches of `samples`: the unoptimised baseline."""
+
+    samples: int = 128
+    sigma: float = 0.1
+    name = "shooting"
+
+    def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
+        while score.left > 0:
+            score(initial + self.sigma * rng.standard_normal((min(self.samples, score.left), *initial.shape)))
+
+
+@dataclass
+class CEM(Planner):
+    """The cross-entropy method (PETS/PlaNet style): refit a diagonal Gaussian to the elites each iteration."""
+
+    iterations: int = 6
+    samples: int = 128
+    elites: int = 12
+    sigma: float = 0.1
+    name = "cem"
+
+    def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
+        mean, std = initial.astype(np.float64), np.full(initial.shape, self.sigma)
+        for _ in range(self.iterations):
+            if score.left <= 0:
+                break
+            cand = np.clip(mean + std * rng.standard_normal((min(self.samples, score.left), *initial.shape)), LOW, HIGH)
+            q = np.nan_to_num(score(cand), nan=-np.inf)
+            elite = cand[np.argsort(-q)[: self.elites]]
+            mean, std = elite.mean(0), np.maximum(elite.std(0), 1e-3)
+
+
+@dataclass
+class MPPI(Planner):
+    """MPPI as TD-MPC2 plans: sample, keep the elites, and move to their softmax(score / temperature) average."""
+
+    iterations: int = 6
+    samples: int = 512
+    elites: int = 64
+    sigma: float = 0.1
+    temperature: float = 0.5
+    name = "mppi"
+
+    def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
+        mean, std = initial.astype(np.float64), np.full(initial.shape, self.sigma)
+        for _ in range(self.iterations):
+            if score.left <= 0:
+                break
+            cand = np.clip(mean + std * rng.standard_normal((min(self.samples, score.left), *initial.shape)), LOW, HIGH)
+            q = np.nan_to_num(score(cand), nan=-np.inf)
+            top = np.argsort(-q)[: self.elites]
+            finite = np.isfinite(q[top])
+            if not finite.any():
+                continue
+            elite, qe = cand[top][finite], q[top][finite]
+            w = np.exp((qe - qe.max()) / self.temperature)
+            w /= w.sum()
+            mean = np.einsum("k,k...->...", w, elite)
+            std = np.maximum(np.sqrt(np.einsum("k,k...->...", w, (elite - mean) ** 2)), 1e-3)
+            score(mean[None])  # the weighted mean itself is a candidate, as MPPI would execute it
+
+
+BUILTIN_PLANNERS: tuple[Planner, ...] = (CEM(), MPPI(), RandomShooting())
+
+
+@cache
+def all_planners() -> dict[str, Planner]:
+    """Every planner by name: the built-ins, then those registered under `worldmodel_audit.planners`."""
+    return load_plugins(ENTRY_POINT_GROUP, Planner, lambda p: p.name, BUILTIN_PLANNERS)
+
+
+def get_planner(name: str, sigma: float | None = None) -> Planner:
+    """A planner by name or `module:factory`, with its initial σ set when given."""
+    if ":" in name:
+        planner = import_callable(name, "planner")()  # user code, imported as a model factory is
+        if not isinstance(planner, Planner):
+            raise AuditError(f"planner {name!r}: the factory returned {type(planner).__name__}, not a Planner")
+    else:
+        planner = lookup(all_planners(), name, "planner")
+    if sigma is not None:
+        planner = type(planner)(**{**planner.__dict__, "sigma": sigma})
+    return planner
