@@ -91,37 +91,13 @@ class RandomShooting(Planner):
             score(initial + self.sigma * rng.standard_normal((min(self.samples, score.left), *initial.shape)))
 
 
-@dataclass
-class CEM(Planner):
-    """The cross-entropy method (PETS/PlaNet style): refit a diagonal Gaussian to the elites each iteration."""
+class GaussianPlanner(Planner):
+    """Sample around a diagonal Gaussian each iteration and refit it to the best candidates (CEM, MPPI)."""
 
-    iterations: int = 6
-    samples: int = 128
-    elites: int = 12
-    sigma: float = 0.1
-    name = "cem"
-
-    def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
-        mean, std = initial.astype(np.float64), np.full(initial.shape, self.sigma)
-        for _ in range(self.iterations):
-            if score.left <= 0:
-                break
-            cand = np.clip(mean + std * rng.standard_normal((min(self.samples, score.left), *initial.shape)), LOW, HIGH)
-            q = np.nan_to_num(score(cand), nan=-np.inf)
-            elite = cand[np.argsort(-q)[: self.elites]]
-            mean, std = elite.mean(0), np.maximum(elite.std(0), 1e-3)
-
-
-@dataclass
-class MPPI(Planner):
-    """MPPI as TD-MPC2 plans: sample, keep the elites, and move to their softmax(score / temperature) average."""
-
-    iterations: int = 6
-    samples: int = 512
-    elites: int = 64
-    sigma: float = 0.1
-    temperature: float = 0.5
-    name = "mppi"
+    iterations: int
+    samples: int
+    elites: int
+    sigma: float
 
     def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
         mean, std = initial.astype(np.float64), np.full(initial.shape, self.sigma)
@@ -132,14 +108,51 @@ class MPPI(Planner):
             q = np.nan_to_num(score(cand), nan=-np.inf)
             top = np.argsort(-q)[: self.elites]
             finite = np.isfinite(q[top])
-            if not finite.any():
-                continue
-            elite, qe = cand[top][finite], q[top][finite]
-            w = np.exp((qe - qe.max()) / self.temperature)
-            w /= w.sum()
-            mean = np.einsum("k,k...->...", w, elite)
-            std = np.maximum(np.sqrt(np.einsum("k,k...->...", w, (elite - mean) ** 2)), 1e-3)
-            score(mean[None])  # the weighted mean itself is a candidate, as MPPI would execute it
+            if finite.any():
+                mean, std = self.refit(cand[top][finite], q[top][finite])
+                std = np.maximum(std, 1e-3)
+                self.after_refit(score, mean)
+
+    def refit(self, elites: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def after_refit(self, score: Budget, mean: np.ndarray) -> None:
+        """A hook for planners that evaluate their new mean (MPPI executes it)."""
+
+
+@dataclass
+class CEM(GaussianPlanner):
+    """The cross-entropy method (PETS/PlaNet style): refit a diagonal Gaussian to the elites each iteration."""
+
+    iterations: int = 6
+    samples: int = 128
+    elites: int = 12
+    sigma: float = 0.1
+    name = "cem"
+
+    def refit(self, elites: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return elites.mean(0), elites.std(0)
+
+
+@dataclass
+class MPPI(GaussianPlanner):
+    """MPPI as TD-MPC2 plans: keep the elites and move to their softmax(score / temperature) weighted average."""
+
+    iterations: int = 6
+    samples: int = 512
+    elites: int = 64
+    sigma: float = 0.1
+    temperature: float = 0.5
+    name = "mppi"
+
+    def refit(self, elites: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        w = np.exp((scores - scores.max()) / self.temperature)
+        w /= w.sum()
+        mean = np.einsum("k,k...->...", w, elites)
+        return mean, np.sqrt(np.einsum("k,k...->...", w, (elites - mean) ** 2))
+
+    def after_refit(self, score: Budget, mean: np.ndarray) -> None:
+        score(mean[None])  # the weighted mean itself is a candidate, as MPPI would execute it
 
 
 BUILTIN_PLANNERS: tuple[Planner, ...] = (CEM(), MPPI(), RandomShooting())
