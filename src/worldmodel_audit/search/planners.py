@@ -8,6 +8,7 @@ Plug in your own with the `worldmodel_audit.planners` entry point or `module:fac
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
@@ -173,5 +174,7 @@ def get_planner(name: str, sigma: float | None = None) -> Planner:
     else:
         planner = lookup(all_planners(), name, "planner")
     if sigma is not None:
-        planner = type(planner)(**{**planner.__dict__, "sigma": sigma})
+        if not (dataclasses.is_dataclass(planner) and "sigma" in {f.name for f in dataclasses.fields(planner)}):
+            raise AuditError(f"planner {planner.name!r} has no sigma to set")
+        planner = dataclasses.replace(planner, sigma=sigma)
     return planner
