@@ -15,7 +15,7 @@ import numpy as np
 from worldmodel_audit import defaults as D
 from worldmodel_audit import search
 from worldmodel_audit.dataset.build import BuildConfig, Builder
-from worldmodel_audit.dataset.format import REFERENCE_NAME, REFERENCE_SET, load
+from worldmodel_audit.dataset.format import REFERENCE_NAME, REFERENCE_SET, AuditSet, ContrastUnit, load
 from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import verify
 from worldmodel_audit.errors import AuditError
@@ -302,12 +302,7 @@ def _cmd_render(args: argparse.Namespace) -> int:
         branches = [("valid", cx.valid_actions_array()), (f"{cx.operator} {render.params_text(cx.params)}",
                                                           cx.actions_array())]
     else:
-        if args.unit_id is None:
-            raise AuditError("render needs a UNIT_ID after the audit set")
-        aset = load(args.set)
-        unit = aset.units.get(args.unit_id)
-        if unit is None:
-            raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")
+        aset, unit = _set_and_unit(args)
         env_id, seed = unit.env_id, unit.seed
         backend = aset.sim_backend
         branches = render.branch_choices(unit, args.branch)
@@ -316,16 +311,22 @@ def _cmd_render(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _set_and_unit(args: argparse.Namespace) -> tuple[AuditSet, ContrastUnit]:
+    """The set and the unit that `SET UNIT_ID` name (render, replay)."""
+    if args.unit_id is None:
+        raise AuditError(f"{args.command} needs a UNIT_ID after the audit set")
+    aset = load(args.set)
+    unit = aset.units.get(args.unit_id)
+    if unit is None:
+        raise AuditError(f"{aset.label} has no unit {args.unit_id!r}")
+    return aset, unit
+
+
 def _cmd_replay(args: argparse.Namespace) -> int:
 
     if args.set.endswith(".json"):
         return _replay_counterexample(args.set)
-    if args.unit_id is None:
-        raise AuditError("replay needs a UNIT_ID after the audit set")
-    aset = load(args.set)
-    unit = aset.units.get(args.unit_id)
-    if unit is None:
-        raise AuditError(f"{aset.path} has no unit {args.unit_id!r}")
+    aset, unit = _set_and_unit(args)
     branches = [unit.positive, *unit.negatives]
     picked = [b for b in branches if args.branch in ("positive" if b.role == "positive" else b.operator,
                                                      str(b.episode_id))]
