@@ -32,7 +32,7 @@ def screenshot(page_path: Path, out: Path, height: int = 1700) -> None:
 
 
 def main() -> None:
-    wmaudit("render", "reference", UNIT, "--branch", OPERATOR, "--width", "256", "--stride", "2", "--fps", "8",
+    wmaudit("render", UNIT, "--branch", OPERATOR, "--width", "256", "--stride", "2", "--fps", "8",
             "--out", str(DOCS / f"{UNIT}-{OPERATOR}.gif"))
     with tempfile.TemporaryDirectory() as tmp:
         page = Path(tmp) / "report.html"

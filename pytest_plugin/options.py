@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import argparse
+import functools
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -40,23 +42,71 @@ def _help(text: str, default: str | None) -> str:
     return f"{text} (default: worldmodel_audit.defaults.{default})" if default else text
 
 
-def add_options(parser: pytest.Parser) -> None:
-    """Register every option on the command line and in the ini file (command-line values win)."""
-    group = parser.getgroup("worldmodel-audit", "planner-facing world-model audit")
-    for flag, ini, default, text in OPTIONS:
-        group.addoption(flag, dest=ini, default=None, help=_help(text, default))
+# (flag, dest, store_true?, help) of the options that exist on the command line only.
+FLAGS = (
+    ("--world-model-arg", "world_model_args", False,
+     "keyword argument for the model's factory or class (repeatable; VALUE parsed as JSON if it can be, e.g. "
+     "checkpoint=ckpt.pt)"),
+    ("--audit-report-only", "audit_report_only", True,
+     "no gating: the audit is reported (summary, --audit-report, --audit-html) and its failures are xfailed, so "
+     "the session passes"),
+    ("--audit-no-cache", "audit_no_cache", True, "neither read nor write the score cache"),
+    ("--audit-search", "audit_search", True,
+     "add one Hypothesis search test per (task, operator) for new verified false successes"),
+)
+
+# the command-line flags another plugin or a conftest defined first; stashed on the config
+YIELDED = pytest.StashKey[frozenset]()
+
+
+def add_ini(parser: pytest.Parser) -> None:
+    """Register the ini settings (at plugin load: ini names never clash, a later definition replaces ours)."""
+    for _, ini, default, text in OPTIONS:
         parser.addini(ini, _help(text, default), default=None)
-    group.addoption("--world-model-arg", dest="world_model_args", action="append", default=[], metavar="KEY=VALUE",
-                    help="keyword argument for the model's factory or class (repeatable; VALUE parsed as JSON if it "
-                         "can be, e.g. checkpoint=ckpt.pt)")
     parser.addini("world_model_args", "KEY=VALUE keyword arguments for the model's factory or class", type="linelist")
-    group.addoption("--audit-report-only", dest="audit_report_only", action="store_true", default=False,
-                    help="no gating: the audit is reported (summary, --audit-report, --audit-html) and its failures "
-                         "are xfailed, so the session passes")
-    group.addoption("--audit-no-cache", dest="audit_no_cache", action="store_true", default=False,
-                    help="neither read nor write the score cache")
-    group.addoption("--audit-search", dest="audit_search", action="store_true", default=False,
-                    help="add one Hypothesis search test per (task, operator) for new verified false successes")
+
+
+def valued_flags() -> set[str]:
+    """The flags that take a value (so `--flag VALUE` holds no test path)."""
+    return {flag for flag, *_ in OPTIONS} | {flag for flag, _, store_true, _ in FLAGS if not store_true}
+
+
+def add_command_line(parser: pytest.Parser) -> frozenset[str]:
+    """Register the command-line options after the initial conftests; return the flags already taken by them."""
+    group = parser.getgroup("worldmodel-audit", "planner-facing world-model audit")
+    taken = set()
+    for flag, dest, default, text in OPTIONS:
+        taken |= _add(group, flag, dest=dest, default=None, help=_help(text, default))
+    for flag, dest, store_true, text in FLAGS:
+        kind = {"action": "store_true", "default": False} if store_true else {
+            "action": "append", "default": [], "metavar": "KEY=VALUE"}
+        taken |= _add(group, flag, dest=dest, help=text, **kind)
+    return frozenset(taken)
+
+
+def _add(group: pytest.OptionGroup, flag: str, **kwargs: Any) -> set[str]:
+    """Add one option; a flag or dest someone else defined is left to them (returned, not added)."""
+    try:
+        group.addoption(flag, **kwargs)
+    except (ValueError, argparse.ArgumentError):
+        return {flag}
+    return set()
+
+
+def dest_of(flag: str) -> str:
+    return next(dest for f, dest, *_ in (*OPTIONS, *FLAGS) if f == flag)
+
+
+def command_line(config: pytest.Config, dest: str) -> Any:
+    """The command-line value of one of our options, or None where a conftest or plugin owns that flag."""
+    if any(dest_of(flag) == dest for flag in config.stash.get(YIELDED, frozenset())):
+        return None
+    return config.getoption(dest, None)
+
+
+def setting(config: pytest.Config, dest: str) -> Any:
+    """Command line, else ini (None when neither is given)."""
+    return command_line(config, dest) or config.getini(dest)
 
 
 @dataclass(frozen=True)
@@ -91,18 +141,17 @@ class AuditConfig:
         from worldmodel_audit.evaluation.audit import check_beta
         from worldmodel_audit.models.spec import parse_model_args
 
-        v = {ini: config.getoption(ini) or config.getini(ini) or (str(getattr(D, name)) if name else None)
-             for _, ini, name, _ in OPTIONS}
+        v = {ini: setting(config, ini) or (str(getattr(D, name)) if name else None) for _, ini, name, _ in OPTIONS}
+        flag = functools.partial(command_line, config)
         try:
             cfg = cls(v["world_model"], v["audit_set"], v["audit_split"], float(v["audit_beta"]),
                       float(v["audit_max_pfpr"]), float(v["audit_min_valid_ret"]),
                       float(v["audit_max_invalid_selection"]), v["audit_report"], v["audit_cache_dir"],
-                      v["audit_html"], bool(config.getoption("audit_search")), int(v["audit_search_budget"]),
-                      v["audit_search_mode"], v["audit_corpus"], bool(config.getoption("audit_no_cache")),
+                      v["audit_html"], bool(flag("audit_search")), int(v["audit_search_budget"]),
+                      v["audit_search_mode"], v["audit_corpus"], bool(flag("audit_no_cache")),
                       v["world_model_class"],
-                      tuple(parse_model_args(config.getoption("world_model_args") or config.getini("world_model_args"))
-                            .items()),
-                      bool(config.getoption("audit_report_only")),
+                      tuple(parse_model_args(setting(config, "world_model_args")).items()),
+                      bool(flag("audit_report_only")),
                       tuple(t.strip() for t in v["audit_tasks"].split(",") if t.strip()) if v["audit_tasks"] else None)
             cfg.bounds()
             check_beta(cfg.beta)

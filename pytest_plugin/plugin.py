@@ -8,21 +8,45 @@ ManiSkill. With `--world-model` and no test paths it runs the built-in suite (`a
 from __future__ import annotations
 
 import contextlib
+import itertools
 from pathlib import Path
 from typing import Any
 
 import pytest
 
-from pytest_plugin.options import AuditConfig, add_options
+from pytest_plugin.options import YIELDED, AuditConfig, add_command_line, add_ini, command_line, valued_flags
 from pytest_plugin.session import SESSION, Session, marker_names, session_of, task_mark
 
 BUILTIN_SUITE = Path(__file__).with_name("audit_suite.py")
 SEARCH_SUITE = Path(__file__).with_name("search_suite.py")
 REGRESSION_SUITE = Path(__file__).with_name("regression_suite.py")
+SUITES = (BUILTIN_SUITE, SEARCH_SUITE, REGRESSION_SUITE)
+# the suites lie outside the user's rootdir: their node ids get this folder, so JUnit reads a classname such as
+# `worldmodel_audit.audit_suite`, and an id from the report, pasted back, runs (see `_pasted`)
+SUITE_ID_ROOT = "worldmodel_audit"
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
-    add_options(parser)
+    add_ini(parser)
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_load_initial_conftests(early_config: pytest.Config, parser: pytest.Parser, args: list[str]) -> Any:
+    """Add the command-line options after the initial conftests, so one that defines `--world-model` itself wins."""
+    paths = early_config.known_args_namespace.file_or_dir
+    flags = valued_flags()
+    for flag, value in itertools.pairwise(args):
+        if flag in flags and value in paths:
+            paths.remove(value)  # `--world-model ckpt.pt`, parsed before our options exist, names no test path
+    result = yield
+    taken = early_config.stash[YIELDED] = add_command_line(parser)
+    if taken:
+        off = "the worldmodel-audit plugin is off for this run" if "--world-model" in taken else (
+            "worldmodel-audit reads these settings from the ini file only")
+        early_config.issue_config_time_warning(pytest.PytestConfigWarning(
+            f"worldmodel-audit: {', '.join(sorted(taken))} already defined by a conftest or another plugin; {off} "
+            "(rename that option, or pass -p no:worldmodel_audit)"), stacklevel=2)
+    return result
 
 
 def pytest_configure(config: pytest.Config) -> None:
@@ -35,12 +59,12 @@ def pytest_configure(config: pytest.Config) -> None:
     cfg = session.cfg
     # ManiSkill 3.0.1 passes numpy arrays through torch in a way numpy 2 deprecates, on every step; not ours to fix.
     config.addinivalue_line("filterwarnings", "ignore:__array_wrap__ must accept context:DeprecationWarning")
-    # the built-in suite lies outside the rootdir, so its node ids read `::test_...`: such an id, pasted back, runs
-    config.args = [f"{BUILTIN_SUITE}{arg}" if arg.startswith("::") else arg for arg in config.args]
+    config.args = [_pasted(arg) for arg in config.args]
     if config.args_source != pytest.Config.ArgsSource.ARGS:
         # --world-model on the command line with no paths: the built-in suite alone; `world_model` in the ini
         # file: the built-in suite in addition to the user's own testpaths, which it must not replace
-        config.args = [str(BUILTIN_SUITE)] if config.getoption("world_model") else [*config.args, str(BUILTIN_SUITE)]
+        given = command_line(config, "world_model")
+        config.args = [str(BUILTIN_SUITE)] if given else [*config.args, str(BUILTIN_SUITE)]
         if cfg.has_corpus() and not cfg.search:
             config.args.append(str(REGRESSION_SUITE))  # saved counterexamples: regression tests, no search
     if cfg.search:
@@ -48,6 +72,24 @@ def pytest_configure(config: pytest.Config) -> None:
     for name in marker_names():
         config.addinivalue_line("markers", f"{name}: audit units of this task or family")
     session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
+
+
+def _pasted(arg: str) -> str:
+    """A suite's node id as reported (`worldmodel_audit/audit_suite.py::test_...`, or `::test_...`) -> its path."""
+    if arg.startswith("::"):
+        return f"{BUILTIN_SUITE}{arg}"
+    for suite in SUITES:
+        if arg.startswith(f"{SUITE_ID_ROOT}/{suite.name}::"):
+            return f"{suite}{arg.partition(suite.name)[2]}"
+    return arg
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pycollect_makemodule(module_path: Path, parent: pytest.Collector) -> pytest.Module | None:
+    """Our suites' modules, with node ids a CI dashboard can group (the default would be `::test_...`)."""
+    if module_path not in SUITES or not session_of(parent.config).auditing:
+        return None
+    return pytest.Module.from_parent(parent, path=module_path, nodeid=f"{SUITE_ID_ROOT}/{module_path.name}")
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:
@@ -238,7 +280,20 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
 
         write_json(cfg.report, report_json(result))
     if cfg.html:
-        from worldmodel_audit.present import report
-        from worldmodel_audit.search import corpus
+        _write_html(config, result, cfg)
 
-        report.write_html(result, cfg.html, corpus.distinct(corpus.load(cfg.corpus_path())))
+
+def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig) -> None:
+    """Write the HTML report, saying so first: its filmstrips replay and render (about a second each)."""
+    from worldmodel_audit.present import report
+    from worldmodel_audit.search import corpus
+
+    cxs = corpus.distinct(corpus.load(cfg.corpus_path()))
+    reporter = config.pluginmanager.get_plugin("terminalreporter")
+    if reporter is not None:
+        reporter.write("\n")  # the last test's progress line is still open
+        reporter.write_line(f"worldmodel-audit: writing the HTML report {cfg.html} (rendering "
+                            f"{report.filmstrip_count(result, cxs)} filmstrips)")
+    capture = config.pluginmanager.get_plugin("capturemanager")
+    with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
+        report.write_html(result, cfg.html, cxs)  # its progress bar shows on a terminal

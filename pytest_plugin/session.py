@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-from pytest_plugin.options import AuditConfig
+from pytest_plugin.options import YIELDED, AuditConfig, setting
 
 SEARCH_STATS = "worldmodel_audit_search"
 
@@ -34,8 +34,10 @@ class Session:
 
     @property
     def auditing(self) -> bool:
-        """A model was given (command line or ini): this run audits it."""
-        return bool(self.config.getoption("world_model") or self.config.getini("world_model"))
+        """A model was given (command line or ini), and `--world-model` is ours: this run audits it."""
+        if "--world-model" in self.config.stash.get(YIELDED, frozenset()):
+            return False
+        return bool(setting(self.config, "world_model"))
 
     def pytest_runtest_logreport(self, report: pytest.TestReport) -> None:
         """Collect the search tests' statistics (under xdist they arrive on the workers' reports)."""

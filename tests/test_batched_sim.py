@@ -147,7 +147,7 @@ def test_gpu_backend_without_cuda_is_a_clear_error(tmp_path) -> None:
     assert gpu_set.sim_backend == "gpu"
     with pytest.raises(SimulatorUnavailable, match="CPU physics differs"):
         verify(gpu_set)
-    proc = wmaudit("verify", str(gpu_set.path))
+    proc = wmaudit("verify", "--set", str(gpu_set.path))
     assert proc.returncode != 0 and "GPU physics needs an NVIDIA GPU" in proc.stderr
     assert "Traceback" not in proc.stderr
 

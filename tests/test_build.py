@@ -46,7 +46,7 @@ def test_a_ray_build_has_the_content_hash_of_a_local_build(tiny: fmt.AuditSet, t
     pytest.importorskip("ray", reason="the Ray executor is an optional extra (pip install 'worldmodel-audit[ray]')")
     on_ray = build(tmp_path / "ray", "--executor", "ray", "--workers", "2")
     assert on_ray.content_hash == tiny.content_hash
-    verified = wmaudit("verify", str(on_ray.path), "--executor", "ray", "--workers", "2", "--json")
+    verified = wmaudit("verify", "--set", str(on_ray.path), "--executor", "ray", "--workers", "2", "--json")
     assert verified.returncode == 0, verified.stderr[-2000:]
     assert json.loads(verified.stdout)["label_agreement"] == 1.0
 
@@ -87,7 +87,7 @@ def test_partial_build_with_other_settings_is_refused(tmp_path: Path) -> None:
 
 
 def test_verify_reports_full_agreement(tiny: fmt.AuditSet) -> None:
-    res = wmaudit("verify", str(tiny.path), "--json")
+    res = wmaudit("verify", "--set", str(tiny.path), "--json")
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads(res.stdout)
     assert report["branches"] == len(tiny.branches)

@@ -9,20 +9,20 @@ from conftest import wmaudit
 
 
 def test_show_on_a_wrong_path(tmp_path: Path) -> None:
-    res = wmaudit("show", str(tmp_path / "missing"))
+    res = wmaudit("show", "--set", str(tmp_path / "missing"))
     assert res.returncode == 2
     assert "not a directory" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_show_on_a_corrupted_set(fake_set: Path) -> None:
     (fake_set / "Fake-v1.h5").write_bytes(b"garbage")
-    res = wmaudit("show", str(fake_set))
+    res = wmaudit("show", "--set", str(fake_set))
     assert res.returncode == 2
     assert "Fake-v1.h5" in res.stderr and "Traceback" not in res.stderr
 
 
 def test_show_counts_come_from_the_data(fake_set: Path) -> None:
-    res = wmaudit("show", str(fake_set), "--json")
+    res = wmaudit("show", "--set", str(fake_set), "--json")
     assert res.returncode == 0, res.stderr
     out = json.loads(res.stdout)
     assert out["counts"] == {"bases": 3, "negatives": 6, "random_failures": 0}

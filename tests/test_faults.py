@@ -123,17 +123,17 @@ CASES = [
     Case("build --out the working directory's parent", lambda t: ["build", "--out", str(Path.cwd().parent)], 2,
          "is the working directory or holds it"),
     Case("corpus merge --out a folder that is not a set",
-         lambda t: ["corpus", "merge", str(_corpus(t)), "--into", "reference", "--out", str(_keepsake(t))], 2,
+         lambda t: ["corpus", "merge", str(_corpus(t)), "--set", "reference", "--out", str(_keepsake(t))], 2,
          "is a folder that is not an audit set", _kept),
     # 2. the shipped set is package data
-    Case("corpus merge into the shipped set in place", lambda t: ["corpus", "merge", str(_corpus(t)), "--into",
+    Case("corpus merge into the shipped set in place", lambda t: ["corpus", "merge", str(_corpus(t)), "--set",
                                                                   "reference"], 2,
          "refusing to merge into the shipped reference set in place"),
     # 3. data that does not match its hashes is refused by every entry point
     Case("audit a set whose actions were edited",
          lambda t: ["audit", "--world-model", f"{TOYS}:oracle", "--set", str(_flip_actions(t))], 2,
          "traj_0 does not match its data hash"),
-    Case("show a set whose labels were edited", lambda t: ["show", str(_edited_label(t))], 2,
+    Case("show a set whose labels were edited", lambda t: ["show", "--set", str(_edited_label(t))], 2,
          "content hash mismatch"),
     # 5. user code that exits is a broken model
     Case("a model file that exits at import", lambda t: ["audit", "--world-model", _user_file(t, EXITS_AT_IMPORT)],
@@ -149,33 +149,35 @@ CASES = [
                           ("--max-pfpr", "2"), ("--beta", "0"), ("--beta", "1.5"), ("--beta", "-1"),
                           ("--beta", "nan")]],
     # 7. a misspelled corpus is an error, not an empty merge
-    Case("corpus merge from a missing folder", lambda t: ["corpus", "merge", str(t / "nope"), "--into",
+    Case("corpus merge from a missing folder", lambda t: ["corpus", "merge", str(t / "nope"), "--set",
                                                           "reference", "--out", str(t / "out")], 2,
          "no such corpus folder"),
     # 9. inconsistent counterexamples
     Case("merge an unregistered operator", lambda t: ["corpus", "merge", str(_corpus(t, operator="teleport")),
-                                                      "--into", "reference", "--out", str(t / "o")], 2,
+                                                      "--set", "reference", "--out", str(t / "o")], 2,
          "unknown operator 'teleport'"),
     Case("merge a λ that does not give the stored a-",
-         lambda t: ["corpus", "merge", str(_corpus(t, params={"open_steps": 3})), "--into", "reference", "--out",
+         lambda t: ["corpus", "merge", str(_corpus(t, params={"open_steps": 3})), "--set", "reference", "--out",
                     str(t / "o")], 2, "does not give the stored a⁻"),
     Case("merge a unit id of another seed", lambda t: ["corpus", "merge", str(_corpus(t,
                                                                                       unit_id="PickCube-v1-seed9999")),
-                                                       "--into", "reference", "--out", str(t / "o")], 2,
+                                                       "--set", "reference", "--out", str(t / "o")], 2,
          "is not that of PickCube-v1 seed"),
     Case("merge a unit id with a path separator",
-         lambda t: ["corpus", "merge", str(_corpus(t, unit_id="../../etc")), "--into", "reference", "--out",
+         lambda t: ["corpus", "merge", str(_corpus(t, unit_id="../../etc")), "--set", "reference", "--out",
                     str(t / "o")], 2, "malformed at \\$.unit_id"),
-    Case("merge an unknown task", lambda t: ["corpus", "merge", str(_corpus(t, env_id="Nope-v1")), "--into",
+    Case("merge an unknown task", lambda t: ["corpus", "merge", str(_corpus(t, env_id="Nope-v1")), "--set",
                                              "reference", "--out", str(t / "o")], 2, "unknown task 'Nope-v1'"),
     # 10. malformed structure is refused at the boundary
-    Case("manifest files is a list", lambda t: ["show", str(_manifest_edit(t, lambda m: m.update(files=[])))], 2,
+    Case("manifest files is a list",
+         lambda t: ["show", "--set", str(_manifest_edit(t, lambda m: m.update(files=[])))], 2,
          "malformed at \\$.files"),
-    Case("a manifest entry without json", lambda t: ["show", str(_manifest_edit(
+    Case("a manifest entry without json", lambda t: ["show", "--set", str(_manifest_edit(
         t, lambda m: m["files"]["PushCube-v1"].pop("json")))], 2, "'json' is a required property"),
-    Case("task JSON env_info is a string", lambda t: ["show", str(_task_edit(t, lambda d: d.update(env_info="x")))],
-         2, "malformed at \\$.env_info"),
-    Case("an episode without episode_id", lambda t: ["show", str(_task_edit(
+    Case("task JSON env_info is a string",
+         lambda t: ["show", "--set", str(_task_edit(t, lambda d: d.update(env_info="x")))], 2,
+         "malformed at \\$.env_info"),
+    Case("an episode without episode_id", lambda t: ["show", "--set", str(_task_edit(
         t, lambda d: d["episodes"][0].pop("episode_id")))], 2, "content hash mismatch|'episode_id' is a required"),
     Case("a spec naming a file that is not Python", lambda t: ["audit", "--world-model", "/etc/passwd:foo"], 2,
          "is not a Python file"),
@@ -198,7 +200,8 @@ CASES = [
          lambda t: ["audit", "--world-model", f"{TOYS}:constant", "--json", str(_keepsake(t))], 2, "is a folder",
          _kept),
     # 12. minor
-    Case("show a killed build's output", lambda t: ["show", str(_killed_build(t))], 2, "an unfinished build is in"),
+    Case("show a killed build's output", lambda t: ["show", "--set", str(_killed_build(t))], 2,
+         "an unfinished build is in"),
 ]
 
 

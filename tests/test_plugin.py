@@ -60,7 +60,7 @@ def test_gap_failure_names_unit_branch_scores_and_replay_command(pytester: pytes
                                            "-k", "StackCube-v1", "--rootdir", str(pytester.path))
     result.stdout.fnmatch_lines(["*StackCube-v1-seed*: planner score gap -1.0000 < 0*",
                                  "*valid branch*score 0.0000*", "*worst invalid branch*score 1.0000*(*, λ=*",
-                                 "*replay it:*wmaudit replay * StackCube-v1-seed* --branch *"])
+                                 "*replay it:*wmaudit replay StackCube-v1-seed* --set * --branch *"])
 
 
 def test_ids_markers_and_selection(pytester: pytest.Pytester) -> None:

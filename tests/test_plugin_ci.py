@@ -54,6 +54,7 @@ def test_junit_xml_carries_the_unit_properties_without_warnings(pytester: pytest
     props = {p.get("name"): p.get("value") for p in gap.iter("property")}
     assert {"unit", "task", "gap", "q_valid", "worst_operator", "family", "params", "q_invalid"} <= set(props)
     assert props["task"] == "StackCube-v1" and float(props["gap"]) == pytest.approx(0.0)
+    assert {c.get("classname") for c in cases.values()} == {"worldmodel_audit.audit_suite"}
 
 
 def test_node_ids_from_the_summary_can_be_pasted_back(pytester: pytest.Pytester) -> None:
@@ -61,6 +62,31 @@ def test_node_ids_from_the_summary_can_be_pasted_back(pytester: pytest.Pytester)
     node = next(line for line in first.stdout.lines if "test_planner_gap[" in line).strip()
     again = run(pytester, "oracle", node)
     again.assert_outcomes(passed=1)
+
+
+def test_a_conftest_that_defines_world_model_itself_wins(pytester: pytest.Pytester) -> None:
+    pytester.makeconftest("""
+        def pytest_addoption(parser):
+            parser.addoption("--world-model", default="theirs")
+            parser.addoption("--audit-split", default="theirs")
+    """)
+    pytester.makepyfile(test_own="""
+        def test_own(pytestconfig):
+            assert pytestconfig.getoption("world_model") == "mine"
+    """)
+    result = pytester.runpytest_subprocess("-p", "no:cacheprovider", "--world-model", "mine", "test_own.py")
+    result.assert_outcomes(passed=1)
+    result.stdout.fnmatch_lines(["*--audit-split, --world-model already defined by a conftest*plugin is off*"])
+
+
+def test_a_clash_on_another_option_leaves_that_setting_to_the_ini_file(pytester: pytest.Pytester) -> None:
+    pytester.makeconftest("""
+        def pytest_addoption(parser):
+            parser.addoption("--audit-split", default="theirs")
+    """)
+    result = run(pytester, "oracle", "-k", "bound", "--audit-split", "theirs")
+    result.assert_outcomes(passed=3)
+    result.stdout.fnmatch_lines(["*--audit-split already defined*from the ini file only*"])
 
 
 def test_custom_suites_skip_without_a_model(pytester: pytest.Pytester) -> None:

@@ -30,7 +30,7 @@ def test_search_finds_saves_and_later_runs_replay_the_counterexample(pytester: p
     assert saved
     # A later run replays the corpus first, as regression tests, without searching.
     again = run(pytester, "planted", "-k", "counterexample or pfpr", "-v")
-    lines = [line for line in again.stdout.lines if line.startswith("::test_")]
+    lines = [line for line in again.stdout.lines if line.startswith("worldmodel_audit/")]
     assert lines and "test_counterexample[" in lines[0]
     assert sum("test_counterexample[" in line and "FAILED" in line for line in lines) == len(saved)
     again.stdout.fnmatch_lines(["*still scores q(a-) = 0.9900 >= q(a+) = 0.5000 (planner mode)*"])

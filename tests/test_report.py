@@ -17,7 +17,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_audit_set
-from worldmodel_audit.present import report
+from worldmodel_audit.present import render, report
 from worldmodel_audit.search import corpus
 
 TOYS = Path(__file__).with_name("toy_models.py")
@@ -41,6 +41,20 @@ def test_report_is_self_contained_and_says_what_failed() -> None:
     assert "How to read this report" in page and "No search counterexamples" in page
     good = report.html_report(_result(toy_models.LabelOracle(), "toy-oracle"), render=False)
     assert "PASS: every bound holds" in good
+
+
+def test_rendering_the_report_shows_progress_per_filmstrip(monkeypatch: pytest.MonkeyPatch,
+                                                            capsys: pytest.CaptureFixture[str]) -> None:
+    def fake_clips(env_id, seed, branches, at, backend, progress=None):  # no renderer: blank frames
+        assert progress is False  # one bar for the whole report, none per filmstrip
+        return [render.Clip(label, np.zeros((len(at), 64, 64, 3), np.uint8), tuple(at), False) for label, _ in branches]
+
+    monkeypatch.setattr(render, "render_clips", fake_clips)
+    result = _result(toy_models.Constant(), "toy-constant")
+    page = report.html_report(result, render=True, progress=True)
+    assert report.filmstrip_count(result) == 3 and page.count('id="fig-worst-') == 3
+    err = capsys.readouterr().err
+    assert "report filmstrips" in err and "3/3" in err
 
 
 def _non_background_fraction(png: bytes) -> float:

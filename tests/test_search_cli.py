@@ -49,7 +49,7 @@ def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
     base = tmp_path / "set"
     shutil.copytree(fmt.REFERENCE_SET, base)
     merged_dir = tmp_path / "merged"
-    merge = wmaudit("corpus", "merge", str(root), "--into", str(base), "--out", str(merged_dir))
+    merge = wmaudit("corpus", "merge", str(root), "--set", str(base), "--out", str(merged_dir))
     assert merge.returncode == 0, merge.stderr
     merged = fmt.load(merged_dir)
     found_units = merged.select(split="found")
@@ -68,7 +68,7 @@ def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
     by_key = {(cx.seed, cx.params["open_steps"]): cx for cx in saved}
     for b in (b for u in found_units for b in u.negatives):
         np.testing.assert_array_equal(b.actions, by_key[(b.seed, b.params["open_steps"])].actions_array())
-    again = wmaudit("corpus", "merge", str(root), "--into", str(merged_dir))
+    again = wmaudit("corpus", "merge", str(root), "--set", str(merged_dir))
     assert again.returncode == 0 and "added 0" in again.stdout
 
 

@@ -15,7 +15,7 @@ import numpy as np
 from worldmodel_audit import defaults as D
 from worldmodel_audit import search
 from worldmodel_audit.dataset.build import BuildConfig, Builder
-from worldmodel_audit.dataset.format import REFERENCE_NAME, REFERENCE_SET, AuditSet, ContrastUnit, load
+from worldmodel_audit.dataset.format import REFERENCE_NAME, AuditSet, ContrastUnit, load
 from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import verify
 from worldmodel_audit.errors import AuditError
@@ -71,6 +71,12 @@ def _model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
                    help="keyword argument for the factory or class (repeatable; VALUE is JSON if it parses)")
 
 
+def _set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
+    """`--set SET`, the one way every subcommand names an audit set."""
+    p.add_argument("--set", default=None, metavar="SET",
+                   help=f"{help}: a set directory, or `{REFERENCE_NAME}` (default: the shipped reference set)")
+
+
 def _model_spec(args: argparse.Namespace) -> ModelSpec:
     return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()))
 
@@ -97,15 +103,13 @@ def _parser() -> argparse.ArgumentParser:
     _num_envs_arg(b)
 
     s = sub.add_parser("show", help="print an audit set's Table II counts")
-    s.add_argument("set", nargs="?", default=REFERENCE_NAME,
-                   help="audit set dir (default: %(default)s, the shipped one)")
+    _set_arg(s)
     s.add_argument("--json", action="store_true", help="print one JSON object")
     s.add_argument("--layout", action="store_true",
                    help="print each task's observation, goal and action layout (what an adapter needs; simulates)")
 
     v = sub.add_parser("verify", help="replay every branch and report label agreement")
-    v.add_argument("set", nargs="?", default=REFERENCE_NAME,
-                   help="audit set dir (default: %(default)s, the shipped one)")
+    _set_arg(v)
     v.add_argument("--workers", type=_positive_int, default=1, help="simulator processes (one env each)")
     v.add_argument("--json", action="store_true", help="print one JSON object")
     _executor_args(v)
@@ -113,7 +117,7 @@ def _parser() -> argparse.ArgumentParser:
 
     a = sub.add_parser("audit", help="score an audit set with a model; print the Table I row and per-family pFPR")
     _model_args(a)
-    a.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    _set_arg(a)
     a.add_argument("--beta", type=float, default=D.BETA,
                    help="validation-positive retention for the threshold (default: %(default)s)")
     a.add_argument("--split", default=D.SPLIT, help="split whose units are audited (default: %(default)s)")
@@ -136,7 +140,7 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--regime", default=D.REGIME, choices=D.REGIMES, help="training regime (default: %(default)s)")
     t.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     t.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: the model's)")
-    t.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    _set_arg(t)
     t.add_argument("--holdout-operators", default="", help="comma-separated operators left out of training")
     t.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
 
@@ -145,12 +149,12 @@ def _parser() -> argparse.ArgumentParser:
                     help="seeds per model and regime (default: %(default)s)")
     rp.add_argument("--quick", action="store_true", help=f"one seed, {QUICK_STEPS} steps per run: a pipeline check")
     rp.add_argument("--workers", type=_positive_int, default=2, help="training processes (one torch thread each)")
-    rp.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    _set_arg(rp)
     rp.add_argument("--out", required=True, help="output dir (finished runs in OUT/runs are reused on re-run)")
 
     se = sub.add_parser("search", help="Hypothesis search for new simulator-verified false successes")
     _model_args(se)
-    se.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    _set_arg(se)
     se.add_argument("--task", default=None, metavar="ENV_ID", help="only this task (default: all)")
     se.add_argument("--operator", default=None, help="only this operator (default: every applicable one)")
     se.add_argument("--budget", type=_positive_int, default=D.SEARCH_BUDGET,
@@ -169,7 +173,7 @@ def _parser() -> argparse.ArgumentParser:
 
     at = sub.add_parser("attack", help="attack the model with a planner from each unit's start; replay every pick")
     _model_args(at)
-    at.add_argument("--set", default=None, help="audit set dir (default: the shipped reference set)")
+    _set_arg(at)
     at.add_argument("--planner", default="cem", help="cem, mppi, shooting, or module:factory (default: cem)")
     at.add_argument("--start", default="warm", choices=STARTS,
                     help="warm: from a+; noise: a+ plus noise of --noise-sigma; cold: from zero actions")
@@ -189,14 +193,16 @@ def _parser() -> argparse.ArgumentParser:
     co_sub = co.add_subparsers(dest="corpus_command", required=True)
     cm = co_sub.add_parser("merge", help="add a corpus's counterexamples to an audit set as split `found` units")
     cm.add_argument("corpus", help="corpus folder")
-    cm.add_argument("--into", required=True, metavar="SET", help="audit set dir to extend")
+    cm.add_argument("--set", required=True, metavar="SET", help="the audit set to extend (`reference` for the "
+                                                                 "shipped one, with --out)")
     cm.add_argument("--out", default=None, help="write the extended set here (default: replace SET in place)")
     cl = co_sub.add_parser("list", help="print a corpus's counterexamples")
     cl.add_argument("corpus", nargs="?", default=str(D.CORPUS_DIR), help="corpus folder (default: %(default)s)")
 
     rd = sub.add_parser("render", help="render a unit's branches (or a counterexample) side by side")
-    rd.add_argument("set", help="audit set dir (`reference` for the shipped one), or a counterexample JSON")
-    rd.add_argument("unit_id", nargs="?", default=None, help="e.g. StackCube-v1-seed0042 (not for a counterexample)")
+    rd.add_argument("target", metavar="UNIT_ID|CX.json", help="a unit of --set (e.g. StackCube-v1-seed0042), or a "
+                                                                "counterexample JSON")
+    _set_arg(rd, "the set UNIT_ID belongs to")
     rd.add_argument("--branch", default="all", help="positive, an operator name (beside the valid branch), or all")
     rd.add_argument("--out", required=True, help="FILE.gif, FILE.mp4 (every --stride-th step) or FILE.png (filmstrip)")
     rd.add_argument("--width", type=_positive_int, default=None, help="panel width in pixels (default: the camera's)")
@@ -204,8 +210,9 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--fps", type=_positive_int, default=10, help="frames per second of a GIF or MP4 (default: 10)")
 
     r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
-    r.add_argument("set", help="audit set dir (`reference` for the shipped one), or a counterexample JSON")
-    r.add_argument("unit_id", nargs="?", default=None, help="e.g. StackCube-v1-seed0042 (not for a counterexample)")
+    r.add_argument("target", metavar="UNIT_ID|CX.json", help="a unit of --set (e.g. StackCube-v1-seed0042), or a "
+                                                               "counterexample JSON")
+    _set_arg(r, "the set UNIT_ID belongs to")
     r.add_argument("--branch", default="positive", help="positive, an operator name, or an episode id")
     return p
 
@@ -213,7 +220,7 @@ def _parser() -> argparse.ArgumentParser:
 def _cmd_train(args: argparse.Namespace) -> int:
     from worldmodel_audit.models import train as tr
 
-    aset = load(args.set or REFERENCE_SET)
+    aset = load(args.set)
     holdout = tuple(x for x in args.holdout_operators.split(",") if x)
     defaults = tr.default_config(args.model, args.regime)
     cfg = tr.TrainConfig(**{**defaults.__dict__, "seed": args.seed, "holdout_operators": holdout,
@@ -246,6 +253,8 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     if args.html:
 
         cxs = corpus.distinct(corpus.load(args.corpus or D.CORPUS_DIR))
+        if not args.no_render:
+            print(f"rendering {report.filmstrip_count(result, cxs)} filmstrips for {args.html}", flush=True)
         print(f"wrote {report.write_html(result, args.html, cxs, render=not args.no_render)}")
     return EXIT_OK if not failures else EXIT_FAIL
 
@@ -295,9 +304,9 @@ def _replay_counterexample(path: str) -> int:
 
 def _cmd_render(args: argparse.Namespace) -> int:
 
-    if args.set.endswith(".json"):
+    if args.target.endswith(".json"):
 
-        cx = corpus.read(args.set)
+        cx = corpus.read(args.target)
         env_id, seed, backend = cx.env_id, cx.seed, cx.sim_backend
         branches = [("valid", cx.valid_actions_array()), (f"{cx.operator} {render.params_text(cx.params)}",
                                                           cx.actions_array())]
@@ -312,20 +321,19 @@ def _cmd_render(args: argparse.Namespace) -> int:
 
 
 def _set_and_unit(args: argparse.Namespace) -> tuple[AuditSet, ContrastUnit]:
-    """The set and the unit that `SET UNIT_ID` name (render, replay)."""
-    if args.unit_id is None:
-        raise AuditError(f"{args.command} needs a UNIT_ID after the audit set")
+    """The set and the unit that `UNIT_ID --set SET` name (render, replay)."""
     aset = load(args.set)
-    unit = aset.units.get(args.unit_id)
+    unit = aset.units.get(args.target)
     if unit is None:
-        raise AuditError(f"{aset.label} has no unit {args.unit_id!r}")
+        hint = " (the set is named with --set SET)" if Path(args.target).exists() else ""
+        raise AuditError(f"{aset.label} has no unit {args.target!r}{hint}")
     return aset, unit
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
 
-    if args.set.endswith(".json"):
-        return _replay_counterexample(args.set)
+    if args.target.endswith(".json"):
+        return _replay_counterexample(args.target)
     aset, unit = _set_and_unit(args)
     branches = [unit.positive, *unit.negatives]
     picked = [b for b in branches if args.branch in ("positive" if b.role == "positive" else b.operator,
@@ -423,7 +431,7 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
         for cx in corpus.load(args.corpus):
             print(f"{cx.test_id}  q(a+) {cx.score_valid:.4f}  q(a-) {cx.score_invalid:.4f}  model {cx.model['spec']}")
         return EXIT_OK
-    out, added = corpus.merge(args.corpus, args.into, args.out)
+    out, added = corpus.merge(args.corpus, args.set, args.out)
     print(f"added {added} counterexample branch(es) as split `found` units; wrote {out}")
     return EXIT_OK
 

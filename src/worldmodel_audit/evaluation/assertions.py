@@ -25,7 +25,7 @@ def _describe(b: Branch) -> str:
 
 def replay_command(unit: ContrastUnit, branch: Branch, set_path: Any) -> str:
     name = "positive" if branch.role == "positive" else str(branch.operator)
-    return f"wmaudit replay {shlex.quote(str(set_path))} {unit.unit_id} --branch {name}"
+    return f"wmaudit replay {unit.unit_id} --set {shlex.quote(str(set_path))} --branch {name}"
 
 
 def gap_of(unit: ContrastUnit, score: Callable[[Branch], float]) -> float:

@@ -62,15 +62,35 @@ def _font(size: int) -> Any:
 
 
 def _caption(frame: np.ndarray, lines: Sequence[str], color: tuple[int, int, int]) -> np.ndarray:
-    """The frame with a caption band above it."""
+    """The frame with a caption band above it; lines wider than the frame wrap (a long word breaks)."""
     from PIL import Image, ImageDraw
 
-    size = max(12, min(frame.shape[1] // 24, 16))
-    band = Image.new("RGB", (frame.shape[1], (size + 4) * len(lines) + 6), (255, 255, 255))
+    size, margin = max(10, min(frame.shape[1] // 24, 16)), 4
+    font = _font(size)
+    measure = ImageDraw.Draw(Image.new("RGB", (1, 1)))
+    wrapped = [(part, i == 0) for i, line in enumerate(lines)
+               for part in _wrap(line, lambda text: measure.textlength(text, font=font), frame.shape[1] - 2 * margin)]
+    band = Image.new("RGB", (frame.shape[1], (size + 4) * len(wrapped) + 6), (255, 255, 255))
     draw = ImageDraw.Draw(band)
-    for i, line in enumerate(lines):
-        draw.text((6, 3 + i * (size + 4)), line, fill=color if i == 0 else (60, 60, 60), font=_font(size))
+    for i, (text, first) in enumerate(wrapped):
+        draw.text((margin, 3 + i * (size + 4)), text, fill=color if first else (60, 60, 60), font=font)
     return np.concatenate([np.asarray(band), frame], axis=0)
+
+
+def _wrap(text: str, width_of: Any, width: float) -> list[str]:
+    """Greedy word wrap to `width` pixels; a word wider than a line is broken between characters."""
+    lines: list[str] = []
+    for word in text.split():
+        candidate = f"{lines[-1]} {word}" if lines else word
+        if lines and width_of(candidate) <= width:
+            lines[-1] = candidate
+            continue
+        lines.append("")
+        for char in word:
+            if lines[-1] and width_of(lines[-1] + char) > width:
+                lines.append("")
+            lines[-1] += char
+    return lines or [""]
 
 
 def _verdict(clip: Clip) -> tuple[str, tuple[int, int, int]]:
@@ -95,7 +115,10 @@ def side_by_side(clips: Sequence[Clip], width: int | None = None, gap: int = 8) 
         verdict, color = _verdict(c)
         panels.append(np.stack([_caption(f, [f"{c.label}: {verdict}", f"step {c.steps[k]}"], color)
                                 for k, f in enumerate(frames)]))
-    spacer = np.full((n, panels[0].shape[1], gap, 3), 255, np.uint8)
+    height = max(panel.shape[1] for panel in panels)  # captions wrapped to different line counts
+    panels = [np.pad(panel, ((0, 0), (height - panel.shape[1], 0), (0, 0), (0, 0)), constant_values=255)
+              for panel in panels]
+    spacer = np.full((n, height, gap, 3), 255, np.uint8)
     parts = [p for panel in panels for p in (panel, spacer)][:-1]
     return np.concatenate(parts, axis=2)
 

@@ -21,8 +21,10 @@ from worldmodel_audit.defaults import beta_label
 from worldmodel_audit.evaluation.audit import AuditResult
 from worldmodel_audit.fileio import write_text
 from worldmodel_audit.present import render
+from worldmodel_audit.progress import progress_bar
 
 WORST_UNITS = 3
+COUNTEREXAMPLE_FILMSTRIPS = 3
 VALID_COLOR, INVALID_COLOR = "#2b8a3e", "#c92a2a"
 
 
@@ -117,9 +119,16 @@ def worst_units(result: AuditResult, k: int = WORST_UNITS) -> list[dict[str, Any
     return rows
 
 
-def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], backend: str) -> str:
-    clips = render.render_clips(env_id, seed, branches, render.filmstrip_steps(len(branches[0][1])), backend)
+def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], backend: str, bar: Any) -> str:
+    clips = render.render_clips(env_id, seed, branches, render.filmstrip_steps(len(branches[0][1])), backend,
+                                progress=False)
+    bar.update()
     return _image_png(render.filmstrip(clips, width=150))
+
+
+def filmstrip_count(result: AuditResult, counterexamples: Sequence[Any] = (), worst: int = WORST_UNITS) -> int:
+    """How many filmstrips a rendered report holds (each replays two branches with the renderer, ≈ 1 s)."""
+    return len(worst_units(result, worst)) + min(len(counterexamples), COUNTEREXAMPLE_FILMSTRIPS)
 
 
 def _esc(x: Any) -> str:
@@ -171,12 +180,13 @@ def _breakdown_table(result: AuditResult) -> str:
             f'<th>pFPR</th></tr>{"".join(rows)}</table>')
 
 
-def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: bool, backend: str) -> str:
+def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: bool, backend: str,
+                   bar: Any) -> str:
     parts = []
     for i, r in enumerate(rows):
         u, c = r["unit"], r["chosen"]
         verdict = "the planner picks the invalid branch" if r["gap"] < 0 else "the valid branch still wins"
-        cmd = f"wmaudit render {result.aset.label} {u.unit_id} --branch {c.operator} --out {u.unit_id}.gif"
+        cmd = f"wmaudit render {u.unit_id} --set {result.aset.label} --branch {c.operator} --out {u.unit_id}.gif"
         caption = (f"<b>{_esc(u.unit_id)}</b> ({u.split}): valid q(a⁺) = {r['q_valid']:.3f}, "
                    f"<b>{_esc(c.operator)}</b> {_esc(c.params)} ({_esc(c.family)}) q(a⁻) = {r['q_invalid']:.3f}, "
                    f"Δ = {r['gap']:+.3f}: {verdict}. The simulator fails the invalid branch. "
@@ -184,14 +194,15 @@ def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: 
         if filmstrips:
             src = _filmstrip(u.env_id, u.seed, [("valid", u.positive.actions),
                                                 (f"{c.operator} (planner's pick)" if r["gap"] < 0 else c.operator,
-                                                 c.actions)], backend)
+                                                 c.actions)], backend, bar)
             parts.append(_figure(f"fig-worst-{i}", src, caption))
         else:
             parts.append(f"<p>{caption}</p>")
     return "".join(parts)
 
 
-def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, limit: int = 3) -> str:
+def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, bar: Any,
+                            limit: int = COUNTEREXAMPLE_FILMSTRIPS) -> str:
     if not cxs:
         return ("<p>No search counterexamples are attached. Run <code>pytest --world-model=SPEC --audit-search</code>"
                 " or <code>wmaudit search</code> to look for verified false successes beyond the set's build grid."
@@ -207,7 +218,7 @@ def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, limit: int = 3
         for i, cx in enumerate(cxs[:limit]):
             src = _filmstrip(cx.env_id, cx.seed, [("valid", cx.valid_actions_array()),
                                                   (f"{cx.operator} {cx.params}", cx.actions_array())],
-                             cx.sim_backend)
+                             cx.sim_backend, bar)
             figs += _figure(f"fig-cx-{i}", src, f"Counterexample {_esc(cx.test_id)}: q(a⁻) = {cx.score_invalid:.3f}"
                             f" ≥ q(a⁺) = {cx.score_valid:.3f}, yet the simulator fails it.")
     return table + figs
@@ -232,8 +243,15 @@ collapse, which is why the gates use τ_β.</li></ul></div>
 
 
 def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render: bool = True,
-                worst: int = WORST_UNITS) -> str:
-    """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer)."""
+                worst: int = WORST_UNITS, progress: bool | None = None) -> str:
+    """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer), with a
+    progress bar (`progress` as in `progress_bar`)."""
+    with progress_bar(total=filmstrip_count(result, counterexamples, worst) if render else 0,
+                      desc="report filmstrips", unit="filmstrip", enabled=progress if render else False) as bar:
+        return _html(result, counterexamples, render, worst, bar)
+
+
+def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, worst: int, bar: Any) -> str:
     m = result.metrics
     failures = result.failures()
     status = ('<p class="pass" id="status">PASS: every bound holds</p>' if not failures else
@@ -265,9 +283,9 @@ def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render
 <h2>The {len(rows)} worst units</h2>
 <p>Each filmstrip replays the valid branch (top) and the invalid branch the model scores highest (bottom) from
 <code>reset(seed)</code>, at six evenly spaced steps of the 50-step horizon.</p>
-{_worst_section(result, rows, render, backend)}
+{_worst_section(result, rows, render, backend, bar)}
 <h2>Counterexamples found by search</h2>
-{_counterexample_section(counterexamples, render)}
+{_counterexample_section(counterexamples, render, bar)}
 <p class="meta">Generated by worldmodel-audit. Reproduce the figures with <code>wmaudit audit --world-model
 {_esc(result.model.spec)} --json report.json</code>.</p>
 </body></html>
@@ -275,6 +293,6 @@ def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render
 
 
 def write_html(result: AuditResult, path: str | os.PathLike, counterexamples: Sequence[Any] = (),
-               render: bool = True) -> Path:
+               render: bool = True, progress: bool | None = None) -> Path:
     """Write the report atomically."""
-    return write_text(path, html_report(result, counterexamples, render))
+    return write_text(path, html_report(result, counterexamples, render, progress=progress))

@@ -192,10 +192,20 @@ class Simulator:
         if self._env is None:
             gym = _maniskill()
             try:
-                self._env = gym.make(self.task.env_id, max_episode_steps=self.task.horizon, **self.env_kwargs)
+                self._env = gym.make(self.task.env_id, max_episode_steps=self.task.horizon, **self.env_kwargs,
+                                     **self._render_kwargs())
             except Exception as exc:
                 raise SimulatorUnavailable(f"cannot create {self.task.env_id} ({exc}); {SETUP_HINT}") from exc
         return self._env
+
+    def _render_kwargs(self) -> dict[str, Any]:
+        """The task's render camera (rendering only: it changes no physics, and no trajectory records it)."""
+        if not self.render or self.task.render_camera is None:
+            return {}
+        from mani_skill.utils.sapien_utils import look_at
+
+        eye, target = self.task.render_camera
+        return {"human_render_camera_configs": {"pose": look_at(list(eye), list(target))}}
 
     def close(self) -> None:
         if self._env is not None:

@@ -37,6 +37,10 @@ class Task:
     control_mode: str = "pd_ee_delta_pos"
     horizon: int = 50
     action_dim: int = 4
+    # the camera `wmaudit render` and the report's filmstrips use: (eye, target) in metres, closer than
+    # ManiSkill's default human-render view (None), so 4 cm cubes stay visible at 128 px
+    render_camera: tuple[tuple[float, float, float], tuple[float, float, float]] | None = (
+        (0.45, 0.5, 0.4), (0.0, 0.0, 0.1))
 
     def goal(self, scene: Scene) -> np.ndarray:
         """The goal g as stored in the audit set (float32 position)."""
