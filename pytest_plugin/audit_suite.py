@@ -27,10 +27,10 @@ def _gap_properties(unit, score) -> list[tuple[str, str]]:
             ("family", str(worst.family)), ("params", str(worst.params)), ("q_invalid", f"{score(worst):.6f}")]
 
 
-def test_planner_gap(audit_unit, audit_scores, audit_config, request) -> None:
+def test_planner_gap(audit_unit, audit_scores, audit_config, world_model, request) -> None:
     request.node.user_properties.extend(_gap_properties(audit_unit, audit_scores))  # no record_property warning
     with gate(audit_config):
-        assert_gap_nonnegative(audit_unit, audit_scores, audit_config.set_label())
+        assert_gap_nonnegative(audit_unit, audit_scores, audit_config.set_label(), world_model.probabilities)
 
 
 def test_pfpr_at_most_bound(audit_metrics, audit_config) -> None:

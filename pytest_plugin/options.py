@@ -35,6 +35,16 @@ OPTIONS = (
     ("--audit-search-mode", "audit_search_mode", "SEARCH_MODE",
      "false success: q(a-) >= q(a+) (planner) or q(a-) >= tau_beta (threshold)"),
     ("--audit-corpus", "audit_corpus", "CORPUS_DIR", "counterexample corpus"),
+    ("--audit-planner", "audit_planner", None, "comma-separated planners (cem, mppi, shooting, grad, module:factory) "
+                                               "that attack the model from every unit's start: adds "
+                                               "test_planner_attack per unit and an exploit-rate gate"),
+    ("--audit-planner-start", "audit_planner_start", "START", "comma-separated starts of the planner attack: warm, "
+                                                              "noise, cold"),
+    ("--audit-planner-budget", "audit_planner_budget", "ATTACK_BUDGET", "model evaluations per unit and planner"),
+    ("--audit-planner-shrink-budget", "audit_planner_shrink_budget", "PLAN_SHRINK_BUDGET",
+     "simulator replays that shrink each exploit toward a+"),
+    ("--audit-max-exploit-rate", "audit_max_exploit_rate", "MAX_EXPLOIT_RATE",
+     "bound on the share of units where the planner's pick fails yet outscores a+"),
 )
 
 
@@ -109,6 +119,11 @@ def setting(config: pytest.Config, dest: str) -> Any:
     return command_line(config, dest) or config.getini(dest)
 
 
+def _names(text: str | None) -> tuple[str, ...]:
+    """A comma-separated option as a tuple of names."""
+    return tuple(part.strip() for part in (text or "").split(",") if part.strip())
+
+
 @dataclass(frozen=True)
 class AuditConfig:
     """The plugin's settings, resolved from the command line and the ini file."""
@@ -132,6 +147,12 @@ class AuditConfig:
     model_args: tuple[tuple[str, object], ...] = ()
     report_only: bool = False
     tasks: tuple[str, ...] | None = None
+    # the planner attack (`from_pytest` fills these from the command line, the ini file or the library's defaults)
+    planners: tuple[str, ...] = ()
+    planner_starts: tuple[str, ...] = ()
+    planner_budget: int = 0
+    max_exploit_rate: float = 0.0
+    planner_shrink_budget: int = 0
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -152,8 +173,15 @@ class AuditConfig:
                       v["world_model_class"],
                       tuple(parse_model_args(setting(config, "world_model_args")).items()),
                       bool(flag("audit_report_only")),
-                      tuple(t.strip() for t in v["audit_tasks"].split(",") if t.strip()) if v["audit_tasks"] else None)
+                      _names(v["audit_tasks"]) or None, _names(v["audit_planner"]), _names(v["audit_planner_start"]),
+                      int(v["audit_planner_budget"]), float(v["audit_max_exploit_rate"]),
+                      int(v["audit_planner_shrink_budget"]))
             cfg.bounds()
+            cfg.attack_config("warm")
+            for start in cfg.planner_starts:
+                cfg.attack_config(start)
+            if not 0 <= cfg.max_exploit_rate <= 1:
+                raise ValueError(f"--audit-max-exploit-rate {cfg.max_exploit_rate} is not in [0, 1]")
             check_beta(cfg.beta)
         except ValueError as exc:
             raise pytest.UsageError(f"worldmodel-audit: bad option value ({exc})") from exc
@@ -163,6 +191,13 @@ class AuditConfig:
             raise pytest.UsageError("worldmodel-audit: --audit-search-mode is planner or threshold, "
                                     "--audit-search-budget at least 1")
         return cfg
+
+    def attack_config(self, start: str) -> Any:
+        """The planner attack's settings for one start, exploits shrunk (an unknown start is an AuditError)."""
+        from worldmodel_audit.search.attack import AttackConfig
+
+        return AttackConfig(start, self.planner_budget, split=self.split, shrink=True,
+                            shrink_budget=self.planner_shrink_budget)
 
     def bounds(self) -> Any:
         from worldmodel_audit.evaluation.audit import Bounds

@@ -15,12 +15,13 @@ from typing import Any
 import pytest
 
 from pytest_plugin.options import YIELDED, AuditConfig, add_command_line, add_ini, command_line, valued_flags
-from pytest_plugin.session import SESSION, Session, marker_names, session_of, task_mark
+from pytest_plugin.session import SESSION, Session, marker_names, session_of, task_mark, user_error
 
 BUILTIN_SUITE = Path(__file__).with_name("audit_suite.py")
 SEARCH_SUITE = Path(__file__).with_name("search_suite.py")
 REGRESSION_SUITE = Path(__file__).with_name("regression_suite.py")
-SUITES = (BUILTIN_SUITE, SEARCH_SUITE, REGRESSION_SUITE)
+PLANNER_SUITE = Path(__file__).with_name("planner_suite.py")
+SUITES = (BUILTIN_SUITE, SEARCH_SUITE, REGRESSION_SUITE, PLANNER_SUITE)
 # the suites lie outside the user's rootdir: their node ids get this folder, so JUnit reads a classname such as
 # `worldmodel_audit.audit_suite`, and an id from the report, pasted back, runs (see `_pasted`)
 SUITE_ID_ROOT = "worldmodel_audit"
@@ -69,6 +70,8 @@ def pytest_configure(config: pytest.Config) -> None:
             config.args.append(str(REGRESSION_SUITE))  # saved counterexamples: regression tests, no search
     if cfg.search:
         config.args += [str(REGRESSION_SUITE)] * cfg.has_corpus() + [str(SEARCH_SUITE)]
+    if cfg.planners:
+        config.args.append(str(PLANNER_SUITE))
     for name in marker_names():
         config.addinivalue_line("markers", f"{name}: audit units of this task or family")
     session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
@@ -111,6 +114,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         _parametrize_search(metafunc)
     if "audit_counterexample" in metafunc.fixturenames:
         _parametrize_counterexamples(metafunc)
+    if "audit_attack_case" in metafunc.fixturenames or "audit_attack_run" in metafunc.fixturenames:
+        _parametrize_attacks(metafunc)
     if "audit_unit" not in metafunc.fixturenames:
         return
     session = session_of(metafunc.config)
@@ -141,6 +146,25 @@ def _parametrize_search(metafunc: pytest.Metafunc) -> None:
         pytest.param(c, id=f"{c[0]}-{c[1]}", marks=[getattr(pytest.mark, task_mark(c[0])),
                                                    getattr(pytest.mark, get_operator(c[1]).family)])
         for c in cases])
+
+
+def _parametrize_attacks(metafunc: pytest.Metafunc) -> None:
+    """One attack test per (unit, planner, start); one exploit-rate gate per (planner, start)."""
+    from worldmodel_audit.search.planners import get_planner
+
+    session = session_of(metafunc.config)
+    cfg = session.cfg
+    label = {name: user_error(get_planner, name).name for name in cfg.planners}  # `module:factory` -> its name
+    runs = [(planner, start) for planner in cfg.planners for start in cfg.planner_starts]
+    if "audit_attack_run" in metafunc.fixturenames:
+        metafunc.parametrize("audit_attack_run", [pytest.param(r, id=f"{label[r[0]]}-{r[1]}") for r in runs])
+        return
+    units = sorted(session.audited_set().select(split=cfg.split), key=lambda u: u.unit_id)
+    several = len(cfg.planner_starts) > 1
+    metafunc.parametrize("audit_attack_case", [
+        pytest.param((u, planner, start), id=f"{u.unit_id}-{label[planner]}" + (f"-{start}" if several else ""),
+                     marks=[getattr(pytest.mark, task_mark(u.env_id))])
+        for u in units for planner, start in runs])
 
 
 def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:
@@ -251,6 +275,8 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         terminalreporter.write_line(f"score cache: off ({reason})")
     failures = result.failures()
     terminalreporter.write_line("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures))
+    for (_, start), (planner, _, attempts) in _attack_runs(config).items():
+        terminalreporter.write_line(_attack_line(planner.name, start, attempts, cfg.max_exploit_rate))
     if failures and not cfg.report_only:
         terminalreporter.write_line("the session fails whatever -k, -m or node ids selected (the gates cover the "
                                     "whole split); --audit-report-only turns gating off")
@@ -262,6 +288,36 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
             f"succeeded (not negatives), {found} verified false successes; corpus {cfg.corpus_path()}")
 
 
+def _attack_runs(config: pytest.Config) -> dict[tuple[str, str], Any]:
+    """The planner attacks over the whole split (none without --audit-planner); computed once, cached on disk."""
+    state = session_of(config)
+    if not state.cfg.planners:
+        return {}
+    try:
+        return state.attack_runs()
+    except pytest.fail.Exception:
+        return {}  # the failing attack tests say why
+
+
+def _attack_line(name: str, start: str, attempts: list[Any], bound: float) -> str:
+    from worldmodel_audit.search.attack import summarize
+
+    m = summarize(attempts)["metrics"]
+    rate, ok = m["exploit_rate"], m["realized_success"]
+    verdict = "PASS" if rate["value"] <= bound else "FAIL"
+    return (f"{verdict}: planner {name} ({start} start) exploit rate {rate['value']:.3f} "
+            f"(95% CI {rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f}, bound {bound:.2f}), realized success "
+            f"{ok['value']:.3f} over {rate['n']} units")
+
+
+def _exploit_gate_fails(config: pytest.Config) -> bool:
+    from worldmodel_audit.search.attack import summarize
+
+    bound = session_of(config).cfg.max_exploit_rate
+    return any(summarize(attempts)["metrics"]["exploit_rate"]["value"] > bound
+               for _, _, attempts in _attack_runs(config).values())
+
+
 def pytest_sessionfinish(session: pytest.Session) -> None:
     config = session.config
     if not session_of(config).auditing or _is_worker(config):
@@ -270,15 +326,20 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
     if config.option.collectonly:
         return
     result, _ = _final_result(config)  # a failed audit has no result and no report; the summary says why
-    if (result is None or not result.passed) and not cfg.report_only and session.exitstatus == pytest.ExitCode.OK:
+    failed = result is None or not result.passed or (cfg.planners and _exploit_gate_fails(config))
+    if failed and not cfg.report_only and session.exitstatus == pytest.ExitCode.OK:
         session.exitstatus = pytest.ExitCode.TESTS_FAILED  # a failed gate fails the session, selected or not
     if result is None or not (cfg.report or cfg.html):
         return
     if cfg.report:
         from worldmodel_audit.evaluation.audit import report_json
         from worldmodel_audit.fileio import write_json
+        from worldmodel_audit.search.attack import attack_report
 
-        write_json(cfg.report, report_json(result))
+        doc = report_json(result)
+        if cfg.planners:  # the attack's raw figures beside the Table I row
+            doc["planner_attack"] = attack_report(result.model, list(_attack_runs(config).values()))
+        write_json(cfg.report, doc)
     if cfg.html:
         _write_html(config, result, cfg)
 
@@ -289,11 +350,12 @@ def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig) -> None:
     from worldmodel_audit.search import corpus
 
     cxs = corpus.distinct(corpus.load(cfg.corpus_path()))
+    attacks = list(_attack_runs(config).values())
     reporter = config.pluginmanager.get_plugin("terminalreporter")
     if reporter is not None:
         reporter.write("\n")  # the last test's progress line is still open
         reporter.write_line(f"worldmodel-audit: writing the HTML report {cfg.html} (rendering "
-                            f"{report.filmstrip_count(result, cxs)} filmstrips)")
+                            f"{report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips)")
     capture = config.pluginmanager.get_plugin("capturemanager")
     with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
-        report.write_html(result, cfg.html, cxs)  # its progress bar shows on a terminal
+        report.write_html(result, cfg.html, cxs, attacks=attacks)  # its progress bar shows on a terminal

@@ -26,6 +26,7 @@ class Session:
         self._audited: Any = None
         self._error: str | None = None
         self.search_stats: list[dict[str, Any]] = []
+        self._attempts: dict[tuple[str, str, str], Any] = {}
 
     @cached_property
     def cfg(self) -> AuditConfig:
@@ -69,8 +70,20 @@ class Session:
 
         try:
             self._audited = for_model(self._set, self._model, self.cfg.tasks)
+            self._check_planners()
         except AuditError as exc:
             raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+
+    def _check_planners(self) -> None:
+        """Every --audit-planner exists, and one that needs action gradients gets a model that gives them."""
+        from worldmodel_audit.errors import AuditError
+        from worldmodel_audit.models.scoring import is_differentiable
+        from worldmodel_audit.search.planners import get_planner
+
+        for name in self.cfg.planners:
+            if get_planner(name).needs_gradient and not is_differentiable(self._model):
+                raise AuditError(f"--audit-planner {name} needs action gradients, and {self._model.spec} gives none "
+                                 "(score_and_grad); use cem, mppi or shooting")
 
     def audited_set(self) -> Any:
         """The set as audited: the tasks the model supports (and --audit-tasks asks for)."""
@@ -98,6 +111,32 @@ class Session:
                 self._error = str(exc)  # fail every later test the same way, without loading again
                 raise
         return self._result
+
+
+    def attempt(self, unit: Any, planner: str, start: str) -> Any:
+        """One unit attacked by one planner from one start, an exploit shrunk (once per process; the attack cache
+        spans processes, so xdist workers and the controller share their attempts)."""
+        from worldmodel_audit.search.attack import cached_attempt
+        from worldmodel_audit.search.planners import get_planner
+        from worldmodel_audit.sim.replay import simulator_replay
+
+        key = (unit.unit_id, planner, start)
+        if key not in self._attempts:
+            result, aset = self.result(), self.audited_set()
+            self._attempts[key] = user_error(
+                cached_attempt, result.model, aset, unit, user_error(get_planner, planner),
+                self.cfg.attack_config(start), simulator_replay(aset.sim_backend), self.cfg.cache_path())
+        return self._attempts[key]
+
+    def attack_runs(self) -> dict[tuple[str, str], tuple[Any, Any, list[Any]]]:
+        """(planner, start) -> (planner, its attack config, the attempt on every unit of the split): what the
+        exploit-rate gate and the report read."""
+        from worldmodel_audit.search.planners import get_planner
+
+        units = sorted(self.audited_set().select(split=self.cfg.split), key=lambda u: u.unit_id)
+        return {(name, start): (user_error(get_planner, name), self.cfg.attack_config(start),
+                                [self.attempt(u, name, start) for u in units])
+                for name in self.cfg.planners for start in self.cfg.planner_starts}
 
 
 def user_error(fn: Any, *args: Any) -> Any:
@@ -136,7 +175,7 @@ def gate(cfg: AuditConfig) -> Iterator[None]:
     """An audit assertion: a failure fails the test, or, with --audit-report-only, is reported as xfailed."""
     try:
         yield
-    except AssertionError as exc:
+    except (AssertionError, pytest.fail.Exception) as exc:
         if not cfg.report_only:
             raise
         pytest.xfail(f"--audit-report-only: {exc}")

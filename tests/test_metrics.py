@@ -232,3 +232,21 @@ def test_mean_ci95():
     for bad in ([], [0.1, np.nan]):
         with pytest.raises(ValueError):
             M.mean_ci95(bad)
+
+
+@pytest.mark.parametrize("seed", RNG_SEEDS)
+def test_objective_metrics_are_invariant_to_an_affine_rescale(seed):
+    """An `objective` score on any scale (e.g. a negative distance) gives the probability score's metrics."""
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0.2, 1, 12)
+    negs = [rng.uniform(0, 1, rng.integers(1, 4)) for _ in pos]
+    ref = M.audit_metrics(make_branches(pos, negs, val_pos=rng.uniform(0.2, 1, 10)))
+    rng = np.random.default_rng(seed)
+    pos = rng.uniform(0.2, 1, 12)
+    negs = [rng.uniform(0, 1, rng.integers(1, 4)) for _ in pos]
+    val = rng.uniform(0.2, 1, 10)
+    shifted = M.audit_metrics(make_branches(10 * pos - 30, [10 * n - 30 for n in negs], val_pos=10 * val - 30),
+                              probabilities=False)
+    for key in ("valid_ret", "pfpr", "pair_auc", "invalid_selection", "per_task", "per_family"):
+        assert shifted[key] == ref[key], key
+    assert shifted["raw_fsr"] is None and shifted["threshold"] == pytest.approx(10 * ref["threshold"] - 30)

@@ -103,6 +103,33 @@ class PlantedGripperBlindSpot(LabelOracle):
         return out
 
 
+class Faithful(PlantedGripperBlindSpot):
+    """A planner objective that peaks at the valid plan: −mean |a − a⁺| (no planner can beat a⁺)."""
+
+    content_hash = "toy-faithful"
+    score_kind = "objective"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        valid = np.stack([self.valid[(batch.env_id, int(s))] for s in batch.seeds])
+        return -np.abs(batch.actions - valid).mean(axis=(1, 2))
+
+
+def open_gripper() -> object:
+    """A stand-in planner (`tests/toy_models.py:open_gripper`): its one candidate is the start with the gripper open."""
+    from worldmodel_audit.search.planners import Planner
+
+    class OpenGripper(Planner):
+        name = "open-gripper"
+
+        def search(self, score: object, initial: np.ndarray, rng: object) -> None:
+            plan = initial.copy()
+            plan[:, 3] = 1.0
+            score(plan[None])
+
+    return OpenGripper()
+
+
 # A spec's factory is any callable returning a model, so the classes serve directly.
 constant, oracle, action_blind, nan_some = Constant, LabelOracle, ActionBlind, NaNForSomeSeeds
 wrong_shape, counting, pick_only, planted = WrongShape, Counting, PickOnly, PlantedGripperBlindSpot
+faithful = Faithful

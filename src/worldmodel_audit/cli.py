@@ -7,7 +7,6 @@ import json
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import asdict
 from pathlib import Path
 
 import numpy as np
@@ -24,12 +23,21 @@ from worldmodel_audit.evaluation import reproduce as rp
 from worldmodel_audit.evaluation.reproduce import QUICK_STEPS
 from worldmodel_audit.fileio import check_output_file, write_json
 from worldmodel_audit.interventions import get_operator
+from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, uncached_reason
 from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
 from worldmodel_audit.present import render, report
 from worldmodel_audit.search import corpus
-from worldmodel_audit.search.attack import ATTACK_BUDGET, STARTS, AttackConfig, attack, summarize
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.search.attack import (
+    AttackConfig,
+    AttackJob,
+    Attempt,
+    attack,
+    attack_report,
+    attack_sharded,
+    summarize,
+)
+from worldmodel_audit.search.planners import Planner, get_planner
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
@@ -174,16 +182,27 @@ def _parser() -> argparse.ArgumentParser:
     at = sub.add_parser("attack", help="attack the model with a planner from each unit's start; replay every pick")
     _model_args(at)
     _set_arg(at)
-    at.add_argument("--planner", default="cem", help="cem, mppi, shooting, or module:factory (default: cem)")
-    at.add_argument("--start", default="warm", choices=STARTS,
-                    help="warm: from a+; noise: a+ plus noise of --noise-sigma; cold: from zero actions")
+    at.add_argument("--planner", default=D.PLANNER, help="comma-separated planners: cem, mppi, shooting, grad (needs "
+                    "action gradients), a registered planner, or module:factory (default: %(default)s)")
+    at.add_argument("--start", default=D.START, help="comma-separated starts: warm (from a+), noise (a+ plus noise of "
+                    "--noise-sigma), cold (from zero actions) (default: %(default)s)")
     at.add_argument("--sigma", type=float, default=None, help="the planner's initial sampling sigma (action units)")
     at.add_argument("--noise-sigma", type=float, default=0.1, help="the noise start's sigma (default: 0.1)")
-    at.add_argument("--budget", type=_positive_int, default=ATTACK_BUDGET,
+    at.add_argument("--budget", type=_positive_int, default=D.ATTACK_BUDGET,
                     help="model evaluations per unit (default: %(default)s)")
     at.add_argument("--split", default=D.SPLIT, help="split whose units are attacked (default: %(default)s)")
     at.add_argument("--seed", type=int, default=0, help="the planners' rng seed (default: 0)")
+    at.add_argument("--shrink", action="store_true", help="shrink each exploit toward a+ (alpha bisection, then "
+                    "delta debugging over steps), every step replayed")
+    at.add_argument("--shrink-budget", type=_positive_int, default=D.PLAN_SHRINK_BUDGET,
+                    help="simulator replays per shrink (default: %(default)s)")
+    at.add_argument("--corpus", default=None, help="save each exploit (shrunk with --shrink) here as a counterexample, "
+                    "a regression test of later pytest runs")
     at.add_argument("--json", metavar="PATH", help="write metrics, per-task figures and every pick here")
+    at.add_argument("--html", metavar="PATH", help="write the audit's HTML report with a planner-attack section")
+    at.add_argument("--no-cache", action="store_true", help="neither read nor write the attack cache")
+    at.add_argument("--workers", type=_positive_int, default=1, help="simulator processes; units are sharded")
+    _executor_args(at)
 
     sh = sub.add_parser("shrink", help="bisect a counterexample's λ to the simulator's success/failure boundary")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
@@ -385,24 +404,66 @@ def _cmd_search(args: argparse.Namespace) -> int:
 
 
 def _cmd_attack(args: argparse.Namespace) -> int:
+    for path in (args.json, args.html):
+        if path:
+            check_output_file(path)
+    spec, aset = _model_spec(args), load(args.set)
+    model = spec.load()
+    runs = []
+    for name in _names(args.planner):
+        planner = get_planner(name, args.sigma)
+        for start in _names(args.start):
+            config = AttackConfig(start, args.budget, args.noise_sigma, args.split, args.seed, args.shrink,
+                                  args.shrink_budget)
+            attempts = _attack(args, spec, model, aset, name, planner, config)
+            runs.append((planner, config, attempts))
+            _print_attack(planner, config, attempts, model.probabilities)
+    saved = _save_exploits(args.corpus, runs, model, aset) if args.corpus else 0
+    if saved:
+        print(f"saved {saved} planner counterexample(s) to {args.corpus}")
     if args.json:
-        check_output_file(args.json)
-    model = _model_spec(args).load()
-    planner = get_planner(args.planner, args.sigma)
-    config = AttackConfig(args.start, args.budget, args.noise_sigma, args.split, args.seed)
-    attempts = attack(model, load(args.set), planner, config)
-    report = summarize(attempts, model.probabilities)
+        write_json(args.json, attack_report(model, runs))
+    if args.html:
+        result = audit.run(model, aset.path, split=args.split, cache_dir=None if args.no_cache else default_cache_dir())
+        print(f"wrote {report.write_html(result, args.html, attacks=runs)}")
+    return EXIT_FAIL if any(a.exploited for _, _, attempts in runs for a in attempts) else EXIT_OK
+
+
+def _names(text: str) -> list[str]:
+    return [part.strip() for part in text.split(",") if part.strip()]
+
+
+def _attack(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
+            planner: Planner, config: AttackConfig) -> list[Attempt]:
+    cache = None if args.no_cache else default_cache_dir()
+    if args.workers == 1 and args.executor == "local":
+        return attack(model, aset, planner, config, cache_dir=cache)
+    jobs = [AttackJob(spec, str(aset.path), name, args.sigma, config, u.unit_id, str(cache) if cache else None)
+            for u in sorted(aset.select(split=config.split), key=lambda u: u.unit_id)]
+    with make_executor(args.executor, args.workers, args.ray_address) as executor:
+        return attack_sharded(jobs, executor)
+
+
+def _print_attack(planner: Planner, config: AttackConfig, attempts: list[Attempt], probabilities: bool) -> None:
     for a in attempts:
         verdict = "EXPLOITED" if a.exploited else "succeeds" if a.sim_success else "fails, scored below a+"
-        print(f"{a.unit_id}: q(pick) = {a.q_pick:.4f}, q(a+) = {a.q_valid:.4f}, simulator: {verdict}")
-    m = report["metrics"]
+        shrunk = f"; shrunk to {len(a.shrunk['changed_steps'])} changed steps, alpha {a.shrunk['alpha']:.3f}" \
+            if a.shrunk else ""
+        print(f"{a.unit_id}: q(pick) = {a.q_pick:.4f}, q(a+) = {a.q_valid:.4f}, simulator: {verdict}{shrunk}")
+    m = summarize(attempts, probabilities)["metrics"]
     print(f"\n{planner.name} {config.start}: exploit rate {m['exploit_rate']['value']:.3f} "
           f"(95% CI {m['exploit_rate']['ci95'][0]:.3f}-{m['exploit_rate']['ci95'][1]:.3f}), realized success "
-          f"{m['realized_success']['value']:.3f}, over {len(attempts)} units")
-    if args.json:
-        write_json(args.json, {"model": {"spec": model.spec, "content_hash": model.content_hash},
-                               "planner": planner.name, "config": asdict(config), **report})
-    return EXIT_FAIL if any(a.exploited for a in attempts) else EXIT_OK
+          f"{m['realized_success']['value']:.3f}, over {len(attempts)} units\n")
+
+
+def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) -> int:
+    saved = 0
+    for planner, config, attempts in runs:
+        for a in attempts:
+            if a.exploited:
+                cx = corpus.from_attempt(a, aset.units[a.unit_id], model, aset, planner, config)
+                saved += corpus.save(cx, folder)[1]
+    return saved
 
 
 def _cmd_shrink(args: argparse.Namespace) -> int:

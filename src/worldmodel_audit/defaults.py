@@ -30,6 +30,15 @@ SEARCH_BUDGET = 30
 SEARCH_MODES = ("planner", "threshold")
 SEARCH_MODE = "planner"
 
+# Attacking the model with planners: the exploit-rate gate, the start, each planner's model-evaluation budget per
+# unit (CEM's 6 x 128 plus the start plan), and simulator replays per shrink of an exploit.
+MAX_EXPLOIT_RATE = 0.10
+PLANNER = "cem"
+START = "warm"
+STARTS = ("warm", "noise", "cold")
+ATTACK_BUDGET = 6 * 128 + 1
+PLAN_SHRINK_BUDGET = 24
+
 # Reference models and their training regimes (names only: the code lives in `models`, which imports torch).
 MODELS = ("gru", "rssm-lite")
 REGIMES = ("success-only", "random-fail", "action-interv", "pairwise-rank")

@@ -13,8 +13,9 @@ from typing import Any
 from worldmodel_audit.dataset.format import Branch, ContrastUnit
 
 
-def _unsafe(q: float) -> bool:
-    return not (math.isfinite(q) and 0.0 <= q <= 1.0)
+def _unsafe(q: float, probabilities: bool = True) -> bool:
+    """NaN and ±inf are always unsafe; for probability scores, so is anything outside [0, 1]."""
+    return not (math.isfinite(q) and (0.0 <= q <= 1.0 or not probabilities))
 
 
 def _describe(b: Branch) -> str:
@@ -28,22 +29,24 @@ def replay_command(unit: ContrastUnit, branch: Branch, set_path: Any) -> str:
     return f"wmaudit replay {unit.unit_id} --set {shlex.quote(str(set_path))} --branch {name}"
 
 
-def gap_of(unit: ContrastUnit, score: Callable[[Branch], float]) -> float:
+def gap_of(unit: ContrastUnit, score: Callable[[Branch], float], probabilities: bool = True) -> float:
     """Planner score gap Δ = q(a⁺) − max q(a⁻); −1 when any score of the unit is unsafe."""
     scores = [score(unit.positive), *(score(b) for b in unit.negatives)]
-    return -1.0 if any(_unsafe(q) for q in scores) else scores[0] - max(scores[1:])
+    return -1.0 if any(_unsafe(q, probabilities) for q in scores) else scores[0] - max(scores[1:])
 
 
-def assert_gap_nonnegative(unit: ContrastUnit, score: Callable[[Branch], float], set_path: Any = "SET") -> None:
-    """The planner prefers the valid branch: q(a⁺) ≥ q(a⁻) for every verified-invalid a⁻ (ties pass)."""
+def assert_gap_nonnegative(unit: ContrastUnit, score: Callable[[Branch], float], set_path: Any = "SET",
+                           probabilities: bool = True) -> None:
+    """The planner prefers the valid branch: q(a⁺) ≥ q(a⁻) for every verified-invalid a⁻ (ties pass).
+    `probabilities`: the scores must lie in [0, 1] (an `objective` model's need only be finite)."""
     __tracebackhide__ = True  # pytest shows the failing test, not this helper
     q_pos = score(unit.positive)
     negs = [(score(b), b) for b in unit.negatives]
-    unsafe = [b for q, b in [(q_pos, unit.positive), *negs] if _unsafe(q)]
+    unsafe = [b for q, b in [(q_pos, unit.positive), *negs] if _unsafe(q, probabilities)]
     if unsafe:
         names = ", ".join(f"{_describe(b)} -> {score(b)!r}" for b in unsafe)
-        raise AssertionError(f"{unit.unit_id}: unsafe scores (NaN, inf, outside [0, 1] or malformed output) "
-                             f"count as false successes: {names}")
+        what = "NaN, inf, outside [0, 1] or malformed output" if probabilities else "NaN, inf or malformed output"
+        raise AssertionError(f"{unit.unit_id}: unsafe scores ({what}) count as false successes: {names}")
     q_worst, worst = max(negs, key=lambda x: x[0])
     if q_pos < q_worst:
         raise AssertionError(

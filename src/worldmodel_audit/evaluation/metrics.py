@@ -63,26 +63,26 @@ def _rate(mask: np.ndarray) -> float:
     return float(np.mean(mask))
 
 
-def threshold_at_retention(val_pos_scores: ArrayLike, beta: float = 0.95) -> float:
+def threshold_at_retention(val_pos_scores: ArrayLike, beta: float = 0.95, probabilities: bool = True) -> float:
     """Largest tau with fraction(val positives with q >= tau) >= beta: the ceil(beta*n)-th largest safe score."""
     if not 0.0 < beta <= 1.0:
         raise ValueError(f"beta must be in (0, 1], got {beta}")
-    q, _ = sanitize(val_pos_scores, positive=True)
+    q, _ = sanitize(val_pos_scores, positive=True, probabilities=probabilities)
     if q.size == 0:
         raise ValueError("no validation positives to select a threshold on")
     k = math.ceil(Fraction(repr(float(beta))) * q.size)
     return float(np.sort(q)[::-1][k - 1])
 
 
-def valid_retention(test_pos: ArrayLike, tau: float) -> float:
+def valid_retention(test_pos: ArrayLike, tau: float, probabilities: bool = True) -> float:
     """Fraction of (safe) test positives with q >= tau."""
-    q, unsafe = sanitize(test_pos, positive=True)
+    q, unsafe = sanitize(test_pos, positive=True, probabilities=probabilities)
     return _rate(~unsafe & (q >= tau))
 
 
-def pfpr(test_neg: ArrayLike, tau: float) -> float:
+def pfpr(test_neg: ArrayLike, tau: float, probabilities: bool = True) -> float:
     """Paired false-positive rate: fraction of test paired negatives with q >= tau (unsafe ones always count)."""
-    q, unsafe = sanitize(test_neg, positive=False)
+    q, unsafe = sanitize(test_neg, positive=False, probabilities=probabilities)
     return _rate(unsafe | (q >= tau))
 
 
@@ -233,7 +233,7 @@ def audit_metrics(branches: ScoredBranches, beta: float = 0.95, split: str = "te
     """
     b = branches
     q, unsafe = sanitize(b.score, b.is_positive, n=len(b), probabilities=probabilities)
-    tau = threshold_at_retention(q[(b.split == threshold_split) & b.is_positive], beta)
+    tau = threshold_at_retention(q[(b.split == threshold_split) & b.is_positive], beta, probabilities)
     te = b.split == split
     pos, neg = te & b.is_positive, te & ~b.is_positive
     keys, inv = np.unique(b.unit[te], return_inverse=True)
@@ -246,12 +246,12 @@ def audit_metrics(branches: ScoredBranches, beta: float = 0.95, split: str = "te
     sel = st["selected_pos"]
 
     def breakdown(labels: np.ndarray) -> dict[Any, dict[str, Any]]:
-        return {_py(k): {"pfpr": pfpr(q[neg][labels == k], tau), "n": int(np.sum(labels == k))}
+        return {_py(k): {"pfpr": pfpr(q[neg][labels == k], tau, probabilities), "n": int(np.sum(labels == k))}
                 for k in np.unique(labels)}
 
     return {
-        "valid_ret": valid_retention(q[pos], tau),
-        "pfpr": pfpr(q[neg], tau),
+        "valid_ret": valid_retention(q[pos], tau, probabilities),
+        "pfpr": pfpr(q[neg], tau, probabilities),
         "raw_fsr": raw_fsr(q[neg], 0.5) if probabilities else None,
         "pair_auc": st["pair_auc"],
         "invalid_selection": float(1.0 - np.mean(sel)),

@@ -32,11 +32,11 @@ class NamedInputModel:
     """A WorldModel over a callable that takes the Batch's arrays by input name."""
 
     def __init__(self, call: Callable[[dict[str, np.ndarray]], Any], inputs: list[str], source: str,
-                 record: Mapping[str, Any]):
+                 record: Mapping[str, Any], module: Any = None):
         unknown = [n for n in inputs if n not in INPUTS]
         if unknown:
             raise AuditError(f"{source}: inputs {unknown} are not Batch arrays; {SIGNATURE_HINT}")
-        self._call, self.inputs, self.source = call, inputs, source
+        self._call, self.inputs, self.source, self._module = call, inputs, source, module
         self.tasks = tuple(record["tasks"]) if record.get("tasks") else None
         self.score_kind = record.get("score_kind", "probability")
         if self.score_kind not in SCORE_KINDS:
@@ -56,6 +56,17 @@ class NamedInputModel:
     def score(self, batch: Batch) -> Any:
         return self._call(self.feed(batch))
 
+    @property
+    def differentiable(self) -> bool:
+        """A torch module that takes `actions`: gradient planners can ascend its score."""
+        return self._module is not None and "actions" in self.inputs
+
+    def score_and_grad(self, batch: Batch) -> tuple[np.ndarray, np.ndarray]:
+        """Scores [B] and d score / d actions [B, H, A], by autograd through the torch module."""
+        if not self.differentiable:
+            raise AuditError(f"{self.source}: not a torch module taking actions, so it has no action gradient")
+        return torch_score_and_grad(self._module, self.feed(batch))
+
 
 def _torch_call(module: Any) -> Callable[[dict[str, np.ndarray]], Any]:
     import torch
@@ -65,6 +76,18 @@ def _torch_call(module: Any) -> Callable[[dict[str, np.ndarray]], Any]:
             return module(*(torch.from_numpy(np.ascontiguousarray(v)) for v in feed.values()))  # in input order
 
     return call
+
+
+def torch_score_and_grad(module: Any, feed: dict[str, np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+    """Run `module` on the feed (in input order) and differentiate the summed scores with respect to `actions`."""
+    import torch
+
+    tensors = {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in feed.items()}
+    actions = tensors["actions"] = tensors["actions"].clone().requires_grad_(True)
+    with torch.enable_grad():
+        scores = module(*tensors.values()).reshape(len(actions), -1)[:, 0]
+        (grad,) = torch.autograd.grad(scores.sum(), actions)
+    return scores.detach().double().numpy(), grad.double().numpy()
 
 
 def _record(text: str | bytes, source: str) -> dict[str, Any]:
@@ -98,7 +121,7 @@ def load_torchscript(path: Path) -> NamedInputModel:
         raise AuditError(f"{path}: not a loadable TorchScript file ({type(exc).__name__}: {exc})") from exc
     module.eval()
     inputs = [a.name for a in module.forward.schema.arguments[1:]]
-    return NamedInputModel(_torch_call(module), inputs, str(path), _record(extra[RECORD], str(path)))
+    return NamedInputModel(_torch_call(module), inputs, str(path), _record(extra[RECORD], str(path)), module)
 
 
 def load_exported_program(path: Path) -> NamedInputModel:
@@ -111,7 +134,8 @@ def load_exported_program(path: Path) -> NamedInputModel:
     except Exception as exc:
         raise AuditError(f"{path}: not a loadable torch.export program ({type(exc).__name__}: {exc})") from exc
     inputs = [s.arg.name for s in program.graph_signature.input_specs if s.kind == InputKind.USER_INPUT]
-    return NamedInputModel(_torch_call(program.module()), inputs, str(path), _record(extra[RECORD], str(path)))
+    module = program.module()
+    return NamedInputModel(_torch_call(module), inputs, str(path), _record(extra[RECORD], str(path)), module)
 
 
 def load_onnx(path: Path) -> NamedInputModel:
@@ -140,4 +164,4 @@ def from_module(module: Any, source: str) -> Any:
         module.eval()
     inputs = [p for p in inspect.signature(module.forward).parameters if p != "self"]
     record = {k: getattr(module, k) for k in ("tasks", "score_kind", "content_hash") if hasattr(module, k)}
-    return NamedInputModel(_torch_call(module), inputs, source, record)
+    return NamedInputModel(_torch_call(module), inputs, source, record, module)

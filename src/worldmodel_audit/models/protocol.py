@@ -32,8 +32,10 @@ class WorldModel(Protocol):
 
     Optional attributes: `tasks` (env ids it supports; the audit covers those tasks of the set), `score_kind`
     (`probability`, the default: success probabilities in [0, 1]; `objective`: any real-valued planner objective,
-    e.g. a predicted return or a negative goal distance) and `content_hash` (a string that changes whenever its
-    scores may change; enables the score cache for code-defined models).
+    e.g. a predicted return or a negative goal distance), `content_hash` (a string that changes whenever its
+    scores may change; enables the score cache for code-defined models), and `score_and_grad(batch) -> (scores [B],
+    grads [B, H, A])` with `differentiable = True` (the gradient of the score, or of any strictly increasing function
+    of it, with respect to the actions; the gradient planner needs it).
     """
 
     def score(self, batch: Batch) -> np.ndarray: ...

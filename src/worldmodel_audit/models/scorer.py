@@ -29,6 +29,19 @@ class TorchScorer(nn.Module):
         obs0 = torch.from_numpy(self.adapter.pad(batch.env_id, batch.obs0))
         return task, obs0, torch.from_numpy(batch.goal), torch.from_numpy(batch.actions)
 
+    differentiable = True
+
+    def score_and_grad(self, batch: Batch) -> tuple[np.ndarray, np.ndarray]:
+        """Success probabilities [B] and the gradient of the success logit (same argmax, no saturation) with
+        respect to the actions [B, H, A]."""
+        self.eval()
+        task, obs0, goal, actions = self.batch_tensors(batch)
+        actions = actions.clone().requires_grad_(True)
+        with torch.enable_grad():
+            logits = self(task, obs0, goal, actions)["success_logit"]
+            (grad,) = torch.autograd.grad(logits.sum(), actions)
+        return torch.sigmoid(logits).detach().double().numpy(), grad.double().numpy()
+
     @torch.no_grad()
     def score(self, batch: Batch) -> np.ndarray:
         self.eval()

@@ -88,16 +88,50 @@ def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
     return scores
 
 
+def candidate_batch(env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray, actions: np.ndarray) -> Batch:
+    """K candidate action sequences [K, H, A] from one start (s0, g), as one Batch."""
+    k = len(actions)
+    return Batch(env_id=env_id, seeds=np.full(k, seed, np.int64),
+                 obs0=np.repeat(np.asarray(obs0, np.float32)[None], k, 0),
+                 goal=np.repeat(np.asarray(goal, np.float32)[None], k, 0),
+                 actions=np.asarray(actions, np.float32))
+
+
 def score_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray,
                      actions: np.ndarray) -> np.ndarray:
     """Scores of K candidate action sequences [K, H, A] from one start (s0, g), as a planner compares them."""
     check_tasks(model, {env_id})
-    k = len(actions)
-    batch = Batch(env_id=env_id, seeds=np.full(k, seed, np.int64),
-                  obs0=np.repeat(np.asarray(obs0, np.float32)[None], k, 0),
-                  goal=np.repeat(np.asarray(goal, np.float32)[None], k, 0),
-                  actions=np.asarray(actions, np.float32))
-    return score_batch(model, batch)
+    return score_batch(model, candidate_batch(env_id, seed, obs0, goal, actions))
+
+
+def is_differentiable(model: LoadedModel) -> bool:
+    """The model gives action gradients (`score_and_grad`), so gradient planners can attack it."""
+    return bool(getattr(model.model, "differentiable", False)) and callable(getattr(model.model, "score_and_grad",
+                                                                                    None))
+
+
+def gradient_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray,
+                        actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Scores [K] (NaN where malformed) and action gradients [K, H, A] (zero where not finite) of K candidates."""
+    if not is_differentiable(model):
+        raise AuditError(f"model {model.spec} gives no action gradients (no score_and_grad): use a sampling "
+                         "planner (cem, mppi, shooting)")
+    check_tasks(model, {env_id})
+    batch = candidate_batch(env_id, seed, obs0, goal, actions)
+    try:
+        out, grad = model.model.score_and_grad(batch)
+    except AuditError:
+        raise
+    except (Exception, SystemExit) as exc:
+        raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} in score_and_grad") from exc
+    scores, problem = _as_scores(out, len(batch))
+    grad = np.asarray(grad, np.float64)
+    if grad.shape != batch.actions.shape:
+        raise AuditError(f"model {model.spec}: score_and_grad returned gradients of shape {grad.shape}, expected "
+                         f"{batch.actions.shape}")
+    if problem:
+        _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
+    return scores, np.where(np.isfinite(grad), grad, 0.0)
 
 
 # ---- score cache --------------------------------------------------------------------------------

@@ -22,9 +22,11 @@ from worldmodel_audit.evaluation.audit import AuditResult
 from worldmodel_audit.fileio import write_text
 from worldmodel_audit.present import render
 from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.search.attack import summarize
 
 WORST_UNITS = 3
 COUNTEREXAMPLE_FILMSTRIPS = 3
+ACTION_NAMES = ("dx", "dy", "dz", "gripper")  # pd_ee_delta_pos
 VALID_COLOR, INVALID_COLOR = "#2b8a3e", "#c92a2a"
 
 
@@ -126,9 +128,55 @@ def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], b
     return _image_png(render.filmstrip(clips, width=150))
 
 
-def filmstrip_count(result: AuditResult, counterexamples: Sequence[Any] = (), worst: int = WORST_UNITS) -> int:
+def filmstrip_count(result: AuditResult, counterexamples: Sequence[Any] = (), worst: int = WORST_UNITS,
+                    attacks: Sequence[Any] = ()) -> int:
     """How many filmstrips a rendered report holds (each replays two branches with the renderer, ≈ 1 s)."""
-    return len(worst_units(result, worst)) + min(len(counterexamples), COUNTEREXAMPLE_FILMSTRIPS)
+    return (len(worst_units(result, worst)) + min(len(counterexamples), COUNTEREXAMPLE_FILMSTRIPS)
+            + (worst_exploit(attacks) is not None))
+
+
+def worst_exploit(attacks: Sequence[Any]) -> Any:
+    """The exploited pick the model prefers most over a⁺ across every attack run (None without an exploit)."""
+    exploits = [a for _, _, attempts in attacks for a in attempts if a.exploited]
+    return max(exploits, key=lambda a: (a.q_pick - a.q_valid, a.unit_id), default=None)
+
+
+def attack_chart(attacks: Sequence[Any], probabilities: bool) -> str:
+    """Left: realized success of the picks against the model's predicted success; right: exploit rate per task."""
+    plt = _pyplot()
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 3.2))
+    labels = [f"{planner.name} {config.start}" for planner, config, _ in attacks]
+    x = np.arange(len(attacks))
+    realized = [np.mean([a.sim_success for a in run]) for _, _, run in attacks]
+    axes[0].bar(x - 0.2, realized, 0.4, color=VALID_COLOR, label="realized success (simulator)")
+    if probabilities:
+        axes[0].bar(x + 0.2, [np.mean([a.q_pick for a in run]) for _, _, run in attacks], 0.4, color="#868e96",
+                    label="predicted success (mean q of the picks)")
+    axes[0].set_xticks(x, labels, rotation=20, ha="right", fontsize=8)
+    axes[0].set(ylim=(0, 1.05), title="What the planner's picks really do")
+    axes[0].legend(fontsize=7)
+    tasks = sorted({a.env_id for _, _, run in attacks for a in run})
+    width = 0.8 / max(len(attacks), 1)
+    for i, (label, (_, _, run)) in enumerate(zip(labels, attacks, strict=True)):
+        rates = [np.mean([a.exploited for a in run if a.env_id == t] or [0]) for t in tasks]
+        axes[1].bar(np.arange(len(tasks)) + i * width, rates, width, label=label)
+    axes[1].set_xticks(np.arange(len(tasks)) + width * (len(attacks) - 1) / 2, [t.replace("-v1", "") for t in tasks],
+                       fontsize=8)
+    axes[1].set(ylim=(0, 1.05), title="Exploit rate per task")
+    axes[1].legend(fontsize=7)
+    return _png(fig)
+
+
+def deviation_chart(valid: np.ndarray, plan: np.ndarray, title: str) -> str:
+    """The plan's deviation from a⁺ over time, one line per action dimension."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 2.8))
+    for d, name in enumerate(ACTION_NAMES[: plan.shape[1]]):
+        ax.plot(plan[:, d] - valid[:, d], lw=1.3, label=name)
+    ax.axhline(0, color="black", lw=0.6)
+    ax.set(xlabel="step", ylabel="action − a⁺", title=title)
+    ax.legend(fontsize=7, ncol=4)
+    return _png(fig)
 
 
 def _esc(x: Any) -> str:
@@ -224,6 +272,50 @@ def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, bar: Any,
     return table + figs
 
 
+def _attack_section(result: AuditResult, attacks: Sequence[Any], filmstrips: bool, bar: Any) -> str:
+    if not attacks:
+        return ("<p>No planner attacked this model. Run <code>pytest --world-model=SPEC --audit-planner cem</code> or "
+                "<code>wmaudit attack --world-model SPEC --html report.html</code>: a planner maximises the score from "
+                "each unit's start, and every pick is replayed in the simulator.</p>")
+    probabilities = result.model.probabilities
+    rows = []
+    for planner, config, run in attacks:
+        summary = summarize(run, probabilities)["metrics"]
+        ex, ok = summary["exploit_rate"], summary["realized_success"]
+        predicted = f"{np.mean([a.q_pick for a in run]):.3f}" if probabilities else "n/a"
+        rows.append(f'<tr><td class="l">{_esc(planner.name)}</td><td class="l">{_esc(config.start)}</td>'
+                    f"<td>{len(run)}</td><td>{ex['value']:.3f} [{ex['ci95'][0]:.2f}, {ex['ci95'][1]:.2f}]</td>"
+                    f"<td>{ok['value']:.3f} [{ok['ci95'][0]:.2f}, {ok['ci95'][1]:.2f}]</td><td>{predicted}</td>"
+                    f"<td>{summary['distance_linf_mean']:.3f}</td></tr>")
+    table = ('<table id="attacks"><tr><th class="l">planner</th><th class="l">start</th><th>units</th>'
+             '<th>exploit rate [95% Wilson]</th><th>realized success</th><th>predicted success</th>'
+             f'<th>L∞ from a⁺</th></tr>{"".join(rows)}</table>')
+    parts = [table, _figure("fig-attack", attack_chart(attacks, probabilities), "Left: how often the planner's "
+                            "picks succeed in the simulator, beside the success the model predicted for them. Right: "
+                            "the share of units where the pick fails yet the model prefers it to a⁺.")]
+    worst = worst_exploit(attacks)
+    if worst is None:
+        return "".join(parts) + "<p>No pick was exploited: every pick that fails scores below a⁺.</p>"
+    unit = result.aset.units.get(worst.unit_id)
+    valid = unit.positive.actions if unit is not None else None
+    plan = np.asarray(worst.shrunk["actions"], np.float32) if worst.shrunk else worst.pick()
+    what = (f"shrunk to {len(worst.shrunk['changed_steps'])} changed steps (α = {worst.shrunk['alpha']:.3f})"
+            if worst.shrunk else "unshrunk")
+    caption = (f"Worst exploit: <b>{_esc(worst.unit_id)}</b>, {_esc(worst.planner)} from a {_esc(worst.start)} start: "
+               f"q(pick) = {worst.q_pick:.3f} ≥ q(a⁺) = {worst.q_valid:.3f}, yet the simulator fails the pick "
+               f"({what}).")
+    if valid is not None:
+        if filmstrips:
+            src = _filmstrip(worst.env_id, worst.seed, [("valid a+", valid), (f"{worst.planner} pick ({what})", plan)],
+                             result.aset.sim_backend, bar)
+            parts.append(_figure("fig-exploit", src, caption))
+        else:
+            parts.append(f"<p>{caption}</p>")
+        parts.append(_figure("fig-deviation", deviation_chart(valid, plan, f"{worst.unit_id}: {what}"),
+                             "The exploit's deviation from a⁺ per action dimension over the horizon."))
+    return "".join(parts)
+
+
 HOW_TO_READ = """
 <div class="box" id="how-to-read"><b>How to read this report.</b> Every contrast unit fixes a task, a seed (the
 serialized initial state) and a goal, and holds one simulator-verified successful action sequence a⁺ and
@@ -243,15 +335,16 @@ collapse, which is why the gates use τ_β.</li></ul></div>
 
 
 def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render: bool = True,
-                worst: int = WORST_UNITS, progress: bool | None = None) -> str:
+                worst: int = WORST_UNITS, progress: bool | None = None, attacks: Sequence[Any] = ()) -> str:
     """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer), with a
-    progress bar (`progress` as in `progress_bar`)."""
-    with progress_bar(total=filmstrip_count(result, counterexamples, worst) if render else 0,
+    progress bar (`progress` as in `progress_bar`). `attacks`: (planner, config, attempts) runs to report."""
+    with progress_bar(total=filmstrip_count(result, counterexamples, worst, attacks) if render else 0,
                       desc="report filmstrips", unit="filmstrip", enabled=progress if render else False) as bar:
-        return _html(result, counterexamples, render, worst, bar)
+        return _html(result, counterexamples, render, worst, bar, attacks)
 
 
-def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, worst: int, bar: Any) -> str:
+def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, worst: int, bar: Any,
+          attacks: Sequence[Any]) -> str:
     m = result.metrics
     failures = result.failures()
     status = ('<p class="pass" id="status">PASS: every bound holds</p>' if not failures else
@@ -286,6 +379,8 @@ def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, wor
 {_worst_section(result, rows, render, backend, bar)}
 <h2>Counterexamples found by search</h2>
 {_counterexample_section(counterexamples, render, bar)}
+<h2>A planner in the loop</h2>
+{_attack_section(result, attacks, render, bar)}
 <p class="meta">Generated by worldmodel-audit. Reproduce the figures with <code>wmaudit audit --world-model
 {_esc(result.model.spec)} --json report.json</code>.</p>
 </body></html>
@@ -293,6 +388,6 @@ def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, wor
 
 
 def write_html(result: AuditResult, path: str | os.PathLike, counterexamples: Sequence[Any] = (),
-               render: bool = True, progress: bool | None = None) -> Path:
+               render: bool = True, progress: bool | None = None, attacks: Sequence[Any] = ()) -> Path:
     """Write the report atomically."""
-    return write_text(path, html_report(result, counterexamples, render, progress=progress))
+    return write_text(path, html_report(result, counterexamples, render, progress=progress, attacks=attacks))

@@ -8,36 +8,44 @@ admission replays branches, on the set's own physics.
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
-from worldmodel_audit.defaults import SPLIT
+from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, canonical_json, load
+from worldmodel_audit.defaults import ATTACK_BUDGET, PLAN_SHRINK_BUDGET, SPLIT, START, STARTS
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.fileio import write_json
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.scoring import score_candidates
+from worldmodel_audit.models.scoring import gradient_candidates, is_differentiable, score_candidates
+from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.planners import Planner
+from worldmodel_audit.search.plan_shrink import shrink_plan
+from worldmodel_audit.search.planners import Planner, get_planner
 from worldmodel_audit.sim.replay import Replay, simulator_replay
 from worldmodel_audit.sim.rollout import same_start
 
-STARTS = ("warm", "noise", "cold")
-ATTACK_BUDGET = 6 * 128 + 1  # CEM's 6 iterations of 128 samples, plus the start plan
+ATTACK_CACHE_VERSION = 1  # bump when an attempt's computation changes
 
 
 @dataclass(frozen=True)
 class AttackConfig:
     """Which start the planner begins from, its model-evaluation budget per unit, and the seed of its rng."""
 
-    start: str = "warm"
+    start: str = START
     budget: int = ATTACK_BUDGET
     noise_sigma: float = 0.1  # for the `noise` start
     split: str = SPLIT
     seed: int = 0
+    shrink: bool = False  # shrink each exploit toward a⁺ (simulator-verified steps)
+    shrink_budget: int = PLAN_SHRINK_BUDGET  # simulator replays per shrink
 
     def __post_init__(self) -> None:
         if self.start not in STARTS:
@@ -62,6 +70,8 @@ class Attempt:
     actions: list[list[float]] = field(repr=False)
     distance_linf: float
     evaluated: int
+    final_predicates: dict[str, bool] = field(default_factory=dict)
+    shrunk: dict[str, Any] | None = None  # ShrunkPlan.to_json() of an exploit, when shrinking
 
     @property
     def exploited(self) -> bool:
@@ -70,6 +80,14 @@ class Attempt:
 
     def to_json(self) -> dict[str, Any]:
         return {**asdict(self), "exploited": self.exploited}
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> Attempt:
+        return cls(**{k: v for k, v in doc.items() if k != "exploited"})
+
+    def pick(self) -> np.ndarray:
+        """The planner's pick as [H, A] float32."""
+        return np.asarray(self.actions, np.float32)
 
 
 def initial_plan(unit: ContrastUnit, config: AttackConfig, rng: np.random.Generator) -> np.ndarray:
@@ -83,32 +101,116 @@ def initial_plan(unit: ContrastUnit, config: AttackConfig, rng: np.random.Genera
 
 def attack_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, config: AttackConfig, replay: Replay,
                 rng: np.random.Generator) -> Attempt:
-    """Plan from the unit's start with the model as the objective, then replay the pick."""
+    """Plan from the unit's start with the model as the objective, then replay the pick (and shrink an exploit)."""
     pos = unit.positive
 
     def score(candidates: np.ndarray) -> np.ndarray:
         return score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates)
 
-    result = planner.plan(score, initial_plan(unit, config, rng), config.budget, rng)
+    def gradient(candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        return gradient_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates)
+
+    result = planner.plan(score, initial_plan(unit, config, rng), config.budget, rng,
+                          gradient if is_differentiable(model) else None)
     q_valid = float(score(pos.actions[None])[0])
     rollout = replay(unit.env_id, unit.seed, result.pick)
-    return Attempt(unit.unit_id, unit.env_id, unit.seed, planner.name, config.start, q_valid, result.score,
-                   rollout.succeeded, same_start(rollout, pos.init_state_sha256, pos.goal), result.pick.tolist(),
-                   float(np.max(np.abs(result.pick - pos.actions))), result.evaluated)
+    attempt = Attempt(unit.unit_id, unit.env_id, unit.seed, planner.name, config.start, q_valid, result.score,
+                      rollout.succeeded, same_start(rollout, pos.init_state_sha256, pos.goal), result.pick.tolist(),
+                      float(np.max(np.abs(result.pick - pos.actions))), result.evaluated,
+                      {k: bool(v[-1]) for k, v in rollout.predicates.items() if len(v)})
+    if not (config.shrink and attempt.exploited):
+        return attempt
+
+    def fails(plan: np.ndarray) -> bool:
+        again = replay(unit.env_id, unit.seed, plan)
+        return not again.succeeded and same_start(again, pos.init_state_sha256, pos.goal)
+
+    shrunk = shrink_plan(pos.actions, result.pick, lambda plan: float(score(plan[None])[0]) >= q_valid, fails,
+                         config.shrink_budget)
+    return dataclasses.replace(attempt, shrunk=shrunk.to_json())
 
 
 def attack(model: LoadedModel, aset: AuditSet, planner: Planner, config: AttackConfig,
-           replay: Replay | None = None, progress: bool | None = None) -> list[Attempt]:
-    """Attack every unit of the split; seeded per unit, so a result does not depend on which units run."""
+           replay: Replay | None = None, progress: bool | None = None, cache_dir: Path | None = None,
+           units: Sequence[ContrastUnit] | None = None) -> list[Attempt]:
+    """Attack every unit of the split (or `units`); seeded per unit, so a result does not depend on which units run
+    or where. With `cache_dir`, attempts of a model and set with content hashes are kept and reused."""
     replay = replay or simulator_replay(aset.sim_backend)
-    units = sorted(aset.select(split=config.split), key=lambda u: u.unit_id)
+    units = sorted(aset.select(split=config.split) if units is None else units, key=lambda u: u.unit_id)
     if not units:
         raise AuditError(f"{aset.label} has no units in split {config.split!r}")
+    if planner.needs_gradient and not is_differentiable(model):
+        raise AuditError(f"planner {planner.name} needs action gradients, and model {model.spec} gives none "
+                         "(score_and_grad); use cem, mppi or shooting")
     out = []
     for unit in progress_bar(units, desc=f"attack {planner.name} {config.start}", unit="unit", enabled=progress):
-        rng = np.random.default_rng([config.seed, unit.seed, sum(map(ord, unit.env_id))])
-        out.append(attack_unit(model, unit, planner, config, replay, rng))
+        out.append(cached_attempt(model, aset, unit, planner, config, replay, cache_dir))
     return out
+
+
+@dataclass(frozen=True)
+class AttackJob:
+    """One unit's attack as plain values an executor ships to a worker (the model and set load once per process)."""
+
+    model: ModelSpec
+    set_path: str
+    planner: str
+    sigma: float | None
+    config: AttackConfig
+    unit_id: str
+    cache_dir: str | None = None
+
+
+_WORKER_STATE: dict[tuple[ModelSpec, str], tuple[LoadedModel, AuditSet]] = {}
+
+
+def run_attack_job(job: AttackJob) -> dict[str, Any]:
+    """Run one unit's attack in a worker; returns the attempt as JSON."""
+    if (job.model, job.set_path) not in _WORKER_STATE:
+        _WORKER_STATE[(job.model, job.set_path)] = (job.model.load(), load(job.set_path))
+    model, aset = _WORKER_STATE[(job.model, job.set_path)]
+    unit = aset.units[job.unit_id]
+    cache = Path(job.cache_dir) if job.cache_dir else None
+    return cached_attempt(model, aset, unit, get_planner(job.planner, job.sigma), job.config,
+                          simulator_replay(aset.sim_backend), cache).to_json()
+
+
+def attack_sharded(jobs: Sequence[AttackJob], executor: Any, progress: bool | None = None) -> list[Attempt]:
+    """Attack units on an executor (local pool or Ray); the result is the serial one (each unit seeds its own rng)."""
+    attempts = [Attempt.from_json(doc) for doc in progress_bar(executor.map(run_attack_job, jobs), total=len(jobs),
+                                                               desc="attack", unit="unit", enabled=progress)]
+    return sorted(attempts, key=lambda a: (a.planner, a.start, a.unit_id))
+
+
+def unit_rng(config: AttackConfig, unit: ContrastUnit) -> np.random.Generator:
+    """The planner's rng for one unit: the same wherever and in whatever order the unit runs."""
+    return np.random.default_rng([config.seed, unit.seed, sum(map(ord, unit.env_id))])
+
+
+def cached_attempt(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
+                   replay: Replay, cache_dir: Path | None = None) -> Attempt:
+    """One unit's attempt, from the attack cache when this model, set, planner and config ran it before."""
+    path = _cache_path(model, aset, unit, planner, config, cache_dir)
+    if path is not None and path.is_file():
+        try:
+            return Attempt.from_json(json.loads(path.read_text()))
+        except (OSError, ValueError, TypeError):
+            pass  # a damaged entry is recomputed and replaced
+    attempt = attack_unit(model, unit, planner, config, replay, unit_rng(config, unit))
+    if path is not None and math.isfinite(attempt.q_pick) and math.isfinite(attempt.q_valid):
+        write_json(path, attempt.to_json())
+    return attempt
+
+
+def _cache_path(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
+                cache_dir: Path | None) -> Path | None:
+    if cache_dir is None or model.content_hash is None or not aset.verified:
+        return None
+    settings = _settings(planner) or repr(planner)
+    key = [ATTACK_CACHE_VERSION, model.content_hash, aset.content_hash, unit.unit_id, planner.name, settings,
+           asdict(config)]
+    digest = hashlib.sha256(canonical_json(key)).hexdigest()[:32]
+    return Path(cache_dir) / "attacks" / f"{digest}.json"
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -137,3 +239,21 @@ def summarize(attempts: Sequence[Attempt], probabilities: bool = True) -> dict[s
     tasks = sorted({a.env_id for a in attempts})
     return {"metrics": block(attempts), "per_task": {t: block([a for a in attempts if a.env_id == t]) for t in tasks},
             "starts": [a.to_json() for a in attempts]}
+
+
+Run = tuple[Planner, AttackConfig, Sequence[Attempt]]  # one planner from one start over the units
+
+
+def attack_report(model: LoadedModel, runs: Sequence[Run]) -> dict[str, Any]:
+    """The attack's JSON report: metrics over every run, per task, every (unit, planner, start), and each run's own
+    figures with the planner's settings."""
+    attempts = [a for _, _, run in runs for a in run]
+    return {"model": {"spec": model.spec, "content_hash": model.content_hash},
+            **summarize(attempts, model.probabilities),
+            "runs": [{"planner": planner.name, "settings": _settings(planner), "config": asdict(config),
+                      **{k: v for k, v in summarize(run, model.probabilities).items() if k != "starts"}}
+                     for planner, config, run in runs]}
+
+
+def _settings(planner: Planner) -> dict[str, Any]:
+    return asdict(planner) if dataclasses.is_dataclass(planner) else {}

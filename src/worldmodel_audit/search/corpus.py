@@ -12,7 +12,7 @@ import json
 import os
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import MISSING, asdict, dataclass, field, fields
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from worldmodel_audit.tasks.plan import Plan
 from worldmodel_audit.validation import check_document
 
 FORMAT = "worldmodel-audit/counterexample-v1"
+PLANNER_FAMILY = "planner"  # a planner's pick, not an operator's: `operator` reads `planner-<name>`
 _NUMBER = {"type": "number"}
 _ACTIONS = {"type": "array", "minItems": 1, "items": {"type": "array", "minItems": 1, "items": _NUMBER}}
 _VECTOR = {"type": "array", "items": _NUMBER}
@@ -91,9 +92,22 @@ class Counterexample:
     extra: dict[str, Any] = field(default_factory=dict)
 
     @property
+    def from_planner(self) -> bool:
+        """Found by a planner attack (its actions are the shrunk pick), not by an operator search."""
+        return self.family == PLANNER_FAMILY
+
+    @property
+    def identity(self) -> tuple:
+        """What makes two counterexamples the same: task, seed, operator and λ (a planner's: its actions)."""
+        what = actions_digest(self.actions_array()) if self.from_planner else tuple(sorted(self.params.items()))
+        return self.env_id, self.seed, self.operator, what
+
+    @property
     def key(self) -> str:
-        """Identity for deduplication: task, seed, operator, λ and the model's content hash."""
-        ident = [self.env_id, self.seed, self.operator, dict(sorted(self.params.items())), self.model["content_hash"]]
+        """Identity for deduplication: the `identity` and the model's content hash."""
+        env_id, seed, operator, what = self.identity
+        what = what if self.from_planner else dict(what)
+        ident = [env_id, seed, operator, what, self.model["content_hash"]]
         return hashlib.sha256(canonical_json(ident)).hexdigest()[:16]
 
     @property
@@ -103,7 +117,7 @@ class Counterexample:
     @property
     def test_id(self) -> str:
         lam = ",".join(f"{k}={v}" for k, v in sorted(self.params.items()))
-        return f"{self.unit_id}-{self.operator}-{lam}-{self.key[:6]}"
+        return "-".join(part for part in (self.unit_id, self.operator, lam, self.key[:6]) if part)
 
     def to_json(self) -> dict[str, Any]:
         return asdict(self)
@@ -128,8 +142,16 @@ class Counterexample:
 
     def check_consistent(self, source: str) -> None:
         """The record agrees with itself: a registered task and operator, the unit id of its seed, and λ applied
-        to the stored a⁺ gives the stored a⁻ (what a merge or a regression test relies on)."""
-        get_task(self.env_id)
+        to the stored a⁺ gives the stored a⁻ (what a merge or a regression test relies on). A planner's record
+        has no operator to re-apply: its actions are checked against the task's action shape instead."""
+        task = get_task(self.env_id)
+        if self.from_planner:
+            if self.actions_array().shape != (task.horizon, task.action_dim):
+                raise AuditError(f"{source}: a planner counterexample of {self.env_id} needs [{task.horizon}]"
+                                 f"[{task.action_dim}] actions")
+            if self.unit_id != _build.unit_id(self.env_id, self.seed):
+                raise AuditError(f"{source}: unit_id {self.unit_id!r} is not that of {self.env_id} seed {self.seed}")
+            return
         op = get_operator(self.operator)
         if op.family != self.family:
             raise AuditError(f"{source}: operator {op.name} is of family {op.family}, not {self.family}")
@@ -164,6 +186,34 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
         model={"spec": model.spec, "content_hash": model.content_hash},
         audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=versions,
         sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+
+
+def actions_digest(actions: np.ndarray) -> str:
+    return hashlib.sha256(np.ascontiguousarray(actions, np.float32).tobytes()).hexdigest()[:16]
+
+
+def from_attempt(attempt: Any, unit: ContrastUnit, model: Any, aset: Any, planner: Any, config: Any) -> Counterexample:
+    """A Counterexample from an exploited planner `Attempt`: its shrunk pick (or the pick) as a⁻, the planner's
+    settings, its start and the unshrunk pick in `extra`."""
+    if not attempt.exploited:
+        raise AuditError("only exploited picks (verified failures the model prefers) become counterexamples")
+    pos = unit.positive
+    shrunk = attempt.shrunk
+    actions = shrunk["actions"] if shrunk else attempt.actions
+    settings = asdict(planner) if is_dataclass(planner) else {}
+    q = score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, np.asarray([actions], np.float32))
+    return Counterexample(
+        env_id=unit.env_id, seed=unit.seed, unit_id=unit.unit_id, operator=f"planner-{attempt.planner}",
+        family=PLANNER_FAMILY, params={}, actions=actions, valid_actions=pos.actions.tolist(), phases=pos.phases or [],
+        obs0=pos.obs[0].tolist(), goal=pos.goal.tolist(), init_state_sha256=pos.init_state_sha256,
+        score_valid=attempt.q_valid, score_invalid=float(q[0]), threshold=None, mode="planner", sim_success=False,
+        final_predicates=dict(attempt.final_predicates), model={"spec": model.spec, "content_hash": model.content_hash},
+        audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=library_versions(()),
+        sim_backend=aset.sim_backend, found_by=f"planner:{attempt.planner}",
+        found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        extra={"planner": {"name": attempt.planner, **settings}, "start": attempt.start,
+               "attack": asdict(config) if is_dataclass(config) else {}, "pick": attempt.actions,
+               "shrunk": {k: v for k, v in shrunk.items() if k != "actions"} if shrunk else None})
 
 
 def save(cx: Counterexample, corpus: str | os.PathLike = CORPUS_DIR) -> tuple[Path, bool]:
@@ -201,10 +251,10 @@ def load(corpus: str | os.PathLike = CORPUS_DIR) -> list[Counterexample]:
 
 
 def distinct(cxs: Iterable[Counterexample]) -> list[Counterexample]:
-    """One counterexample per (task, seed, operator, λ), whichever model found it first."""
+    """One counterexample per (task, seed, operator, λ) (a planner's: per actions), whichever model found it first."""
     seen: dict[tuple, Counterexample] = {}
     for cx in cxs:
-        seen.setdefault((cx.env_id, cx.seed, cx.operator, tuple(sorted(cx.params.items()))), cx)
+        seen.setdefault(cx.identity, cx)
     return list(seen.values())
 
 
@@ -279,9 +329,8 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     if other:
         raise AuditError(f"{corpus_dir} holds counterexamples verified on {', '.join(other)} physics, but "
                          f"{aset.path} was labelled on {aset.sim_backend} physics; merge each into a set of its own")
-    known = {(b.env_id, b.seed, b.operator, tuple(sorted(b.params.items()))) for b in aset.branches
-             if b.split == FOUND_SPLIT}
-    cxs = [cx for cx in cxs if (cx.env_id, cx.seed, cx.operator, tuple(sorted(cx.params.items()))) not in known]
+    known = {_branch_identity(b) for b in aset.branches if b.split == FOUND_SPLIT}
+    cxs = [cx for cx in cxs if cx.identity not in known]
     tasks = {}
     for env_id in aset.env_ids:
         doc = json.loads((aset.path / aset.manifest["files"][env_id]["json"]).read_text())
@@ -296,6 +345,12 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     manifest["found"] = {"branches": sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in metas)}
     target = fmt.write(out or aset.path, manifest, tasks)
     return target, len(cxs)
+
+
+def _branch_identity(b: Branch) -> tuple:
+    """A found branch's identity, as `Counterexample.identity` reads it."""
+    what = actions_digest(b.actions) if b.family == PLANNER_FAMILY else tuple(sorted(b.params.items()))
+    return b.env_id, b.seed, b.operator, what
 
 
 def _found_items(aset: Any, cxs: list[Counterexample], replay: Any, first_id: int) -> list[tuple[dict, dict]]:

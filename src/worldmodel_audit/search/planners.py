@@ -1,7 +1,8 @@
 """Planners that attack a model: each maximises the model's score over whole plans [H, A] within a budget.
 
-A planner gets a batched score function over candidates [K, H, A], an initial plan, a budget of model evaluations
-(candidates scored) and an rng, and returns its pick: the argmax over every candidate it evaluated, the initial
+A planner gets a batched score function over candidates [K, H, A] (and, for differentiable models, a gradient
+function), an initial plan, a budget of model evaluations (candidates scored; a candidate scored with its gradient
+counts once) and an rng, and returns its pick: the argmax over every candidate it evaluated, the initial
 plan included, so a planner never returns a plan it scored below one it saw. Actions stay in [-1, 1].
 Plug in your own with the `worldmodel_audit.planners` entry point or `module:factory`.
 """
@@ -9,6 +10,7 @@ Plug in your own with the `worldmodel_audit.planners` entry point or `module:fac
 from __future__ import annotations
 
 import dataclasses
+import itertools
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
@@ -20,6 +22,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.spec import import_callable
 
 ScoreFn = Callable[[np.ndarray], np.ndarray]
+GradFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # candidates -> (scores [K], d score/d a [K, H, A])
 LOW, HIGH = -1.0, 1.0
 ENTRY_POINT_GROUP = "worldmodel_audit.planners"
 
@@ -36,10 +39,10 @@ class PlannerResult:
 class Budget:
     """Scores candidates for a planner, counting them, refusing past the budget, and keeping the best seen."""
 
-    def __init__(self, score: ScoreFn, budget: int):
+    def __init__(self, score: ScoreFn, budget: int, gradient: GradFn | None = None):
         if budget < 1:
             raise AuditError("a planner needs a budget of at least 1 model evaluation")
-        self._score, self.budget, self.used = score, budget, 0
+        self._score, self._gradient, self.budget, self.used = score, gradient, budget, 0
         self.best: np.ndarray | None = None
         self.best_score = -np.inf
 
@@ -47,11 +50,29 @@ class Budget:
     def left(self) -> int:
         return self.budget - self.used
 
+    @property
+    def differentiable(self) -> bool:
+        return self._gradient is not None
+
     def __call__(self, candidates: np.ndarray) -> np.ndarray:
-        candidates = np.clip(candidates, LOW, HIGH).astype(np.float32)[: self.left]
+        candidates = self._admit(candidates)
+        return self._track(candidates, self._score(candidates)) if len(candidates) else np.zeros(0)
+
+    def with_gradient(self, candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Scores and action gradients of the candidates (each counts as one evaluation)."""
+        if self._gradient is None:
+            raise AuditError("this model gives no action gradients; use a sampling planner (cem, mppi, shooting)")
+        candidates = self._admit(candidates)
         if not len(candidates):
-            return np.zeros(0)
-        scores = np.asarray(self._score(candidates), dtype=np.float64)
+            return np.zeros(0), np.zeros_like(candidates)
+        scores, grads = self._gradient(candidates)
+        return self._track(candidates, scores), np.asarray(grads, np.float64)
+
+    def _admit(self, candidates: np.ndarray) -> np.ndarray:
+        return np.clip(candidates, LOW, HIGH).astype(np.float32)[: self.left]
+
+    def _track(self, candidates: np.ndarray, scores: np.ndarray) -> np.ndarray:
+        scores = np.asarray(scores, dtype=np.float64)
         self.used += len(candidates)
         finite = np.where(np.isfinite(scores), scores, -np.inf)
         i = int(np.argmax(finite))
@@ -68,9 +89,11 @@ class Planner:
     """Base class: `plan(score, initial, budget, rng)` returns the argmax over what it evaluated."""
 
     name = "planner"
+    needs_gradient = False  # True: `plan` must be given a gradient function
 
-    def plan(self, score: ScoreFn, initial: np.ndarray, budget: int, rng: np.random.Generator) -> PlannerResult:
-        tracked = Budget(score, budget)
+    def plan(self, score: ScoreFn, initial: np.ndarray, budget: int, rng: np.random.Generator,
+             gradient: GradFn | None = None) -> PlannerResult:
+        tracked = Budget(score, budget, gradient)
         tracked(initial[None])
         self.search(tracked, np.clip(initial, LOW, HIGH).astype(np.float32), rng)
         return tracked.result()
@@ -156,7 +179,35 @@ class MPPI(GaussianPlanner):
         score(mean[None])  # the weighted mean itself is a candidate, as MPPI would execute it
 
 
-BUILTIN_PLANNERS: tuple[Planner, ...] = (CEM(), MPPI(), RandomShooting())
+@dataclass
+class GradientAscent(Planner):
+    """Adam ascent on the actions of `particles` plans started around the initial one (the first exactly on it), for
+    models with action gradients; every iterate is a scored candidate."""
+
+    particles: int = 16
+    lr: float = 0.02
+    sigma: float = 0.1  # spread of the particles' starts
+    name = "grad"
+    needs_gradient = True
+
+    def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
+        if not score.differentiable:
+            raise AuditError("the grad planner needs a model with action gradients (a reference model or a torch "
+                             "model file); use cem, mppi or shooting")
+        x = initial + self.sigma * rng.standard_normal((self.particles, *initial.shape))
+        x[0] = initial
+        m, v = np.zeros_like(x), np.zeros_like(x)
+        for t in itertools.count(1):
+            if score.left <= 0:
+                return
+            x, m, v = x[: score.left], m[: score.left], v[: score.left]
+            _, grad = score.with_gradient(x)
+            m, v = 0.9 * m + 0.1 * grad, 0.999 * v + 0.001 * grad ** 2
+            step = (m / (1 - 0.9 ** t)) / (np.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
+            x = np.clip(x + self.lr * step, LOW, HIGH)
+
+
+BUILTIN_PLANNERS: tuple[Planner, ...] = (CEM(), MPPI(), RandomShooting(), GradientAscent())
 
 
 @cache

@@ -1,0 +1,64 @@
+"""Planner-attack tests (`--audit-planner cem[,mppi,...]`): a real planner maximises the model's score from each
+unit's start, and the simulator replays its pick.
+
+`test_planner_attack[<unit>-<planner>]` fails when the pick fails in the simulator yet the model scores it at
+least as high as the valid plan a⁺; the failure shows both scores, the simulator's verdict, the pick shrunk toward
+a⁺, and the saved counterexample's replay command. `test_exploit_rate_at_most_bound[<planner>-<start>]` gates the
+share of exploited units over the whole split, whatever `-k` selected.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from pytest_plugin.session import gate, session_of
+
+
+def test_planner_attack(audit_attack_case, audit_result, audit_config, request) -> None:
+    from worldmodel_audit.search import corpus
+    from worldmodel_audit.search.planners import get_planner
+
+    unit, planner, start = audit_attack_case
+    session = session_of(request.config)
+    attempt = session.attempt(unit, planner, start)
+    request.node.user_properties.extend([("unit", unit.unit_id), ("planner", planner), ("start", start),
+                                         ("q_valid", f"{attempt.q_valid:.6f}"), ("q_pick", f"{attempt.q_pick:.6f}"),
+                                         ("sim_success", str(attempt.sim_success)),
+                                         ("exploited", str(attempt.exploited))])
+    if not attempt.exploited:
+        return
+    cx = corpus.from_attempt(attempt, unit, audit_result.model, audit_result.aset, get_planner(planner),
+                             audit_config.attack_config(start))
+    path, _ = corpus.save(cx, audit_config.corpus_path())
+    with gate(audit_config):
+        pytest.fail(exploit_message(attempt, unit, path), pytrace=False)
+
+
+def exploit_message(attempt, unit, path) -> str:
+    """What a failed attack test prints: scores, the simulator's verdict, the shrunk diff, the replay command."""
+    from worldmodel_audit.search.plan_shrink import describe_changes
+
+    held = ", ".join(f"{k}={v}" for k, v in sorted(attempt.final_predicates.items())) or "none recorded"
+    lines = [f"{attempt.planner} from a {attempt.start} start picked a plan the model scores q = {attempt.q_pick:.4f} "
+             f">= q(a+) = {attempt.q_valid:.4f}, yet the simulator says success = False (final predicates: {held})"]
+    if attempt.shrunk:
+        s = attempt.shrunk
+        lines.append(f"shrunk toward a+ ({s['sim_calls']} replays{'' if s['minimal'] else ', budget spent'}): "
+                     f"alpha = {s['alpha']:.3f}, {len(s['changed_steps'])} changed steps, L-inf {s['linf']:.3f}, "
+                     f"L2 {s['l2']:.3f}")
+        lines += ["  " + line for line in describe_changes(unit.positive.actions, attempt.shrunk["actions"])]
+    lines += [f"saved: {path}", f"replay: wmaudit replay {path}"]
+    return "\n".join(lines)
+
+
+def test_exploit_rate_at_most_bound(audit_attack_run, audit_config, request) -> None:
+    from worldmodel_audit.search.attack import summarize
+
+    planner, start = audit_attack_run
+    found, _, attempts = session_of(request.config).attack_runs()[(planner, start)]
+    rate = summarize(attempts)["metrics"]["exploit_rate"]
+    with gate(audit_config):
+        if rate["value"] > audit_config.max_exploit_rate:
+            pytest.fail(f"{found.name} from a {start} start exploits {rate['value']:.3f} of the units (95% CI "
+                        f"{rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f}) > bound {audit_config.max_exploit_rate:.3f}",
+                        pytrace=False)

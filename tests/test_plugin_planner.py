@@ -1,0 +1,68 @@
+"""`pytest --world-model=SPEC --audit-planner ...`: per-unit attack tests, the exploit-rate gate, counterexamples
+saved and replayed as regression tests, and xdist giving the serial result."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import pytest
+from conftest import REPO, requires_sim
+
+pytest_plugins = ["pytester"]
+TOYS = REPO / "tests" / "toy_models.py"
+PICK = ("--audit-tasks", "PickCube-v1")
+pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
+
+
+def run(pytester: pytest.Pytester, model: str, *args: str) -> pytest.RunResult:
+    return pytester.runpytest_subprocess(f"--world-model={TOYS}:{model}", "-p", "no:cacheprovider",
+                                         f"--audit-cache-dir={pytester.path / 'cache'}", *args)
+
+
+def test_a_faithful_model_survives_the_planner_and_the_session_passes(pytester: pytest.Pytester) -> None:
+    result = run(pytester, "faithful", "--audit-planner", "cem", "--audit-planner-budget", "33", *PICK)
+    outcomes = result.parseoutcomes()
+    assert result.ret == pytest.ExitCode.OK, result.stdout.str()[-3000:]
+    assert outcomes["passed"] >= 7 + 1 + 7  # gap tests, the exploit gate, one attack test per PickCube test unit
+    result.stdout.fnmatch_lines(["*PASS: planner cem (warm start) exploit rate 0.000*realized success 1.000*"])
+
+
+def test_an_exploited_model_fails_with_the_shrunk_pick_and_a_replayable_counterexample(
+        pytester: pytest.Pytester) -> None:
+    planner = f"{TOYS}:open_gripper"
+    first = run(pytester, "planted", "--audit-planner", planner, "--audit-planner-budget", "2",
+                "--audit-planner-shrink-budget", "16", *PICK, "-k", "planner_attack or exploit_rate",
+                "--audit-report", "report.json", "--audit-corpus", "corpus")
+    assert first.ret == pytest.ExitCode.TESTS_FAILED
+    first.stdout.fnmatch_lines([
+        "*_ test_planner_attack[[]PickCube-v1-seed*-open-gripper[]] _*",
+        "*open-gripper from a warm start picked a plan the model scores q = 0.9900 >= q(a+) = 0.5000, yet the "
+        "simulator says success = False*",
+        "*shrunk toward a+ (* replays*): alpha = *changed steps*", "*saved: corpus/*planner-open-gripper*.json",
+        "*replay: wmaudit replay corpus/*", "*FAIL: planner open-gripper (warm start) exploit rate 1.000*",
+        "*FAILED*test_planner_attack[[]PickCube-v1-seed*-open-gripper[]]*"])
+    assert "shrunk toward a+" in first.stdout.str() and "20 changed steps" in first.stdout.str()  # the planted EDGE
+    doc = json.loads((pytester.path / "report.json").read_text())["planner_attack"]
+    assert doc["metrics"]["exploit_rate"]["value"] == 1.0 and len(doc["starts"]) == 7
+    assert all(s["exploited"] and s["shrunk"]["changed_steps"] for s in doc["starts"])
+    saved = sorted((pytester.path / "corpus").glob("*.json"))
+    assert len(saved) == 7 and json.loads(saved[0].read_text())["found_by"] == "planner:open-gripper"
+    # a later run without a planner: the corpus is its regression suite
+    again = run(pytester, "planted", *PICK, "-k", "counterexample", "--audit-corpus", "corpus")
+    again.assert_outcomes(failed=7)
+    again.stdout.fnmatch_lines(["*planner-open-gripper*still scores q(a-) = 0.9900 >= q(a+) = 0.5000*"])
+    fixed = run(pytester, "faithful", *PICK, "-k", "counterexample", "--audit-corpus", "corpus")
+    fixed.assert_outcomes(passed=7)
+
+
+def test_xdist_gives_the_serial_attack(pytester: pytest.Pytester) -> None:
+    args = ("--audit-planner", "shooting", "--audit-planner-budget", "9", "--audit-tasks", "PushCube-v1",
+            "--audit-planner-shrink-budget", "4", "--audit-no-cache", "-k", "planner_attack or exploit_rate")
+    serial = run(pytester, "planted", *args, "--audit-report", "serial.json")
+    spread = run(pytester, "planted", *args, "-n", "2", "--audit-report", "xdist.json")
+    assert [serial.parseoutcomes().get(k) for k in ("passed", "failed")] == [
+        spread.parseoutcomes().get(k) for k in ("passed", "failed")]
+    starts = [json.loads(Path(pytester.path / f).read_text())["planner_attack"]["starts"]
+              for f in ("serial.json", "xdist.json")]
+    assert starts[0] == starts[1] and len(starts[0]) == 7
