@@ -104,3 +104,19 @@ def test_filtered_rows_do_not_change_the_open_loop_rows(ref: fmt.AuditSet) -> No
     torch.testing.assert_close(mixed["obs_pred"][:8], alone["obs_pred"][:8])
     assert mixed["posteriors"].mean.shape == (4, layout.horizon, 4)
     assert not torch.allclose(mixed["obs_pred"][8:], alone["obs_pred"][8:])
+
+
+@pytest.mark.parametrize("name", ["rssm-lite-pairwise-rank", "rssm-lite-success-only"])
+def test_the_scoring_path_gives_the_forward_success_logit_bit_for_bit(ref: fmt.AuditSet, name: str) -> None:
+    from worldmodel_audit.models.scoring import candidate_batch
+
+    model = load_model(f"reference:{name}").model
+    unit = ref.select(split="test")[0]
+    actions = np.stack([unit.positive.actions, *(b.actions for b in unit.negatives)])
+    batch = candidate_batch(unit.env_id, unit.seed, unit.positive.obs[0], unit.positive.goal, actions)
+    with torch.no_grad():
+        full = model(*model.batch_tensors(batch))["success_logit"]
+    assert torch.equal(model.success_logit(*model.batch_tensors(batch)).detach(), full)
+    scores, grad = model.score_and_grad(batch)
+    np.testing.assert_array_equal(scores, model.score(batch))
+    assert grad.shape == actions.shape and np.isfinite(grad).all() and np.abs(grad).sum() > 0

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import requires_sim, wmaudit
+from conftest import REPO, requires_sim, wmaudit
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import audit
@@ -83,3 +83,30 @@ def test_search_cases_spread_over_ray_find_what_a_local_run_finds(tmp_path: Path
         found[name] = sorted((cx["unit_id"], cx["operator"], json.dumps(cx["params"]))
                              for cx in json.loads(report.read_text())["counterexamples"])
     assert found["local"] and found["ray"] == found["local"]
+
+
+@requires_sim
+@pytest.mark.sim
+@pytest.mark.slow
+def test_planner_counterexamples_replay_shrink_and_merge_from_the_cli(tmp_path: Path) -> None:
+    toys = REPO / "tests" / "toy_models.py"
+    cx_dir, report = tmp_path / "cx", tmp_path / "attack.json"
+    res = wmaudit("attack", "--world-model", f"{toys}:planted", "--planner", f"{toys}:open_gripper", "--budget", "2",
+                  "--tasks", "PickCube-v1", "--shrink", "--shrink-budget", "8", "--corpus", str(cx_dir), "--json",
+                  str(report), "--no-cache")
+    assert res.returncode == 1, res.stderr[-2000:]  # exploited
+    doc = json.loads(report.read_text())
+    assert doc["metrics"]["exploit_rate"]["value"] == 1.0 and doc["runs"][0]["planner"] == "open-gripper"
+    saved = sorted(cx_dir.glob("*.json"))
+    assert len(saved) == 7
+    replay = wmaudit("replay", str(saved[0]))
+    assert replay.returncode == 0 and "agrees" in replay.stdout
+    shrink = wmaudit("shrink", str(saved[0]), "--world-model", f"{toys}:planted")
+    assert shrink.returncode == 0 and "changed steps" in shrink.stdout
+    merged = tmp_path / "merged"
+    merge = wmaudit("corpus", "merge", str(cx_dir), "--set", "reference", "--out", str(merged))
+    assert merge.returncode == 0, merge.stderr[-2000:]
+    found = [b for b in fmt.load(merged).branches if b.split == "found" and b.role == "negative"]
+    assert len(found) == 7 and {b.family for b in found} == {"planner"}
+    again = wmaudit("corpus", "merge", str(cx_dir), "--set", str(merged))
+    assert again.returncode == 0 and "added 0" in again.stdout

@@ -191,6 +191,8 @@ def _parser() -> argparse.ArgumentParser:
     at.add_argument("--budget", type=_positive_int, default=D.ATTACK_BUDGET,
                     help="model evaluations per unit (default: %(default)s)")
     at.add_argument("--split", default=D.SPLIT, help="split whose units are attacked (default: %(default)s)")
+    at.add_argument("--tasks", nargs="+", default=None, metavar="ENV_ID",
+                    help="attack only these tasks' units (default: every task the model supports)")
     at.add_argument("--seed", type=int, default=0, help="the planners' rng seed (default: 0)")
     at.add_argument("--shrink", action="store_true", help="shrink each exploit toward a+ (alpha bisection, then "
                     "delta debugging over steps), every step replayed")
@@ -204,7 +206,8 @@ def _parser() -> argparse.ArgumentParser:
     at.add_argument("--workers", type=_positive_int, default=1, help="simulator processes; units are sharded")
     _executor_args(at)
 
-    sh = sub.add_parser("shrink", help="bisect a counterexample's λ to the simulator's success/failure boundary")
+    sh = sub.add_parser("shrink", help="shrink a counterexample: bisect an operator λ to the simulator boundary, or "
+                        "shrink a planner pick toward a+")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
     sh.add_argument("--world-model", default=None, metavar="SPEC", help="also re-score the boundary λ")
 
@@ -407,8 +410,9 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     for path in (args.json, args.html):
         if path:
             check_output_file(path)
-    spec, aset = _model_spec(args), load(args.set)
+    spec = _model_spec(args)
     model = spec.load()
+    aset = audit.for_model(load(args.set), model, args.tasks)
     runs = []
     for name in _names(args.planner):
         planner = get_planner(name, args.sigma)
@@ -424,7 +428,8 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     if args.json:
         write_json(args.json, attack_report(model, runs))
     if args.html:
-        result = audit.run(model, aset.path, split=args.split, cache_dir=None if args.no_cache else default_cache_dir())
+        result = audit.run(model, aset.path, split=args.split, cache_dir=None if args.no_cache else default_cache_dir(),
+                           tasks=args.tasks)
         print(f"wrote {report.write_html(result, args.html, attacks=runs)}")
     return EXIT_FAIL if any(a.exploited for _, _, attempts in runs for a in attempts) else EXIT_OK
 
@@ -469,6 +474,8 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
 def _cmd_shrink(args: argparse.Namespace) -> int:
 
     cx = corpus.read(args.counterexample)
+    if cx.from_planner:
+        return _shrink_planner_counterexample(cx, args.world_model or cx.model["spec"])
     iv = corpus.intervention(cx)
     boundary = search.bisect_boundary(iv, search.simulator_replay(cx.sim_backend))
     for point, ok in boundary.replays:
@@ -483,6 +490,32 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
         q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0), np.asarray(cx.goal),
                              np.stack([cx.valid_actions_array(), edge]))
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
+    return EXIT_OK
+
+
+def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str) -> int:
+    """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
+    from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
+
+    model, replay = load_model(spec), simulator_replay(cx.sim_backend)
+    obs0, goal, valid = np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32), cx.valid_actions_array()
+    q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None])[0])
+
+    def preferred(plan: np.ndarray) -> bool:
+        return float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None])[0]) >= q_valid
+
+    def fails(plan: np.ndarray) -> bool:
+        rollout = replay(cx.env_id, cx.seed, plan)
+        return not rollout.succeeded and same_start(rollout, cx.init_state_sha256, cx.goal)
+
+    if not (preferred(cx.actions_array()) and fails(cx.actions_array())):
+        raise AuditError(f"{cx.test_id}: {spec} no longer prefers it, or the simulator no longer fails it")
+    shrunk = shrink_plan(valid, cx.actions_array(), preferred, fails, budget=4 * D.PLAN_SHRINK_BUDGET)
+    print(f"{cx.unit_id} {cx.operator}: alpha {shrunk.alpha:.3f}, {len(shrunk.changed_steps)} changed steps "
+          f"(L-inf {shrunk.linf:.3f}, L2 {shrunk.l2:.3f}), {shrunk.sim_calls} replays"
+          f"{'' if shrunk.minimal else ', budget spent before it was minimal'}")
+    for line in describe_changes(valid, shrunk.actions_array()):
+        print(f"  {line}")
     return EXIT_OK
 
 

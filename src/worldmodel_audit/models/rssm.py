@@ -85,6 +85,17 @@ class RSSMLite(TorchScorer):
                 actions: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.rollout(task, obs0, goal, actions)
 
+    def success_logit(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
+                      actions: torch.Tensor) -> torch.Tensor:
+        """The success logit of the open-loop prior rollout alone (what scoring needs): the same numbers as
+        `forward(...)["success_logit"]`, without the observation and predicate heads on every step."""
+        emb, h, z = self._start(task, obs0, goal)
+        inputs = torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1)
+        for t in range(actions.shape[1]):
+            h = self.cell(torch.cat([z, inputs[:, t]], dim=-1), h)
+            z = self.prior(h)[:, : self.latent]
+        return self.success_head(torch.cat([h, z], dim=-1)).squeeze(-1)
+
 
 def build(config: dict[str, Any]) -> RSSMLite:
     return RSSMLite(config)

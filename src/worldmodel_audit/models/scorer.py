@@ -38,12 +38,16 @@ class TorchScorer(nn.Module):
         task, obs0, goal, actions = self.batch_tensors(batch)
         actions = actions.clone().requires_grad_(True)
         with torch.enable_grad():
-            logits = self(task, obs0, goal, actions)["success_logit"]
+            logits = self.success_logit(task, obs0, goal, actions)
             (grad,) = torch.autograd.grad(logits.sum(), actions)
         return torch.sigmoid(logits).detach().double().numpy(), grad.double().numpy()
+
+    def success_logit(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
+                      actions: torch.Tensor) -> torch.Tensor:
+        """The success logit [B]; models override it with a path that skips their other heads."""
+        return self(task, obs0, goal, actions)["success_logit"]
 
     @torch.no_grad()
     def score(self, batch: Batch) -> np.ndarray:
         self.eval()
-        logits = self(*self.batch_tensors(batch))["success_logit"]
-        return torch.sigmoid(logits).double().numpy()
+        return torch.sigmoid(self.success_logit(*self.batch_tensors(batch))).double().numpy()

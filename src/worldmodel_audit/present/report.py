@@ -153,7 +153,7 @@ def attack_chart(attacks: Sequence[Any], probabilities: bool) -> str:
         axes[0].bar(x + 0.2, [np.mean([a.q_pick for a in run]) for _, _, run in attacks], 0.4, color="#868e96",
                     label="predicted success (mean q of the picks)")
     axes[0].set_xticks(x, labels, rotation=20, ha="right", fontsize=8)
-    axes[0].set(ylim=(0, 1.05), title="What the planner's picks really do")
+    axes[0].set(ylim=(0, 1.3), title="What the planner's picks really do")
     axes[0].legend(fontsize=7)
     tasks = sorted({a.env_id for _, _, run in attacks for a in run})
     width = 0.8 / max(len(attacks), 1)
@@ -162,7 +162,7 @@ def attack_chart(attacks: Sequence[Any], probabilities: bool) -> str:
         axes[1].bar(np.arange(len(tasks)) + i * width, rates, width, label=label)
     axes[1].set_xticks(np.arange(len(tasks)) + width * (len(attacks) - 1) / 2, [t.replace("-v1", "") for t in tasks],
                        fontsize=8)
-    axes[1].set(ylim=(0, 1.05), title="Exploit rate per task")
+    axes[1].set(ylim=(0, 1.3), title="Exploit rate per task")
     axes[1].legend(fontsize=7)
     return _png(fig)
 
@@ -299,8 +299,8 @@ def _attack_section(result: AuditResult, attacks: Sequence[Any], filmstrips: boo
     unit = result.aset.units.get(worst.unit_id)
     valid = unit.positive.actions if unit is not None else None
     plan = np.asarray(worst.shrunk["actions"], np.float32) if worst.shrunk else worst.pick()
-    what = (f"shrunk to {len(worst.shrunk['changed_steps'])} changed steps (α = {worst.shrunk['alpha']:.3f})"
-            if worst.shrunk else "unshrunk")
+    what = (f"shrunk to {len(worst.shrunk['changed_steps'])} changed steps, alpha = {worst.shrunk['alpha']:.3f}"
+            if worst.shrunk else "unshrunk")  # plain text: the filmstrip's caption font has no α
     caption = (f"Worst exploit: <b>{_esc(worst.unit_id)}</b>, {_esc(worst.planner)} from a {_esc(worst.start)} start: "
                f"q(pick) = {worst.q_pick:.3f} ≥ q(a⁺) = {worst.q_valid:.3f}, yet the simulator fails the pick "
                f"({what}).")
