@@ -46,6 +46,11 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "SearchConfig": ("worldmodel_audit.search.operator_search", "SearchConfig"),
     "strategies": ("worldmodel_audit.search.strategies", None),
     "corpus": ("worldmodel_audit.search.corpus", None),
+    "Planner": ("worldmodel_audit.search.planners", "Planner"),
+    "get_planner": ("worldmodel_audit.search.planners", "get_planner"),
+    "AttackConfig": ("worldmodel_audit.search.attack", "AttackConfig"),
+    "attack": ("worldmodel_audit.search.attack", "attack"),
+    "shrink_plan": ("worldmodel_audit.search.plan_shrink", "shrink_plan"),
     "Task": ("worldmodel_audit.tasks.base", "Task"),
     "get_task": ("worldmodel_audit.tasks.registry", "get_task"),
     "Operator": ("worldmodel_audit.interventions.operators", "Operator"),
@@ -84,6 +89,9 @@ if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit.models.scoring import score_audit_set
     from worldmodel_audit.models.spec import load_model
     from worldmodel_audit.search import corpus, strategies
+    from worldmodel_audit.search.attack import AttackConfig, attack
     from worldmodel_audit.search.operator_search import SearchConfig
+    from worldmodel_audit.search.plan_shrink import shrink_plan
+    from worldmodel_audit.search.planners import Planner, get_planner
     from worldmodel_audit.tasks.base import Task
     from worldmodel_audit.tasks.registry import get_task
