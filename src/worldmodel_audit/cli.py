@@ -145,7 +145,19 @@ def _parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("train", help="train a reference world model (GRU or RSSM-lite) on the set's train split")
     t.add_argument("--model", default=D.MODEL, choices=D.MODELS, help="architecture (default: %(default)s)")
-    t.add_argument("--regime", default=D.REGIME, choices=D.REGIMES, help="training regime (default: %(default)s)")
+    t.add_argument("--regime", default=D.REGIME, choices=D.TRAIN_REGIMES,
+                   help="training regime (default: %(default)s); planner-adversarial mines planner picks on the "
+                        "train units and retrains, for --rounds rounds")
+    t.add_argument("--rounds", type=_positive_int, default=D.MINING_ROUNDS,
+                   help="planner-adversarial: mining rounds (default: %(default)s)")
+    t.add_argument("--mine-planners", default=",".join(D.MINING_PLANNERS),
+                   help="planner-adversarial: comma-separated planners that attack the train units (default: "
+                        "%(default)s)")
+    t.add_argument("--mine-starts", default=",".join(D.MINING_STARTS),
+                   help="planner-adversarial: comma-separated starts (default: %(default)s)")
+    t.add_argument("--mined-out", default=None, metavar="DIR",
+                   help="planner-adversarial: where the set with the mined split is written (default: OUT's name "
+                        "with -mined)")
     t.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     t.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: the model's)")
     _set_arg(t)
@@ -247,12 +259,30 @@ def _cmd_train(args: argparse.Namespace) -> int:
     defaults = tr.default_config(args.model, args.regime)
     cfg = tr.TrainConfig(**{**defaults.__dict__, "seed": args.seed, "holdout_operators": holdout,
                             **({"steps": args.steps} if args.steps else {})})
-    result = tr.train(aset, cfg)
+    adversarial = cfg.regime == D.ADVERSARIAL_REGIME
+    result = _train_adversarial(args, aset, cfg) if adversarial else tr.train(aset, cfg)
     path = tr.save(result, args.out)
     print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {cfg.steps} steps in {result.seconds:.1f} s, "
           f"final loss {result.history[-1]['loss']:.4f}; open-loop rollout MSE on test positives "
           f"{tr.rollout_mse(result.model, aset):.4f}; wrote {path}")
     return EXIT_OK
+
+
+def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) -> object:
+    from worldmodel_audit.search.mining import MiningConfig, planner_adversarial
+
+    mined_out = args.mined_out or str(Path(args.out).with_suffix("")) + "-mined"
+    check_output_file(args.out)
+    mining = MiningConfig(args.rounds, tuple(_names(args.mine_planners)), tuple(_names(args.mine_starts)),
+                          seed=args.seed)
+
+    def report(entry: dict) -> None:
+        print(f"round {entry['round']}: attacked {entry['attacked']} train starts, {entry['exploited']} exploited; "
+              f"mined {entry['failures_mined']} failures and {entry['successes_mined']} successes", flush=True)
+
+    out = planner_adversarial(aset, cfg, mining, mined_out, on_round=report)
+    print(f"the mined split is in {mined_out} (split `mined`; wmaudit show --set {mined_out})")
+    return out.result
 
 
 def _cmd_audit(args: argparse.Namespace) -> int:

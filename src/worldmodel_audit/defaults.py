@@ -42,6 +42,12 @@ PLAN_SHRINK_BUDGET = 24
 # Reference models and their training regimes (names only: the code lives in `models`, which imports torch).
 MODELS = ("gru", "rssm-lite")
 REGIMES = ("success-only", "random-fail", "action-interv", "pairwise-rank")
+# Beyond the paper: closed-loop hard-negative mining against the attack planners (not part of the reproduction).
+ADVERSARIAL_REGIME = "planner-adversarial"
+TRAIN_REGIMES = (*REGIMES, ADVERSARIAL_REGIME)
+MINING_ROUNDS = 2
+MINING_PLANNERS = ("cem",)
+MINING_STARTS = ("warm", "cold")
 MODEL = "rssm-lite"
 REGIME = "pairwise-rank"
 REPRODUCE_SEEDS = 5

@@ -33,7 +33,10 @@ MANIFEST = "manifest.json"
 REFERENCE_SET = Path(__file__).parents[1] / "data" / "reference"
 REFERENCE_NAME = "reference"  # what the command line and every record call the shipped set
 ROLES = ("positive", "negative", "random_failure")
-SPLITS = ("train", "val", "test", "found")  # `found`: units merged from a search corpus
+# `found`: units merged from a search corpus; `mined`: planner picks on train units, replayed (training data only)
+SPLITS = ("train", "val", "test", "found", "mined")
+OPTIONAL_SPLITS = ("found", "mined")  # listed in a summary only where present
+MINED_SPLIT = "mined"
 # Manifest keys that are not part of the content hash (they do not change the data or its labels).
 UNHASHED_MANIFEST_KEYS = ("content_hash", "versions", "created", "build_host")
 _COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}

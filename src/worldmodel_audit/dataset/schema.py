@@ -27,6 +27,7 @@ MANIFEST: dict[str, Any] = {
         },
         "build": {"type": "object"},
         "found": {"type": "object"},
+        "mined": {"type": "object"},
     },
 }
 
@@ -42,7 +43,7 @@ EPISODE: dict[str, Any] = {
         "operator": {"type": ["string", "null"]},
         "family": {"type": ["string", "null"]},
         "params": PARAMS,
-        "split": {"enum": ["train", "val", "test", "found"]},
+        "split": {"enum": ["train", "val", "test", "found", "mined"]},
         "success": {"type": "boolean"},
         "init_state_sha256": SHA256,
         "data_sha256": SHA256,

@@ -6,7 +6,7 @@ import json
 from collections import Counter
 from typing import Any
 
-from worldmodel_audit.dataset.format import SPLITS, AuditSet
+from worldmodel_audit.dataset.format import OPTIONAL_SPLITS, SPLITS, AuditSet
 
 
 def summarize(episodes: list[dict], excluded: list[dict]) -> dict[str, Any]:
@@ -14,8 +14,8 @@ def summarize(episodes: list[dict], excluded: list[dict]) -> dict[str, Any]:
     positives = [e for e in episodes if e["role"] == "positive"]
     negatives = [e for e in episodes if e["role"] == "negative"]
     randoms = [e for e in episodes if e["role"] == "random_failure"]
-    # `found` (merged search counterexamples) is listed only where present, so built sets hash as before.
-    splits = [s for s in SPLITS if s != "found" or any(e["split"] == s for e in episodes)]
+    # `found` and `mined` are listed only where present, so built sets hash as before.
+    splits = [s for s in SPLITS if s not in OPTIONAL_SPLITS or any(e["split"] == s for e in episodes)]
     per_task: dict[str, dict[str, Any]] = {}
     for e in episodes:
         env_id = e["unit_id"].rsplit("-seed", 1)[0]

@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from worldmodel_audit.dataset.format import AuditSet, Branch
-from worldmodel_audit.defaults import MODELS, REGIMES
+from worldmodel_audit.dataset.format import MINED_SPLIT, AuditSet, Branch
+from worldmodel_audit.defaults import ADVERSARIAL_REGIME, MODELS, TRAIN_REGIMES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint, losses
 from worldmodel_audit.models.layout import TaskLayout
@@ -49,8 +49,8 @@ class TrainConfig:
     def __post_init__(self) -> None:
         if self.model not in MODELS:
             raise AuditError(f"unknown model {self.model!r}; choose from {', '.join(MODELS)}")
-        if self.regime not in REGIMES:
-            raise AuditError(f"unknown regime {self.regime!r}; choose from {', '.join(REGIMES)}")
+        if self.regime not in TRAIN_REGIMES:
+            raise AuditError(f"unknown regime {self.regime!r}; choose from {', '.join(TRAIN_REGIMES)}")
 
 
 def default_config(model: str, regime: str) -> TrainConfig:
@@ -107,10 +107,12 @@ def tensors(branches: Sequence[Branch], layout: TaskLayout, with_predicates: boo
 
 
 def regime_branches(aset: AuditSet, regime: str, holdout: Sequence[str] = ()) -> list[Branch]:
-    """The train-split branches a regime learns from."""
+    """The branches a regime learns from: the train split's, and for planner-adversarial also the `mined` split
+    (planner picks on train units, replayed: failures as negatives of a⁺, successes as positives)."""
     roles = {"success-only": {"positive"}, "random-fail": {"positive", "random_failure"}}.get(
         regime, {"positive", "random_failure", "negative"})
-    return [b for b in aset.branches if b.split == "train" and b.role in roles and b.operator not in holdout]
+    splits = {"train", MINED_SPLIT} if regime == ADVERSARIAL_REGIME else {"train"}
+    return [b for b in aset.branches if b.split in splits and b.role in roles and b.operator not in holdout]
 
 
 def pair_indices(branches: Sequence[Branch]) -> torch.Tensor:
@@ -203,7 +205,8 @@ def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None) -> TrainResu
     layout = layout_of(aset)
     branches = regime_branches(aset, cfg.regime, cfg.holdout_operators)
     data = tensors(branches, layout)
-    pairs = pair_indices(branches) if cfg.regime == "pairwise-rank" else torch.zeros(0, 2, dtype=torch.long)
+    ranked = cfg.regime in ("pairwise-rank", ADVERSARIAL_REGIME)
+    pairs = pair_indices(branches) if ranked else torch.zeros(0, 2, dtype=torch.long)
     model_config = {"layout": layout.to_json(), "hidden": cfg.hidden, "latent": cfg.latent}
     model = all_architectures()[cfg.model](model_config)
     model.adapter.set_statistics(*_obs_statistics(data, layout))

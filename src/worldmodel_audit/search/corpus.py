@@ -20,8 +20,8 @@ import numpy as np
 
 from worldmodel_audit.dataset import build as _build
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
-from worldmodel_audit.dataset.summary import summarize
 from worldmodel_audit.defaults import CORPUS_DIR
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import publish_new
@@ -331,19 +331,11 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
                          f"{aset.path} was labelled on {aset.sim_backend} physics; merge each into a set of its own")
     known = {_branch_identity(b) for b in aset.branches if b.split == FOUND_SPLIT}
     cxs = [cx for cx in cxs if cx.identity not in known]
-    tasks = {}
-    for env_id in aset.env_ids:
-        doc = json.loads((aset.path / aset.manifest["files"][env_id]["json"]).read_text())
-        doc.pop("episodes", None)
-        items = [(dict(b.meta), b.arrays) for b in aset.branches if b.env_id == env_id]
-        items += _found_items(aset, [cx for cx in cxs if cx.env_id == env_id], replay, len(items))
-        tasks[env_id] = (doc, items)
-    manifest = {k: v for k, v in aset.manifest.items() if k not in ("files", "content_hash", "schema")}
-    metas = [m for _, items in tasks.values() for m, _ in items]
-    manifest.update(summarize(metas, aset.manifest.get("excluded", [])))
+    new = {env_id: _found_items(aset, [cx for cx in cxs if cx.env_id == env_id], replay) for env_id in aset.env_ids}
+    found = sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in
+                [*(b.meta for b in aset.branches), *(m for items in new.values() for m, _ in items)])
     # content only: where the corpus lay on this machine is not part of the set (it would change the hash)
-    manifest["found"] = {"branches": sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in metas)}
-    target = fmt.write(out or aset.path, manifest, tasks)
+    target = extend(aset, new, out or aset.path, {"found": {"branches": found}})
     return target, len(cxs)
 
 
@@ -353,7 +345,7 @@ def _branch_identity(b: Branch) -> tuple:
     return b.env_id, b.seed, b.operator, what
 
 
-def _found_items(aset: Any, cxs: list[Counterexample], replay: Any, first_id: int) -> list[tuple[dict, dict]]:
+def _found_items(aset: Any, cxs: list[Counterexample], replay: Any) -> list[tuple[dict, dict]]:
     items: list[tuple[dict, dict]] = []
     by_unit: dict[str, list[Counterexample]] = {}
     for cx in cxs:
@@ -374,7 +366,7 @@ def _found_items(aset: Any, cxs: list[Counterexample], replay: Any, first_id: in
             rows.append((template | {"role": "negative", "operator": cx.operator, "family": cx.family,
                                      "params": dict(cx.params), "success": False, "phases": None}, rollout))
         for meta, rollout in rows:
-            meta |= {"episode_id": first_id + len(items), "unit_id": found_id, "split": FOUND_SPLIT,
+            meta |= {"unit_id": found_id, "split": FOUND_SPLIT,
                      "init_state_sha256": rollout.init_state_sha256, "goal": [float(x) for x in rollout.goal]}
             items.append((meta, fmt.rollout_arrays(rollout)))
     return items
