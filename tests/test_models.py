@@ -9,6 +9,7 @@ import pytest
 import torch
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.defaults import REGIMES
 from worldmodel_audit.models import losses
 from worldmodel_audit.models import train as tr
 from worldmodel_audit.models.scoring import score_branches
@@ -23,17 +24,17 @@ def ref() -> fmt.AuditSet:
 
 
 def test_regimes_see_cumulative_training_data(ref: fmt.AuditSet) -> None:
-    roles = {r: {b.role for b in tr.regime_branches(ref, r)} for r in tr.REGIMES}
+    roles = {r: {b.role for b in tr.regime_branches(ref, r)} for r in REGIMES}
     assert roles["success-only"] == {"positive"}
     assert roles["random-fail"] == {"positive", "random_failure"}
     assert roles["action-interv"] == roles["pairwise-rank"] == {"positive", "random_failure", "negative"}
-    assert all(b.split == "train" for r in tr.REGIMES for b in tr.regime_branches(ref, r))
+    assert all(b.split == "train" for r in REGIMES for b in tr.regime_branches(ref, r))
     held = tr.regime_branches(ref, "pairwise-rank", ("open-lift", "no-release-stack"))
     assert held and not {b.operator for b in held} & {"open-lift", "no-release-stack"}
 
 
 @pytest.mark.parametrize("model", tr.MODELS)
-@pytest.mark.parametrize("regime", tr.REGIMES)
+@pytest.mark.parametrize("regime", REGIMES)
 def test_loss_terms_per_regime(ref: fmt.AuditSet, model: str, regime: str) -> None:
     cfg = tr.TrainConfig(model=model, regime=regime, **TINY)
     branches = tr.regime_branches(ref, regime)[:40]
