@@ -37,6 +37,7 @@ def test_planner_attack(audit_attack_case, audit_result, audit_config, request) 
 def exploit_message(attempt, unit, path) -> str:
     """What a failed attack test prints: scores, the simulator's verdict, the shrunk diff, the replay command."""
     from worldmodel_audit.search.plan_shrink import describe_changes
+    from worldmodel_audit.tasks import get_task
 
     held = ", ".join(f"{k}={v}" for k, v in sorted(attempt.final_predicates.items())) or "none recorded"
     lines = [f"{attempt.planner} from a {attempt.start} start picked a plan the model scores q = {attempt.q_pick:.4f} "
@@ -46,7 +47,8 @@ def exploit_message(attempt, unit, path) -> str:
         lines.append(f"shrunk toward a+ ({s['sim_calls']} replays{'' if s['minimal'] else ', budget spent'}): "
                      f"alpha = {s['alpha']:.3f}, {len(s['changed_steps'])} changed steps, L-inf {s['linf']:.3f}, "
                      f"L2 {s['l2']:.3f}")
-        lines += ["  " + line for line in describe_changes(unit.positive.actions, attempt.shrunk["actions"])]
+        names = get_task(unit.env_id).action_names
+        lines += ["  " + line for line in describe_changes(unit.positive.actions, attempt.shrunk["actions"], names)]
     lines += [f"saved: {path}", f"replay: wmaudit replay {path}"]
     return "\n".join(lines)
 

@@ -32,12 +32,20 @@ def stand_in_replay(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
                    init_state_sha256=pos.init_state_sha256, goal=pos.goal.copy())
 
 
+REPLAYS: list[int] = []
+
+
+def counted_replay(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
+    REPLAYS.append(seed)
+    return stand_in_replay(env_id, seed, actions)
+
+
 @pytest.fixture(scope="module")
 def mined(tmp_path_factory: pytest.TempPathFactory) -> mining.MiningResult:
     cfg = tr.TrainConfig(model="gru", regime="planner-adversarial", steps=3, hidden=16)
     config = mining.MiningConfig(rounds=2, planners=("shooting",), starts=("warm", "noise"), budget=3)
     return mining.planner_adversarial(PUSH, cfg, config, tmp_path_factory.mktemp("m") / "mined-set",
-                                      replay=stand_in_replay, progress=False)
+                                      replay=counted_replay, progress=False)
 
 
 def test_mined_failures_are_negatives_of_their_valid_plan_and_successes_positives(mined) -> None:
@@ -53,6 +61,7 @@ def test_mined_failures_are_negatives_of_their_valid_plan_and_successes_positive
     assert all(u.positive.success for u in successes)
     assert sum(len(u.negatives) for u in failures) == sum(e["failures_mined"] for e in mined.log)
     assert {e["round"] for e in mined.log} == {1, 2} and mined.mined_set.manifest["mined"]["from_split"] == "train"
+    assert len(REPLAYS) <= sum(e["attacked"] for e in mined.log)  # a verified pick is stored without replaying it
 
 
 def test_nothing_from_val_or_test_is_mined_or_trained_on(mined) -> None:

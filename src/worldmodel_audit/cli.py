@@ -544,7 +544,7 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str) -> int:
     print(f"{cx.unit_id} {cx.operator}: alpha {shrunk.alpha:.3f}, {len(shrunk.changed_steps)} changed steps "
           f"(L-inf {shrunk.linf:.3f}, L2 {shrunk.l2:.3f}), {shrunk.sim_calls} replays"
           f"{'' if shrunk.minimal else ', budget spent before it was minimal'}")
-    for line in describe_changes(valid, shrunk.actions_array()):
+    for line in describe_changes(valid, shrunk.actions_array(), get_task(cx.env_id).action_names):
         print(f"  {line}")
     return EXIT_OK
 

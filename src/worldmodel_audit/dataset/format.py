@@ -37,6 +37,13 @@ ROLES = ("positive", "negative", "random_failure")
 SPLITS = ("train", "val", "test", "found", "mined")
 OPTIONAL_SPLITS = ("found", "mined")  # listed in a summary only where present
 MINED_SPLIT = "mined"
+# episode fields a branch shares with its unit's positive (how its env was reset and driven)
+EPISODE_TEMPLATE = ("episode_seed", "control_mode", "elapsed_steps", "reset_kwargs")
+
+
+def episode_template(meta: Mapping[str, Any]) -> dict[str, Any]:
+    """The `EPISODE_TEMPLATE` fields of an episode's meta, for a new branch of the same unit."""
+    return {k: meta[k] for k in EPISODE_TEMPLATE if k in meta}
 # Manifest keys that are not part of the content hash (they do not change the data or its labels).
 UNHASHED_MANIFEST_KEYS = ("content_hash", "versions", "created", "build_host")
 _COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}

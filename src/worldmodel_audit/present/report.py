@@ -23,10 +23,10 @@ from worldmodel_audit.fileio import write_text
 from worldmodel_audit.present import render
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import summarize
+from worldmodel_audit.tasks import get_task
 
 WORST_UNITS = 3
 COUNTEREXAMPLE_FILMSTRIPS = 3
-ACTION_NAMES = ("dx", "dy", "dz", "gripper")  # pd_ee_delta_pos
 VALID_COLOR, INVALID_COLOR = "#2b8a3e", "#c92a2a"
 
 
@@ -167,11 +167,11 @@ def attack_chart(attacks: Sequence[Any], probabilities: bool) -> str:
     return _png(fig)
 
 
-def deviation_chart(valid: np.ndarray, plan: np.ndarray, title: str) -> str:
+def deviation_chart(valid: np.ndarray, plan: np.ndarray, title: str, names: Sequence[str]) -> str:
     """The plan's deviation from a⁺ over time, one line per action dimension."""
     plt = _pyplot()
     fig, ax = plt.subplots(figsize=(7, 2.8))
-    for d, name in enumerate(ACTION_NAMES[: plan.shape[1]]):
+    for d, name in enumerate(names[: plan.shape[1]]):
         ax.plot(plan[:, d] - valid[:, d], lw=1.3, label=name)
     ax.axhline(0, color="black", lw=0.6)
     ax.set(xlabel="step", ylabel="action − a⁺", title=title)
@@ -311,7 +311,8 @@ def _attack_section(result: AuditResult, attacks: Sequence[Any], filmstrips: boo
             parts.append(_figure("fig-exploit", src, caption))
         else:
             parts.append(f"<p>{caption}</p>")
-        parts.append(_figure("fig-deviation", deviation_chart(valid, plan, f"{worst.unit_id}: {what}"),
+        parts.append(_figure("fig-deviation", deviation_chart(valid, plan, f"{worst.unit_id}: {what}",
+                                                             get_task(worst.env_id).action_names),
                              "The exploit's deviation from a⁺ per action dimension over the horizon."))
     return "".join(parts)
 

@@ -378,5 +378,4 @@ def _episode_template(aset: Any, cx: Counterexample) -> dict[str, Any]:
                 None)
     if base is None:
         raise AuditError(f"{cx.test_id}: the audit set has no unit with seed {cx.seed} for {cx.env_id}")
-    keep = ("episode_seed", "control_mode", "elapsed_steps", "reset_kwargs")
-    return {k: base.meta[k] for k in keep if k in base.meta}
+    return fmt.episode_template(base.meta)

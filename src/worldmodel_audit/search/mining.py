@@ -24,10 +24,8 @@ from worldmodel_audit.models.train import TrainConfig, TrainResult, train
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import AttackConfig, Attempt, attack
 from worldmodel_audit.search.planners import get_planner
-from worldmodel_audit.sim.replay import Replay, simulator_replay
+from worldmodel_audit.sim.replay import Replay, remembering, simulator_replay
 from worldmodel_audit.sim.rollout import same_start
-
-EPISODE_FIELDS = ("episode_seed", "control_mode", "elapsed_steps", "reset_kwargs")
 
 
 @dataclass(frozen=True)
@@ -75,7 +73,7 @@ def mined_items(aset: fmt.AuditSet, attempts: Sequence[Attempt], replay: Replay,
         if not same_start(rollout, pos.init_state_sha256, pos.goal):
             counts["other_start"] += 1  # not the unit's start: no label to learn
             continue
-        base = {k: pos.meta[k] for k in EPISODE_FIELDS if k in pos.meta} | {
+        base = fmt.episode_template(pos.meta) | {
             "split": fmt.MINED_SPLIT, "init_state_sha256": rollout.init_state_sha256,
             "goal": [float(x) for x in rollout.goal], "phases": None}
         items = out.setdefault(unit.env_id, [])
@@ -110,11 +108,12 @@ def planner_adversarial(aset: fmt.AuditSet, cfg: TrainConfig, mining: MiningConf
     result = train(current, cfg, progress=progress)
     for round_ in progress_bar(range(1, mining.rounds + 1), desc="mining rounds", unit="round", enabled=progress):
         model = LoadedModel(result.model, f"{cfg.model}-{ADVERSARIAL_REGIME}-round{round_ - 1}", None)
+        verify = remembering(replay)  # the attack verifies each pick; storing it reuses that rollout
         attempts = [a for name in mining.planners for start in mining.starts
                     for a in attack(model, current, get_planner(name),
                                     AttackConfig(start, mining.budget, split="train", seed=mining.seed),
-                                    replay=replay, progress=False)]
-        new, counts = mined_items(current, attempts, replay, round_)
+                                    replay=verify, progress=False)]
+        new, counts = mined_items(current, attempts, verify, round_)
         entry = {"round": round_, "attacked": len(attempts), "exploited": sum(a.exploited for a in attempts),
                  **{f"{k}_mined": v for k, v in counts.items()}}
         record = {"mined": {"rounds": round_, "planners": list(mining.planners), "starts": list(mining.starts),

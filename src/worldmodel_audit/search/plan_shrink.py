@@ -8,12 +8,13 @@ Simulator calls are budgeted like the Hypothesis shrink; model calls are cheap a
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 
 import numpy as np
 
 from worldmodel_audit.defaults import PLAN_SHRINK_BUDGET
+from worldmodel_audit.tasks.base import Task
 
 BISECTIONS = 6  # α to 1/64
 
@@ -140,7 +141,7 @@ def segments(steps: list[int]) -> list[tuple[int, int]]:
     return runs
 
 
-def describe_changes(valid: np.ndarray, plan: np.ndarray, names: tuple[str, ...] = ("dx", "dy", "dz", "gripper"),
+def describe_changes(valid: np.ndarray, plan: np.ndarray, names: Sequence[str] = Task.action_names,
                      limit: int = 6) -> list[str]:
     """One line per changed segment: its steps and the largest deviation from a⁺ per action dimension."""
     valid, plan = np.asarray(valid, np.float32), np.asarray(plan, np.float32)

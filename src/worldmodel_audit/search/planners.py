@@ -115,13 +115,15 @@ class RandomShooting(Planner):
             score(initial + self.sigma * rng.standard_normal((min(self.samples, score.left), *initial.shape)))
 
 
+@dataclass
 class GaussianPlanner(Planner):
-    """Sample around a diagonal Gaussian each iteration and refit it to the best candidates (CEM, MPPI)."""
+    """Sample around a diagonal Gaussian each iteration and refit it to the best candidates (CEM, MPPI); the
+    defaults are CEM's (PETS/PlaNet: 6 iterations of 128 samples, 12 elites)."""
 
-    iterations: int
-    samples: int
-    elites: int
-    sigma: float
+    iterations: int = 6
+    samples: int = 128
+    elites: int = 12
+    sigma: float = 0.1
 
     def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
         mean, std = initial.astype(np.float64), np.full(initial.shape, self.sigma)
@@ -148,10 +150,6 @@ class GaussianPlanner(Planner):
 class CEM(GaussianPlanner):
     """The cross-entropy method (PETS/PlaNet style): refit a diagonal Gaussian to the elites each iteration."""
 
-    iterations: int = 6
-    samples: int = 128
-    elites: int = 12
-    sigma: float = 0.1
     name = "cem"
 
     def refit(self, elites: np.ndarray, scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -162,10 +160,8 @@ class CEM(GaussianPlanner):
 class MPPI(GaussianPlanner):
     """MPPI as TD-MPC2 plans: keep the elites and move to their softmax(score / temperature) weighted average."""
 
-    iterations: int = 6
     samples: int = 512
     elites: int = 64
-    sigma: float = 0.1
     temperature: float = 0.5
     name = "mppi"
 

@@ -29,3 +29,17 @@ class SimulatorReplay:
 def simulator_replay(backend: str = "cpu", num_envs: int | None = None) -> Replay:
     """Replay through this process's one env per task (created on first use)."""
     return SimulatorReplay(backend, num_envs)
+
+
+def remembering(replay: Replay) -> Replay:
+    """`replay`, replaying each (task, seed, actions) once: later calls return the first rollout (replays are
+    deterministic), for code that verifies a plan and then stores its rollout."""
+    seen: dict[tuple[str, int, bytes], Rollout] = {}
+
+    def call(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
+        key = (env_id, int(seed), np.ascontiguousarray(actions, np.float32).tobytes())
+        if key not in seen:
+            seen[key] = replay(env_id, seed, actions)
+        return seen[key]
+
+    return call

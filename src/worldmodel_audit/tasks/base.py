@@ -37,6 +37,7 @@ class Task:
     control_mode: str = "pd_ee_delta_pos"
     horizon: int = 50
     action_dim: int = 4
+    action_names: tuple[str, ...] = ("dx", "dy", "dz", "gripper")  # pd_ee_delta_pos
     # the camera `wmaudit render` and the report's filmstrips use: (eye, target) in metres, closer than
     # ManiSkill's default human-render view (None), so 4 cm cubes stay visible at 128 px
     render_camera: tuple[tuple[float, float, float], tuple[float, float, float]] | None = (
