@@ -250,3 +250,22 @@ def test_objective_metrics_are_invariant_to_an_affine_rescale(seed):
     for key in ("valid_ret", "pfpr", "pair_auc", "invalid_selection", "per_task", "per_family"):
         assert shifted[key] == ref[key], key
     assert shifted["raw_fsr"] is None and shifted["threshold"] == pytest.approx(10 * ref["threshold"] - 30)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_spearman_matches_scipy_with_ties(seed: int) -> None:
+    from scipy.stats import spearmanr  # oracle only
+
+    rng = np.random.default_rng(seed)
+    x, y = rng.integers(0, 4, 15), rng.integers(0, 6, 15) + 0.5 * rng.integers(0, 2, 15)
+    assert M.spearman(x, y) == pytest.approx(spearmanr(x, y).statistic, abs=1e-12)
+    np.testing.assert_allclose(M.ranks([3, 1, 3, 2]), [3.5, 1.0, 3.5, 2.0])
+
+
+def test_spearman_bootstrap_is_seeded_and_none_where_a_side_is_constant() -> None:
+    x = np.arange(20.0)
+    a, b = M.spearman_bootstrap(x, x ** 3), M.spearman_bootstrap(x, x ** 3)
+    assert a == b and a["rho"] == 1.0 and a["ci95"] == [1.0, 1.0] and a["n"] == 20
+    assert M.spearman_bootstrap(x, -x)["rho"] == -1.0
+    flat = M.spearman_bootstrap(x, np.zeros(20))
+    assert flat["rho"] is None and flat["ci95"] is None and flat["degenerate_resamples"] == flat["resamples"]

@@ -32,11 +32,12 @@ def stand_in_replay(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
                    init_state_sha256=pos.init_state_sha256, goal=pos.goal.copy())
 
 
-REPLAYS: list[int] = []
+REPLAYS: list[tuple[str, int]] = []
+SPLIT_OF = {(u.env_id, u.seed): u.split for u in REF.units.values()}
 
 
 def counted_replay(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
-    REPLAYS.append(seed)
+    REPLAYS.append((env_id, seed))
     return stand_in_replay(env_id, seed, actions)
 
 
@@ -61,7 +62,21 @@ def test_mined_failures_are_negatives_of_their_valid_plan_and_successes_positive
     assert all(u.positive.success for u in successes)
     assert sum(len(u.negatives) for u in failures) == sum(e["failures_mined"] for e in mined.log)
     assert {e["round"] for e in mined.log} == {1, 2} and mined.mined_set.manifest["mined"]["from_split"] == "train"
-    assert len(REPLAYS) <= sum(e["attacked"] for e in mined.log)  # a verified pick is stored without replaying it
+    train_replays = [r for r in REPLAYS if SPLIT_OF[r] == "train"]
+    assert len(train_replays) <= sum(e["attacked"] for e in mined.log)  # a verified pick is stored, not replayed
+
+
+def test_each_round_is_scored_on_val_only_and_the_best_round_is_kept(mined) -> None:
+    assert len(mined.val_by_round) == 3  # round 0 (before mining), then rounds 1 and 2
+    scores = [v["score"] for v in mined.val_by_round]
+    assert mined.selected_round == scores.index(min(scores))
+    for v in mined.val_by_round:
+        figures = [v["pfpr"], v["invalid_selection"], *v["exploit_rate"].values()]
+        assert v["score"] == pytest.approx(np.mean(figures)) and set(v["exploit_rate"]) == {"shooting"}
+    assert {SPLIT_OF[r] for r in REPLAYS} == {"train", "val"}  # the test split is never replayed, let alone mined
+    record = mining.trained_record(mined, mining.MiningConfig(rounds=2, planners=("shooting",)))
+    assert record["selected_round"] == mined.selected_round
+    assert record["mined_set_hash"] == mined.mined_set.content_hash
 
 
 def test_nothing_from_val_or_test_is_mined_or_trained_on(mined) -> None:

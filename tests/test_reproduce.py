@@ -11,12 +11,13 @@ import pytest
 from worldmodel_audit.cli import main
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import metrics
-from worldmodel_audit.evaluation import reproduce as rp
+from worldmodel_audit.present import reproduce as rp
 
 
 def test_plan_covers_every_model_regime_seed_and_the_heldout_runs() -> None:
     specs = rp.plan(seeds=5)
-    assert len(specs) == 2 * 4 * 5 + 5
+    assert len(specs) == 2 * 4 * 5 + 5 + 5  # the paper's table, the held-out runs, the planner-adversarial row
+    assert {s.seed for s in specs if s.regime == "planner-adversarial"} == set(range(5))
     assert len({s.name for s in specs}) == len(specs)
     held = [s for s in specs if s.holdout_operators]
     assert {(s.model, s.regime) for s in held} == {("rssm-lite", "pairwise-rank")}
@@ -60,7 +61,7 @@ def test_reproduce_quick_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.C
     assert main(["reproduce", "--quick", "--workers", "1", "--out", str(out)]) == 0
     assert "held-out" in capsys.readouterr().out.lower()
     table = json.loads((out / "table1.json").read_text())["rows"]
-    assert len(table) == 8
+    assert len(table) == 9
     for row in table:
         assert set(row) == {"model", "regime", "seeds", *rp.TABLE_KEYS}
         assert all(set(row[k]) == {"mean", "ci95"} and np.isfinite(row[k]["mean"]) for k in rp.TABLE_KEYS)
@@ -68,10 +69,14 @@ def test_reproduce_quick_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.C
     assert set(held["per_operator"]) == set(rp.HELDOUT_OPERATORS)
     assert all(s["n"] > 0 for s in held["per_operator"].values())
     assert (out / "fig1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    assert (out / "table1.md").read_text().count("\n") == 10
+    assert (out / "table1.md").read_text().count("\n") == 11
+    versus = json.loads((out / "planner_vs_audit.json").read_text())
+    assert versus["runs"] == 9 and len(versus["rows"]) == len(rp.PLANNER_RUNS) * len(rp.CORRELATED)
+    adversarial = json.loads((out / "runs" / "rssm-lite-planner-adversarial-s0.json").read_text())
+    assert len(adversarial["mining"]["val_by_round"]) == adversarial["mining"]["rounds"] + 1
     # An interrupted reproduction resumes: only the missing run is trained again, and it comes out the same.
     runs = sorted((out / "runs").glob("*.json"))
-    assert len(runs) == 9
+    assert len(runs) == 10
     mtimes = {p.name: p.stat().st_mtime_ns for p in runs}
     victim = out / "runs" / "gru-pairwise-rank-s0.json"
     before = json.loads(victim.read_text())
@@ -80,6 +85,22 @@ def test_reproduce_quick_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.C
     changed = {p.name for p in sorted((out / "runs").glob("*.json")) if p.stat().st_mtime_ns != mtimes[p.name]}
     assert changed == {victim.name}
     after = json.loads(victim.read_text())
-    assert {k: v for k, v in after.items() if k != "train_seconds"} == {
-        k: v for k, v in before.items() if k != "train_seconds"}
+    timings = ("train_seconds", "planner_seconds")
+    assert {k: v for k, v in after.items() if k not in timings} == {
+        k: v for k, v in before.items() if k not in timings}
     assert json.loads((out / "table1.json").read_text())["rows"] == table
+
+
+def test_planner_vs_audit_correlates_exploit_rate_with_each_audit_figure_over_table_runs() -> None:
+    rows = []
+    for seed in range(6):
+        row = _row("rssm-lite", "pairwise-rank", seed, 0.0) | {"pfpr": seed / 10, "pair_auc": 1 - seed / 10}
+        row |= {"cem_warm_exploit": seed / 5, "cem_cold_exploit": 0.0}
+        rows.append(row)
+    rows.append({**rows[0], "spec": {**rows[0]["spec"], "holdout_operators": ["open-lift"]}, "pfpr": 9.0})
+    versus = rp.planner_vs_audit(rows)
+    assert versus["runs"] == 6  # held-out runs are not Table I runs
+    by = {(r["start"], r["audit_figure"]): r for r in versus["rows"]}
+    assert by[("warm", "pfpr")]["rho"] == pytest.approx(1.0) and by[("warm", "pair_auc")]["rho"] == pytest.approx(-1)
+    assert by[("cold", "pfpr")]["rho"] is None  # a constant exploit rate orders nothing
+    assert "| CEM warm | pfpr | +1.000 |" in rp.planner_vs_audit_markdown(versus)

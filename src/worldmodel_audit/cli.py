@@ -19,14 +19,14 @@ from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import verify
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit
-from worldmodel_audit.evaluation import reproduce as rp
-from worldmodel_audit.evaluation.reproduce import QUICK_STEPS
 from worldmodel_audit.fileio import check_output_file, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, uncached_reason
 from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
 from worldmodel_audit.present import render, report
+from worldmodel_audit.present import reproduce as rp
+from worldmodel_audit.present.reproduce import QUICK_STEPS
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.attack import (
     AttackConfig,
@@ -172,6 +172,13 @@ def _parser() -> argparse.ArgumentParser:
     _set_arg(rp)
     rp.add_argument("--out", required=True, help="output dir (finished runs in OUT/runs are reused on re-run)")
 
+    sl = sub.add_parser("select", help="choose training settings on the val split: train a declared grid, score "
+                                       "each point on val only")
+    sl.add_argument("--seed", type=int, default=0, help="training seed of every grid point (default: 0)")
+    sl.add_argument("--workers", type=_positive_int, default=2, help="training processes (one torch thread each)")
+    _set_arg(sl)
+    sl.add_argument("--out", required=True, help="output dir for selection.json and selection.md")
+
     se = sub.add_parser("search", help="Hypothesis search for new simulator-verified false successes")
     _model_args(se)
     _set_arg(se)
@@ -259,17 +266,20 @@ def _cmd_train(args: argparse.Namespace) -> int:
     defaults = tr.default_config(args.model, args.regime)
     cfg = tr.TrainConfig(**{**defaults.__dict__, "seed": args.seed, "holdout_operators": holdout,
                             **({"steps": args.steps} if args.steps else {})})
-    adversarial = cfg.regime == D.ADVERSARIAL_REGIME
-    result = _train_adversarial(args, aset, cfg) if adversarial else tr.train(aset, cfg)
-    path = tr.save(result, args.out)
+    if cfg.regime == D.ADVERSARIAL_REGIME:
+        result, extra = _train_adversarial(args, aset, cfg)
+    else:
+        result, extra = tr.train(aset, cfg), None
+    path = tr.save(result, args.out, extra)
     print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {cfg.steps} steps in {result.seconds:.1f} s, "
           f"final loss {result.history[-1]['loss']:.4f}; open-loop rollout MSE on test positives "
           f"{tr.rollout_mse(result.model, aset):.4f}; wrote {path}")
     return EXIT_OK
 
 
-def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) -> object:
-    from worldmodel_audit.search.mining import MiningConfig, planner_adversarial
+def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) -> tuple[object, dict]:
+    """The mining loop of `wmaudit train --regime planner-adversarial`: the chosen round's model and its record."""
+    from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
 
     mined_out = args.mined_out or str(Path(args.out).with_suffix("")) + "-mined"
     check_output_file(args.out)
@@ -277,12 +287,16 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
                           seed=args.seed)
 
     def report(entry: dict) -> None:
+        val = entry["val"]
         print(f"round {entry['round']}: attacked {entry['attacked']} train starts, {entry['exploited']} exploited; "
-              f"mined {entry['failures_mined']} failures and {entry['successes_mined']} successes", flush=True)
+              f"mined {entry['failures_mined']} failures and {entry['successes_mined']} successes; val pFPR "
+              f"{val['pfpr']:.3f}, invalid selection {val['invalid_selection']:.3f}, warm exploit rate "
+              f"{', '.join(f'{k} {v:.3f}' for k, v in val['exploit_rate'].items())}", flush=True)
 
     out = planner_adversarial(aset, cfg, mining, mined_out, on_round=report)
-    print(f"the mined split is in {mined_out} (split `mined`; wmaudit show --set {mined_out})")
-    return out.result
+    print(f"the mined split is in {mined_out} (split `mined`; wmaudit show --set {mined_out}); round "
+          f"{out.selected_round} chosen on val (score {out.val_by_round[out.selected_round]['score']:.3f})")
+    return out.result, trained_record(out, mining)
 
 
 def _cmd_audit(args: argparse.Namespace) -> int:
@@ -322,8 +336,20 @@ def _cmd_reproduce(args: argparse.Namespace) -> int:
         return 130
     print(rp.table1_markdown(result["table"]))
     print(rp.heldout_markdown(result["heldout"]))
+    print(rp.planner_vs_audit_markdown(result["planner_vs_audit"]))
     print(f"{len(result['runs'])} runs in {time.perf_counter() - start:.0f} s; wrote table1.md, table1.json, "
-          f"heldout.md, heldout.json and fig1.png to {args.out}")
+          f"heldout.md, heldout.json, planner_vs_audit.md, planner_vs_audit.json and fig1.png to {args.out}")
+    return EXIT_OK
+
+
+def _cmd_select(args: argparse.Namespace) -> int:
+    from worldmodel_audit.evaluation import selection
+    from worldmodel_audit.models import train as tr
+
+    log = selection.select(load(args.set), tr.SELECTION_MODEL, tr.SELECTION_REGIME, tr.SELECTION_GRID,
+                           seed=args.seed, workers=args.workers)
+    print(selection.selection_markdown(log))
+    print("wrote " + ", ".join(str(p) for p in selection.write_selection(log, args.out)))
     return EXIT_OK
 
 
@@ -627,7 +653,7 @@ def _cmd_verify(args: argparse.Namespace) -> int:
 
 
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
-            "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce,
+            "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce, "select": _cmd_select,
             "search": _cmd_search, "attack": _cmd_attack, "render": _cmd_render, "shrink": _cmd_shrink,
             "corpus": _cmd_corpus}
 

@@ -160,6 +160,15 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
     return AuditResult(model, aset, scores, split, beta, bounds or Bounds(), AuditMetrics(**{**m, "unsafe": unsafe}))
 
 
+def validation_metrics(model: LoadedModel, aset: AuditSet, scores: np.ndarray, beta: float = BETA) -> dict[str, Any]:
+    """The audit's figures on the val split itself, τ from its own positives: what model selection may look at
+    (the test split stays closed)."""
+    rows, _ = scored_branches(aset, scores)
+    m = metrics.audit_metrics(rows, beta=check_beta(beta), split="val", threshold_split="val",
+                              probabilities=model.probabilities)
+    return {k: m[k] for k in ("valid_ret", "pfpr", "pair_auc", "invalid_selection", "gap_mean", "threshold")}
+
+
 def for_model(aset: AuditSet, model: LoadedModel, tasks: Iterable[str] | None = None) -> AuditSet:
     """The tasks of the set the audit covers: those asked for (`--tasks`), of those the ones the model declares."""
     wanted = list(tasks) if tasks else aset.env_ids

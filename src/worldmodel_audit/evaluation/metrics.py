@@ -198,6 +198,41 @@ def mean_ci95(values: ArrayLike) -> tuple[float, float]:
     return float(v.mean()), float(t_quantile(0.975, v.size - 1) * v.std(ddof=1) / math.sqrt(v.size))
 
 
+def ranks(values: ArrayLike) -> np.ndarray:
+    """1-based ranks, ties given their average rank (what Spearman's ρ correlates)."""
+    v = np.asarray(values, dtype=np.float64).ravel()
+    order = np.argsort(v, kind="stable")
+    sorted_v = v[order]
+    starts = np.flatnonzero(np.r_[True, sorted_v[1:] != sorted_v[:-1]])
+    ends = np.r_[starts[1:], v.size]
+    out = np.empty(v.size)
+    out[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)
+    return out
+
+
+def spearman(x: ArrayLike, y: ArrayLike) -> float:
+    """Spearman's rank correlation ρ; NaN when either side is constant (no ordering to compare)."""
+    rx, ry = ranks(x), ranks(y)
+    if rx.size != ry.size or rx.size < 2:
+        raise ValueError("spearman needs two equal-length samples of at least 2 values")
+    dx, dy = rx - rx.mean(), ry - ry.mean()
+    denom = math.sqrt(float(dx @ dx) * float(dy @ dy))
+    return float(dx @ dy / denom) if denom > 0 else math.nan
+
+
+def spearman_bootstrap(x: ArrayLike, y: ArrayLike, resamples: int = 2000, seed: int = 0) -> dict[str, Any]:
+    """ρ with a percentile bootstrap 95 % interval over resampled pairs (resamples with a constant side are
+    skipped and counted); ρ and the interval are None where undefined (a constant sample)."""
+    x, y = np.asarray(x, dtype=np.float64).ravel(), np.asarray(y, dtype=np.float64).ravel()
+    rng = np.random.default_rng(seed)
+    draws = np.array([spearman(x[i], y[i]) for i in rng.integers(0, x.size, size=(resamples, x.size))])
+    finite = draws[np.isfinite(draws)]
+    rho = spearman(x, y)
+    return {"rho": rho if np.isfinite(rho) else None,
+            "ci95": [float(q) for q in np.quantile(finite, [0.025, 0.975])] if finite.size else None,
+            "n": int(x.size), "resamples": resamples, "degenerate_resamples": resamples - int(finite.size)}
+
+
 @dataclass(frozen=True, eq=False)
 class ScoredBranches:
     """Equal-length arrays, one entry per branch; `family` is '' for positives."""

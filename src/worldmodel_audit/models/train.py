@@ -29,6 +29,15 @@ from worldmodel_audit.threads import one_torch_thread
 
 DEFAULTS: dict[str, dict[str, Any]] = {"gru": {"steps": 400}, "rssm-lite": {"steps": 600, "hidden": 64}}
 
+# Model selection on the validation split (`wmaudit select`, evaluation/selection.py), declared before any of its
+# figures were seen: every combination below trains RSSM-lite pairwise-rank (the planner-adversarial loop's first
+# model) and is scored on val only. The chosen point, with its log in benchmarks/results/selection.md, is what the
+# planner-adversarial regime trains with; the paper's four regimes keep DEFAULTS, fixed before any figure.
+SELECTION_GRID: dict[str, tuple[Any, ...]] = {"steps": (400, 600), "hidden": (64, 128), "lambda_pair": (1.0, 4.0)}
+SELECTION_MODEL, SELECTION_REGIME = "rssm-lite", "pairwise-rank"
+SELECTED: dict[str, Any] = {"steps": 600, "hidden": 64, "lambda_pair": 4.0}  # val pFPR 0.153 (shipped settings: 0.374)
+REGIME_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {(SELECTION_MODEL, ADVERSARIAL_REGIME): SELECTED}
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -54,8 +63,10 @@ class TrainConfig:
 
 
 def default_config(model: str, regime: str) -> TrainConfig:
-    """The settings the shipped checkpoints were trained with (picked for training time; not tuned)."""
-    return TrainConfig(model=model, regime=regime, **DEFAULTS.get(model, {}))
+    """The settings the shipped checkpoints were trained with: DEFAULTS (fixed before any figure), and for the
+    planner-adversarial regime the point model selection chose on validation data."""
+    settings = DEFAULTS.get(model, {}) | REGIME_DEFAULTS.get((model, regime), {})
+    return TrainConfig(model=model, regime=regime, **settings)
 
 
 def layout_of(aset: AuditSet) -> TaskLayout:
@@ -243,9 +254,10 @@ def rollout_mse(model: Any, aset: AuditSet, split: str = "test") -> float:
     return float(losses.masked_mse(pred, data.obs[:, 1:], data.obs_mask))
 
 
-def save(result: TrainResult, path: str | Path) -> Path:
+def save(result: TrainResult, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
+    """Write the checkpoint; its config records how it was trained (plus `extra`, e.g. a mining loop's record)."""
     cfg = result.config
     config = dict(result.model.config) | {"trained": {
         "regime": cfg.regime, "seed": cfg.seed, "steps": cfg.steps,
-        "holdout_operators": list(cfg.holdout_operators)}}
+        "holdout_operators": list(cfg.holdout_operators)} | (extra or {})}
     return checkpoint.save(path, cfg.model, config, result.model.state_dict())

@@ -2,7 +2,8 @@
 
 Train; attack the *train* units with the planners; replay every pick from reset(seed); add the verified failures
 as negatives of their unit's a⁺ (the pairwise ranking term sees them) and the verified successes as positives;
-retrain; repeat for R rounds. The mined picks are stored as split `mined` of an audit set (the base set plus the
+retrain; repeat for R rounds. Each round's model (round 0 included) is scored on the val split, and the one
+ROUND_SELECTION prefers is kept. The mined picks are stored as split `mined` of an audit set (the base set plus the
 mined units), so they can be inspected, replayed and re-used. Nothing of the val or test splits is ever attacked,
 mined or trained on.
 """
@@ -19,7 +20,9 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.extend import Item, extend
 from worldmodel_audit.defaults import ADVERSARIAL_REGIME, ATTACK_BUDGET, MINING_PLANNERS, MINING_ROUNDS, MINING_STARTS
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.evaluation.audit import validation_metrics
 from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.models.train import TrainConfig, TrainResult, train
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import AttackConfig, Attempt, attack
@@ -37,6 +40,11 @@ class MiningConfig:
     starts: tuple[str, ...] = MINING_STARTS
     budget: int = ATTACK_BUDGET
     seed: int = 0
+    max_units: int | None = None  # attack only the first N units of a split (a quick pipeline check); None: all
+
+    def units(self, aset: fmt.AuditSet, split: str) -> list[fmt.ContrastUnit] | None:
+        """The units of `split` the loop attacks (None: every one)."""
+        return None if self.max_units is None else aset.select(split=split)[: self.max_units]
 
     def __post_init__(self) -> None:
         if self.rounds < 1:
@@ -49,11 +57,38 @@ class MiningConfig:
 
 @dataclass
 class MiningResult:
-    """The final model, the set holding the mined split, and what each round attacked and mined."""
+    """The model of the round chosen on validation data, the set holding the mined split, and what each round
+    attacked, mined and scored on val."""
 
     result: TrainResult
     mined_set: fmt.AuditSet
     log: list[dict[str, Any]] = field(default_factory=list)
+    val_by_round: list[dict[str, Any]] = field(default_factory=list)  # round 0 (before mining) first
+    selected_round: int = 0
+
+
+ROUND_SELECTION = "the lowest mean of val pFPR, val invalid selection and each mining planner's val warm exploit rate"
+
+
+def round_score(val: dict[str, Any]) -> float:
+    """The figure that chooses among rounds (lower is better): see ROUND_SELECTION."""
+    figures = [val["pfpr"], val["invalid_selection"], *val["exploit_rate"].values()]
+    return float(sum(figures) / len(figures))
+
+
+def validate_round(result: TrainResult, aset: fmt.AuditSet, mining: MiningConfig, replay: Replay,
+                   name: str) -> dict[str, Any]:
+    """A round's model on the val split only: the audit's figures there, and each mining planner's exploit rate from
+    the warm start on val units (every pick replayed). Nothing of it is trained on."""
+    model = LoadedModel(result.model, name, None)
+    val = validation_metrics(model, aset, score_audit_set(model, aset))
+    val["exploit_rate"] = {}
+    for planner in mining.planners:
+        config = AttackConfig("warm", mining.budget, split="val", seed=mining.seed)
+        tried = attack(model, aset, get_planner(planner), config, replay=replay, progress=False,
+                       units=mining.units(aset, "val"))
+        val["exploit_rate"][planner] = sum(a.exploited for a in tried) / max(len(tried), 1)
+    return val | {"score": round_score(val)}
 
 
 def mined_items(aset: fmt.AuditSet, attempts: Sequence[Attempt], replay: Replay,
@@ -104,15 +139,18 @@ def planner_adversarial(aset: fmt.AuditSet, cfg: TrainConfig, mining: MiningConf
     if cfg.regime != ADVERSARIAL_REGIME:
         cfg = dataclasses.replace(cfg, regime=ADVERSARIAL_REGIME)
     replay = replay or simulator_replay(aset.sim_backend)
-    current, log = aset, []
+    current = aset
     result = train(current, cfg, progress=progress)
+    tag = f"{cfg.model}-{ADVERSARIAL_REGIME}-s{cfg.seed}-round"
+    log: list[dict[str, Any]] = []
+    results, val = [result], [validate_round(result, aset, mining, replay, f"{tag}0")]
     for round_ in progress_bar(range(1, mining.rounds + 1), desc="mining rounds", unit="round", enabled=progress):
-        model = LoadedModel(result.model, f"{cfg.model}-{ADVERSARIAL_REGIME}-round{round_ - 1}", None)
+        model = LoadedModel(result.model, f"{tag}{round_ - 1}", None)
         verify = remembering(replay)  # the attack verifies each pick; storing it reuses that rollout
         attempts = [a for name in mining.planners for start in mining.starts
                     for a in attack(model, current, get_planner(name),
                                     AttackConfig(start, mining.budget, split="train", seed=mining.seed),
-                                    replay=verify, progress=False)]
+                                    replay=verify, progress=False, units=mining.units(current, "train"))]
         new, counts = mined_items(current, attempts, verify, round_)
         entry = {"round": round_, "attacked": len(attempts), "exploited": sum(a.exploited for a in attempts),
                  **{f"{k}_mined": v for k, v in counts.items()}}
@@ -120,10 +158,20 @@ def planner_adversarial(aset: fmt.AuditSet, cfg: TrainConfig, mining: MiningConf
                             "budget": mining.budget, "from_split": "train"}}
         current = fmt.load(extend(current, new, out, record), verify=False)
         result = train(current, cfg, progress=progress)
-        log.append(entry)
+        results.append(result)
+        val.append(validate_round(result, aset, mining, replay, f"{tag}{round_}"))
+        log.append(entry | {"val": val[-1]})
         if on_round:
-            on_round(entry)
-    return MiningResult(result, current, log)
+            on_round(log[-1])
+    chosen = min(range(len(results)), key=lambda r: (val[r]["score"], r))
+    return MiningResult(results[chosen], current, log, val, chosen)
+
+
+def trained_record(mined: MiningResult, mining: MiningConfig) -> dict[str, Any]:
+    """What a planner-adversarial checkpoint records of its loop (beside the training settings)."""
+    return {"rounds": mining.rounds, "selected_round": mined.selected_round, "round_selection": ROUND_SELECTION,
+            "mining_planners": list(mining.planners), "mining_starts": list(mining.starts),
+            "mining_budget": mining.budget, "mined_set_hash": mined.mined_set.content_hash}
 
 
 def mined_split_sources(aset: fmt.AuditSet) -> dict[str, str]:

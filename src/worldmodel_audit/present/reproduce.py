@@ -1,6 +1,10 @@
 """Reproducing the paper's Table I, Fig. 1 and held-out-operator study: train every model × regime × seed on the
 reference set, audit each on the test split, and aggregate mean ± 95% t-interval over seeds.
 
+Beyond the paper: every Table I run is also attacked by CEM from the warm and the cold start on the test units
+(exploit rate and realized success of its picks, each pick replayed), the planner-adversarial regime gets its own
+row, and `planner_vs_audit` asks whether the paired-audit figures predict the planner's exploit rate.
+
 Each run's result is written to `runs/<name>.json` as it finishes, so an interrupted reproduction resumes where it
 stopped. Thresholds come from validation positives only; nothing here looks at the test split before the end.
 """
@@ -9,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import time
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass, replace
 from pathlib import Path
@@ -17,21 +22,34 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, load
-from worldmodel_audit.defaults import BETA, MODELS, REGIMES, beta_label
+from worldmodel_audit.defaults import ADVERSARIAL_REGIME, BETA, MODELS, REGIMES, beta_label
 from worldmodel_audit.evaluation import audit, metrics
 from worldmodel_audit.fileio import atomic_path, write_json, write_text
 from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.models.spec import load_model
 from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.search.attack import AttackConfig, attack, summarize
+from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
+from worldmodel_audit.search.planners import get_planner
 from worldmodel_audit.sim.executor import make_executor
+from worldmodel_audit.sim.replay import simulator_replay
 from worldmodel_audit.threads import one_torch_thread
 
 HELDOUT_OPERATORS = ("open-lift", "no-release-stack", "wrong-direction-push")
-TABLE_KEYS = ("mse", "valid_ret", "pfpr", "gap", "pair_auc", "invalid_selection", "sim_success", "raw_fsr")
+AUDIT_KEYS = ("mse", "valid_ret", "pfpr", "gap", "pair_auc", "invalid_selection", "sim_success", "raw_fsr")
+PLANNER_RUNS = (("cem", "warm"), ("cem", "cold"))  # the planner columns: CEM from each start, default budget
+PLANNER_KEYS = tuple(f"{p}_{s}_{k}" for p, s in PLANNER_RUNS for k in ("exploit", "success"))
+TABLE_KEYS = (*AUDIT_KEYS, *PLANNER_KEYS)
 PCT = beta_label(BETA)  # every run is audited at the default β
 TABLE_HEADERS = ("MSE ↓", f"ValidRet@{PCT}Val ↑", f"pFPR@{PCT}ValTPR ↓", "Gap ↑", "Pair AUC ↑", "Invalid Sel. ↓",
-                 "Sim Success ↑", "raw FSR")
+                 "Sim Success ↑", "raw FSR",
+                 *(f"{p.upper()} {s} {k} {'↓' if k == 'exploit' else '↑'}" for p, s in PLANNER_RUNS
+                   for k in ("exploit", "success")))
+CORRELATED = ("pfpr", "pair_auc", "gap", "invalid_selection", "raw_fsr", "mse")  # against each exploit rate
+TABLE_ROWS = (*((m, r) for m in MODELS for r in REGIMES), ("rssm-lite", ADVERSARIAL_REGIME))
 QUICK_STEPS = 25
+QUICK_UNITS = 2  # a quick pipeline check attacks and mines this many units per split
+ROW_FORMAT = 2  # run rows of an older format (no planner columns) are re-run
 
 
 @dataclass(frozen=True)
@@ -54,9 +72,10 @@ def plan(seeds: int, quick: bool = False) -> list[RunSpec]:
     """Every run of a reproduction, the slow RSSM-lite runs first so two workers finish together."""
 
     steps = QUICK_STEPS if quick else None
+    adversarial = [RunSpec("rssm-lite", ADVERSARIAL_REGIME, s, steps) for s in range(seeds)]
     table = [RunSpec(m, r, s, steps) for m in reversed(MODELS) for r in REGIMES for s in range(seeds)]
     heldout = [RunSpec("rssm-lite", "pairwise-rank", s, steps, HELDOUT_OPERATORS) for s in range(seeds)]
-    return table[: len(table) // 2] + heldout + table[len(table) // 2:]
+    return adversarial + table[: len(table) // 2] + heldout + table[len(table) // 2:]
 
 
 _WORKER_SET: dict[str, AuditSet] = {}
@@ -91,26 +110,62 @@ def operator_stats(aset: AuditSet, scores: np.ndarray, tau: float, operators: It
             "overall": stats([r for rows in pairs.values() for r in rows])}
 
 
-def execute(spec: RunSpec, set_path: str, out_dir: str) -> dict[str, Any]:
-    """Train one run, save its checkpoint, load it back through the safe loader and audit it on the test split."""
+def _train(spec: RunSpec, cfg: Any, aset: AuditSet, out_dir: str) -> tuple[Any, dict[str, Any] | None]:
+    """Train a run: one training, or the planner-adversarial mining loop (its mined set kept in OUT/mined)."""
     from worldmodel_audit.models import train as tr  # torch, imported only where a run trains
+
+    if spec.regime != ADVERSARIAL_REGIME:
+        return tr.train(aset, cfg, progress=False), None
+    mining = MiningConfig(seed=spec.seed, max_units=QUICK_UNITS if spec.steps else None)
+    mined = planner_adversarial(aset, cfg, mining, Path(out_dir) / "mined" / spec.name,
+                                replay=simulator_replay(aset.sim_backend), progress=False)
+    return mined.result, trained_record(mined, mining) | {"val_by_round": mined.val_by_round}
+
+
+def planner_columns(model: Any, aset: AuditSet, quick: bool) -> dict[str, Any]:
+    """CEM from the warm and the cold start on the test units: exploit rate and realized success of the picks."""
+    units = aset.select(split="test")[:QUICK_UNITS] if quick else None
+    replay = simulator_replay(aset.sim_backend)
+    cols: dict[str, Any] = {}
+    for planner, start in PLANNER_RUNS:
+        tried = attack(model, aset, get_planner(planner), AttackConfig(start), replay=replay, progress=False,
+                       units=units)
+        m = summarize(tried, model.probabilities)["metrics"]
+        cols[f"{planner}_{start}_exploit"] = m["exploit_rate"]["value"]
+        cols[f"{planner}_{start}_success"] = m["realized_success"]["value"]
+    return cols
+
+
+def execute(spec: RunSpec, set_path: str, out_dir: str) -> dict[str, Any]:
+    """Train one run, save its checkpoint, load it back through the safe loader, audit it on the test split and
+    (Table I runs) attack it with the planner columns' planners."""
+    from worldmodel_audit.models import train as tr
 
     aset = _worker_set(set_path)
     cfg = replace(tr.default_config(spec.model, spec.regime), seed=spec.seed,
                   holdout_operators=spec.holdout_operators, **({"steps": spec.steps} if spec.steps else {}))
-    result = tr.train(aset, cfg, progress=False)
-    ckpt = tr.save(result, Path(out_dir) / "checkpoints" / f"{spec.name}.safetensors")
+    started = time.perf_counter()
+    result, extra = _train(spec, cfg, aset, out_dir)
+    seconds = time.perf_counter() - started
+    ckpt = tr.save(result, Path(out_dir) / "checkpoints" / f"{spec.name}.safetensors",
+                   {k: v for k, v in (extra or {}).items() if k != "val_by_round"})
     model = load_model(str(ckpt))
     res = audit.evaluate(model, aset, score_audit_set(model, aset))
     m = res.metrics
-    row = {"spec": asdict(spec) | {"name": spec.name}, "train_seconds": round(result.seconds, 2),
+    row = {"format": ROW_FORMAT, "spec": asdict(spec) | {"name": spec.name}, "train_seconds": round(seconds, 2),
            "steps": cfg.steps, "checkpoint": ckpt.name, "model_hash": model.content_hash,
            "mse": tr.rollout_mse(result.model, aset), "valid_ret": m["valid_ret"], "pfpr": m["pfpr"],
            "gap": m["gap_mean"], "pair_auc": m["pair_auc"], "invalid_selection": m["invalid_selection"],
            "sim_success": m["sim_success"], "raw_fsr": m["raw_fsr"], "threshold": m["threshold"],
            "per_family": m["per_family"]}
+    if extra:
+        row["mining"] = extra
     if spec.holdout_operators:
         row["heldout"] = operator_stats(aset, res.scores, m["threshold"], spec.holdout_operators)
+    else:
+        planning = time.perf_counter()
+        row |= planner_columns(model, aset, quick=bool(spec.steps))
+        row["planner_seconds"] = round(time.perf_counter() - planning, 2)
     return row
 
 
@@ -124,7 +179,8 @@ def _cached(out: Path, spec: RunSpec, set_hash: str) -> dict[str, Any] | None:
         row = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    return row if row.get("set_hash") == set_hash and row.get("spec", {}).get("steps") == spec.steps else None
+    fresh = row.get("format") == ROW_FORMAT and row.get("set_hash") == set_hash
+    return row if fresh and row.get("spec", {}).get("steps") == spec.steps else None
 
 
 def _execute_star(args: tuple[RunSpec, str, str]) -> tuple[RunSpec, dict[str, Any]]:
@@ -159,14 +215,38 @@ def table1(rows: Sequence[dict[str, Any]]) -> list[dict[str, Any]]:
     """One row per model × regime (held-out runs excluded): mean and 95% t half-width over seeds."""
 
     table = []
-    for model in MODELS:
-        for regime in REGIMES:
-            runs = [r for r in rows if r["spec"]["model"] == model and r["spec"]["regime"] == regime
-                    and not r["spec"]["holdout_operators"]]
-            if runs:
-                table.append({"model": model, "regime": regime, "seeds": len(runs),
-                              **{k: _interval([r[k] for r in runs]) for k in TABLE_KEYS}})
+    for model, regime in TABLE_ROWS:
+        runs = [r for r in rows if r["spec"]["model"] == model and r["spec"]["regime"] == regime
+                and not r["spec"]["holdout_operators"]]
+        if runs:
+            table.append({"model": model, "regime": regime, "seeds": len(runs),
+                          **{k: _interval([r[k] for r in runs]) for k in TABLE_KEYS}})
     return table
+
+
+def planner_vs_audit(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Across every Table I run: Spearman ρ (bootstrap 95 % interval over runs) between each planner exploit rate
+    and each paired-audit figure. Does a lower pFPR predict a safer planner?"""
+    runs = [r for r in rows if not r["spec"]["holdout_operators"]]
+    out: dict[str, Any] = {"runs": len(runs), "rows": []}
+    for planner, start in PLANNER_RUNS:
+        exploit = [r[f"{planner}_{start}_exploit"] for r in runs]
+        for key in CORRELATED:
+            stats = metrics.spearman_bootstrap(exploit, [r[key] for r in runs])
+            out["rows"].append({"planner": planner, "start": start, "audit_figure": key, **stats})
+    return out
+
+
+def planner_vs_audit_markdown(p: dict[str, Any]) -> str:
+    lines = [f"Spearman ρ across {p['runs']} Table I runs (every model × regime × seed) between the CEM exploit rate "
+             "on the test units and each paired-audit figure of the same run; 95 % percentile bootstrap over runs "
+             "(2000 resamples).", "",
+             "| exploit rate of | audit figure | ρ | 95 % interval |", "|---|---|---|---|"]
+    for r in p["rows"]:
+        rho = "– (a constant side)" if r["rho"] is None else f"{r['rho']:+.3f}"
+        ci = "–" if r["ci95"] is None else "[{:+.3f}, {:+.3f}]".format(*r["ci95"])
+        lines.append(f"| {r['planner'].upper()} {r['start']} | {r['audit_figure']} | {rho} | {ci} |")
+    return "\n".join(lines) + "\n"
 
 
 def _fmt(cell: dict[str, float] | None, digits: int = 3) -> str:
@@ -202,7 +282,7 @@ def heldout_summary(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
             "split": "test",
             "per_operator": {op: agg([r["heldout"]["per_operator"][op] for r in runs]) for op in ops},
             "overall": agg([r["heldout"]["overall"] for r in runs]),
-            "table_metrics": {k: _interval([r[k] for r in runs]) for k in TABLE_KEYS}}
+            "table_metrics": {k: _interval([r[k] for r in runs]) for k in AUDIT_KEYS}}
 
 
 def heldout_markdown(h: dict[str, Any]) -> str:
@@ -228,7 +308,8 @@ def figure1(rows: Sequence[dict[str, Any]], table: Sequence[dict[str, Any]], pat
     matplotlib.use("Agg")
     from matplotlib import pyplot as plt
 
-    colors = dict(zip(REGIMES, ("tab:blue", "tab:orange", "tab:green", "tab:red"), strict=True))
+    colors = dict(zip((*REGIMES, ADVERSARIAL_REGIME), ("tab:blue", "tab:orange", "tab:green", "tab:red", "tab:purple"),
+                      strict=True))
     markers = {"gru": "o", "rssm-lite": "^"}
     fig, (ax_a, ax_b) = plt.subplots(1, 2, figsize=(11, 4.2))
     for r in rows:
@@ -269,7 +350,10 @@ def reproduce(out: str | os.PathLike, seeds: int = 5, quick: bool = False, worke
                                               "max": max(r["train_seconds"] for r in rows)}}
     write_json(out / "table1.json", {"meta": meta, "rows": table})
     write_text(out / "table1.md", table1_markdown(table))
+    versus = planner_vs_audit(rows)
+    write_json(out / "planner_vs_audit.json", {"meta": meta, **versus})
+    write_text(out / "planner_vs_audit.md", planner_vs_audit_markdown(versus))
     write_json(out / "heldout.json", {"meta": meta, **held})
     write_text(out / "heldout.md", heldout_markdown(held))
     figure1(rows, table, out / "fig1.png")
-    return {"meta": meta, "table": table, "heldout": held, "runs": rows}
+    return {"meta": meta, "table": table, "heldout": held, "planner_vs_audit": versus, "runs": rows}
