@@ -3,10 +3,11 @@
 
 AUDIT = -p no:cacheprovider --audit-planner cem --audit-planner-shrink-budget 8
 
-audit: setup  ## the main job on the embedded default: the shipped set's counts, then both shipped models audited
+audit: setup  ## the main job on the embedded default: the shipped set's counts, then the three shipped models audited
 	.venv/bin/wmaudit show
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-success-only
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-pairwise-rank
+	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-planner-robust
 
 test: setup-test  ## the test suite (simulator and browser tests included; 2 xdist workers)
 	.venv/bin/python -m pytest -n 2 tests

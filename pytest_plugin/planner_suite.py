@@ -31,13 +31,12 @@ def test_planner_attack(audit_attack_case, audit_result, audit_config, request) 
                              audit_config.attack_config(start))
     path, _ = corpus.save(cx, audit_config.corpus_path())
     with gate(audit_config):
-        pytest.fail(exploit_message(attempt, unit, path), pytrace=False)
+        pytest.fail(exploit_message(attempt, unit, path, audit_result.aset.action_names(unit.env_id)), pytrace=False)
 
 
-def exploit_message(attempt, unit, path) -> str:
+def exploit_message(attempt, unit, path, names) -> str:
     """What a failed attack test prints: scores, the simulator's verdict, the shrunk diff, the replay command."""
     from worldmodel_audit.search.plan_shrink import describe_changes
-    from worldmodel_audit.tasks import get_task
 
     held = ", ".join(f"{k}={v}" for k, v in sorted(attempt.final_predicates.items())) or "none recorded"
     lines = [f"{attempt.planner} from a {attempt.start} start picked a plan the model scores q = {attempt.q_pick:.4f} "
@@ -47,7 +46,6 @@ def exploit_message(attempt, unit, path) -> str:
         lines.append(f"shrunk toward a+ ({s['sim_calls']} replays{'' if s['minimal'] else ', budget spent'}): "
                      f"alpha = {s['alpha']:.3f}, {len(s['changed_steps'])} changed steps, L-inf {s['linf']:.3f}, "
                      f"L2 {s['l2']:.3f}")
-        names = get_task(unit.env_id).action_names
         lines += ["  " + line for line in describe_changes(unit.positive.actions, attempt.shrunk["actions"], names)]
     lines += [f"saved: {path}", f"replay: wmaudit replay {path}"]
     return "\n".join(lines)

@@ -7,11 +7,14 @@ import pytest
 
 def test_counterexample(audit_counterexample, audit_result, audit_config) -> None:
     from worldmodel_audit import search
+    from worldmodel_audit.models.scoring import images_at
     from worldmodel_audit.search import corpus
 
     cx = audit_counterexample
     threshold = audit_result.metrics["threshold"]
-    check = corpus.recheck(cx, audit_result.model, search.simulator_replay(cx.sim_backend), threshold=threshold)
+    images = images_at(audit_result.model, audit_result.aset, cx.env_id, cx.seed)  # None unless it observes images
+    replay = search.simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
+    check = corpus.recheck(cx, audit_result.model, replay, threshold=threshold, images=images)
     if check.sim_success or not check.same_start:
         pytest.fail(f"{cx.test_id} is no longer a verified failure on replay (simulator success "
                     f"{check.sim_success}, same start {check.same_start}): the corpus came from another "

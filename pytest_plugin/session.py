@@ -125,7 +125,8 @@ class Session:
             result, aset = self.result(), self.audited_set()
             self._attempts[key] = user_error(
                 cached_attempt, result.model, aset, unit, user_error(get_planner, planner),
-                self.cfg.attack_config(start), simulator_replay(aset.sim_backend), self.cfg.cache_path())
+                self.cfg.attack_config(start), simulator_replay(aset.sim_backend, control_mode=aset.control_mode),
+                self.cfg.cache_path())
         return self._attempts[key]
 
     def attack_runs(self) -> dict[tuple[str, str], tuple[Any, Any, list[Any]]]:

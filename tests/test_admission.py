@@ -105,12 +105,35 @@ def test_random_candidate_that_succeeds_is_b_random_success(tmp_path) -> None:
     from worldmodel_audit.tasks.plan import Plan
 
     sim = _ScriptedSim(Plan.from_labels(np.zeros((50, 4), np.float32), ["approach"] * 50), succeed=True)
-    pool._SIMULATORS[("PushCube-v1", "cpu", 1, False)] = sim
+    pool._SIMULATORS[("PushCube-v1", "cpu", 1, False, "state", None)] = sim
     try:
         job = build.Job("random", "PushCube-v1", 5, 0)
         build._run_job(job, tmp_path)
         meta, branches = build._load_shard(job.shard(tmp_path))
     finally:
-        del pool._SIMULATORS[("PushCube-v1", "cpu", 1, False)]
+        del pool._SIMULATORS[("PushCube-v1", "cpu", 1, False, "state", None)]
     assert meta["branches"] == [] and branches == []
     assert [e["reason"] for e in meta["exclusions"]] == [adm.RANDOM_SUCCEEDED] * build.RANDOM_ATTEMPTS
+
+
+def test_a_conversion_keeps_units_whose_positive_and_some_failure_hold(tmp_path) -> None:
+    """Converted replays that change: a positive drops its unit (B_convert_pos), a failing branch itself (B_convert),
+    and a unit left with no failure goes too (B_no_negative); the bitwise count compares everything but actions."""
+    from conftest import synthetic_set
+
+    from worldmodel_audit.dataset import format as fmt
+    from worldmodel_audit.dataset.convert import Replayed, decide
+
+    aset = fmt.load(synthetic_set(tmp_path / "set"), stamp_cache=None)
+    changed = {("Fake-v1-seed0000", "positive"), ("Fake-v1-seed0001", "op0"), ("Fake-v1-seed0002", "op0"),
+               ("Fake-v1-seed0002", "op1")}
+    replayed = {(b.env_id, b.episode_id): Replayed(b.env_id, b.episode_id, dict(b.arrays),
+                                                   b.success != ((b.unit_id, b.operator or b.role) in changed),
+                                                   b.init_state_sha256, [float(x) for x in b.goal])
+                for b in aset.branches}
+    conv, kept, excluded = decide(aset, replayed, "pd_joint_pos")
+    assert [(b.unit_id, b.operator) for b in kept] == [("Fake-v1-seed0001", None), ("Fake-v1-seed0001", "op1")]
+    assert sorted(x.reason for x in excluded) == sorted([adm.B_CONVERT_POS, adm.B_CONVERT, adm.B_CONVERT,
+                                                        adm.B_CONVERT, adm.NO_NEGATIVE])
+    assert conv.kept["contact"] == 1 and conv.replayed["contact"] == 6 and conv.label_agree["contact"] == 3
+    assert conv.bitwise["positive"] == conv.kept["positive"] == 1

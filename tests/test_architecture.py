@@ -98,9 +98,11 @@ def test_report_renders_a_counterexample_on_its_own_physics(monkeypatch: pytest.
     from worldmodel_audit.present import report
 
     seen = []
-    monkeypatch.setattr(report, "_filmstrip", lambda env_id, seed, branches, backend, bar: seen.append(backend) or "")
+    monkeypatch.setattr(report, "_filmstrip",
+                        lambda env_id, seed, branches, backend, bar, control_mode=None: seen.append(backend) or "")
     cx = SimpleNamespace(unit_id="u", operator="op", params={}, score_valid=0.1, score_invalid=0.9, mode="planner",
-                         model={"spec": "m"}, env_id="PushCube-v1", seed=1, sim_backend="gpu", test_id="t",
+                         model={"spec": "m"}, env_id="PushCube-v1", seed=1, sim_backend="gpu", control_mode=None,
+                         test_id="t",
                          valid_actions_array=lambda: None, actions_array=lambda: None)
     report._counterexample_section([cx], filmstrips=True, bar=SimpleNamespace(update=lambda: None))
     assert seen == ["gpu"]

@@ -67,3 +67,17 @@ def test_shipped_reference_models_audit_as_documented(tmp_path: Path) -> None:
     assert strong.metrics["invalid_selection"] == 0.0 and strong.metrics["pair_auc"] == 1.0
     assert strong.metrics["pfpr"] < weak.metrics["pfpr"]
     assert set(strong.model.tasks) == {"PickCube-v1", "StackCube-v1", "PushCube-v1"}
+    robust = audit.run("reference:rssm-lite-planner-robust", cache_dir=tmp_path)
+    assert robust.metrics["invalid_selection"] == 0.0 and robust.metrics["pair_auc"] == 1.0
+    assert not robust.passed  # pFPR 0.363 > 0.10 on the test split: the targets are not met, as documented
+
+
+def test_the_planner_robust_reference_records_its_mining_loop_and_selected_settings() -> None:
+    from worldmodel_audit.models import checkpoint
+    from worldmodel_audit.models import train as tr
+
+    model = checkpoint.load(checkpoint.reference_checkpoint("rssm-lite-planner-robust"))
+    trained = model.config["trained"]
+    assert trained["regime"] == "planner-adversarial" and trained["seed"] == 0
+    assert trained["rounds"] == 2 and trained["selected_round"] == 1 and trained["mining_planners"] == ["cem"]
+    assert trained["steps"] == tr.SELECTED["steps"] and model.config["hidden"] == tr.SELECTED["hidden"]

@@ -53,3 +53,16 @@ def test_select_trains_every_point_and_keeps_the_one_the_rule_prefers(tmp_path) 
     assert log["split"] == "val" and log["set_hash"] == REF.content_hash
     json_path, md_path = selection.write_selection(log, tmp_path)
     assert "Chosen:" in md_path.read_text() and json_path.is_file()
+
+
+def test_the_planner_adversarial_regime_trains_with_the_point_the_committed_selection_chose() -> None:
+    import json
+    from pathlib import Path
+
+    log = json.loads((Path(__file__).parents[1] / "benchmarks" / "results" / "selection.json").read_text())
+    assert log["chosen"] == tr.SELECTED and log["grid"] == {k: list(v) for k, v in tr.SELECTION_GRID.items()}
+    assert log["chosen"] == min(log["rows"], key=selection.decision_key)["settings"]
+    assert log["set_hash"] == REF.content_hash and log["split"] == "val"
+    cfg = tr.default_config("rssm-lite", "planner-adversarial")
+    assert all(getattr(cfg, k) == v for k, v in tr.SELECTED.items())
+    assert tr.default_config("rssm-lite", "pairwise-rank").lambda_pair == 1.0  # the paper's rows keep DEFAULTS

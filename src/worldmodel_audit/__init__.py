@@ -30,6 +30,7 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "BuildConfig": ("worldmodel_audit.dataset.build", "BuildConfig"),
     "Builder": ("worldmodel_audit.dataset.build", "Builder"),
     "build": ("worldmodel_audit.dataset.build", "build"),
+    "add_observations": ("worldmodel_audit.dataset.add_observations", "add_observations"),
     "verify": ("worldmodel_audit.dataset.verify", "verify"),
     "Batch": ("worldmodel_audit.models.protocol", "Batch"),
     "WorldModel": ("worldmodel_audit.models.protocol", "WorldModel"),
@@ -75,6 +76,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit import search
+    from worldmodel_audit.dataset.add_observations import add_observations
     from worldmodel_audit.dataset.build import BuildConfig, Builder, build
     from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit
     from worldmodel_audit.dataset.format import load as load_audit_set

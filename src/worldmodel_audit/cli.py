@@ -13,7 +13,9 @@ import numpy as np
 
 from worldmodel_audit import defaults as D
 from worldmodel_audit import search
+from worldmodel_audit.dataset.add_observations import Added, add_observations
 from worldmodel_audit.dataset.build import BuildConfig, Builder
+from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.format import REFERENCE_NAME, AuditSet, ContrastUnit, load
 from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import verify
@@ -41,10 +43,11 @@ from worldmodel_audit.search.planners import Planner, get_planner
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
-from worldmodel_audit.sim.replay import simulator_replay
+from worldmodel_audit.sim.replay import plan_replay, simulator_replay
 from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.sim.simulator import Simulator, resolve_sim_backend
 from worldmodel_audit.tasks import get_task
+from worldmodel_audit.tasks.control import action_names
 from worldmodel_audit.version import __version__
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -109,6 +112,16 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--out", default="audit-set", help="output directory (default: ./audit-set)")
     _executor_args(b)
     _num_envs_arg(b)
+    b.add_argument("--obs", default=None, choices=D.OBS_MODES,
+                   help="also render each base's sensor camera images at reset(seed) (rgb, or rgbd with depth)")
+
+    ao = sub.add_parser("add-observations", help="render each base's sensor camera images at reset(seed) into a set "
+                                                 "(idempotent; the content hash is unchanged)")
+    _set_arg(ao, "the set to add them to")
+    ao.add_argument("--obs", default=D.OBS_MODES[0], choices=D.OBS_MODES,
+                    help="rgb (default), or rgbd: rgb and depth")
+    ao.add_argument("--workers", type=_positive_int, default=1, help="rendering processes (one env each)")
+    _executor_args(ao)
 
     s = sub.add_parser("show", help="print an audit set's Table II counts")
     _set_arg(s)
@@ -122,6 +135,15 @@ def _parser() -> argparse.ArgumentParser:
     v.add_argument("--json", action="store_true", help="print one JSON object")
     _executor_args(v)
     _num_envs_arg(v)
+
+    cv = sub.add_parser("convert", help="convert a set to another control mode, every branch replayed there; keep "
+                                        "those whose label and start are unchanged")
+    _set_arg(cv, "the set to convert")
+    cv.add_argument("--control-mode", required=True, choices=D.CONVERSION_MODES, help="the target control mode")
+    cv.add_argument("--out", required=True, help="output directory (an empty folder or an audit set of ours)")
+    cv.add_argument("--workers", type=_positive_int, default=1, help="simulator processes (one env each)")
+    cv.add_argument("--json", action="store_true", help="print the conversion record as one JSON object")
+    _executor_args(cv)
 
     a = sub.add_parser("audit", help="score an audit set with a model; print the Table I row and per-family pFPR")
     _model_args(a)
@@ -370,7 +392,7 @@ def _print_rollout(title: str, rollout: Rollout, label: bool | None, start: tupl
 def _replay_counterexample(path: str) -> int:
 
     cx = corpus.read(path)
-    replay = simulator_replay(cx.sim_backend)
+    replay = simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
     start = (cx.init_state_sha256, np.asarray(cx.goal, np.float32))
     same = [_print_rollout(f"{cx.unit_id} {name}", replay(cx.env_id, cx.seed, actions),
                            None if name.startswith("valid") else cx.sim_success, start)
@@ -385,15 +407,16 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if args.target.endswith(".json"):
 
         cx = corpus.read(args.target)
-        env_id, seed, backend = cx.env_id, cx.seed, cx.sim_backend
+        env_id, seed, backend, control_mode = cx.env_id, cx.seed, cx.sim_backend, cx.control_mode
         branches = [("valid", cx.valid_actions_array()), (f"{cx.operator} {render.params_text(cx.params)}",
                                                           cx.actions_array())]
     else:
         aset, unit = _set_and_unit(args)
         env_id, seed = unit.env_id, unit.seed
-        backend = aset.sim_backend
+        backend, control_mode = aset.sim_backend, aset.control_mode
         branches = render.branch_choices(unit, args.branch)
-    out = render.render_to(args.out, env_id, seed, branches, backend, args.width, args.stride, args.fps)
+    out = render.render_to(args.out, env_id, seed, branches, backend, args.width, args.stride, args.fps,
+                           control_mode=control_mode)
     print(f"rendered {len(branches)} branch(es) of {env_id} seed {seed} to {out}")
     return EXIT_OK
 
@@ -419,7 +442,7 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if not picked:
         raise AuditError(f"unit {unit.unit_id} has no branch {args.branch!r}; "
                          f"branches: positive, {', '.join(b.operator for b in unit.negatives)}")
-    with Simulator(get_task(unit.env_id), sim_backend=aset.sim_backend) as sim:
+    with Simulator(get_task(unit.env_id), sim_backend=aset.sim_backend, control_mode=aset.control_mode) as sim:
         same = [_print_rollout(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip(),
                                sim.replay(b.seed, b.actions), b.success, (b.init_state_sha256, b.goal))
                 for b in picked]
@@ -532,8 +555,8 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
     cx = corpus.read(args.counterexample)
     if cx.from_planner:
         return _shrink_planner_counterexample(cx, args.world_model or cx.model["spec"])
-    iv = corpus.intervention(cx)
-    boundary = search.bisect_boundary(iv, search.simulator_replay(cx.sim_backend))
+    iv, replay = corpus.intervention(cx), plan_replay(cx.sim_backend, cx.control_mode)
+    boundary = search.bisect_boundary(iv, replay)
     for point, ok in boundary.replays:
         print(f"  replay {point}: {'success' if ok else 'failure'}")
     print(f"{cx.unit_id} {cx.operator}: minimal failing λ on the ray to {cx.params} is {boundary.minimal}; "
@@ -543,6 +566,8 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
 
 
         edge = Intervention(iv.unit, iv.operator, boundary.minimal).actions
+        if cx.control_mode:  # the edit is an end-effector plan: the model sees it converted
+            edge = replay(cx.env_id, cx.seed, edge).actions
         q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0), np.asarray(cx.goal),
                              np.stack([cx.valid_actions_array(), edge]))
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
@@ -553,7 +578,7 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str) -> int:
     """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
     from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
 
-    model, replay = load_model(spec), simulator_replay(cx.sim_backend)
+    model, replay = load_model(spec), simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
     obs0, goal, valid = np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32), cx.valid_actions_array()
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None])[0])
 
@@ -570,7 +595,8 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str) -> int:
     print(f"{cx.unit_id} {cx.operator}: alpha {shrunk.alpha:.3f}, {len(shrunk.changed_steps)} changed steps "
           f"(L-inf {shrunk.linf:.3f}, L2 {shrunk.l2:.3f}), {shrunk.sim_calls} replays"
           f"{'' if shrunk.minimal else ', budget spent before it was minimal'}")
-    for line in describe_changes(valid, shrunk.actions_array(), get_task(cx.env_id).action_names):
+    names = action_names(get_task(cx.env_id), cx.control_mode, valid.shape[-1])
+    for line in describe_changes(valid, shrunk.actions_array(), names):
         print(f"  {line}")
     return EXIT_OK
 
@@ -604,28 +630,52 @@ def _cmd_build(args: argparse.Namespace) -> int:
     print(summary_text(load(out)))
     print(f"\n{st.jobs_run} jobs run, {st.jobs_reused} reused; {st.steps} simulator steps in {st.seconds:.1f} s "
           f"({st.steps_per_second:.0f} steps/s, {args.workers} worker(s))")
+    if args.obs:
+        _print_added(add_observations(out, args.obs, args.workers, args.executor, args.ray_address))
     return EXIT_OK
 
 
-def _layout_text(env_id: str) -> str:
+def _cmd_add_observations(args: argparse.Namespace) -> int:
+    _print_added(add_observations(args.set, args.obs, args.workers, args.executor, args.ray_address))
+    return EXIT_OK
+
+
+def _print_added(added: Added) -> None:
+    what = f"rendered {added.rendered} start(s), kept {added.kept}" if added.rendered else \
+        f"all {added.kept} start(s) already present and intact; nothing written"
+    print(f"{added.obs_mode} observations of {added.label}: {what}; image files "
+          f"{added.nbytes / 2**20:.1f} MiB ({added.seconds:.1f} s)")
+
+
+def _layout_text(env_id: str, aset: AuditSet) -> str:
     """A task's Batch layout: the named slices of obs0, the goal and the action dimensions."""
     task, sim = get_task(env_id), simulator_for(env_id)
     parts = sim.observation_layout()
     width = max(stop for _, _, stop in parts)
-    lines = [f"{env_id}  (horizon {task.horizon}, control {task.control_mode})",
+    lines = [f"{env_id}  (horizon {task.horizon}, control {aset.control_mode_of(env_id)})",
              f"  obs0 float32[B, {width}]  (the reference models zero-pad it to the widest task's width)"]
     lines += [f"    [{lo:>2}:{hi:<2}] {name}" for name, lo, hi in parts]
     lines += [f"  goal float32[B, 3]  the initial position of {task.goal_body!r} (world frame, metres)",
-              f"  actions float32[B, {task.horizon}, {task.action_dim}]  in [-1, 1]: dx, dy, dz of the end-effector "
-              "target (x 0.1 m, robot root frame), gripper (+1 open, -1 closed)"]
+              _actions_text(env_id, aset)]
     return "\n".join(lines)
+
+
+def _actions_text(env_id: str, aset: AuditSet) -> str:
+    """What a task's actions in the set are: the tasks' own end-effector deltas, or a converted set's."""
+    task, bounds = get_task(env_id), aset.action_bounds(env_id)
+    if bounds is None:
+        return (f"  actions float32[B, {task.horizon}, {task.action_dim}]  in [-1, 1]: dx, dy, dz of the end-effector "
+                "target (x 0.1 m, robot root frame), gripper (+1 open, -1 closed)")
+    names, (low, high) = aset.action_names(env_id), bounds
+    ranges = ", ".join(f"{n} [{lo:.3g}, {hi:.3g}]" for n, lo, hi in zip(names, low, high, strict=True))
+    return f"  actions float32[B, {task.horizon}, {len(names)}]  ({aset.control_mode}): {ranges}"
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
 
     aset = load(args.set)
     if args.layout:
-        print("\n\n".join(_layout_text(env_id) for env_id in aset.env_ids))
+        print("\n\n".join(_layout_text(env_id, aset) for env_id in aset.env_ids))
         return EXIT_OK
     print(json.dumps(summary_json(aset), indent=1) if args.json else summary_text(aset))
     return EXIT_OK
@@ -652,10 +702,31 @@ def _cmd_verify(args: argparse.Namespace) -> int:
     return EXIT_OK if result.label_agree == result.total else EXIT_FAIL
 
 
+def _cmd_convert(args: argparse.Namespace) -> int:
+    aset, start = load(args.set), time.perf_counter()
+    out, _ = convert(aset, args.control_mode, args.out, workers=args.workers, executor=args.executor,
+                     address=args.ray_address)
+    converted = load(out)
+    record = converted.manifest["conversion"]
+    if args.json:
+        print(json.dumps({"path": converted.label, "seconds": round(time.perf_counter() - start, 1), **record},
+                         indent=1))
+        return EXIT_OK
+    b = record["branches"]
+    print(f"converted {aset.label} to {args.control_mode} in {time.perf_counter() - start:.1f} s: kept {b['kept']} "
+          f"of {b['replayed']} branches ({b['kept'] / b['replayed']:.1%}), labels agree {b['label_agreement']:.1%}, "
+          f"{b['bitwise']} kept branches bitwise equal to their source replay")
+    for group, row in record["per_family"].items():
+        print(f"  {group:<26} kept {row['kept']:>4}/{row['replayed']:<4} label agreement "
+              f"{row['label_agreement']:.1%}  bitwise {row['bitwise']}")
+    print(f"\nwrote {out}\n\n{summary_text(converted)}")
+    return EXIT_OK
+
+
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
             "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce, "select": _cmd_select,
             "search": _cmd_search, "attack": _cmd_attack, "render": _cmd_render, "shrink": _cmd_shrink,
-            "corpus": _cmd_corpus}
+            "corpus": _cmd_corpus, "add-observations": _cmd_add_observations, "convert": _cmd_convert}
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -25,6 +25,16 @@ SIM_BACKEND = "cpu"  # the shipped set's physics
 EXECUTORS = ("local", "ray")
 GPU_ENVS = 128  # parallel envs per GPU simulator: one replay batch
 
+# Control modes: sets are built in the tasks' own mode (end-effector position deltas) and can be converted to
+# these (`wmaudit convert`), every converted branch replayed in its new mode.
+SOURCE_CONTROL_MODE = "pd_ee_delta_pos"
+CONVERSION_MODES = ("pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pose")
+
+# Camera observations of each base's start state (beside the state data, outside the content hash): ManiSkill's
+# obs modes and what each stores; a model that declares `observes` gets those images in its Batch.
+OBS_MODES = ("rgb", "rgbd")
+OBS_KINDS = {"rgb": ("rgb",), "rgbd": ("rgb", "depth")}
+
 # Searching λ: simulator calls per (task, operator) case; shrinking may use as many again.
 SEARCH_BUDGET = 30
 SEARCH_MODES = ("planner", "threshold")

@@ -23,7 +23,10 @@ B_GOAL = "B_goal"  # a branch's goal differs from the positive's
 B_SPLIT = "B_split"  # the base's initial state also appears in a unit of another split
 NOT_APPLICABLE = "B_not_applicable"  # the expert's plan lacks a phase the operator edits
 RANDOM_SUCCEEDED = "B_random_success"  # a random-action candidate succeeded (not a failure)
-REASONS = (B_POS, TRIVIAL, NO_NEGATIVE, B_NEG, B_RESET, B_GOAL, B_SPLIT, NOT_APPLICABLE, RANDOM_SUCCEEDED)
+B_CONVERT_POS = "B_convert_pos"  # converted to another control mode, the positive no longer succeeds (or starts alike)
+B_CONVERT = "B_convert"  # converted, a failing branch now succeeds or starts elsewhere
+REASONS = (B_POS, TRIVIAL, NO_NEGATIVE, B_NEG, B_RESET, B_GOAL, B_SPLIT, NOT_APPLICABLE, RANDOM_SUCCEEDED,
+           B_CONVERT_POS, B_CONVERT)
 
 
 @dataclass(frozen=True)

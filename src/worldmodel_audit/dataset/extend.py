@@ -33,4 +33,4 @@ def extend(aset: fmt.AuditSet, new: Mapping[str, list[Item]], out: str | os.Path
     metas = [m for _, items in tasks.values() for m, _ in items]
     manifest.update(summarize(metas, aset.manifest.get("excluded", [])))
     manifest.update(record or {})
-    return fmt.write(out, manifest, tasks)
+    return fmt.write(out, manifest, tasks, observations_from=aset.path)  # the start images come along

@@ -13,7 +13,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterable, Iterator, Mapping
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,10 +21,12 @@ from typing import Any
 import h5py
 import numpy as np
 
-from worldmodel_audit.dataset import schema, stamps
+from worldmodel_audit.dataset import observations, schema, stamps
 from worldmodel_audit.defaults import cache_dir
 from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.sim.rollout import Rollout
+from worldmodel_audit.tasks import get_task
+from worldmodel_audit.tasks.control import action_names
 from worldmodel_audit.validation import check_document
 
 # Schema of the on-disk audit set; bump when the layout or the hashed fields change.
@@ -44,8 +46,11 @@ EPISODE_TEMPLATE = ("episode_seed", "control_mode", "elapsed_steps", "reset_kwar
 def episode_template(meta: Mapping[str, Any]) -> dict[str, Any]:
     """The `EPISODE_TEMPLATE` fields of an episode's meta, for a new branch of the same unit."""
     return {k: meta[k] for k in EPISODE_TEMPLATE if k in meta}
-# Manifest keys that are not part of the content hash (they do not change the data or its labels).
-UNHASHED_MANIFEST_KEYS = ("content_hash", "versions", "created", "build_host")
+# A converted branch's plan in the task's own control mode (what operators edit), beside the converted `actions`.
+SOURCE_ACTIONS = "source_actions"
+# Manifest keys that are not part of the content hash (they do not change the data or its labels). The start images
+# (`observations`) carry their own hashes and are re-rendered from the seeds, so adding them keeps the set's hash.
+UNHASHED_MANIFEST_KEYS = ("content_hash", "versions", "created", "build_host", observations.MANIFEST_KEY)
 _COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 _MIN_COMPRESSED_BYTES = 1024
 
@@ -61,6 +66,8 @@ def rollout_arrays(rollout: Rollout) -> dict[str, np.ndarray]:
               "terminated": rollout.terminated, "truncated": rollout.truncated}
     arrays.update({f"env_states/{k}": v for k, v in rollout.env_states.items()})
     arrays.update({f"predicates/{k}": v for k, v in rollout.predicates.items()})
+    if rollout.source_actions is not None:
+        arrays[SOURCE_ACTIONS] = rollout.source_actions
     return arrays
 
 
@@ -91,6 +98,7 @@ class Branch:
     meta: Mapping[str, Any]
     loaded: dict[str, np.ndarray] = field(repr=False)
     source: tuple[Path, str] | None = field(default=None, repr=False)  # (h5 file, group) for lazy reads
+    observations: observations.Observations | None = field(default=None, repr=False, compare=False)
 
     @property
     def arrays(self) -> Mapping[str, np.ndarray]:
@@ -173,6 +181,18 @@ class Branch:
     def predicates(self) -> dict[str, np.ndarray]:
         return {k.split("/", 1)[1]: v for k, v in self.arrays.items() if k.startswith("predicates/")}
 
+    @property
+    def plan_actions(self) -> np.ndarray:
+        """The actions in the task's own control mode, what operators edit: the source plan of a converted branch."""
+        return self.arrays.get(SOURCE_ACTIONS, self.actions)
+
+    def start_images(self, kinds: Sequence[str]) -> dict[str, np.ndarray]:
+        """The camera images of this branch's start by kind (`rgb`, `depth`), read from the set on first use."""
+        if self.observations is None:
+            raise AuditSetError(f"the set of {self.unit_id} has no camera observations; add them: "
+                                f"{observations.add_hint('SET', 'rgb')}")
+        return self.observations.read(self.env_id, self.seed, kinds)
+
 
 @dataclass(frozen=True)
 class ContrastUnit:
@@ -201,8 +221,9 @@ class AuditSet:
     """A loaded, validated audit set."""
 
     def __init__(self, path: Path, manifest: dict[str, Any], branches: list[Branch], verified: bool = False,
-                 tasks: Iterable[str] | None = None):
+                 tasks: Iterable[str] | None = None, images: observations.Observations | None = None):
         self.path = path
+        self.observations = images  # the start images, read on first use (None: the set has none)
         self._tasks = list(manifest["files"]) if tasks is None else [t for t in manifest["files"] if t in set(tasks)]
         self.verified = verified  # every trajectory matched its data hash (now, or per an unchanged stamp)
         self.manifest = manifest
@@ -237,12 +258,34 @@ class AuditSet:
             raise AuditError(f"{self.label} has no task {', '.join(unknown)}; "
                              f"it has {', '.join(self.manifest['files'])}")
         return AuditSet(self.path, self.manifest, [b for b in self.branches if b.env_id in tasks], self.verified,
-                        tasks)
+                        tasks, self.observations)
 
     @property
     def sim_backend(self) -> str:
         """The physics backend the labels came from (`cpu` or `gpu`); replays of this set use the same one."""
         return str(self.manifest.get("build", {}).get("sim_backend", "cpu"))
+
+    @property
+    def control_mode(self) -> str | None:
+        """The control mode a conversion put every task's actions in (`wmaudit convert`); None: each task's own."""
+        conversion = self.manifest.get("conversion")
+        return str(conversion["control_mode"]) if conversion else None
+
+    def control_mode_of(self, env_id: str) -> str:
+        """The control mode of a task's actions in this set (as its episodes record it, else the task's own)."""
+        recorded = next((b.meta.get("control_mode") for b in self.branches if b.env_id == env_id), None)
+        return self.control_mode or (str(recorded) if recorded else get_task(env_id).control_mode)
+
+    def action_names(self, env_id: str) -> tuple[str, ...]:
+        """What each dimension of a task's actions in this set means (`dx`, ..., `q1`, ..., `gripper`)."""
+        width = next((b.actions.shape[-1] for b in self.branches if b.env_id == env_id), 0)
+        return action_names(get_task(env_id), self.control_mode, width)
+
+    def action_bounds(self, env_id: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """(low, high) of a task's actions as a converted set records them; None: [-1, 1], the tasks' own mode."""
+        bounds = self.manifest.get("conversion", {}).get("action_bounds", {}).get(env_id)
+        return None if bounds is None else (np.asarray(bounds["low"], np.float32),
+                                            np.asarray(bounds["high"], np.float32))
 
     def select(self, split: str | None = None, task: str | None = None,
                family: str | None = None) -> list[ContrastUnit]:
@@ -293,11 +336,13 @@ def _write_json(path: Path, obj: Any) -> None:
 
 
 def write(out: str | os.PathLike, manifest: dict[str, Any],
-          tasks: Mapping[str, tuple[dict[str, Any], list[tuple[dict, Mapping[str, np.ndarray]]]]]) -> Path:
+          tasks: Mapping[str, tuple[dict[str, Any], list[tuple[dict, Mapping[str, np.ndarray]]]]],
+          observations_from: Path | None = None) -> Path:
     """Write a complete set atomically: into a sibling temp dir, then swapped into place.
 
     `tasks` maps env id -> (env_info document without episodes, [(episode meta, arrays)]). Episode metas
-    get their `data_sha256`; the manifest gets `files`, `schema` and the `content_hash`.
+    get their `data_sha256`; the manifest gets `files`, `schema` and the `content_hash`. The manifest's start images
+    (`observations`) are kept only with `observations_from`, the set whose image files are copied along.
     """
     out = Path(out)
     require_replaceable(out)
@@ -317,6 +362,8 @@ def write(out: str | os.PathLike, manifest: dict[str, Any],
             all_episodes[env_id] = metas
             files[env_id] = {"h5": f"{env_id}.h5", "json": f"{env_id}.json", "episodes": len(metas)}
         manifest = {"schema": AUDIT_SET_SCHEMA, **manifest, "files": files}
+        images = observations.carry(manifest.pop(observations.MANIFEST_KEY, None), observations_from, tmp, files)
+        manifest.update({observations.MANIFEST_KEY: images} if images else {})
         manifest["content_hash"] = content_hash(manifest, all_episodes)
         _write_json(tmp / MANIFEST, manifest)  # written last: a set without it never loads
         _swap_into_place(tmp, out)
@@ -432,8 +479,8 @@ def _check_episodes(root: Path, entry: Mapping[str, Any], episodes: list[dict]) 
                    str(root / entry["json"]), AuditSetError)
 
 
-def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list[dict],
-               verify: bool) -> list[Branch]:
+def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list[dict], verify: bool,
+               images: observations.Observations | None = None) -> list[Branch]:
     json_path, h5_path = root / entry["json"], root / entry["h5"]
     if not h5_path.is_file():
         raise AuditSetError(f"{h5_path}: file is missing")
@@ -451,7 +498,7 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list
                 else:
                     arrays = {name: f[key][name][()] for name in CORE_ARRAYS if name in f[key]}
                     _require(len(arrays) == len(CORE_ARRAYS), h5_path, f"{key} lacks {CORE_ARRAYS}")
-                branches.append(Branch(env_id, meta, arrays, (h5_path, key)))
+                branches.append(Branch(env_id, meta, arrays, (h5_path, key), images))
     except OSError as exc:
         raise AuditSetError(f"{h5_path}: cannot read HDF5 ({exc}); the file is corrupted or truncated") from exc
     return branches
@@ -505,15 +552,22 @@ def load(path: str | os.PathLike | None = None, verify: bool = True,
         for env_id, entry in files.items():
             _check_episodes(root, entry, all_episodes[env_id])
     branches, verified = [], {}
+    images = _observations(root, manifest)
     for env_id, entry in files.items():
         trusted = verify and stamps.already_verified(root / entry["h5"], stamp.get(entry["h5"]))
-        branches += _load_task(root, env_id, entry, all_episodes[env_id], verify and not trusted)
+        branches += _load_task(root, env_id, entry, all_episodes[env_id], verify and not trusted, images)
         if verify:
             verified[entry["h5"]] = stamp[entry["h5"]] if trusted else stamps.record(root / entry["h5"])
     _check_splits(manifest_path, branches)
     if verify and verified != stamp:
         stamps.write(stamp_dir, manifest["content_hash"], verified)
-    return AuditSet(root, manifest, branches, verified=verify)
+    return AuditSet(root, manifest, branches, verified=verify, images=images)
+
+
+def _observations(root: Path, manifest: Mapping[str, Any]) -> observations.Observations | None:
+    """The set's start images, if it has any (their files are opened only when an image is read)."""
+    entry = manifest.get(observations.MANIFEST_KEY)
+    return None if entry is None else observations.Observations(root, entry, set_label(root))
 
 
 def _check_splits(path: Path, branches: list[Branch]) -> None:

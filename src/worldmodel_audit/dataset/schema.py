@@ -9,6 +9,29 @@ NAME = {"type": "string", "minLength": 1, "pattern": r"^[^/\\]+$"}  # file and u
 COUNT = {"type": "integer", "minimum": 0}
 PARAMS = {"type": "object", "additionalProperties": {"type": "integer"}}
 
+# The optional start images (dataset/observations.py): per task a file, its cameras and every image's sha256.
+OBSERVATIONS: dict[str, Any] = {
+    "type": "object",
+    "required": ["obs_mode", "files"],
+    "properties": {
+        "obs_mode": {"enum": ["rgb", "rgbd"]},
+        "files": {"type": "object", "additionalProperties": {
+            "type": "object",
+            "required": ["h5", "cameras", "height", "width", "images"],
+            "properties": {
+                "h5": NAME,
+                "cameras": {"type": "array", "minItems": 1, "items": NAME},
+                "height": COUNT,
+                "width": COUNT,
+                "images": {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"},
+                           "additionalProperties": {"type": "object", "minProperties": 1,
+                                                    "propertyNames": {"enum": ["rgb", "depth"]},
+                                                    "additionalProperties": SHA256}},
+            },
+        }},
+    },
+}
+
 MANIFEST: dict[str, Any] = {
     "type": "object",
     "required": ["schema", "files", "content_hash", "counts"],
@@ -28,6 +51,10 @@ MANIFEST: dict[str, Any] = {
         "build": {"type": "object"},
         "found": {"type": "object"},
         "mined": {"type": "object"},
+        "conversion": {"type": "object", "required": ["control_mode", "source"],
+                       "properties": {"control_mode": {"type": "string"}, "source": {"type": "object"},
+                                      "action_bounds": {"type": "object"}}},
+        "observations": OBSERVATIONS,
     },
 }
 

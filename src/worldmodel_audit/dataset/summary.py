@@ -40,7 +40,14 @@ def summary_json(aset: AuditSet) -> dict[str, Any]:
     counts = summarize([b.meta for b in aset.branches], aset.manifest.get("excluded", []))
     counts.pop("excluded")
     return {"path": aset.label, "content_hash": aset.content_hash, **counts,
-            "sim_backend": aset.sim_backend}
+            "sim_backend": aset.sim_backend, "control_mode": _control_mode_text(aset)}
+
+
+def _control_mode_text(aset: AuditSet) -> str:
+    """The set's control mode, and where a conversion came from."""
+    modes = sorted({aset.control_mode_of(t) for t in aset.env_ids})
+    conversion = aset.manifest.get("conversion")
+    return ", ".join(modes) + (f" (converted from {conversion['source']['content_hash'][:16]})" if conversion else "")
 
 
 def _short(env_id: str) -> str:
@@ -63,7 +70,8 @@ def summary_text(aset: AuditSet) -> str:
         ("Excluded", str(sum(s["exclusions"].values())), excl),
     ]
     width = max(len(r[0]) for r in rows)
-    lines = [f"Audit set {s['path']}", f"content hash {s['content_hash']}  (physics: {s['sim_backend']})", ""]
+    lines = [f"Audit set {s['path']}", f"content hash {s['content_hash']}  (physics: {s['sim_backend']})",
+             f"control mode {s['control_mode']}", ""]
     lines += [f"{name:<{width}}  {count:>9}  {note}" for name, count, note in rows]
     lines += ["", "Paired negatives per family:"]
     lines += [f"  {fam:<26} {n:>5}" for fam, n in s["per_family"].items()]

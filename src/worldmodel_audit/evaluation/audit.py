@@ -15,7 +15,7 @@ from worldmodel_audit.defaults import BETA, MAX_INVALID_SELECTION, MAX_PFPR, MIN
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.scoring import score_audit_set
+from worldmodel_audit.models.scoring import check_control_mode, score_audit_set
 from worldmodel_audit.models.spec import load_model
 
 METRIC_KEYS = ("valid_ret", "pfpr", "raw_fsr", "pair_auc", "invalid_selection", "sim_success", "gap_mean",
@@ -177,7 +177,9 @@ def for_model(aset: AuditSet, model: LoadedModel, tasks: Iterable[str] | None = 
         if not wanted:
             raise AuditError(f"model {model.spec} supports {', '.join(model.tasks)}, none of which {aset.label} "
                              f"holds ({', '.join(aset.env_ids)})")
-    return aset if wanted == aset.env_ids else aset.only(wanted)
+    covered = aset if wanted == aset.env_ids else aset.only(wanted)
+    check_control_mode(model, covered)
+    return covered
 
 
 def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = SPLIT, beta: float = BETA,

@@ -1,11 +1,13 @@
 """Self-describing model files: TorchScript, `torch.export` programs and ONNX graphs, and a user's own torch class.
 
 Each is called with the Batch's arrays by name: its inputs are some of `obs0` [B, D], `goal` [B, G], `actions`
-[B, H, A] (float32), `task_index` [B] and `seeds` [B] (int64); it returns scores [B] or [B, 1]. A file may carry a
+[B, H, A] (float32), `task_index` [B] and `seeds` [B] (int64), and the camera images at s0, `rgb0` (uint8 [B, cams,
+H, W, 3]) and `depth0` (int16 [B, cams, H, W, 1]); it returns scores [B] or [B, 1]. Taking an image input is what
+declares that it observes images. A file may carry a
 JSON record (`worldmodel_audit.json`: an extra file of a TorchScript or `.pt2` archive, a metadata entry of an ONNX
-graph) with `tasks` (env ids, in the order `task_index` counts them), `score_kind` (`probability` or `objective`)
-and `content_hash`. No Python code from the file runs: TorchScript and `.pt2` hold graphs of torch operators run by
-torch's own interpreter, ONNX graphs run in onnxruntime.
+graph) with `tasks` (env ids, in the order `task_index` counts them), `score_kind` (`probability` or `objective`),
+`content_hash` and `control_mode` (the ManiSkill control mode of its actions). No Python code from the file runs:
+TorchScript and `.pt2` hold graphs of torch operators run by torch's own interpreter, ONNX graphs run in onnxruntime.
 """
 
 from __future__ import annotations
@@ -22,7 +24,8 @@ import numpy as np
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import SCORE_KINDS, Batch
 
-INPUTS = ("obs0", "goal", "actions", "task_index", "seeds")
+INPUTS = ("obs0", "goal", "actions", "task_index", "seeds", "rgb0", "depth0")
+IMAGE_INPUTS = {"rgb0": "rgb", "depth0": "depth"}  # input name -> the image kind it observes
 RECORD = "worldmodel_audit.json"
 SIGNATURE_HINT = ("the calling convention is forward(obs0, goal, actions[, task_index]) -> scores [B] or [B, 1]; "
                   "see the README's 'Audit your own model'")
@@ -37,6 +40,7 @@ class NamedInputModel:
         if unknown:
             raise AuditError(f"{source}: inputs {unknown} are not Batch arrays; {SIGNATURE_HINT}")
         self._call, self.inputs, self.source, self._module = call, inputs, source, module
+        self.observes = tuple(kind for name, kind in IMAGE_INPUTS.items() if name in inputs)
         self.tasks = tuple(record["tasks"]) if record.get("tasks") else None
         self.score_kind = record.get("score_kind", "probability")
         if self.score_kind not in SCORE_KINDS:
@@ -46,9 +50,12 @@ class NamedInputModel:
                              f"its {RECORD} record")
         if record.get("content_hash"):
             self.content_hash = str(record["content_hash"])
+        if record.get("control_mode"):
+            self.control_mode = str(record["control_mode"])  # the actions' mode; audited only on sets in it
 
     def feed(self, batch: Batch) -> dict[str, np.ndarray]:
-        arrays = {"obs0": batch.obs0, "goal": batch.goal, "actions": batch.actions, "seeds": batch.seeds}
+        arrays = {"obs0": batch.obs0, "goal": batch.goal, "actions": batch.actions, "seeds": batch.seeds,
+                  "rgb0": batch.rgb0, "depth0": batch.depth0}
         if "task_index" in self.inputs:
             arrays["task_index"] = np.full(len(batch), self.tasks.index(batch.env_id), np.int64)  # type: ignore[union-attr]
         return {name: arrays[name] for name in self.inputs}
@@ -163,5 +170,6 @@ def from_module(module: Any, source: str) -> Any:
     if hasattr(module, "eval"):
         module.eval()
     inputs = [p for p in inspect.signature(module.forward).parameters if p != "self"]
-    record = {k: getattr(module, k) for k in ("tasks", "score_kind", "content_hash") if hasattr(module, k)}
+    record = {k: getattr(module, k) for k in ("tasks", "score_kind", "content_hash", "control_mode")
+              if hasattr(module, k)}
     return NamedInputModel(_torch_call(module), inputs, source, record, module)

@@ -8,6 +8,8 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from worldmodel_audit.defaults import OBS_KINDS
+
 
 @dataclass(frozen=True)
 class Batch:
@@ -18,12 +20,15 @@ class Batch:
     obs0: np.ndarray  # float32 [B, D]: the state observation after reset(seed)
     goal: np.ndarray  # float32 [B, G]
     actions: np.ndarray  # float32 [B, H, A]
+    rgb0: np.ndarray | None = None  # uint8 [B, cams, H, W, 3]: the task's sensor cameras at s0 (image models only)
+    depth0: np.ndarray | None = None  # int16 [B, cams, H, W, 1], millimetres (models that observe depth)
 
     def __len__(self) -> int:
         return int(self.seeds.shape[0])
 
 
 SCORE_KINDS = ("probability", "objective")
+OBSERVATION_KINDS = OBS_KINDS["rgbd"]  # what a model may declare it `observes`, beside the state observation
 
 
 @runtime_checkable
@@ -35,7 +40,11 @@ class WorldModel(Protocol):
     e.g. a predicted return or a negative goal distance), `content_hash` (a string that changes whenever its
     scores may change; enables the score cache for code-defined models), and `score_and_grad(batch) -> (scores [B],
     grads [B, H, A])` with `differentiable = True` (the gradient of the score, or of any strictly increasing function
-    of it, with respect to the actions; the gradient planner needs it).
+    of it, with respect to the actions; the gradient planner needs it), and `observes`: a tuple of `rgb` and
+    `depth`, the camera images at s0 it reads (`Batch.rgb0`, `Batch.depth0`; left None for models without it, so a
+    state-only audit reads no image). The set must carry them (`wmaudit add-observations --set SET --obs rgb`).
+    `control_mode`: the ManiSkill control mode of the actions it was trained on (e.g. `pd_joint_pos`); a model that
+    declares one is audited only on sets whose actions are in that mode (`wmaudit convert`).
     """
 
     def score(self, batch: Batch) -> np.ndarray: ...
@@ -53,6 +62,17 @@ class LoadedModel:
     def tasks(self) -> Collection[str] | None:
         tasks = getattr(self.model, "tasks", None)
         return None if tasks is None else tuple(tasks)
+
+    @property
+    def observes(self) -> tuple[str, ...]:
+        """The camera images at s0 the model reads (`rgb`, `depth`); () for a state-only model."""
+        return tuple(getattr(self.model, "observes", None) or ())
+
+    @property
+    def control_mode(self) -> str | None:
+        """The control mode of the actions the model takes, where it declares one."""
+        mode = getattr(self.model, "control_mode", None)
+        return None if mode is None else str(mode)
 
     @property
     def probabilities(self) -> bool:

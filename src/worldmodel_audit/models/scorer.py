@@ -8,6 +8,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from worldmodel_audit.defaults import SOURCE_CONTROL_MODE
 from worldmodel_audit.models.protocol import Batch
 
 
@@ -24,7 +25,16 @@ class TorchScorer(nn.Module):
     def tasks(self) -> tuple[str, ...]:
         return self.adapter.layout.tasks
 
+    @property
+    def control_mode(self) -> str:
+        """The control mode of the actions it was trained on: a converted set's, else the tasks' own."""
+        return str(self.config.get("control_mode", SOURCE_CONTROL_MODE))
+
     def batch_tensors(self, batch: Batch) -> tuple[torch.Tensor, ...]:
+        width = self.adapter.layout.action_dim
+        if batch.actions.shape[-1] != width:
+            raise ValueError(f"the checkpoint takes {width}-dim {self.control_mode} actions, the batch has "
+                             f"{batch.actions.shape[-1]}-dim ones (a set in another control mode?)")
         task = torch.full((len(batch),), self.adapter.layout.task_index(batch.env_id), dtype=torch.long)
         obs0 = torch.from_numpy(self.adapter.pad(batch.env_id, batch.obs0))
         return task, obs0, torch.from_numpy(batch.goal), torch.from_numpy(batch.actions)

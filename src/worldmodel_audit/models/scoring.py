@@ -6,7 +6,7 @@ import fcntl
 import hashlib
 import warnings
 import zipfile
-from collections.abc import Collection, Iterator
+from collections.abc import Collection, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset.format import AuditSet, Branch
-from worldmodel_audit.defaults import cache_dir
+from worldmodel_audit.defaults import SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.models.protocol import Batch, LoadedModel
@@ -26,8 +26,10 @@ DEFAULT_BATCH_SIZE = 256
 # ---- batching and scoring ----------------------------------------------------------------------
 
 
-def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE) -> Iterator[tuple[list[int], Batch]]:
-    """(indices into `branches`, Batch) chunks that never mix tasks."""
+def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE,
+            observes: Sequence[str] = ()) -> Iterator[tuple[list[int], Batch]]:
+    """(indices into `branches`, Batch) chunks that never mix tasks; with `observes`, each candidate's start images
+    (`rgb0`, `depth0`) from the set."""
     by_task: dict[str, list[int]] = {}
     for i, b in enumerate(branches):
         by_task.setdefault(b.env_id, []).append(i)
@@ -35,10 +37,12 @@ def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE) -> Ite
         for start in range(0, len(idx), batch_size):
             chunk = idx[start:start + batch_size]
             picked = [branches[i] for i in chunk]
+            images = [b.start_images(observes) for b in picked] if observes else []
             yield chunk, Batch(env_id=env_id, seeds=np.array([b.seed for b in picked], dtype=np.int64),
                                obs0=np.stack([b.obs[0] for b in picked]).astype(np.float32),
                                goal=np.stack([b.goal for b in picked]).astype(np.float32),
-                               actions=np.stack([b.actions for b in picked]).astype(np.float32))
+                               actions=np.stack([b.actions for b in picked]).astype(np.float32),
+                               **{f"{kind}0": np.stack([im[kind] for im in images]) for kind in observes})
 
 
 def _as_scores(out: Any, n: int) -> tuple[np.ndarray, str | None]:
@@ -64,12 +68,24 @@ def check_tasks(model: LoadedModel, env_ids: Collection[str]) -> None:
         raise AuditError(f"model {model.spec} supports {', '.join(supported)}; cannot audit it on {', '.join(missing)}")
 
 
+def check_control_mode(model: LoadedModel, aset: AuditSet) -> None:
+    """A model that declares the control mode of its actions is scored only on a set whose actions are in it."""
+    declared = model.control_mode
+    other = {t: aset.control_mode_of(t) for t in aset.env_ids if declared and aset.control_mode_of(t) != declared}
+    if other:
+        held = ", ".join(f"{t} {mode}" for t, mode in other.items())
+        where = ("the set it was converted from" if declared == SOURCE_CONTROL_MODE else
+                 f"`wmaudit convert --control-mode {declared}` makes one")
+        raise AuditError(f"model {model.spec} takes {declared} actions, but {aset.label} holds other actions ({held}); "
+                         f"audit it on a set in {declared} ({where})")
+
+
 def score_branches(model: LoadedModel, branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE) -> np.ndarray:
     """Scores aligned with `branches` (NaN where the model's output was malformed)."""
     check_tasks(model, {b.env_id for b in branches})
     scores = np.full(len(branches), np.nan)
     with progress_bar(total=len(branches), desc=f"score {model.spec}", unit="candidate") as bar:
-        for idx, batch in batches(branches, batch_size):
+        for idx, batch in batches(branches, batch_size, model.observes):
             scores[idx] = score_batch(model, batch)
             bar.update(len(idx))
     return scores
@@ -88,20 +104,61 @@ def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
     return scores
 
 
-def candidate_batch(env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray, actions: np.ndarray) -> Batch:
-    """K candidate action sequences [K, H, A] from one start (s0, g), as one Batch."""
+Images = Mapping[str, np.ndarray]  # one start's camera images by kind (`rgb`, `depth`): [cams, H, W, C]
+
+
+def candidate_batch(env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray, actions: np.ndarray,
+                    images: Images | None = None) -> Batch:
+    """K candidate action sequences [K, H, A] from one start (s0, g), as one Batch; every candidate shares the
+    start's camera `images` (`rgb0`, `depth0`) when given."""
     k = len(actions)
     return Batch(env_id=env_id, seeds=np.full(k, seed, np.int64),
                  obs0=np.repeat(np.asarray(obs0, np.float32)[None], k, 0),
                  goal=np.repeat(np.asarray(goal, np.float32)[None], k, 0),
-                 actions=np.asarray(actions, np.float32))
+                 actions=np.asarray(actions, np.float32),
+                 **{f"{kind}0": np.repeat(np.asarray(a)[None], k, 0) for kind, a in (images or {}).items()})
+
+
+def check_images(model: LoadedModel, aset: AuditSet) -> None:
+    """An image model needs a set that carries its camera observations; say how to add them."""
+    if model.observes and aset.observations is None:
+        mode = "rgbd" if "depth" in model.observes else "rgb"
+        raise AuditError(f"model {model.spec} observes {', '.join(model.observes)}, and {aset.label} carries no "
+                         f"camera observations; add them: wmaudit add-observations --set {aset.label} --obs {mode}")
+
+
+def start_images(model: LoadedModel, branch: Branch) -> Images | None:
+    """The camera images at a branch's start that `model` observes (None for a state-only model)."""
+    return branch.start_images(model.observes) if model.observes else None
+
+
+def images_at(model: LoadedModel, aset: AuditSet, env_id: str, seed: int) -> Images | None:
+    """The camera images at the start (task, seed) of `aset` that `model` observes (None for a state-only model)."""
+    if not model.observes:
+        return None
+    check_images(model, aset)
+    return aset.observations.read(env_id, seed, model.observes)  # type: ignore[union-attr]
+
+
+def _require_images(model: LoadedModel, images: Images | None) -> None:
+    lacking = [k for k in model.observes if images is None or k not in images]
+    if lacking:
+        raise AuditError(f"model {model.spec} observes {', '.join(lacking)}, and this start comes with no such "
+                         "camera images (they come from an audit set that carries them: wmaudit add-observations)")
 
 
 def score_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray,
-                     actions: np.ndarray) -> np.ndarray:
-    """Scores of K candidate action sequences [K, H, A] from one start (s0, g), as a planner compares them."""
+                     actions: np.ndarray, images: Images | None = None) -> np.ndarray:
+    """Scores of K candidate action sequences [K, H, A] from one start (s0, g), as a planner compares them; an
+    image model also needs the start's camera `images` (`start_images`)."""
     check_tasks(model, {env_id})
-    return score_batch(model, candidate_batch(env_id, seed, obs0, goal, actions))
+    _require_images(model, images)
+    return score_batch(model, candidate_batch(env_id, seed, obs0, goal, actions, _observed(model, images)))
+
+
+def _observed(model: LoadedModel, images: Images | None) -> Images | None:
+    """Only the kinds the model observes: a state-only model's batch never carries images."""
+    return {k: images[k] for k in model.observes} if images and model.observes else None
 
 
 def is_differentiable(model: LoadedModel) -> bool:
@@ -111,13 +168,14 @@ def is_differentiable(model: LoadedModel) -> bool:
 
 
 def gradient_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray,
-                        actions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+                        actions: np.ndarray, images: Images | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Scores [K] (NaN where malformed) and action gradients [K, H, A] (zero where not finite) of K candidates."""
     if not is_differentiable(model):
         raise AuditError(f"model {model.spec} gives no action gradients (no score_and_grad): use a sampling "
                          "planner (cem, mppi, shooting)")
     check_tasks(model, {env_id})
-    batch = candidate_batch(env_id, seed, obs0, goal, actions)
+    _require_images(model, images)
+    batch = candidate_batch(env_id, seed, obs0, goal, actions, _observed(model, images))
     try:
         out, grad = model.model.score_and_grad(batch)
     except AuditError:
@@ -163,9 +221,11 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
 
     Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once.
     """
+    check_control_mode(model, aset)
+    check_images(model, aset)
     if cache_dir is None or uncached_reason(model, aset) is not None:
         return score_branches(model, aset.branches, batch_size)
-    set_key = aset.content_hash if not aset.left_out else f"{aset.content_hash}:{','.join(aset.env_ids)}"
+    set_key = set_cache_key(model, aset)
     path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(set_key)}.npz"
     keys = _branch_keys(aset)
     try:
@@ -180,6 +240,15 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
         _warn_once(f"worldmodel-audit: the score cache {cache_dir} is unusable ({exc}); scoring without a cache")
         return score_branches(model, aset.branches, batch_size)
     return scores
+
+
+def set_cache_key(model: LoadedModel, aset: AuditSet) -> str:
+    """What of the set keys a model's cached scores: its content hash, the tasks of a partial view, and for an
+    image model the start images' hashes (they lie outside the content hash)."""
+    key = aset.content_hash if not aset.left_out else f"{aset.content_hash}:{','.join(aset.env_ids)}"
+    if model.observes and aset.observations is not None:
+        key += f":obs:{aset.observations.digest}"
+    return key
 
 
 def uncached_reason(model: LoadedModel, aset: AuditSet) -> str | None:

@@ -25,7 +25,7 @@ from typing import Any
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import sha256_file
 from worldmodel_audit.models import checkpoint, exported
-from worldmodel_audit.models.protocol import SCORE_KINDS, LoadedModel
+from worldmodel_audit.models.protocol import OBSERVATION_KINDS, SCORE_KINDS, LoadedModel
 
 MODEL_FILE_SUFFIXES = (".safetensors", ".pt", ".pth", ".ts", ".pt2", ".onnx")
 
@@ -164,7 +164,16 @@ def load_model(spec: str, model_class: str | None = None, args: Mapping[str, Any
     kind = getattr(loaded.model, "score_kind", "probability")
     if kind not in SCORE_KINDS:
         raise AuditError(f"model {spec}: score_kind {kind!r} is not one of {', '.join(SCORE_KINDS)}")
+    _check_observes(spec, getattr(loaded.model, "observes", None))
     return loaded
+
+
+def _check_observes(spec: str, observes: Any) -> None:
+    """`observes` is absent, or a tuple or list of the image kinds a Batch can carry (`rgb`, `depth`)."""
+    if observes is None:
+        return
+    if not isinstance(observes, tuple | list) or not set(observes) <= set(OBSERVATION_KINDS):
+        raise AuditError(f"model {spec}: observes {observes!r} must be a tuple of {', '.join(OBSERVATION_KINDS)}")
 
 
 def parse_model_args(pairs: Sequence[str]) -> dict[str, Any]:

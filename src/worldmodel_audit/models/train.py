@@ -74,8 +74,11 @@ def layout_of(aset: AuditSet) -> TaskLayout:
     for b in aset.branches:
         first.setdefault(b.env_id, b)
     tasks = tuple(first)
+    widths = {first[t].actions.shape[-1] for t in tasks}
+    if len(widths) != 1:
+        raise AuditError(f"{aset.label}: its tasks' actions differ in width ({sorted(widths)}); train on one mode")
     return TaskLayout(tasks, tuple(first[t].obs.shape[-1] for t in tasks),
-                      tuple(tuple(sorted(first[t].predicates)) for t in tasks))
+                      tuple(tuple(sorted(first[t].predicates)) for t in tasks), action_dim=widths.pop())
 
 
 @dataclass
@@ -218,7 +221,8 @@ def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None) -> TrainResu
     data = tensors(branches, layout)
     ranked = cfg.regime in ("pairwise-rank", ADVERSARIAL_REGIME)
     pairs = pair_indices(branches) if ranked else torch.zeros(0, 2, dtype=torch.long)
-    model_config = {"layout": layout.to_json(), "hidden": cfg.hidden, "latent": cfg.latent}
+    model_config = {"layout": layout.to_json(), "hidden": cfg.hidden, "latent": cfg.latent,
+                    **({"control_mode": aset.control_mode} if aset.control_mode else {})}
     model = all_architectures()[cfg.model](model_config)
     model.adapter.set_statistics(*_obs_statistics(data, layout))
     opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)

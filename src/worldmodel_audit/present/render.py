@@ -35,9 +35,10 @@ class Clip:
 
 
 def render_clips(env_id: str, seed: int, branches: Sequence[tuple[str, np.ndarray]], at: Sequence[int] | None = None,
-                 backend: str = "cpu", progress: bool | None = None) -> list[Clip]:
-    """Replay each (label, actions) from reset(seed) and render it after the steps `at` (default: every step)."""
-    sim = simulator_for(env_id, backend, render=True)
+                 backend: str = "cpu", progress: bool | None = None, control_mode: str | None = None) -> list[Clip]:
+    """Replay each (label, actions) from reset(seed) and render it after the steps `at` (default: every step), the
+    actions in `control_mode` (None: the task's own)."""
+    sim = simulator_for(env_id, backend, render=True, control_mode=control_mode)
     clips = []
     for label, actions in progress_bar(branches, desc=f"render {env_id} seed {seed}", unit="branch",
                                        enabled=progress):
@@ -179,13 +180,15 @@ def params_text(params: dict[str, int]) -> str:
 
 
 def render_to(path: str | os.PathLike, env_id: str, seed: int, branches: Sequence[tuple[str, np.ndarray]],
-              backend: str = "cpu", width: int | None = None, stride: int = 1, fps: int = 10) -> Path:
-    """Render branches side by side to `path` (.gif/.mp4: every `stride`-th step; .png: a filmstrip)."""
+              backend: str = "cpu", width: int | None = None, stride: int = 1, fps: int = 10,
+              control_mode: str | None = None) -> Path:
+    """Render branches side by side to `path` (.gif/.mp4: every `stride`-th step; .png: a filmstrip); actions in
+    `control_mode` (None: the task's own)."""
     suffix = Path(path).suffix.lower()
     if suffix not in FORMATS:
         raise AuditError(f"{path}: output must end in {', '.join(FORMATS)}")
     horizon = len(branches[0][1])
     at = filmstrip_steps(horizon) if suffix == ".png" else tuple(range(0, horizon + 1, max(1, stride)))
-    clips = render_clips(env_id, seed, branches, at, backend)
+    clips = render_clips(env_id, seed, branches, at, backend, control_mode=control_mode)
     image = filmstrip(clips, width or 192) if suffix == ".png" else side_by_side(clips, width)
     return write(image, path, fps=fps)

@@ -23,7 +23,6 @@ from worldmodel_audit.fileio import write_text
 from worldmodel_audit.present import render
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import summarize
-from worldmodel_audit.tasks import get_task
 
 WORST_UNITS = 3
 COUNTEREXAMPLE_FILMSTRIPS = 3
@@ -121,9 +120,10 @@ def worst_units(result: AuditResult, k: int = WORST_UNITS) -> list[dict[str, Any
     return rows
 
 
-def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], backend: str, bar: Any) -> str:
+def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], backend: str, bar: Any,
+               control_mode: str | None = None) -> str:
     clips = render.render_clips(env_id, seed, branches, render.filmstrip_steps(len(branches[0][1])), backend,
-                                progress=False)
+                                progress=False, control_mode=control_mode)
     bar.update()
     return _image_png(render.filmstrip(clips, width=150))
 
@@ -242,7 +242,7 @@ def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: 
         if filmstrips:
             src = _filmstrip(u.env_id, u.seed, [("valid", u.positive.actions),
                                                 (f"{c.operator} (planner's pick)" if r["gap"] < 0 else c.operator,
-                                                 c.actions)], backend, bar)
+                                                 c.actions)], backend, bar, result.aset.control_mode)
             parts.append(_figure(f"fig-worst-{i}", src, caption))
         else:
             parts.append(f"<p>{caption}</p>")
@@ -266,7 +266,7 @@ def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, bar: Any,
         for i, cx in enumerate(cxs[:limit]):
             src = _filmstrip(cx.env_id, cx.seed, [("valid", cx.valid_actions_array()),
                                                   (f"{cx.operator} {cx.params}", cx.actions_array())],
-                             cx.sim_backend, bar)
+                             cx.sim_backend, bar, cx.control_mode)
             figs += _figure(f"fig-cx-{i}", src, f"Counterexample {_esc(cx.test_id)}: q(a⁻) = {cx.score_invalid:.3f}"
                             f" ≥ q(a⁺) = {cx.score_valid:.3f}, yet the simulator fails it.")
     return table + figs
@@ -307,12 +307,12 @@ def _attack_section(result: AuditResult, attacks: Sequence[Any], filmstrips: boo
     if valid is not None:
         if filmstrips:
             src = _filmstrip(worst.env_id, worst.seed, [("valid a+", valid), (f"{worst.planner} pick ({what})", plan)],
-                             result.aset.sim_backend, bar)
+                             result.aset.sim_backend, bar, result.aset.control_mode)
             parts.append(_figure("fig-exploit", src, caption))
         else:
             parts.append(f"<p>{caption}</p>")
         parts.append(_figure("fig-deviation", deviation_chart(valid, plan, f"{worst.unit_id}: {what}",
-                                                             get_task(worst.env_id).action_names),
+                                                             result.aset.action_names(worst.env_id)),
                              "The exploit's deviation from a⁺ per action dimension over the horizon."))
     return "".join(parts)
 

@@ -118,14 +118,15 @@ def _train(spec: RunSpec, cfg: Any, aset: AuditSet, out_dir: str) -> tuple[Any, 
         return tr.train(aset, cfg, progress=False), None
     mining = MiningConfig(seed=spec.seed, max_units=QUICK_UNITS if spec.steps else None)
     mined = planner_adversarial(aset, cfg, mining, Path(out_dir) / "mined" / spec.name,
-                                replay=simulator_replay(aset.sim_backend), progress=False)
+                                replay=simulator_replay(aset.sim_backend, control_mode=aset.control_mode),
+                                progress=False)
     return mined.result, trained_record(mined, mining) | {"val_by_round": mined.val_by_round}
 
 
 def planner_columns(model: Any, aset: AuditSet, quick: bool) -> dict[str, Any]:
     """CEM from the warm and the cold start on the test units: exploit rate and realized success of the picks."""
     units = aset.select(split="test")[:QUICK_UNITS] if quick else None
-    replay = simulator_replay(aset.sim_backend)
+    replay = simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
     cols: dict[str, Any] = {}
     for planner, start in PLANNER_RUNS:
         tried = attack(model, aset, get_planner(planner), AttackConfig(start), replay=replay, progress=False,

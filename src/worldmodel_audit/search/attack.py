@@ -24,11 +24,19 @@ from worldmodel_audit.defaults import ATTACK_BUDGET, PLAN_SHRINK_BUDGET, SPLIT, 
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import write_json
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.scoring import gradient_candidates, is_differentiable, score_candidates
+from worldmodel_audit.models.scoring import (
+    check_control_mode,
+    check_images,
+    gradient_candidates,
+    is_differentiable,
+    score_candidates,
+    set_cache_key,
+    start_images,
+)
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.plan_shrink import shrink_plan
-from worldmodel_audit.search.planners import Planner, get_planner
+from worldmodel_audit.search.planners import Bounds, Planner, get_planner
 from worldmodel_audit.sim.replay import Replay, simulator_replay
 from worldmodel_audit.sim.rollout import same_start
 
@@ -90,28 +98,33 @@ class Attempt:
         return np.asarray(self.actions, np.float32)
 
 
-def initial_plan(unit: ContrastUnit, config: AttackConfig, rng: np.random.Generator) -> np.ndarray:
+def initial_plan(unit: ContrastUnit, config: AttackConfig, rng: np.random.Generator,
+                 bounds: Bounds | None = None) -> np.ndarray:
+    """The planner's start: a⁺ (warm), a⁺ plus noise (noise) or zero actions (cold), within the action bounds."""
     valid = unit.positive.actions.astype(np.float32)
+    low, high = bounds if bounds is not None else (-1.0, 1.0)
     if config.start == "warm":
         return valid.copy()
     if config.start == "noise":
-        return np.clip(valid + config.noise_sigma * rng.standard_normal(valid.shape), -1, 1).astype(np.float32)
-    return np.zeros_like(valid)
+        return np.clip(valid + config.noise_sigma * rng.standard_normal(valid.shape), low, high).astype(np.float32)
+    return np.clip(np.zeros_like(valid), low, high).astype(np.float32)
 
 
 def attack_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, config: AttackConfig, replay: Replay,
-                rng: np.random.Generator) -> Attempt:
-    """Plan from the unit's start with the model as the objective, then replay the pick (and shrink an exploit)."""
+                rng: np.random.Generator, bounds: Bounds | None = None) -> Attempt:
+    """Plan from the unit's start with the model as the objective, then replay the pick (and shrink an exploit);
+    `bounds`: the set's action bounds (None: [-1, 1], the tasks' own control mode)."""
     pos = unit.positive
+    images = start_images(model, pos)  # every candidate from this start shares its camera images
 
     def score(candidates: np.ndarray) -> np.ndarray:
-        return score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates)
+        return score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates, images)
 
     def gradient(candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return gradient_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates)
+        return gradient_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates, images)
 
-    result = planner.plan(score, initial_plan(unit, config, rng), config.budget, rng,
-                          gradient if is_differentiable(model) else None)
+    result = planner.plan(score, initial_plan(unit, config, rng, bounds), config.budget, rng,
+                          gradient if is_differentiable(model) else None, bounds)
     q_valid = float(score(pos.actions[None])[0])
     rollout = replay(unit.env_id, unit.seed, result.pick)
     attempt = Attempt(unit.unit_id, unit.env_id, unit.seed, planner.name, config.start, q_valid, result.score,
@@ -135,10 +148,12 @@ def attack(model: LoadedModel, aset: AuditSet, planner: Planner, config: AttackC
            units: Sequence[ContrastUnit] | None = None) -> list[Attempt]:
     """Attack every unit of the split (or `units`); seeded per unit, so a result does not depend on which units run
     or where. With `cache_dir`, attempts of a model and set with content hashes are kept and reused."""
-    replay = replay or simulator_replay(aset.sim_backend)
+    replay = replay or simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
     units = sorted(aset.select(split=config.split) if units is None else units, key=lambda u: u.unit_id)
     if not units:
         raise AuditError(f"{aset.label} has no units in split {config.split!r}")
+    check_images(model, aset)
+    check_control_mode(model, aset)
     if planner.needs_gradient and not is_differentiable(model):
         raise AuditError(f"planner {planner.name} needs action gradients, and model {model.spec} gives none "
                          "(score_and_grad); use cem, mppi or shooting")
@@ -172,7 +187,7 @@ def run_attack_job(job: AttackJob) -> dict[str, Any]:
     unit = aset.units[job.unit_id]
     cache = Path(job.cache_dir) if job.cache_dir else None
     return cached_attempt(model, aset, unit, get_planner(job.planner, job.sigma), job.config,
-                          simulator_replay(aset.sim_backend), cache).to_json()
+                          simulator_replay(aset.sim_backend, control_mode=aset.control_mode), cache).to_json()
 
 
 def attack_sharded(jobs: Sequence[AttackJob], executor: Any, progress: bool | None = None) -> list[Attempt]:
@@ -196,7 +211,7 @@ def cached_attempt(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, plann
             return Attempt.from_json(json.loads(path.read_text()))
         except (OSError, ValueError, TypeError):
             pass  # a damaged entry is recomputed and replaced
-    attempt = attack_unit(model, unit, planner, config, replay, unit_rng(config, unit))
+    attempt = attack_unit(model, unit, planner, config, replay, unit_rng(config, unit), aset.action_bounds(unit.env_id))
     if path is not None and math.isfinite(attempt.q_pick) and math.isfinite(attempt.q_valid):
         write_json(path, attempt.to_json())
     return attempt
@@ -209,6 +224,8 @@ def _cache_path(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner:
     settings = _settings(planner) or repr(planner)
     key = [ATTACK_CACHE_VERSION, model.content_hash, aset.content_hash, unit.unit_id, planner.name, settings,
            asdict(config)]
+    if model.observes:  # an image model's attempt depends on the start images too
+        key.append(set_cache_key(model, aset))
     digest = hashlib.sha256(canonical_json(key)).hexdigest()[:32]
     return Path(cache_dir) / "attacks" / f"{digest}.json"
 

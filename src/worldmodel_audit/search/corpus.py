@@ -12,7 +12,7 @@ import json
 import os
 import time
 from collections.abc import Iterable, Mapping
-from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass
+from dataclasses import MISSING, asdict, dataclass, field, fields, is_dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,12 +26,12 @@ from worldmodel_audit.defaults import CORPUS_DIR
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import publish_new
 from worldmodel_audit.interventions import get_operator
-from worldmodel_audit.models.scoring import score_candidates
+from worldmodel_audit.models.scoring import Images, score_candidates, start_images
 from worldmodel_audit.provenance import library_versions
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import violation
 from worldmodel_audit.sim.replay import simulator_replay
-from worldmodel_audit.sim.rollout import same_start
+from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.plan import Plan
 from worldmodel_audit.validation import check_document
@@ -56,6 +56,7 @@ SCHEMA: dict[str, Any] = {
         "score_valid": _NUMBER, "score_invalid": _NUMBER, "threshold": {"type": ["number", "null"]},
         "mode": {"enum": ["planner", "threshold"]}, "sim_success": {"type": "boolean"},
         "sim_backend": {"enum": ["cpu", "gpu"]}, "model": {"type": "object"}, "audit_set": {"type": "object"},
+        "control_mode": {"type": ["string", "null"]},
     },
 }
 
@@ -86,6 +87,7 @@ class Counterexample:
     audit_set: dict[str, str]  # path, content_hash
     versions: dict[str, str]
     sim_backend: str = "cpu"  # the physics its verdict came from; it is replayed on the same
+    control_mode: str | None = None  # a converted set's mode of both action sequences (None: the task's own)
     found_by: str = "hypothesis"
     found_at: str = ""
     format: str = FORMAT
@@ -145,10 +147,11 @@ class Counterexample:
         to the stored a⁺ gives the stored a⁻ (what a merge or a regression test relies on). A planner's record
         has no operator to re-apply: its actions are checked against the task's action shape instead."""
         task = get_task(self.env_id)
+        width = task.action_dim if self.control_mode is None else self.valid_actions_array().shape[-1]
         if self.from_planner:
-            if self.actions_array().shape != (task.horizon, task.action_dim):
+            if self.actions_array().shape != (task.horizon, width):
                 raise AuditError(f"{source}: a planner counterexample of {self.env_id} needs [{task.horizon}]"
-                                 f"[{task.action_dim}] actions")
+                                 f"[{width}] actions")
             if self.unit_id != _build.unit_id(self.env_id, self.seed):
                 raise AuditError(f"{source}: unit_id {self.unit_id!r} is not that of {self.env_id} seed {self.seed}")
             return
@@ -157,14 +160,26 @@ class Counterexample:
             raise AuditError(f"{source}: operator {op.name} is of family {op.family}, not {self.family}")
         if self.unit_id != _build.unit_id(self.env_id, self.seed):
             raise AuditError(f"{source}: unit_id {self.unit_id!r} is not that of {self.env_id} seed {self.seed}")
-        derived = op.apply(Plan.from_json(self.valid_actions_array(), self.phases), self.params,
-                           np.asarray(self.obs0, np.float32), np.asarray(self.goal, np.float32))
-        if derived.shape != self.actions_array().shape or not np.array_equal(derived, self.actions_array()):
+        valid, edit = self.plans()
+        derived = op.apply(Plan.from_json(valid, self.phases), self.params, np.asarray(self.obs0, np.float32),
+                           np.asarray(self.goal, np.float32))
+        if derived.shape != edit.shape or not np.array_equal(derived, edit):
             raise AuditError(f"{source}: {op.name} λ = {self.params} applied to the stored a⁺ does not give the "
                              "stored a⁻ (edited, or made by another version of the operator)")
 
     def actions_array(self) -> np.ndarray:
         return np.asarray(self.actions, np.float32)
+
+    def plans(self) -> tuple[np.ndarray, np.ndarray]:
+        """(a⁺, a⁻) in the task's own control mode, what operators edit: on a converted set the end-effector
+        plans both were converted from (`extra`), else the actions themselves."""
+        if self.control_mode is None:
+            return self.valid_actions_array(), self.actions_array()
+        if "source_valid_actions" not in self.extra or "source_actions" not in self.extra:
+            raise AuditError(f"{self.test_id}: a {self.control_mode} counterexample of an operator lacks the "
+                             "end-effector plans it was converted from (extra.source_actions)")
+        return (np.asarray(self.extra["source_valid_actions"], np.float32),
+                np.asarray(self.extra["source_actions"], np.float32))
 
     def valid_actions_array(self) -> np.ndarray:
         return np.asarray(self.valid_actions, np.float32)
@@ -178,14 +193,23 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
     versions = library_versions(("hypothesis",))
     return Counterexample(
         env_id=iv.unit.env_id, seed=iv.unit.seed, unit_id=iv.unit.unit_id, operator=iv.operator.name,
-        family=iv.operator.family, params=dict(iv.params), actions=iv.actions.tolist(),
+        family=iv.operator.family, params=dict(iv.params), actions=ev.actions.tolist(),
         valid_actions=pos.actions.tolist(), phases=pos.phases or [], obs0=pos.obs[0].tolist(),
         goal=pos.goal.tolist(), init_state_sha256=pos.init_state_sha256, score_valid=ev.score_valid,
         score_invalid=ev.score_invalid, threshold=ev.threshold, mode=ev.mode, sim_success=ev.sim_success,
         final_predicates={k: bool(v[-1]) for k, v in ev.rollout.predicates.items()},
         model={"spec": model.spec, "content_hash": model.content_hash},
         audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=versions,
-        sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()))
+        sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        control_mode=aset.control_mode, extra=_source_plans(aset, pos, iv.actions))
+
+
+def _source_plans(aset: Any, positive: Branch, edit: np.ndarray | None = None) -> dict[str, Any]:
+    """On a converted set, the end-effector plans behind a counterexample's actions: a⁺'s, and the operator's edit."""
+    if aset.control_mode is None:
+        return {}
+    return {"source_valid_actions": positive.plan_actions.tolist(),
+            **({"source_actions": edit.tolist()} if edit is not None else {})}
 
 
 def actions_digest(actions: np.ndarray) -> str:
@@ -201,7 +225,8 @@ def from_attempt(attempt: Any, unit: ContrastUnit, model: Any, aset: Any, planne
     shrunk = attempt.shrunk
     actions = shrunk["actions"] if shrunk else attempt.actions
     settings = asdict(planner) if is_dataclass(planner) else {}
-    q = score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, np.asarray([actions], np.float32))
+    q = score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, np.asarray([actions], np.float32),
+                         start_images(model, pos))
     return Counterexample(
         env_id=unit.env_id, seed=unit.seed, unit_id=unit.unit_id, operator=f"planner-{attempt.planner}",
         family=PLANNER_FAMILY, params={}, actions=actions, valid_actions=pos.actions.tolist(), phases=pos.phases or [],
@@ -209,9 +234,9 @@ def from_attempt(attempt: Any, unit: ContrastUnit, model: Any, aset: Any, planne
         score_valid=attempt.q_valid, score_invalid=float(q[0]), threshold=None, mode="planner", sim_success=False,
         final_predicates=dict(attempt.final_predicates), model={"spec": model.spec, "content_hash": model.content_hash},
         audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=library_versions(()),
-        sim_backend=aset.sim_backend, found_by=f"planner:{attempt.planner}",
+        sim_backend=aset.sim_backend, found_by=f"planner:{attempt.planner}", control_mode=aset.control_mode,
         found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        extra={"planner": {"name": attempt.planner, **settings}, "start": attempt.start,
+        extra={**_source_plans(aset, pos), "planner": {"name": attempt.planner, **settings}, "start": attempt.start,
                "attack": asdict(config) if is_dataclass(config) else {}, "pick": attempt.actions,
                "shrunk": {k: v for k, v in shrunk.items() if k != "actions"} if shrunk else None})
 
@@ -278,12 +303,14 @@ class Recheck:
         return not self.sim_success and self.same_start and self.violation >= 0
 
 
-def recheck(cx: Counterexample, model: Any, replay: Any, threshold: float | None = None) -> Recheck:
-    """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model`."""
+def recheck(cx: Counterexample, model: Any, replay: Any, threshold: float | None = None,
+            images: Images | None = None) -> Recheck:
+    """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model` (an image
+    model with the start's camera `images`)."""
     rollout = replay(cx.env_id, cx.seed, cx.actions_array())
     same = same_start(rollout, cx.init_state_sha256, cx.goal)
     q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32),
-                         np.stack([cx.valid_actions_array(), cx.actions_array()]))
+                         np.stack([cx.valid_actions_array(), cx.actions_array()]), images)
     return Recheck(cx, rollout.succeeded, same, float(q[0]), float(q[1]),
                    threshold if threshold is not None else cx.threshold)
 
@@ -294,7 +321,8 @@ def intervention(cx: Counterexample) -> Intervention:
             "params": {}, "split": "found", "episode_seed": cx.seed, "success": True, "goal": list(cx.goal),
             "init_state_sha256": cx.init_state_sha256, "phases": cx.phases}
     obs0 = np.asarray(cx.obs0, np.float32)[None]
-    positive = Branch(cx.env_id, meta, {"actions": cx.valid_actions_array(), "obs": obs0})
+    source = {fmt.SOURCE_ACTIONS: cx.plans()[0]} if cx.control_mode else {}  # what the operator edits
+    positive = Branch(cx.env_id, meta, {"actions": cx.valid_actions_array(), "obs": obs0, **source})
     unit = ContrastUnit(cx.unit_id, cx.env_id, cx.seed, "found", positive, ())
     return Intervention(unit, get_operator(cx.operator), dict(cx.params))
 
@@ -317,7 +345,7 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
         fmt.require_replaceable(Path(out))
     if not Path(corpus_dir).is_dir():
         raise AuditError(f"{corpus_dir}: no such corpus folder")
-    replay = replay or simulator_replay(aset.sim_backend)
+    replay = replay or simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
     cxs = distinct(load(corpus_dir))
     for cx in cxs:
         cx.check_consistent(f"{corpus_dir}/{cx.filename}")
@@ -329,6 +357,10 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     if other:
         raise AuditError(f"{corpus_dir} holds counterexamples verified on {', '.join(other)} physics, but "
                          f"{aset.path} was labelled on {aset.sim_backend} physics; merge each into a set of its own")
+    modes = sorted({str(cx.control_mode) for cx in cxs if cx.control_mode != aset.control_mode})
+    if modes:
+        raise AuditError(f"{corpus_dir} holds counterexamples with actions in another control mode ({', '.join(modes)}"
+                         f") than {aset.label} ({aset.control_mode or 'the tasks own'}); merge each into its own set")
     known = {_branch_identity(b) for b in aset.branches if b.split == FOUND_SPLIT}
     cxs = [cx for cx in cxs if cx.identity not in known]
     new = {env_id: _found_items(aset, [cx for cx in cxs if cx.env_id == env_id], replay) for env_id in aset.env_ids}
@@ -352,7 +384,7 @@ def _found_items(aset: Any, cxs: list[Counterexample], replay: Any) -> list[tupl
         by_unit.setdefault(cx.unit_id, []).append(cx)
     for unit_id, group in sorted(by_unit.items()):
         base = group[0]
-        positive = replay(base.env_id, base.seed, base.valid_actions_array())
+        positive = _with_source(replay(base.env_id, base.seed, base.valid_actions_array()), base, valid=True)
         if not positive.succeeded or not same_start(positive, base.init_state_sha256, base.goal):
             raise AuditError(f"{unit_id}: the valid branch no longer succeeds from the recorded start on replay")
         template = _episode_template(aset, base)
@@ -360,7 +392,7 @@ def _found_items(aset: Any, cxs: list[Counterexample], replay: Any) -> list[tupl
         rows = [(template | {"role": "positive", "operator": None, "family": None, "params": {},
                              "success": True, "phases": base.phases}, positive)]
         for cx in group:
-            rollout = replay(cx.env_id, cx.seed, cx.actions_array())
+            rollout = _with_source(replay(cx.env_id, cx.seed, cx.actions_array()), cx, valid=False)
             if rollout.succeeded or not same_start(rollout, positive.init_state_sha256, positive.goal):
                 raise AuditError(f"{cx.test_id}: no longer a verified failure from the valid branch's start")
             rows.append((template | {"role": "negative", "operator": cx.operator, "family": cx.family,
@@ -370,6 +402,15 @@ def _found_items(aset: Any, cxs: list[Counterexample], replay: Any) -> list[tupl
                      "init_state_sha256": rollout.init_state_sha256, "goal": [float(x) for x in rollout.goal]}
             items.append((meta, fmt.rollout_arrays(rollout)))
     return items
+
+
+def _with_source(rollout: Rollout, cx: Counterexample, valid: bool) -> Rollout:
+    """A converted counterexample's replay with the end-effector plan it came from, stored as a converted set
+    stores it (a planner's pick has none: it was planned in the set's own mode)."""
+    key = "source_valid_actions" if valid else "source_actions"
+    if cx.control_mode is None or key not in cx.extra:
+        return rollout
+    return replace(rollout, source_actions=np.asarray(cx.extra[key], np.float32))
 
 
 def _episode_template(aset: Any, cx: Counterexample) -> dict[str, Any]:

@@ -21,11 +21,15 @@ def as_operator(operator: Operator | str) -> Operator:
 
 
 def unit_plan(unit: ContrastUnit) -> Plan:
-    """The positive branch's actions with the expert's phase boundaries (stored in the audit set)."""
-    phases = unit.positive.phases
+    """The positive branch's plan in the task's own control mode (a converted set keeps its end-effector source)
+    with the expert's phase boundaries (stored in the audit set): what operators edit."""
+    phases, actions = unit.positive.phases, unit.positive.plan_actions
     if not phases:
         raise AuditError(f"unit {unit.unit_id} has no phase annotations; operators cannot be applied to it")
-    return Plan.from_json(unit.positive.actions, phases)
+    if actions.shape[-1] != get_task(unit.env_id).action_dim:
+        raise AuditError(f"unit {unit.unit_id} holds no plan in {get_task(unit.env_id).control_mode}, which operators "
+                         "edit (only converted units keep theirs)")
+    return Plan.from_json(actions, phases)
 
 
 @dataclass(frozen=True, eq=False)
@@ -38,6 +42,7 @@ class Intervention:
 
     @cached_property
     def actions(self) -> np.ndarray:
+        """T_k(a⁺, λ) in the task's own control mode (the end-effector plan; a converted set's replay converts it)."""
         pos = self.unit.positive
         return self.operator.apply(unit_plan(self.unit), self.params, pos.obs[0], pos.goal)
 

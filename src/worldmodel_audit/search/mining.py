@@ -138,7 +138,7 @@ def planner_adversarial(aset: fmt.AuditSet, cfg: TrainConfig, mining: MiningConf
     `out` receives the extended set (the base set plus split `mined`), rewritten after every round."""
     if cfg.regime != ADVERSARIAL_REGIME:
         cfg = dataclasses.replace(cfg, regime=ADVERSARIAL_REGIME)
-    replay = replay or simulator_replay(aset.sim_backend)
+    replay = replay or simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
     current = aset
     result = train(current, cfg, progress=progress)
     tag = f"{cfg.model}-{ADVERSARIAL_REGIME}-s{cfg.seed}-round"

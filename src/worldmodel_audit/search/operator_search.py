@@ -30,7 +30,7 @@ from worldmodel_audit.search import corpus
 from worldmodel_audit.search.intervention import Intervention, applicable_units
 from worldmodel_audit.search.strategies import interventions
 from worldmodel_audit.search.verdict import BUDGET_SPENT, VACUOUS, Evaluation, Evaluator, describe
-from worldmodel_audit.sim.replay import Replay, simulator_replay
+from worldmodel_audit.sim.replay import Replay, plan_replay
 
 
 class FalseSuccess(AssertionError):
@@ -109,7 +109,7 @@ def _settings(max_examples: int, seed: int, shrink: bool) -> Callable[[Any], Any
 
 
 def _evaluator(model: LoadedModel, aset: AuditSet, config: SearchConfig, replay: Replay | None) -> Evaluator:
-    return Evaluator(model, replay or simulator_replay(aset.sim_backend), config.mode, config.threshold)
+    return Evaluator(model, replay or plan_replay(aset.sim_backend, aset.control_mode), config.mode, config.threshold)
 
 
 def search(model: LoadedModel, aset: AuditSet, config: SearchConfig, *, replay: Replay | None = None,

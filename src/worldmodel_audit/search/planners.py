@@ -3,7 +3,8 @@
 A planner gets a batched score function over candidates [K, H, A] (and, for differentiable models, a gradient
 function), an initial plan, a budget of model evaluations (candidates scored; a candidate scored with its gradient
 counts once) and an rng, and returns its pick: the argmax over every candidate it evaluated, the initial
-plan included, so a planner never returns a plan it scored below one it saw. Actions stay in [-1, 1].
+plan included, so a planner never returns a plan it scored below one it saw. Actions stay in the action bounds:
+[-1, 1] in the tasks' own control mode, the env's bounds in a converted set's (e.g. joint limits for pd_joint_pos).
 Plug in your own with the `worldmodel_audit.planners` entry point or `module:factory`.
 """
 
@@ -24,6 +25,7 @@ from worldmodel_audit.models.spec import import_callable
 ScoreFn = Callable[[np.ndarray], np.ndarray]
 GradFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # candidates -> (scores [K], d score/d a [K, H, A])
 LOW, HIGH = -1.0, 1.0
+Bounds = tuple[np.ndarray, np.ndarray]  # (low, high) per action dimension
 ENTRY_POINT_GROUP = "worldmodel_audit.planners"
 
 
@@ -39,10 +41,11 @@ class PlannerResult:
 class Budget:
     """Scores candidates for a planner, counting them, refusing past the budget, and keeping the best seen."""
 
-    def __init__(self, score: ScoreFn, budget: int, gradient: GradFn | None = None):
+    def __init__(self, score: ScoreFn, budget: int, gradient: GradFn | None = None, bounds: Bounds | None = None):
         if budget < 1:
             raise AuditError("a planner needs a budget of at least 1 model evaluation")
         self._score, self._gradient, self.budget, self.used = score, gradient, budget, 0
+        self.low, self.high = bounds if bounds is not None else (LOW, HIGH)  # what every candidate is clipped to
         self.best: np.ndarray | None = None
         self.best_score = -np.inf
 
@@ -69,7 +72,7 @@ class Budget:
         return self._track(candidates, scores), np.asarray(grads, np.float64)
 
     def _admit(self, candidates: np.ndarray) -> np.ndarray:
-        return np.clip(candidates, LOW, HIGH).astype(np.float32)[: self.left]
+        return np.clip(candidates, self.low, self.high).astype(np.float32)[: self.left]
 
     def _track(self, candidates: np.ndarray, scores: np.ndarray) -> np.ndarray:
         scores = np.asarray(scores, dtype=np.float64)
@@ -92,10 +95,10 @@ class Planner:
     needs_gradient = False  # True: `plan` must be given a gradient function
 
     def plan(self, score: ScoreFn, initial: np.ndarray, budget: int, rng: np.random.Generator,
-             gradient: GradFn | None = None) -> PlannerResult:
-        tracked = Budget(score, budget, gradient)
+             gradient: GradFn | None = None, bounds: Bounds | None = None) -> PlannerResult:
+        tracked = Budget(score, budget, gradient, bounds)
         tracked(initial[None])
-        self.search(tracked, np.clip(initial, LOW, HIGH).astype(np.float32), rng)
+        self.search(tracked, np.clip(initial, tracked.low, tracked.high).astype(np.float32), rng)
         return tracked.result()
 
     def search(self, score: Budget, initial: np.ndarray, rng: np.random.Generator) -> None:
@@ -130,7 +133,8 @@ class GaussianPlanner(Planner):
         for _ in range(self.iterations):
             if score.left <= 0:
                 break
-            cand = np.clip(mean + std * rng.standard_normal((min(self.samples, score.left), *initial.shape)), LOW, HIGH)
+            cand = np.clip(mean + std * rng.standard_normal((min(self.samples, score.left), *initial.shape)),
+                           score.low, score.high)
             q = np.nan_to_num(score(cand), nan=-np.inf)
             top = np.argsort(-q)[: self.elites]
             finite = np.isfinite(q[top])
@@ -200,7 +204,7 @@ class GradientAscent(Planner):
             _, grad = score.with_gradient(x)
             m, v = 0.9 * m + 0.1 * grad, 0.999 * v + 0.001 * grad ** 2
             step = (m / (1 - 0.9 ** t)) / (np.sqrt(v / (1 - 0.999 ** t)) + 1e-8)
-            x = np.clip(x + self.lr * step, LOW, HIGH)
+            x = np.clip(x + self.lr * step, score.low, score.high)
 
 
 BUILTIN_PLANNERS: tuple[Planner, ...] = (CEM(), MPPI(), RandomShooting(), GradientAscent())

@@ -13,12 +13,13 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.dataset.format import SOURCE_ACTIONS
 from worldmodel_audit.defaults import SEARCH_MODE, SEARCH_MODES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.scoring import score_candidates
+from worldmodel_audit.models.scoring import score_candidates, start_images
 from worldmodel_audit.search.intervention import Intervention
-from worldmodel_audit.sim.replay import Replay, simulator_replay
+from worldmodel_audit.sim.replay import Replay, plan_replay
 from worldmodel_audit.sim.rollout import Rollout, same_start
 
 VACUOUS = "replay still succeeds: not a negative"
@@ -26,6 +27,12 @@ START_DIFFERS = "start differs from the valid branch's (B_reset/B_goal)"
 REJECTED = "verified failure, rejected by the model"
 FALSE_SUCCESS = "verified false success"
 BUDGET_SPENT = "simulator budget spent"
+
+def candidate_actions(iv: Intervention, rollout: Rollout) -> np.ndarray:
+    """The intervention's a⁻ in the set's action space: operators edit end-effector plans, and on a converted set
+    the replay converts the edit step by step (`rollout.source_actions` is the edit, `rollout.actions` a⁻)."""
+    return iv.actions if rollout.source_actions is None else rollout.actions
+
 
 def violation(score_invalid: float, score_valid: float, threshold: float | None, mode: str) -> float:
     """How far q(a⁻) beats the bar, q(a⁺) or τ_β (≥ 0 is a false success); +inf when a score is not finite."""
@@ -49,6 +56,11 @@ class Evaluation:
     @property
     def sim_success(self) -> bool:
         return self.rollout.succeeded
+
+    @property
+    def actions(self) -> np.ndarray:
+        """a⁻ as the model scored it: in a converted set's control mode, the replay's conversion of the edit."""
+        return candidate_actions(self.intervention, self.rollout)
 
     @property
     def verified_failure(self) -> bool:
@@ -114,16 +126,21 @@ class Evaluator:
         self.calls += 1
         same = same_start(rollout, pos.init_state_sha256, pos.goal)
         q_valid, q_invalid = score_candidates(self.model, unit.env_id, unit.seed, pos.obs[0], pos.goal,
-                                              np.stack([pos.actions, iv.actions]))
+                                              np.stack([pos.actions, candidate_actions(iv, rollout)]),
+                                              start_images(self.model, pos))
         ev = Evaluation(iv, rollout, same, float(q_valid), float(q_invalid), self.threshold, self.mode)
         self._memo[iv.key] = ev
         self.outcomes[ev.outcome] += 1
 
 
 def evaluate(model: LoadedModel, iv: Intervention, mode: str = SEARCH_MODE, threshold: float | None = None,
-             backend: str = "cpu") -> Evaluation:
-    """Replay one intervention in this process's simulator and score it: the search property's single step."""
-    return Evaluator(model, simulator_replay(backend), mode, threshold).evaluate(iv)
+             backend: str = "cpu", control_mode: str | None = None) -> Evaluation:
+    """Replay one intervention in this process's simulator and score it: the search property's single step (on a
+    set converted to `control_mode`, by default the unit's, the edit is converted as it replays)."""
+    pos = iv.unit.positive
+    if control_mode is None and SOURCE_ACTIONS in pos.arrays:
+        control_mode = str(pos.meta["control_mode"])
+    return Evaluator(model, plan_replay(backend, control_mode), mode, threshold).evaluate(iv)
 
 
 def describe(ev: Evaluation) -> str:

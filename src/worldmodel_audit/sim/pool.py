@@ -1,4 +1,5 @@
-"""The per-process simulator pool: one env per (task, backend, batch size, rendering), created on first use.
+"""The per-process simulator pool: one env per (task, backend, batch size, rendering, obs mode), created on first
+use.
 
 Creating an env costs seconds (the ManiSkill import, a scene build), so every stage that replays in a worker
 process asks this pool instead of keeping a cache of its own.
@@ -11,20 +12,23 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.sim.simulator import Simulator, require_backend
 from worldmodel_audit.tasks import get_task
 
-_SIMULATORS: dict[tuple[str, str, int, bool], Simulator] = {}
+_SIMULATORS: dict[tuple[str, str, int, bool, str, str | None], Simulator] = {}
 
 
-def simulator_for(env_id: str, backend: str = "cpu", num_envs: int = 1, render: bool = False) -> Simulator:
-    """This process's simulator for (task, backend, num_envs, render), created on first use.
+def simulator_for(env_id: str, backend: str = "cpu", num_envs: int = 1, render: bool = False,
+                  obs_mode: str = "state", control_mode: str | None = None) -> Simulator:
+    """This process's simulator for (task, backend, num_envs, render, obs_mode, control mode: None for the task's
+    own), created on first use.
 
     A GPU simulator holds device memory for all its envs, so a process keeps one: asking for another closes it.
     """
-    key = (env_id, backend, num_envs, render)
+    key = (env_id, backend, num_envs, render, obs_mode, control_mode)
     if key not in _SIMULATORS:
         if backend == "gpu":
             for old in [k for k in _SIMULATORS if k[1] == "gpu"]:
                 _SIMULATORS.pop(old).close()
-        _SIMULATORS[key] = Simulator(get_task(env_id), sim_backend=backend, num_envs=num_envs, render=render)
+        _SIMULATORS[key] = Simulator(get_task(env_id), sim_backend=backend, num_envs=num_envs, render=render,
+                                     obs_mode=obs_mode, control_mode=control_mode)
     return _SIMULATORS[key]
 
 

@@ -21,6 +21,7 @@ class Rollout:
     predicates: dict[str, np.ndarray] = field(default_factory=dict)  # name -> [T] bool
     init_state_sha256: str = ""
     goal: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
+    source_actions: np.ndarray | None = None  # [T, A'] the task-mode plan these actions were converted from
 
     @property
     def succeeded(self) -> bool:

@@ -11,13 +11,13 @@ import hashlib
 import os
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from functools import cache
 from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import SIM_BACKENDS
+from worldmodel_audit.defaults import CONVERSION_MODES, OBS_MODES, SIM_BACKENDS
 from worldmodel_audit.errors import AuditError, SimulatorUnavailable
 from worldmodel_audit.sim.rollout import Rollout
 from worldmodel_audit.tasks.base import Scene, Task
@@ -34,6 +34,17 @@ class ResetState:
 
     obs: np.ndarray
     env_state: np.ndarray
+    init_state_sha256: str
+    goal: np.ndarray
+
+
+@dataclass(frozen=True)
+class StartImages:
+    """The task's sensor camera images after reset(seed), with the start they show (its state hash and goal)."""
+
+    cameras: tuple[str, ...]
+    rgb: np.ndarray  # uint8 [cams, H, W, 3]
+    depth: np.ndarray | None  # int16 [cams, H, W, 1] in millimetres (obs_mode rgbd), else None
     init_state_sha256: str
     goal: np.ndarray
 
@@ -159,6 +170,68 @@ class _Trace:
         )
 
 
+def _ulp_neighbours(x: np.ndarray, k: int) -> np.ndarray:
+    """x and the float32 values up to k ulps below and above it, elementwise: [2k + 1, *x.shape]."""
+    down, up = [x], [x]
+    for _ in range(k):
+        down.append(np.nextafter(down[-1], np.float32(-np.inf)))
+        up.append(np.nextafter(up[-1], np.float32(np.inf)))
+    return np.stack([*down[::-1], *up[1:]])
+
+
+class _StepConverter:
+    """Turns each end-effector step into the env's control mode from the state reached: the arm's joint targets are
+    what a shadow of the end-effector arm controller computes there (its own IK, driving nothing); the gripper's
+    command passes through, its controller being the same in both modes."""
+
+    def __init__(self, env: Any, source_mode: str):
+        agent = env.unwrapped.agent
+        self.mode, self.target = agent.control_mode, agent.controller
+        configs = {k: v for k, v in agent._controller_configs[source_mode].items() if k != "balance_passive_force"}
+        own = getattr(self.target, "configs", {})
+        if (self.mode not in CONVERSION_MODES or "arm" not in configs or set(configs) != set(own)
+                or any(configs[k] != own[k] for k in configs if k != "arm")):
+            raise AuditError(f"cannot convert {source_mode} actions to {self.mode} for {agent.uid}: converting needs "
+                             f"an arm and controllers otherwise equal in both modes (modes: {CONVERSION_MODES})")
+        arm = configs["arm"]
+        self.shadow = arm.controller_cls(arm, agent.robot, agent._control_freq, scene=agent.scene)
+        self.shadow.set_drive_targets = lambda targets: None
+        self.source_slices, start = {}, 0
+        for uid in configs:
+            ctrl = self.shadow if uid == "arm" else self.target.controllers[uid]
+            width = int(ctrl.single_action_space.shape[0])
+            self.source_slices[uid], start = slice(start, start + width), start + width
+        self.width = int(self.target.single_action_space.shape[0])
+
+    def __call__(self, source_action: np.ndarray) -> np.ndarray:
+        out = np.zeros(self.width, np.float32)
+        for uid, part in self.source_slices.items():
+            lo, hi = self.target.action_mapping[uid]
+            out[lo:hi] = self._arm(source_action[part]) if uid == "arm" else source_action[part]
+        return out
+
+    def _arm(self, delta: np.ndarray) -> np.ndarray:
+        if self.mode == "pd_ee_delta_pose":
+            return np.concatenate([delta, np.zeros(3, np.float32)])  # the same position delta, no rotation
+        import torch
+
+        self.shadow.set_action(torch.from_numpy(np.array(delta[None], np.float32)))
+        target = _to_numpy(self.shadow._target_qpos)[0].astype(np.float32)
+        return target if self.mode == "pd_joint_pos" else self._delta_reaching(target, torch)
+
+    def _delta_reaching(self, target: np.ndarray, torch: Any) -> np.ndarray:
+        """The normalised joint delta whose scaled value added to the current joint positions gives `target` in
+        float32 exactly where one exists (searched over a few ulps), else the nearest (e.g. past the bounds)."""
+        arm = self.target.controllers["arm"]
+        q = arm.qpos
+        low, high = (_to_numpy(x).astype(np.float64) for x in (arm.action_space_low, arm.action_space_high))
+        guess = (target - _to_numpy(q)[0] - (high + low) / 2) / ((high - low) / 2)
+        candidates = _ulp_neighbours(np.clip(guess, -1, 1).astype(np.float32), 4)
+        reached = _to_numpy(q + arm._clip_and_scale_action(torch.from_numpy(candidates)))
+        best = np.argmin(np.abs(reached.astype(np.float64) - target), axis=0)
+        return candidates[best, np.arange(len(target))]
+
+
 class Simulator:
     """One ManiSkill env for one task, created lazily; reset, run experts, replay actions.
 
@@ -166,8 +239,13 @@ class Simulator:
     method fills them with up to `num_envs` seeds at a time. The single-seed methods are batches of one.
     """
 
-    def __init__(self, task: Task, sim_backend: str = "cpu", render: bool = False, num_envs: int = 1):
+    def __init__(self, task: Task, sim_backend: str = "cpu", render: bool = False, num_envs: int = 1,
+                 obs_mode: str = "state", control_mode: str | None = None):
         self.task = task
+        self.control_mode = control_mode or task.control_mode  # a converted set's mode, else the task's own
+        if obs_mode != "state" and (obs_mode not in OBS_MODES or num_envs != 1):
+            raise AuditError(f"obs_mode {obs_mode!r}: choose state, or one of {', '.join(OBS_MODES)} with one env")
+        self.obs_mode = obs_mode  # rgb / rgbd: an env for the start images only (`start_images`)
         self.sim_backend = resolve_sim_backend(sim_backend)
         require_backend(self.sim_backend)
         if num_envs < 1 or (self.sim_backend == "cpu" and num_envs != 1):
@@ -182,7 +260,7 @@ class Simulator:
     def env_kwargs(self) -> dict[str, Any]:
         """The gym.make keyword arguments, as ManiSkill's trajectory JSON records them."""
         render_backend = "gpu" if self.sim_backend == "gpu" else "cpu"
-        kwargs = {"obs_mode": "state", "control_mode": self.task.control_mode,
+        kwargs = {"obs_mode": self.obs_mode, "control_mode": self.control_mode,
                   "render_mode": "rgb_array" if self.render else None,
                   "sim_backend": self.sim_backend, "render_backend": render_backend}
         return kwargs if self.sim_backend == "cpu" else {**kwargs, "num_envs": self.num_envs}
@@ -272,6 +350,20 @@ class Simulator:
         return [ResetState(obs=obs[i], env_state=states[i], init_state_sha256=state_hash(states[i]),
                            goal=self.task.goal(scene)) for i, scene in enumerate(self._scenes(len(seeds)))]
 
+    def start_images(self, seed: int) -> StartImages:
+        """reset(seed) on a rebuilt scene, as `reset` does, and the sensor cameras' images of that start (needs
+        obs_mode rgb or rgbd: ManiSkill's default sensor cameras of the task, at their default resolution)."""
+        if self.obs_mode == "state":
+            raise AuditError("this simulator observes state only (Simulator(..., obs_mode='rgb') renders images)")
+        obs, _ = self.env.reset(seed=int(seed), options=dict(RESET_OPTIONS))
+        state = _to_numpy(self.env.unwrapped.get_state()).astype(np.float32)[0]
+        sensors = obs["sensor_data"]
+        cameras = tuple(sensors)
+        rgb = np.stack([_to_numpy(sensors[c]["rgb"])[0] for c in cameras]).astype(np.uint8)
+        depth = np.stack([_to_numpy(sensors[c]["depth"])[0] for c in cameras]).astype(np.int16) \
+            if self.obs_mode == "rgbd" else None
+        return StartImages(cameras, rgb, depth, state_hash(state), self.task.goal(self.scene()))
+
     def _chunks(self, n: int) -> list[slice]:
         return [slice(lo, min(lo + self.num_envs, n)) for lo in range(0, n, self.num_envs)]
 
@@ -311,6 +403,30 @@ class Simulator:
         """Replay an open-loop action sequence from reset(seed) and record everything per step."""
         return self.replay_many([seed], [actions])[0]
 
+    def replay_converted(self, seed: int, source_actions: np.ndarray) -> Rollout:
+        """Replay a plan of the task's own control mode (end-effector deltas) from reset(seed) in this simulator's
+        mode, each step converted from the state it reached; the rollout's actions are the converted ones."""
+        if self.num_envs != 1:
+            raise AuditError("converting control modes replays one env at a time (the CPU backend)")
+        source = np.asarray(source_actions, dtype=np.float32)
+        expected = (self.task.horizon, self.task.action_dim)
+        if source.shape != expected:
+            raise AuditError(f"{self.task.env_id}: {self.task.control_mode} actions have shape {source.shape}, "
+                             f"expected {expected}")
+        return self._replay_batch([seed], [source], convert=True)[0]
+
+    @property
+    def action_dim(self) -> int:
+        """The action width in this simulator's control mode (`Task.action_dim` in the task's own mode)."""
+        if self.control_mode == self.task.control_mode:
+            return self.task.action_dim
+        return int(self.env.unwrapped.single_action_space.shape[-1])
+
+    def action_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The env's action bounds (low, high) in this simulator's control mode: what a planner may choose."""
+        space = self.env.unwrapped.single_action_space
+        return np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
+
     def replay_many(self, seeds: Sequence[int], actions: Sequence[np.ndarray]) -> list[Rollout]:
         """Replay `actions[i]` from reset(seeds[i]) for every i, `num_envs` at a time; rollouts in input order."""
         if len(seeds) != len(actions):
@@ -323,17 +439,23 @@ class Simulator:
 
     def _checked(self, actions: np.ndarray) -> np.ndarray:
         actions = np.asarray(actions, dtype=np.float32)
-        expected = (self.task.horizon, self.task.action_dim)
+        expected = (self.task.horizon, self.action_dim)
         if actions.shape != expected:
-            raise AuditError(f"{self.task.env_id}: actions have shape {actions.shape}, expected {expected}")
+            raise AuditError(f"{self.task.env_id}: actions have shape {actions.shape}, expected {expected} "
+                             f"({self.control_mode})")
         return actions
 
-    def _replay_batch(self, seeds: list[int], actions: list[np.ndarray]) -> list[Rollout]:
+    def _replay_batch(self, seeds: list[int], actions: list[np.ndarray], convert: bool = False) -> list[Rollout]:
         n = len(seeds)
         trace = _Trace(self._start(seeds), self._predicate_names())
         trace.add_states(self._state_dicts())
         stacked = np.stack(actions)
+        if convert:
+            stacked, source = np.zeros((1, self.task.horizon, self.action_dim), np.float32), stacked
+            to_mode = _StepConverter(self.env, self.task.control_mode)
         for t in range(self.task.horizon):
+            if convert:
+                stacked[0, t] = to_mode(source[0, t])
             o, _, term, trunc, info = self._step(stacked[:, t])
             obs = _to_numpy(o).astype(np.float32)
             for i in range(n):
@@ -343,6 +465,8 @@ class Simulator:
             trace.add_flags("terminated", _flags(term, n))
             trace.add_flags("truncated", _flags(trunc, n))
             self._record_predicates(info, trace, n)
+        if convert:
+            return [replace(trace.rollout(0, seeds[0], stacked[0]), source_actions=source[0])]
         return [trace.rollout(i, seed, actions[i]) for i, seed in enumerate(seeds)]
 
     def frames(self, seed: int, actions: np.ndarray, at: Sequence[int] | None = None) -> tuple[np.ndarray, bool]:

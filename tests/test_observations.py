@@ -1,0 +1,216 @@
+"""Camera observations at s0: present and hashed in the shipped set, read only for image models, identical on
+re-render, refused clearly when damaged, and outside the content hash (a set without them is unchanged)."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+from conftest import requires_sim, wmaudit
+
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import observations as obs
+from worldmodel_audit.dataset.add_observations import add_observations
+from worldmodel_audit.dataset.extend import extend
+from worldmodel_audit.dataset.summary import summarize
+from worldmodel_audit.errors import AuditError, AuditSetError
+from worldmodel_audit.models.protocol import Batch, LoadedModel
+from worldmodel_audit.models.scoring import score_audit_set, score_branches
+from worldmodel_audit.search.attack import AttackConfig, attack
+from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.sim.rollout import Rollout
+
+SHIPPED_HASH = "19dd35d7688b3a116740b3faff501264a13baabb83d3928e6f7df9cd9f962d98"  # before images were added
+
+
+@pytest.fixture(scope="module")
+def ref() -> fmt.AuditSet:
+    return fmt.load(fmt.REFERENCE_SET)
+
+
+class Recorder:
+    """A model that keeps every batch it scores; `observes` as given."""
+
+    content_hash = None
+
+    def __init__(self, observes: tuple[str, ...] = ()):
+        self.observes, self.seen = observes, []
+
+    def score(self, batch: Batch) -> np.ndarray:
+        self.seen.append(batch)
+        return np.full(len(batch), 0.5)
+
+
+def subset(aset: fmt.AuditSet, unit_ids: set[str], out: Path, images: bool = True) -> fmt.AuditSet:
+    """A small set of `unit_ids` of `aset` (its image files copied along when `images`)."""
+    tasks = {}
+    for env_id in aset.env_ids:
+        items = [(dict(b.meta), b.arrays) for b in aset.branches if b.env_id == env_id and b.unit_id in unit_ids]
+        if items:
+            doc = json.loads((aset.path / aset.manifest["files"][env_id]["json"]).read_text())
+            doc.pop("episodes")
+            tasks[env_id] = (doc, [({**m, "episode_id": i}, a) for i, (m, a) in enumerate(items)])
+    manifest = {k: v for k, v in aset.manifest.items() if k not in ("files", "content_hash", "schema")}
+    manifest.update(summarize([m for _, items in tasks.values() for m, _ in items], []))
+    return fmt.load(fmt.write(out, manifest, tasks, observations_from=aset.path if images else None))
+
+
+def copy_set(aset: fmt.AuditSet, out: Path) -> Path:
+    shutil.copytree(aset.path, out)
+    return out
+
+
+def test_the_shipped_set_carries_hashed_rgb_images_of_every_base(ref: fmt.AuditSet) -> None:
+    assert ref.content_hash == SHIPPED_HASH  # adding images left the content hash as it was
+    images = ref.observations
+    assert images is not None and images.mode == "rgb" and images.files_opened == 0
+    for env_id in ref.env_ids:
+        entry = images.entry["files"][env_id]
+        assert {int(s) for s in entry["images"]} == {u.seed for u in ref.select(task=env_id)}
+        assert (entry["height"], entry["width"]) == (128, 128)
+        assert all(len(h["rgb"]) == 64 for h in entry["images"].values())
+    assert images.cameras("StackCube-v1") == ["base_camera", "hand_camera"]
+    unit = ref.units["StackCube-v1-seed0000"]
+    rgb = unit.positive.start_images(("rgb",))["rgb"]
+    assert rgb.dtype == np.uint8 and rgb.shape == (2, 128, 128, 3) and rgb.std() > 10  # a picture, not a blank
+    assert obs.image_sha256(rgb) == images.entry["files"]["StackCube-v1"]["images"]["0"]["rgb"]
+    assert images.verify() == 150
+
+
+def test_a_set_without_images_loads_with_an_unchanged_hash(ref: fmt.AuditSet, tmp_path: Path) -> None:
+    plain = copy_set(ref, tmp_path / "plain")
+    for f in plain.glob("*.obs.h5"):
+        f.unlink()
+    manifest = json.loads((plain / fmt.MANIFEST).read_text())
+    del manifest[obs.MANIFEST_KEY]
+    (plain / fmt.MANIFEST).write_text(json.dumps(manifest, indent=1) + "\n")
+    loaded = fmt.load(plain)
+    assert loaded.content_hash == ref.content_hash and loaded.observations is None
+    assert np.isfinite(score_branches(LoadedModel(Recorder(), "state", None), loaded.branches[:50])).all()
+    with pytest.raises(AuditError, match="carries no camera observations; add them: wmaudit add-observations"):
+        score_audit_set(LoadedModel(Recorder(("rgb",)), "image", None), loaded)
+
+
+def test_a_state_only_audit_never_opens_the_image_files(ref: fmt.AuditSet, tmp_path: Path) -> None:
+    damaged = copy_set(ref, tmp_path / "set")
+    for f in damaged.glob("*.obs.h5"):
+        f.write_bytes(b"not an HDF5 file")
+    aset = fmt.load(damaged)
+    state = Recorder()
+    scores = score_audit_set(LoadedModel(state, "state", None), aset)
+    assert np.isfinite(scores).all() and aset.observations.files_opened == 0
+    assert all(b.rgb0 is None and b.depth0 is None for b in state.seen)
+    with pytest.raises(AuditSetError, match="corrupted or truncated: re-render it: wmaudit add-observations"):
+        score_audit_set(LoadedModel(Recorder(("rgb",)), "image", None), aset)
+
+
+def test_batch_rgb0_is_filled_only_for_models_that_observe_images(ref: fmt.AuditSet) -> None:
+    branches = [b for u in ref.select(split="test") for b in (u.positive, *u.negatives)]
+    image = Recorder(("rgb",))
+    score_branches(LoadedModel(image, "image", None), branches, batch_size=64)
+    by_branch = iter(branches)
+    for batch in image.seen:
+        assert batch.depth0 is None and batch.rgb0.dtype == np.uint8
+        cams = 2 if batch.env_id == "StackCube-v1" else 1
+        assert batch.rgb0.shape == (len(batch), cams, 128, 128, 3)
+        for rgb in batch.rgb0:
+            assert np.array_equal(rgb, next(by_branch).start_images(("rgb",))["rgb"])
+    state = Recorder()
+    score_branches(LoadedModel(state, "state", None), branches, batch_size=64)
+    assert all(b.rgb0 is None for b in state.seen)
+    with pytest.raises(AuditSetError, match=r"has rgb observations, without depth; add them: .* --obs rgbd"):
+        score_branches(LoadedModel(Recorder(("rgb", "depth")), "rgbd", None), branches[:2])
+
+
+def test_attack_batches_carry_the_units_start_image(ref: fmt.AuditSet) -> None:
+    unit = ref.units[sorted(u.unit_id for u in ref.select(split="test", task="StackCube-v1"))[0]]
+    model = Recorder(("rgb",))
+
+    def replay(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
+        pos = unit.positive
+        return Rollout(seed, actions, pos.obs, {}, np.ones(50, bool), init_state_sha256=pos.init_state_sha256,
+                       goal=pos.goal)
+
+    attack(LoadedModel(model, "image", None), ref, get_planner("cem"), AttackConfig(budget=40), replay=replay,
+           progress=False, units=[unit])
+    expected = unit.positive.start_images(("rgb",))["rgb"]
+    assert len(model.seen) > 1
+    assert all(b.rgb0.shape[0] == len(b) and (b.rgb0 == expected).all() for b in model.seen)
+
+
+def test_build_names_the_obs_modes() -> None:
+    res = wmaudit("build", "--obs", "infrared")
+    assert res.returncode == 2 and "invalid choice" in res.stderr and "'rgb', 'rgbd'" in res.stderr
+
+
+def test_damaged_images_are_refused_by_name(ref: fmt.AuditSet, tmp_path: Path) -> None:
+    path = copy_set(ref, tmp_path / "set")
+    push = path / obs.file_name("PushCube-v1")
+    with h5py.File(push, "r+") as f:
+        f["seed_0/rgb"][0, 0, 0] = f["seed_0/rgb"][0, 0, 0] ^ 1  # one pixel's value
+    with pytest.raises(AuditSetError, match=r"PushCube-v1.obs.h5: the rgb image of seed 0 does not match its hash"):
+        fmt.load(path).observations.verify()
+    data = push.read_bytes()
+    push.write_bytes(data[: len(data) // 2])
+    with pytest.raises(AuditSetError, match="corrupted or truncated"):
+        fmt.load(path).units["PushCube-v1-seed0000"].positive.start_images(("rgb",))
+    push.unlink()
+    with pytest.raises(AuditSetError, match="file is missing; re-render it"):
+        fmt.load(path).observations.verify()
+    manifest = json.loads((path / fmt.MANIFEST).read_text())
+    manifest[obs.MANIFEST_KEY]["obs_mode"] = "infrared"
+    (path / fmt.MANIFEST).write_text(json.dumps(manifest))
+    with pytest.raises(AuditSetError, match=r"malformed at \$.observations.obs_mode"):
+        fmt.load(path)
+
+
+def test_written_sets_carry_images_only_with_their_files(ref: fmt.AuditSet, tmp_path: Path) -> None:
+    units = {"PushCube-v1-seed0000", "PickCube-v1-seed0000"}
+    small = subset(ref, units, tmp_path / "small")
+    assert set(small.observations.entry["files"]) == {"PickCube-v1", "PushCube-v1"}
+    assert small.observations.verify() == 100
+    grown = fmt.load(extend(small, {}, tmp_path / "grown"))  # what corpus merge and mining write
+    assert grown.observations.entry == small.observations.entry and grown.observations.verify() == 100
+    bare = subset(ref, units, tmp_path / "bare", images=False)
+    assert bare.observations is None and not list(bare.path.glob("*.obs.h5"))
+
+
+@requires_sim
+@pytest.mark.sim
+def test_rendering_again_gives_the_same_pixels_from_the_same_start(ref: fmt.AuditSet, tmp_path: Path) -> None:
+    """Another process and env instance than the shipped images': bitwise equal; the image env starts where the
+    state env does; a second run writes nothing; a damaged file is rendered again; rgbd adds depth, rgb as before."""
+    from worldmodel_audit.sim.pool import simulator_for
+
+    small = subset(ref, {"PushCube-v1-seed0000", "PushCube-v1-seed0003"}, tmp_path / "small", images=False)
+    added = add_observations(small.path, "rgb", progress=False)
+    assert (added.rendered, added.kept, added.obs_mode) == (2, 0, "rgb")
+    fresh = fmt.load(small.path)
+    assert fresh.content_hash == small.content_hash
+    for seed in (0, 3):
+        shipped = ref.observations.read("PushCube-v1", seed, ("rgb",))["rgb"]
+        assert np.array_equal(fresh.observations.read("PushCube-v1", seed, ("rgb",))["rgb"], shipped)
+    manifest_bytes = (small.path / fmt.MANIFEST).read_bytes()
+    again = wmaudit("add-observations", "--set", str(small.path))
+    assert "already present and intact; nothing written" in again.stdout, again.stderr[-2000:]
+    assert (small.path / fmt.MANIFEST).read_bytes() == manifest_bytes
+
+    start = simulator_for("PushCube-v1", obs_mode="rgb").start_images(3)
+    state = simulator_for("PushCube-v1").reset(3)
+    recorded = ref.units["PushCube-v1-seed0003"].positive
+    assert start.init_state_sha256 == state.init_state_sha256 == recorded.init_state_sha256
+    assert np.array_equal(start.goal, state.goal)
+    assert np.array_equal(start.rgb, ref.observations.read("PushCube-v1", 3, ("rgb",))["rgb"])
+
+    (small.path / obs.file_name("PushCube-v1")).write_bytes(b"damaged")
+    repaired = add_observations(small.path, "rgb", progress=False)
+    assert repaired.rendered == 2 and fmt.load(small.path).observations.verify() == 2
+    rgbd = add_observations(small.path, "rgbd", progress=False)
+    images = fmt.load(small.path).observations.read("PushCube-v1", 0, ("rgb", "depth"))
+    assert rgbd.obs_mode == "rgbd" and images["depth"].dtype == np.int16 and images["depth"].shape == (1, 128, 128, 1)
+    assert np.array_equal(images["rgb"], ref.observations.read("PushCube-v1", 0, ("rgb",))["rgb"])
+    assert add_observations(small.path, "rgb", progress=False).rendered == 0  # rgbd holds rgb
