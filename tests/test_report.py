@@ -45,8 +45,9 @@ def test_report_is_self_contained_and_says_what_failed() -> None:
 
 def test_rendering_the_report_shows_progress_per_filmstrip(monkeypatch: pytest.MonkeyPatch,
                                                             capsys: pytest.CaptureFixture[str]) -> None:
-    def fake_clips(env_id, seed, branches, at, backend, progress=None):  # no renderer: blank frames
+    def fake_clips(env_id, seed, branches, at, backend, progress=None, control_mode=None):  # blank frames
         assert progress is False  # one bar for the whole report, none per filmstrip
+        assert control_mode is None  # the shipped set: each task's own control mode
         return [render.Clip(label, np.zeros((len(at), 64, 64, 3), np.uint8), tuple(at), False) for label, _ in branches]
 
     monkeypatch.setattr(render, "render_clips", fake_clips)
