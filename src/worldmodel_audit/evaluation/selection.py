@@ -39,6 +39,12 @@ def decision_key(row: Mapping[str, Any]) -> tuple[float, ...]:
     return (v["pfpr"], v["invalid_selection"], -v["pair_auc"], s.get("steps", 0) * s.get("hidden", 0), row["index"])
 
 
+def trained_model_on_val(model: Any, aset: AuditSet, name: str) -> dict[str, Any]:
+    """A freshly trained (unsaved) model's figures on the val split."""
+    loaded = LoadedModel(model, name, None)
+    return validation_metrics(loaded, aset, score_audit_set(loaded, aset))
+
+
 def train_and_validate(args: tuple[int, str, str, str, int, dict[str, Any]]) -> dict[str, Any]:
     """Train one grid point on the train split and return its val figures (a pool's one-argument call)."""
     from worldmodel_audit.models import train as tr
@@ -48,8 +54,7 @@ def train_and_validate(args: tuple[int, str, str, str, int, dict[str, Any]]) -> 
         aset = load(set_path, verify=False)  # verified once by the caller
         cfg = replace(tr.default_config(model, regime), seed=seed, **settings)
         result = tr.train(aset, cfg, progress=False)
-        loaded = LoadedModel(result.model, f"{model}-{regime}-selection", None)
-        val = validation_metrics(loaded, aset, score_audit_set(loaded, aset))
+        val = trained_model_on_val(result.model, aset, f"{model}-{regime}-selection")
     return {"index": index, "settings": settings, "val": val, "train_seconds": round(result.seconds, 1)}
 
 

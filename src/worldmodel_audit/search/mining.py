@@ -20,9 +20,8 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.extend import Item, extend
 from worldmodel_audit.defaults import ADVERSARIAL_REGIME, ATTACK_BUDGET, MINING_PLANNERS, MINING_ROUNDS, MINING_STARTS
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.evaluation.audit import validation_metrics
+from worldmodel_audit.evaluation.selection import trained_model_on_val
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.models.train import TrainConfig, TrainResult, train
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import AttackConfig, Attempt, attack
@@ -81,7 +80,7 @@ def validate_round(result: TrainResult, aset: fmt.AuditSet, mining: MiningConfig
     """A round's model on the val split only: the audit's figures there, and each mining planner's exploit rate from
     the warm start on val units (every pick replayed). Nothing of it is trained on."""
     model = LoadedModel(result.model, name, None)
-    val = validation_metrics(model, aset, score_audit_set(model, aset))
+    val = trained_model_on_val(result.model, aset, name)
     val["exploit_rate"] = {}
     for planner in mining.planners:
         config = AttackConfig("warm", mining.budget, split="val", seed=mining.seed)
