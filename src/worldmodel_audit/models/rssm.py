@@ -26,6 +26,12 @@ def _sample(params: torch.Tensor) -> torch.Tensor:
     return mean + (nn.functional.softplus(raw) + MIN_STD) * torch.randn_like(mean)
 
 
+def _steps(sequence: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """A [B, T, ...] sequence's steps. unbind, not `[:, t]`: indexing one step out costs the backward pass a
+    zero-filled copy of the whole sequence at every step (10 % of a training step); unbind's stacks them once."""
+    return sequence.unbind(1)
+
+
 class RSSMLite(TorchScorer):
     """h_t = GRU(h_{t-1}, [z_{t-1}, a_t]); p(z_t | h_t); q(z_t | h_t, o_t); heads on [h_t, z_t]."""
 
@@ -62,14 +68,15 @@ class RSSMLite(TorchScorer):
         if obs is not None:
             rows = torch.arange(len(task)) if filtered is None else filtered.nonzero().squeeze(-1)
             evidence = self.obs_encoder(self.adapter.normalise(obs[rows, 1:], task[rows]))
-        inputs = torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1)
+        inputs = _steps(torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1))
+        evidence_at = _steps(evidence) if len(rows) else ()
         feats, priors, posts = [], [], []
         for t in range(actions.shape[1]):
-            h = self.cell(torch.cat([z, inputs[:, t]], dim=-1), h)
+            h = self.cell(torch.cat([z, inputs[t]], dim=-1), h)
             prior = self.prior(h)
             z = prior[:, : self.latent]
             if len(rows):
-                post = self.posterior(torch.cat([h[rows], evidence[:, t]], dim=-1))
+                post = self.posterior(torch.cat([h[rows], evidence_at[t]], dim=-1))
                 z = z.index_copy(0, rows, _sample(post))
                 priors.append(prior[rows])
                 posts.append(post)
@@ -90,9 +97,9 @@ class RSSMLite(TorchScorer):
         """The success logit of the open-loop prior rollout alone (what scoring needs): the same numbers as
         `forward(...)["success_logit"]`, without the observation and predicate heads on every step."""
         emb, h, z = self._start(task, obs0, goal)
-        inputs = torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1)
+        inputs = _steps(torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1))
         for t in range(actions.shape[1]):
-            h = self.cell(torch.cat([z, inputs[:, t]], dim=-1), h)
+            h = self.cell(torch.cat([z, inputs[t]], dim=-1), h)
             z = self.prior(h)[:, : self.latent]
         return self.success_head(torch.cat([h, z], dim=-1)).squeeze(-1)
 
