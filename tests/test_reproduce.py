@@ -88,7 +88,19 @@ def test_reproduce_quick_end_to_end_and_resumes(tmp_path: Path, capsys: pytest.C
     timings = ("train_seconds", "planner_seconds")
     assert {k: v for k, v in after.items() if k not in timings} == {
         k: v for k, v in before.items() if k not in timings}
-    assert json.loads((out / "table1.json").read_text())["rows"] == table
+    resumed = json.loads((out / "table1.json").read_text())
+    assert resumed["rows"] == table
+    assert resumed["meta"]["runs_reused"] == 9
+    assert set(resumed["meta"]["cost_seconds"]) == {"table", "heldout", rp.ADVERSARIAL_REGIME}
+
+
+def test_each_parts_cost_is_its_runs_training_and_planner_seconds() -> None:
+    table = _row("gru", "success-only", 0, 0.0) | {"train_seconds": 10.0, "planner_seconds": 5.0}
+    held = _row("rssm-lite", "pairwise-rank", 0, 0.0) | {"train_seconds": 20.0}
+    held["spec"] = held["spec"] | {"holdout_operators": ["open-lift"]}
+    mined = _row("rssm-lite", rp.ADVERSARIAL_REGIME, 0, 0.0) | {"train_seconds": 100.0, "planner_seconds": 1.0}
+    assert rp.cost_by_part([table, table, held, mined]) == {"table": 30.0, "heldout": 20.0,
+                                                           rp.ADVERSARIAL_REGIME: 101.0}
 
 
 def test_planner_vs_audit_correlates_exploit_rate_with_each_audit_figure_over_table_runs() -> None:

@@ -207,6 +207,23 @@ def run_all(specs: Sequence[RunSpec], aset: AuditSet, out: Path, workers: int = 
     return [rows[s.name] for s in specs]
 
 
+def part_of(row: dict[str, Any]) -> str:
+    """Which part of the reproduction a run row belongs to: `table` (the paper's Table I), `heldout`, or the new
+    regime's runs (stated apart, as the budget is for the paper's 45 runs)."""
+    spec = row["spec"]
+    if spec["regime"] == ADVERSARIAL_REGIME:
+        return ADVERSARIAL_REGIME
+    return "heldout" if spec["holdout_operators"] else "table"
+
+
+def cost_by_part(rows: Sequence[dict[str, Any]]) -> dict[str, float]:
+    """Summed training plus planner-column seconds of each part's runs (what it costs one worker)."""
+    cost: dict[str, float] = {}
+    for r in rows:
+        cost[part_of(r)] = cost.get(part_of(r), 0.0) + r["train_seconds"] + r.get("planner_seconds", 0.0)
+    return {k: round(v, 1) for k, v in cost.items()}
+
+
 def _interval(values: Sequence[float]) -> dict[str, float]:
     mean, ci = metrics.mean_ci95(values)
     return {"mean": mean, "ci95": ci}
@@ -343,12 +360,16 @@ def reproduce(out: str | os.PathLike, seeds: int = 5, quick: bool = False, worke
     out = Path(out)
     aset = load(set_path or REFERENCE_SET)  # verified once here; workers read it unverified
     specs = plan(1 if quick else seeds, quick=quick)
+    reused = sum(_cached(out, s, aset.content_hash) is not None for s in specs)
+    started = time.perf_counter()
     rows = run_all(specs, aset, out, workers=workers, progress=progress)
     table = table1(rows)
     held = heldout_summary(rows)
     meta = {"audit_set": aset.label, "set_hash": aset.content_hash, "seeds": 1 if quick else seeds,
             "quick": quick, "train_seconds": {"total": round(sum(r["train_seconds"] for r in rows), 1),
-                                              "max": max(r["train_seconds"] for r in rows)}}
+                                              "max": max(r["train_seconds"] for r in rows)},
+            "cost_seconds": cost_by_part(rows), "wall_seconds": round(time.perf_counter() - started, 1),
+            "runs_reused": reused}
     write_json(out / "table1.json", {"meta": meta, "rows": table})
     write_text(out / "table1.md", table1_markdown(table))
     versus = planner_vs_audit(rows)
