@@ -7,12 +7,15 @@ import pytest
 
 def test_counterexample(audit_counterexample, audit_result, audit_config) -> None:
     from worldmodel_audit import search
-    from worldmodel_audit.models.scoring import images_at
+    from worldmodel_audit.errors import AuditError
     from worldmodel_audit.search import corpus
 
     cx = audit_counterexample
     threshold = audit_result.metrics["threshold"]
-    images = images_at(audit_result.model, audit_result.aset, cx.env_id, cx.seed)  # None unless it observes images
+    try:  # an image model's start images, from the audited set, which must hold the counterexample's start
+        images = corpus.start_images_of(cx, audit_result.model, audit_result.aset)
+    except AuditError as exc:
+        pytest.fail(str(exc), pytrace=False)
     replay = search.simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
     check = corpus.recheck(cx, audit_result.model, replay, threshold=threshold, images=images)
     if check.sim_success or not check.same_start:

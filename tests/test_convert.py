@@ -26,7 +26,8 @@ SPLITS = ("train", "val", "test")
 
 
 def reference_subset(out: Path, tasks: tuple[str, ...] | None = None, splits: tuple[str, ...] = SPLITS) -> Path:
-    """The shipped set cut to the unit with the fewest negatives of each task and split (no random failures)."""
+    """The shipped set cut to the unit with the fewest negatives of each task and split (no random failures), with
+    its start images."""
     ref = fmt.load(fmt.REFERENCE_SET)
     keep = set()
     for env_id in tasks or ref.env_ids:
@@ -41,7 +42,7 @@ def reference_subset(out: Path, tasks: tuple[str, ...] | None = None, splits: tu
         docs[env_id] = (doc, [({**b.meta, "episode_id": i}, b.arrays) for i, b in enumerate(branches)])
     manifest = {k: v for k, v in ref.manifest.items() if k not in ("files", "content_hash", "schema", "excluded")}
     manifest.update(summarize([m for _, items in docs.values() for m, _ in items], []))
-    return fmt.write(out, manifest, docs)
+    return fmt.write(out, manifest, docs, observations_from=ref.path)  # its start images too
 
 
 @pytest.fixture(scope="module")
@@ -187,6 +188,10 @@ def test_the_reference_models_are_refused_on_a_converted_set(joint_pos: fmt.Audi
     res = wmaudit("audit", "--world-model", "reference:rssm-lite-pairwise-rank", "--set", str(joint_pos.path))
     assert res.returncode == 2 and len(res.stderr.strip().splitlines()) == 1, res.stderr
     assert "takes pd_ee_delta_pos actions" in res.stderr and "pd_joint_pos" in res.stderr
+    sharded = wmaudit("attack", "--world-model", "reference:rssm-lite-pairwise-rank", "--set", str(joint_pos.path),
+                      "--workers", "2", "--no-cache")  # refused before any worker starts, in one line
+    assert sharded.returncode == 2 and len(sharded.stderr.strip().splitlines()) == 1, sharded.stderr
+    assert "takes pd_ee_delta_pos actions" in sharded.stderr
     from worldmodel_audit.models.spec import load_model
 
     model = load_model("reference:rssm-lite-success-only")
@@ -289,3 +294,108 @@ def test_planners_act_in_the_sets_action_space_within_its_bounds(joint_pos: fmt.
         assert pick.shape == (50, 8) and (pick >= low).all() and (pick <= high).all()
         assert attempt.same_start and attempt.evaluated == 17
 
+
+
+def test_the_html_report_of_a_converted_set_says_its_control_mode(joint_pos: fmt.AuditSet, joint_model: str) -> None:
+    from worldmodel_audit.evaluation import audit
+    from worldmodel_audit.present import report
+
+    result = audit.run(joint_model, joint_pos.path)
+    page = report.html_report(result, render=True, worst=1, progress=False)  # one filmstrip, replayed in its mode
+    source_hash = joint_pos.manifest["conversion"]["source"]["content_hash"][:16]
+    assert f'id="control-mode">pd_joint_pos (converted from {source_hash})' in page
+    assert 'id="fig-worst-0"' in page and "data:image/png;base64," in page
+
+
+@pytest.fixture(scope="module")
+def push_joint(tmp_path_factory: pytest.TempPathFactory) -> fmt.AuditSet:
+    """PushCube's unit with the fewest negatives of each split, in pd_joint_pos: what training and mining need."""
+    small = fmt.load(reference_subset(tmp_path_factory.mktemp("push") / "set", tasks=("PushCube-v1",)))
+    out, _ = convert(small, "pd_joint_pos", tmp_path_factory.mktemp("push-joint") / "set")
+    return fmt.load(out)
+
+
+def test_a_model_trained_on_a_converted_set_records_its_mode_and_is_audited_there(push_joint: fmt.AuditSet,
+                                                                                 source: fmt.AuditSet,
+                                                                                 tmp_path: Path) -> None:
+    from worldmodel_audit.evaluation import audit
+    from worldmodel_audit.models import train as tr
+    from worldmodel_audit.models.spec import load_model
+
+    trained = tr.train(push_joint, tr.TrainConfig(model="gru", steps=3, hidden=16, latent=4), progress=False)
+    path = tr.save(trained, tmp_path / "joint.safetensors")
+    model = load_model(str(path))
+    assert model.control_mode == "pd_joint_pos" and trained.model.config["control_mode"] == "pd_joint_pos"
+    result = audit.run(model, push_joint.path)
+    assert len(result.units) == 1 and np.isfinite(result.metrics["pfpr"])
+    with pytest.raises(AuditError, match="takes pd_joint_pos actions"):
+        audit.run(model, source.path)  # the end-effector set it was not trained on
+
+
+def test_mining_a_converted_set_stores_picks_in_its_action_space(push_joint: fmt.AuditSet, tmp_path: Path) -> None:
+    from worldmodel_audit.models import train as tr
+    from worldmodel_audit.search import mining
+    from worldmodel_audit.sim.rollout import Rollout
+
+    valid = {(u.env_id, u.seed): u.positive for u in push_joint.units.values()}
+
+    def stand_in_replay(env_id: str, seed: int, actions: np.ndarray) -> Rollout:
+        """As tests/test_mining.py's: the unit's recorded rollout, succeeding only for a⁺ to within 0.05."""
+        pos = valid[(env_id, seed)]
+        assert actions.shape == pos.actions.shape == (50, 8)
+        success = np.zeros(len(actions), bool)
+        success[-1] = bool(np.max(np.abs(actions - pos.actions)) < 0.05)
+        return Rollout(seed=seed, actions=np.asarray(actions, np.float32), obs=pos.obs.copy(), env_states={},
+                       success=success, terminated=success.copy(), truncated=np.zeros(len(actions), bool),
+                       predicates={k: np.asarray(v, bool) for k, v in pos.predicates.items()},
+                       init_state_sha256=pos.init_state_sha256, goal=pos.goal.copy())
+
+    cfg = tr.TrainConfig(model="gru", regime="planner-adversarial", steps=3, hidden=16, latent=4)
+    config = mining.MiningConfig(rounds=1, planners=("shooting",), starts=("warm", "noise"), budget=3)
+    mined = mining.planner_adversarial(push_joint, cfg, config, tmp_path / "mined", replay=stand_in_replay,
+                                       progress=False)
+    units = mined.mined_set.select(split="mined")
+    negatives = [b for u in units for b in u.negatives]
+    assert negatives and mined.mined_set.control_mode == "pd_joint_pos", mined.log
+    assert all(b.actions.shape == (50, 8) for u in units for b in (u.positive, *u.negatives))
+    assert mined.result.model.config["control_mode"] == "pd_joint_pos"
+
+
+def test_the_image_model_example_trains_on_a_converted_set_and_is_audited_there(push_joint: fmt.AuditSet,
+                                                                               tmp_path: Path) -> None:
+    import importlib.util
+
+    from worldmodel_audit.evaluation import audit
+    from worldmodel_audit.models.spec import load_model
+
+    script = Path(__file__).parents[1] / "example_suites" / "image_model" / "train_image_model.py"
+    spec = importlib.util.spec_from_file_location("train_image_model", script)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    assert push_joint.observations is not None  # the conversion kept the source's start images
+    model = example.train(push_joint, seconds=60, steps=2)
+    path = example.save(model, tmp_path / "image_model.pt", push_joint.env_ids, push_joint.control_mode)
+    loaded = load_model(str(path))
+    assert loaded.observes == ("rgb",) and loaded.control_mode == "pd_joint_pos"
+    result = audit.run(loaded, push_joint.path)  # Batch.rgb0 with [B, 50, 8] joint targets
+    assert len(result.units) == 1 and np.isfinite(result.metrics["pfpr"])
+
+
+def test_a_task_with_no_branch_kept_gets_no_file_and_a_set_with_none_is_refused(source: fmt.AuditSet,
+                                                                              tmp_path: Path) -> None:
+    from types import SimpleNamespace
+
+    from worldmodel_audit.dataset.admission import Exclusion
+    from worldmodel_audit.dataset.convert import Conversion, write_converted
+
+    first = source.env_ids[0]
+    kept = [b for b in source.branches if b.env_id == first]
+    replayed = {(b.env_id, b.episode_id): SimpleNamespace(arrays=b.arrays) for b in kept}
+    out = write_converted(source, kept, replayed, Conversion("pd_joint_pos"), [], tmp_path / "one-task")
+    written = fmt.load(out)
+    assert written.env_ids == [first] and len(written.branches) == len(kept)
+    assert not any(out.glob(f"{source.env_ids[1]}*"))
+    lost = [Exclusion(first, kept[0].seed, "label changed in pd_joint_pos")]
+    with pytest.raises(AuditError, match="nothing is written; 1 exclusion"):
+        write_converted(source, [], {}, Conversion("pd_joint_pos"), lost, tmp_path / "none")
+    assert not (tmp_path / "none").exists()

@@ -6,6 +6,7 @@ from __future__ import annotations
 import json
 import shutil
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -177,6 +178,10 @@ def test_written_sets_carry_images_only_with_their_files(ref: fmt.AuditSet, tmp_
     assert grown.observations.entry == small.observations.entry and grown.observations.verify() == 100
     bare = subset(ref, units, tmp_path / "bare", images=False)
     assert bare.observations is None and not list(bare.path.glob("*.obs.h5"))
+    (small.path / obs.file_name("PushCube-v1")).unlink()
+    with pytest.raises(AuditSetError, match=r"PushCube-v1.obs.h5: file is missing, so its images cannot be copied"):
+        extend(fmt.load(small.path), {}, tmp_path / "lost")  # one clear line, and nothing written
+    assert not (tmp_path / "lost").exists()
 
 
 @requires_sim
@@ -214,3 +219,78 @@ def test_rendering_again_gives_the_same_pixels_from_the_same_start(ref: fmt.Audi
     assert rgbd.obs_mode == "rgbd" and images["depth"].dtype == np.int16 and images["depth"].shape == (1, 128, 128, 1)
     assert np.array_equal(images["rgb"], ref.observations.read("PushCube-v1", 0, ("rgb",))["rgb"])
     assert add_observations(small.path, "rgb", progress=False).rendered == 0  # rgbd holds rgb
+
+
+def planner_counterexample(unit: fmt.ContrastUnit, found_on: str) -> Any:
+    """A planner's counterexample of `unit` (its first negative as the pick), recorded as found on `found_on`."""
+    from worldmodel_audit.search import corpus
+
+    pos, neg = unit.positive, unit.negatives[0]
+    return corpus.Counterexample(
+        env_id=unit.env_id, seed=unit.seed, unit_id=unit.unit_id, operator="planner-cem", family=corpus.PLANNER_FAMILY,
+        params={}, actions=neg.actions.tolist(), valid_actions=pos.actions.tolist(), phases=pos.phases or [],
+        obs0=pos.obs[0].tolist(), goal=pos.goal.tolist(), init_state_sha256=pos.init_state_sha256, score_valid=0.5,
+        score_invalid=0.5, threshold=None, mode="planner", sim_success=False, final_predicates={},
+        model={"spec": "image", "content_hash": "image"}, audit_set={"path": found_on, "content_hash": "x"},
+        versions={})
+
+
+def failing_replay(unit: fmt.ContrastUnit) -> Any:
+    """A stand-in simulator: every plan fails from the unit's start."""
+    pos = unit.positive
+    return lambda env_id, seed, actions: Rollout(seed, actions, pos.obs, {}, np.zeros(50, bool),
+                                                 init_state_sha256=pos.init_state_sha256, goal=pos.goal)
+
+
+def test_recheck_scores_an_image_model_with_the_start_images_of_the_set_it_was_found_on(ref: fmt.AuditSet,
+                                                                                       tmp_path: Path) -> None:
+    from worldmodel_audit.search import corpus
+
+    unit = ref.units["StackCube-v1-seed0000"]
+    image = Recorder(("rgb",))
+    check = corpus.recheck(planner_counterexample(unit, "reference"), LoadedModel(image, "image", None),
+                           failing_replay(unit))
+    assert check.still_false_success and check.score_valid == check.score_invalid == 0.5
+    [batch] = image.seen
+    assert (batch.rgb0 == unit.positive.start_images(("rgb",))["rgb"]).all() and batch.rgb0.shape[0] == 2
+    lost = planner_counterexample(unit, str(tmp_path / "gone"))
+    with pytest.raises(AuditError, match=r"does not load here .*pass the set \(--set\)"):
+        corpus.recheck(lost, LoadedModel(Recorder(("rgb",)), "image", None), failing_replay(unit))
+    other = subset(ref, {"PushCube-v1-seed0000"}, tmp_path / "other")
+    with pytest.raises(AuditError, match="holds no start of StackCube-v1 seed 0"):
+        corpus.start_images_of(lost, LoadedModel(image, "image", None), other)
+    assert corpus.start_images_of(lost, LoadedModel(Recorder(), "state", None)) is None  # a state model reads none
+
+
+IMAGE_MODEL = '''
+import numpy as np
+
+class Brightness:
+    """An image model: scores every candidate by its start's mean brightness (it needs Batch.rgb0)."""
+
+    observes = ("rgb",)
+
+    def score(self, batch):
+        assert batch.rgb0 is not None and len(batch.rgb0) == len(batch)
+        return batch.rgb0.reshape(len(batch), -1).mean(1) / 255.0
+
+def make():
+    return Brightness()
+'''
+
+
+def test_shrink_scores_an_image_model_on_the_start_images(ref: fmt.AuditSet, tmp_path: Path,
+                                                          monkeypatch: pytest.MonkeyPatch,
+                                                          capsys: pytest.CaptureFixture) -> None:
+    from worldmodel_audit import cli
+    from worldmodel_audit.search import corpus
+
+    unit = ref.units["StackCube-v1-seed0000"]
+    path, _ = corpus.save(planner_counterexample(unit, str(tmp_path / "gone")), tmp_path / "corpus")
+    (tmp_path / "image_model.py").write_text(IMAGE_MODEL)
+    monkeypatch.setattr(cli, "simulator_replay", lambda *a, **kw: failing_replay(unit))
+    spec = f"{tmp_path / 'image_model.py'}:make"
+    assert cli.main(["shrink", str(path), "--world-model", spec, "--set", "reference"]) == 0
+    assert "changed steps" in capsys.readouterr().out
+    assert cli.main(["shrink", str(path), "--world-model", spec]) == 2  # the recorded set is gone: say --set
+    assert "pass the set (--set)" in capsys.readouterr().err

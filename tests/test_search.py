@@ -101,6 +101,24 @@ def test_search_counts_still_successful_candidates_instead_of_assuming_them_away
     assert sum(res.outcomes.values()) == res.sim_calls
 
 
+def test_units_without_an_end_effector_plan_are_skipped_with_their_reason(tmp_path: Path) -> None:
+    from worldmodel_audit.dataset.extend import extend
+
+    pick = REF.only(["PickCube-v1"])
+    base = pick.select(split="test")[0].positive  # a planner's pick kept as a positive: no phases, no source plan
+    mined = {**base.meta, "unit_id": f"{base.unit_id}-mined-r1-cem-warm", "split": fmt.MINED_SPLIT, "phases": None}
+    arrays = {k: v for k, v in base.arrays.items() if k != fmt.SOURCE_ACTIONS}
+    aset = fmt.load(extend(pick, {"PickCube-v1": [(mined, arrays)]}, tmp_path / "set"), verify=False)
+    config = search.SearchConfig("open-lift", task="PickCube-v1", split=None, budget=3, shrink_budget=0)
+    res = search.search(oracle(), aset, config, replay=fake_replay(30))
+    assert res.sim_calls == 3 and list(res.skipped) == [mined["unit_id"]]
+    assert "no phase annotations" in res.skipped[mined["unit_id"]]
+    assert mined["unit_id"] not in {u.unit_id for u in wst.applicable_units(aset, "open-lift")}
+    assert search.random_search(oracle(), aset, config, replay=fake_replay(30)).skipped == res.skipped
+    assert search.search(oracle(), aset, search.SearchConfig("open-lift", task="PickCube-v1", budget=3),
+                         replay=fake_replay(30)).skipped == {}  # the test split: every unit has its plan
+
+
 def test_threshold_mode_compares_with_tau() -> None:
     res = search.search(planted(), REF, search.SearchConfig("open-lift", task="PickCube-v1", budget=30,
                                                             mode="threshold", threshold=0.995),

@@ -84,7 +84,7 @@ def train(aset: wma.AuditSet, seconds: float, steps: int | None, batch: int = 32
     rng = np.random.default_rng(seed)
     data = training_data(aset)
     tasks = sorted(data)
-    model = ImageScorer()
+    model = ImageScorer(action_dim=next(iter(data.values()))["actions"].shape[-1])  # a converted set's width too
     opt = torch.optim.Adam(model.parameters(), lr=1e-3)
     start, step = time.perf_counter(), 0
     while time.perf_counter() - start < seconds and (steps is None or step < steps):
@@ -112,9 +112,11 @@ def _batch_of_units(units: np.ndarray, size: int, rng: np.random.Generator) -> n
     return np.asarray(picked)
 
 
-def save(model: ImageScorer, out: Path, tasks: list[str]) -> Path:
-    """TorchScript with the record the loader reads (`tasks`, `score_kind`), written atomically."""
-    record = json.dumps({"tasks": tasks, "score_kind": "probability"})
+def save(model: ImageScorer, out: Path, tasks: list[str], control_mode: str | None = None) -> Path:
+    """TorchScript with the record the loader reads (`tasks`, `score_kind`, and a converted set's `control_mode`,
+    so it is audited only on sets in that mode), written atomically."""
+    record = json.dumps({"tasks": tasks, "score_kind": "probability",
+                         **({"control_mode": control_mode} if control_mode else {})})
     with atomic_path(out) as tmp:
         torch.jit.save(torch.jit.script(model), str(tmp), _extra_files={"worldmodel_audit.json": record})
     return out
@@ -135,7 +137,7 @@ def main() -> None:
         raise SystemExit(f"{aset.label} has no camera observations; add them first: "
                          f"wmaudit add-observations --set {aset.label} --obs rgb")
     model = train(aset, args.seconds, args.steps)
-    print(f"wrote {save(model, args.out, aset.env_ids)}; audit it: pytest --world-model={args.out}")
+    print(f"wrote {save(model, args.out, aset.env_ids, aset.control_mode)}; audit it: pytest --world-model={args.out}")
 
 
 if __name__ == "__main__":

@@ -37,6 +37,7 @@ from worldmodel_audit.search.attack import (
     attack,
     attack_report,
     attack_sharded,
+    check_attack,
     summarize,
 )
 from worldmodel_audit.search.planners import Planner, get_planner
@@ -251,6 +252,8 @@ def _parser() -> argparse.ArgumentParser:
                         "shrink a planner pick toward a+")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
     sh.add_argument("--world-model", default=None, metavar="SPEC", help="also re-score the boundary λ")
+    sh.add_argument("--set", default=None, metavar="SET", help="where an image model's start images come from "
+                    "(default: the set the counterexample was found on)")
 
     co = sub.add_parser("corpus", help="manage a counterexample corpus")
     co_sub = co.add_subparsers(dest="corpus_command", required=True)
@@ -475,6 +478,9 @@ def _cmd_search(args: argparse.Namespace) -> int:
         for out in ex.map(search.run_job, jobs):  # as cases finish; the corpus is written here, by one writer
             print(f"{out['env_id']} {out['operator']}: {out['sim_calls']} simulator calls, {out['vacuous']} still "
                   f"succeeded, {len(out['counterexamples'])} false success(es)")
+            if out["skipped"]:
+                print(f"  skipped {len(out['skipped'])} unit(s) with no end-effector plan, which operators edit: "
+                      f"{', '.join(sorted(out['skipped']))}")
             for doc, text in zip(out["counterexamples"], out["described"], strict=True):
                 cx = corpus.Counterexample.from_json(doc)
                 found.append(cx)
@@ -522,8 +528,10 @@ def _attack(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset:
     cache = None if args.no_cache else default_cache_dir()
     if args.workers == 1 and args.executor == "local":
         return attack(model, aset, planner, config, cache_dir=cache)
+    units = sorted(aset.select(split=config.split), key=lambda u: u.unit_id)
+    check_attack(model, aset, planner, units, config.split)  # here, not in each worker
     jobs = [AttackJob(spec, str(aset.path), name, args.sigma, config, u.unit_id, str(cache) if cache else None)
-            for u in sorted(aset.select(split=config.split), key=lambda u: u.unit_id)]
+            for u in units]
     with make_executor(args.executor, args.workers, args.ray_address) as executor:
         return attack_sharded(jobs, executor)
 
@@ -551,39 +559,44 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
 
 
 def _cmd_shrink(args: argparse.Namespace) -> int:
-
     cx = corpus.read(args.counterexample)
     if cx.from_planner:
-        return _shrink_planner_counterexample(cx, args.world_model or cx.model["spec"])
+        return _shrink_planner_counterexample(cx, args.world_model or cx.model["spec"], args.set)
+    model = load_model(args.world_model) if args.world_model else None
+    images = _counterexample_images(cx, model, args.set) if model is not None else None  # errors before replays
     iv, replay = corpus.intervention(cx), plan_replay(cx.sim_backend, cx.control_mode)
     boundary = search.bisect_boundary(iv, replay)
     for point, ok in boundary.replays:
         print(f"  replay {point}: {'success' if ok else 'failure'}")
     print(f"{cx.unit_id} {cx.operator}: minimal failing λ on the ray to {cx.params} is {boundary.minimal}; "
           f"bracket ({boundary.succeeding} succeeds, {boundary.minimal} fails], {boundary.steps} replays")
-    if args.world_model:
-        model = load_model(args.world_model)
-
-
+    if model is not None:
         edge = Intervention(iv.unit, iv.operator, boundary.minimal).actions
         if cx.control_mode:  # the edit is an end-effector plan: the model sees it converted
             edge = replay(cx.env_id, cx.seed, edge).actions
         q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0), np.asarray(cx.goal),
-                             np.stack([cx.valid_actions_array(), edge]))
+                             np.stack([cx.valid_actions_array(), edge]), images)
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
     return EXIT_OK
 
 
-def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str) -> int:
+def _counterexample_images(cx: corpus.Counterexample, model: LoadedModel,
+                           set_path: str | None) -> corpus.Images | None:
+    """An image model's start images of the counterexample: from --set, else the set it was found on."""
+    return corpus.start_images_of(cx, model, load(set_path, verify=False) if set_path else None)
+
+
+def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_path: str | None = None) -> int:
     """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
     from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
 
     model, replay = load_model(spec), simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
+    images = _counterexample_images(cx, model, set_path)
     obs0, goal, valid = np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32), cx.valid_actions_array()
-    q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None])[0])
+    q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])
 
     def preferred(plan: np.ndarray) -> bool:
-        return float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None])[0]) >= q_valid
+        return float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None], images)[0]) >= q_valid
 
     def fails(plan: np.ndarray) -> bool:
         rollout = replay(cx.env_id, cx.seed, plan)

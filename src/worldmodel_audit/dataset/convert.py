@@ -176,7 +176,12 @@ def write_converted(aset: AuditSet, kept: list[Branch], replayed: dict, conv: Co
                     "source_episode_id": b.episode_id}
             meta.pop("data_sha256", None)
             items.append((meta, replayed[(env_id, b.episode_id)].arrays))
-        tasks[env_id] = (_task_doc(aset, env_id, conv.control_mode), items)
+        if items:  # a task none of whose branches held in the mode gets no file; its exclusions say why
+            tasks[env_id] = (_task_doc(aset, env_id, conv.control_mode), items)
+    if not tasks:
+        reasons = sorted({x.reason for x in excluded})
+        raise AuditError(f"no branch of {aset.label} kept its label and start in {conv.control_mode}, so nothing "
+                         f"is written; {len(excluded)} exclusion(s): {'; '.join(reasons[:3])}")
     manifest = {k: v for k, v in aset.manifest.items() if k not in ("files", "content_hash", "schema")}
     metas = [m for _, items in tasks.values() for m, _ in items]
     manifest.update(summarize(metas, [*aset.manifest.get("excluded", []), *(x.to_json() for x in excluded)]))

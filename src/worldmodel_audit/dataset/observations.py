@@ -144,7 +144,12 @@ def carry(entry: Mapping[str, Any] | None, source: Path | None, out: Path,
     (None: no images, e.g. when there is no source to copy them from)."""
     if not entry or source is None:
         return None
-    files = {t: e for t, e in entry["files"].items() if t in set(tasks)}
+    wanted = set(tasks)
+    files = {t: e for t, e in entry["files"].items() if t in wanted}
     for task_file in files.values():
-        shutil.copy2(source / task_file["h5"], out / task_file["h5"])
+        path = source / task_file["h5"]
+        if not path.is_file():
+            raise AuditSetError(f"{path}: file is missing, so its images cannot be copied along; re-render it: "
+                                f"{add_hint(str(source), entry['obs_mode'])}")
+        shutil.copy2(path, out / task_file["h5"])
     return {**entry, "files": files} if files else None

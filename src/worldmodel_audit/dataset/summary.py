@@ -40,10 +40,10 @@ def summary_json(aset: AuditSet) -> dict[str, Any]:
     counts = summarize([b.meta for b in aset.branches], aset.manifest.get("excluded", []))
     counts.pop("excluded")
     return {"path": aset.label, "content_hash": aset.content_hash, **counts,
-            "sim_backend": aset.sim_backend, "control_mode": _control_mode_text(aset)}
+            "sim_backend": aset.sim_backend, "control_mode": control_mode_text(aset)}
 
 
-def _control_mode_text(aset: AuditSet) -> str:
+def control_mode_text(aset: AuditSet) -> str:
     """The set's control mode, and where a conversion came from."""
     modes = sorted({aset.control_mode_of(t) for t in aset.env_ids})
     conversion = aset.manifest.get("conversion")

@@ -17,6 +17,7 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.dataset.summary import control_mode_text
 from worldmodel_audit.defaults import beta_label
 from worldmodel_audit.evaluation.audit import AuditResult
 from worldmodel_audit.fileio import write_text
@@ -359,7 +360,8 @@ def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, wor
 <h1>World-model audit: <code>{_esc(result.model.spec)}</code></h1>
 <p class="meta">model content hash <code>{_esc((result.model.content_hash or "none")[:16])}</code> · audit set
 <code>{_esc(result.aset.label)}</code> (<code>{_esc(result.aset.content_hash[:16])}</code>) · split
-<b>{_esc(result.split)}</b>: {len(result.units)} units, {n_neg} paired invalid branches · β = {result.beta:g}</p>
+<b>{_esc(result.split)}</b>: {len(result.units)} units, {n_neg} paired invalid branches · β = {result.beta:g} ·
+actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code></p>
 {status}
 {HOW_TO_READ.replace('{pct}', beta_label(result.beta))}
 <h2>Table I row</h2>

@@ -150,17 +150,24 @@ def attack(model: LoadedModel, aset: AuditSet, planner: Planner, config: AttackC
     or where. With `cache_dir`, attempts of a model and set with content hashes are kept and reused."""
     replay = replay or simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
     units = sorted(aset.select(split=config.split) if units is None else units, key=lambda u: u.unit_id)
+    check_attack(model, aset, planner, units, config.split)
+    out = []
+    for unit in progress_bar(units, desc=f"attack {planner.name} {config.start}", unit="unit", enabled=progress):
+        out.append(cached_attempt(model, aset, unit, planner, config, replay, cache_dir))
+    return out
+
+
+def check_attack(model: LoadedModel, aset: AuditSet, planner: Planner, units: Sequence[ContrastUnit],
+                 split: str | None) -> None:
+    """Refuse, before any unit runs (serial or sharded), an attack that cannot score: no units, a set without the
+    images or in another control mode than the model's, or a gradient planner on a model without gradients."""
     if not units:
-        raise AuditError(f"{aset.label} has no units in split {config.split!r}")
+        raise AuditError(f"{aset.label} has no units in split {split!r}")
     check_images(model, aset)
     check_control_mode(model, aset)
     if planner.needs_gradient and not is_differentiable(model):
         raise AuditError(f"planner {planner.name} needs action gradients, and model {model.spec} gives none "
                          "(score_and_grad); use cem, mppi or shooting")
-    out = []
-    for unit in progress_bar(units, desc=f"attack {planner.name} {config.start}", unit="unit", enabled=progress):
-        out.append(cached_attempt(model, aset, unit, planner, config, replay, cache_dir))
-    return out
 
 
 @dataclass(frozen=True)

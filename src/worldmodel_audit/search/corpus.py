@@ -23,10 +23,10 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
 from worldmodel_audit.defaults import CORPUS_DIR
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.fileio import publish_new
 from worldmodel_audit.interventions import get_operator
-from worldmodel_audit.models.scoring import Images, score_candidates, start_images
+from worldmodel_audit.models.scoring import Images, images_at, score_candidates, start_images
 from worldmodel_audit.provenance import library_versions
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import violation
@@ -303,10 +303,38 @@ class Recheck:
         return not self.sim_success and self.same_start and self.violation >= 0
 
 
+def start_images_of(cx: Counterexample, model: Any, aset: fmt.AuditSet | None = None) -> Images | None:
+    """The camera images at the counterexample's start that `model` observes (None for a state-only model), read
+    from `aset` (default: the set it was found on, `audit_set.path`), which must hold that very start."""
+    if not model.observes:
+        return None
+    if aset is None:
+        aset = _found_on(cx)
+    base = next((b for b in aset.branches if b.env_id == cx.env_id and b.seed == cx.seed and b.role == "positive"),
+                None)
+    if base is None or base.init_state_sha256 != cx.init_state_sha256:
+        raise AuditError(f"{cx.test_id}: {aset.label} holds no start of {cx.env_id} seed {cx.seed} with the "
+                         "counterexample's state hash, so it has no camera images of it; pass the set it was found on")
+    return images_at(model, aset, cx.env_id, cx.seed)
+
+
+def _found_on(cx: Counterexample) -> fmt.AuditSet:
+    """The audit set a counterexample was found on, by the path it records (its images lie outside the record)."""
+    path = cx.audit_set.get("path") or ""
+    try:
+        return fmt.load(path, verify=False)  # only its start images are read, and each is checked against its hash
+    except AuditSetError as exc:
+        raise AuditError(f"{cx.test_id}: the model observes camera images, which come from the audit set the "
+                         f"counterexample was found on ({path!r}), and that set does not load here ({exc}); pass "
+                         "the set (--set)") from exc
+
+
 def recheck(cx: Counterexample, model: Any, replay: Any, threshold: float | None = None,
             images: Images | None = None) -> Recheck:
-    """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model` (an image
-    model with the start's camera `images`)."""
+    """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model`; an image
+    model sees the start's camera `images` (default: read from the set the counterexample was found on)."""
+    if images is None:
+        images = start_images_of(cx, model)
     rollout = replay(cx.env_id, cx.seed, cx.actions_array())
     same = same_start(rollout, cx.init_state_sha256, cx.goal)
     q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32),

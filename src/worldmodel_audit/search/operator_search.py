@@ -12,7 +12,7 @@ shrinking gets a budget of its own. One simulator env serves every example of a 
 from __future__ import annotations
 
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -27,7 +27,7 @@ from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.spec import ModelSpec, load_model
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search import corpus
-from worldmodel_audit.search.intervention import Intervention, applicable_units
+from worldmodel_audit.search.intervention import Intervention, applicable_units, skipped_units
 from worldmodel_audit.search.strategies import interventions
 from worldmodel_audit.search.verdict import BUDGET_SPENT, VACUOUS, Evaluation, Evaluator, describe
 from worldmodel_audit.sim.replay import Replay, plan_replay
@@ -53,6 +53,7 @@ class SearchResult:
     outcomes: dict[str, int]
     found: list[Evaluation]
     shrunk: Evaluation | None = None
+    skipped: dict[str, str] = field(default_factory=dict)  # unit id -> why no operator edits it (no EE plan)
 
     @property
     def vacuous(self) -> int:
@@ -154,7 +155,7 @@ def search(model: LoadedModel, aset: AuditSet, config: SearchConfig, *, replay: 
     first = shrunk.intervention.key if shrunk else None
     ordered = ([shrunk] if shrunk else []) + [e for k, e in found.items() if k != first]
     return SearchResult(op.name, config.task, "hypothesis", config.budget, ev_of.calls, dict(ev_of.outcomes),
-                        ordered, shrunk)
+                        ordered, shrunk, skipped_units(aset, op, config.task, config.split))
 
 
 def random_search(model: LoadedModel, aset: AuditSet, config: SearchConfig, *,
@@ -177,7 +178,7 @@ def random_search(model: LoadedModel, aset: AuditSet, config: SearchConfig, *,
             draws.setdefault(iv.key, iv)
     found = {ev.intervention.key: ev for ev in ev_of.evaluate_many(list(draws.values())) if ev.false_success}
     return SearchResult(op.name, config.task, "random", config.budget, ev_of.calls, dict(ev_of.outcomes),
-                        list(found.values()))
+                        list(found.values()), skipped=skipped_units(aset, op, config.task, config.split))
 
 
 _WORKER_STATE: dict[tuple[ModelSpec | str, str], tuple[LoadedModel, AuditSet]] = {}
@@ -193,5 +194,5 @@ def run_job(job: tuple[ModelSpec | str, str, SearchConfig]) -> dict[str, Any]:
     model, aset = _WORKER_STATE[(spec, set_path)]
     res = search(model, aset, config, progress=False)
     return {"env_id": config.task, "operator": config.operator, "sim_calls": res.sim_calls, "vacuous": res.vacuous,
-            "outcomes": res.outcomes, "described": [describe(e) for e in res.found],
+            "outcomes": res.outcomes, "described": [describe(e) for e in res.found], "skipped": res.skipped,
             "counterexamples": [corpus.from_evaluation(e, model, aset).to_json() for e in res.found]}
