@@ -4,8 +4,9 @@
 
 Each variant trains the shipped set's pairwise-rank recipe for `--steps` optimiser steps (after 3 warm-up steps)
 and reports seconds per step and the projected full run: the shipped recipe (batch 64, 600 steps, one torch
-thread, as `wmaudit reproduce` runs it), the same on two threads (what a lone `wmaudit train` could use), batch
-128 (cost per sample seen), and the planner-robust model's selected settings.
+thread, as `wmaudit reproduce` runs it), the same loop indexing each step out of the sequences (`[:, t]`, how the
+loop took its steps before unbind; the same numbers bit for bit), the recipe on two threads (what a lone
+`wmaudit train` could use), batch 128 (cost per sample seen), and the planner-robust model's selected settings.
 """
 
 from __future__ import annotations
@@ -18,13 +19,24 @@ import torch
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.defaults import ADVERSARIAL_REGIME
+from worldmodel_audit.models import rssm
 from worldmodel_audit.models import train as tr
 
 
-def seconds_per_step(aset: fmt.AuditSet, cfg: tr.TrainConfig, steps: int, threads: int) -> float:
+def indexed_steps(sequence: torch.Tensor) -> list[torch.Tensor]:
+    """Each step as `sequence[:, t]`: what the RSSM-lite loop did before it took its steps with unbind."""
+    return [sequence[:, t] for t in range(sequence.shape[1])]
+
+
+def seconds_per_step(aset: fmt.AuditSet, cfg: tr.TrainConfig, steps: int, threads: int, indexed: bool = False
+                     ) -> float:
     torch.set_num_threads(threads)
-    tr._train(aset, replace(cfg, steps=3), progress=False)  # warm-up
-    return tr._train(aset, replace(cfg, steps=steps), progress=False).seconds / steps
+    unbound, rssm._steps = rssm._steps, indexed_steps if indexed else rssm._steps
+    try:
+        tr._train(aset, replace(cfg, steps=3), progress=False)  # warm-up
+        return tr._train(aset, replace(cfg, steps=steps), progress=False).seconds / steps
+    finally:
+        rssm._steps = unbound
 
 
 def main() -> None:
@@ -35,12 +47,13 @@ def main() -> None:
     aset = fmt.load(fmt.REFERENCE_SET)
     shipped = tr.default_config("rssm-lite", "pairwise-rank")
     selected = tr.default_config("rssm-lite", ADVERSARIAL_REGIME)
-    variants = {"shipped recipe, 1 thread": (shipped, 1), "shipped recipe, 2 threads": (shipped, 2),
-                "batch 128, 1 thread": (replace(shipped, batch_size=128), 1),
-                "selected settings, 1 thread": (replace(selected, regime="pairwise-rank"), 1)}
+    variants = {"shipped recipe, 1 thread": (shipped, 1, False), "steps indexed [:, t]": (shipped, 1, True),
+                "shipped recipe, 2 threads": (shipped, 2, False),
+                "batch 128, 1 thread": (replace(shipped, batch_size=128), 1, False),
+                "selected settings, 1 thread": (replace(selected, regime="pairwise-rank"), 1, False)}
     rows = {}
-    for name, (cfg, threads) in variants.items():
-        per_step = seconds_per_step(aset, cfg, args.steps, threads)
+    for name, (cfg, threads, indexed) in variants.items():
+        per_step = seconds_per_step(aset, cfg, args.steps, threads, indexed)
         rows[name] = {"seconds_per_step": per_step, "steps": cfg.steps, "batch_size": cfg.batch_size,
                       "hidden": cfg.hidden, "projected_run_seconds": per_step * cfg.steps,
                       "per_sample_vs_shipped": None}

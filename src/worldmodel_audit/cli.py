@@ -94,7 +94,6 @@ def _model_spec(args: argparse.Namespace) -> ModelSpec:
 
 
 def _parser() -> argparse.ArgumentParser:
-
     p = argparse.ArgumentParser(prog="wmaudit", description=__doc__)
     p.add_argument("--version", action="version", version=f"wmaudit (worldmodel-audit) {__version__}")
     sub = p.add_subparsers(dest="command", required=True)
@@ -325,7 +324,6 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
 
 
 def _cmd_audit(args: argparse.Namespace) -> int:
-
     bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
     for path in (args.json, args.html):
         if path:
@@ -351,7 +349,6 @@ def _cmd_audit(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
-
     start = time.perf_counter()
     try:
         result = rp.reproduce(args.out, seeds=args.seeds, quick=args.quick, workers=args.workers, set_path=args.set)
@@ -393,7 +390,6 @@ def _print_rollout(title: str, rollout: Rollout, label: bool | None, start: tupl
 
 
 def _replay_counterexample(path: str) -> int:
-
     cx = corpus.read(path)
     replay = simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
     start = (cx.init_state_sha256, np.asarray(cx.goal, np.float32))
@@ -406,7 +402,6 @@ def _replay_counterexample(path: str) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
-
     if args.target.endswith(".json"):
 
         cx = corpus.read(args.target)
@@ -435,7 +430,6 @@ def _set_and_unit(args: argparse.Namespace) -> tuple[AuditSet, ContrastUnit]:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-
     if args.target.endswith(".json"):
         return _replay_counterexample(args.target)
     aset, unit = _set_and_unit(args)
@@ -453,7 +447,6 @@ def _cmd_replay(args: argparse.Namespace) -> int:
 
 
 def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[tuple[str, str]]:
-
     pairs = [(env_id, name) for env_id in aset.env_ids for name in get_task(env_id).operators
              if (task is None or env_id == task) and (operator is None or name == operator)]
     if operator is not None:
@@ -615,7 +608,6 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_pat
 
 
 def _cmd_corpus(args: argparse.Namespace) -> int:
-
     if args.corpus_command == "list":
         for cx in corpus.load(args.corpus):
             print(f"{cx.test_id}  q(a+) {cx.score_valid:.4f}  q(a-) {cx.score_invalid:.4f}  model {cx.model['spec']}")
@@ -626,7 +618,6 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
 
 
 def _cmd_build(args: argparse.Namespace) -> int:
-
     config = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases_per_task, first_seed=args.first_seed,
                          random_failures_per_task=args.random_failures_per_task,
                          sim_backend=resolve_sim_backend(args.sim_backend))
@@ -685,7 +676,6 @@ def _actions_text(env_id: str, aset: AuditSet) -> str:
 
 
 def _cmd_show(args: argparse.Namespace) -> int:
-
     aset = load(args.set)
     if args.layout:
         print("\n\n".join(_layout_text(env_id, aset) for env_id in aset.env_ids))
@@ -695,7 +685,6 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-
     aset = load(args.set)
     start = time.perf_counter()
     result = verify(aset, workers=args.workers, executor=args.executor, address=args.ray_address,
