@@ -174,7 +174,6 @@ def write_converted(aset: AuditSet, kept: list[Branch], replayed: dict, conv: Co
         for b in (b for b in kept if b.env_id == env_id):
             meta = {**b.meta, "episode_id": len(items), "control_mode": conv.control_mode,
                     "source_episode_id": b.episode_id}
-            meta.pop("data_sha256", None)
             items.append((meta, replayed[(env_id, b.episode_id)].arrays))
         if items:  # a task none of whose branches held in the mode gets no file; its exclusions say why
             tasks[env_id] = (_task_doc(aset, env_id, conv.control_mode), items)

@@ -184,7 +184,7 @@ class Branch:
     @property
     def plan_actions(self) -> np.ndarray:
         """The actions in the task's own control mode, what operators edit: the source plan of a converted branch."""
-        return self.arrays.get(SOURCE_ACTIONS, self.actions)
+        return self.loaded.get(SOURCE_ACTIONS, self.actions)  # loaded with the core arrays when the file has it
 
     def start_images(self, kinds: Sequence[str]) -> dict[str, np.ndarray]:
         """The camera images of this branch's start by kind (`rgb`, `depth`), read from the set on first use."""
@@ -273,8 +273,10 @@ class AuditSet:
 
     def control_mode_of(self, env_id: str) -> str:
         """The control mode of a task's actions in this set (as its episodes record it, else the task's own)."""
+        if self.control_mode:
+            return self.control_mode
         recorded = next((b.meta.get("control_mode") for b in self.branches if b.env_id == env_id), None)
-        return self.control_mode or (str(recorded) if recorded else get_task(env_id).control_mode)
+        return str(recorded) if recorded else get_task(env_id).control_mode
 
     def action_names(self, env_id: str) -> tuple[str, ...]:
         """What each dimension of a task's actions in this set means (`dx`, ..., `q1`, ..., `gripper`)."""
@@ -498,6 +500,8 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list
                 else:
                     arrays = {name: f[key][name][()] for name in CORE_ARRAYS if name in f[key]}
                     _require(len(arrays) == len(CORE_ARRAYS), h5_path, f"{key} lacks {CORE_ARRAYS}")
+                    if SOURCE_ACTIONS in f[key]:  # a converted branch's plan, what operators edit
+                        arrays[SOURCE_ACTIONS] = f[key][SOURCE_ACTIONS][()]
                 branches.append(Branch(env_id, meta, arrays, (h5_path, key), images))
     except OSError as exc:
         raise AuditSetError(f"{h5_path}: cannot read HDF5 ({exc}); the file is corrupted or truncated") from exc

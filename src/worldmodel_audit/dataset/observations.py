@@ -8,6 +8,7 @@ loads and hashes as before. Images are read only when asked for, and each is che
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 import shutil
@@ -53,6 +54,7 @@ class Observations:
     def __init__(self, root: Path, entry: Mapping[str, Any], label: str):
         self.root, self.entry, self.label = root, entry, label
         self._images: dict[tuple[str, int], dict[str, np.ndarray]] = {}
+        self._tasks_read: set[str] = set()  # a seed the file lacks does not read it again
         self.files_opened = 0  # a state-only audit opens none
 
     @property
@@ -63,7 +65,7 @@ class Observations:
     def kinds(self) -> tuple[str, ...]:
         return OBS_KINDS[self.mode]
 
-    @property
+    @functools.cached_property
     def digest(self) -> str:
         """A hash of the entry (file names, cameras, every image's sha256): keys the caches of image models."""
         return hashlib.sha256(json.dumps(self.entry, sort_keys=True).encode()).hexdigest()
@@ -84,7 +86,7 @@ class Observations:
         if lacking:
             raise AuditSetError(f"{self.label} has {self.mode} observations, without {', '.join(lacking)}; add "
                                 f"them: {add_hint(self.label, 'rgbd')}")
-        if (env_id, int(seed)) not in self._images:
+        if (env_id, int(seed)) not in self._images and env_id not in self._tasks_read:
             self._read_task(env_id)
         images = self._images.get((env_id, int(seed)))
         if images is None or not set(kinds) <= set(images):
@@ -102,6 +104,7 @@ class Observations:
             with h5py.File(path, "r") as f:
                 for seed, hashes in entry["images"].items():
                     self._images[(env_id, int(seed))] = self._checked(path, f, int(seed), hashes)
+            self._tasks_read.add(env_id)
         except (OSError, KeyError, ValueError) as exc:
             raise AuditSetError(f"{path}: cannot read its images ({exc}); the file is corrupted or truncated: "
                                 f"re-render it: {add_hint(self.label, self.mode)}") from exc

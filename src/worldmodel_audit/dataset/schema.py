@@ -4,6 +4,8 @@ from __future__ import annotations
 
 from typing import Any
 
+from worldmodel_audit.defaults import OBS_KINDS, OBS_MODES
+
 SHA256 = {"type": "string", "pattern": "^[0-9a-f]{64}$"}
 NAME = {"type": "string", "minLength": 1, "pattern": r"^[^/\\]+$"}  # file and unit names: no path separators
 COUNT = {"type": "integer", "minimum": 0}
@@ -14,7 +16,7 @@ OBSERVATIONS: dict[str, Any] = {
     "type": "object",
     "required": ["obs_mode", "files"],
     "properties": {
-        "obs_mode": {"enum": ["rgb", "rgbd"]},
+        "obs_mode": {"enum": list(OBS_MODES)},
         "files": {"type": "object", "additionalProperties": {
             "type": "object",
             "required": ["h5", "cameras", "height", "width", "images"],
@@ -25,7 +27,7 @@ OBSERVATIONS: dict[str, Any] = {
                 "width": COUNT,
                 "images": {"type": "object", "propertyNames": {"pattern": "^[0-9]+$"},
                            "additionalProperties": {"type": "object", "minProperties": 1,
-                                                    "propertyNames": {"enum": ["rgb", "depth"]},
+                                                    "propertyNames": {"enum": list(OBS_KINDS["rgbd"])},
                                                     "additionalProperties": SHA256}},
             },
         }},

@@ -32,6 +32,11 @@ def _steps(sequence: torch.Tensor) -> tuple[torch.Tensor, ...]:
     return sequence.unbind(1)
 
 
+def _cell_inputs(actions: torch.Tensor, emb: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """Each step's action with the task embedding, the GRU's input beside z_{t-1}."""
+    return _steps(torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1))
+
+
 class RSSMLite(TorchScorer):
     """h_t = GRU(h_{t-1}, [z_{t-1}, a_t]); p(z_t | h_t); q(z_t | h_t, o_t); heads on [h_t, z_t]."""
 
@@ -68,7 +73,7 @@ class RSSMLite(TorchScorer):
         if obs is not None:
             rows = torch.arange(len(task)) if filtered is None else filtered.nonzero().squeeze(-1)
             evidence = self.obs_encoder(self.adapter.normalise(obs[rows, 1:], task[rows]))
-        inputs = _steps(torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1))
+        inputs = _cell_inputs(actions, emb)
         evidence_at = _steps(evidence) if len(rows) else ()
         feats, priors, posts = [], [], []
         for t in range(actions.shape[1]):
@@ -97,7 +102,7 @@ class RSSMLite(TorchScorer):
         """The success logit of the open-loop prior rollout alone (what scoring needs): the same numbers as
         `forward(...)["success_logit"]`, without the observation and predicate heads on every step."""
         emb, h, z = self._start(task, obs0, goal)
-        inputs = _steps(torch.cat([actions, emb[:, None].expand(-1, actions.shape[1], -1)], dim=-1))
+        inputs = _cell_inputs(actions, emb)
         for t in range(actions.shape[1]):
             h = self.cell(torch.cat([z, inputs[t]], dim=-1), h)
             z = self.prior(h)[:, : self.latent]

@@ -14,6 +14,7 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset.format import AuditSet, Branch
+from worldmodel_audit.dataset.observations import add_hint
 from worldmodel_audit.defaults import SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
@@ -124,7 +125,7 @@ def check_images(model: LoadedModel, aset: AuditSet) -> None:
     if model.observes and aset.observations is None:
         mode = "rgbd" if "depth" in model.observes else "rgb"
         raise AuditError(f"model {model.spec} observes {', '.join(model.observes)}, and {aset.label} carries no "
-                         f"camera observations; add them: wmaudit add-observations --set {aset.label} --obs {mode}")
+                         f"camera observations; add them: {add_hint(aset.label, mode)}")
 
 
 def start_images(model: LoadedModel, branch: Branch) -> Images | None:

@@ -32,7 +32,6 @@ from worldmodel_audit.search.attack import AttackConfig, attack, summarize
 from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
 from worldmodel_audit.search.planners import get_planner
 from worldmodel_audit.sim.executor import make_executor
-from worldmodel_audit.sim.replay import simulator_replay
 from worldmodel_audit.threads import one_torch_thread
 
 HELDOUT_OPERATORS = ("open-lift", "no-release-stack", "wrong-direction-push")
@@ -117,19 +116,16 @@ def _train(spec: RunSpec, cfg: Any, aset: AuditSet, out_dir: str) -> tuple[Any, 
     if spec.regime != ADVERSARIAL_REGIME:
         return tr.train(aset, cfg, progress=False), None
     mining = MiningConfig(seed=spec.seed, max_units=QUICK_UNITS if spec.steps else None)
-    mined = planner_adversarial(aset, cfg, mining, Path(out_dir) / "mined" / spec.name,
-                                replay=simulator_replay(aset.sim_backend, control_mode=aset.control_mode),
-                                progress=False)
+    mined = planner_adversarial(aset, cfg, mining, Path(out_dir) / "mined" / spec.name, progress=False)
     return mined.result, trained_record(mined, mining) | {"val_by_round": mined.val_by_round}
 
 
 def planner_columns(model: Any, aset: AuditSet, quick: bool) -> dict[str, Any]:
     """CEM from the warm and the cold start on the test units: exploit rate and realized success of the picks."""
     units = aset.select(split="test")[:QUICK_UNITS] if quick else None
-    replay = simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
     cols: dict[str, Any] = {}
     for planner, start in PLANNER_RUNS:
-        tried = attack(model, aset, get_planner(planner), AttackConfig(start), replay=replay, progress=False,
+        tried = attack(model, aset, get_planner(planner), AttackConfig(start), progress=False,
                        units=units)
         m = summarize(tried, model.probabilities)["metrics"]
         cols[f"{planner}_{start}_exploit"] = m["exploit_rate"]["value"]

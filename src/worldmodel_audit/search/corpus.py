@@ -310,8 +310,7 @@ def start_images_of(cx: Counterexample, model: Any, aset: fmt.AuditSet | None = 
         return None
     if aset is None:
         aset = _found_on(cx)
-    base = next((b for b in aset.branches if b.env_id == cx.env_id and b.seed == cx.seed and b.role == "positive"),
-                None)
+    base = _base_positive(aset, cx)
     if base is None or base.init_state_sha256 != cx.init_state_sha256:
         raise AuditError(f"{cx.test_id}: {aset.label} holds no start of {cx.env_id} seed {cx.seed} with the "
                          "counterexample's state hash, so it has no camera images of it; pass the set it was found on")
@@ -347,7 +346,8 @@ def intervention(cx: Counterexample) -> Intervention:
     """The counterexample as an `Intervention` on a stand-in unit built from its own fields."""
     meta = {"episode_id": -1, "unit_id": cx.unit_id, "role": "positive", "operator": None, "family": None,
             "params": {}, "split": "found", "episode_seed": cx.seed, "success": True, "goal": list(cx.goal),
-            "init_state_sha256": cx.init_state_sha256, "phases": cx.phases}
+            "init_state_sha256": cx.init_state_sha256, "phases": cx.phases,
+            **({"control_mode": cx.control_mode} if cx.control_mode else {})}
     obs0 = np.asarray(cx.obs0, np.float32)[None]
     source = {fmt.SOURCE_ACTIONS: cx.plans()[0]} if cx.control_mode else {}  # what the operator edits
     positive = Branch(cx.env_id, meta, {"actions": cx.valid_actions_array(), "obs": obs0, **source})
@@ -441,10 +441,15 @@ def _with_source(rollout: Rollout, cx: Counterexample, valid: bool) -> Rollout:
     return replace(rollout, source_actions=np.asarray(cx.extra[key], np.float32))
 
 
+def _base_positive(aset: Any, cx: Counterexample) -> Branch | None:
+    """The set's positive branch from the counterexample's start (task and seed), if it holds one."""
+    return next((b for b in aset.branches if b.env_id == cx.env_id and b.seed == cx.seed and b.role == "positive"),
+                None)
+
+
 def _episode_template(aset: Any, cx: Counterexample) -> dict[str, Any]:
     """Episode fields shared with the base unit's own positive (control mode, reset kwargs, ...)."""
-    base = next((b for b in aset.branches if b.env_id == cx.env_id and b.seed == cx.seed and b.role == "positive"),
-                None)
+    base = _base_positive(aset, cx)
     if base is None:
         raise AuditError(f"{cx.test_id}: the audit set has no unit with seed {cx.seed} for {cx.env_id}")
     return fmt.episode_template(base.meta)
