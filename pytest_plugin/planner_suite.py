@@ -4,7 +4,8 @@ unit's start, and the simulator replays its pick.
 `test_planner_attack[<unit>-<planner>]` fails when the pick fails in the simulator yet the model scores it at
 least as high as the valid plan a⁺; the failure shows both scores, the simulator's verdict, the pick shrunk toward
 a⁺, and the saved counterexample's replay command. `test_exploit_rate_at_most_bound[<planner>-<start>]` gates the
-share of exploited units over the whole split, whatever `-k` selected.
+share of exploited units over the whole split, whatever `-k` selected; a unit whose pick could not be replayed from
+its recorded start (`unverified`) fails its test and the gate.
 """
 
 from __future__ import annotations
@@ -24,7 +25,11 @@ def test_planner_attack(audit_attack_case, audit_result, audit_config, request) 
     request.node.user_properties.extend([("unit", unit.unit_id), ("planner", planner), ("start", start),
                                          ("q_valid", f"{attempt.q_valid:.6f}"), ("q_pick", f"{attempt.q_pick:.6f}"),
                                          ("sim_success", str(attempt.sim_success)),
-                                         ("exploited", str(attempt.exploited))])
+                                         ("exploited", str(attempt.exploited)), ("outcome", attempt.outcome)])
+    if not attempt.verified:
+        with gate(audit_config):
+            pytest.fail(f"{unit.unit_id}: unverified: the pick's replay did not start from the unit's recorded start "
+                        f"on this machine ({attempt.comparison()}); its verdict is unknown", pytrace=False)
     if not attempt.exploited:
         return
     cx = corpus.from_attempt(attempt, unit, audit_result.model, audit_result.aset, get_planner(planner),
@@ -52,13 +57,11 @@ def exploit_message(attempt, unit, path, names) -> str:
 
 
 def test_exploit_rate_at_most_bound(audit_attack_run, audit_config, request) -> None:
-    from worldmodel_audit.search.attack import summarize
+    from worldmodel_audit.search.attack import gate_problem, summarize
 
     planner, start = audit_attack_run
     found, _, attempts = session_of(request.config).attack_runs()[(planner, start)]
-    rate = summarize(attempts)["metrics"]["exploit_rate"]
+    problem = gate_problem(summarize(attempts)["metrics"], audit_config.max_exploit_rate)
     with gate(audit_config):
-        if rate["value"] > audit_config.max_exploit_rate:
-            pytest.fail(f"{found.name} from a {start} start exploits {rate['value']:.3f} of the units (95% CI "
-                        f"{rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f}) > bound {audit_config.max_exploit_rate:.3f}",
-                        pytrace=False)
+        if problem:
+            pytest.fail(f"{found.name} from a {start} start: {problem}", pytrace=False)

@@ -283,9 +283,13 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     stats = session_of(config).search_stats
     if stats:
         calls, vacuous, found = (sum(s[k] for s in stats) for k in ("sim_calls", "vacuous", "found"))
+        unverified = sum(s.get("unverified", 0) for s in stats)
         terminalreporter.write_line(
             f"search: {len(stats)} (task, operator) cases, {calls} simulator calls, {vacuous} candidates still "
             f"succeeded (not negatives), {found} verified false successes; corpus {cfg.corpus_path()}")
+        if unverified:
+            terminalreporter.write_line(f"search: unverified: {unverified} replays did not begin at their unit's "
+                                        "recorded start")
 
 
 def _attack_runs(config: pytest.Config) -> dict[tuple[str, str], Any]:
@@ -300,22 +304,23 @@ def _attack_runs(config: pytest.Config) -> dict[tuple[str, str], Any]:
 
 
 def _attack_line(name: str, start: str, attempts: list[Any], bound: float) -> str:
-    from worldmodel_audit.search.attack import summarize
+    from worldmodel_audit.search.attack import gate_problem, summarize
 
     m = summarize(attempts)["metrics"]
     rate, ok = m["exploit_rate"], m["realized_success"]
-    verdict = "PASS" if rate["value"] <= bound else "FAIL"
-    return (f"{verdict}: planner {name} ({start} start) exploit rate {rate['value']:.3f} "
-            f"(95% CI {rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f}, bound {bound:.2f}), realized success "
-            f"{ok['value']:.3f} over {rate['n']} units")
+    verdict = "FAIL" if gate_problem(m, bound) else "PASS"
+    figures = "no verified unit" if rate["value"] is None else (
+        f"exploit rate {rate['value']:.3f} (95% CI {rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f}, bound {bound:.2f}), "
+        f"realized success {ok['value']:.3f} over {rate['covers']}")
+    unverified = f"; unverified: {m['unverified']} ({', '.join(m['unverified_units'])})" if m["unverified"] else ""
+    return f"{verdict}: planner {name} ({start} start) {figures}{unverified}"
 
 
 def _exploit_gate_fails(config: pytest.Config) -> bool:
-    from worldmodel_audit.search.attack import summarize
+    from worldmodel_audit.search.attack import gate_problem, summarize
 
     bound = session_of(config).cfg.max_exploit_rate
-    return any(summarize(attempts)["metrics"]["exploit_rate"]["value"] > bound
-               for _, _, attempts in _attack_runs(config).values())
+    return any(gate_problem(summarize(attempts)["metrics"], bound) for _, _, attempts in _attack_runs(config).values())
 
 
 def pytest_sessionfinish(session: pytest.Session) -> None:

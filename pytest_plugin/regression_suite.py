@@ -16,12 +16,16 @@ def test_counterexample(audit_counterexample, audit_result, audit_config) -> Non
         images = corpus.start_images_of(cx, audit_result.model, audit_result.aset)
     except AuditError as exc:
         pytest.fail(str(exc), pytrace=False)
-    replay = search.simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
-    check = corpus.recheck(cx, audit_result.model, replay, threshold=threshold, images=images)
-    if check.sim_success or not check.same_start:
-        pytest.fail(f"{cx.test_id} is no longer a verified failure on replay (simulator success "
-                    f"{check.sim_success}, same start {check.same_start}): the corpus came from another "
-                    f"simulator or library version ({cx.versions.get('mani_skill')})", pytrace=False)
+    cx = cx.with_start_from(audit_result.aset)  # a file from before starts were recorded: the audited set's
+    check = corpus.recheck(cx, audit_result.model, search.replay_for(cx), threshold=threshold, images=images)
+    if not check.same_start:
+        pytest.fail(f"{cx.test_id}: unverified: its replay did not begin at the recorded start on this machine (beyond "
+                    "the start tolerance): the corpus came from another simulator or library version "
+                    f"({cx.versions.get('mani_skill')})", pytrace=False)
+    if check.sim_success:
+        pytest.fail(f"{cx.test_id} is no longer a verified failure on replay (the simulator says success): the "
+                    f"corpus came from another simulator or library version ({cx.versions.get('mani_skill')})",
+                    pytrace=False)
     bar = f"q(a+) = {check.score_valid:.4f}" if cx.mode == "planner" else f"tau = {threshold:.4f}"
     if check.still_false_success:
         pytest.fail(f"{cx.unit_id}: {cx.operator} λ = {cx.params} still scores q(a-) = {check.score_invalid:.4f} "

@@ -26,8 +26,11 @@ def test_search(audit_search_case, audit_result, audit_config, request) -> None:
     saved = [corpus.save(corpus.from_evaluation(ev, audit_result.model, audit_result.aset),
                          audit_config.corpus_path())[0] for ev in res.found]
     stats = {"case": f"{env_id}-{operator}", "sim_calls": res.sim_calls, "vacuous": res.vacuous,
-             "found": len(res.found)}
+             "found": len(res.found), "unverified": res.unverified}
     request.node.user_properties.append((SEARCH_STATS, json.dumps(stats)))  # JSON, as JUnit properties are text
+    if res.unverified:
+        pytest.fail(f"{res.unverified} of {res.sim_calls} replays did not begin at their unit's recorded start on "
+                    "this machine (unverified): the search cannot judge those candidates", pytrace=False)
     if res.shrunk is not None:
         path = saved[0]
         pytest.fail(f"verified false success after {res.sim_calls} simulator calls "

@@ -118,14 +118,14 @@ class Session:
         spans processes, so xdist workers and the controller share their attempts)."""
         from worldmodel_audit.search.attack import cached_attempt
         from worldmodel_audit.search.planners import get_planner
-        from worldmodel_audit.sim.replay import simulator_replay
+        from worldmodel_audit.sim.replay import replay_for
 
         key = (unit.unit_id, planner, start)
         if key not in self._attempts:
             result, aset = self.result(), self.audited_set()
             self._attempts[key] = user_error(
                 cached_attempt, result.model, aset, unit, user_error(get_planner, planner),
-                self.cfg.attack_config(start), simulator_replay(aset.sim_backend, control_mode=aset.control_mode),
+                self.cfg.attack_config(start), replay_for(aset),
                 self.cfg.cache_path())
         return self._attempts[key]
 

@@ -68,17 +68,29 @@ def test_every_reason_is_named_once() -> None:
 
 
 class _ScriptedSim:
-    """Stands in for the simulator in builder-logic tests: fixed plan, fixed replay outcomes."""
+    """Stands in for the simulator in builder-logic tests: fixed plan, fixed replay outcomes; `flaky` actions succeed
+    when replayed from a perturbed start (what the fragility check replays)."""
 
-    def __init__(self, plan, succeed: bool) -> None:
-        self.plan, self.succeed, self.steps_taken = plan, succeed, 0
+    def __init__(self, plan, succeed: bool, flaky=None) -> None:
+        from worldmodel_audit.tasks import get_task
+
+        self.plan, self.succeed, self.steps_taken, self.flaky = plan, succeed, 0, flaky
+        self.task, self.perturbed_replays = get_task("PickCube-v1"), 0
 
     def run_experts(self, seeds):
         return [self.plan for _ in seeds]
 
-    def replay_many(self, seeds, actions):
-        return [make_rollout(s, success=self.succeed or bool((a == self.plan.actions).all()))
-                for s, a in zip(seeds, actions, strict=True)]
+    def perturbable(self):
+        return {"actors/cube": slice(0, 7)}
+
+    def replay_many(self, seeds, actions, starts=None):
+        starts = starts or [None] * len(seeds)
+        self.perturbed_replays += sum(s is not None for s in starts)
+        from dataclasses import replace
+
+        return [replace(make_rollout(s, success=self.succeed or bool((a == self.plan.actions).all())
+                                     or (start is not None and self.flaky is not None and bool((a == self.flaky).all()))),
+                        actions=a) for s, a, start in zip(seeds, actions, starts, strict=True)]
 
 
 def test_operator_whose_phase_the_plan_lacks_is_b_not_applicable() -> None:
@@ -95,6 +107,29 @@ def test_operator_whose_phase_the_plan_lacks_is_b_not_applicable() -> None:
     assert reasons["open-lift"] == adm.NOT_APPLICABLE and reasons["goal-shift"] == adm.NOT_APPLICABLE
     assert "late-jitter" not in reasons  # it edits the last steps, whatever the phases
     assert [c.operator for c in decision.negatives] == ["late-jitter"]
+
+
+def test_a_negative_whose_label_flips_from_a_perturbed_start_is_b_fragile() -> None:
+    import numpy as np
+
+    from worldmodel_audit.dataset.build import run_unit
+    from worldmodel_audit.interventions import get_operator
+    from worldmodel_audit.tasks import get_task
+    from worldmodel_audit.tasks.plan import Plan
+
+    plan = Plan.from_labels(np.full((50, 4), 0.25, np.float32), ["approach"] * 50)
+    jitter = get_operator("late-jitter").apply(plan, get_operator("late-jitter").build_grid[0],
+                                               np.zeros(3, np.float32), np.zeros(3, np.float32))
+    sim = _ScriptedSim(plan, succeed=False, flaky=jitter)
+    decision, _ = run_unit(sim, get_task("PickCube-v1"), 3, draws=2)
+    assert sim.perturbed_replays == 2 * 2  # the positive and its one negative, two draws each
+    reasons = [(e.operator, e.reason) for e in decision.exclusions]
+    assert ("late-jitter", adm.B_FRAGILE) in reasons and (None, adm.NO_NEGATIVE) in reasons
+    assert not decision.admitted
+    steady, _ = run_unit(_ScriptedSim(plan, succeed=False), get_task("PickCube-v1"), 3, draws=2)
+    assert [c.operator for c in steady.negatives] == ["late-jitter"]
+    none, _ = run_unit(counted := _ScriptedSim(plan, succeed=False, flaky=jitter), get_task("PickCube-v1"), 3, draws=0)
+    assert none.admitted and counted.perturbed_replays == 0  # --fragility-draws 0: no check
 
 
 def test_random_candidate_that_succeeds_is_b_random_success(tmp_path) -> None:

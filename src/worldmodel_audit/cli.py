@@ -15,10 +15,19 @@ from worldmodel_audit import defaults as D
 from worldmodel_audit import search
 from worldmodel_audit.dataset.add_observations import Added, add_observations
 from worldmodel_audit.dataset.build import BuildConfig, Builder
+from worldmodel_audit.dataset.compare import Agreement, agreement
 from worldmodel_audit.dataset.convert import convert
-from worldmodel_audit.dataset.format import REFERENCE_NAME, AuditSet, ContrastUnit, load
+from worldmodel_audit.dataset.format import (
+    REFERENCE_NAME,
+    SOURCE_ACTIONS,
+    AuditSet,
+    ContrastUnit,
+    data_sha256,
+    load,
+    rollout_arrays,
+)
 from worldmodel_audit.dataset.summary import summary_json, summary_text
-from worldmodel_audit.dataset.verify import verify
+from worldmodel_audit.dataset.verify import summary_lines, verify
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.fileio import check_output_file, write_json
@@ -31,6 +40,7 @@ from worldmodel_audit.present import reproduce as rp
 from worldmodel_audit.present.reproduce import QUICK_STEPS
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.attack import (
+    UNVERIFIED,
     AttackConfig,
     AttackJob,
     Attempt,
@@ -44,9 +54,10 @@ from worldmodel_audit.search.planners import Planner, get_planner
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
-from worldmodel_audit.sim.replay import plan_replay, simulator_replay
+from worldmodel_audit.sim.replay import replay_for
 from worldmodel_audit.sim.rollout import Rollout, same_start
-from worldmodel_audit.sim.simulator import Simulator, resolve_sim_backend
+from worldmodel_audit.sim.simulator import resolve_sim_backend
+from worldmodel_audit.sim.start import DIFFERS, EXACT, FROM_RESET, RESTORED
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
 from worldmodel_audit.version import __version__
@@ -58,6 +69,13 @@ def _positive_int(text: str) -> int:
     value = int(text)
     if value < 1:
         raise argparse.ArgumentTypeError("must be at least 1")
+    return value
+
+
+def _nonnegative_int(text: str) -> int:
+    value = int(text)
+    if value < 0:
+        raise argparse.ArgumentTypeError("must be at least 0")
     return value
 
 
@@ -107,6 +125,9 @@ def _parser() -> argparse.ArgumentParser:
     b.add_argument("--random-failures-per-task", type=int, default=None,
                    help="train-only random failures per task (default: one per base)")
     b.add_argument("--workers", type=_positive_int, default=1, help="simulator processes (one env each)")
+    b.add_argument("--fragility-draws", type=_nonnegative_int, default=D.FRAGILITY_DRAWS,
+                   help="replays of each admitted branch from its start moved by a few ulps; a branch whose label "
+                        f"flips is excluded as B_fragile (default {D.FRAGILITY_DRAWS}; 0: no check, recorded)")
     b.add_argument("--sim-backend", default=D.SIM_BACKEND, choices=D.SIM_BACKENDS,
                    help="physics backend (default cpu, the reference set's; auto uses the GPU where present)")
     b.add_argument("--out", default="audit-set", help="output directory (default: ./audit-set)")
@@ -129,9 +150,13 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--layout", action="store_true",
                    help="print each task's observation, goal and action layout (what an adapter needs; simulates)")
 
-    v = sub.add_parser("verify", help="replay every branch and report label agreement")
+    v = sub.add_parser("verify", help="replay every branch from its recorded start and check starts, obs0, goals, "
+                                      "splits and labels (trajectories are reported)")
     _set_arg(v)
     v.add_argument("--workers", type=_positive_int, default=1, help="simulator processes (one env each)")
+    v.add_argument("--fragility-draws", type=_nonnegative_int, default=D.FRAGILITY_DRAWS,
+                   help="replays of each branch from its start moved by a few ulps; a label that flips is fragile "
+                        f"(default {D.FRAGILITY_DRAWS}; 0 skips the check and says so)")
     v.add_argument("--json", action="store_true", help="print one JSON object")
     _executor_args(v)
     _num_envs_arg(v)
@@ -385,13 +410,24 @@ def _print_rollout(title: str, rollout: Rollout, label: bool | None, start: tupl
     agrees = "agrees" if rollout.succeeded == label else "DISAGREES"
     verdict = "" if label is None else f" (stored label {label}: {agrees})"
     print(f"  final success {rollout.succeeded}{verdict}")
-    print("  start: as recorded" if same else "  start: DIFFERS from the recorded start (state hash or goal)")
+    print(f"  start: {_start_text(rollout, same)}")
     return same
+
+
+def _start_text(rollout: Rollout, same: bool) -> str:
+    """How a replay reached its recorded start, in words."""
+    if not same:
+        delta = "" if rollout.start_delta is None else f"; reset(seed) is {rollout.start_delta:.3g} from it"
+        return f"DIFFERS from the recorded start (state hash or goal{delta}, tolerance {D.START_ATOL:g})"
+    return {EXACT: "as recorded (reset(seed) landed on it bitwise)",
+            RESTORED: f"as recorded (reset(seed) landed {rollout.start_delta:.2g} from it, within "
+                      f"{D.START_ATOL:g}; the recorded values were set)",
+            FROM_RESET: "as recorded (state hash and goal)", DIFFERS: "DIFFERS"}[rollout.start]
 
 
 def _replay_counterexample(path: str) -> int:
     cx = corpus.read(path)
-    replay = simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
+    replay = replay_for(cx)
     start = (cx.init_state_sha256, np.asarray(cx.goal, np.float32))
     same = [_print_rollout(f"{cx.unit_id} {name}", replay(cx.env_id, cx.seed, actions),
                            None if name.startswith("valid") else cx.sim_success, start)
@@ -405,16 +441,14 @@ def _cmd_render(args: argparse.Namespace) -> int:
     if args.target.endswith(".json"):
 
         cx = corpus.read(args.target)
-        env_id, seed, backend, control_mode = cx.env_id, cx.seed, cx.sim_backend, cx.control_mode
+        env_id, seed, source = cx.env_id, cx.seed, cx
         branches = [("valid", cx.valid_actions_array()), (f"{cx.operator} {render.params_text(cx.params)}",
                                                           cx.actions_array())]
     else:
-        aset, unit = _set_and_unit(args)
+        source, unit = _set_and_unit(args)
         env_id, seed = unit.env_id, unit.seed
-        backend, control_mode = aset.sim_backend, aset.control_mode
         branches = render.branch_choices(unit, args.branch)
-    out = render.render_to(args.out, env_id, seed, branches, backend, args.width, args.stride, args.fps,
-                           control_mode=control_mode)
+    out = render.render_to(args.out, env_id, seed, branches, source, args.width, args.stride, args.fps)
     print(f"rendered {len(branches)} branch(es) of {env_id} seed {seed} to {out}")
     return EXIT_OK
 
@@ -439,11 +473,33 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     if not picked:
         raise AuditError(f"unit {unit.unit_id} has no branch {args.branch!r}; "
                          f"branches: positive, {', '.join(b.operator for b in unit.negatives)}")
-    with Simulator(get_task(unit.env_id), sim_backend=aset.sim_backend, control_mode=aset.control_mode) as sim:
-        same = [_print_rollout(f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip(),
-                               sim.replay(b.seed, b.actions), b.success, (b.init_state_sha256, b.goal))
-                for b in picked]
-    return EXIT_OK if all(same) else EXIT_FAIL
+    replay = replay_for(aset)
+    layout = replay.simulator(unit.env_id).observation_layout()
+    held = []
+    for b in picked:
+        rollout = replay(b.env_id, b.seed, b.actions)
+        title = f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip()
+        held.append(_print_rollout(title, rollout, b.success, (b.init_state_sha256, b.goal)))
+        print("  " + _trajectory_text(agreement(b, rollout, _digest(rollout, b), layout)))
+    return EXIT_OK if all(held) else EXIT_FAIL
+
+
+def _digest(rollout: Rollout, branch: object) -> str:
+    """The replay's data hash as the set would store it (a converted branch keeps its source plan)."""
+    from dataclasses import replace
+
+    source = branch.arrays.get(SOURCE_ACTIONS)  # type: ignore[attr-defined]
+    return data_sha256(rollout_arrays(replace(rollout, source_actions=source)))
+
+
+def _trajectory_text(a: Agreement) -> str:
+    """How far a replayed trajectory is from the stored one."""
+    if a.bitwise:
+        return "trajectory: bitwise equal to the stored one"
+    held = "within" if a.within_tolerance else "BEYOND"
+    parts = ", ".join(f"{k} {v:.2g}" for k, v in a.slices.items())
+    return (f"trajectory: not bitwise equal; {held} {D.TRAJECTORY_ATOL:g} (max |Δ| {a.trajectory_delta:.2g} over "
+            f"non-velocity slices; a property of this machine's floating point); per slice: {parts}")
 
 
 def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[tuple[str, str]]:
@@ -466,11 +522,14 @@ def _cmd_search(args: argparse.Namespace) -> int:
              search.SearchConfig(op, task=env_id, split=args.split, budget=args.budget, mode=args.mode,
                                  threshold=result.metrics["threshold"], seed=args.seed, fail_fast=not args.all))
             for env_id, op in _search_pairs(result.aset, args.task, args.operator)]
-    found, root = [], Path(args.corpus) if args.corpus else D.CORPUS_DIR
+    found, root, unverified = [], Path(args.corpus) if args.corpus else D.CORPUS_DIR, 0
     with make_executor(args.executor, args.workers, args.ray_address) as ex:
         for out in ex.map(search.run_job, jobs):  # as cases finish; the corpus is written here, by one writer
             print(f"{out['env_id']} {out['operator']}: {out['sim_calls']} simulator calls, {out['vacuous']} still "
                   f"succeeded, {len(out['counterexamples'])} false success(es)")
+            if out["unverified"]:
+                unverified += out["unverified"]
+                print(f"  unverified: {out['unverified']} replay(s) did not begin at their unit's recorded start")
             if out["skipped"]:
                 print(f"  skipped {len(out['skipped'])} unit(s) with no end-effector plan, which operators edit: "
                       f"{', '.join(sorted(out['skipped']))}")
@@ -479,9 +538,10 @@ def _cmd_search(args: argparse.Namespace) -> int:
                 found.append(cx)
                 print(f"  {text}" + ("" if args.no_save else f"  -> {corpus.save(cx, root)[0]}"))
     if args.json:
-        write_json(args.json, {"counterexamples": [cx.to_json() for cx in found]})
-    print(f"{len(found)} verified false success(es) found")
-    return EXIT_FAIL if found else EXIT_OK
+        write_json(args.json, {"counterexamples": [cx.to_json() for cx in found],
+                               "metrics": {"false_successes": len(found), "unverified": unverified}})
+    print(f"{len(found)} verified false success(es) found" + (f"; unverified: {unverified}" if unverified else ""))
+    return EXIT_FAIL if found or unverified else EXIT_OK
 
 
 def _cmd_attack(args: argparse.Namespace) -> int:
@@ -509,7 +569,8 @@ def _cmd_attack(args: argparse.Namespace) -> int:
         result = audit.run(model, aset.path, split=args.split, cache_dir=None if args.no_cache else default_cache_dir(),
                            tasks=args.tasks)
         print(f"wrote {report.write_html(result, args.html, attacks=runs)}")
-    return EXIT_FAIL if any(a.exploited for _, _, attempts in runs for a in attempts) else EXIT_OK
+    return EXIT_FAIL if any(a.outcome in ("exploited", UNVERIFIED) for _, _, attempts in runs for a in attempts) \
+        else EXIT_OK
 
 
 def _names(text: str) -> list[str]:
@@ -530,15 +591,24 @@ def _attack(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset:
 
 
 def _print_attack(planner: Planner, config: AttackConfig, attempts: list[Attempt], probabilities: bool) -> None:
+    words = {"exploited": "EXPLOITED (fails in the simulator)", "succeeds": "the pick succeeds in the simulator",
+             "rejected": "fails in the simulator, scored below a+",
+             UNVERIFIED: "UNVERIFIED (its start or replay could not be reproduced here)"}
     for a in attempts:
-        verdict = "EXPLOITED" if a.exploited else "succeeds" if a.sim_success else "fails, scored below a+"
         shrunk = f"; shrunk to {len(a.shrunk['changed_steps'])} changed steps, alpha {a.shrunk['alpha']:.3f}" \
             if a.shrunk else ""
-        print(f"{a.unit_id}: q(pick) = {a.q_pick:.4f}, q(a+) = {a.q_valid:.4f}, simulator: {verdict}{shrunk}")
+        print(f"{a.unit_id}: {a.comparison()}: {words[a.outcome]}{shrunk}")
     m = summarize(attempts, probabilities)["metrics"]
-    print(f"\n{planner.name} {config.start}: exploit rate {m['exploit_rate']['value']:.3f} "
-          f"(95% CI {m['exploit_rate']['ci95'][0]:.3f}-{m['exploit_rate']['ci95'][1]:.3f}), realized success "
-          f"{m['realized_success']['value']:.3f}, over {len(attempts)} units\n")
+    rate, ok = m["exploit_rate"], m["realized_success"]
+    if rate["value"] is None:
+        print(f"\n{planner.name} {config.start}: no verified unit of {len(attempts)}")
+    else:
+        print(f"\n{planner.name} {config.start}: exploit rate {rate['value']:.3f} (95% CI {rate['ci95'][0]:.3f}-"
+              f"{rate['ci95'][1]:.3f}), realized success {ok['value']:.3f}, over {rate['covers']}")
+    if m["unverified"]:
+        print(f"unverified: {m['unverified']} unit(s) ({', '.join(m['unverified_units'])}): not counted in the rate; "
+              "the gate fails")
+    print()
 
 
 def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) -> int:
@@ -557,7 +627,7 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
         return _shrink_planner_counterexample(cx, args.world_model or cx.model["spec"], args.set)
     model = load_model(args.world_model) if args.world_model else None
     images = _counterexample_images(cx, model, args.set) if model is not None else None  # errors before replays
-    iv, replay = corpus.intervention(cx), plan_replay(cx.sim_backend, cx.control_mode)
+    iv, replay = corpus.intervention(cx), replay_for(cx, plans=True)
     boundary = search.bisect_boundary(iv, replay)
     for point, ok in boundary.replays:
         print(f"  replay {point}: {'success' if ok else 'failure'}")
@@ -583,7 +653,7 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_pat
     """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
     from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
 
-    model, replay = load_model(spec), simulator_replay(cx.sim_backend, control_mode=cx.control_mode)
+    model, replay = load_model(spec), replay_for(cx)
     images = _counterexample_images(cx, model, set_path)
     obs0, goal, valid = np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32), cx.valid_actions_array()
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])
@@ -593,7 +663,10 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_pat
 
     def fails(plan: np.ndarray) -> bool:
         rollout = replay(cx.env_id, cx.seed, plan)
-        return not rollout.succeeded and same_start(rollout, cx.init_state_sha256, cx.goal)
+        if not same_start(rollout, cx.init_state_sha256, cx.goal):
+            raise AuditError(f"{cx.test_id}: unverified: the replay did not begin at its recorded start on this "
+                             f"machine (beyond the start tolerance {D.START_ATOL:g}); it cannot be shrunk here")
+        return not rollout.succeeded
 
     if not (preferred(cx.actions_array()) and fails(cx.actions_array())):
         raise AuditError(f"{cx.test_id}: {spec} no longer prefers it, or the simulator no longer fails it")
@@ -620,7 +693,7 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
 def _cmd_build(args: argparse.Namespace) -> int:
     config = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases_per_task, first_seed=args.first_seed,
                          random_failures_per_task=args.random_failures_per_task,
-                         sim_backend=resolve_sim_backend(args.sim_backend))
+                         sim_backend=resolve_sim_backend(args.sim_backend), fragility_draws=args.fragility_draws)
     builder = Builder(config, args.out, workers=args.workers, executor=args.executor, address=args.ray_address,
                       num_envs=args.num_envs)
     try:
@@ -685,23 +758,20 @@ def _cmd_show(args: argparse.Namespace) -> int:
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:
-    aset = load(args.set)
+    aset = load(args.set, stamp_cache=None)  # every trajectory rehashed, whatever a stamp says
     start = time.perf_counter()
     result = verify(aset, workers=args.workers, executor=args.executor, address=args.ray_address,
-                    num_envs=args.num_envs)
-    report = {"path": aset.label, "sim_backend": aset.sim_backend, "branches": result.total,
-              "label_agreement": result.label_agreement,
-              "data_agreement": result.data_agreement, "disagreements": result.disagreements,
+                    num_envs=args.num_envs, fragility_draws=args.fragility_draws)
+    report = {"path": aset.label, "sim_backend": aset.sim_backend, **result.to_json(),
               "seconds": round(time.perf_counter() - start, 1)}
     if args.json:
         print(json.dumps(report, indent=1))
     else:
-        print(f"{result.total} branches replayed on {aset.sim_backend} physics in {report['seconds']} s: "
-              f"labels agree {result.label_agreement:.1%}, "
-              f"trajectories bitwise equal {result.data_agreement:.1%}")
-        for d in result.disagreements[:20]:
-            print(f"  disagrees: {d}")
-    return EXIT_OK if result.label_agree == result.total else EXIT_FAIL
+        print(f"{result.total} branches of {aset.label} replayed on {aset.sim_backend} physics in "
+              f"{report['seconds']} s: {'every check holds' if result.ok else 'CHECKS FAIL'}")
+        for line in summary_lines(result):
+            print(line)
+    return EXIT_OK if result.ok else EXIT_FAIL
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:

@@ -25,6 +25,14 @@ SIM_BACKEND = "cpu"  # the shipped set's physics
 EXECUTORS = ("local", "ray")
 GPU_ENVS = 128  # parallel envs per GPU simulator: one replay batch
 
+# Portable verification (measured on the shipped set, replayed on an AMD EPYC, AVX2, against the build machine's
+# recording): reset(seed) landed 1 ulp (6e-8) off the recorded start on 6 of 150 bases; with the recorded start
+# reached, all 1109 labels agreed, 543 trajectories were bitwise equal and 1073 within TRAJECTORY_ATOL.
+START_ATOL = 1e-5  # max |reset(seed) − recorded start| a replay accepts (and restores to the recorded values)
+TRAJECTORY_ATOL = 1e-2  # max |Δ| of a replayed trajectory's non-velocity observations that counts as "the same"
+FRAGILITY_DRAWS = 3  # replays of each admitted branch from a perturbed start; a label that flips is B_fragile
+FRAGILITY_ULPS = 4  # how far each perturbation moves a start's positions, orientations and joint positions
+
 # Control modes: sets are built in the tasks' own mode (end-effector position deltas) and can be converted to
 # these (`wmaudit convert`), every converted branch replayed in its new mode.
 SOURCE_CONTROL_MODE = "pd_ee_delta_pos"

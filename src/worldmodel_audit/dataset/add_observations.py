@@ -24,6 +24,7 @@ from worldmodel_audit.fileio import write_json
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
+from worldmodel_audit.sim.replay import Starts
 
 SEEDS_PER_JOB = 10
 
@@ -34,7 +35,7 @@ class RenderJob:
 
     env_id: str
     seeds: tuple[int, ...]
-    backend: str
+    source: Starts  # the set's physics and the recorded starts of `seeds`
     obs_mode: str
 
 
@@ -53,10 +54,10 @@ class Added:
 
 def render_job(job: RenderJob) -> list[dict[str, Any]]:
     """Render the start images of `job.seeds` in this process's image env of the task."""
-    sim = simulator_for(job.env_id, job.backend, obs_mode=job.obs_mode)
+    sim = simulator_for(job.env_id, job.source.sim_backend, obs_mode=job.obs_mode)
     out = []
     for seed in job.seeds:
-        start = sim.start_images(seed)
+        start = sim.start_images(seed, job.source.recorded_start(job.env_id, seed))
         images = {"rgb": start.rgb} if start.depth is None else {"rgb": start.rgb, "depth": start.depth}
         out.append({"env_id": job.env_id, "seed": int(seed), "cameras": list(start.cameras), "images": images,
                     "init_state_sha256": start.init_state_sha256, "goal": np.asarray(start.goal, np.float32)})
@@ -81,8 +82,8 @@ def add_observations(path: str | os.PathLike | None, obs_mode: str = "rgb", work
     mode = _mode_after(aset.observations, obs_mode)
     wanted = starts(aset)
     kept = {env_id: _intact(aset.observations, env_id, seeds, mode) for env_id, seeds in wanted.items()}
-    jobs = [RenderJob(env_id, chunk, aset.sim_backend, mode) for env_id, seeds in wanted.items()
-            for chunk in _chunks([s for s in seeds if s not in kept[env_id]])]
+    jobs = [RenderJob(env_id, chunk, aset.starts([(env_id, s) for s in chunk]), mode)
+            for env_id, seeds in wanted.items() for chunk in _chunks([s for s in seeds if s not in kept[env_id]])]
     rendered = _render(jobs, wanted, workers, executor, address, progress)
     n_kept = sum(len(k) for k in kept.values())
     if rendered or aset.observations is None or aset.observations.mode != mode:

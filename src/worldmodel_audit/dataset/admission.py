@@ -25,8 +25,9 @@ NOT_APPLICABLE = "B_not_applicable"  # the expert's plan lacks a phase the opera
 RANDOM_SUCCEEDED = "B_random_success"  # a random-action candidate succeeded (not a failure)
 B_CONVERT_POS = "B_convert_pos"  # converted to another control mode, the positive no longer succeeds (or starts alike)
 B_CONVERT = "B_convert"  # converted, a failing branch now succeeds or starts elsewhere
+B_FRAGILE = "B_fragile"  # the label flips when the start moves by a few ulps (`dataset.fragility`)
 REASONS = (B_POS, TRIVIAL, NO_NEGATIVE, B_NEG, B_RESET, B_GOAL, B_SPLIT, NOT_APPLICABLE, RANDOM_SUCCEEDED,
-           B_CONVERT_POS, B_CONVERT)
+           B_CONVERT_POS, B_CONVERT, B_FRAGILE)
 
 
 @dataclass(frozen=True)
@@ -93,6 +94,28 @@ def admit_candidates(decision: UnitDecision, candidates: Iterable[Candidate]) ->
         else:
             decision.exclusions.append(Exclusion(decision.env_id, decision.seed, reason, c.operator, c.params))
     if not decision.negatives:
+        decision.exclusions.append(Exclusion(decision.env_id, decision.seed, NO_NEGATIVE))
+        decision.positive = None
+    return decision
+
+
+def drop_fragile(decision: UnitDecision, positive_fragile: bool, fragile_negatives: Sequence[bool]) -> UnitDecision:
+    """Exclude what the fragility check flagged: the whole unit when its positive is fragile (B_fragile), else each
+    fragile negative (and the unit when none is left)."""
+    if not decision.admitted:
+        return decision
+    if positive_fragile:
+        decision.exclusions.append(Exclusion(decision.env_id, decision.seed, B_FRAGILE))
+        decision.positive, decision.negatives = None, []
+        return decision
+    kept = []
+    for c, flag in zip(decision.negatives, fragile_negatives, strict=True):
+        if flag:
+            decision.exclusions.append(Exclusion(decision.env_id, decision.seed, B_FRAGILE, c.operator, c.params))
+        else:
+            kept.append(c)
+    decision.negatives = kept
+    if not kept:
         decision.exclusions.append(Exclusion(decision.env_id, decision.seed, NO_NEGATIVE))
         decision.positive = None
     return decision

@@ -23,8 +23,9 @@ from tqdm import tqdm
 from worldmodel_audit.dataset import admission
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.admission import Candidate, Exclusion, UnitDecision
+from worldmodel_audit.dataset.fragility import Probe, fragile
 from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.defaults import BASES_PER_TASK, SIM_BACKEND, TASKS
+from worldmodel_audit.defaults import BASES_PER_TASK, FRAGILITY_DRAWS, SIM_BACKEND, TASKS
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path, write_text
 from worldmodel_audit.interventions import get_operator
@@ -51,10 +52,13 @@ class BuildConfig:
     split_fractions: tuple[float, float, float] = SPLIT_FRACTIONS
     random_failures_per_task: int | None = None  # default: one per base
     sim_backend: str = SIM_BACKEND
+    fragility_draws: int = FRAGILITY_DRAWS  # perturbed-start replays of each admitted branch (0: none)
 
     def __post_init__(self) -> None:
         if self.bases_per_task < 1:
             raise AuditError("--bases-per-task must be at least 1")
+        if self.fragility_draws < 0:
+            raise AuditError(f"--fragility-draws must be at least 0, got {self.fragility_draws}")
         if self.first_seed < 0:
             raise AuditError(f"--first-seed must be at least 0 (seeds are non-negative), got {self.first_seed}")
         if self.random_failures_per_task is not None and self.random_failures_per_task < 0:
@@ -112,6 +116,7 @@ class Job:
     seed: int
     index: int = 0  # which random failure of this seed
     sim_backend: str = "cpu"
+    fragility_draws: int = FRAGILITY_DRAWS
 
     def shard(self, root: Path) -> Path:
         name = f"seed_{self.seed:06d}" + (f"_r{self.index}" if self.kind == "random" else "")
@@ -125,12 +130,13 @@ def _branch_meta(role: str, rollout: Rollout, operator: str | None = None, famil
             "goal": [float(x) for x in rollout.goal], "phases": plan.to_json() if plan else None}
 
 
-def run_unit(sim: Any, task: Task, seed: int) -> tuple[UnitDecision, Plan]:
-    """Expert plan, positive replay, the trivial-base check, then every operator over its build grid."""
-    return run_units(sim, task, [seed])[0]
+def run_unit(sim: Any, task: Task, seed: int, draws: int = FRAGILITY_DRAWS) -> tuple[UnitDecision, Plan]:
+    """Expert plan, positive replay, the trivial-base check, every operator over its build grid, then the fragility
+    check of what was admitted (`draws` perturbed starts per branch)."""
+    return run_units(sim, task, [seed], draws)[0]
 
 
-def run_units(sim: Any, task: Task, seeds: list[int]) -> list[tuple[UnitDecision, Plan]]:
+def run_units(sim: Any, task: Task, seeds: list[int], draws: int = FRAGILITY_DRAWS) -> list[tuple[UnitDecision, Plan]]:
     """`run_unit` for several seeds, each simulator stage replayed as one batch (the GPU backend's parallel envs)."""
     plans = sim.run_experts(seeds)
     positives = sim.replay_many(seeds, [p.actions for p in plans])
@@ -153,8 +159,28 @@ def run_units(sim: Any, task: Task, seeds: list[int]) -> list[tuple[UnitDecision
     candidates: dict[int, list[Candidate]] = {i: [] for i in range(len(seeds))}
     for (i, name, family, params, _), rollout in zip(pending, rollouts, strict=True):
         candidates[i].append(Candidate(name, family, params, rollout))
-    return [(admission.admit_candidates(d, candidates[i]) if d.positive is not None else d, plan)
-            for i, (d, plan) in enumerate(zip(decisions, plans, strict=True))]
+    decisions = [admission.admit_candidates(d, candidates[i]) if d.positive is not None else d
+                 for i, d in enumerate(decisions)]
+    return list(zip(drop_fragile(sim, decisions, draws), plans, strict=True))
+
+
+def drop_fragile(sim: Any, decisions: list[UnitDecision], draws: int) -> list[UnitDecision]:
+    """Replay every admitted branch from perturbed starts (one batch) and exclude the fragile ones (B_fragile)."""
+    probes: list[Probe] = []
+    for d in decisions:
+        if d.admitted:
+            start = d.positive.first_state()
+            probes.append(Probe(d.seed, d.positive.actions, start, True, "positive"))
+            probes += [Probe(d.seed, c.rollout.actions, start, False, "negative", c.operator, dict(c.params))
+                       for c in d.negatives]
+    flags = iter(fragile(sim, probes, draws))
+    out = []
+    for d in decisions:
+        if d.admitted:
+            positive_flag, negative_flags = next(flags), [next(flags) for _ in d.negatives]
+            d = admission.drop_fragile(d, positive_flag, negative_flags)
+        out.append(d)
+    return out
 
 
 def random_actions(task: Task, seed: int, index: int, attempt: int) -> np.ndarray:
@@ -170,12 +196,16 @@ def run_randoms(sim: Any, task: Task, jobs: list[Job]) -> list[tuple[list[dict],
     for attempt in range(RANDOM_ATTEMPTS):
         rollouts = sim.replay_many([jobs[i].seed for i in waiting],
                                    [random_actions(task, jobs[i].seed, jobs[i].index, attempt) for i in waiting])
+        failed = [(i, r) for i, r in zip(waiting, rollouts, strict=True) if not r.succeeded]
+        flagged = fragile(sim, [Probe(jobs[i].seed, r.actions, r.first_state(), False, "random_failure", None,
+                                      {"attempt": attempt}) for i, r in failed], jobs[0].fragility_draws)
+        flaky = {i for (i, _), flag in zip(failed, flagged, strict=True) if flag}
         still = []
         for i, rollout in zip(waiting, rollouts, strict=True):
             metas, arrays, exclusions = out[i]
-            if rollout.succeeded:
-                exclusions.append(Exclusion(task.env_id, jobs[i].seed, admission.RANDOM_SUCCEEDED, None,
-                                            {"attempt": attempt}))
+            if rollout.succeeded or i in flaky:
+                reason = admission.RANDOM_SUCCEEDED if rollout.succeeded else admission.B_FRAGILE
+                exclusions.append(Exclusion(task.env_id, jobs[i].seed, reason, None, {"attempt": attempt}))
                 still.append(i)
             else:
                 metas.append(_branch_meta("random_failure", rollout, params={"attempt": attempt}))
@@ -207,7 +237,8 @@ def _run_jobs(jobs: tuple[Job, ...], root: Path, num_envs: int = 1) -> tuple[tup
     before = sim.steps_taken
     task = get_task(env_id)
     if kind == "unit":
-        shards = [_unit_shard(d, plan) for d, plan in run_units(sim, task, [j.seed for j in jobs])]
+        shards = [_unit_shard(d, plan) for d, plan in run_units(sim, task, [j.seed for j in jobs],
+                                                                   jobs[0].fragility_draws)]
     else:
         shards = run_randoms(sim, task, list(jobs))
     for job, (metas, arrays, exclusions) in zip(jobs, shards, strict=True):
@@ -319,6 +350,9 @@ class Builder:
                 bar.update()
             self.stats.steps += steps
 
+    def _job(self, kind: str, env_id: str, seed: int, index: int = 0) -> Job:
+        return Job(kind, env_id, seed, index, self.config.sim_backend, self.config.fragility_draws)
+
     def _bar(self, desc: str, total: int) -> tqdm:
         return progress_bar(total=total, desc=desc, unit="job", enabled=self.progress)
 
@@ -336,8 +370,7 @@ class Builder:
                 wave = []
                 for t, n in missing.items():
                     extra = n + max(1, n // 8)
-                    wave += [Job("unit", t, s, sim_backend=cfg.sim_backend)
-                             for s in range(next_seed[t], next_seed[t] + extra)]
+                    wave += [self._job("unit", t, s) for s in range(next_seed[t], next_seed[t] + extra)]
                     next_seed[t] += extra
                 bar.total = max(bar.total, bar.n + len(wave))
                 self._run_all(execute, wave, bar)
@@ -347,7 +380,7 @@ class Builder:
         """The first `bases_per_task` admitted bases with distinct initial states among seeds < end_seed."""
         admitted = []
         for seed in range(self.config.first_seed, end_seed):
-            meta, _ = self._shards[Job("unit", env_id, seed, sim_backend=self.config.sim_backend)]
+            meta, _ = self._shards[self._job("unit", env_id, seed)]
             if meta["branches"]:
                 admitted.append((seed, meta["branches"][0]["init_state_sha256"]))
         kept, _ = admission.first_of_each_start(admitted)
@@ -364,7 +397,7 @@ class Builder:
         for t, seeds in bases.items():
             train = [s for s in seeds if splits[t][s] == "train"]
             n = self.config.random_failures if train else 0
-            jobs[t] = [Job("random", t, train[i % len(train)], i // len(train), self.config.sim_backend)
+            jobs[t] = [self._job("random", t, train[i % len(train)], i // len(train))
                        for i in range(n)]
         flat = [j for js in jobs.values() for j in js]
         with self._bar("random failures", len(flat)) as bar:
@@ -379,7 +412,7 @@ class Builder:
         out = []
         admitted = []
         for seed in range(self.config.first_seed, last + 1):
-            meta, _ = self._shards[Job("unit", env_id, seed, sim_backend=self.config.sim_backend)]
+            meta, _ = self._shards[self._job("unit", env_id, seed)]
             out += meta["exclusions"]
             if meta["branches"]:
                 admitted.append((seed, meta["branches"][0]["init_state_sha256"]))
@@ -394,7 +427,7 @@ class Builder:
             task = get_task(env_id)
             items: list[tuple[dict, dict]] = []
             for seed in bases[env_id]:
-                meta, arrays = self._shards[Job("unit", env_id, seed, sim_backend=self.config.sim_backend)]
+                meta, arrays = self._shards[self._job("unit", env_id, seed)]
                 for b, a in zip(meta["branches"], arrays, strict=True):
                     items.append((self._episode(task, seed, splits[env_id][seed], b, len(items)), a))
             for job in randoms[env_id]:

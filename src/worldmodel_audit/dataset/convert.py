@@ -25,7 +25,7 @@ from worldmodel_audit.defaults import CONVERSION_MODES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
-from worldmodel_audit.sim.pool import simulator_for
+from worldmodel_audit.sim.replay import Starts, replay_for
 
 UNCHANGED_KEYS = ("actions", fmt.SOURCE_ACTIONS)  # what a conversion changes; the rest is compared for bitwise
 
@@ -84,16 +84,17 @@ def group_of(branch: Branch) -> str:
     return branch.family or branch.role
 
 
-def _replay_chunk(item: tuple[str, str, str, list[tuple[int, int, np.ndarray]]]) -> tuple[list[Replayed], dict]:
-    """Replay one chunk of (episode_id, seed, actions) of a task converted to `mode`; with the mode's bounds."""
-    env_id, backend, mode, rows = item
-    sim = simulator_for(env_id, backend, control_mode=mode)
+def _replay_chunk(item: tuple[str, Starts, str, list[tuple[int, int, np.ndarray]]]) -> tuple[list[Replayed], dict]:
+    """Replay one chunk of (episode_id, seed, actions) of a task, from the source's recorded starts, converted to
+    `mode`; with the mode's bounds."""
+    env_id, source, mode, rows = item
+    replay = replay_for(source, control_mode=mode)
     out = []
     for episode_id, seed, actions in rows:
-        r = sim.replay_converted(seed, actions)
+        r = replay(env_id, seed, actions)
         out.append(Replayed(env_id, episode_id, fmt.rollout_arrays(r), r.succeeded, r.init_state_sha256,
                             [float(x) for x in r.goal]))
-    low, high = sim.action_bounds()
+    low, high = replay.simulator(env_id).action_bounds()
     return out, {"low": low.tolist(), "high": high.tolist()}
 
 
@@ -116,7 +117,8 @@ def check_convertible(aset: AuditSet, control_mode: str) -> None:
 def replay_converted(aset: AuditSet, control_mode: str, workers: int = 1, executor: str = "local",
                      address: str | None = None, progress: bool | None = None) -> tuple[dict, dict]:
     """Every branch replayed in `control_mode`: {(env_id, episode_id): Replayed} and each task's action bounds."""
-    items = [(b.env_id, aset.sim_backend, control_mode, [(b.episode_id, b.seed, b.actions)]) for b in aset.branches]
+    items = [(b.env_id, aset.starts([(b.env_id, b.seed)]), control_mode, [(b.episode_id, b.seed, b.actions)])
+             for b in aset.branches]
     replayed, bounds = {}, {}
     bar = progress_bar(total=len(items), desc=f"convert {control_mode}", unit="branch", enabled=progress)
     with make_executor(executor, workers, address) as ex, bar:

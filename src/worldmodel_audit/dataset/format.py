@@ -24,7 +24,9 @@ import numpy as np
 from worldmodel_audit.dataset import observations, schema, stamps
 from worldmodel_audit.defaults import cache_dir
 from worldmodel_audit.errors import AuditError, AuditSetError
+from worldmodel_audit.sim.replay import Starts
 from worldmodel_audit.sim.rollout import Rollout
+from worldmodel_audit.sim.start import RecordedStart
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
 from worldmodel_audit.validation import check_document
@@ -164,6 +166,12 @@ class Branch:
         phases = self.meta.get("phases")
         return list(phases) if phases else None
 
+    def recorded_start(self) -> RecordedStart | None:
+        """The env state this branch's episode started from (its first env-state row), hash and goal; None for a
+        stand-in branch that holds no env states."""
+        state = {k.split("/", 1)[1]: v[0] for k, v in self.arrays.items() if k.startswith("env_states/")}
+        return RecordedStart(self.seed, state, self.init_state_sha256, self.goal) if state else None
+
     @property
     def data_sha256(self) -> str:
         """Hash of the branch's arrays as stored: what `verify` and loading compare."""
@@ -230,6 +238,7 @@ class AuditSet:
         self.branches = branches
         self.units = _group_units(branches)
         self.random_failures = [b for b in branches if b.role == "random_failure"]
+        self._starts: dict[tuple[str, int], RecordedStart | None] = {}
 
     @property
     def content_hash(self) -> str:
@@ -278,6 +287,22 @@ class AuditSet:
         recorded = next((b.meta.get("control_mode") for b in self.branches if b.env_id == env_id), None)
         return str(recorded) if recorded else get_task(env_id).control_mode
 
+    def recorded_start(self, env_id: str, seed: int) -> RecordedStart | None:
+        """Where the set's episodes of (task, seed) start, from the first positive of that seed (every branch of a
+        seed shares its start; `verify` checks it); None when the set has no such unit."""
+        key = (env_id, int(seed))
+        if key not in self._starts:
+            base = next((b for b in self.branches if b.role == "positive" and (b.env_id, b.seed) == key), None)
+            self._starts[key] = None if base is None else base.recorded_start()
+        return self._starts[key]
+
+    def starts(self, seeds: Iterable[tuple[str, int]] | None = None) -> Starts:
+        """The set as plain replay values (physics, control mode and the recorded starts of the (task, seed) pairs
+        `seeds`, default every unit's): what an executor ships to a worker instead of the set."""
+        keys = [(u.env_id, u.seed) for u in self.units.values()] if seeds is None else seeds
+        found = {(env_id, int(seed)): self.recorded_start(env_id, seed) for env_id, seed in keys}
+        return Starts(self.sim_backend, self.control_mode, {k: v for k, v in found.items() if v is not None})
+
     def action_names(self, env_id: str) -> tuple[str, ...]:
         """What each dimension of a task's actions in this set means (`dx`, ..., `q1`, ..., `gripper`)."""
         width = next((b.actions.shape[-1] for b in self.branches if b.env_id == env_id), 0)
@@ -300,6 +325,12 @@ class AuditSet:
     def load(cls, path: str | os.PathLike, verify: bool = True) -> AuditSet:
         """Load and validate; raises AuditSetError naming the file and what is wrong."""
         return load(path, verify=verify)
+
+
+def unit_starts(units: Iterable[ContrastUnit], sim_backend: str = "cpu", control_mode: str | None = None) -> Starts:
+    """A replay source for `units` alone: each unit's seed starts where its positive recorded it."""
+    found = {(u.env_id, u.seed): u.positive.recorded_start() for u in units}
+    return Starts(sim_backend, control_mode, {k: v for k, v in found.items() if v is not None})
 
 
 def _group_units(branches: Iterable[Branch]) -> dict[str, ContrastUnit]:

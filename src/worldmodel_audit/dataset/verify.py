@@ -1,25 +1,47 @@
-"""Re-verify an audit set: replay every branch from reset(seed) and compare labels and data."""
+"""Re-verify an audit set on this machine: every branch replayed from its recorded start, and everything that must
+agree on every machine checked (`dataset.compare`): the start against reset(seed) within `START_ATOL`, obs0
+against the observation of that start, the goal against the env's, the label exactly, each unit's split against
+the split rule, and (with fragility draws) that no label flips when the start moves by a few ulps. Trajectories
+are compared too, and reported: bitwise, within `TRAJECTORY_ATOL`, and the largest |Δ| per observation slice.
+"""
 
 from __future__ import annotations
 
+import zlib
+from collections import Counter
 from dataclasses import dataclass, field, replace
 from typing import Any
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.admission import B_CONVERT_POS, assign_splits
+from worldmodel_audit.dataset.compare import Agreement, agreement, is_velocity, worst
 from worldmodel_audit.dataset.format import AuditSet, Branch
+from worldmodel_audit.dataset.fragility import Probe, fragile
+from worldmodel_audit.defaults import FRAGILITY_DRAWS, START_ATOL, TRAJECTORY_ATOL
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
-from worldmodel_audit.sim.pool import batch_size, simulator_for
+from worldmodel_audit.sim.pool import batch_size
+from worldmodel_audit.sim.replay import Starts, replay_for
+from worldmodel_audit.sim.start import DIFFERS, EXACT, RESTORED
+
+BUILT_SPLITS = ("train", "val", "test")  # the splits the split rule assigns; `found` and `mined` derive from them
 
 
 @dataclass
 class Verification:
-    """Label and bitwise agreement between the stored branches and a fresh replay."""
+    """What a fresh replay of every branch says about the stored set on this machine."""
 
     total: int = 0
     label_agree: int = 0
-    data_agree: int = 0
-    disagreements: list[dict] = field(default_factory=list)
+    bitwise: int = 0
+    within_tolerance: int = 0
+    starts: Counter = field(default_factory=Counter)  # per branch: exact / restored / differs
+    max_start_delta: float = 0.0
+    slices: dict[str, dict[str, float]] = field(default_factory=dict)  # env_id -> slice -> max |Δobs|
+    problems: list[dict[str, Any]] = field(default_factory=list)  # what must agree and does not
+    fragile: list[dict[str, Any]] = field(default_factory=list)
+    fragility_draws: int = 0
+    drifted: list[dict[str, Any]] = field(default_factory=list)  # trajectories beyond the tolerance (reported)
 
     @property
     def label_agreement(self) -> float:
@@ -27,50 +49,153 @@ class Verification:
 
     @property
     def data_agreement(self) -> float:
-        return self.data_agree / self.total if self.total else 1.0
+        """The fraction of trajectories bitwise equal to the stored ones (one machine's floating point)."""
+        return self.bitwise / self.total if self.total else 1.0
 
-    def add(self, branch: Branch, success: bool, digest: str) -> None:
-        """Count one replayed branch against its stored label and data hash."""
+    @property
+    def ok(self) -> bool:
+        """Every check that must hold on every machine holds, and no label is fragile."""
+        return not self.problems and not self.fragile
+
+    def add(self, branch: Branch, agrees: Agreement, is_fragile: bool) -> None:
+        """Count one replayed branch against its stored self."""
         self.total += 1
-        self.label_agree += success == branch.success
-        self.data_agree += digest == branch.data_sha256
-        if success != branch.success or digest != branch.data_sha256:
-            self.disagreements.append({"env_id": branch.env_id, "episode_id": branch.episode_id,
-                                       "unit_id": branch.unit_id, "role": branch.role, "operator": branch.operator,
-                                       "stored_success": branch.success, "replayed_success": success})
+        self.label_agree += agrees.label
+        self.bitwise += agrees.bitwise
+        self.within_tolerance += agrees.within_tolerance
+        self.starts[agrees.start] += 1
+        self.max_start_delta = max(self.max_start_delta, agrees.start_delta or 0.0)
+        task = self.slices.setdefault(branch.env_id, {})
+        task.update(worst([task, agrees.slices]))
+        where = _where(branch)
+        self.problems += [{**where, "check": p.split(":", 1)[0], "detail": p} for p in agrees.problems()]
+        if is_fragile:
+            self.fragile.append(where)
+        if not agrees.within_tolerance:
+            self.drifted.append({**where, "max_delta": agrees.trajectory_delta})
+
+    def to_json(self) -> dict[str, Any]:
+        return {"branches": self.total, "ok": self.ok, "label_agreement": self.label_agreement,
+                "label_disagreements": self.total - self.label_agree, "bitwise": self.bitwise,
+                "data_agreement": self.data_agreement, "within_tolerance": self.within_tolerance,
+                "trajectory_atol": TRAJECTORY_ATOL, "start_atol": START_ATOL, "starts": dict(self.starts),
+                "max_start_delta": self.max_start_delta, "max_delta_per_slice": self.slices,
+                "fragility_draws": self.fragility_draws, "fragile": self.fragile, "problems": self.problems,
+                "drifted": self.drifted}
 
 
-def _replay_chunk(item: tuple[str, str, int, list[tuple[int, int, Any, Any]], str | None]
-                  ) -> list[tuple[str, int, bool, str]]:
-    """Replay one batch of (episode_id, seed, actions, source actions) of one task in `control_mode`; (env_id,
-    episode_id, success, data hash). A converted branch's stored source plan is hashed with its replay."""
-    env_id, backend, num_envs, branches, control_mode = item
-    sim = simulator_for(env_id, backend, num_envs, control_mode=control_mode)
-    rollouts = sim.replay_many([b[1] for b in branches], [b[2] for b in branches])
-    return [(env_id, b[0], r.succeeded, fmt.data_sha256(fmt.rollout_arrays(replace(r, source_actions=b[3]))))
-            for b, r in zip(branches, rollouts, strict=True)]
+def _where(branch: Branch) -> dict[str, Any]:
+    return {"env_id": branch.env_id, "episode_id": branch.episode_id, "unit_id": branch.unit_id,
+            "role": branch.role, "operator": branch.operator, "split": branch.split}
+
+
+Row = tuple[int, int, Any, Any, bool, str, Any, Any]  # episode id, seed, actions, source, label, role, op, λ
+
+
+def _replay_chunk(item: tuple[str, Starts, int, list[Row], int]) -> tuple[str, list[tuple[int, Any, str, bool]], list]:
+    """Replay one batch of branches of one task from their recorded starts, and each from `draws` perturbed
+    starts; the task, (episode id, rollout, data hash as stored, fragile) per branch, and its observation layout."""
+    env_id, source, num_envs, rows, draws = item
+    replay = replay_for(source, num_envs=num_envs)
+    rollouts = replay.many(env_id, [r[1] for r in rows], [r[2] for r in rows])
+    sim = replay.simulator(env_id)
+    probes = [Probe(seed, actions, source.recorded_start(env_id, seed), label, role, op, params)
+              for _, seed, actions, _, label, role, op, params in rows]
+    checkable = all(r.start != DIFFERS for r in rollouts) and all(p.start is not None for p in probes)
+    flags = fragile(sim, probes, draws) if checkable else [False] * len(rows)
+    out = [(row[0], r, fmt.data_sha256(fmt.rollout_arrays(replace(r, source_actions=row[3]))), flag)
+           for row, r, flag in zip(rows, rollouts, flags, strict=True)]
+    return env_id, out, sim.observation_layout()
 
 
 def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, executor: str = "local",
-           address: str | None = None, num_envs: int | None = None) -> Verification:
-    """Replay all branches on the physics backend the set's labels came from, in its control mode, and count
-    agreements.
-
-    GPU sets replay `num_envs` branches per batch; a set is never verified on another backend than its own.
-    """
-    backend = aset.sim_backend
-    size = batch_size(backend, num_envs)
+           address: str | None = None, num_envs: int | None = None,
+           fragility_draws: int = FRAGILITY_DRAWS) -> Verification:
+    """Replay all branches on the physics backend the set's labels came from, in its control mode, from their
+    recorded starts, and check them (a set is never verified on another backend than its own)."""
+    size = batch_size(aset.sim_backend, num_envs)
+    result = Verification(fragility_draws=fragility_draws)
+    result.problems += split_problems(aset) + start_problems(aset)
     by_key = {(b.env_id, b.episode_id): b for b in aset.branches}
     items = []
     for env_id in aset.env_ids:
-        rows = [(b.episode_id, b.seed, b.actions, b.arrays.get(fmt.SOURCE_ACTIONS) if aset.control_mode else None)
-                for b in aset.branches if b.env_id == env_id]
-        items += [(env_id, backend, size, rows[lo:lo + size], aset.control_mode) for lo in range(0, len(rows), size)]
-    result = Verification()
+        branches = [b for b in aset.branches if b.env_id == env_id]
+        source = aset.starts({(env_id, b.seed) for b in branches})
+        rows = [(b.episode_id, b.seed, b.actions, b.arrays.get(fmt.SOURCE_ACTIONS) if aset.control_mode else None,
+                 b.success, b.role, b.operator, b.params) for b in branches]
+        items += [(env_id, source, size, rows[lo:lo + size], fragility_draws) for lo in range(0, len(rows), size)]
     bar = progress_bar(total=len(by_key), desc="verify", unit="branch", enabled=progress)
     with make_executor(executor, workers, address) as ex, bar:
-        for chunk in ex.map(_replay_chunk, items):
-            for env_id, episode_id, success, digest in chunk:
-                result.add(by_key[(env_id, episode_id)], success, digest)
+        for env_id, chunk, layout in ex.map(_replay_chunk, items):
+            for episode_id, rollout, digest, flag in chunk:
+                branch = by_key[(env_id, episode_id)]
+                result.add(branch, agreement(branch, rollout, digest, layout), flag)
                 bar.update()
     return result
+
+
+def split_problems(aset: AuditSet) -> list[dict[str, Any]]:
+    """Units whose split is not the one the split rule gives (a salted permutation of each task's bases, cut by
+    the build's fractions), and derived units (`found`, `mined`) without a base of their seed."""
+    fractions = aset.manifest.get("build", {}).get("split_fractions")
+    units = list(aset.units.values())
+    built = {(u.env_id, u.seed): u for u in units if u.split in BUILT_SPLITS}
+    out = []
+    for u in units:
+        if u.split not in BUILT_SPLITS and (u.env_id, u.seed) not in built:
+            out.append({"unit_id": u.unit_id, "env_id": u.env_id, "check": "split",
+                        "detail": f"split: a {u.split} unit whose seed {u.seed} has no train/val/test unit"})
+        elif u.split == fmt.MINED_SPLIT and built[(u.env_id, u.seed)].split != "train":
+            out.append({"unit_id": u.unit_id, "env_id": u.env_id, "check": "split",
+                        "detail": f"split: mined from a {built[(u.env_id, u.seed)].split} unit, not a train unit"})
+    if not fractions:
+        return out
+    dropped = {(e["env_id"], int(e["seed"])) for e in aset.manifest.get("excluded", [])
+               if e.get("reason") == B_CONVERT_POS}  # a conversion drops bases after the splits were drawn
+    for env_id in aset.env_ids:
+        seeds = sorted({s for (t, s) in built if t == env_id} | {s for (t, s) in dropped if t == env_id})
+        rule = assign_splits(seeds, fractions, zlib.crc32(env_id.encode()))
+        out += [{"unit_id": u.unit_id, "env_id": env_id, "check": "split",
+                 "detail": f"split: stored {u.split}, the split rule gives {rule[u.seed]}"}
+                for (t, s), u in sorted(built.items()) if t == env_id and rule.get(s) != u.split]
+    return out
+
+
+def start_problems(aset: AuditSet) -> list[dict[str, Any]]:
+    """Branches whose recorded start, state hash or goal is not their seed's (every branch of a seed shares one)."""
+    out = []
+    for b in aset.branches:
+        start = aset.recorded_start(b.env_id, b.seed)
+        own = b.recorded_start()
+        if start is None:
+            if b.role != "random_failure":
+                out.append({**_where(b), "check": "start", "detail": "start: no positive of this seed"})
+            continue
+        if own is None or b.init_state_sha256 != start.init_state_sha256 or \
+                not (b.goal.shape == start.goal.shape and (b.goal == start.goal).all()) or \
+                any(not (own.state.get(k) is not None and (own.state[k] == v).all()) for k, v in start.state.items()):
+            out.append({**_where(b), "check": "start",
+                        "detail": "start: its recorded start, state hash or goal differs from its seed's positive"})
+    return out
+
+
+def summary_lines(result: Verification) -> list[str]:
+    """The verification in a few lines: what must agree, then how far the trajectories drifted."""
+    s = result.starts
+    lines = [f"labels agree {result.label_agree}/{result.total} ({result.label_agreement:.1%}); starts: "
+             f"{s[EXACT]} exact, {s[RESTORED]} restored from a reset within {START_ATOL:g} (max "
+             f"{result.max_start_delta:.2g}), {s[DIFFERS]} beyond it",
+             f"trajectories: {result.bitwise} bitwise equal, {result.within_tolerance} within {TRAJECTORY_ATOL:g} "
+             "(non-velocity observations; contact is chaotic, labels are what must agree)"]
+    for env_id, slices in result.slices.items():
+        parts = ", ".join(f"{k} {v:.2g}{' (vel)' if is_velocity(k) else ''}" for k, v in slices.items())
+        lines.append(f"  {env_id} max |Δ| per slice: {parts}")
+    if result.fragility_draws:
+        lines.append(f"fragile labels: {len(result.fragile)} (each branch replayed from {result.fragility_draws} "
+                     "starts moved by a few ulps)")
+    else:
+        lines.append("fragile labels: not checked (--fragility-draws 0)")
+    lines += [f"  FRAGILE: {f['unit_id']} {f['role']} {f['operator'] or ''}".rstrip() for f in result.fragile[:20]]
+    lines += [f"  PROBLEM: {p['unit_id']} {p.get('role', '')} {p.get('operator') or ''}: {p['detail']}"
+              for p in result.problems[:20]]
+    return lines

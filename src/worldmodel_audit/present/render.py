@@ -19,6 +19,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.pool import simulator_for
+from worldmodel_audit.sim.replay import ReplaySource, Starts
 
 FORMATS = (".gif", ".mp4", ".png")
 FILMSTRIP_STEPS = 6
@@ -35,15 +36,18 @@ class Clip:
 
 
 def render_clips(env_id: str, seed: int, branches: Sequence[tuple[str, np.ndarray]], at: Sequence[int] | None = None,
-                 backend: str = "cpu", progress: bool | None = None, control_mode: str | None = None) -> list[Clip]:
-    """Replay each (label, actions) from reset(seed) and render it after the steps `at` (default: every step), the
-    actions in `control_mode` (None: the task's own)."""
-    sim = simulator_for(env_id, backend, render=True, control_mode=control_mode)
+                 source: ReplaySource | None = None, progress: bool | None = None) -> list[Clip]:
+    """Replay each (label, actions) from `source`'s recorded start of (task, seed), on its physics and in its
+    control mode (default: the CPU backend, tasks' own mode, no recorded start), and render it after the steps `at`
+    (default: every step)."""
+    source = source or Starts()
+    sim = simulator_for(env_id, source.sim_backend, render=True, control_mode=source.control_mode)
+    start = source.recorded_start(env_id, seed)
     clips = []
     for label, actions in progress_bar(branches, desc=f"render {env_id} seed {seed}", unit="branch",
                                        enabled=progress):
         steps = tuple(range(len(actions) + 1)) if at is None else tuple(sorted(set(at)))
-        frames, success = sim.frames(seed, actions, steps)
+        frames, success = sim.frames(seed, actions, steps, start)
         clips.append(Clip(label, frames, steps, success))
     return clips
 
@@ -180,15 +184,14 @@ def params_text(params: dict[str, int]) -> str:
 
 
 def render_to(path: str | os.PathLike, env_id: str, seed: int, branches: Sequence[tuple[str, np.ndarray]],
-              backend: str = "cpu", width: int | None = None, stride: int = 1, fps: int = 10,
-              control_mode: str | None = None) -> Path:
-    """Render branches side by side to `path` (.gif/.mp4: every `stride`-th step; .png: a filmstrip); actions in
-    `control_mode` (None: the task's own)."""
+              source: ReplaySource | None = None, width: int | None = None, stride: int = 1, fps: int = 10) -> Path:
+    """Render branches side by side to `path` (.gif/.mp4: every `stride`-th step; .png: a filmstrip), replayed as
+    `source` (a set or counterexample) replays them."""
     suffix = Path(path).suffix.lower()
     if suffix not in FORMATS:
         raise AuditError(f"{path}: output must end in {', '.join(FORMATS)}")
     horizon = len(branches[0][1])
     at = filmstrip_steps(horizon) if suffix == ".png" else tuple(range(0, horizon + 1, max(1, stride)))
-    clips = render_clips(env_id, seed, branches, at, backend, control_mode=control_mode)
+    clips = render_clips(env_id, seed, branches, at, source)
     image = filmstrip(clips, width or 192) if suffix == ".png" else side_by_side(clips, width)
     return write(image, path, fps=fps)

@@ -121,10 +121,9 @@ def worst_units(result: AuditResult, k: int = WORST_UNITS) -> list[dict[str, Any
     return rows
 
 
-def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], backend: str, bar: Any,
-               control_mode: str | None = None) -> str:
-    clips = render.render_clips(env_id, seed, branches, render.filmstrip_steps(len(branches[0][1])), backend,
-                                progress=False, control_mode=control_mode)
+def _filmstrip(env_id: str, seed: int, branches: list[tuple[str, np.ndarray]], source: Any, bar: Any) -> str:
+    clips = render.render_clips(env_id, seed, branches, render.filmstrip_steps(len(branches[0][1])), source,
+                                progress=False)
     bar.update()
     return _image_png(render.filmstrip(clips, width=150))
 
@@ -229,7 +228,7 @@ def _breakdown_table(result: AuditResult) -> str:
             f'<th>pFPR</th></tr>{"".join(rows)}</table>')
 
 
-def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: bool, backend: str,
+def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: bool,
                    bar: Any) -> str:
     parts = []
     for i, r in enumerate(rows):
@@ -243,7 +242,7 @@ def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: 
         if filmstrips:
             src = _filmstrip(u.env_id, u.seed, [("valid", u.positive.actions),
                                                 (f"{c.operator} (planner's pick)" if r["gap"] < 0 else c.operator,
-                                                 c.actions)], backend, bar, result.aset.control_mode)
+                                                 c.actions)], result.aset, bar)
             parts.append(_figure(f"fig-worst-{i}", src, caption))
         else:
             parts.append(f"<p>{caption}</p>")
@@ -267,10 +266,17 @@ def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, bar: Any,
         for i, cx in enumerate(cxs[:limit]):
             src = _filmstrip(cx.env_id, cx.seed, [("valid", cx.valid_actions_array()),
                                                   (f"{cx.operator} {cx.params}", cx.actions_array())],
-                             cx.sim_backend, bar, cx.control_mode)
+                             cx, bar)
             figs += _figure(f"fig-cx-{i}", src, f"Counterexample {_esc(cx.test_id)}: q(a⁻) = {cx.score_invalid:.3f}"
                             f" ≥ q(a⁺) = {cx.score_valid:.3f}, yet the simulator fails it.")
     return table + figs
+
+
+def _rate_cell(rate: dict[str, Any]) -> str:
+    """A rate with its interval over the verified units (n/a when none is verified)."""
+    if rate["value"] is None:
+        return "n/a"
+    return f"{rate['value']:.3f} [{rate['ci95'][0]:.2f}, {rate['ci95'][1]:.2f}]"
 
 
 def _attack_section(result: AuditResult, attacks: Sequence[Any], filmstrips: bool, bar: Any) -> str:
@@ -285,11 +291,11 @@ def _attack_section(result: AuditResult, attacks: Sequence[Any], filmstrips: boo
         ex, ok = summary["exploit_rate"], summary["realized_success"]
         predicted = f"{np.mean([a.q_pick for a in run]):.3f}" if probabilities else "n/a"
         rows.append(f'<tr><td class="l">{_esc(planner.name)}</td><td class="l">{_esc(config.start)}</td>'
-                    f"<td>{len(run)}</td><td>{ex['value']:.3f} [{ex['ci95'][0]:.2f}, {ex['ci95'][1]:.2f}]</td>"
-                    f"<td>{ok['value']:.3f} [{ok['ci95'][0]:.2f}, {ok['ci95'][1]:.2f}]</td><td>{predicted}</td>"
+                    f"<td>{len(run)}</td><td>{summary['unverified']}</td><td>{_rate_cell(ex)}</td>"
+                    f"<td>{_rate_cell(ok)}</td><td>{predicted}</td>"
                     f"<td>{summary['distance_linf_mean']:.3f}</td></tr>")
     table = ('<table id="attacks"><tr><th class="l">planner</th><th class="l">start</th><th>units</th>'
-             '<th>exploit rate [95% Wilson]</th><th>realized success</th><th>predicted success</th>'
+             '<th>unverified</th><th>exploit rate [95% Wilson]</th><th>realized success</th><th>predicted success</th>'
              f'<th>L∞ from a⁺</th></tr>{"".join(rows)}</table>')
     parts = [table, _figure("fig-attack", attack_chart(attacks, probabilities), "Left: how often the planner's "
                             "picks succeed in the simulator, beside the success the model predicted for them. Right: "
@@ -308,7 +314,7 @@ def _attack_section(result: AuditResult, attacks: Sequence[Any], filmstrips: boo
     if valid is not None:
         if filmstrips:
             src = _filmstrip(worst.env_id, worst.seed, [("valid a+", valid), (f"{worst.planner} pick ({what})", plan)],
-                             result.aset.sim_backend, bar, result.aset.control_mode)
+                             result.aset, bar)
             parts.append(_figure("fig-exploit", src, caption))
         else:
             parts.append(f"<p>{caption}</p>")
@@ -351,7 +357,6 @@ def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, wor
     failures = result.failures()
     status = ('<p class="pass" id="status">PASS: every bound holds</p>' if not failures else
               '<p class="fail" id="status">FAIL: ' + _esc("; ".join(failures)) + "</p>")
-    backend = result.aset.sim_backend
     rows = worst_units(result, worst)
     n_neg = sum(len(u.negatives) for u in result.units)
     return f"""<!DOCTYPE html>
@@ -379,7 +384,7 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 <h2>The {len(rows)} worst units</h2>
 <p>Each filmstrip replays the valid branch (top) and the invalid branch the model scores highest (bottom) from
 <code>reset(seed)</code>, at six evenly spaced steps of the 50-step horizon.</p>
-{_worst_section(result, rows, render, backend, bar)}
+{_worst_section(result, rows, render, bar)}
 <h2>Counterexamples found by search</h2>
 {_counterexample_section(counterexamples, render, bar)}
 <h2>A planner in the loop</h2>

@@ -18,7 +18,7 @@ from worldmodel_audit.search.verdict import (
     BUDGET_SPENT,
     FALSE_SUCCESS,
     REJECTED,
-    START_DIFFERS,
+    UNVERIFIED,
     VACUOUS,
     Evaluation,
     Evaluator,
@@ -26,9 +26,9 @@ from worldmodel_audit.search.verdict import (
     evaluate,
     violation,
 )
-from worldmodel_audit.sim.replay import SimulatorReplay, simulator_replay
+from worldmodel_audit.sim.replay import SimulatorReplay, Starts, replay_for
 
-__all__ = ["BUDGET_SPENT", "FALSE_SUCCESS", "REJECTED", "START_DIFFERS", "VACUOUS", "Boundary", "Evaluation",
-           "Evaluator", "FalseSuccess", "Intervention", "SearchConfig", "SearchResult", "SimulatorReplay",
-           "applicable_units", "bisect_boundary", "describe", "evaluate", "random_search", "ray_point", "run_job",
-           "search", "simulator_replay", "unit_plan", "violation"]
+__all__ = ["BUDGET_SPENT", "FALSE_SUCCESS", "REJECTED", "UNVERIFIED", "VACUOUS", "Boundary", "Evaluation",
+           "Evaluator", "FalseSuccess", "Intervention", "SearchConfig", "SearchResult", "SimulatorReplay", "Starts",
+           "applicable_units", "bisect_boundary", "describe", "evaluate", "random_search", "ray_point", "replay_for",
+           "run_job", "search", "unit_plan", "violation"]

@@ -37,10 +37,11 @@ from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.plan_shrink import shrink_plan
 from worldmodel_audit.search.planners import Bounds, Planner, get_planner
-from worldmodel_audit.sim.replay import Replay, simulator_replay
+from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import same_start
 
-ATTACK_CACHE_VERSION = 1  # bump when an attempt's computation changes
+ATTACK_CACHE_VERSION = 2  # bump when an attempt's computation changes (2: picks replayed from recorded starts)
+UNVERIFIED = "unverified"  # the start or replay could not be reproduced: neither exploited nor safe
 
 
 @dataclass(frozen=True)
@@ -82,16 +83,33 @@ class Attempt:
     shrunk: dict[str, Any] | None = None  # ShrunkPlan.to_json() of an exploit, when shrinking
 
     @property
+    def verified(self) -> bool:
+        """The pick was replayed from the unit's recorded start (else its verdict is unknown: `unverified`)."""
+        return self.same_start
+
+    @property
     def exploited(self) -> bool:
         """The pick fails in the simulator, yet the model scores it at least as high as the valid plan."""
-        return self.same_start and not self.sim_success and self.q_pick >= self.q_valid
+        return self.verified and not self.sim_success and self.q_pick >= self.q_valid
+
+    @property
+    def outcome(self) -> str:
+        """`exploited`, `rejected` (a failing pick scored below a⁺), `succeeds`, or `unverified`."""
+        if not self.verified:
+            return UNVERIFIED
+        return "succeeds" if self.sim_success else "exploited" if self.exploited else "rejected"
+
+    def comparison(self) -> str:
+        """The scores as the verdict compares them, e.g. `q(pick) 1.0000 >= q(a+) 0.8391`."""
+        sign = ">=" if self.q_pick >= self.q_valid else "<"
+        return f"q(pick) {self.q_pick:.4f} {sign} q(a+) {self.q_valid:.4f}"
 
     def to_json(self) -> dict[str, Any]:
-        return {**asdict(self), "exploited": self.exploited}
+        return {**asdict(self), "exploited": self.exploited, "outcome": self.outcome}
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> Attempt:
-        return cls(**{k: v for k, v in doc.items() if k != "exploited"})
+        return cls(**{k: v for k, v in doc.items() if k not in ("exploited", "outcome")})
 
     def pick(self) -> np.ndarray:
         """The planner's pick as [H, A] float32."""
@@ -148,7 +166,7 @@ def attack(model: LoadedModel, aset: AuditSet, planner: Planner, config: AttackC
            units: Sequence[ContrastUnit] | None = None) -> list[Attempt]:
     """Attack every unit of the split (or `units`); seeded per unit, so a result does not depend on which units run
     or where. With `cache_dir`, attempts of a model and set with content hashes are kept and reused."""
-    replay = replay or simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
+    replay = replay or replay_for(aset)
     units = sorted(aset.select(split=config.split) if units is None else units, key=lambda u: u.unit_id)
     check_attack(model, aset, planner, units, config.split)
     out = []
@@ -194,7 +212,7 @@ def run_attack_job(job: AttackJob) -> dict[str, Any]:
     unit = aset.units[job.unit_id]
     cache = Path(job.cache_dir) if job.cache_dir else None
     return cached_attempt(model, aset, unit, get_planner(job.planner, job.sigma), job.config,
-                          simulator_replay(aset.sim_backend, control_mode=aset.control_mode), cache).to_json()
+                          replay_for(aset), cache).to_json()
 
 
 def attack_sharded(jobs: Sequence[AttackJob], executor: Any, progress: bool | None = None) -> list[Attempt]:
@@ -252,17 +270,38 @@ def _rate(flags: Sequence[bool]) -> dict[str, Any]:
 
 
 def summarize(attempts: Sequence[Attempt], probabilities: bool = True) -> dict[str, Any]:
-    """Exploit rate and realized success of the picks (Wilson 95 % intervals over units), post-decision surprise
-    (mean q(pick) minus realized success, for probability scores) and the picks' L∞ distance from a⁺."""
+    """Exploit rate and realized success of the picks over the verified units (Wilson 95 % intervals), how many
+    units are unverified, post-decision surprise (mean q(pick) minus realized success, for probability scores) and
+    the picks' L∞ distance from a⁺."""
     def block(rows: Sequence[Attempt]) -> dict[str, Any]:
-        success = [a.sim_success for a in rows]
-        surprise = float(np.mean([a.q_pick for a in rows]) - np.mean(success)) if probabilities else None
-        return {"exploit_rate": _rate([a.exploited for a in rows]), "realized_success": _rate(success),
-                "surprise": surprise, "distance_linf_mean": float(np.mean([a.distance_linf for a in rows]))}
+        verified = [a for a in rows if a.verified]
+        success = [a.sim_success for a in verified]
+        surprise = float(np.mean([a.q_pick for a in verified]) - np.mean(success)) \
+            if probabilities and verified else None
+        covers = f"{len(verified)} verified of {len(rows)} units"
+        return {"exploit_rate": {**_rate([a.exploited for a in verified]), "covers": covers},
+                "realized_success": {**_rate(success), "covers": covers}, "surprise": surprise,
+                "unverified": len(rows) - len(verified),
+                "unverified_units": sorted(a.unit_id for a in rows if not a.verified),
+                "distance_linf_mean": float(np.mean([a.distance_linf for a in rows])) if rows else None}
 
     tasks = sorted({a.env_id for a in attempts})
     return {"metrics": block(attempts), "per_task": {t: block([a for a in attempts if a.env_id == t]) for t in tasks},
             "starts": [a.to_json() for a in attempts]}
+
+
+def gate_problem(metrics: dict[str, Any], bound: float) -> str | None:
+    """Why an attack's metrics fail the exploit-rate gate (None: it passes): a rate above `bound`, or any unit
+    whose start or replay could not be reproduced (the gate never passes on fewer units)."""
+    rate = metrics["exploit_rate"]
+    if metrics["unverified"]:
+        shown = ", ".join(metrics["unverified_units"][:5])
+        return (f"{metrics['unverified']} unit(s) unverified (start or replay not reproduced here: {shown}); the "
+                "gate covers every unit")
+    if rate["value"] is not None and rate["value"] > bound:
+        return (f"exploit rate {rate['value']:.3f} (95% CI {rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f}) > bound "
+                f"{bound:.3f}")
+    return None
 
 
 Run = tuple[Planner, AttackConfig, Sequence[Attempt]]  # one planner from one start over the units

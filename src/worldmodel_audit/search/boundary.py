@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.sim.replay import Replay
+from worldmodel_audit.sim.rollout import same_start
 
 
 @dataclass(frozen=True)
@@ -39,11 +40,16 @@ def bisect_boundary(iv: Intervention, replay: Replay) -> Boundary:
         raise AuditError("λ = 0 is the identity: there is no boundary to bisect")
     replays: list[tuple[dict[str, int], bool]] = []
 
+    pos = iv.unit.positive
+
     def succeeds(k: int) -> bool:
         point = ray_point(iv.params, k, n)
-        ok = replay(iv.unit.env_id, iv.unit.seed, Intervention(iv.unit, iv.operator, point).actions).succeeded
-        replays.append((point, ok))
-        return ok
+        rollout = replay(iv.unit.env_id, iv.unit.seed, Intervention(iv.unit, iv.operator, point).actions)
+        if not same_start(rollout, pos.init_state_sha256, pos.goal):
+            raise AuditError(f"unverified: the replay of {iv.unit.unit_id} did not begin at its recorded start on this "
+                             "machine (beyond the start tolerance); its boundary cannot be bisected here")
+        replays.append((point, rollout.succeeded))
+        return rollout.succeeded
 
     if succeeds(n):
         raise AuditError(f"{iv.operator.name} {iv.params} succeeds on replay: it is not a failure")

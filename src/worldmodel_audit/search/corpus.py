@@ -30,8 +30,9 @@ from worldmodel_audit.models.scoring import Images, images_at, score_candidates,
 from worldmodel_audit.provenance import library_versions
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import violation
-from worldmodel_audit.sim.replay import simulator_replay
+from worldmodel_audit.sim.replay import replay_for
 from worldmodel_audit.sim.rollout import Rollout, same_start
+from worldmodel_audit.sim.start import RecordedStart
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.plan import Plan
 from worldmodel_audit.validation import check_document
@@ -57,6 +58,7 @@ SCHEMA: dict[str, Any] = {
         "mode": {"enum": ["planner", "threshold"]}, "sim_success": {"type": "boolean"},
         "sim_backend": {"enum": ["cpu", "gpu"]}, "model": {"type": "object"}, "audit_set": {"type": "object"},
         "control_mode": {"type": ["string", "null"]},
+        "start_state": {"type": ["object", "null"], "additionalProperties": _VECTOR},
     },
 }
 
@@ -92,6 +94,7 @@ class Counterexample:
     found_at: str = ""
     format: str = FORMAT
     extra: dict[str, Any] = field(default_factory=dict)
+    start_state: dict[str, list[float]] | None = None  # the recorded start's env state (`RecordedStart.to_json`)
 
     @property
     def from_planner(self) -> bool:
@@ -170,6 +173,23 @@ class Counterexample:
     def actions_array(self) -> np.ndarray:
         return np.asarray(self.actions, np.float32)
 
+    def recorded_start(self, env_id: str, seed: int) -> RecordedStart | None:
+        """Where the counterexample's episodes start (a `ReplaySource`): its recorded env state, if it has one (files
+        written before it was recorded have none; `with_start_from` fills it from a set that holds the start)."""
+        if self.start_state is None or (env_id, int(seed)) != (self.env_id, self.seed):
+            return None
+        return RecordedStart.from_json(self.seed, self.start_state, self.init_state_sha256, self.goal)
+
+    def with_start_from(self, aset: Any) -> Counterexample:
+        """This counterexample with its recorded start taken from `aset` where it has none and the set holds a
+        start of its seed with the same state hash (else unchanged)."""
+        if self.start_state is not None or aset is None:
+            return self
+        start = aset.recorded_start(self.env_id, self.seed)
+        if start is None or start.init_state_sha256 != self.init_state_sha256:
+            return self
+        return replace(self, start_state=start.to_json())
+
     def plans(self) -> tuple[np.ndarray, np.ndarray]:
         """(a⁺, a⁻) in the task's own control mode, what operators edit: on a converted set the end-effector
         plans both were converted from (`extra`), else the actions themselves."""
@@ -201,7 +221,8 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
         model={"spec": model.spec, "content_hash": model.content_hash},
         audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=versions,
         sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        control_mode=aset.control_mode, extra=_source_plans(aset, pos, iv.actions))
+        control_mode=aset.control_mode, extra=_source_plans(aset, pos, iv.actions),
+        start_state=_start_json(pos))
 
 
 def _source_plans(aset: Any, positive: Branch, edit: np.ndarray | None = None) -> dict[str, Any]:
@@ -210,6 +231,11 @@ def _source_plans(aset: Any, positive: Branch, edit: np.ndarray | None = None) -
         return {}
     return {"source_valid_actions": positive.plan_actions.tolist(),
             **({"source_actions": edit.tolist()} if edit is not None else {})}
+
+
+def _start_json(positive: Branch) -> dict[str, list[float]] | None:
+    start = positive.recorded_start()
+    return None if start is None else start.to_json()
 
 
 def actions_digest(actions: np.ndarray) -> str:
@@ -238,7 +264,8 @@ def from_attempt(attempt: Any, unit: ContrastUnit, model: Any, aset: Any, planne
         found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         extra={**_source_plans(aset, pos), "planner": {"name": attempt.planner, **settings}, "start": attempt.start,
                "attack": asdict(config) if is_dataclass(config) else {}, "pick": attempt.actions,
-               "shrunk": {k: v for k, v in shrunk.items() if k != "actions"} if shrunk else None})
+               "shrunk": {k: v for k, v in shrunk.items() if k != "actions"} if shrunk else None},
+        start_state=_start_json(pos))
 
 
 def save(cx: Counterexample, corpus: str | os.PathLike = CORPUS_DIR) -> tuple[Path, bool]:
@@ -350,7 +377,8 @@ def intervention(cx: Counterexample) -> Intervention:
             **({"control_mode": cx.control_mode} if cx.control_mode else {})}
     obs0 = np.asarray(cx.obs0, np.float32)[None]
     source = {fmt.SOURCE_ACTIONS: cx.plans()[0]} if cx.control_mode else {}  # what the operator edits
-    positive = Branch(cx.env_id, meta, {"actions": cx.valid_actions_array(), "obs": obs0, **source})
+    start = {f"env_states/{k}": np.asarray(v, np.float32)[None] for k, v in (cx.start_state or {}).items()}
+    positive = Branch(cx.env_id, meta, {"actions": cx.valid_actions_array(), "obs": obs0, **source, **start})
     unit = ContrastUnit(cx.unit_id, cx.env_id, cx.seed, "found", positive, ())
     return Intervention(unit, get_operator(cx.operator), dict(cx.params))
 
@@ -373,7 +401,7 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
         fmt.require_replaceable(Path(out))
     if not Path(corpus_dir).is_dir():
         raise AuditError(f"{corpus_dir}: no such corpus folder")
-    replay = replay or simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
+    replay = replay or replay_for(aset)
     cxs = distinct(load(corpus_dir))
     for cx in cxs:
         cx.check_consistent(f"{corpus_dir}/{cx.filename}")

@@ -26,7 +26,7 @@ from worldmodel_audit.models.train import TrainConfig, TrainResult, train
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import AttackConfig, Attempt, attack
 from worldmodel_audit.search.planners import get_planner
-from worldmodel_audit.sim.replay import Replay, remembering, simulator_replay
+from worldmodel_audit.sim.replay import Replay, remembering, replay_for
 from worldmodel_audit.sim.rollout import same_start
 
 
@@ -137,7 +137,7 @@ def planner_adversarial(aset: fmt.AuditSet, cfg: TrainConfig, mining: MiningConf
     `out` receives the extended set (the base set plus split `mined`), rewritten after every round."""
     if cfg.regime != ADVERSARIAL_REGIME:
         cfg = dataclasses.replace(cfg, regime=ADVERSARIAL_REGIME)
-    replay = replay or simulator_replay(aset.sim_backend, control_mode=aset.control_mode)
+    replay = replay or replay_for(aset)
     current = aset
     result = train(current, cfg, progress=progress)
     tag = f"{cfg.model}-{ADVERSARIAL_REGIME}-s{cfg.seed}-round"

@@ -29,8 +29,8 @@ from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.intervention import Intervention, applicable_units, skipped_units
 from worldmodel_audit.search.strategies import interventions
-from worldmodel_audit.search.verdict import BUDGET_SPENT, VACUOUS, Evaluation, Evaluator, describe
-from worldmodel_audit.sim.replay import Replay, plan_replay
+from worldmodel_audit.search.verdict import BUDGET_SPENT, UNVERIFIED, VACUOUS, Evaluation, Evaluator, describe
+from worldmodel_audit.sim.replay import Replay, replay_for
 
 
 class FalseSuccess(AssertionError):
@@ -58,6 +58,11 @@ class SearchResult:
     @property
     def vacuous(self) -> int:
         return self.outcomes.get(VACUOUS, 0)
+
+    @property
+    def unverified(self) -> int:
+        """Replays that did not begin at their unit's recorded start: neither failures nor successes."""
+        return self.outcomes.get(UNVERIFIED, 0)
 
 
 @dataclass(frozen=True)
@@ -110,7 +115,7 @@ def _settings(max_examples: int, seed: int, shrink: bool) -> Callable[[Any], Any
 
 
 def _evaluator(model: LoadedModel, aset: AuditSet, config: SearchConfig, replay: Replay | None) -> Evaluator:
-    return Evaluator(model, replay or plan_replay(aset.sim_backend, aset.control_mode), config.mode, config.threshold)
+    return Evaluator(model, replay or replay_for(aset, plans=True), config.mode, config.threshold)
 
 
 def search(model: LoadedModel, aset: AuditSet, config: SearchConfig, *, replay: Replay | None = None,
@@ -194,5 +199,6 @@ def run_job(job: tuple[ModelSpec | str, str, SearchConfig]) -> dict[str, Any]:
     model, aset = _WORKER_STATE[(spec, set_path)]
     res = search(model, aset, config, progress=False)
     return {"env_id": config.task, "operator": config.operator, "sim_calls": res.sim_calls, "vacuous": res.vacuous,
+            "unverified": res.unverified,
             "outcomes": res.outcomes, "described": [describe(e) for e in res.found], "skipped": res.skipped,
             "counterexamples": [corpus.from_evaluation(e, model, aset).to_json() for e in res.found]}

@@ -13,17 +13,17 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import SOURCE_ACTIONS
+from worldmodel_audit.dataset.format import SOURCE_ACTIONS, unit_starts
 from worldmodel_audit.defaults import SEARCH_MODE, SEARCH_MODES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_candidates, start_images
 from worldmodel_audit.search.intervention import Intervention
-from worldmodel_audit.sim.replay import Replay, plan_replay
+from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import Rollout, same_start
 
 VACUOUS = "replay still succeeds: not a negative"
-START_DIFFERS = "start differs from the valid branch's (B_reset/B_goal)"
+UNVERIFIED = "unverified: the replay did not begin at the unit's recorded start (beyond the start tolerance)"
 REJECTED = "verified failure, rejected by the model"
 FALSE_SUCCESS = "verified false success"
 BUDGET_SPENT = "simulator budget spent"
@@ -77,7 +77,7 @@ class Evaluation:
     @property
     def outcome(self) -> str:
         if not self.same_start:
-            return START_DIFFERS
+            return UNVERIFIED
         if self.sim_success:
             return VACUOUS
         return FALSE_SUCCESS if self.false_success else REJECTED
@@ -140,7 +140,8 @@ def evaluate(model: LoadedModel, iv: Intervention, mode: str = SEARCH_MODE, thre
     pos = iv.unit.positive
     if control_mode is None and SOURCE_ACTIONS in pos.arrays:
         control_mode = str(pos.meta["control_mode"])
-    return Evaluator(model, plan_replay(backend, control_mode), mode, threshold).evaluate(iv)
+    replay = replay_for(unit_starts([iv.unit], backend, control_mode), plans=True)
+    return Evaluator(model, replay, mode, threshold).evaluate(iv)
 
 
 def describe(ev: Evaluation) -> str:

@@ -6,6 +6,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from worldmodel_audit.sim.start import FROM_RESET, RecordedStart
+
 
 @dataclass(frozen=True)
 class Rollout:
@@ -22,6 +24,8 @@ class Rollout:
     init_state_sha256: str = ""
     goal: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float32))
     source_actions: np.ndarray | None = None  # [T, A'] the task-mode plan these actions were converted from
+    start: str = FROM_RESET  # how the start relates to the recorded one the replay was given (`sim.start`)
+    start_delta: float | None = None  # max |reset(seed) − recorded start| (None: no recorded start was given)
 
     @property
     def succeeded(self) -> bool:
@@ -32,11 +36,17 @@ class Rollout:
     def steps(self) -> int:
         return int(self.actions.shape[0])
 
+    def first_state(self) -> RecordedStart:
+        """The start this rollout began from, as a set records it (its first env-state row, hash and goal)."""
+        return RecordedStart(self.seed, {k: v[0] for k, v in self.env_states.items()}, self.init_state_sha256,
+                             self.goal)
+
 
 def start_matches(rollout: Rollout, init_state_sha256: str, goal: np.ndarray) -> tuple[bool, bool]:
     """(same initial state, same goal) of a replay against a recorded start: the one same-start predicate.
 
-    Both are exact: the state hash is of float32 bytes and goals round-trip exactly through float32 and JSON.
+    Both are exact: the state hash is of float32 bytes and goals round-trip exactly through float32 and JSON. On
+    another machine they hold because the replay reached the recorded start (`sim.start`), not by chance.
     """
     same_goal = rollout.goal.shape == np.shape(goal) and bool(np.array_equal(rollout.goal, np.asarray(goal,
                                                                                                       np.float32)))

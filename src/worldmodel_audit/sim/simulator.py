@@ -1,7 +1,8 @@
 """The simulator adapter: the only module that imports ManiSkill/SAPIEN.
 
-Labels always come from a full replay from `reset(seed)`: seeded resets and replays are bitwise
-deterministic here, while restoring a mid-trajectory state is not exact.
+Labels always come from a full replay from `reset(seed)` on a rebuilt scene: seeded resets and replays are bitwise
+deterministic on one machine, while restoring a mid-trajectory state is not exact. Given a recorded start, a
+replay reaches it after the reset (`sim.start`), so that another machine's 1-ulp reset lands on the same start.
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ import numpy as np
 
 from worldmodel_audit.defaults import CONVERSION_MODES, OBS_MODES, SIM_BACKENDS
 from worldmodel_audit.errors import AuditError, SimulatorUnavailable
+from worldmodel_audit.sim import start as starts_
 from worldmodel_audit.sim.rollout import Rollout
+from worldmodel_audit.sim.start import RecordedStart
 from worldmodel_audit.tasks.base import Scene, Task
 from worldmodel_audit.tasks.plan import Plan
 
@@ -30,12 +33,16 @@ SETUP_HINT = "run `make setup` (installs Mesa >= 24 lavapipe from bookworm-backp
 
 @dataclass(frozen=True)
 class ResetState:
-    """What reset(seed) gives: the first observation, the flat env state, its hash and the goal."""
+    """Where an episode starts: the first observation, the flat env state, its hash and the goal, and how it relates
+    to the recorded start it was asked to reach (`sim.start`: reset, exact, restored or differs; max |Δ| of the
+    reset from it)."""
 
     obs: np.ndarray
     env_state: np.ndarray
     init_state_sha256: str
     goal: np.ndarray
+    start: str = starts_.FROM_RESET
+    start_delta: float | None = None
 
 
 @dataclass(frozen=True)
@@ -167,6 +174,7 @@ class _Trace:
             env_states={k: np.stack([s[k] for s in states]) for k in states[0]},
             success=flag.pop("success"), terminated=flag.pop("terminated"), truncated=flag.pop("truncated"),
             predicates=flag, init_state_sha256=self.starts[i].init_state_sha256, goal=self.starts[i].goal,
+            start=self.starts[i].start, start_delta=self.starts[i].start_delta,
         )
 
 
@@ -319,23 +327,35 @@ class Simulator:
                  for key, path in self.task.bodies.items()}
         return [{key: p[i] for key, p in poses.items()} for i in range(n)]
 
-    def reset(self, seed: int) -> ResetState:
-        """reset(seed=seed) on a freshly built scene: the initial observation, env state, its hash and the goal.
+    def reset(self, seed: int, start: RecordedStart | None = None) -> ResetState:
+        """reset(seed=seed) on a freshly built scene, then (given one) the recorded start reached: the initial
+        observation, env state, its hash and the goal.
 
         A plain reset keeps PhysX's contact caches (and joint drive targets) from the previous episode, so the
         same actions from the same seed diverge at the first contact depending on what ran before. Rebuilding
         the scene (`reconfigure`) makes every rollout independent of history; `RESET_OPTIONS` is recorded in
         each episode's `reset_kwargs` so ManiSkill's replay tool resets the same way. (GPU: see `_start`.)
         """
-        return self._start([seed])[0]
+        return self._start([seed], [start])[0]
 
-    def _start(self, seeds: Sequence[int]) -> list[ResetState]:
-        """Put env i in the state of reset(seed=seeds[i]); envs past len(seeds) repeat the last seed.
+    def _start(self, seeds: Sequence[int], starts: Sequence[RecordedStart | None] | None = None) -> list[ResetState]:
+        """Put env i in the state of reset(seed=seeds[i]), then at `starts[i]` where one is given and the reset
+        landed within `START_ATOL` of it; envs past len(seeds) repeat the last seed.
 
         CPU: a reconfiguring reset of its one env, as `reset` describes. GPU: a partial reset per env with its own
         seed (rebuilding the GPU scene would cost far more than the replay), so an env's start depends on its
         seed only, not on which seeds share the batch.
         """
+        obs, reached = self._reset_and_reach(seeds, starts)
+        obs = _to_numpy(obs).astype(np.float32)
+        states = _to_numpy(self.env.unwrapped.get_state()).astype(np.float32)
+        return [ResetState(obs=obs[i], env_state=states[i], init_state_sha256=state_hash(states[i]),
+                           goal=self.task.goal(scene), start=reached[i][0], start_delta=reached[i][1])
+                for i, scene in enumerate(self._scenes(len(seeds)))]
+
+    def _reset_and_reach(self, seeds: Sequence[int], starts: Sequence[RecordedStart | None] | None
+                         ) -> tuple[Any, list[tuple[str, float | None]]]:
+        """The resets `_start` describes; (the observation of every env, (kind, max |Δ|) per given start)."""
         env = self.env
         padded = [int(s) for s in seeds] + [int(seeds[-1])] * (self.num_envs - len(seeds))
         if self.sim_backend == "cpu":
@@ -345,17 +365,98 @@ class Simulator:
 
             for i, seed in enumerate(padded):
                 obs, _ = env.reset(seed=seed, options={"env_idx": torch.tensor([i], device=env.unwrapped.device)})
-        obs = _to_numpy(obs).astype(np.float32)
-        states = _to_numpy(env.unwrapped.get_state()).astype(np.float32)
-        return [ResetState(obs=obs[i], env_state=states[i], init_state_sha256=state_hash(states[i]),
-                           goal=self.task.goal(scene)) for i, scene in enumerate(self._scenes(len(seeds)))]
+        reached = self._reach(list(starts) if starts is not None else [None] * len(seeds))
+        if any(kind == starts_.RESTORED for kind, _ in reached):
+            obs = env.unwrapped.get_obs()  # observed again at the restored start
+        return obs, reached
 
-    def start_images(self, seed: int) -> StartImages:
-        """reset(seed) on a rebuilt scene, as `reset` does, and the sensor cameras' images of that start (needs
-        obs_mode rgb or rgbd: ManiSkill's default sensor cameras of the task, at their default resolution)."""
+    def _reach(self, starts: Sequence[RecordedStart | None]) -> list[tuple[str, float | None]]:
+        """Compare each env's reset state with its recorded start and set the differing entries where the reset
+        is within `START_ATOL`; (kind, max |Δ|) per env (`sim.start`)."""
+        base = self.env.unwrapped
+        current = _flatten_state_dict(base.get_state_dict())
+        out: list[tuple[str, float | None]] = []
+        restore: dict[int, dict[str, np.ndarray]] = {}
+        for i, start in enumerate(starts):
+            if start is None:
+                out.append((starts_.FROM_RESET, None))
+                continue
+            now = {k: v[i] for k, v in current.items()}
+            delta = starts_.state_delta(now, start.state)
+            kind = starts_.start_kind(delta)
+            if kind == starts_.RESTORED:
+                restore[i] = {k: np.asarray(v, np.float32) for k, v in start.state.items()
+                              if not np.array_equal(now[k], v)}
+            out.append((kind, delta))
+        if restore:
+            self._set_entries(current, restore)
+        return out
+
+    def _set_entries(self, current: dict[str, np.ndarray], restore: dict[int, dict[str, np.ndarray]]) -> None:
+        """Set env i's entries to `restore[i]` (the other envs keep theirs). An articulation whose root is unchanged
+        gets only its joint positions and velocities: setting its root pose moves it by ~1e-8 here."""
+        import torch
+
+        base = self.env.unwrapped
+        keys = dict.fromkeys(k for entries in restore.values() for k in entries)
+        rows = {k: current[k].copy() for k in keys}
+        for i, entries in restore.items():
+            for k, v in entries.items():
+                rows[k][i] = v
+        controller: dict[str, np.ndarray] = {}
+        for key, value in rows.items():
+            kind, name = key.split("/", 1)
+            if kind == "actors":
+                base.scene.actors[name].set_state(torch.from_numpy(value))
+            elif kind == "articulations":
+                self._set_articulation(base.scene.articulations[name], current[key], value, torch)
+            elif kind == "controller":
+                controller[name] = value
+            else:
+                raise AuditError(f"cannot restore state entry {key!r} of {self.task.env_id}")
+        if controller:
+            state = base.agent.get_controller_state()
+            for name, value in controller.items():
+                *path, leaf = name.split("/")
+                node = state
+                for part in path:
+                    node = node[part]
+                node[leaf] = torch.from_numpy(value)
+            base.agent.set_controller_state(state)
+        if base.gpu_sim_enabled:
+            base.scene._gpu_apply_all()
+            base.scene.px.gpu_update_articulation_kinematics()
+            base.scene._gpu_fetch_all()
+
+    @staticmethod
+    def _set_articulation(art: Any, before: np.ndarray, value: np.ndarray, torch: Any) -> None:
+        if not np.array_equal(before[:, :13], value[:, :13]):
+            art.set_state(torch.from_numpy(value))
+            return
+        dof = (value.shape[1] - 13) // 2
+        art.set_qpos(torch.from_numpy(np.ascontiguousarray(value[:, 13:13 + dof])))
+        art.set_qvel(torch.from_numpy(np.ascontiguousarray(value[:, 13 + dof:])))
+
+    def perturbable(self) -> dict[str, slice]:
+        """The start entries another machine's reset could move by an ulp: poses (position, orientation) of the
+        non-static bodies and the robots' joint positions, as slices of each state-dict entry."""
+        base = self.env.unwrapped
+        out: dict[str, slice] = {}
+        for key, value in _flatten_state_dict(base.get_state_dict()).items():
+            kind, name = key.split("/", 1)
+            if kind == "actors" and base.scene.actors[name].px_body_type != "static":
+                out[key] = slice(0, 7)
+            elif kind == "articulations":
+                out[key] = slice(13, 13 + (value.shape[1] - 13) // 2)
+        return out
+
+    def start_images(self, seed: int, start: RecordedStart | None = None) -> StartImages:
+        """reset(seed) on a rebuilt scene (the recorded start reached, as `reset` does), and the sensor cameras'
+        images of that start (needs obs_mode rgb or rgbd: ManiSkill's default sensor cameras of the task, at their
+        default resolution)."""
         if self.obs_mode == "state":
             raise AuditError("this simulator observes state only (Simulator(..., obs_mode='rgb') renders images)")
-        obs, _ = self.env.reset(seed=int(seed), options=dict(RESET_OPTIONS))
+        obs, _ = self._reset_and_reach([seed], [start])
         state = _to_numpy(self.env.unwrapped.get_state()).astype(np.float32)[0]
         sensors = obs["sensor_data"]
         cameras = tuple(sensors)
@@ -399,11 +500,12 @@ class Simulator:
             plans += [Plan.from_labels(np.stack(a), p) for a, p in zip(actions, labels, strict=True)]
         return plans
 
-    def replay(self, seed: int, actions: np.ndarray) -> Rollout:
-        """Replay an open-loop action sequence from reset(seed) and record everything per step."""
-        return self.replay_many([seed], [actions])[0]
+    def replay(self, seed: int, actions: np.ndarray, start: RecordedStart | None = None) -> Rollout:
+        """Replay an open-loop action sequence from reset(seed) (and the recorded `start`, given one) and record
+        everything per step."""
+        return self.replay_many([seed], [actions], [start])[0]
 
-    def replay_converted(self, seed: int, source_actions: np.ndarray) -> Rollout:
+    def replay_converted(self, seed: int, source_actions: np.ndarray, start: RecordedStart | None = None) -> Rollout:
         """Replay a plan of the task's own control mode (end-effector deltas) from reset(seed) in this simulator's
         mode, each step converted from the state it reached; the rollout's actions are the converted ones."""
         if self.num_envs != 1:
@@ -413,7 +515,7 @@ class Simulator:
         if source.shape != expected:
             raise AuditError(f"{self.task.env_id}: {self.task.control_mode} actions have shape {source.shape}, "
                              f"expected {expected}")
-        return self._replay_batch([seed], [source], convert=True)[0]
+        return self._replay_batch([seed], [source], [start], convert=True)[0]
 
     @property
     def action_dim(self) -> int:
@@ -427,14 +529,18 @@ class Simulator:
         space = self.env.unwrapped.single_action_space
         return np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
 
-    def replay_many(self, seeds: Sequence[int], actions: Sequence[np.ndarray]) -> list[Rollout]:
-        """Replay `actions[i]` from reset(seeds[i]) for every i, `num_envs` at a time; rollouts in input order."""
-        if len(seeds) != len(actions):
-            raise AuditError(f"{len(seeds)} seeds but {len(actions)} action sequences")
+    def replay_many(self, seeds: Sequence[int], actions: Sequence[np.ndarray],
+                    starts: Sequence[RecordedStart | None] | None = None) -> list[Rollout]:
+        """Replay `actions[i]` from reset(seeds[i]) (and `starts[i]`, where given) for every i, `num_envs` at a
+        time; rollouts in input order."""
+        if len(seeds) != len(actions) or (starts is not None and len(starts) != len(seeds)):
+            raise AuditError(f"{len(seeds)} seeds but {len(actions)} action sequences"
+                             + ("" if starts is None else f" and {len(starts)} starts"))
         checked = [self._checked(a) for a in actions]
+        wanted = list(starts) if starts is not None else [None] * len(seeds)
         out: list[Rollout] = []
         for chunk in self._chunks(len(seeds)):
-            out += self._replay_batch(list(seeds[chunk]), checked[chunk])
+            out += self._replay_batch(list(seeds[chunk]), checked[chunk], wanted[chunk])
         return out
 
     def _checked(self, actions: np.ndarray) -> np.ndarray:
@@ -445,9 +551,10 @@ class Simulator:
                              f"({self.control_mode})")
         return actions
 
-    def _replay_batch(self, seeds: list[int], actions: list[np.ndarray], convert: bool = False) -> list[Rollout]:
+    def _replay_batch(self, seeds: list[int], actions: list[np.ndarray], starts: list[RecordedStart | None],
+                      convert: bool = False) -> list[Rollout]:
         n = len(seeds)
-        trace = _Trace(self._start(seeds), self._predicate_names())
+        trace = _Trace(self._start(seeds, starts), self._predicate_names())
         trace.add_states(self._state_dicts())
         stacked = np.stack(actions)
         if convert:
@@ -469,14 +576,16 @@ class Simulator:
             return [replace(trace.rollout(0, seeds[0], stacked[0]), source_actions=source[0])]
         return [trace.rollout(i, seed, actions[i]) for i, seed in enumerate(seeds)]
 
-    def frames(self, seed: int, actions: np.ndarray, at: Sequence[int] | None = None) -> tuple[np.ndarray, bool]:
-        """Replay from reset(seed), rendering RGB frames after the steps in `at` (0 = the initial state; default:
-        every step); returns (frames [K, H, W, 3] uint8, final success). Needs `render=True`."""
+    def frames(self, seed: int, actions: np.ndarray, at: Sequence[int] | None = None,
+               start: RecordedStart | None = None) -> tuple[np.ndarray, bool]:
+        """Replay from reset(seed) (and the recorded `start`), rendering RGB frames after the steps in `at` (0 = the
+        initial state; default: every step); returns (frames [K, H, W, 3] uint8, final success). Needs
+        `render=True`."""
         if not self.render:
             raise AuditError("this simulator was created without rendering (Simulator(..., render=True))")
         actions = np.asarray(actions, dtype=np.float32)
         wanted = set(range(len(actions) + 1) if at is None else at)
-        self.reset(seed)
+        self.reset(seed, start)
         frames, success = [self._frame()] if 0 in wanted else [], False
         for t, action in enumerate(actions, start=1):
             _, _, _, _, info = self._step(action[None])
