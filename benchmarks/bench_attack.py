@@ -28,7 +28,7 @@ from worldmodel_audit.models.spec import ModelSpec, load_model
 from worldmodel_audit.search.attack import AttackConfig, AttackJob, attack, attack_sharded, unit_rng
 from worldmodel_audit.search.planners import CEM, get_planner
 from worldmodel_audit.sim.executor import make_executor
-from worldmodel_audit.sim.replay import simulator_replay
+from worldmodel_audit.sim.replay import replay_for
 from worldmodel_audit.tasks import get_task
 
 MODELS = ("reference:rssm-lite-pairwise-rank", "reference:rssm-lite-success-only")
@@ -36,7 +36,7 @@ MODELS = ("reference:rssm-lite-pairwise-rank", "reference:rssm-lite-success-only
 
 def naive_attack(model, aset, units) -> float:
     """One process, no batching tricks beyond a planner iteration: score, then replay the pick and a⁺."""
-    replay, planner = simulator_replay(), CEM()
+    replay, planner = replay_for(aset), CEM()
     t0 = time.perf_counter()
     for u in units:
         pos = u.positive
@@ -54,10 +54,10 @@ def speed(aset) -> dict:
     spec = MODELS[0]
     model = load_model(spec)
     units = sorted(aset.select(split="test"), key=lambda u: u.unit_id)
-    simulator_replay()(units[0].env_id, units[0].seed, units[0].positive.actions)  # warm: ManiSkill import
+    replay_for(aset)(units[0].env_id, units[0].seed, units[0].positive.actions)  # warm: ManiSkill import
     for env_id in aset.env_ids:  # and one env per task, as every method below reuses them
         u = next(x for x in units if x.env_id == env_id)
-        simulator_replay()(u.env_id, u.seed, u.positive.actions)
+        replay_for(aset)(u.env_id, u.seed, u.positive.actions)
     naive = naive_attack(model, aset, units)
     t0 = time.perf_counter()
     serial = attack(model, aset, CEM(), AttackConfig(), progress=False)

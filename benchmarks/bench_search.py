@@ -40,7 +40,7 @@ def run_case(model, aset, env_id: str, op: str, budget: int, seed: int) -> dict:
            "hypothesis_s": round(t1 - t0, 1), "random_s": round(t2 - t1, 1)}
     shrunk = search.search(model, aset, search.SearchConfig(op, task=env_id, budget=budget, seed=seed)).shrunk
     if shrunk is not None:
-        boundary = search.bisect_boundary(shrunk.intervention, search.simulator_replay())
+        boundary = search.bisect_boundary(shrunk.intervention, search.replay_for(aset, plans=True))
         row |= {"shrunk": shrunk.intervention.params, "boundary": boundary.minimal,
                 "bracket": [boundary.succeeding, boundary.minimal],
                 "shrunk_minus_boundary_steps": grid_steps(shrunk.intervention.params) - grid_steps(boundary.minimal),

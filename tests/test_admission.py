@@ -88,9 +88,12 @@ class _ScriptedSim:
         self.perturbed_replays += sum(s is not None for s in starts)
         from dataclasses import replace
 
-        return [replace(make_rollout(s, success=self.succeed or bool((a == self.plan.actions).all())
-                                     or (start is not None and self.flaky is not None and bool((a == self.flaky).all()))),
-                        actions=a) for s, a, start in zip(seeds, actions, starts, strict=True)]
+        def success(a, start) -> bool:
+            flips = start is not None and self.flaky is not None and bool((a == self.flaky).all())
+            return self.succeed or bool((a == self.plan.actions).all()) or flips
+
+        return [replace(make_rollout(s, success=success(a, start)), actions=a)
+                for s, a, start in zip(seeds, actions, starts, strict=True)]
 
 
 def test_operator_whose_phase_the_plan_lacks_is_b_not_applicable() -> None:

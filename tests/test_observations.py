@@ -288,7 +288,7 @@ def test_shrink_scores_an_image_model_on_the_start_images(ref: fmt.AuditSet, tmp
     unit = ref.units["StackCube-v1-seed0000"]
     path, _ = corpus.save(planner_counterexample(unit, str(tmp_path / "gone")), tmp_path / "corpus")
     (tmp_path / "image_model.py").write_text(IMAGE_MODEL)
-    monkeypatch.setattr(cli, "simulator_replay", lambda *a, **kw: failing_replay(unit))
+    monkeypatch.setattr(cli, "replay_for", lambda *a, **kw: failing_replay(unit))
     spec = f"{tmp_path / 'image_model.py'}:make"
     assert cli.main(["shrink", str(path), "--world-model", spec, "--set", "reference"]) == 0
     assert "changed steps" in capsys.readouterr().out

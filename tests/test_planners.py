@@ -217,12 +217,12 @@ def test_wilson_intervals_and_unknown_names() -> None:
 @pytest.mark.sim
 def test_a_reported_exploit_replays_as_a_failure_in_the_simulator() -> None:
     from worldmodel_audit.models.spec import load_model
-    from worldmodel_audit.sim.replay import simulator_replay
+    from worldmodel_audit.sim.replay import replay_for
 
     model = load_model("reference:rssm-lite-pairwise-rank")
     push = REF.only(["PushCube-v1"])
     attempts = atk.attack(model, push, CEM(iterations=2, samples=32, elites=6), atk.AttackConfig(budget=65))
-    replay = simulator_replay()
+    replay = replay_for(REF)
     for a in attempts:
         again = replay(a.env_id, a.seed, np.asarray(a.actions, np.float32))
         assert again.succeeded == a.sim_success  # the verdict is a replay from reset(seed), reproducible
@@ -235,14 +235,14 @@ def test_a_reported_exploit_replays_as_a_failure_in_the_simulator() -> None:
 def test_a_shrunk_exploit_still_fails_in_the_simulator_while_one_step_less_does_not() -> None:
     from worldmodel_audit.models.scoring import score_candidates
     from worldmodel_audit.models.spec import load_model
-    from worldmodel_audit.sim.replay import simulator_replay
+    from worldmodel_audit.sim.replay import replay_for
 
     model = load_model("reference:rssm-lite-pairwise-rank")
     unit = sorted(REF.select(task="PushCube-v1", split="test"), key=lambda u: u.unit_id)[0]
     config = atk.AttackConfig(budget=129, shrink=True, shrink_budget=64)
     (attempt,) = atk.attack(model, REF, CEM(iterations=4, samples=32, elites=6), config, units=[unit])
     assert attempt.exploited and attempt.shrunk and attempt.shrunk["minimal"], attempt.shrunk
-    replay, pos = simulator_replay(), unit.positive
+    replay, pos = replay_for(REF), unit.positive
     shrunk = np.asarray(attempt.shrunk["actions"], np.float32)
     assert not replay(unit.env_id, unit.seed, shrunk).succeeded  # still a verified failure ...
     q = lambda plans: score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, np.stack(plans))  # noqa: E731

@@ -261,13 +261,14 @@ def test_real_search_verifies_the_planted_counterexample_and_replays_it(tmp_path
     assert lam >= edge
     if lam > edge:  # shrunk to the region's edge: one step less is not a verified failure
         below = wst.Intervention(ev.intervention.unit, ev.intervention.operator, {"open_steps": lam - 1})
-        assert search.simulator_replay()(below.unit.env_id, below.unit.seed, below.actions).succeeded
+        assert search.replay_for(REF)(below.unit.env_id, below.unit.seed, below.actions).succeeded
     cx = corpus.from_evaluation(ev, planted(), REF)
     corpus.save(cx, tmp_path)
     [saved] = corpus.load(tmp_path)
-    again = corpus.recheck(saved, planted(), search.simulator_replay())
-    assert again.still_false_success and not again.sim_success
-    fixed = corpus.recheck(saved, oracle(), search.simulator_replay())
+    assert saved.start_state == REF.recorded_start(saved.env_id, saved.seed).to_json()  # it carries its start
+    again = corpus.recheck(saved, planted(), search.replay_for(saved))
+    assert again.still_false_success and not again.sim_success and again.same_start
+    fixed = corpus.recheck(saved, oracle(), search.replay_for(saved))
     assert not fixed.still_false_success
 
 
