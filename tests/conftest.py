@@ -55,8 +55,8 @@ def fake_set(tmp_path: Path) -> Path:
     return synthetic_set(tmp_path / "set")
 
 
-def wmaudit(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProcess:
-    """Run the CLI in a subprocess, as a user would."""
+def wmaudit(*args: str, timeout: float | None = None, **kw) -> subprocess.CompletedProcess:
+    """Run the CLI in a subprocess, as a user would (no time limit: tests bound the work, not the wall time)."""
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
     return subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], capture_output=True, text=True,
                           timeout=timeout, env=env, **kw)

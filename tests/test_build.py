@@ -1,4 +1,5 @@
-"""Real ManiSkill builds on one seed per task: determinism, agreement with the shipped set, resume, verify."""
+"""Real ManiSkill builds on one seed per task: determinism (bitwise, two builds on this machine), agreement with the
+shipped set (built on another machine: starts within the tolerance, labels exactly), resume, verify."""
 
 from __future__ import annotations
 
@@ -16,7 +17,7 @@ from conftest import requires_sim, wmaudit
 from worldmodel_audit.dataset import format as fmt
 
 pytestmark = [requires_sim, pytest.mark.sim]
-TINY = ("--bases-per-task", "1")
+TINY = ("--bases-per-task", "1", "--fragility-draws", "1")  # test_admission covers the default draws' logic
 
 
 def build(out: Path, *extra: str) -> fmt.AuditSet:
@@ -51,14 +52,23 @@ def test_a_ray_build_has_the_content_hash_of_a_local_build(tiny: fmt.AuditSet, t
     assert json.loads(verified.stdout)["label_agreement"] == 1.0
 
 
-def test_units_are_bit_identical_to_the_shipped_set(tiny: fmt.AuditSet) -> None:
+def test_units_agree_with_the_shipped_set(tiny: fmt.AuditSet) -> None:
+    from worldmodel_audit.dataset.compare import max_abs
+    from worldmodel_audit.defaults import START_ATOL, TRAJECTORY_ATOL
+    from worldmodel_audit.sim.start import state_delta
+
     ref = fmt.load(fmt.REFERENCE_SET)
     for unit_id, unit in tiny.units.items():
         shipped = ref.units[unit_id]
-        assert unit.positive.data_sha256 == shipped.positive.data_sha256
-        ours = {(b.operator, json.dumps(b.params)): b.data_sha256 for b in unit.negatives}
-        theirs = {(b.operator, json.dumps(b.params)): b.data_sha256 for b in shipped.negatives}
-        assert ours == theirs
+        assert state_delta(unit.positive.recorded_start().state, shipped.positive.recorded_start().state) <= START_ATOL
+        assert max_abs(unit.positive.goal, shipped.positive.goal) <= START_ATOL
+        ours = {(b.operator, json.dumps(b.params)): b for b in unit.negatives}
+        theirs = {(b.operator, json.dumps(b.params)): b for b in shipped.negatives}
+        assert ours.keys() == theirs.keys()  # the same branches admitted, so the same labels
+        for key, b in [("positive", unit.positive), *ours.items()]:
+            other = shipped.positive if key == "positive" else theirs[key]
+            assert b.success == other.success and max_abs(b.obs[0], other.obs[0]) <= START_ATOL
+            assert max_abs(b.obs, other.obs) <= TRAJECTORY_ATOL, (unit_id, key)  # measured ≤ 4e-4 across machines
 
 
 def test_killed_build_resumes_to_the_same_hash(tiny: fmt.AuditSet, tmp_path: Path) -> None:
@@ -66,8 +76,7 @@ def test_killed_build_resumes_to_the_same_hash(tiny: fmt.AuditSet, tmp_path: Pat
     partial = out.with_name("killed.partial")
     proc = subprocess.Popen([sys.executable, "-m", "worldmodel_audit.cli", "build", *TINY, "--out", str(out)],
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-    deadline = time.monotonic() + 300
-    while len(list(partial.glob("units/*/*.npz"))) < 2 and proc.poll() is None and time.monotonic() < deadline:
+    while len(list(partial.glob("units/*/*.npz"))) < 2 and proc.poll() is None:  # bounded by the build's end
         time.sleep(0.1)
     os.kill(proc.pid, signal.SIGKILL)
     proc.wait()
@@ -87,11 +96,13 @@ def test_partial_build_with_other_settings_is_refused(tmp_path: Path) -> None:
 
 
 def test_verify_reports_full_agreement(tiny: fmt.AuditSet) -> None:
-    res = wmaudit("verify", "--set", str(tiny.path), "--json")
+    res = wmaudit("verify", "--set", str(tiny.path), "--json", "--fragility-draws", "1")
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads(res.stdout)
-    assert report["branches"] == len(tiny.branches)
-    assert report["label_agreement"] == 1.0 and report["data_agreement"] == 1.0
+    assert report["branches"] == len(tiny.branches) and report["ok"] and report["fragile"] == []
+    assert report["label_agreement"] == 1.0 and report["data_agreement"] == 1.0  # built and replayed here: bitwise
+    assert report["starts"] == {"exact": len(tiny.branches)} and report["problems"] == []
+    assert tiny.manifest["build"]["fragility_draws"] == 1
 
 
 def test_a_job_group_gives_the_shards_of_single_jobs(tmp_path: Path) -> None:

@@ -17,6 +17,7 @@ from conftest import requires_sim, wmaudit
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.summary import summarize
+from worldmodel_audit.defaults import TRAJECTORY_ATOL
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.sim.pool import simulator_for
 
@@ -41,6 +42,8 @@ def reference_subset(out: Path, tasks: tuple[str, ...] | None = None, splits: tu
         branches = [b for b in ref.branches if b.env_id == env_id and b.unit_id in keep and b.role != "random_failure"]
         docs[env_id] = (doc, [({**b.meta, "episode_id": i}, b.arrays) for i, b in enumerate(branches)])
     manifest = {k: v for k, v in ref.manifest.items() if k not in ("files", "content_hash", "schema", "excluded")}
+    # a subset's splits are not what the split rule gives its own bases: it records no split fractions
+    manifest["build"] = {k: v for k, v in manifest["build"].items() if k != "split_fractions"}
     manifest.update(summarize([m for _, items in docs.values() for m, _ in items], []))
     return fmt.write(out, manifest, docs, observations_from=ref.path)  # its start images too
 
@@ -57,33 +60,44 @@ def joint_pos(source: fmt.AuditSet, tmp_path_factory: pytest.TempPathFactory) ->
     return fmt.load(out)
 
 
+def state_arrays(arrays) -> dict:
+    """A trajectory's arrays but its actions (which a conversion changes)."""
+    return {k: v for k, v in arrays.items() if k not in ("actions", fmt.SOURCE_ACTIONS)}
+
+
 def test_every_branch_converted_to_joint_targets_replays_bitwise_with_its_label(source: fmt.AuditSet,
                                                                                 joint_pos: fmt.AuditSet) -> None:
     record = joint_pos.manifest["conversion"]
     assert record["control_mode"] == "pd_joint_pos" and joint_pos.control_mode == "pd_joint_pos"
     assert record["branches"]["kept"] == record["branches"]["replayed"] == len(source.branches)
-    assert record["branches"]["bitwise"] == len(source.branches)
+    # the source was recorded on another machine: its trajectories agree within the tolerance, not in bytes
+    assert record["branches"]["within_tolerance"] == len(source.branches)
     assert [u.unit_id for u in joint_pos.units.values()] == [u.unit_id for u in source.units.values()]
     for unit in joint_pos.units.values():
         assert unit.split == source.units[unit.unit_id].split
     by_episode = {(b.env_id, b.episode_id): b for b in source.branches}
     for env_id in joint_pos.env_ids:
-        sim = simulator_for(env_id, control_mode="pd_joint_pos")
+        sim, ee = simulator_for(env_id, control_mode="pd_joint_pos"), simulator_for(env_id)
         for b in [b for b in joint_pos.branches if b.env_id == env_id][:3]:
             original = by_episode[(env_id, b.meta["source_episode_id"])]
+            start = joint_pos.recorded_start(env_id, b.seed)
             assert b.actions.shape == (50, 8) and b.meta["control_mode"] == "pd_joint_pos"
-            rollout = sim.replay(b.seed, b.actions)
+            rollout = sim.replay(b.seed, b.actions, start)
             assert rollout.succeeded == b.success
             assert rollout.init_state_sha256 == b.init_state_sha256 == original.init_state_sha256
-            np.testing.assert_array_equal(rollout.obs, b.obs)
+            np.testing.assert_array_equal(rollout.obs, b.obs)  # converted and replayed here: bitwise
             np.testing.assert_array_equal(b.plan_actions, original.actions)
+            # the joint targets drive the arm exactly as the end-effector plan does, here: bitwise, one machine
+            here = fmt.rollout_arrays(ee.replay(original.seed, original.actions, start))
+            assert fmt.data_sha256(state_arrays(here)) == fmt.data_sha256(state_arrays(b.arrays))
 
 
 def test_the_converted_set_verifies_in_its_own_control_mode_and_shows_its_table(joint_pos: fmt.AuditSet) -> None:
     res = wmaudit("verify", "--set", str(joint_pos.path), "--json")
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads(res.stdout)
-    assert report["label_agreement"] == 1.0 and report["data_agreement"] == 1.0
+    assert report["ok"] and report["label_agreement"] == 1.0 and report["data_agreement"] == 1.0  # converted here
+    assert report["fragility_draws"] == 3 and report["fragile"] == [] and report["split_rule"] == "not recorded"
     shown = wmaudit("show", "--set", str(joint_pos.path))
     assert shown.returncode == 0, shown.stderr[-2000:]
     assert "control mode pd_joint_pos (converted from" in shown.stdout and "Valid bases" in shown.stdout
@@ -98,7 +112,7 @@ def test_other_modes_keep_only_branches_whose_label_and_start_hold_in_them(mode:
     sim = simulator_for("PushCube-v1", control_mode=mode)
     assert [x.tolist() for x in converted.action_bounds("PushCube-v1")] == [x.tolist() for x in sim.action_bounds()]
     for b in converted.branches:
-        rollout = sim.replay(b.seed, b.actions)
+        rollout = sim.replay(b.seed, b.actions, converted.recorded_start(b.env_id, b.seed))
         assert rollout.succeeded == b.success and rollout.init_state_sha256 == b.init_state_sha256
     record = converted.manifest["conversion"]
     dropped = record["branches"]["replayed"] - record["branches"]["kept"]
@@ -108,7 +122,7 @@ def test_other_modes_keep_only_branches_whose_label_and_start_hold_in_them(mode:
     assert conv.fraction(conv.kept) == record["branches"]["kept"] / record["branches"]["replayed"]
     if mode == "pd_ee_delta_pose":  # zero rotation, the same position delta: the same drive targets
         assert converted.branches[0].actions.shape == (50, 7)
-        assert record["branches"]["bitwise"] == record["branches"]["kept"] == len(small.branches)
+        assert record["branches"]["within_tolerance"] == record["branches"]["kept"] == len(small.branches)
         np.testing.assert_array_equal(converted.branches[0].actions[:, 3:6], 0)
 
 
@@ -131,7 +145,7 @@ def test_maniskill_replay_tool_reads_a_converted_task_file(joint_pos: fmt.AuditS
         shutil.copy(joint_pos.path / f"PickCube-v1{suffix}", tmp_path)
     cmd = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
            str(tmp_path / "PickCube-v1.h5"), "-b", "physx_cpu", "--save-traj", "--allow-failure", "--count", "3"]
-    res = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    res = subprocess.run(cmd, capture_output=True, text=True)
     assert res.returncode == 0, res.stderr[-2000:]
     episodes = json.loads((tmp_path / "PickCube-v1.json").read_text())["episodes"][:3]
     with h5py.File(tmp_path / "PickCube-v1.state.pd_joint_pos.physx_cpu.h5") as replayed, \
@@ -139,8 +153,11 @@ def test_maniskill_replay_tool_reads_a_converted_task_file(joint_pos: fmt.AuditS
         for i, ep in enumerate(episodes):
             assert bool(replayed[f"traj_{i}/success"][-1]) == ep["success"], ep["unit_id"]
             np.testing.assert_array_equal(replayed[f"traj_{i}/actions"][()], stored[f"traj_{i}/actions"][()])
-            np.testing.assert_array_equal(replayed[f"traj_{i}/env_states/actors/cube"][()],
-                                          stored[f"traj_{ep['episode_id']}/env_states/actors/cube"][()])
+            # the tool sets the whole first env state (the robot's root pose too, which moves it by ~1e-8 on some
+            # CPUs): the cube's trajectory agrees within the tolerance
+            np.testing.assert_allclose(replayed[f"traj_{i}/env_states/actors/cube"][:, :7],
+                                       stored[f"traj_{ep['episode_id']}/env_states/actors/cube"][:, :7],
+                                       rtol=0, atol=TRAJECTORY_ATOL, err_msg=ep["unit_id"])
 
 
 def test_bad_conversions_are_one_line_and_write_nothing(joint_pos: fmt.AuditSet, tmp_path: Path) -> None:

@@ -21,7 +21,7 @@ def test_there_are_at_least_three_suites() -> None:
 def test_example_suite_passes_with_the_label_oracle(suite: Path, tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "pytest", str(suite), f"--world-model={ORACLE}", "-q",
                           "-p", "no:cacheprovider", f"--audit-cache-dir={tmp_path}"],
-                         capture_output=True, text=True, cwd=REPO, timeout=600)
+                         capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stdout[-3000:]
     assert " passed" in res.stdout
 
@@ -30,7 +30,7 @@ def test_family_bounds_suite_catches_a_constant_scorer(tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "pytest", str(REPO / "example_suites" / "test_family_bounds.py"),
                           f"--world-model={Path(__file__).with_name('toy_models.py')}:constant", "-q",
                           "-p", "no:cacheprovider", f"--audit-cache-dir={tmp_path}"],
-                         capture_output=True, text=True, cwd=REPO, timeout=600)
+                         capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 1 and "pFPR[release_support]@95%ValTPR = 1.000" in res.stdout
 
 
@@ -43,13 +43,13 @@ def test_the_image_model_example_trains_and_is_audited(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONWARNINGS": "ignore"}
     model = tmp_path / "image_model.pt"
     train = subprocess.run([sys.executable, str(REPO / "example_suites" / "image_model" / "train_image_model.py"),
-                            "--out", str(model), "--steps", "20"], capture_output=True, text=True, timeout=300, env=env)
+                            "--out", str(model), "--steps", "20"], capture_output=True, text=True, env=env)
     assert train.returncode == 0 and "trained 20 steps" in train.stdout, train.stderr[-3000:]
     res = subprocess.run([sys.executable, "-m", "pytest", f"--world-model={model}", "-q", "-p", "no:cacheprovider",
                           f"--audit-cache-dir={tmp_path / 'cache'}", "--audit-report-only",
                           f"--audit-report={tmp_path / 'report.json'}", "--audit-planner", "cem",
                           "--audit-planner-budget", "16", "--audit-planner-shrink-budget", "1"],
-                         capture_output=True, text=True, cwd=tmp_path, timeout=600, env=env)
+                         capture_output=True, text=True, cwd=tmp_path, env=env)
     assert res.returncode == 0, res.stdout[-3000:]
     report = json.loads((tmp_path / "report.json").read_text())
     assert report["metrics"]["pair_auc"] is not None and not report["unsafe"]

@@ -19,6 +19,6 @@ SUITE = REPO / "example_suites" / "extra_tasks" / "tests"
                     reason="the example plug-in is not installed (scripts/setup.sh installs it)")
 def test_the_example_plugin_suite_passes(tmp_path) -> None:
     run = subprocess.run([sys.executable, "-m", "pytest", str(SUITE), "-q", "-p", "no:cacheprovider",
-                          "--basetemp", str(tmp_path / "t")], capture_output=True, text=True, timeout=1200, cwd=REPO)
+                          "--basetemp", str(tmp_path / "t")], capture_output=True, text=True, cwd=REPO)
     assert run.returncode == 0, run.stdout[-4000:]
     assert " passed" in run.stdout

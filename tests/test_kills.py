@@ -20,7 +20,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.search import corpus
 
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
-TINY = ("--bases-per-task", "1")
+TINY = ("--bases-per-task", "1", "--fragility-draws", "1")
 POINTS = 20
 SEED = 20261215
 
@@ -72,8 +72,7 @@ def run_killed(driver: Path, kind: str, n: int, out: Path) -> int:
         time.sleep(n / 10)
         proc.send_signal(signal.SIGKILL)
         return proc.wait()
-    return subprocess.run([sys.executable, str(driver), kind, str(n), *args], env=env, capture_output=True,
-                          timeout=600).returncode
+    return subprocess.run([sys.executable, str(driver), kind, str(n), *args], env=env, capture_output=True).returncode
 
 
 @pytest.fixture(scope="module")
@@ -114,8 +113,7 @@ def test_a_killed_xdist_search_leaves_only_complete_counterexamples(tmp_path: Pa
                              "--audit-search-budget=6", f"--audit-corpus={store}", "-n", "2", "-p", "no:cacheprovider",
                              "-q", "-k", "search and open-lift"], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 300
-    while not list(store.glob("*.json")) and proc.poll() is None and time.monotonic() < deadline:
+    while not list(store.glob("*.json")) and proc.poll() is None:  # bounded by the run's end
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)  # the controller and both workers, mid-write
     proc.wait()

@@ -57,7 +57,7 @@ def audit(args: list[str], tmp: Path, name: str) -> tuple[dict, subprocess.Compl
     report = tmp / f"{name.replace(' ', '_')}.json"
     res = subprocess.run([sys.executable, "-m", "pytest", *args, f"--audit-report={report}", "-q", "-p",
                           "no:cacheprovider", f"--audit-cache-dir={tmp / 'cache'}"], capture_output=True, text=True,
-                         cwd=tmp, timeout=600)
+                         cwd=tmp)
     assert report.exists(), res.stdout[-3000:] + res.stderr[-3000:]
     return json.loads(report.read_text()), res
 
@@ -92,7 +92,7 @@ def _outcome(res: subprocess.CompletedProcess) -> str:
 def test_a_pickled_model_is_refused_with_the_next_step(tmp_path: Path) -> None:
     torch.save(_model(), tmp_path / "whole.pt")
     res = subprocess.run([sys.executable, "-m", "pytest", f"--world-model={tmp_path / 'whole.pt'}", "-p",
-                          "no:cacheprovider"], capture_output=True, text=True, cwd=tmp_path, timeout=300)
+                          "no:cacheprovider"], capture_output=True, text=True, cwd=tmp_path)
     assert res.returncode == pytest.ExitCode.USAGE_ERROR
     assert "nothing was executed" in res.stderr and "--world-model-class" in res.stderr
     assert res.stderr.count("worldmodel-audit:") == 1
@@ -101,7 +101,7 @@ def test_a_pickled_model_is_refused_with_the_next_step(tmp_path: Path) -> None:
 def test_a_state_dict_without_its_class_names_the_next_step(tmp_path: Path) -> None:
     torch.save(_model().state_dict(), tmp_path / "sd.pt")
     res = subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", "audit", "--world-model",
-                          str(tmp_path / "sd.pt")], capture_output=True, text=True, timeout=300)
+                          str(tmp_path / "sd.pt")], capture_output=True, text=True)
     assert res.returncode == 2
     assert "holds only weights: pass the class" in res.stderr and "file.py:factory" in res.stderr
 

@@ -787,10 +787,11 @@ def _cmd_convert(args: argparse.Namespace) -> int:
     b = record["branches"]
     print(f"converted {aset.label} to {args.control_mode} in {time.perf_counter() - start:.1f} s: kept {b['kept']} "
           f"of {b['replayed']} branches ({b['kept'] / b['replayed']:.1%}), labels agree {b['label_agreement']:.1%}, "
-          f"{b['bitwise']} kept branches bitwise equal to their source replay")
+          f"kept trajectories within {b['trajectory_atol']:g} of the source's: {b['within_tolerance']} "
+          f"({b['bitwise']} bitwise)")
     for group, row in record["per_family"].items():
         print(f"  {group:<26} kept {row['kept']:>4}/{row['replayed']:<4} label agreement "
-              f"{row['label_agreement']:.1%}  bitwise {row['bitwise']}")
+              f"{row['label_agreement']:.1%}  within tolerance {row['within_tolerance']}  bitwise {row['bitwise']}")
     print(f"\nwrote {out}\n\n{summary_text(converted)}")
     return EXIT_OK
 

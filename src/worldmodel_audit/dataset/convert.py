@@ -19,9 +19,10 @@ import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.admission import B_CONVERT, B_CONVERT_POS, NO_NEGATIVE, Exclusion
+from worldmodel_audit.dataset.compare import is_velocity, slice_deltas
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.defaults import CONVERSION_MODES
+from worldmodel_audit.defaults import CONVERSION_MODES, TRAJECTORY_ATOL
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
@@ -51,13 +52,15 @@ class Conversion:
     label_agree: Counter = field(default_factory=Counter)
     kept: Counter = field(default_factory=Counter)
     bitwise: Counter = field(default_factory=Counter)
+    within: Counter = field(default_factory=Counter)  # kept, with a trajectory within TRAJECTORY_ATOL of the source's
     bounds: dict[str, dict[str, list[float]]] = field(default_factory=dict)
 
-    def add(self, group: str, label_agrees: bool, kept: bool, bitwise: bool) -> None:
+    def add(self, group: str, label_agrees: bool, kept: bool, bitwise: bool, within: bool = False) -> None:
         self.replayed[group] += 1
         self.label_agree[group] += label_agrees
         self.kept[group] += kept
         self.bitwise[group] += bitwise
+        self.within[group] += within
 
     def fraction(self, counts: Counter, group: str | None = None) -> float:
         """counts / replayed, for one group or over all of them."""
@@ -72,10 +75,11 @@ class Conversion:
                            "control_modes": {t: source.control_mode_of(t) for t in source.env_ids}},
                 "branches": {"replayed": sum(self.replayed.values()), "kept": sum(self.kept.values()),
                              "label_agreement": self.fraction(self.label_agree),
-                             "bitwise": sum(self.bitwise.values())},
+                             "bitwise": sum(self.bitwise.values()), "within_tolerance": sum(self.within.values()),
+                             "trajectory_atol": TRAJECTORY_ATOL},
                 "per_family": {g: {"replayed": self.replayed[g], "kept": self.kept[g],
                                    "label_agreement": self.fraction(self.label_agree, g),
-                                   "bitwise": self.bitwise[g]} for g in groups},
+                                   "bitwise": self.bitwise[g], "within_tolerance": self.within[g]} for g in groups},
                 "action_bounds": self.bounds}
 
 
@@ -84,9 +88,10 @@ def group_of(branch: Branch) -> str:
     return branch.family or branch.role
 
 
-def _replay_chunk(item: tuple[str, Starts, str, list[tuple[int, int, np.ndarray]]]) -> tuple[list[Replayed], dict]:
+def _replay_chunk(item: tuple[str, Starts, str, list[tuple[int, int, np.ndarray]]]
+                  ) -> tuple[list[Replayed], dict, list]:
     """Replay one chunk of (episode_id, seed, actions) of a task, from the source's recorded starts, converted to
-    `mode`; with the mode's bounds."""
+    `mode`; with the mode's bounds and the task's observation layout."""
     env_id, source, mode, rows = item
     replay = replay_for(source, control_mode=mode)
     out = []
@@ -94,8 +99,9 @@ def _replay_chunk(item: tuple[str, Starts, str, list[tuple[int, int, np.ndarray]
         r = replay(env_id, seed, actions)
         out.append(Replayed(env_id, episode_id, fmt.rollout_arrays(r), r.succeeded, r.init_state_sha256,
                             [float(x) for x in r.goal]))
-    low, high = replay.simulator(env_id).action_bounds()
-    return out, {"low": low.tolist(), "high": high.tolist()}
+    sim = replay.simulator(env_id)
+    low, high = sim.action_bounds()
+    return out, {"low": low.tolist(), "high": high.tolist()}, sim.observation_layout()
 
 
 def _state_digest(arrays: dict[str, np.ndarray]) -> str:
@@ -115,19 +121,21 @@ def check_convertible(aset: AuditSet, control_mode: str) -> None:
 
 
 def replay_converted(aset: AuditSet, control_mode: str, workers: int = 1, executor: str = "local",
-                     address: str | None = None, progress: bool | None = None) -> tuple[dict, dict]:
-    """Every branch replayed in `control_mode`: {(env_id, episode_id): Replayed} and each task's action bounds."""
+                     address: str | None = None, progress: bool | None = None) -> tuple[dict, dict, dict]:
+    """Every branch replayed in `control_mode`: {(env_id, episode_id): Replayed}, each task's action bounds and its
+    observation layout."""
     items = [(b.env_id, aset.starts([(b.env_id, b.seed)]), control_mode, [(b.episode_id, b.seed, b.actions)])
              for b in aset.branches]
-    replayed, bounds = {}, {}
+    replayed, bounds, layouts = {}, {}, {}
     bar = progress_bar(total=len(items), desc=f"convert {control_mode}", unit="branch", enabled=progress)
     with make_executor(executor, workers, address) as ex, bar:
-        for rows, task_bounds in ex.map(_replay_chunk, items):
+        for rows, task_bounds, layout in ex.map(_replay_chunk, items):
             for r in rows:
                 replayed[(r.env_id, r.episode_id)] = r
                 bounds.setdefault(r.env_id, task_bounds)
+                layouts.setdefault(r.env_id, layout)
                 bar.update()
-    return replayed, bounds
+    return replayed, bounds, layouts
 
 
 def _kept(branch: Branch, r: Replayed) -> bool:
@@ -136,9 +144,11 @@ def _kept(branch: Branch, r: Replayed) -> bool:
     return r.init_state_sha256 == branch.init_state_sha256 and same_goal and r.success == branch.success
 
 
-def decide(aset: AuditSet, replayed: dict, control_mode: str) -> tuple[Conversion, list[Branch], list[Exclusion]]:
+def decide(aset: AuditSet, replayed: dict, control_mode: str,
+           layouts: dict | None = None) -> tuple[Conversion, list[Branch], list[Exclusion]]:
     """Which branches the converted set keeps (in the source's order) and why the others are excluded: a branch
-    whose replay changed, and every paired branch of a unit whose positive changed or that has no failure left."""
+    whose replay changed, and every paired branch of a unit whose positive changed or that has no failure left.
+    The trajectory comparisons with the source (bitwise, within the tolerance) are counted, never decisive."""
     held, excluded = {}, []
     for b in aset.branches:
         held[(b.env_id, b.episode_id)] = _kept(b, replayed[(b.env_id, b.episode_id)])
@@ -155,8 +165,11 @@ def decide(aset: AuditSet, replayed: dict, control_mode: str) -> tuple[Conversio
     conv, written = Conversion(control_mode), {(b.env_id, b.episode_id) for b in kept}
     for b in aset.branches:
         r, key = replayed[(b.env_id, b.episode_id)], (b.env_id, b.episode_id)
+        near = slice_deltas(b.obs, r.arrays["obs"], (layouts or {}).get(b.env_id, []))
+        drift = max((v for k, v in near.items() if not is_velocity(k)), default=0.0)
         conv.add(group_of(b), r.success == b.success, key in written,
-                 key in written and _state_digest(r.arrays) == _state_digest(b.arrays))
+                 key in written and _state_digest(r.arrays) == _state_digest(b.arrays),
+                 key in written and drift <= TRAJECTORY_ATOL)
     return conv, kept, excluded
 
 
@@ -197,7 +210,7 @@ def convert(aset: AuditSet, control_mode: str, out: str | os.PathLike, workers: 
     fmt.require_replaceable(Path(out))
     if Path(out).resolve() == aset.path.resolve():
         raise AuditError(f"refusing to write the converted set over its source {aset.label}; pick another --out")
-    replayed, bounds = replay_converted(aset, control_mode, workers, executor, address, progress)
-    conv, kept, excluded = decide(aset, replayed, control_mode)
+    replayed, bounds, layouts = replay_converted(aset, control_mode, workers, executor, address, progress)
+    conv, kept, excluded = decide(aset, replayed, control_mode, layouts)
     conv.bounds = {env_id: bounds[env_id] for env_id in aset.env_ids if env_id in bounds}
     return write_converted(aset, kept, replayed, conv, excluded, out), conv

@@ -42,6 +42,7 @@ class Verification:
     fragile: list[dict[str, Any]] = field(default_factory=list)
     fragility_draws: int = 0
     drifted: list[dict[str, Any]] = field(default_factory=list)  # trajectories beyond the tolerance (reported)
+    split_rule: str = "checked"  # or "not recorded": the manifest records no split fractions to check against
 
     @property
     def label_agreement(self) -> float:
@@ -80,7 +81,8 @@ class Verification:
                 "data_agreement": self.data_agreement, "within_tolerance": self.within_tolerance,
                 "trajectory_atol": TRAJECTORY_ATOL, "start_atol": START_ATOL, "starts": dict(self.starts),
                 "max_start_delta": self.max_start_delta, "max_delta_per_slice": self.slices,
-                "fragility_draws": self.fragility_draws, "fragile": self.fragile, "problems": self.problems,
+                "fragility_draws": self.fragility_draws, "fragile": self.fragile, "split_rule": self.split_rule,
+                "problems": self.problems,
                 "drifted": self.drifted}
 
 
@@ -114,7 +116,8 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, execu
     """Replay all branches on the physics backend the set's labels came from, in its control mode, from their
     recorded starts, and check them (a set is never verified on another backend than its own)."""
     size = batch_size(aset.sim_backend, num_envs)
-    result = Verification(fragility_draws=fragility_draws)
+    result = Verification(fragility_draws=fragility_draws,
+                          split_rule="checked" if split_fractions(aset) else "not recorded")
     result.problems += split_problems(aset) + start_problems(aset)
     by_key = {(b.env_id, b.episode_id): b for b in aset.branches}
     items = []
@@ -137,7 +140,7 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, execu
 def split_problems(aset: AuditSet) -> list[dict[str, Any]]:
     """Units whose split is not the one the split rule gives (a salted permutation of each task's bases, cut by
     the build's fractions), and derived units (`found`, `mined`) without a base of their seed."""
-    fractions = aset.manifest.get("build", {}).get("split_fractions")
+    fractions = split_fractions(aset)
     units = list(aset.units.values())
     built = {(u.env_id, u.seed): u for u in units if u.split in BUILT_SPLITS}
     out = []
@@ -159,6 +162,11 @@ def split_problems(aset: AuditSet) -> list[dict[str, Any]]:
                  "detail": f"split: stored {u.split}, the split rule gives {rule[u.seed]}"}
                 for (t, s), u in sorted(built.items()) if t == env_id and rule.get(s) != u.split]
     return out
+
+
+def split_fractions(aset: AuditSet) -> list[float] | None:
+    """The (train, val, test) fractions the set's build drew its splits with, where it records them."""
+    return aset.manifest.get("build", {}).get("split_fractions")
 
 
 def start_problems(aset: AuditSet) -> list[dict[str, Any]]:
@@ -190,6 +198,8 @@ def summary_lines(result: Verification) -> list[str]:
     for env_id, slices in result.slices.items():
         parts = ", ".join(f"{k} {v:.2g}{' (vel)' if is_velocity(k) else ''}" for k, v in slices.items())
         lines.append(f"  {env_id} max |Δ| per slice: {parts}")
+    if result.split_rule != "checked":
+        lines.append("split rule: not checked (the manifest records no split fractions)")
     if result.fragility_draws:
         lines.append(f"fragile labels: {len(result.fragile)} (each branch replayed from {result.fragility_draws} "
                      "starts moved by a few ulps)")
