@@ -221,6 +221,48 @@ def test_rendering_again_gives_the_same_pixels_from_the_same_start(ref: fmt.Audi
     assert add_observations(small.path, "rgb", progress=False).rendered == 0  # rgbd holds rgb
 
 
+@requires_sim
+@pytest.mark.sim
+def test_an_image_edited_with_its_hash_restated_is_caught_and_rendered_again(ref: fmt.AuditSet,
+                                                                             tmp_path: Path) -> None:
+    from worldmodel_audit.dataset.add_observations import image_problems
+    from worldmodel_audit.fileio import write_json
+
+    small = subset(ref, {"PushCube-v1-seed0000", "PushCube-v1-seed0003"}, tmp_path / "small")
+    path = small.path / obs.file_name("PushCube-v1")
+    entry = small.observations.entry
+    images = {int(seed): small.observations.read("PushCube-v1", int(seed), ("rgb",))
+              for seed in entry["files"]["PushCube-v1"]["images"]}
+    images[3]["rgb"][0, 40:80, 40:80] = 255  # a white square painted over the cube ...
+    hashes = obs.write_task_file(path, images)  # ... and every hash restated
+    manifest = json.loads((small.path / fmt.MANIFEST).read_text())
+    manifest[obs.MANIFEST_KEY]["files"]["PushCube-v1"]["images"] = hashes
+    write_json(small.path / fmt.MANIFEST, manifest)
+    edited = fmt.load(small.path)
+    assert edited.observations.verify() == len(images)  # the hashes agree with the edit: only a render can tell
+    assert [p["unit_id"] for p in image_problems(edited)] == ["PushCube-v1 seed 3"]
+    again = add_observations(small.path, "rgb", progress=False)
+    assert (again.rendered, again.kept) == (1, 1)
+    fixed = fmt.load(small.path)
+    assert image_problems(fixed) == []
+    assert np.array_equal(fixed.observations.read("PushCube-v1", 3, ("rgb",))["rgb"],
+                          ref.observations.read("PushCube-v1", 3, ("rgb",))["rgb"])
+
+
+def test_images_agree_bitwise_or_within_the_renderer_tolerance() -> None:
+    from worldmodel_audit.defaults import IMAGE_FRACTION, IMAGE_LEVELS
+
+    image = np.zeros((1, 100, 100, 3), np.uint8)
+    noisy = image.copy()
+    noisy[0, :10, :10] = IMAGE_LEVELS  # every pixel within the levels
+    assert obs.images_agree(image, image) and obs.images_agree(image, noisy)
+    few, many = image.copy(), image.copy()
+    few.reshape(-1)[: int(IMAGE_FRACTION * few.size)] = 255  # a renderer's few stray pixels
+    many[0, 40:60, 40:60] = 255  # a painted patch
+    assert obs.images_agree(image, few) and not obs.images_agree(image, many)
+    assert not obs.images_agree(image, image[..., :2])
+
+
 def planner_counterexample(unit: fmt.ContrastUnit, found_on: str) -> Any:
     """A planner's counterexample of `unit` (its first negative as the pick), recorded as found on `found_on`."""
     from worldmodel_audit.search import corpus

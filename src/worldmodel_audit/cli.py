@@ -718,8 +718,9 @@ def _cmd_add_observations(args: argparse.Namespace) -> int:
 
 
 def _print_added(added: Added) -> None:
-    what = f"rendered {added.rendered} start(s), kept {added.kept}" if added.rendered else \
-        f"all {added.kept} start(s) already present and intact; nothing written"
+    what = f"wrote {added.rendered} start(s) (missing, damaged or not agreeing with a fresh render), kept " \
+        f"{added.kept}" if added.rendered else \
+        f"all {added.kept} start(s) already present and intact; nothing written (each agrees with a fresh render)"
     print(f"{added.obs_mode} observations of {added.label}: {what}; image files "
           f"{added.nbytes / 2**20:.1f} MiB ({added.seconds:.1f} s)")
 

@@ -32,6 +32,10 @@ START_ATOL = 1e-5  # max |reset(seed) − recorded start| a replay accepts (and 
 TRAJECTORY_ATOL = 1e-2  # max |Δ| of a replayed trajectory's non-velocity observations that counts as "the same"
 FRAGILITY_DRAWS = 3  # replays of each admitted branch from a perturbed start; a label that flips is B_fragile
 FRAGILITY_ULPS = 4  # how far each perturbation moves a start's positions, orientations and joint positions
+# Start images re-rendered on another machine: bitwise equal on the one measured (lavapipe, AMD EPYC vs. the build
+# machine); elsewhere at most IMAGE_FRACTION of the pixels may differ, by more than IMAGE_LEVELS (uint8 / mm).
+IMAGE_LEVELS = 8
+IMAGE_FRACTION = 1e-3
 
 # Control modes: sets are built in the tasks' own mode (end-effector position deltas) and can be converted to
 # these (`wmaudit convert`), every converted branch replayed in its new mode.

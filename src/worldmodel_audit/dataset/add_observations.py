@@ -1,8 +1,10 @@
 """Render each base's start images into a set (`wmaudit build --obs`, `wmaudit add-observations`).
 
 Each start is rendered by its own reset(seed) on a rebuilt scene in an env made with obs_mode `rgb` or `rgbd`, and
-kept only when that env's start has the set's state hash and goal. Each task's image file is written atomically,
-then the manifest; images already present and intact are kept as they are, so a second run writes nothing.
+kept only when that env's start has the set's state hash and goal. Every start is rendered, also where the set
+already holds images: a stored image is kept only where it agrees with the fresh render (`images_agree`), so an
+image edited together with its manifest hash is caught and replaced. Each task's image file is written atomically,
+then the manifest; when every stored image agrees, a second run writes nothing.
 """
 
 from __future__ import annotations
@@ -74,25 +76,59 @@ def starts(aset: fmt.AuditSet) -> dict[str, dict[int, tuple[str, np.ndarray]]]:
 
 def add_observations(path: str | os.PathLike | None, obs_mode: str = "rgb", workers: int = 1,
                      executor: str = "local", address: str | None = None, progress: bool | None = None) -> Added:
-    """Add the start images of every base of the set at `path` (rendering only those missing or damaged)."""
+    """Add the start images of every base of the set at `path`: every start rendered, stored images kept where
+    they agree with the render, the others (missing, damaged or edited) written anew."""
     if obs_mode not in OBS_MODES:
         raise AuditError(f"--obs {obs_mode!r}: choose from {', '.join(OBS_MODES)}")
     begin = time.perf_counter()
     aset = fmt.load(path)
     mode = _mode_after(aset.observations, obs_mode)
     wanted = starts(aset)
-    kept = {env_id: _intact(aset.observations, env_id, seeds, mode) for env_id, seeds in wanted.items()}
-    jobs = [RenderJob(env_id, chunk, aset.starts([(env_id, s) for s in chunk]), mode)
-            for env_id, seeds in wanted.items() for chunk in _chunks([s for s in seeds if s not in kept[env_id]])]
-    rendered = _render(jobs, wanted, workers, executor, address, progress)
-    n_kept = sum(len(k) for k in kept.values())
-    if rendered or aset.observations is None or aset.observations.mode != mode:
+    fresh = render_starts(aset, wanted, mode, workers, executor, address, progress)
+    stored = {env_id: _intact(aset.observations, env_id, seeds, mode) for env_id, seeds in wanted.items()}
+    kept = {env_id: {s: m for s, m in stored[env_id].items() if _agree(m, fresh[env_id][s])} for env_id in wanted}
+    rendered = {env_id: {s: m for s, m in fresh[env_id].items() if s not in kept[env_id]} for env_id in wanted}
+    n_rendered, n_kept = sum(len(r) for r in rendered.values()), sum(len(k) for k in kept.values())
+    if n_rendered or aset.observations is None or aset.observations.mode != mode:
         try:
             _write(aset, mode, kept, rendered)
         except OSError as exc:
             raise AuditError(f"cannot write the images into {aset.label} ({exc}); nothing of the set changed") from exc
-    return Added(aset.path, aset.label, mode, sum(len(r) for r in rendered.values()), n_kept, _nbytes(aset.path),
-                 time.perf_counter() - begin)
+    return Added(aset.path, aset.label, mode, n_rendered, n_kept, _nbytes(aset.path), time.perf_counter() - begin)
+
+
+def render_starts(aset: fmt.AuditSet, wanted: Mapping[str, Mapping[int, tuple[str, np.ndarray]]], mode: str,
+                  workers: int = 1, executor: str = "local", address: str | None = None,
+                  progress: bool | None = None) -> dict[str, dict[int, dict]]:
+    """Render the images of every start in `wanted` from the set's recorded starts (each must be the set's)."""
+    jobs = [RenderJob(env_id, chunk, aset.starts([(env_id, s) for s in chunk]), mode)
+            for env_id, seeds in wanted.items() for chunk in _chunks(list(seeds))]
+    rendered = _render(jobs, wanted, workers, executor, address, progress)
+    return {env_id: rendered.get(env_id, {}) for env_id in wanted}
+
+
+def _agree(stored: Mapping[str, Any], fresh: Mapping[str, Any]) -> bool:
+    """Stored images of a start agree with a fresh render of it, in every kind and camera."""
+    return list(stored["cameras"]) == list(fresh["cameras"]) and all(
+        kind in fresh["images"] and obs.images_agree(image, fresh["images"][kind])
+        for kind, image in stored["images"].items())
+
+
+def image_problems(aset: fmt.AuditSet, workers: int = 1, executor: str = "local", address: str | None = None,
+                   progress: bool | None = None) -> list[dict[str, Any]]:
+    """The starts whose stored images do not agree with a fresh render (or do not read back): what `verify` adds
+    for a set with images. An image edited with its manifest hash restated is caught here, not by its hash."""
+    if aset.observations is None:
+        return []
+    wanted = starts(aset)
+    fresh = render_starts(aset, wanted, aset.observations.mode, workers, executor, address, progress)
+    stored = {env_id: _intact(aset.observations, env_id, seeds, aset.observations.mode)
+              for env_id, seeds in wanted.items()}
+    return [{"env_id": env_id, "unit_id": f"{env_id} seed {seed}", "check": "images",
+             "detail": "images: " + ("the stored images differ from a fresh render of the start (edited?)"
+                                     if seed in stored[env_id] else "missing or damaged")}
+            for env_id, seeds in wanted.items() for seed in seeds
+            if seed not in stored[env_id] or not _agree(stored[env_id][seed], fresh[env_id][seed])]
 
 
 def _chunks(seeds: list[int]) -> list[tuple[int, ...]]:

@@ -19,7 +19,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from worldmodel_audit.defaults import OBS_KINDS
+from worldmodel_audit.defaults import IMAGE_FRACTION, IMAGE_LEVELS, OBS_KINDS
 from worldmodel_audit.errors import AuditSetError
 from worldmodel_audit.fileio import atomic_path
 
@@ -40,6 +40,17 @@ def image_sha256(a: np.ndarray) -> str:
     h = hashlib.sha256(f"{a.dtype.str}{list(a.shape)}".encode())
     h.update(a.tobytes())
     return h.hexdigest()
+
+
+def images_agree(stored: np.ndarray, rendered: np.ndarray) -> bool:
+    """A stored image is the render of its start: bitwise, or (another machine's renderer) with at most
+    IMAGE_FRACTION of its pixels off by more than IMAGE_LEVELS."""
+    if stored.shape != rendered.shape or stored.dtype != rendered.dtype:
+        return False
+    if np.array_equal(stored, rendered):
+        return True
+    off = np.abs(stored.astype(np.int32) - rendered.astype(np.int32)) > IMAGE_LEVELS
+    return float(off.mean()) <= IMAGE_FRACTION
 
 
 def add_hint(label: str, mode: str) -> str:

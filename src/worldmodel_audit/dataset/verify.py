@@ -1,8 +1,9 @@
 """Re-verify an audit set on this machine: every branch replayed from its recorded start, and everything that must
 agree on every machine checked (`dataset.compare`): the start against reset(seed) within `START_ATOL`, obs0
 against the observation of that start, the goal against the env's, the label exactly, each unit's split against
-the split rule, and (with fragility draws) that no label flips when the start moves by a few ulps. Trajectories
-are compared too, and reported: bitwise, within `TRAJECTORY_ATOL`, and the largest |Δ| per observation slice.
+the split rule, the camera images (if any) against a fresh render, and (with fragility draws) that no label flips
+when the start moves by a few ulps. Trajectories are compared too, and reported: bitwise, within
+`TRAJECTORY_ATOL`, and the largest |Δ| per observation slice.
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.add_observations import image_problems, starts
 from worldmodel_audit.dataset.admission import B_CONVERT_POS, assign_splits
 from worldmodel_audit.dataset.compare import Agreement, agreement, is_velocity, worst
 from worldmodel_audit.dataset.format import AuditSet, Branch
@@ -43,6 +45,7 @@ class Verification:
     fragility_draws: int = 0
     drifted: list[dict[str, Any]] = field(default_factory=list)  # trajectories beyond the tolerance (reported)
     split_rule: str = "checked"  # or "not recorded": the manifest records no split fractions to check against
+    images: int = 0  # starts whose stored camera images were compared with a fresh render
 
     @property
     def label_agreement(self) -> float:
@@ -82,6 +85,7 @@ class Verification:
                 "trajectory_atol": TRAJECTORY_ATOL, "start_atol": START_ATOL, "starts": dict(self.starts),
                 "max_start_delta": self.max_start_delta, "max_delta_per_slice": self.slices,
                 "fragility_draws": self.fragility_draws, "fragile": self.fragile, "split_rule": self.split_rule,
+                "images_checked": self.images,
                 "problems": self.problems,
                 "drifted": self.drifted}
 
@@ -134,6 +138,9 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, execu
                 branch = by_key[(env_id, episode_id)]
                 result.add(branch, agreement(branch, rollout, digest, layout), flag)
                 bar.update()
+    if aset.observations is not None:
+        result.problems += image_problems(aset, workers, executor, address, progress)
+        result.images = sum(len(seeds) for seeds in starts(aset).values())
     return result
 
 
@@ -198,6 +205,8 @@ def summary_lines(result: Verification) -> list[str]:
     for env_id, slices in result.slices.items():
         parts = ", ".join(f"{k} {v:.2g}{' (vel)' if is_velocity(k) else ''}" for k, v in slices.items())
         lines.append(f"  {env_id} max |Δ| per slice: {parts}")
+    if result.images:
+        lines.append(f"camera images: {result.images} starts re-rendered and compared with the stored images")
     if result.split_rule != "checked":
         lines.append("split rule: not checked (the manifest records no split fractions)")
     if result.fragility_draws:
