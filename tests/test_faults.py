@@ -282,6 +282,22 @@ def test_an_unchanged_set_is_hashed_once_and_a_touched_one_again(tmp_path: Path,
         fmt.load(copy, stamp_cache=stamps)
 
 
+def test_verify_rehashes_an_edit_that_restored_size_mtime_and_inode(tmp_path: Path, capsys, monkeypatch) -> None:
+    copy = _set_copy(tmp_path)
+    monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
+    fmt.load(copy)  # stamps every file as verified
+    path = copy / "PushCube-v1.h5"
+    before = path.stat()
+    with h5py.File(path, "r+") as f:  # in place: the same inode and size
+        f["traj_0/actions"][0, 0] += 0.25
+    os.utime(path, ns=(before.st_atime_ns, before.st_mtime_ns))
+    after = path.stat()
+    assert (after.st_ino, after.st_size, after.st_mtime_ns) == (before.st_ino, before.st_size, before.st_mtime_ns)
+    fmt.load(copy)  # a plain load trusts the stamp, as documented ...
+    assert cli.main(["verify", "--set", str(copy), "--fragility-draws", "0"]) == 2  # ... verify never does
+    assert "does not match its data hash" in capsys.readouterr().err
+
+
 def test_code_models_without_a_content_hash_are_never_cached(tmp_path: Path, capsys) -> None:
     spec = _user_file(tmp_path, "import numpy as np\nclass M:\n    def score(self, batch):\n"
                                 "        return np.zeros(len(batch))\ndef make():\n    return M()\n")
