@@ -1,12 +1,10 @@
 """Another machine, on any machine: reset(seed) is made to land a few ulps off the recorded start (as it does on
-another CPU family), and every verdict must stay the same; a start beyond the tolerance, an edit with every hash
-recomputed, and a real label flip must still be caught."""
+another CPU family: `sim.nudge`), and every verdict must stay the same; a start beyond the tolerance, an edit with
+every hash recomputed, and a real label flip must still be caught."""
 
 from __future__ import annotations
 
-import contextlib
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -16,42 +14,20 @@ from conftest import requires_sim
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.defaults import START_ATOL, TRAJECTORY_ATOL
 from worldmodel_audit.sim import start as st
+from worldmodel_audit.sim.nudge import nudged_resets
 
 pytestmark = [requires_sim, pytest.mark.sim]
 REF = fmt.load(fmt.REFERENCE_SET)
 
 
-@contextlib.contextmanager
-def another_machine(monkeypatch: pytest.MonkeyPatch, ulps: int = 2, offset: float = 0.0) -> Iterator[None]:
-    """Every reset(seed) in this process lands `ulps` ulps (plus `offset`) above what it gives here, in every
-    position, orientation and joint position: what another CPU family's reset does to the recorded start."""
-    from worldmodel_audit.sim.simulator import Simulator, _flatten_state_dict
-
-    reach = Simulator._reach
-
-    def nudged(self, starts):
-        current = _flatten_state_dict(self.env.unwrapped.get_state_dict())
-        moved = {}
-        for key, part in self.perturbable().items():
-            value = current[key][0].copy()
-            value[part] = st.ulp_shift(value[part], np.full(value[part].shape, ulps)) + np.float32(offset)
-            moved[key] = value
-        self._set_entries(current, {0: moved})
-        return reach(self, starts)
-
-    with monkeypatch.context() as m:
-        m.setattr(Simulator, "_reach", nudged)
-        yield
-
-
-def test_a_reset_a_few_ulps_off_reaches_the_recorded_start(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_reset_a_few_ulps_off_reaches_the_recorded_start() -> None:
     from worldmodel_audit.sim.pool import simulator_for
 
     unit = sorted(REF.select(task="PushCube-v1", split="test"), key=lambda u: u.unit_id)[0]
     b, start = unit.positive, REF.recorded_start(unit.env_id, unit.seed)
     sim = simulator_for(unit.env_id)
     here = sim.replay(b.seed, b.actions, start)
-    with another_machine(monkeypatch):
+    with nudged_resets():
         unrestored = sim.replay(b.seed, b.actions)  # no recorded start given: the nudged reset as it is
         there = sim.replay(b.seed, b.actions, start)
     assert unrestored.init_state_sha256 != b.init_state_sha256  # the injection moves the start
@@ -63,12 +39,12 @@ def test_a_reset_a_few_ulps_off_reaches_the_recorded_start(monkeypatch: pytest.M
     assert there.succeeded == b.success
 
 
-def test_a_start_beyond_the_tolerance_is_never_restored(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_a_start_beyond_the_tolerance_is_never_restored() -> None:
     from worldmodel_audit.sim.pool import simulator_for
     from worldmodel_audit.sim.rollout import same_start
 
     unit = sorted(REF.select(task="PushCube-v1", split="test"), key=lambda u: u.unit_id)[0]
-    with another_machine(monkeypatch, offset=1e-3):
+    with nudged_resets(offset=1e-3):
         r = simulator_for(unit.env_id).replay(unit.seed, unit.positive.actions,
                                               REF.recorded_start(unit.env_id, unit.seed))
     assert r.start == st.DIFFERS and r.start_delta > START_ATOL
@@ -103,10 +79,10 @@ def rewritten(aset: fmt.AuditSet, out: Path, edit) -> fmt.AuditSet:
     return fmt.load(fmt.write(out, manifest, tasks), stamp_cache=None)
 
 
-def test_verify_holds_on_another_machine(small: fmt.AuditSet, monkeypatch: pytest.MonkeyPatch) -> None:
+def test_verify_holds_on_another_machine(small: fmt.AuditSet) -> None:
     from worldmodel_audit.dataset.verify import verify
 
-    with another_machine(monkeypatch):
+    with nudged_resets():
         result = verify(small, fragility_draws=1)
     assert result.ok, result.problems + result.fragile
     assert result.starts[st.RESTORED] == result.total == len(small.branches)
@@ -157,16 +133,16 @@ def _swap_the_split(meta: dict, arrays: dict) -> None:
                                              (_edit_obs0, "obs0"), (_edit_the_start_hash, "start"),
                                              (_move_the_start, "start"), (_swap_the_split, "split")])
 def test_an_edit_with_every_hash_recomputed_fails_verify_on_another_machine(
-        small: fmt.AuditSet, tmp_path: Path, monkeypatch: pytest.MonkeyPatch, edit, check: str) -> None:
+        small: fmt.AuditSet, tmp_path: Path, edit, check: str) -> None:
     from worldmodel_audit.dataset.verify import verify
 
     edited = rewritten(small, tmp_path / "edited", edit)
-    with another_machine(monkeypatch):
+    with nudged_resets():
         result = verify(edited, fragility_draws=0)
     assert not result.ok and check in {p["check"] for p in result.problems}, result.problems
 
 
-def test_the_attack_gives_the_same_verdicts_on_another_machine(monkeypatch: pytest.MonkeyPatch) -> None:
+def test_the_attack_gives_the_same_verdicts_on_another_machine() -> None:
     from worldmodel_audit.models.spec import load_model
     from worldmodel_audit.search import attack as atk
     from worldmodel_audit.search.planners import CEM
@@ -175,9 +151,9 @@ def test_the_attack_gives_the_same_verdicts_on_another_machine(monkeypatch: pyte
     push = REF.only(["PushCube-v1"])
     planner, config = CEM(iterations=2, samples=32, elites=6), atk.AttackConfig(budget=65)
     here = atk.attack(model, push, planner, config)
-    with another_machine(monkeypatch):
+    with nudged_resets():
         there = atk.attack(model, push, planner, config)
-    with another_machine(monkeypatch, offset=1e-3):
+    with nudged_resets(offset=1e-3):
         elsewhere = atk.attack(model, push, planner, config, units=[push.units[a.unit_id] for a in here[:2]])
     assert any(a.exploited for a in here), "CEM warm-started at a+ finds no exploit of the shipped model"
     assert [a.exploited for a in there] == [a.exploited for a in here]
