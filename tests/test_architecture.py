@@ -99,7 +99,7 @@ def test_report_renders_a_counterexample_on_its_own_physics(monkeypatch: pytest.
 
     seen = []
     monkeypatch.setattr(report, "_filmstrip",
-                        lambda env_id, seed, branches, backend, bar, control_mode=None: seen.append(backend) or "")
+                        lambda env_id, seed, branches, source, bar: seen.append(source.sim_backend) or "")
     cx = SimpleNamespace(unit_id="u", operator="op", params={}, score_valid=0.1, score_invalid=0.9, mode="planner",
                          model={"spec": "m"}, env_id="PushCube-v1", seed=1, sim_backend="gpu", control_mode=None,
                          test_id="t",

@@ -53,13 +53,14 @@ def test_a_ray_build_has_the_content_hash_of_a_local_build(tiny: fmt.AuditSet, t
 
 
 def test_units_agree_with_the_shipped_set(tiny: fmt.AuditSet) -> None:
-    from worldmodel_audit.dataset.compare import max_abs
+    from worldmodel_audit.dataset.compare import max_abs, slice_deltas, trajectory_delta
     from worldmodel_audit.defaults import START_ATOL, TRAJECTORY_ATOL
+    from worldmodel_audit.sim.pool import simulator_for
     from worldmodel_audit.sim.start import state_delta
 
     ref = fmt.load(fmt.REFERENCE_SET)
     for unit_id, unit in tiny.units.items():
-        shipped = ref.units[unit_id]
+        shipped, layout = ref.units[unit_id], simulator_for(unit.env_id).observation_layout()
         assert state_delta(unit.positive.recorded_start().state, shipped.positive.recorded_start().state) <= START_ATOL
         assert max_abs(unit.positive.goal, shipped.positive.goal) <= START_ATOL
         ours = {(b.operator, json.dumps(b.params)): b for b in unit.negatives}
@@ -68,7 +69,8 @@ def test_units_agree_with_the_shipped_set(tiny: fmt.AuditSet) -> None:
         for key, b in [("positive", unit.positive), *ours.items()]:
             other = shipped.positive if key == "positive" else theirs[key]
             assert b.success == other.success and max_abs(b.obs[0], other.obs[0]) <= START_ATOL
-            assert max_abs(b.obs, other.obs) <= TRAJECTORY_ATOL, (unit_id, key)  # measured ≤ 4e-4 across machines
+            drift = trajectory_delta(slice_deltas(other.obs, b.obs, layout))  # positions, not velocities
+            assert drift <= TRAJECTORY_ATOL, (unit_id, key, drift)  # measured ≤ 4e-4 across machines
 
 
 def test_killed_build_resumes_to_the_same_hash(tiny: fmt.AuditSet, tmp_path: Path) -> None:

@@ -47,6 +47,11 @@ def slice_deltas(stored: np.ndarray, replayed: np.ndarray, layout: Layout) -> di
     return {name: max_abs(stored[:, lo:hi], replayed[:, lo:hi]) for name, lo, hi in layout}
 
 
+def trajectory_delta(slices: Mapping[str, float]) -> float:
+    """max |Δ| over the non-velocity slices of `slice_deltas`: what `TRAJECTORY_ATOL` bounds."""
+    return max((v for k, v in slices.items() if not is_velocity(k)), default=0.0)
+
+
 @dataclass(frozen=True)
 class Agreement:
     """One replayed branch against its stored self."""
@@ -63,7 +68,7 @@ class Agreement:
     @property
     def trajectory_delta(self) -> float:
         """max |Δ| over the non-velocity slices: what `within_tolerance` compares."""
-        return max((v for k, v in self.slices.items() if not is_velocity(k)), default=0.0)
+        return trajectory_delta(self.slices)
 
     @property
     def within_tolerance(self) -> bool:

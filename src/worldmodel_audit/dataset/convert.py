@@ -19,7 +19,7 @@ import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.admission import B_CONVERT, B_CONVERT_POS, NO_NEGATIVE, Exclusion
-from worldmodel_audit.dataset.compare import is_velocity, slice_deltas
+from worldmodel_audit.dataset.compare import slice_deltas, trajectory_delta
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.summary import summarize
 from worldmodel_audit.defaults import CONVERSION_MODES, TRAJECTORY_ATOL
@@ -165,8 +165,7 @@ def decide(aset: AuditSet, replayed: dict, control_mode: str,
     conv, written = Conversion(control_mode), {(b.env_id, b.episode_id) for b in kept}
     for b in aset.branches:
         r, key = replayed[(b.env_id, b.episode_id)], (b.env_id, b.episode_id)
-        near = slice_deltas(b.obs, r.arrays["obs"], (layouts or {}).get(b.env_id, []))
-        drift = max((v for k, v in near.items() if not is_velocity(k)), default=0.0)
+        drift = trajectory_delta(slice_deltas(b.obs, r.arrays["obs"], (layouts or {}).get(b.env_id, [])))
         conv.add(group_of(b), r.success == b.success, key in written,
                  key in written and _state_digest(r.arrays) == _state_digest(b.arrays),
                  key in written and drift <= TRAJECTORY_ATOL)
