@@ -26,7 +26,7 @@ def nudged_resets(ulps: int = 2, offset: float = 0.0) -> Iterator[None]:
             value = current[key][0].copy()
             value[part] = ulp_shift(value[part], np.full(value[part].shape, ulps)) + np.float32(offset)
             moved[key] = value
-        self._set_entries(current, {0: moved})
+        self._set_entries(current, {0: moved})  # and the controllers derived from the nudged joints, as reset does
         return reach(self, starts)
 
     Simulator._reach = nudged  # type: ignore[method-assign]

@@ -414,6 +414,8 @@ class Simulator:
                 controller[name] = value
             else:
                 raise AuditError(f"cannot restore state entry {key!r} of {self.task.env_id}")
+        if any(k.startswith("articulations/") for k in rows):
+            self._reset_controllers(list(restore))  # their start and targets come from the joints set
         if controller:
             state = base.agent.get_controller_state()
             for name, value in controller.items():
@@ -427,6 +429,18 @@ class Simulator:
             base.scene._gpu_apply_all()
             base.scene.px.gpu_update_articulation_kinematics()
             base.scene._gpu_fetch_all()
+
+    def _reset_controllers(self, envs: list[int]) -> None:
+        """Reset the controllers of `envs` as reset(seed) did, now from the restored joint positions (the recording
+        machine's reset derived them from those)."""
+        scene = self.env.unwrapped.scene
+        mask = scene._reset_mask.clone()
+        scene._reset_mask[:] = False
+        scene._reset_mask[envs] = True
+        try:
+            self.env.unwrapped.agent.controller.reset()
+        finally:
+            scene._reset_mask = mask
 
     @staticmethod
     def _set_articulation(art: Any, before: np.ndarray, value: np.ndarray, torch: Any) -> None:
