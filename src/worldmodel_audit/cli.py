@@ -272,6 +272,32 @@ def _parser() -> argparse.ArgumentParser:
     at.add_argument("--workers", type=_positive_int, default=1, help="simulator processes; units are sharded")
     _executor_args(at)
 
+    mi = sub.add_parser("mine", help="label where the planners go: fresh starts, planners against the model, the "
+                                     "simulator's label on each pick and its runners-up (a mined set, resumable)")
+    _model_args(mi)
+    mi.add_argument("--planner", default=",".join(D.MINE_PLANNERS),
+                    help="comma-separated planners (cem, mppi, shooting, grad) (default: %(default)s)")
+    mi.add_argument("--start", default=",".join(D.MINE_STARTS),
+                    help="comma-separated starts: warm, cold, noise (default: %(default)s)")
+    mi.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID", help="tasks (default: all three)")
+    mi.add_argument("--first-seed", type=_nonnegative_int, default=D.MINE_FIRST_SEED,
+                    help="the first fresh seed (default: %(default)s); seeds of the shipped val/test units and of "
+                         "--exclude sets are skipped")
+    mi.add_argument("--bases-per-task", type=_positive_int, default=D.MINE_BASES_PER_TASK,
+                    help="fresh bases per task (default: %(default)s)")
+    mi.add_argument("--labels", type=_positive_int, default=D.MINE_LABELS,
+                    help="labels per (base, planner, start): the pick and the next-best distinct candidates "
+                         "(default: %(default)s)")
+    mi.add_argument("--budget", type=_positive_int, default=D.ATTACK_BUDGET,
+                    help="model evaluations per planner run (default: %(default)s)")
+    mi.add_argument("--seed", type=_nonnegative_int, default=0, help="the planners' rng seed (default: 0)")
+    mi.add_argument("--exclude", action="append", default=[], metavar="SET",
+                    help="a set none of whose seeds or starts may be mined (repeatable)")
+    mi.add_argument("--workers", type=_positive_int, default=1, help="simulator processes (one env each)")
+    mi.add_argument("--json", metavar="PATH", help="write the run's summary here")
+    mi.add_argument("--out", required=True, help="the mined set's folder")
+    _executor_args(mi)
+
     sh = sub.add_parser("shrink", help="shrink a counterexample: bisect an operator λ to the simulator boundary, or "
                         "shrink a planner pick toward a+")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
@@ -621,6 +647,33 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
     return saved
 
 
+def _cmd_mine(args: argparse.Namespace) -> int:
+    from worldmodel_audit.search.engine import MineConfig, Miner
+
+    if args.json:
+        check_output_file(args.json)
+    config = MineConfig(tuple(args.tasks), tuple(_names(args.planner)), tuple(_names(args.start)), args.first_seed,
+                        args.bases_per_task, args.labels, args.budget, seed=args.seed)
+    miner = Miner(_model_spec(args), config, args.out, args.workers, args.executor, args.ray_address,
+                  exclude=[load(path) for path in args.exclude])
+    try:
+        done = miner.run()
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished seeds are kept in {miner.partial}; re-run the same command to resume",
+              file=sys.stderr)
+        return 130
+    print(summary_text(load(done.path)))
+    refused = ", ".join(f"{k} {v}" for k, v in sorted(done.refused.items())) or "none"
+    print(f"\nmined {done.labels} labels ({done.failures} failures, {done.exploits} exploits: failures the model "
+          f"scores at least as high as a+) from {done.bases} fresh bases in {done.seconds:.1f} s; "
+          f"{done.exploits / max(done.sim_calls, 1):.3f} exploits per simulator label; bases refused: {refused}; "
+          f"{done.skipped_seeds} held-out seed(s) skipped; {done.jobs_run} seeds mined now, {done.jobs_reused} "
+          f"reused\nwrote {done.path} (wmaudit show --set {done.path}; train on it with wmaudit train --mined)")
+    if args.json:
+        write_json(args.json, done.to_json())
+    return EXIT_OK
+
+
 def _cmd_shrink(args: argparse.Namespace) -> int:
     cx = corpus.read(args.counterexample)
     if cx.from_planner:
@@ -800,6 +853,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
             "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce, "select": _cmd_select,
             "search": _cmd_search, "attack": _cmd_attack, "render": _cmd_render, "shrink": _cmd_shrink,
+            "mine": _cmd_mine,
             "corpus": _cmd_corpus, "add-observations": _cmd_add_observations, "convert": _cmd_convert}
 
 

@@ -70,6 +70,13 @@ TRAIN_REGIMES = (*REGIMES, ADVERSARIAL_REGIME)
 MINING_ROUNDS = 2
 MINING_PLANNERS = ("cem",)
 MINING_STARTS = ("warm", "cold")
+# The data engine (`wmaudit mine`): fresh seeds far above the shipped set's, each planner from each start, and the
+# simulator's label on the pick and the next-best distinct candidates of every run.
+MINE_FIRST_SEED = 100_000
+MINE_BASES_PER_TASK = 10
+MINE_LABELS = 8
+MINE_PLANNERS = ("cem",)
+MINE_STARTS = ("warm", "cold")
 MODEL = "rssm-lite"
 REGIME = "pairwise-rank"
 REPRODUCE_SEEDS = 5

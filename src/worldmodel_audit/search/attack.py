@@ -116,10 +116,11 @@ class Attempt:
         return np.asarray(self.actions, np.float32)
 
 
-def initial_plan(unit: ContrastUnit, config: AttackConfig, rng: np.random.Generator,
+def initial_plan(valid: np.ndarray, config: AttackConfig, rng: np.random.Generator,
                  bounds: Bounds | None = None) -> np.ndarray:
-    """The planner's start: a⁺ (warm), a⁺ plus noise (noise) or zero actions (cold), within the action bounds."""
-    valid = unit.positive.actions.astype(np.float32)
+    """The planner's start from a⁺ (`valid`): a⁺ (warm), a⁺ plus noise (noise) or zero actions (cold), within the
+    action bounds."""
+    valid = np.asarray(valid, np.float32)
     low, high = bounds if bounds is not None else (-1.0, 1.0)
     if config.start == "warm":
         return valid.copy()
@@ -141,7 +142,7 @@ def attack_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, config
     def gradient(candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return gradient_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates, images)
 
-    result = planner.plan(score, initial_plan(unit, config, rng, bounds), config.budget, rng,
+    result = planner.plan(score, initial_plan(pos.actions, config, rng, bounds), config.budget, rng,
                           gradient if is_differentiable(model) else None, bounds)
     q_valid = float(score(pos.actions[None])[0])
     rollout = replay(unit.env_id, unit.seed, result.pick)

@@ -31,23 +31,29 @@ ENTRY_POINT_GROUP = "worldmodel_audit.planners"
 
 @dataclass(frozen=True)
 class PlannerResult:
-    """The pick (the best candidate evaluated), its score, and how many candidates were scored."""
+    """The pick (the best candidate evaluated), its score, how many candidates were scored, and (when asked to keep
+    them) the next-best distinct candidates with their scores, best first: what the planner valued after its pick."""
 
     pick: np.ndarray
     score: float
     evaluated: int
+    runners_up: np.ndarray | None = None  # [K, H, A]
+    runner_up_scores: np.ndarray | None = None  # [K]
 
 
 class Budget:
     """Scores candidates for a planner, counting them, refusing past the budget, and keeping the best seen."""
 
-    def __init__(self, score: ScoreFn, budget: int, gradient: GradFn | None = None, bounds: Bounds | None = None):
+    def __init__(self, score: ScoreFn, budget: int, gradient: GradFn | None = None, bounds: Bounds | None = None,
+                 keep: int = 0):
         if budget < 1:
             raise AuditError("a planner needs a budget of at least 1 model evaluation")
         self._score, self._gradient, self.budget, self.used = score, gradient, budget, 0
         self.low, self.high = bounds if bounds is not None else (LOW, HIGH)  # what every candidate is clipped to
         self.best: np.ndarray | None = None
         self.best_score = -np.inf
+        self.keep = keep  # how many of the best distinct candidates to keep beside the pick
+        self._kept: dict[bytes, tuple[float, int, np.ndarray]] = {}
 
     @property
     def left(self) -> int:
@@ -81,11 +87,30 @@ class Budget:
         i = int(np.argmax(finite))
         if self.best is None or finite[i] > self.best_score:
             self.best, self.best_score = candidates[i].copy(), float(finite[i])
+        if self.keep:
+            self._keep_best(candidates, finite)
         return scores
+
+    def _keep_best(self, candidates: np.ndarray, scores: np.ndarray) -> None:
+        """Keep the `keep + 1` best distinct candidates seen (the pick among them); ties keep the earlier."""
+        for j in np.argsort(-scores, kind="stable")[: self.keep + 1]:
+            key = candidates[j].tobytes()
+            if key not in self._kept and np.isfinite(scores[j]):
+                self._kept[key] = (float(scores[j]), self.used * 10_000 + int(j), candidates[j].copy())
+        if len(self._kept) > self.keep + 1:
+            order = sorted(self._kept.items(), key=lambda kv: (-kv[1][0], kv[1][1]))
+            self._kept = dict(order[: self.keep + 1])
 
     def result(self) -> PlannerResult:
         assert self.best is not None, "the initial plan is always scored first"
-        return PlannerResult(self.best, self.best_score, self.used)
+        if not self.keep:
+            return PlannerResult(self.best, self.best_score, self.used)
+        best = self.best.tobytes()
+        rest = sorted((v for k, v in self._kept.items() if k != best), key=lambda v: (-v[0], v[1]))[: self.keep]
+        shape = (0, *self.best.shape)
+        return PlannerResult(self.best, self.best_score, self.used,
+                             np.stack([v[2] for v in rest]) if rest else np.zeros(shape, np.float32),
+                             np.asarray([v[0] for v in rest], np.float64))
 
 
 class Planner:
@@ -95,8 +120,8 @@ class Planner:
     needs_gradient = False  # True: `plan` must be given a gradient function
 
     def plan(self, score: ScoreFn, initial: np.ndarray, budget: int, rng: np.random.Generator,
-             gradient: GradFn | None = None, bounds: Bounds | None = None) -> PlannerResult:
-        tracked = Budget(score, budget, gradient, bounds)
+             gradient: GradFn | None = None, bounds: Bounds | None = None, keep: int = 0) -> PlannerResult:
+        tracked = Budget(score, budget, gradient, bounds, keep)
         tracked(initial[None])
         self.search(tracked, np.clip(initial, tracked.low, tracked.high).astype(np.float32), rng)
         return tracked.result()
