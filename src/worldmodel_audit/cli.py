@@ -209,6 +209,9 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: the model's)")
     _set_arg(t)
     t.add_argument("--holdout-operators", default="", help="comma-separated operators left out of training")
+    t.add_argument("--mined", action="append", default=[], metavar="DIR",
+                   help="also learn from a mined set (wmaudit mine: fresh starts labelled where the planners go); "
+                        "repeatable")
     t.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
 
     rp = sub.add_parser("reproduce", help="train 2 models x 4 regimes x N seeds, audit each: Table I, Fig. 1, held-out")
@@ -342,9 +345,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
     cfg = tr.TrainConfig(**{**defaults.__dict__, "seed": args.seed, "holdout_operators": holdout,
                             **({"steps": args.steps} if args.steps else {})})
     if cfg.regime == D.ADVERSARIAL_REGIME:
+        if args.mined:
+            raise AuditError("--mined adds mined sets to a regime's data; planner-adversarial mines its own")
         result, extra = _train_adversarial(args, aset, cfg)
     else:
-        result, extra = tr.train(aset, cfg), None
+        mined = [load(path) for path in args.mined]
+        result = tr.train(aset, cfg, mined=mined)
+        extra = {"mined_sets": [m.content_hash for m in mined]} if mined else None
     path = tr.save(result, args.out, extra)
     print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {cfg.steps} steps in {result.seconds:.1f} s, "
           f"final loss {result.history[-1]['loss']:.4f}; open-loop rollout MSE on test positives "

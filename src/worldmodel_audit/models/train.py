@@ -81,6 +81,16 @@ def layout_of(aset: AuditSet) -> TaskLayout:
                       tuple(tuple(sorted(first[t].predicates)) for t in tasks), action_dim=widths.pop())
 
 
+def check_mined(mined: AuditSet, layout: TaskLayout) -> None:
+    """A mined set trains a model of `layout` only with tasks and actions it knows."""
+    other = sorted(set(mined.env_ids) - set(layout.tasks))
+    if other:
+        raise AuditError(f"{mined.label} holds tasks the training set lacks: {', '.join(other)}")
+    widths = {b.actions.shape[-1] for b in mined.branches}
+    if widths - {layout.action_dim}:
+        raise AuditError(f"{mined.label}: its actions are {sorted(widths)} wide, the model's {layout.action_dim}")
+
+
 @dataclass
 class Tensors:
     """Padded training tensors for a list of branches."""
@@ -120,13 +130,16 @@ def tensors(branches: Sequence[Branch], layout: TaskLayout, with_predicates: boo
                    pred_mask=torch.from_numpy(layout.predicate_mask()[task]).float())
 
 
-def regime_branches(aset: AuditSet, regime: str, holdout: Sequence[str] = ()) -> list[Branch]:
-    """The branches a regime learns from: the train split's, and for planner-adversarial also the `mined` split
-    (planner picks on train units, replayed: failures as negatives of a⁺, successes as positives)."""
+def regime_branches(aset: AuditSet, regime: str, holdout: Sequence[str] = (),
+                    mined: Sequence[AuditSet] = ()) -> list[Branch]:
+    """The branches a regime learns from: the train split's, for planner-adversarial also the `mined` split
+    (planner picks on train units, replayed: failures as negatives of a⁺, successes as positives), and every
+    branch of the `mined` sets (`wmaudit mine`: fresh starts, labelled where the planners go)."""
     roles = {"success-only": {"positive"}, "random-fail": {"positive", "random_failure"}}.get(
         regime, {"positive", "random_failure", "negative"})
     splits = {"train", MINED_SPLIT} if regime == ADVERSARIAL_REGIME else {"train"}
-    return [b for b in aset.branches if b.split in splits and b.role in roles and b.operator not in holdout]
+    own = [b for b in aset.branches if b.split in splits and b.role in roles and b.operator not in holdout]
+    return own + [b for m in mined for b in m.branches if b.split == MINED_SPLIT and b.role in roles]
 
 
 def pair_indices(branches: Sequence[Branch]) -> torch.Tensor:
@@ -204,20 +217,24 @@ class TrainResult:
     seconds: float
 
 
-def train(aset: AuditSet, cfg: TrainConfig, progress: bool | None = None) -> TrainResult:
-    """Train one model deterministically (for a seed, on this machine) on the set's train split.
+def train(aset: AuditSet, cfg: TrainConfig, progress: bool | None = None,
+          mined: Sequence[AuditSet] = ()) -> TrainResult:
+    """Train one model deterministically (for a seed, on this machine) on the set's train split (and the `mined`
+    sets' labels).
 
     Runs on one torch thread: these models are small enough that extra threads only add overhead (and two
     training processes on two cores slowed each other down tenfold with the default thread count).
     """
     with one_torch_thread():
-        return _train(aset, cfg, progress)
+        return _train(aset, cfg, progress, mined)
 
 
-def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None) -> TrainResult:
+def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None, mined: Sequence[AuditSet] = ()) -> TrainResult:
     gen = seed_everything(cfg.seed)
     layout = layout_of(aset)
-    branches = regime_branches(aset, cfg.regime, cfg.holdout_operators)
+    for m in mined:
+        check_mined(m, layout)
+    branches = regime_branches(aset, cfg.regime, cfg.holdout_operators, mined)
     data = tensors(branches, layout)
     ranked = cfg.regime in ("pairwise-rank", ADVERSARIAL_REGIME)
     pairs = pair_indices(branches) if ranked else torch.zeros(0, 2, dtype=torch.long)
