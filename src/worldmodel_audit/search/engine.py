@@ -299,9 +299,9 @@ class Miner:
                 bar.refresh()
                 if not missing:
                     return chosen
-                wave = []
+                wave = []  # exactly the missing count: a refused seed costs another wave, an unused one its labels
                 for t, n in missing.items():
-                    while len([j for j in wave if j.env_id == t]) < n + max(1, n // 8):
+                    while len([j for j in wave if j.env_id == t]) < n:
                         seed = next_seed[t]
                         next_seed[t] += 1
                         if seed in held.get(t, set()):

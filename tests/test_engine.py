@@ -1,0 +1,160 @@
+"""The data engine on real ManiSkill: `wmaudit mine` on a user's TorchScript model writes a set that `wmaudit show`
+and ManiSkill's replay tool read, never mines a val/test seed or start, resumes after a kill to the same hash, and
+its labels are what the planner picked and valued next."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from conftest import requires_sim, wmaudit
+
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.search import engine
+
+pytestmark = [requires_sim, pytest.mark.sim]
+HERE = Path(__file__).resolve().parent / "user_models"
+sys.path.insert(0, str(HERE))
+from tiny_wm import TinyWorldModel  # noqa: E402
+
+SMALL = ("--tasks", "PushCube-v1", "--bases-per-task", "2", "--labels", "3", "--budget", "33")
+
+
+@pytest.fixture(scope="module")
+def scripted(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A user's model saved as TorchScript (the kind of file `pytest --world-model` audits)."""
+    torch.manual_seed(0)
+    path = tmp_path_factory.mktemp("model") / "scripted.pt"
+    torch.jit.script(TinyWorldModel().eval()).save(str(path))
+    return path
+
+
+@pytest.fixture(scope="module")
+def mined(scripted: Path, tmp_path_factory: pytest.TempPathFactory) -> tuple[fmt.AuditSet, dict]:
+    out = tmp_path_factory.mktemp("mined") / "set"
+    res = wmaudit("mine", "--world-model", str(scripted), *SMALL, "--json", str(out.with_suffix(".json")),
+                  "--out", str(out))
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert "mined" in res.stdout and "exploits per simulator label" in res.stdout
+    return fmt.load(out), json.loads(out.with_suffix(".json").read_text())
+
+
+def test_a_mined_set_holds_the_labels_the_run_reports(mined: tuple[fmt.AuditSet, dict]) -> None:
+    aset, summary = mined
+    labels = list(engine.labels_of(aset))
+    assert summary["labels"] == len(labels) == 2 * 2 * 3  # bases x starts (warm, cold) x labels per run
+    assert summary["failures"] == sum(not lab.success for lab in labels)
+    assert summary["exploits"] == sum(lab.exploit for lab in labels)
+    assert {u.split for u in aset.units.values()} == {fmt.MINED_SPLIT}
+    assert {(lab.planner, lab.start) for lab in labels} == {("cem", "warm"), ("cem", "cold")}
+    for base in [u for u in aset.units.values() if "-mined-" not in u.unit_id]:  # the fresh bases
+        assert base.positive.success and base.positive.phases  # an expert a⁺, admitted as the builder admits
+        for neg in base.negatives:
+            assert neg.operator == "planner-cem" and neg.family == "planner" and not neg.success
+            assert neg.init_state_sha256 == base.positive.init_state_sha256  # replayed from the base's start
+    ranks = sorted(lab.rank for lab in labels if lab.start == "warm" and lab.seed == labels[0].seed)
+    assert ranks == [0, 1, 2]  # the pick, then its two runners-up
+    run = [lab for lab in labels if lab.start == "warm" and lab.seed == labels[0].seed]
+    assert [lab.q for lab in sorted(run, key=lambda lab: lab.rank)] == sorted((lab.q for lab in run), reverse=True)
+
+
+def test_show_and_maniskill_replay_trajectory_read_a_mined_set(mined: tuple[fmt.AuditSet, dict],
+                                                              tmp_path: Path) -> None:
+    import shutil
+
+    import h5py
+
+    aset, _ = mined
+    shown = wmaudit("show", "--set", str(aset.path))
+    assert shown.returncode == 0 and "mined" in shown.stdout, shown.stderr[-2000:]
+    for suffix in (".h5", ".json"):
+        shutil.copy(aset.path / f"PushCube-v1{suffix}", tmp_path)
+    cmd = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
+           str(tmp_path / "PushCube-v1.h5"), "-b", "physx_cpu", "--save-traj", "--allow-failure", "--count", "4"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    episodes = json.loads((tmp_path / "PushCube-v1.json").read_text())["episodes"][:4]
+    with h5py.File(tmp_path / "PushCube-v1.state.pd_ee_delta_pos.physx_cpu.h5") as replayed:
+        for i, ep in enumerate(episodes):
+            assert bool(replayed[f"traj_{i}/success"][-1]) == ep["success"], ep["unit_id"]
+
+
+def test_mining_never_uses_a_val_or_test_seed(scripted: Path, tmp_path: Path) -> None:
+    ref = fmt.load(fmt.REFERENCE_SET)
+    held = sorted(u.seed for u in ref.select(task="PushCube-v1") if u.split in ("val", "test"))
+    first = held[0]  # start right on a held-out seed: it and every other held-out one is skipped
+    out = tmp_path / "near"
+    res = wmaudit("mine", "--world-model", str(scripted), "--tasks", "PushCube-v1", "--bases-per-task", "3",
+                  "--labels", "1", "--budget", "9", "--first-seed", str(first), "--json", str(tmp_path / "s.json"),
+                  "--out", str(out))
+    assert res.returncode == 0, res.stderr[-2000:]
+    aset = fmt.load(out)
+    seeds = {b.seed for b in aset.branches}
+    assert seeds and not seeds & set(held), seeds
+    starts = {b.init_state_sha256 for b in aset.branches}
+    assert not starts & {u.positive.init_state_sha256 for u in ref.units.values() if u.split in ("val", "test")}
+    assert json.loads((tmp_path / "s.json").read_text())["skipped_seeds"] >= 1
+    again = wmaudit("mine", "--world-model", str(scripted), "--tasks", "PushCube-v1", "--bases-per-task", "1",
+                    "--labels", "1", "--budget", "9", "--first-seed", str(min(seeds)), "--exclude", str(out),
+                    "--out", str(tmp_path / "other"))
+    assert again.returncode == 0, again.stderr[-2000:]
+    assert not {b.seed for b in fmt.load(tmp_path / "other").branches} & seeds  # --exclude SET: none of its seeds
+
+
+def test_a_killed_mining_run_resumes_to_the_same_hash(scripted: Path, mined: tuple[fmt.AuditSet, dict],
+                                                      tmp_path: Path) -> None:
+    out = tmp_path / "killed"
+    partial = out.with_name("killed.partial")
+    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+    proc = subprocess.Popen([sys.executable, "-m", "worldmodel_audit.cli", "mine", "--world-model", str(scripted),
+                             *SMALL, "--out", str(out)], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    while not list(partial.glob("shards/*/*.npz")) and proc.poll() is None:  # bounded by the run's end
+        time.sleep(0.05)
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    assert list(partial.glob("shards/*/*.npz")), "the run finished no seed before it was killed"
+    with pytest.raises(fmt.AuditSetError):
+        fmt.load(out)
+    resumed = wmaudit("mine", "--world-model", str(scripted), *SMALL, "--out", str(out))
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    assert fmt.load(out).content_hash == mined[0].content_hash  # the uninterrupted run's set, bit for bit here
+    assert "reused" in resumed.stdout and not partial.exists()
+
+
+def test_a_mining_run_with_other_settings_is_refused_and_bad_input_is_one_line(scripted: Path, tmp_path: Path) -> None:
+    partial = tmp_path / "x.partial"
+    partial.mkdir()
+    (partial / "config.json").write_text(json.dumps({"config": {"labels": 99}}))
+    res = wmaudit("mine", "--world-model", str(scripted), *SMALL, "--out", str(tmp_path / "x"))
+    assert res.returncode == 2 and "unfinished mining run with other settings" in res.stderr
+    bad = wmaudit("mine", "--world-model", str(scripted), "--planner", "nope", "--out", str(tmp_path / "y"))
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1
+    constant = Path(__file__).resolve().parent / "toy_models.py"
+    grad = wmaudit("mine", "--world-model", f"{constant}:constant", "--planner", "grad", "--tasks", "PushCube-v1",
+                   "--out", str(tmp_path / "z"))
+    assert grad.returncode == 2 and "action gradients" in grad.stderr
+
+
+def test_the_planner_keeps_its_runners_up_best_first_and_distinct() -> None:
+    from worldmodel_audit.search.planners import CEM
+
+    rng = np.random.default_rng(0)
+    target = rng.uniform(-1, 1, (50, 4)).astype(np.float32)
+
+    def score(c: np.ndarray) -> np.ndarray:
+        return -np.abs(c - target).mean(axis=(1, 2))
+
+    result = CEM(iterations=3, samples=32, elites=6).plan(score, np.zeros((50, 4), np.float32), 97, rng, keep=5)
+    assert result.runners_up.shape == (5, 50, 4) and len({c.tobytes() for c in result.runners_up}) == 5
+    assert all(not np.array_equal(c, result.pick) for c in result.runners_up)
+    assert list(result.runner_up_scores) == sorted(result.runner_up_scores, reverse=True)
+    assert result.runner_up_scores[0] <= result.score
+    np.testing.assert_allclose(result.runner_up_scores, score(result.runners_up), rtol=1e-6)
