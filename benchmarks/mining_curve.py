@@ -1,7 +1,7 @@
 """The data engine's scaling curve: exploit rates and pFPR against the number of simulator labels trained on.
 
     python benchmarks/mining_curve.py [--out .wmaudit/engine] [--workers 2] [--seeds 3] [--results benchmarks/results]
-                                      [--schedule 10,10,20,40] [--planners cem,mppi,grad] [--starts warm,cold]
+                                      [--schedule 4,8,16,32] [--planners cem,mppi,grad] [--starts warm,cold]
 
 Runs `search.dagger.engine_rounds` (round 0: RSSM-lite pairwise-rank on the shipped train split; round r: mine the
 schedule's fresh bases per task against round r-1's model, retrain on everything mined so far), chooses the round

@@ -26,7 +26,7 @@ from worldmodel_audit.search.attack import AttackConfig, attack, summarize
 from worldmodel_audit.search.engine import MineConfig, Miner
 from worldmodel_audit.search.planners import get_planner
 
-ENGINE_SCHEDULE = (10, 10, 20, 40)  # fresh bases per task mined in each round (cumulative labels double each round)
+ENGINE_SCHEDULE = (4, 8, 16, 32)  # fresh bases per task mined in each round: the cumulative labels double each round
 ENGINE_PLANNERS = ("cem", "mppi", "grad")
 ENGINE_STARTS = ("warm", "cold")
 ROUND_CHOICE = "the lowest mean over val pFPR, val invalid selection and every (planner, start) val exploit rate"
