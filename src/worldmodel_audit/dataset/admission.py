@@ -26,8 +26,9 @@ RANDOM_SUCCEEDED = "B_random_success"  # a random-action candidate succeeded (no
 B_CONVERT_POS = "B_convert_pos"  # converted to another control mode, the positive no longer succeeds (or starts alike)
 B_CONVERT = "B_convert"  # converted, a failing branch now succeeds or starts elsewhere
 B_FRAGILE = "B_fragile"  # the label flips when the start moves by a few ulps (`dataset.fragility`)
+B_HELD_OUT = "B_held_out"  # mining: a fresh seed whose start is a val/test unit's (or an excluded set's)
 REASONS = (B_POS, TRIVIAL, NO_NEGATIVE, B_NEG, B_RESET, B_GOAL, B_SPLIT, NOT_APPLICABLE, RANDOM_SUCCEEDED,
-           B_CONVERT_POS, B_CONVERT, B_FRAGILE)
+           B_CONVERT_POS, B_CONVERT, B_FRAGILE, B_HELD_OUT)
 
 
 @dataclass(frozen=True)

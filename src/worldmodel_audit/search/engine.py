@@ -152,7 +152,7 @@ def admit_base(sim: Simulator, seed: int, refused: Iterable[str], draws: int) ->
     plan = sim.run_expert(seed)
     positive = sim.replay(seed, plan.actions)
     if positive.init_state_sha256 in set(refused):
-        return plan, None, "B_held_out"  # the same start as a val/test unit, under another seed
+        return plan, None, admission.B_HELD_OUT  # the same start as a val/test unit, under another seed
     null = sim.replay(seed, task.null_actions()) if positive.succeeded else None
     decision = admission.decide_base(task.env_id, seed, positive, null)
     if decision.positive is None:
