@@ -143,6 +143,16 @@ def test_a_mining_run_with_other_settings_is_refused_and_bad_input_is_one_line(s
     assert grad.returncode == 2 and "action gradients" in grad.stderr
 
 
+def test_the_python_api_mines_and_iterates_over_the_same_records(scripted: Path, mined: tuple[fmt.AuditSet, dict],
+                                                                 tmp_path: Path) -> None:
+    import worldmodel_audit as wma
+
+    config = wma.MineConfig(("PushCube-v1",), bases_per_task=2, labels=3, budget=33)
+    done = wma.mine(str(scripted), tmp_path / "api", config)
+    assert fmt.load(done.path).content_hash == mined[0].content_hash  # the CLI's set, from the same settings
+    assert list(done) == list(engine.labels_of(mined[0])) and done.labels == mined[1]["labels"]
+
+
 def test_the_planner_keeps_its_runners_up_best_first_and_distinct() -> None:
     from worldmodel_audit.search.planners import CEM
 

@@ -52,6 +52,8 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "AttackConfig": ("worldmodel_audit.search.attack", "AttackConfig"),
     "attack": ("worldmodel_audit.search.attack", "attack"),
     "shrink_plan": ("worldmodel_audit.search.plan_shrink", "shrink_plan"),
+    "mine": ("worldmodel_audit.search.engine", "mine"),
+    "MineConfig": ("worldmodel_audit.search.engine", "MineConfig"),
     "Task": ("worldmodel_audit.tasks.base", "Task"),
     "get_task": ("worldmodel_audit.tasks.registry", "get_task"),
     "Operator": ("worldmodel_audit.interventions.operators", "Operator"),
@@ -92,6 +94,7 @@ if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit.models.spec import load_model
     from worldmodel_audit.search import corpus, strategies
     from worldmodel_audit.search.attack import AttackConfig, attack
+    from worldmodel_audit.search.engine import MineConfig, mine
     from worldmodel_audit.search.operator_search import SearchConfig
     from worldmodel_audit.search.plan_shrink import shrink_plan
     from worldmodel_audit.search.planners import Planner, get_planner

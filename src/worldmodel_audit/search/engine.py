@@ -233,6 +233,12 @@ class Mined:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()} | {
             "exploits_per_sim_call": self.exploits / self.sim_calls if self.sim_calls else 0.0}
 
+    def __iter__(self) -> Iterator[Label]:
+        """Every label of the mined set, as `labels_of` reads it (a run's result iterates over its records)."""
+        if self.path is None:
+            return iter(())
+        return labels_of(fmt.load(self.path))
+
 
 def held_out(excluded: Sequence[fmt.AuditSet]) -> tuple[dict[str, set[int]], set[str]]:
     """The seeds (per task) and start hashes mining never uses: every val/test unit of the shipped set, and every
@@ -417,7 +423,7 @@ def check_minable(model: LoadedModel, config: MineConfig) -> None:
 
 def mine(model: ModelSpec | str, out: str | Path, config: MineConfig | None = None, **options: Any) -> Mined:
     """Mine labels where the planners go for `model` into the set `out` (resumable); `options` go to `Miner`
-    (workers, executor, address, progress, exclude)."""
+    (workers, executor, address, progress, exclude). The result summarises the run and iterates over its labels."""
     spec = model if isinstance(model, ModelSpec) else ModelSpec(str(model))
     return Miner(spec, config or MineConfig(), out, **options).run()
 
