@@ -12,11 +12,14 @@ import os
 import re
 import shutil
 import stat
+import subprocess
+import sys
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
 import h5py
+import hostile
 import numpy as np
 import pytest
 import toy_models
@@ -40,13 +43,17 @@ REF = fmt.load(fmt.REFERENCE_SET)
 
 @dataclass(frozen=True)
 class Case:
-    """`make(tmp)` returns the wmaudit arguments; the run must exit `rc` with one stderr line matching `message`."""
+    """`make(tmp)` returns the wmaudit arguments; the run must exit `rc` with one stderr line matching `message`
+    (no stderr line at all where `message` is empty), delete nothing `kept` checks, leave the package data as it
+    was, and never run code from a file (the marker file `<tmp>/MARKER` stays unwritten)."""
 
     name: str
     make: Callable[[Path], list[str]]
     rc: int
     message: str
     kept: Callable[[Path], bool] = lambda tmp: True  # what must still be there afterwards
+    sim: bool = False  # replays go to the stand-in simulator (`hostile.fake_sim`)
+    process: bool = False  # run `wmaudit` in its own process (for code that ends the process it runs in)
 
 
 def _keepsake(tmp: Path) -> Path:
@@ -202,6 +209,19 @@ CASES = [
     # 12. minor
     Case("show a killed build's output", lambda t: ["show", "--set", str(_killed_build(t))], 2,
          "an unfinished build is in"),
+    # 13. no code from a file runs, ever (each input would write the marker file if it did)
+    *[Case(f"a .pt2 whose {where} member carries code", lambda t, w=where: ["audit", "--world-model",
+                                                                            hostile.pt2_with(t, w)], 2,
+           "refusing to load it")
+      for where in ("sample_inputs", "weight", "opaque", "aotinductor")],
+    Case("shrink a planner counterexample without --world-model",
+         lambda t: ["shrink", str(hostile.corpus_of(t, hostile.planner_counterexample(hostile.marker_model(t)))
+                                  / "cx0.json")], 2, "needs --world-model"),
+    *[Case(f"a set whose obs reads another file ({how})",
+           lambda t, h=how: ["show", "--set", str(hostile.h5_obs_elsewhere(t, h))], 2, "refused: .* reads")
+      for how in ("external", "virtual", "link")],
+    Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
+         2, "declares shape"),
 ]
 
 
@@ -228,21 +248,44 @@ def _killed_build(tmp: Path) -> Path:
     return tmp / "out"
 
 
+def _package_data() -> list[tuple[str, int, int, int]]:
+    """The shipped set and checkpoints as (name, size, mtime, inode): any replacement or edit changes it."""
+    from worldmodel_audit.models.checkpoint import REFERENCE_DIR
+
+    return [(str(p), st.st_size, st.st_mtime_ns, st.st_ino) for folder in (fmt.REFERENCE_SET, REFERENCE_DIR)
+            for p in sorted(folder.iterdir()) for st in [p.stat()]]
+
+
+def _run(case: Case, args: list[str], tmp: Path, work: Path, capsys) -> tuple[int, list[str]]:
+    if not case.process:
+        rc = cli.main(args)
+        return rc, capsys.readouterr().err.strip().splitlines()
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "WMAUDIT_CACHE_DIR": str(tmp / "cache")}
+    done = subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], cwd=work, env=env,
+                          capture_output=True, text=True)
+    return done.returncode, done.stderr.strip().splitlines()
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_bad_input_gets_one_line_and_loses_nothing(case: Case, tmp_path: Path, capsys, monkeypatch) -> None:
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
     monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
-    before = sorted(p.name for p in fmt.REFERENCE_SET.iterdir())
+    if case.sim:
+        hostile.fake_sim(monkeypatch)
+    before = _package_data()
     args = case.make(tmp_path)
-    rc = cli.main(args)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == case.rc
-    assert len(err) == 1 and err[0].startswith(f"wmaudit {args[0]}: error: ")
-    assert re.search(case.message, err[0]), err[0]
+    rc, err = _run(case, args, tmp_path, work, capsys)
+    assert rc == case.rc, err[-5:]
+    if case.message:
+        assert len(err) == 1 and err[0].startswith(f"wmaudit {args[0]}: error: "), err[-5:]
+        assert re.search(case.message, err[0]), err[0]
+    else:
+        assert err == []
     assert case.kept(tmp_path)
-    assert sorted(p.name for p in fmt.REFERENCE_SET.iterdir()) == before  # the package data is untouched
+    assert not hostile.marker(tmp_path).exists()  # no code from a file ran
+    assert _package_data() == before  # the package data is untouched
     assert not list(tmp_path.glob(".*.tmp-*")) and not list(Path.cwd().parent.glob(".*.old-*"))
 
 

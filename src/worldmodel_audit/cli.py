@@ -275,7 +275,9 @@ def _parser() -> argparse.ArgumentParser:
     sh = sub.add_parser("shrink", help="shrink a counterexample: bisect an operator λ to the simulator boundary, or "
                         "shrink a planner pick toward a+")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
-    sh.add_argument("--world-model", default=None, metavar="SPEC", help="also re-score the boundary λ")
+    sh.add_argument("--world-model", default=None, metavar="SPEC",
+                    help="the model that re-scores: the boundary λ of an operator's counterexample (optional), a "
+                         "planner's counterexample (required; the spec a counterexample records is never loaded)")
     sh.add_argument("--set", default=None, metavar="SET", help="where an image model's start images come from "
                     "(default: the set the counterexample was found on)")
 
@@ -624,7 +626,11 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
 def _cmd_shrink(args: argparse.Namespace) -> int:
     cx = corpus.read(args.counterexample)
     if cx.from_planner:
-        return _shrink_planner_counterexample(cx, args.world_model or cx.model["spec"], args.set)
+        if not args.world_model:  # the recorded spec is information only: a file never names code that runs
+            raise AuditError(f"{args.counterexample}: shrinking a planner's counterexample re-scores it, which needs "
+                             f"--world-model SPEC (it records {cx.model['spec']!r} as information only, never "
+                             "loaded)")
+        return _shrink_planner_counterexample(cx, args.world_model, args.set)
     model = load_model(args.world_model) if args.world_model else None
     images = _counterexample_images(cx, model, args.set) if model is not None else None  # errors before replays
     iv, replay = corpus.intervention(cx), replay_for(cx, plans=True)

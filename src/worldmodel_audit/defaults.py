@@ -37,6 +37,10 @@ FRAGILITY_ULPS = 4  # how far each perturbation moves a start's positions, orien
 IMAGE_LEVELS = 8
 IMAGE_FRACTION = 1e-3
 
+# The largest dataset a set's HDF5 file may declare (a trajectory or a start's images is kilobytes): a file declaring
+# more is corrupted or crafted, and reading it would exhaust memory.
+MAX_ARRAY_BYTES = 1 << 30
+
 # Control modes: sets are built in the tasks' own mode (end-effector position deltas) and can be converted to
 # these (`wmaudit convert`), every converted branch replayed in its new mode.
 SOURCE_CONTROL_MODE = "pd_ee_delta_pos"

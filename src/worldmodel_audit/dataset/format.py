@@ -13,7 +13,7 @@ import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterable, Iterator, Mapping, Sequence
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -21,7 +21,7 @@ from typing import Any
 import h5py
 import numpy as np
 
-from worldmodel_audit.dataset import observations, schema, stamps
+from worldmodel_audit.dataset import hdf5, observations, schema, stamps
 from worldmodel_audit.defaults import cache_dir
 from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.sim.replay import Starts
@@ -109,7 +109,7 @@ class Branch:
             path, key = self.source
             try:
                 with h5py.File(path, "r") as f:
-                    self.loaded.update(_read_group(f[key]))
+                    self.loaded.update(hdf5.read_group(hdf5.member(f, key, str(path)), f"{path}: {key}"))
             except (OSError, KeyError) as exc:
                 raise AuditSetError(f"{path}: cannot read {key} ({exc})") from exc
             self.loaded["__complete__"] = np.ones(1, bool)
@@ -356,12 +356,14 @@ def trajectory_json(env_id: str, env_kwargs: Mapping[str, Any], max_episode_step
 
 def _write_h5(path: Path, trajectories: Iterable[tuple[int, Mapping[str, np.ndarray]]]) -> None:
     # HDF5 1.10+ object headers and single-chunk indexes: half the size of the default (1.8-compatible) layout.
-    with h5py.File(path, "w", libver=("v110", "latest"), track_order=True) as f:
+    def fill(f: h5py.File) -> None:
         for episode_id, arrays in trajectories:
             group = f.create_group(f"traj_{episode_id}")
             for key, a in arrays.items():
                 kw = _COMPRESSION if a.nbytes >= _MIN_COMPRESSED_BYTES else {}
                 group.create_dataset(key, data=a, **kw)
+
+    path.write_bytes(hdf5.file_bytes(fill))  # built in memory: a full disk is one OSError here
 
 
 def _write_json(path: Path, obj: Any) -> None:
@@ -480,14 +482,6 @@ def _read_json(path: Path) -> Any:
         raise AuditSetError(f"{path}: not valid JSON ({exc}); the file is corrupted or truncated") from exc
 
 
-def _read_group(group: h5py.Group, prefix: str = "") -> Iterator[tuple[str, np.ndarray]]:
-    for key, item in group.items():
-        if isinstance(item, h5py.Group):
-            yield from _read_group(item, f"{prefix}{key}/")
-        else:
-            yield f"{prefix}{key}", item[()]
-
-
 def _require(cond: bool, path: Path, what: str) -> None:
     if not cond:
         raise AuditSetError(f"{path}: {what}")
@@ -523,16 +517,16 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list
             for meta in episodes:
                 key = f"traj_{meta['episode_id']}"
                 _require(key in f, h5_path, f"{key} is missing (truncated or mismatched with {json_path.name})")
+                group, where = hdf5.member(f, key, str(h5_path)), f"{h5_path}: {key}"
                 if verify:
-                    arrays = dict(_read_group(f[key]))
+                    arrays = dict(hdf5.read_group(group, where))
                     if data_sha256(arrays) != meta.get("data_sha256"):
                         raise AuditSetError(f"{h5_path}: {key} does not match its data hash (corrupted or edited)")
                     arrays["__complete__"] = np.ones(1, bool)
                 else:
-                    arrays = {name: f[key][name][()] for name in CORE_ARRAYS if name in f[key]}
-                    _require(len(arrays) == len(CORE_ARRAYS), h5_path, f"{key} lacks {CORE_ARRAYS}")
-                    if SOURCE_ACTIONS in f[key]:  # a converted branch's plan, what operators edit
-                        arrays[SOURCE_ACTIONS] = f[key][SOURCE_ACTIONS][()]
+                    names = [n for n in (*CORE_ARRAYS, SOURCE_ACTIONS) if n in group]  # source: a converted plan
+                    arrays = {n: hdf5.read_dataset(hdf5.member(group, n, where), f"{where}/{n}") for n in names}
+                    _require(set(CORE_ARRAYS) <= set(arrays), h5_path, f"{key} lacks {CORE_ARRAYS}")
                 branches.append(Branch(env_id, meta, arrays, (h5_path, key), images))
     except OSError as exc:
         raise AuditSetError(f"{h5_path}: cannot read HDF5 ({exc}); the file is corrupted or truncated") from exc

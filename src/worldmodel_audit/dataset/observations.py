@@ -19,6 +19,7 @@ from typing import Any
 import h5py
 import numpy as np
 
+from worldmodel_audit.dataset import hdf5
 from worldmodel_audit.defaults import IMAGE_FRACTION, IMAGE_LEVELS, OBS_KINDS
 from worldmodel_audit.errors import AuditSetError
 from worldmodel_audit.fileio import atomic_path
@@ -121,7 +122,8 @@ class Observations:
                                 f"re-render it: {add_hint(self.label, self.mode)}") from exc
 
     def _checked(self, path: Path, f: h5py.File, seed: int, hashes: Mapping[str, str]) -> dict[str, np.ndarray]:
-        images = {kind: f[f"seed_{seed}"][kind][()] for kind in hashes}
+        group, where = hdf5.member(f, f"seed_{seed}", str(path)), f"{path}: seed_{seed}"
+        images = {kind: hdf5.read_dataset(hdf5.member(group, kind, where), f"{where}/{kind}") for kind in hashes}
         for kind, image in images.items():
             if image_sha256(image) != hashes[kind]:
                 raise AuditSetError(f"{path}: the {kind} image of seed {seed} does not match its hash (corrupted "
@@ -137,11 +139,14 @@ class Observations:
 
 def write_task_file(path: Path, images: Mapping[int, Images]) -> dict[str, dict[str, str]]:
     """Write one task's start images atomically (temp file + rename); returns each seed's image hashes."""
-    with atomic_path(path) as tmp, h5py.File(tmp, "w", libver=("v110", "latest"), track_order=True) as f:
+    def fill(f: h5py.File) -> None:
         for seed, arrays in sorted(images.items()):
             group = f.create_group(f"seed_{seed}")
             for kind, a in arrays.items():
                 group.create_dataset(kind, data=a, chunks=a.shape, **_COMPRESSION)
+
+    with atomic_path(path) as tmp:
+        tmp.write_bytes(hdf5.file_bytes(fill))  # built in memory: a full disk is one OSError here
     return {str(seed): {kind: image_sha256(a) for kind, a in arrays.items()} for seed, arrays in sorted(images.items())}
 
 

@@ -7,13 +7,16 @@ declares that it observes images. A file may carry a
 JSON record (`worldmodel_audit.json`: an extra file of a TorchScript or `.pt2` archive, a metadata entry of an ONNX
 graph) with `tasks` (env ids, in the order `task_index` counts them), `score_kind` (`probability` or `objective`),
 `content_hash` and `control_mode` (the ManiSkill control mode of its actions). No Python code from the file runs:
-TorchScript and `.pt2` hold graphs of torch operators run by torch's own interpreter, ONNX graphs run in onnxruntime.
+TorchScript and `.pt2` hold graphs of torch operators run by torch's own interpreter, ONNX graphs run in onnxruntime;
+a `.pt2` member that torch would unpickle or load as compiled code is refused before torch opens the file.
 """
 
 from __future__ import annotations
 
 import inspect
+import io
 import json
+import re
 import zipfile
 from collections.abc import Callable, Mapping
 from pathlib import Path
@@ -131,13 +134,66 @@ def load_torchscript(path: Path) -> NamedInputModel:
     return NamedInputModel(_torch_call(module), inputs, str(path), _record(extra[RECORD], str(path)), module)
 
 
+# What a torch.export archive of plain tensors holds (below its root folder). torch unpickles other members (weights
+# or constants stored as pickles, opaque objects, sample inputs it cannot read weights-only) with a full unpickler,
+# and loads compiled AOTInductor code: an archive with any of them is refused before torch opens it.
+PT2_MEMBERS = re.compile(r"archive_format|archive_version|byteorder|\.data/version|\.data/serialization_id|"
+                         r"extra/[^/]+|models/[^/]+\.json|data/sample_inputs/[^/]+\.pt|"
+                         r"data/weights/(weight_\d+|[^/]+_weights_config\.json)|"
+                         r"data/constants/(tensor_\d+|[^/]+_constants_config\.json)")
+
+
+def check_pt2(data: bytes, source: str) -> None:
+    """Refuse a `.pt2` archive unless every member is one torch reads without running code: JSON, raw tensor bytes,
+    and sample inputs that `torch.load(weights_only=True)` reads (so torch never falls back to a full unpickler)."""
+    import torch
+
+    def refuse(why: str) -> AuditError:
+        return AuditError(f"{source}: refusing to load it: {why} (nothing from it was run; export the model with "
+                          "torch.export.save from plain tensors)")
+
+    try:
+        with zipfile.ZipFile(io.BytesIO(data)) as z:
+            members = {name: z.read(name) for name in z.namelist() if not name.endswith("/")}
+    except (zipfile.BadZipFile, OSError, ValueError) as exc:
+        raise AuditError(f"{source}: not a torch.export archive ({exc})") from exc
+    roots = {name.split("/", 1)[0] for name in members}
+    if len(roots) != 1 or any("/" not in name for name in members):
+        raise refuse("its members do not lie in one archive folder")
+    for name, body in members.items():
+        member = name.split("/", 1)[1]
+        if not PT2_MEMBERS.fullmatch(member):
+            raise refuse(f"its member {member!r} is not part of a program of plain tensors (compiled code or a "
+                         "pickled object)")
+        if member.endswith(("_weights_config.json", "_constants_config.json")) and _pickled_payloads(body):
+            raise refuse(f"{member} stores {', '.join(_pickled_payloads(body))} as a pickle")
+        if member.startswith("data/sample_inputs/"):
+            try:
+                torch.load(io.BytesIO(body), weights_only=True)
+            except Exception as exc:
+                raise refuse(f"its sample inputs {member} are a pickle of more than tensors "
+                             f"({type(exc).__name__})") from None
+
+
+def _pickled_payloads(config: bytes) -> list[str]:
+    """The entries of a weights or constants config that torch would unpickle (or that are not tensor files)."""
+    try:
+        entries = json.loads(config)["config"]
+        return [str(name) for name, e in entries.items()
+                if e.get("use_pickle") or not re.fullmatch(r"(weight|tensor)_\d+", str(e.get("path_name")))]
+    except (ValueError, KeyError, TypeError, AttributeError, RecursionError):
+        return ["its entries (unreadable)"]
+
+
 def load_exported_program(path: Path) -> NamedInputModel:
     import torch
     from torch.export.graph_signature import InputKind
 
     extra = {RECORD: ""}
+    data = path.read_bytes()  # checked and loaded from the same bytes
+    check_pt2(data, str(path))
     try:
-        program = torch.export.load(str(path), extra_files=extra)
+        program = torch.export.load(io.BytesIO(data), extra_files=extra)
     except Exception as exc:
         raise AuditError(f"{path}: not a loadable torch.export program ({type(exc).__name__}: {exc})") from exc
     inputs = [s.arg.name for s in program.graph_signature.input_specs if s.kind == InputKind.USER_INPUT]
