@@ -177,9 +177,7 @@ class AuditConfig:
                       int(v["audit_planner_budget"]), float(v["audit_max_exploit_rate"]),
                       int(v["audit_planner_shrink_budget"]))
             cfg.bounds()
-            cfg.attack_config("warm")
-            for start in cfg.planner_starts:
-                cfg.attack_config(start)
+            cfg.check_attack_configs()
             if not 0 <= cfg.max_exploit_rate <= 1:
                 raise ValueError(f"--audit-max-exploit-rate {cfg.max_exploit_rate} is not in [0, 1]")
             check_beta(cfg.beta)
@@ -191,6 +189,16 @@ class AuditConfig:
             raise pytest.UsageError("worldmodel-audit: --audit-search-mode is planner or threshold, "
                                     "--audit-search-budget at least 1")
         return cfg
+
+    def check_attack_configs(self) -> None:
+        """Every start's attack settings are valid (an AuditError naming the plugin's options otherwise)."""
+        from worldmodel_audit.errors import AuditError
+
+        try:
+            for start in ("warm", *self.planner_starts):
+                self.attack_config(start)
+        except AuditError as exc:
+            raise AuditError(str(exc).replace("--budget", "--planner-budget")) from exc
 
     def attack_config(self, start: str) -> Any:
         """The planner attack's settings for one start, exploits shrunk (an unknown start is an AuditError)."""

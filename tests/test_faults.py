@@ -220,9 +220,40 @@ CASES = [
     *[Case(f"a set whose obs reads another file ({how})",
            lambda t, h=how: ["show", "--set", str(hostile.h5_obs_elsewhere(t, h))], 2, "refused: .* reads")
       for how in ("external", "virtual", "link")],
+    # 14. no switch turns the audit off silently: settings that make no plan, scores that compare with nothing
+    *[Case(f"attack {flag} {value}", lambda t, f=flag, v=value: [*ATTACK, f, v], 2, f"{flag} must be", sim=True)
+      for flag, value in [("--sigma", "nan"), ("--sigma", "-1"), ("--sigma", "inf"), ("--sigma", "0"),
+                          ("--noise-sigma", "nan"), ("--noise-sigma", "-0.5"), ("--noise-sigma", "inf"),
+                          ("--budget", "1")]],
+    *[Case(f"a planner with {setting}", lambda t, s=setting: [*ATTACK, "--planner", _planner_file(t, s)], 2,
+           "must be a finite number above 0", sim=True)
+      for setting in ("CEM(samples=0)", "CEM(elites=-3)", "CEM(iterations=0)", "MPPI(temperature=float('nan'))",
+                      "RandomShooting(sigma=-0.1)", "GradientAscent(lr=float('inf'))")],
+    *[Case(f"attack a model whose scores are all {kind}", lambda t, k=kind: [
+        "attack", "--world-model", f"{TOYS}:all_{k}", "--tasks", "PushCube-v1", "--budget", "9"], 2,
+        "not a finite number", sim=True) for kind in ("nan", "inf")],
+    Case("attack --json with picks scored -inf", lambda t: [
+        "attack", "--world-model", f"{TOYS}:only_valid", "--tasks", "PushCube-v1", "--start", "cold", "--budget", "9",
+        "--json", str(t / "attack.json")], 0, "", lambda t: _minus_inf_reported(t), sim=True),
     Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
          2, "declares shape"),
 ]
+
+
+ATTACK = ["attack", "--world-model", f"{TOYS}:constant", "--tasks", "PushCube-v1", "--budget", "9"]
+
+
+def _planner_file(tmp: Path, expression: str) -> str:
+    """A planner factory (`file.py:make`) returning `expression` of the built-in planners."""
+    path = tmp / "planner.py"
+    path.write_text("from worldmodel_audit.search.planners import CEM, MPPI, GradientAscent, RandomShooting\n"
+                    f"def make():\n    return {expression}\n")
+    return f"{path}:make"
+
+
+def _minus_inf_reported(tmp: Path) -> bool:
+    doc = json.loads((tmp / "attack.json").read_text())
+    return {a["q_pick"] for a in doc["starts"]} == {"-inf"} and doc["metrics"]["exploit_rate"]["value"] == 0
 
 
 def _edited_label(tmp: Path) -> Path:
@@ -464,6 +495,17 @@ def test_plugin_refuses_bad_bounds_as_one_usage_error(option: str, pytester: pyt
     result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", option, "-p", "no:cacheprovider")
     assert result.ret == pytest.ExitCode.USAGE_ERROR
     assert len([line for line in result.errlines if "must be a number in" in line]) == 1
+
+
+@pytest.mark.parametrize("option, message", [("--audit-planner-budget=1", "--audit-planner-budget must be at least 2"),
+                                             ("--audit-planner=PLANNER", "samples must be a finite number above 0")])
+def test_plugin_refuses_planner_settings_that_make_no_plan(option: str, message: str, pytester: pytest.Pytester,
+                                                          tmp_path: Path) -> None:
+    option = option.replace("PLANNER", _planner_file(tmp_path, "CEM(samples=0)"))
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", "--audit-planner=cem", option,
+                                           "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    assert len([line for line in result.errlines if message in line]) == 1, result.errlines[-5:]
 
 
 @pytest.mark.parametrize("body, outcome", [(EXITS_AT_IMPORT, pytest.ExitCode.USAGE_ERROR),

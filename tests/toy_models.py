@@ -114,6 +114,50 @@ class Faithful(PlantedGripperBlindSpot):
         return -np.abs(batch.actions - valid).mean(axis=(1, 2))
 
 
+class AllNaN:
+    """Malformed scores: NaN for every candidate."""
+
+    content_hash = "toy-all-nan"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.full(len(batch), np.nan)
+
+
+class AllInf(AllNaN):
+    content_hash = "toy-all-inf"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.full(len(batch), np.inf)
+
+
+class OnlyTheValidPlan(PlantedGripperBlindSpot):
+    """An objective that is 0 at the valid plan and -inf everywhere else (a legitimate, if stark, planner objective)."""
+
+    content_hash = "toy-only-valid"
+    score_kind = "objective"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.array([0.0 if np.array_equal(a, self.valid.get((batch.env_id, int(s)))) else -np.inf
+                         for s, a in zip(batch.seeds, batch.actions, strict=True)])
+
+
+class Scribbler(PlantedGripperBlindSpot):
+    """The planted blind spot, except that it writes zeros into every batch it is handed after scoring it."""
+
+    content_hash = "toy-scribbler"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        out = super().score(batch)
+        for array in (batch.actions, batch.obs0, batch.goal):
+            array[...] = 0
+        return out
+
+
+def die_abruptly(item: object) -> object:
+    """A job that ends its worker process without a word (what a model calling os._exit does to a pool)."""
+    os._exit(0)
+
+
 def open_gripper() -> object:
     """A stand-in planner (`tests/toy_models.py:open_gripper`): its one candidate is the start with the gripper open."""
     from worldmodel_audit.search.planners import Planner
@@ -132,4 +176,4 @@ def open_gripper() -> object:
 # A spec's factory is any callable returning a model, so the classes serve directly.
 constant, oracle, action_blind, nan_some = Constant, LabelOracle, ActionBlind, NaNForSomeSeeds
 wrong_shape, counting, pick_only, planted = WrongShape, Counting, PickOnly, PlantedGripperBlindSpot
-faithful = Faithful
+faithful, all_nan, all_inf, only_valid, scribbler = Faithful, AllNaN, AllInf, OnlyTheValidPlan, Scribbler

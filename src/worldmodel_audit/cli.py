@@ -550,18 +550,17 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     for path in (args.json, args.html):
         if path:
             check_output_file(path)
+    plans = [(name, get_planner(name, args.sigma), AttackConfig(start, args.budget, args.noise_sigma, args.split,
+                                                                 args.seed, args.shrink, args.shrink_budget))
+             for name in _names(args.planner) for start in _names(args.start)]  # every setting checked first
     spec = _model_spec(args)
     model = spec.load()
     aset = audit.for_model(load(args.set), model, args.tasks)
     runs = []
-    for name in _names(args.planner):
-        planner = get_planner(name, args.sigma)
-        for start in _names(args.start):
-            config = AttackConfig(start, args.budget, args.noise_sigma, args.split, args.seed, args.shrink,
-                                  args.shrink_budget)
-            attempts = _attack(args, spec, model, aset, name, planner, config)
-            runs.append((planner, config, attempts))
-            _print_attack(planner, config, attempts, model.probabilities)
+    for name, planner, config in plans:
+        attempts = _attack(args, spec, model, aset, name, planner, config)
+        runs.append((planner, config, attempts))
+        _print_attack(planner, config, attempts, model.probabilities)
     saved = _save_exploits(args.corpus, runs, model, aset) if args.corpus else 0
     if saved:
         print(f"saved {saved} planner counterexample(s) to {args.corpus}")

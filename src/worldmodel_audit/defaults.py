@@ -17,6 +17,9 @@ CACHE_DIR = Path(".wmaudit/cache")
 CACHE_ENV = "WMAUDIT_CACHE_DIR"
 CORPUS_DIR = Path(".wmaudit/counterexamples")
 
+# Seeds (environment resets, planners, training, Hypothesis): what numpy's seeding takes, 32 bits.
+MAX_SEED = 2**32 - 1
+
 # Building sets.
 TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1")
 BASES_PER_TASK = 50

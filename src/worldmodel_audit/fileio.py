@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Iterator
@@ -60,6 +61,18 @@ def write_text(path: str | os.PathLike, text: str) -> Path:
 def write_json(path: str | os.PathLike, obj: Any) -> Path:
     """Write strict JSON atomically; non-finite floats are refused."""
     return write_text(path, json.dumps(obj, indent=1, allow_nan=False) + "\n")
+
+
+def json_safe(obj: Any) -> Any:
+    """`obj` with every non-finite float as the string "inf", "-inf" or "nan": what strict JSON can hold of a score
+    that is legitimately infinite (a planner objective) or malformed."""
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return str(obj)
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [json_safe(v) for v in obj]
+    return obj
 
 
 def publish_new(path: str | os.PathLike, data: bytes) -> bool:

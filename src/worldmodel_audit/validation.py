@@ -6,6 +6,7 @@ from typing import Any
 
 from jsonschema import Draft202012Validator
 
+from worldmodel_audit.defaults import MAX_SEED
 from worldmodel_audit.errors import AuditError
 
 
@@ -19,3 +20,9 @@ def check_document(doc: Any, schema: dict[str, Any], source: str, error: type[Au
     if problems:
         first = problems[0]
         raise error(f"{source}: malformed at {_where(first.absolute_path)}: {first.message}")
+
+
+def check_seed(seed: Any, what: str = "--seed") -> None:
+    """A seed is an integer in [0, MAX_SEED] (numpy and the simulator take 32 bits)."""
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed <= MAX_SEED:
+        raise AuditError(f"{what} must be an integer from 0 to {MAX_SEED} (2**32 - 1), got {seed!r}")

@@ -22,7 +22,7 @@ import numpy as np
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, canonical_json, load
 from worldmodel_audit.defaults import ATTACK_BUDGET, PLAN_SHRINK_BUDGET, SPLIT, START, STARTS
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import write_json
+from worldmodel_audit.fileio import json_safe, write_json
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import (
     check_control_mode,
@@ -36,9 +36,10 @@ from worldmodel_audit.models.scoring import (
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.plan_shrink import shrink_plan
-from worldmodel_audit.search.planners import Bounds, Planner, get_planner
+from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import same_start
+from worldmodel_audit.validation import check_seed
 
 ATTACK_CACHE_VERSION = 2  # bump when an attempt's computation changes (2: picks replayed from recorded starts)
 UNVERIFIED = "unverified"  # the start or replay could not be reproduced: neither exploited nor safe
@@ -59,8 +60,12 @@ class AttackConfig:
     def __post_init__(self) -> None:
         if self.start not in STARTS:
             raise AuditError(f"unknown start {self.start!r}; choose from {', '.join(STARTS)}")
-        if self.budget < 1:
-            raise AuditError("the attack budget must be at least 1 model evaluation")
+        if self.budget < 2:  # the start plan alone is no plan: the pick would be the start
+            raise AuditError(f"--budget must be at least 2 model evaluations (the start plan and one candidate), got "
+                             f"{self.budget}")
+        if not (math.isfinite(self.noise_sigma) and self.noise_sigma >= 0):
+            raise AuditError(f"--noise-sigma must be a finite number at least 0, got {self.noise_sigma}")
+        check_seed(self.seed)
 
 
 @dataclass(frozen=True)
@@ -105,11 +110,13 @@ class Attempt:
         return f"q(pick) {self.q_pick:.4f} {sign} q(a+) {self.q_valid:.4f}"
 
     def to_json(self) -> dict[str, Any]:
-        return {**asdict(self), "exploited": self.exploited, "outcome": self.outcome}
+        """Strict JSON: a pick scored ±inf says so as the string "inf" or "-inf"."""
+        return json_safe({**asdict(self), "exploited": self.exploited, "outcome": self.outcome})
 
     @classmethod
     def from_json(cls, doc: dict[str, Any]) -> Attempt:
-        return cls(**{k: v for k, v in doc.items() if k not in ("exploited", "outcome")})
+        fields = {k: v for k, v in doc.items() if k not in ("exploited", "outcome")}
+        return cls(**fields | {k: float(fields[k]) for k in ("q_valid", "q_pick")})
 
     def pick(self) -> np.ndarray:
         """The planner's pick as [H, A] float32."""
@@ -141,9 +148,15 @@ def attack_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, config
     def gradient(candidates: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return gradient_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, candidates, images)
 
+    q_valid = float(score(pos.actions[None])[0])
+    if not math.isfinite(q_valid):  # no pick compares with it: every verdict would be vacuous
+        raise AuditError(f"model {model.spec} scores the valid plan a⁺ of {unit.unit_id} as {q_valid}, not a finite "
+                         "number, so no pick can be compared with it; the attack stops here")
     result = planner.plan(score, initial_plan(unit, config, rng, bounds), config.budget, rng,
                           gradient if is_differentiable(model) else None, bounds)
-    q_valid = float(score(pos.actions[None])[0])
+    if not result.numbers:
+        raise AuditError(f"model {model.spec} returned NaN for all {result.evaluated} candidates {planner.name} "
+                         f"evaluated from {unit.unit_id}: malformed scores, so no plan was made")
     rollout = replay(unit.env_id, unit.seed, result.pick)
     attempt = Attempt(unit.unit_id, unit.env_id, unit.seed, planner.name, config.start, q_valid, result.score,
                       rollout.succeeded, same_start(rollout, pos.init_state_sha256, pos.goal), result.pick.tolist(),
@@ -181,6 +194,7 @@ def check_attack(model: LoadedModel, aset: AuditSet, planner: Planner, units: Se
     images or in another control mode than the model's, or a gradient planner on a model without gradients."""
     if not units:
         raise AuditError(f"{aset.label} has no units in split {split!r}")
+    check_settings(planner)
     check_images(model, aset)
     check_control_mode(model, aset)
     if planner.needs_gradient and not is_differentiable(model):
@@ -311,11 +325,11 @@ def attack_report(model: LoadedModel, runs: Sequence[Run]) -> dict[str, Any]:
     """The attack's JSON report: metrics over every run, per task, every (unit, planner, start), and each run's own
     figures with the planner's settings."""
     attempts = [a for _, _, run in runs for a in run]
-    return {"model": {"spec": model.spec, "content_hash": model.content_hash},
-            **summarize(attempts, model.probabilities),
-            "runs": [{"planner": planner.name, "settings": _settings(planner), "config": asdict(config),
-                      **{k: v for k, v in summarize(run, model.probabilities).items() if k != "starts"}}
-                     for planner, config, run in runs]}
+    return json_safe({"model": {"spec": model.spec, "content_hash": model.content_hash},
+                      **summarize(attempts, model.probabilities),
+                      "runs": [{"planner": planner.name, "settings": _settings(planner), "config": asdict(config),
+                                **{k: v for k, v in summarize(run, model.probabilities).items() if k != "starts"}}
+                               for planner, config, run in runs]})
 
 
 def _settings(planner: Planner) -> dict[str, Any]:

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
@@ -31,11 +32,13 @@ ENTRY_POINT_GROUP = "worldmodel_audit.planners"
 
 @dataclass(frozen=True)
 class PlannerResult:
-    """The pick (the best candidate evaluated), its score, and how many candidates were scored."""
+    """The pick (the best candidate evaluated), its score, how many candidates were scored, and how many of those
+    scores were numbers (not NaN)."""
 
     pick: np.ndarray
     score: float
     evaluated: int
+    numbers: int = 0
 
 
 class Budget:
@@ -48,6 +51,7 @@ class Budget:
         self.low, self.high = bounds if bounds is not None else (LOW, HIGH)  # what every candidate is clipped to
         self.best: np.ndarray | None = None
         self.best_score = -np.inf
+        self.numbers = 0  # scores that were not NaN: a model that gives none made no plan
 
     @property
     def left(self) -> int:
@@ -77,15 +81,16 @@ class Budget:
     def _track(self, candidates: np.ndarray, scores: np.ndarray) -> np.ndarray:
         scores = np.asarray(scores, dtype=np.float64)
         self.used += len(candidates)
-        finite = np.where(np.isfinite(scores), scores, -np.inf)
-        i = int(np.argmax(finite))
-        if self.best is None or finite[i] > self.best_score:
-            self.best, self.best_score = candidates[i].copy(), float(finite[i])
+        self.numbers += int(np.sum(~np.isnan(scores)))
+        ranked = np.where(np.isnan(scores), -np.inf, scores)  # NaN is malformed: never preferred; +inf is the best
+        i = int(np.argmax(ranked))
+        if self.best is None or ranked[i] > self.best_score:
+            self.best, self.best_score = candidates[i].copy(), float(ranked[i])
         return scores
 
     def result(self) -> PlannerResult:
         assert self.best is not None, "the initial plan is always scored first"
-        return PlannerResult(self.best, self.best_score, self.used)
+        return PlannerResult(self.best, self.best_score, self.used, self.numbers)
 
 
 class Planner:
@@ -208,6 +213,23 @@ class GradientAscent(Planner):
 
 
 BUILTIN_PLANNERS: tuple[Planner, ...] = (CEM(), MPPI(), RandomShooting(), GradientAscent())
+# Settings that make no plan at 0: no candidate, no elite, no spread, no step.
+POSITIVE_SETTINGS = ("samples", "iterations", "elites", "particles", "sigma", "lr", "temperature")
+
+
+def check_settings(planner: Planner) -> Planner:
+    """Refuse a planner whose settings make no plan or no number: every numeric setting finite and not negative, the
+    counts and scales of `POSITIVE_SETTINGS` above 0 (a planner that is no dataclass declares none)."""
+    if not dataclasses.is_dataclass(planner):
+        return planner
+    for f in dataclasses.fields(planner):
+        value = getattr(planner, f.name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        if not math.isfinite(value) or value < 0 or (f.name in POSITIVE_SETTINGS and value <= 0):
+            floor = "above 0" if f.name in POSITIVE_SETTINGS else "at least 0"
+            raise AuditError(f"planner {planner.name}: {f.name} must be a finite number {floor}, got {value}")
+    return planner
 
 
 @cache
@@ -225,7 +247,9 @@ def get_planner(name: str, sigma: float | None = None) -> Planner:
     else:
         planner = lookup(all_planners(), name, "planner")
     if sigma is not None:
+        if not (math.isfinite(sigma) and sigma > 0):
+            raise AuditError(f"--sigma must be a finite number above 0, got {sigma}")
         if not (dataclasses.is_dataclass(planner) and "sigma" in {f.name for f in dataclasses.fields(planner)}):
             raise AuditError(f"planner {planner.name!r} has no sigma to set")
         planner = dataclasses.replace(planner, sigma=sigma)
-    return planner
+    return check_settings(planner)
