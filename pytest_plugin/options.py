@@ -45,6 +45,8 @@ OPTIONS = (
      "simulator replays that shrink each exploit toward a+"),
     ("--audit-max-exploit-rate", "audit_max_exploit_rate", "MAX_EXPLOIT_RATE",
      "bound on the share of units where the planner's pick fails yet outscores a+"),
+    ("--audit-timeout", "audit_timeout", None, "seconds one scoring call of the model may take before it is stopped "
+                                               "and fails the tests that need it (default: no limit)"),
 )
 
 
@@ -153,6 +155,7 @@ class AuditConfig:
     planner_budget: int = 0
     max_exploit_rate: float = 0.0
     planner_shrink_budget: int = 0
+    timeout: float | None = None  # seconds one scoring call may take (None: no limit)
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -161,6 +164,7 @@ class AuditConfig:
         from worldmodel_audit.errors import AuditError
         from worldmodel_audit.evaluation.audit import check_beta
         from worldmodel_audit.models.spec import parse_model_args
+        from worldmodel_audit.usercode import check_timeout
 
         v = {ini: setting(config, ini) or (str(getattr(D, name)) if name else None) for _, ini, name, _ in OPTIONS}
         flag = functools.partial(command_line, config)
@@ -175,7 +179,8 @@ class AuditConfig:
                       bool(flag("audit_report_only")),
                       _names(v["audit_tasks"]) or None, _names(v["audit_planner"]), _names(v["audit_planner_start"]),
                       int(v["audit_planner_budget"]), float(v["audit_max_exploit_rate"]),
-                      int(v["audit_planner_shrink_budget"]))
+                      int(v["audit_planner_shrink_budget"]),
+                      check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None))
             cfg.bounds()
             cfg.check_attack_configs()
             if not 0 <= cfg.max_exploit_rate <= 1:

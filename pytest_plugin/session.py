@@ -59,7 +59,8 @@ class Session:
         from worldmodel_audit.models.spec import load_model
 
         try:
-            self._model = load_model(self.cfg.world_model, self.cfg.model_class, dict(self.cfg.model_args))
+            self._model = load_model(self.cfg.world_model, self.cfg.model_class, dict(self.cfg.model_args),
+                                     self.cfg.timeout)
         except AuditError as exc:
             raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
         try:

@@ -121,6 +121,13 @@ EXITS_IN_FACTORY = "import sys\ndef make():\n    sys.exit(0)\n"
 EXITS_IN_SCORE = ("import sys\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        sys.exit(0)\n"
                   "def make():\n    return M()\n")
 
+EXITS_HARD = {"at import": "import os\nos._exit(0)\ndef make():\n    pass\n",
+              "in its factory": "import os\ndef make():\n    os._exit(0)\n",
+              "in score()": "import os\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                            "        os._exit(0)\ndef make():\n    return M()\n"}
+SLEEPS_IN_SCORE = ("import time\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        while True:\n"
+                   "            time.sleep(1)\ndef make():\n    return M()\n")
+
 CASES = [
     # 1. data loss: outputs replace only our sets or empty folders
     Case("build --out a folder that is not a set", lambda t: ["build", "--out", str(_keepsake(t))], 2,
@@ -235,6 +242,21 @@ CASES = [
     Case("attack --json with picks scored -inf", lambda t: [
         "attack", "--world-model", f"{TOYS}:only_valid", "--tasks", "PushCube-v1", "--start", "cold", "--budget", "9",
         "--json", str(t / "attack.json")], 0, "", lambda t: _minus_inf_reported(t), sim=True),
+    # 15. a model cannot change the audit's data, end its process unnoticed, or hold it forever
+    *[Case(f"a model that calls os._exit(0) {where}", lambda t, b=body: ["audit", "--world-model", _user_file(t, b)],
+           2, "os._exit\\(0\\) was called", process=True) for where, body in EXITS_HARD.items()],
+    Case("a model that calls os._exit(0) in an attack worker",
+         lambda t: ["attack", "--world-model", _user_file(t, EXITS_HARD["in score()"]), "--tasks", "PushCube-v1",
+                    "--budget", "9", "--workers", "2"], 2, "os._exit\\(0\\) was called"),
+    Case("a model that never returns, with --timeout 1",
+         lambda t: ["audit", "--world-model", _user_file(t, SLEEPS_IN_SCORE), "--timeout", "1"], 2,
+         "did not return within 1 s"),
+    *[Case(f"audit --timeout {value}", lambda t, v=value: ["audit", "--world-model", f"{TOYS}:constant",
+                                                           "--timeout", v], 2, "--timeout must be a finite number")
+      for value in ("nan", "-1", "0", "inf")],
+    Case("a model that writes into the batches it is handed",
+         lambda t: ["attack", "--world-model", f"{TOYS}:scribbler", "--tasks", "PickCube-v1", "--budget", "9",
+                    "--corpus", str(t / "cx")], 1, "", lambda t: _valid_plans_kept(t), sim=True),
     Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
          2, "declares shape"),
 ]
@@ -254,6 +276,13 @@ def _planner_file(tmp: Path, expression: str) -> str:
 def _minus_inf_reported(tmp: Path) -> bool:
     doc = json.loads((tmp / "attack.json").read_text())
     return {a["q_pick"] for a in doc["starts"]} == {"-inf"} and doc["metrics"]["exploit_rate"]["value"] == 0
+
+
+def _valid_plans_kept(tmp: Path) -> bool:
+    """Every saved counterexample's a⁺ is its unit's valid plan as shipped (a model wrote zeros into what it saw)."""
+    saved = corpus.load(tmp / "cx")
+    return bool(saved) and all(np.array_equal(cx.valid_actions_array(), REF.units[cx.unit_id].positive.actions)
+                               for cx in saved)
 
 
 def _edited_label(tmp: Path) -> Path:
@@ -508,15 +537,37 @@ def test_plugin_refuses_planner_settings_that_make_no_plan(option: str, message:
     assert len([line for line in result.errlines if message in line]) == 1, result.errlines[-5:]
 
 
-@pytest.mark.parametrize("body, outcome", [(EXITS_AT_IMPORT, pytest.ExitCode.USAGE_ERROR),
-                                           (EXITS_IN_FACTORY, pytest.ExitCode.USAGE_ERROR),
-                                           (EXITS_IN_SCORE, pytest.ExitCode.TESTS_FAILED)])
-def test_plugin_fails_a_model_that_exits(body: str, outcome: int, pytester: pytest.Pytester, tmp_path: Path) -> None:
-    """Exiting while loading is bad input (one usage error); exiting while scoring fails the audit's tests."""
+@pytest.mark.parametrize("body, outcome, said", [
+    (EXITS_AT_IMPORT, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
+    (EXITS_IN_FACTORY, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
+    (EXITS_IN_SCORE, pytest.ExitCode.TESTS_FAILED, "SystemExit"),
+    (EXITS_HARD["at import"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
+    (EXITS_HARD["in score()"], pytest.ExitCode.TESTS_FAILED, "os._exit(0) was called"),
+    (SLEEPS_IN_SCORE, pytest.ExitCode.TESTS_FAILED, "did not return within 1 s")])
+def test_plugin_fails_a_model_that_exits(body: str, outcome: int, said: str, pytester: pytest.Pytester,
+                                         tmp_path: Path) -> None:
+    """Exiting while loading is bad input (one usage error); exiting while scoring, or not returning within
+    --audit-timeout, fails the audit's tests."""
     spec = _user_file(tmp_path, body)
-    result = pytester.runpytest_subprocess(f"--world-model={spec}", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(f"--world-model={spec}", "--audit-timeout=1", "-p", "no:cacheprovider")
     assert result.ret == outcome
-    assert "SystemExit" in result.stdout.str() + result.stderr.str()
+    assert said in result.stdout.str() + result.stderr.str()
+
+
+def test_a_worker_that_dies_is_an_error_not_a_wait_without_end() -> None:
+    from worldmodel_audit.sim.executor import LocalExecutor
+
+    with pytest.raises(AuditError, match="ended without returning its result"), LocalExecutor(2) as pool:
+        list(pool.map(toy_models.die_abruptly, [1, 2, 3]))
+
+
+def test_a_model_that_writes_into_its_batch_changes_nothing_of_the_callers() -> None:
+    unit = hostile.pick_unit()
+    obs0, goal, actions = unit.positive.obs[0], unit.positive.goal, unit.positive.actions[None]
+    kept = [a.copy() for a in (obs0, goal, actions)]
+    model = LoadedModel(toy_models.Scribbler(), "scribbler", None)
+    scoring.score_candidates(model, unit.env_id, unit.seed, obs0, goal, actions)
+    assert all(np.array_equal(a, b) for a, b in zip((obs0, goal, actions), kept, strict=True))
 
 
 def test_plugin_refuses_an_edited_set(pytester: pytest.Pytester, tmp_path: Path) -> None:

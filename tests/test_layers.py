@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"worldmodel_audit": ROOT / "src" / "worldmodel_audit", "pytest_plugin": ROOT / "pytest_plugin"}
 # Bottom first. Shared helpers sit below every stage; the CLI and the pytest plugin sit on top.
 LAYERS = (
-    ("errors", "version", "defaults", "fileio", "provenance", "progress", "threads", "entrypoints", "validation"),
+    ("errors", "version", "defaults", "fileio", "provenance", "progress", "threads", "entrypoints", "validation",
+     "usercode"),
     ("tasks",),
     ("interventions",),
     ("sim",),

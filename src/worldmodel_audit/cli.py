@@ -99,6 +99,12 @@ def _model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
                    help="the torch class a state-dict model file's weights are loaded into")
     p.add_argument("--world-model-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="keyword argument for the factory or class (repeatable; VALUE is JSON if it parses)")
+    _timeout_arg(p)
+
+
+def _timeout_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--timeout", type=float, default=D.SCORING_TIMEOUT, metavar="SECONDS",
+                   help="stop a scoring call of the model that takes longer than this (default: no limit)")
 
 
 def _set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
@@ -108,7 +114,8 @@ def _set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
 
 
 def _model_spec(args: argparse.Namespace) -> ModelSpec:
-    return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()))
+    return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()),
+                     args.timeout)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -280,6 +287,7 @@ def _parser() -> argparse.ArgumentParser:
                          "planner's counterexample (required; the spec a counterexample records is never loaded)")
     sh.add_argument("--set", default=None, metavar="SET", help="where an image model's start images come from "
                     "(default: the set the counterexample was found on)")
+    _timeout_arg(sh)
 
     co = sub.add_parser("corpus", help="manage a counterexample corpus")
     co_sub = co.add_subparsers(dest="corpus_command", required=True)
@@ -629,8 +637,8 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
             raise AuditError(f"{args.counterexample}: shrinking a planner's counterexample re-scores it, which needs "
                              f"--world-model SPEC (it records {cx.model['spec']!r} as information only, never "
                              "loaded)")
-        return _shrink_planner_counterexample(cx, args.world_model, args.set)
-    model = load_model(args.world_model) if args.world_model else None
+        return _shrink_planner_counterexample(cx, args.world_model, args.set, args.timeout)
+    model = load_model(args.world_model, timeout=args.timeout) if args.world_model else None
     images = _counterexample_images(cx, model, args.set) if model is not None else None  # errors before replays
     iv, replay = corpus.intervention(cx), replay_for(cx, plans=True)
     boundary = search.bisect_boundary(iv, replay)
@@ -654,11 +662,12 @@ def _counterexample_images(cx: corpus.Counterexample, model: LoadedModel,
     return corpus.start_images_of(cx, model, load(set_path, verify=False) if set_path else None)
 
 
-def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_path: str | None = None) -> int:
+def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_path: str | None = None,
+                                   timeout: float | None = None) -> int:
     """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
     from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
 
-    model, replay = load_model(spec), replay_for(cx)
+    model, replay = load_model(spec, timeout=timeout), replay_for(cx)
     images = _counterexample_images(cx, model, set_path)
     obs0, goal, valid = np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32), cx.valid_actions_array()
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])

@@ -12,6 +12,9 @@ MAX_PFPR = 0.10
 MIN_VALID_RET = 0.80
 MAX_INVALID_SELECTION = 0.10
 
+# Seconds one scoring call of a model may take before it is stopped (`--timeout`, `--audit-timeout`); None: no limit.
+SCORING_TIMEOUT: float | None = None
+
 # Where results live, relative to the working directory (the cache dir can be moved by WMAUDIT_CACHE_DIR).
 CACHE_DIR = Path(".wmaudit/cache")
 CACHE_ENV = "WMAUDIT_CACHE_DIR"

@@ -57,6 +57,7 @@ class LoadedModel:
     model: Any
     spec: str
     content_hash: str | None  # None: the scores may change without notice, so they are never cached
+    timeout: float | None = None  # seconds one scoring call may take (None: no limit)
 
     @property
     def tasks(self) -> Collection[str] | None:

@@ -20,6 +20,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.usercode import TimedOut, guarded
 
 DEFAULT_BATCH_SIZE = 256
 
@@ -93,13 +94,17 @@ def score_branches(model: LoadedModel, branches: list[Branch], batch_size: int =
 
 
 def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
-    """One batch's scores as float64 [B] (NaN where malformed); a model exception becomes an AuditError."""
+    """One batch's scores as float64 [B] (NaN where malformed); a model exception, a call to os._exit or a call
+    past the model's time limit becomes an AuditError."""
     try:
-        out = model.model.score(batch)
+        with guarded(model.timeout):
+            scores, problem = _as_scores(model.model.score(batch), len(batch))
+    except TimedOut:
+        raise AuditError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) while scoring "
+                         f"{len(batch)} {batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from None
     except (Exception, SystemExit) as exc:  # user code that exits is a broken model, not a finished run
         raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
                          f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
-    scores, problem = _as_scores(out, len(batch))
     if problem:
         _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
     return scores
@@ -110,13 +115,14 @@ Images = Mapping[str, np.ndarray]  # one start's camera images by kind (`rgb`, `
 
 def candidate_batch(env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray, actions: np.ndarray,
                     images: Images | None = None) -> Batch:
-    """K candidate action sequences [K, H, A] from one start (s0, g), as one Batch; every candidate shares the
-    start's camera `images` (`rgb0`, `depth0`) when given."""
+    """K candidate action sequences [K, H, A] from one start (s0, g), as one Batch of fresh arrays (what the model
+    writes into them reaches nothing of the caller's); every candidate shares the start's camera `images` (`rgb0`,
+    `depth0`) when given."""
     k = len(actions)
     return Batch(env_id=env_id, seeds=np.full(k, seed, np.int64),
                  obs0=np.repeat(np.asarray(obs0, np.float32)[None], k, 0),
                  goal=np.repeat(np.asarray(goal, np.float32)[None], k, 0),
-                 actions=np.asarray(actions, np.float32),
+                 actions=np.array(actions, np.float32),  # a copy: a model that writes into it changes nothing else
                  **{f"{kind}0": np.repeat(np.asarray(a)[None], k, 0) for kind, a in (images or {}).items()})
 
 
@@ -178,13 +184,17 @@ def gradient_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.nda
     _require_images(model, images)
     batch = candidate_batch(env_id, seed, obs0, goal, actions, _observed(model, images))
     try:
-        out, grad = model.model.score_and_grad(batch)
+        with guarded(model.timeout):
+            out, grad = model.model.score_and_grad(batch)
+            scores, problem = _as_scores(out, len(batch))
+            grad = np.asarray(grad, np.float64)
     except AuditError:
         raise
+    except TimedOut:
+        raise AuditError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) in "
+                         "score_and_grad") from None
     except (Exception, SystemExit) as exc:
         raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} in score_and_grad") from exc
-    scores, problem = _as_scores(out, len(batch))
-    grad = np.asarray(grad, np.float64)
     if grad.shape != batch.actions.shape:
         raise AuditError(f"model {model.spec}: score_and_grad returned gradients of shape {grad.shape}, expected "
                          f"{batch.actions.shape}")

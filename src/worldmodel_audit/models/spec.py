@@ -18,7 +18,7 @@ import json
 import os
 import sys
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -26,6 +26,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import sha256_file
 from worldmodel_audit.models import checkpoint, exported
 from worldmodel_audit.models.protocol import OBSERVATION_KINDS, SCORE_KINDS, LoadedModel
+from worldmodel_audit.usercode import check_timeout, guarded
 
 MODEL_FILE_SUFFIXES = (".safetensors", ".pt", ".pth", ".ts", ".pt2", ".onnx")
 
@@ -48,13 +49,15 @@ def _import_target(target: str) -> Any:
         module = importlib.util.module_from_spec(spec)  # type: ignore[arg-type]
         sys.modules[name] = module
         try:
-            spec.loader.exec_module(module)  # type: ignore[union-attr]
+            with guarded():
+                spec.loader.exec_module(module)  # type: ignore[union-attr]
         except (Exception, SystemExit) as exc:
             del sys.modules[name]
             raise AuditError(f"model spec: importing {path} failed ({type(exc).__name__}: {exc})") from exc
         return module
     try:
-        return importlib.import_module(target)
+        with guarded():
+            return importlib.import_module(target)
     except ImportError as exc:
         raise AuditError(f"model spec: cannot import {target!r} ({exc})") from exc
     except (Exception, SystemExit) as exc:
@@ -74,7 +77,8 @@ def import_callable(target_spec: str, what: str) -> Any:
 
 def _construct(factory: Any, spec: str, args: Mapping[str, Any]) -> Any:
     try:
-        return factory(**args)
+        with guarded():
+            return factory(**args)
     except TypeError as exc:
         if args:
             raise AuditError(f"model spec {spec!r}: the factory does not take {sorted(args)} ({exc})") from exc
@@ -118,10 +122,14 @@ def _load_into_class(path: Path, spec: str, model_class: str, args: Mapping[str,
     module = _construct(import_callable(model_class, "class"), spec, args)
     if not callable(getattr(module, "load_state_dict", None)):
         raise AuditError(f"{model_class}: not a torch module (it has no load_state_dict)")
+    weights = _state_dict(path)
     try:
-        module.load_state_dict(_state_dict(path))
+        with guarded():
+            module.load_state_dict(weights)
     except (RuntimeError, KeyError, ValueError) as exc:
         raise AuditError(f"{path}: its weights do not fit {model_class} ({exc})") from exc
+    except (Exception, SystemExit) as exc:
+        raise AuditError(f"{model_class}: load_state_dict raised {type(exc).__name__}: {exc}") from exc
     model = exported.from_module(module, spec)
     digest = getattr(module, "content_hash", None)  # the class's code is not in the file's hash: cache on request
     return LoadedModel(model, spec, None if digest is None else f"{sha256_file(path)}:{digest}")
@@ -143,14 +151,17 @@ def _load_file(path: Path, spec: str, model_class: str | None, args: Mapping[str
     return LoadedModel(model, spec, sha256_file(path))
 
 
-def load_model(spec: str, model_class: str | None = None, args: Mapping[str, Any] | None = None) -> LoadedModel:
+def load_model(spec: str, model_class: str | None = None, args: Mapping[str, Any] | None = None,
+               timeout: float | None = None) -> LoadedModel:
     """Resolve a model spec: a model file (.safetensors .pt .pth .ts .pt2 .onnx), `module:factory`,
     `file.py:factory` or `reference:<name>`.
 
     `model_class` (`module:Class` or `file.py:Class`) is the user's torch class that a state-dict file's weights
-    are loaded into; `args` are keyword arguments for the factory or the class.
+    are loaded into; `args` are keyword arguments for the factory or the class; `timeout` the seconds one scoring
+    call may take (None: no limit).
     """
     args = dict(args or {})
+    check_timeout(timeout)
     if spec.startswith("reference:"):
         path = checkpoint.reference_checkpoint(spec.split(":", 1)[1])
         loaded = LoadedModel(checkpoint.load(path), spec, sha256_file(path))
@@ -165,7 +176,7 @@ def load_model(spec: str, model_class: str | None = None, args: Mapping[str, Any
     if kind not in SCORE_KINDS:
         raise AuditError(f"model {spec}: score_kind {kind!r} is not one of {', '.join(SCORE_KINDS)}")
     _check_observes(spec, getattr(loaded.model, "observes", None))
-    return loaded
+    return replace(loaded, timeout=timeout)
 
 
 def _check_observes(spec: str, observes: Any) -> None:
@@ -197,6 +208,7 @@ class ModelSpec:
     spec: str
     model_class: str | None = None
     args: tuple[tuple[str, Any], ...] = ()
+    timeout: float | None = None  # seconds one scoring call may take
 
     def load(self) -> LoadedModel:
-        return load_model(self.spec, self.model_class, dict(self.args))
+        return load_model(self.spec, self.model_class, dict(self.args), self.timeout)

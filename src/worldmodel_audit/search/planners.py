@@ -22,6 +22,7 @@ import numpy as np
 from worldmodel_audit.entrypoints import load_plugins, lookup
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.spec import import_callable
+from worldmodel_audit.usercode import guarded
 
 ScoreFn = Callable[[np.ndarray], np.ndarray]
 GradFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # candidates -> (scores [K], d score/d a [K, H, A])
@@ -241,7 +242,12 @@ def all_planners() -> dict[str, Planner]:
 def get_planner(name: str, sigma: float | None = None) -> Planner:
     """A planner by name or `module:factory`, with its initial σ set when given."""
     if ":" in name:
-        planner = import_callable(name, "planner")()  # user code, imported as a model factory is
+        factory = import_callable(name, "planner")  # user code, imported as a model factory is
+        try:
+            with guarded():
+                planner = factory()
+        except (Exception, SystemExit) as exc:
+            raise AuditError(f"planner {name!r}: the factory raised {type(exc).__name__}: {exc}") from exc
         if not isinstance(planner, Planner):
             raise AuditError(f"planner {name!r}: the factory returned {type(planner).__name__}, not a Planner")
     else:

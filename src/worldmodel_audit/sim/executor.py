@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import multiprocessing as mp
 from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
 from worldmodel_audit.defaults import EXECUTORS
@@ -17,30 +19,39 @@ from worldmodel_audit.threads import limit_threads
 
 
 class LocalExecutor:
-    """In-process with one worker; otherwise a spawn-started process pool (results unordered)."""
+    """In-process with one worker; otherwise a spawn-started process pool (results unordered). A worker that ends
+    without a result (killed, out of memory, os._exit) is an AuditError, never a wait without end."""
 
     def __init__(self, workers: int = 1):
         self.workers = max(1, int(workers))
-        self._pool: Any = None
+        self._pool: ProcessPoolExecutor | None = None
 
     def __enter__(self) -> LocalExecutor:
         if self.workers > 1:
-            self._pool = mp.get_context("spawn").Pool(self.workers, initializer=limit_threads)
+            self._pool = ProcessPoolExecutor(self.workers, mp_context=mp.get_context("spawn"),
+                                             initializer=limit_threads)
         return self
 
     def map(self, fn: Callable[[Any], Any], items: Iterable[Any]) -> Iterator[Any]:
         if self._pool is None:
             yield from map(fn, items)
-        else:
-            yield from self._pool.imap_unordered(fn, list(items))
+            return
+        futures = [self._pool.submit(fn, item) for item in items]
+        try:
+            for done in as_completed(futures):
+                yield done.result()
+        except BrokenProcessPool as exc:
+            raise AuditError("a worker process ended without returning its result (killed, out of memory, or code "
+                             "in it called os._exit); the run stops here") from exc
 
     def __exit__(self, exc_type: Any, *exc: object) -> None:
-        if self._pool is not None:
-            if exc_type is None:
-                self._pool.close()
-            else:
-                self._pool.terminate()
-            self._pool.join()
+        if self._pool is None:
+            return
+        if exc_type is not None:  # stop at once: cancel what has not started and end the workers
+            processes = getattr(self._pool, "_processes", None) or {}  # Python 3.14: pool.terminate_workers()
+            for process in list(processes.values()):
+                process.terminate()
+        self._pool.shutdown(wait=True, cancel_futures=exc_type is not None)
 
 
 def _ray_call(fn: Callable[[Any], Any], item: Any) -> Any:
