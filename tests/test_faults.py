@@ -422,6 +422,66 @@ def test_a_damaged_cache_file_is_scored_again(damage: bytes, tmp_path: Path) -> 
     np.testing.assert_array_equal(score_audit_set(model, REF, tmp_path), good)
 
 
+class _Fixed:
+    def __init__(self, value: float):
+        self.value = value
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.full(len(batch), self.value)
+
+
+def test_content_hashes_that_share_24_characters_key_their_own_scores(tmp_path: Path) -> None:
+    first = LoadedModel(_Fixed(0.25), "epoch1", "rssmLitePairwiseRankRunEpoch0001")
+    second = LoadedModel(_Fixed(0.75), "epoch2", "rssmLitePairwiseRankRunEpoch0002")
+    assert (score_audit_set(first, REF, tmp_path) == 0.25).all()
+    assert (score_audit_set(second, REF, tmp_path) == 0.75).all()  # not the first one's cached scores
+
+
+class _Drifting:
+    """Each call scores a little higher than the last: the same batch never gets the same scores twice."""
+
+    calls = 0
+
+    def score(self, batch: Batch) -> np.ndarray:
+        _Drifting.calls += 1
+        return np.full(len(batch), 0.5 + 1e-3 * _Drifting.calls)
+
+
+def test_a_model_whose_scores_differ_between_two_calls_is_never_cached(tmp_path: Path) -> None:
+    model = LoadedModel(_Drifting(), "drifting", "toy-drifting")
+    with pytest.warns(RuntimeWarning, match="different scores for the same batch on two calls") as seen:
+        score_audit_set(model, REF, tmp_path)
+        score_audit_set(model, REF, tmp_path)
+    assert len(seen) == 1 and not list(tmp_path.glob("*.npz"))
+    assert "different scores" in scoring.uncached_reason(model, REF)
+
+
+def test_a_cache_file_whose_scores_were_edited_is_scored_again(tmp_path: Path) -> None:
+    model = LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle-edited")
+    good = score_audit_set(model, REF, tmp_path)
+    [path] = tmp_path.glob("*.npz")
+    with np.load(path) as z:
+        kept = {name: z[name] for name in z.files}
+    np.savez(path, **(kept | {"scores": 1.0 - kept["scores"]}))  # a valid file whose scores say the opposite
+    np.testing.assert_array_equal(score_audit_set(model, REF, tmp_path), good)
+
+
+def test_an_edited_attack_cache_entry_is_computed_again(tmp_path: Path) -> None:
+    from worldmodel_audit.search.attack import AttackConfig, attack
+    from worldmodel_audit.search.planners import RandomShooting
+
+    model = LoadedModel(toy_models.Constant(), "constant", "toy-constant-attack")
+    push = REF.only(["PushCube-v1"])
+    run = lambda: attack(model, push, RandomShooting(samples=4), AttackConfig(budget=5),  # noqa: E731
+                         replay=hostile.fake_replay(), cache_dir=tmp_path)
+    first = run()
+    for path in (tmp_path / "attacks").glob("*.json"):
+        doc = json.loads(path.read_text())
+        doc.get("attempt", doc)["q_valid"] = 0.125  # edited (in either file layout)
+        path.write_text(json.dumps(doc))
+    assert [a.q_valid for a in run()] == [a.q_valid for a in first] == [0.5] * len(first)
+
+
 def test_an_unusable_cache_folder_means_no_cache_and_one_warning(tmp_path: Path) -> None:
     blocked = tmp_path / "a-file"
     blocked.write_text("")  # the cache folder's path is a file: nothing can be created in it

@@ -228,25 +228,29 @@ def _branch_keys(aset: AuditSet) -> np.ndarray:
 
 def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None = None,
                     batch_size: int = DEFAULT_BATCH_SIZE) -> np.ndarray:
-    """Scores for every branch of the set, cached by (model content hash, audit set content hash).
+    """Scores for every branch of the set, cached by (model content hash, audit set content hash), both whole.
 
-    Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once.
+    Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once. Before scores are
+    cached, the first batch is scored again: a model whose scores differ between the two calls is never cached.
+    A cache file carries a digest over its key and contents; one that does not match is scored again.
     """
     check_control_mode(model, aset)
     check_images(model, aset)
     if cache_dir is None or uncached_reason(model, aset) is not None:
         return score_branches(model, aset.branches, batch_size)
-    set_key = set_cache_key(model, aset)
-    path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(set_key)}.npz"
+    key = f"{model.content_hash}\n{set_cache_key(model, aset)}"
+    path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(set_cache_key(model, aset))}.npz"
     keys = _branch_keys(aset)
     try:
         with _locked(path.with_suffix(".lock")):
-            cached = _read_cache(path, keys)
+            cached = _read_cache(path, key, keys)
             if cached is not None:
                 return cached
             scores = score_branches(model, aset.branches, batch_size)
+            if not _repeatable(model, aset, scores, batch_size):
+                return scores
             with atomic_path(path) as tmp, open(tmp, "wb") as f:
-                np.savez(f, keys=keys, scores=scores)
+                np.savez(f, keys=keys, scores=scores, key=np.array(key), digest=np.array(_digest(key, keys, scores)))
     except OSError as exc:  # a read-only or unusable cache folder: score without it
         _warn_once(f"worldmodel-audit: the score cache {cache_dir} is unusable ({exc}); scoring without a cache")
         return score_branches(model, aset.branches, batch_size)
@@ -269,12 +273,44 @@ def uncached_reason(model: LoadedModel, aset: AuditSet) -> str | None:
                 "`content_hash` attribute that changes with its weights and code to enable the cache")
     if not aset.verified:
         return f"{aset.label} was loaded without verifying its data hashes"
+    if (model.spec, model.content_hash) in _UNREPEATABLE:
+        return f"{model.spec} gave different scores for the same batch on two calls"
     return None
 
 
+_UNREPEATABLE: set[tuple[str, str | None]] = set()  # models seen to score one batch differently on two calls
+
+
+def repeatable(model: LoadedModel, first: np.ndarray, again: np.ndarray) -> bool:
+    """Whether two scorings of one batch agree (NaN agreeing with NaN); a model whose do not is never cached again
+    in this process, with one warning."""
+    if np.array_equal(first, again, equal_nan=True):
+        return True
+    _UNREPEATABLE.add((model.spec, model.content_hash))
+    _warn_once(f"model {model.spec} gave different scores for the same batch on two calls (at most "
+               f"{float(np.nanmax(np.abs(np.asarray(first) - np.asarray(again)), initial=0)):.3g} apart); its scores "
+               "are not cached: make score() deterministic, or drop its content_hash")
+    return False
+
+
+def _repeatable(model: LoadedModel, aset: AuditSet, scores: np.ndarray, batch_size: int) -> bool:
+    """Score the set's first batch again and compare (`repeatable`)."""
+    first = next(batches(aset.branches, batch_size, model.observes), None)
+    return first is None or repeatable(model, scores[first[0]], score_batch(model, first[1]))
+
+
 def _file_key(text: str) -> str:
-    """A cache file name part from any string (a model's own content_hash may hold anything, `../` included)."""
-    return text[:24] if text.isalnum() else hashlib.sha256(text.encode()).hexdigest()[:24]
+    """A cache file name part from any string: the sha256 of all of it (a model's own content_hash may hold
+    anything, `../` included, and two hashes may share any prefix)."""
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _digest(key: str, keys: np.ndarray, scores: np.ndarray) -> str:
+    """The integrity check a cache file carries: sha256 over its key, branch keys and scores."""
+    h = hashlib.sha256(key.encode())
+    h.update("\n".join(map(str, keys)).encode())
+    h.update(np.ascontiguousarray(scores, np.float64).tobytes())
+    return h.hexdigest()
 
 
 _WARNED: set[str] = set()
@@ -286,11 +322,14 @@ def _warn_once(message: str) -> None:
         warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
-def _read_cache(path: Path, keys: np.ndarray) -> np.ndarray | None:
+def _read_cache(path: Path, key: str, keys: np.ndarray) -> np.ndarray | None:
+    """The cached scores, when the file is whole: its key, branch keys and digest all match."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            if np.array_equal(z["keys"], keys):
-                return z["scores"]
+            scores = z["scores"]
+            if str(z["key"]) == key and np.array_equal(z["keys"], keys) and scores.shape == keys.shape \
+                    and str(z["digest"]) == _digest(key, keys, scores):
+                return scores
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         pass  # missing or damaged: scored again and rewritten
     return None

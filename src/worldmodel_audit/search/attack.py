@@ -29,9 +29,11 @@ from worldmodel_audit.models.scoring import (
     check_images,
     gradient_candidates,
     is_differentiable,
+    repeatable,
     score_candidates,
     set_cache_key,
     start_images,
+    uncached_reason,
 )
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.progress import progress_bar
@@ -41,7 +43,8 @@ from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import same_start
 from worldmodel_audit.validation import check_seed
 
-ATTACK_CACHE_VERSION = 2  # bump when an attempt's computation changes (2: picks replayed from recorded starts)
+ATTACK_CACHE_VERSION = 3  # bump when an attempt's computation changes (2: picks replayed from recorded starts;
+# 3: entries carry their key and a digest)
 UNVERIFIED = "unverified"  # the start or replay could not be reproduced: neither exploited nor safe
 
 
@@ -243,30 +246,54 @@ def unit_rng(config: AttackConfig, unit: ContrastUnit) -> np.random.Generator:
 
 def cached_attempt(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
                    replay: Replay, cache_dir: Path | None = None) -> Attempt:
-    """One unit's attempt, from the attack cache when this model, set, planner and config ran it before."""
-    path = _cache_path(model, aset, unit, planner, config, cache_dir)
-    if path is not None and path.is_file():
-        try:
-            return Attempt.from_json(json.loads(path.read_text()))
-        except (OSError, ValueError, TypeError):
-            pass  # a damaged entry is recomputed and replaced
+    """One unit's attempt, from the attack cache when this model, set, planner and config ran it before (an entry
+    whose key or digest does not match is computed again; a model that scores a⁺ differently twice is not cached)."""
+    path, key = _cache_entry(model, aset, unit, planner, config, cache_dir)
+    cached = _read_entry(path, key) if path is not None else None
+    if cached is not None:
+        return cached
     attempt = attack_unit(model, unit, planner, config, replay, unit_rng(config, unit), aset.action_bounds(unit.env_id))
-    if path is not None and math.isfinite(attempt.q_pick) and math.isfinite(attempt.q_valid):
-        write_json(path, attempt.to_json())
+    if path is not None and math.isfinite(attempt.q_pick) and _repeatable(model, unit, attempt):
+        doc = attempt.to_json()
+        write_json(path, {"key": key, "attempt": doc, "sha256": _entry_digest(key, doc)})
     return attempt
 
 
-def _cache_path(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
-                cache_dir: Path | None) -> Path | None:
-    if cache_dir is None or model.content_hash is None or not aset.verified:
-        return None
+def _repeatable(model: LoadedModel, unit: ContrastUnit, attempt: Attempt) -> bool:
+    """The model scores a⁺ as it did in the attempt (else its attempts are never cached)."""
+    pos = unit.positive
+    again = score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, pos.actions[None],
+                             start_images(model, pos))
+    return repeatable(model, np.array([attempt.q_valid]), again)
+
+
+def _entry_digest(key: str, doc: dict[str, Any]) -> str:
+    return hashlib.sha256(canonical_json([key, doc])).hexdigest()
+
+
+def _read_entry(path: Path, key: str) -> Attempt | None:
+    """A cached attempt whose key and digest match (None: missing, damaged or edited, so computed again)."""
+    try:
+        entry = json.loads(path.read_text())
+        if entry["key"] == key and entry["sha256"] == _entry_digest(key, entry["attempt"]):
+            return Attempt.from_json(entry["attempt"])
+    except (OSError, ValueError, TypeError, KeyError, RecursionError):
+        pass
+    return None
+
+
+def _cache_entry(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
+                 cache_dir: Path | None) -> tuple[Path | None, str]:
+    """Where an attempt is cached and the digest of everything it depends on (no path: not cached)."""
+    if cache_dir is None or model.content_hash is None or not aset.verified or uncached_reason(model, aset):
+        return None, ""
     settings = _settings(planner) or repr(planner)
     key = [ATTACK_CACHE_VERSION, model.content_hash, aset.content_hash, unit.unit_id, planner.name, settings,
            asdict(config)]
     if model.observes:  # an image model's attempt depends on the start images too
         key.append(set_cache_key(model, aset))
-    digest = hashlib.sha256(canonical_json(key)).hexdigest()[:32]
-    return Path(cache_dir) / "attacks" / f"{digest}.json"
+    digest = hashlib.sha256(canonical_json(key)).hexdigest()
+    return Path(cache_dir) / "attacks" / f"{digest}.json", digest
 
 
 def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
