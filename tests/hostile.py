@@ -192,6 +192,28 @@ def _plain_read(group: h5py.Group, prefix: str = ""):
             yield f"{prefix}{key}", item[()]
 
 
+def small_set(tmp: Path, name: str = "small") -> Path:
+    """A copy holding only the first PushCube unit's branches (and no images), hashes recomputed: a set whose
+    simulator work takes seconds."""
+    copy = set_copy(tmp, name)
+    manifest = json.loads((copy / fmt.MANIFEST).read_text())
+    manifest.pop("observations", None)
+    for env_id in [t for t in manifest["files"] if t != "PushCube-v1"]:
+        for key in ("h5", "json"):
+            (copy / manifest["files"][env_id][key]).unlink()
+        del manifest["files"][env_id]
+    for extra in copy.glob("*.obs.h5"):
+        extra.unlink()
+    doc = json.loads((copy / "PushCube-v1.json").read_text())
+    first = doc["episodes"][0]["unit_id"]
+    doc["episodes"] = [m for m in doc["episodes"] if m["unit_id"] == first]
+    manifest["files"]["PushCube-v1"]["episodes"] = len(doc["episodes"])
+    (copy / "PushCube-v1.json").write_text(json.dumps(doc))
+    (copy / fmt.MANIFEST).write_text(json.dumps(manifest))
+    rehash(copy)
+    return copy
+
+
 def h5_obs_elsewhere(tmp: Path, how: str) -> Path:
     """A copy whose PushCube traj_0/obs reads a file outside the set (`external` storage, a `virtual` dataset or
     an external `link`), every hash recomputed; `terabytes`: obs declares 27 TiB (left unhashed)."""

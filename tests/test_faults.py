@@ -128,6 +128,12 @@ EXITS_HARD = {"at import": "import os\nos._exit(0)\ndef make():\n    pass\n",
 SLEEPS_IN_SCORE = ("import time\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        while True:\n"
                    "            time.sleep(1)\ndef make():\n    return M()\n")
 
+OUT_COMMANDS = {
+    "corpus merge": lambda t: ["corpus", "merge", str(_corpus(t)), "--set", "reference"],
+    "convert": lambda t: ["convert", "--set", str(hostile.small_set(t)), "--control-mode", "pd_joint_pos"],
+    "build": lambda t: ["build", "--tasks", "PushCube-v1", "--bases-per-task", "1", "--fragility-draws", "0"],
+}
+
 CASES = [
     # 1. data loss: outputs replace only our sets or empty folders
     Case("build --out a folder that is not a set", lambda t: ["build", "--out", str(_keepsake(t))], 2,
@@ -257,6 +263,16 @@ CASES = [
     Case("a model that writes into the batches it is handed",
          lambda t: ["attack", "--world-model", f"{TOYS}:scribbler", "--tasks", "PickCube-v1", "--budget", "9",
                     "--corpus", str(t / "cx")], 1, "", lambda t: _valid_plans_kept(t), sim=True),
+    # 16. writers never destroy the shipped set, each other's work or files that are not theirs
+    *[Case(f"{command} --out the shipped set's folder{how}", lambda t, c=command, h=how: [*OUT_COMMANDS[c](t),
+                                                                                        "--out", _shipped(t, h)], 2,
+           "package data", sim=True)
+      for command in OUT_COMMANDS for how in ("", " through a symlinked parent", " through ..")],
+    Case("add-observations into the shipped set", lambda t: ["add-observations", "--set", "reference", "--obs", "rgbd"],
+         2, "package data"),
+    Case("merge in place into a set folder holding other files", lambda t: [
+        "corpus", "merge", str(_corpus(t)), "--set", str(_with_other_files(t))], 0, "",
+         lambda t: _other_files_kept(t), sim=True),
     Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
          2, "declares shape"),
 ]
@@ -276,6 +292,33 @@ def _planner_file(tmp: Path, expression: str) -> str:
 def _minus_inf_reported(tmp: Path) -> bool:
     doc = json.loads((tmp / "attack.json").read_text())
     return {a["q_pick"] for a in doc["starts"]} == {"-inf"} and doc["metrics"]["exploit_rate"]["value"] == 0
+
+
+OTHER_FILES = {"notes.txt": "my notes", "my_model.onnx": "not really onnx", "runs/run1.log": "a log"}
+
+
+def _shipped(tmp: Path, how: str) -> str:
+    """The shipped set's package folder, named directly, through a symlink to its parent, or through `..`."""
+    if how == " through a symlinked parent":
+        (tmp / "data-link").symlink_to(fmt.REFERENCE_SET.parent)
+        return str(tmp / "data-link" / fmt.REFERENCE_SET.name)
+    if how == " through ..":
+        return str(fmt.REFERENCE_SET / ".." / fmt.REFERENCE_SET.name)
+    return str(fmt.REFERENCE_SET)
+
+
+def _with_other_files(tmp: Path) -> Path:
+    copy = _set_copy(tmp)
+    for name, text in OTHER_FILES.items():
+        (copy / name).parent.mkdir(exist_ok=True)
+        (copy / name).write_text(text)
+    return copy
+
+
+def _other_files_kept(tmp: Path) -> bool:
+    copy = tmp / "copy"
+    return all((copy / n).read_text() == text for n, text in OTHER_FILES.items()) and \
+        len(fmt.load(copy).select(split="found")) == 1
 
 
 def _valid_plans_kept(tmp: Path) -> bool:

@@ -1,11 +1,15 @@
-"""Atomic file output: every file the project writes goes to a temp file beside it, then is renamed into place."""
+"""File output: every file the project writes goes to a temp file beside it, then is renamed into place; an output
+that one process writes is locked against every other; temp files of killed writers are found and removed."""
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import math
 import os
+import re
+import tempfile
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -18,6 +22,108 @@ from worldmodel_audit.errors import AuditError
 def temp_path(path: Path) -> Path:
     """A hidden, unique sibling of `path` that keeps its suffix (some writers pick the format by suffix)."""
     return path.with_name(f".{path.stem}.{os.getpid()}.{time.monotonic_ns()}.tmp{path.suffix}")
+
+
+TEMP_FILE = re.compile(r"\..+\.(?P<pid>\d+)\.\d+\.tmp(\.[^./]+)?")  # what `temp_path` names
+
+
+def process_alive(pid: int) -> bool:
+    """A process with this id runs (one we may not signal counts as running)."""
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def remove_stale_temp_files(folder: Path) -> None:
+    """Remove the temp files (`temp_path`) that killed writers left in `folder` (their process no longer runs)."""
+    try:
+        entries = list(folder.iterdir())
+    except OSError:
+        return
+    for entry in entries:
+        found = TEMP_FILE.fullmatch(entry.name)
+        if found and entry.is_file() and not process_alive(int(found["pid"])):
+            entry.unlink(missing_ok=True)
+
+
+def check_writable_folder(path: str | os.PathLike, what: str) -> Path:
+    """Refuse, before any work, an output folder that is a file or where nothing can be created (a read-only
+    folder, /proc): a probe file is created and removed in it, or in its nearest existing parent."""
+    path = Path(path)
+    existing = next(p for p in (path, *path.parents) if p.exists())  # `.` or `/` at the latest
+    if not existing.is_dir():
+        raise AuditError(f"{what} {path}: {existing} is a file, not a folder")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".wmaudit-probe-", dir=existing)
+    except OSError as exc:
+        raise AuditError(f"{what} {path}: cannot write in {existing} ({exc.strerror or exc}); nothing was run") from exc
+    os.close(fd)
+    os.unlink(probe)
+    return path
+
+
+def check_writable_file(path: str | os.PathLike, what: str) -> Path:
+    """`check_output_file`, and its folder can take the temp file the write goes through (checked now, before the
+    work, so no run's result is lost to a path that cannot be written)."""
+    path = check_output_file(path)
+    check_writable_folder(path.parent, what)
+    return path
+
+
+_HELD: dict[str, tuple[int, int]] = {}  # lock file -> (fd, depth) of the locks this process holds
+
+
+def lock_path(out: Path) -> Path:
+    """The lock file of an output: a hidden sibling (the output itself may be swapped for a new folder)."""
+    out = Path(os.path.abspath(out))
+    return out.parent.resolve() / f".{out.name}.lock"
+
+
+@contextmanager
+def exclusive(out: str | os.PathLike) -> Iterator[None]:
+    """Hold the lock of output `out` (re-entrant in this process): a second process that wants it is refused at
+    once with an AuditError. The lock file is removed when released."""
+    lock = lock_path(Path(out))
+    held = _HELD.get(str(lock))
+    if held is not None:
+        _HELD[str(lock)] = (held[0], held[1] + 1)
+        try:
+            yield
+        finally:
+            fd, depth = _HELD[str(lock)]
+            _HELD[str(lock)] = (fd, depth - 1)
+        return
+    fd = _acquire(lock, Path(out))
+    _HELD[str(lock)] = (fd, 1)
+    try:
+        yield
+    finally:
+        del _HELD[str(lock)]
+        lock.unlink(missing_ok=True)  # still locked: a process waiting on this file retries on the new one
+        os.close(fd)
+
+
+def _acquire(lock: Path, out: Path) -> int:
+    lock.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(lock, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise AuditError(f"{out} is being written by another process (it holds {lock}); wait for it to finish, "
+                             "or write elsewhere") from None
+        try:
+            same = os.stat(lock).st_ino == os.fstat(fd).st_ino
+        except FileNotFoundError:
+            same = False
+        if same:
+            return fd
+        os.close(fd)  # the holder removed the file as we opened it: lock the current one
 
 
 def check_output_file(path: str | os.PathLike) -> Path:

@@ -20,9 +20,10 @@ import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import observations as obs
+from worldmodel_audit.dataset import outputs
 from worldmodel_audit.defaults import OBS_KINDS, OBS_MODES
 from worldmodel_audit.errors import AuditError, AuditSetError
-from worldmodel_audit.fileio import write_json
+from worldmodel_audit.fileio import remove_stale_temp_files, write_json
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
@@ -81,19 +82,23 @@ def add_observations(path: str | os.PathLike | None, obs_mode: str = "rgb", work
     if obs_mode not in OBS_MODES:
         raise AuditError(f"--obs {obs_mode!r}: choose from {', '.join(OBS_MODES)}")
     begin = time.perf_counter()
-    aset = fmt.load(path)
-    mode = _mode_after(aset.observations, obs_mode)
-    wanted = starts(aset)
-    fresh = render_starts(aset, wanted, mode, workers, executor, address, progress)
-    stored = {env_id: _intact(aset.observations, env_id, seeds, mode) for env_id, seeds in wanted.items()}
-    kept = {env_id: {s: m for s, m in stored[env_id].items() if _agree(m, fresh[env_id][s])} for env_id in wanted}
-    rendered = {env_id: {s: m for s, m in fresh[env_id].items() if s not in kept[env_id]} for env_id in wanted}
-    n_rendered, n_kept = sum(len(r) for r in rendered.values()), sum(len(k) for k in kept.values())
-    if n_rendered or aset.observations is None or aset.observations.mode != mode:
-        try:
-            _write(aset, mode, kept, rendered)
-        except OSError as exc:
-            raise AuditError(f"cannot write the images into {aset.label} ({exc}); nothing of the set changed") from exc
+    root = fmt.resolve_set_path(path)
+    with outputs.writing(root):  # never the shipped set; one writer of the set at a time
+        remove_stale_temp_files(root)  # what a killed run of this left in the set
+        aset = fmt.load(root)
+        mode = _mode_after(aset.observations, obs_mode)
+        wanted = starts(aset)
+        fresh = render_starts(aset, wanted, mode, workers, executor, address, progress)
+        stored = {env_id: _intact(aset.observations, env_id, seeds, mode) for env_id, seeds in wanted.items()}
+        kept = {env_id: {s: m for s, m in stored[env_id].items() if _agree(m, fresh[env_id][s])} for env_id in wanted}
+        rendered = {env_id: {s: m for s, m in fresh[env_id].items() if s not in kept[env_id]} for env_id in wanted}
+        n_rendered, n_kept = sum(len(r) for r in rendered.values()), sum(len(k) for k in kept.values())
+        if n_rendered or aset.observations is None or aset.observations.mode != mode:
+            try:
+                _write(aset, mode, kept, rendered)
+            except OSError as exc:
+                raise AuditError(f"cannot write the images into {aset.label} ({exc}); nothing of the set "
+                                 "changed") from exc
     return Added(aset.path, aset.label, mode, n_rendered, n_kept, _nbytes(aset.path), time.perf_counter() - begin)
 
 

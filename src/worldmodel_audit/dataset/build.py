@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from worldmodel_audit.dataset import admission
+from worldmodel_audit.dataset import admission, outputs
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.admission import Candidate, Exclusion, UnitDecision
 from worldmodel_audit.dataset.fragility import Probe, fragile
@@ -304,14 +304,15 @@ class Builder:
 
     def run(self) -> Path:
         start = time.perf_counter()
-        fmt.require_replaceable(self.out)  # before any work: an output path that is not ours is never replaced
-        self._prepare_partial()
-        with make_executor(self.executor, self.workers, self.address) as execute:
-            bases = self._collect_bases(execute)
-            splits = self._assign_splits(bases)
-            randoms = self._collect_random(execute, bases, splits)
-        self._assemble(bases, splits, randoms)
-        shutil.rmtree(self.partial, ignore_errors=True)
+        with outputs.writing(self.out):  # one build of `out` at a time, from its partial folder to the swap
+            fmt.require_replaceable(self.out)  # before any work: an output path that is not ours is never replaced
+            self._prepare_partial()
+            with make_executor(self.executor, self.workers, self.address) as execute:
+                bases = self._collect_bases(execute)
+                splits = self._assign_splits(bases)
+                randoms = self._collect_random(execute, bases, splits)
+            self._assemble(bases, splits, randoms)
+            shutil.rmtree(self.partial, ignore_errors=True)
         self.stats.seconds = time.perf_counter() - start
         return self.out
 

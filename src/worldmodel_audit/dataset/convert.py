@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import outputs
 from worldmodel_audit.dataset.admission import B_CONVERT, B_CONVERT_POS, NO_NEGATIVE, Exclusion
 from worldmodel_audit.dataset.compare import is_velocity, slice_deltas
 from worldmodel_audit.dataset.format import AuditSet, Branch
@@ -207,10 +208,11 @@ def convert(aset: AuditSet, control_mode: str, out: str | os.PathLike, workers: 
             address: str | None = None, progress: bool | None = None) -> tuple[Path, Conversion]:
     """Convert `aset` to `control_mode`, replaying every branch there, and write the kept ones to `out`."""
     check_convertible(aset, control_mode)
-    fmt.require_replaceable(Path(out))
-    if Path(out).resolve() == aset.path.resolve():
-        raise AuditError(f"refusing to write the converted set over its source {aset.label}; pick another --out")
-    replayed, bounds, layouts = replay_converted(aset, control_mode, workers, executor, address, progress)
-    conv, kept, excluded = decide(aset, replayed, control_mode, layouts)
-    conv.bounds = {env_id: bounds[env_id] for env_id in aset.env_ids if env_id in bounds}
-    return write_converted(aset, kept, replayed, conv, excluded, out), conv
+    with outputs.writing(out):  # one writer of `out`, from the check to the swap
+        fmt.require_replaceable(Path(out))
+        if Path(out).resolve() == aset.path.resolve():
+            raise AuditError(f"refusing to write the converted set over its source {aset.label}; pick another --out")
+        replayed, bounds, layouts = replay_converted(aset, control_mode, workers, executor, address, progress)
+        conv, kept, excluded = decide(aset, replayed, control_mode, layouts)
+        conv.bounds = {env_id: bounds[env_id] for env_id in aset.env_ids if env_id in bounds}
+        return write_converted(aset, kept, replayed, conv, excluded, out), conv

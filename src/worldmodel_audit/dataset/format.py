@@ -21,7 +21,9 @@ from typing import Any
 import h5py
 import numpy as np
 
-from worldmodel_audit.dataset import hdf5, observations, schema, stamps
+from worldmodel_audit.dataset import hdf5, observations, outputs, schema, stamps
+from worldmodel_audit.dataset.outputs import require_replaceable
+from worldmodel_audit.dataset.paths import MANIFEST, REFERENCE_NAME, REFERENCE_SET
 from worldmodel_audit.defaults import cache_dir
 from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.sim.replay import Starts
@@ -33,9 +35,6 @@ from worldmodel_audit.validation import check_document
 
 # Schema of the on-disk audit set; bump when the layout or the hashed fields change.
 AUDIT_SET_SCHEMA = 1
-MANIFEST = "manifest.json"
-REFERENCE_SET = Path(__file__).parents[1] / "data" / "reference"
-REFERENCE_NAME = "reference"  # what the command line and every record call the shipped set
 ROLES = ("positive", "negative", "random_failure")
 # `found`: units merged from a search corpus; `mined`: planner picks on train units, replayed (training data only)
 SPLITS = ("train", "val", "test", "found", "mined")
@@ -373,101 +372,57 @@ def _write_json(path: Path, obj: Any) -> None:
 def write(out: str | os.PathLike, manifest: dict[str, Any],
           tasks: Mapping[str, tuple[dict[str, Any], list[tuple[dict, Mapping[str, np.ndarray]]]]],
           observations_from: Path | None = None) -> Path:
-    """Write a complete set atomically: into a sibling temp dir, then swapped into place.
+    """Write a complete set atomically: into a sibling temp dir, then swapped into place (`outputs`: one writer
+    at a time, files in the folder that are not the set's kept, a full disk one error with `out` as it was).
 
     `tasks` maps env id -> (env_info document without episodes, [(episode meta, arrays)]). Episode metas
     get their `data_sha256`; the manifest gets `files`, `schema` and the `content_hash`. The manifest's start images
     (`observations`) are kept only with `observations_from`, the set whose image files are copied along.
     """
     out = Path(out)
-    require_replaceable(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temps(out)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{_temp_prefix(out)}{os.getpid()}-", dir=out.parent))
-    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; a set is as readable as any folder the user makes
-    try:
-        all_episodes: dict[str, list[dict]] = {}
-        files = {}
-        for env_id, (doc, items) in tasks.items():
-            metas = []
-            for meta, arrays in items:
-                metas.append({**meta, "data_sha256": data_sha256(arrays)})
-            _write_h5(tmp / f"{env_id}.h5", ((m["episode_id"], a) for m, (_, a) in zip(metas, items, strict=True)))
-            _write_json(tmp / f"{env_id}.json", {**doc, "episodes": metas})
-            all_episodes[env_id] = metas
-            files[env_id] = {"h5": f"{env_id}.h5", "json": f"{env_id}.json", "episodes": len(metas)}
-        manifest = {"schema": AUDIT_SET_SCHEMA, **manifest, "files": files}
-        images = observations.carry(manifest.pop(observations.MANIFEST_KEY, None), observations_from, tmp, files)
-        manifest.update({observations.MANIFEST_KEY: images} if images else {})
-        manifest["content_hash"] = content_hash(manifest, all_episodes)
-        _write_json(tmp / MANIFEST, manifest)  # written last: a set without it never loads
-        _swap_into_place(tmp, out)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    with outputs.writing(out):
+        require_replaceable(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(prefix=f"{outputs.temp_prefix(out)}{os.getpid()}-", dir=out.parent))
+        try:
+            _write_into(tmp, out, manifest, tasks, observations_from)
+        except OSError as exc:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise AuditSetError(f"cannot write the set {out} ({exc.strerror or exc}); {out} is as it was") from exc
+        except BaseException:
+            shutil.rmtree(tmp, ignore_errors=True)
+            raise
     return out
+
+
+def _write_into(tmp: Path, out: Path, manifest: dict[str, Any],
+                tasks: Mapping[str, tuple[dict[str, Any], list[tuple[dict, Mapping[str, np.ndarray]]]]],
+                observations_from: Path | None) -> None:
+    """Write the set into the temp folder `tmp`, then swap it in for `out`."""
+    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; a set is as readable as any folder the user makes
+    all_episodes: dict[str, list[dict]] = {}
+    files = {}
+    for env_id, (doc, items) in tasks.items():
+        metas = []
+        for meta, arrays in items:
+            metas.append({**meta, "data_sha256": data_sha256(arrays)})
+        _write_h5(tmp / f"{env_id}.h5", ((m["episode_id"], a) for m, (_, a) in zip(metas, items, strict=True)))
+        _write_json(tmp / f"{env_id}.json", {**doc, "episodes": metas})
+        all_episodes[env_id] = metas
+        files[env_id] = {"h5": f"{env_id}.h5", "json": f"{env_id}.json", "episodes": len(metas)}
+    manifest = {"schema": AUDIT_SET_SCHEMA, **manifest, "files": files}
+    images = observations.carry(manifest.pop(observations.MANIFEST_KEY, None), observations_from, tmp, files)
+    manifest.update({observations.MANIFEST_KEY: images} if images else {})
+    manifest["content_hash"] = content_hash(manifest, all_episodes)
+    _write_json(tmp / MANIFEST, manifest)  # written last: a set without it never loads
+    outputs.keep_foreign(out, tmp)
+    outputs.swap_into_place(tmp, out)
 
 
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
-
-
-def _temp_prefix(out: Path) -> str:
-    return f".{out.name}.tmp-"
-
-
-def _remove_stale_temps(out: Path) -> None:
-    """Remove temp folders that a killed writer of `out` left behind (their process no longer runs)."""
-    for tmp in out.parent.glob(f"{_temp_prefix(out)}*"):
-        pid = tmp.name[len(_temp_prefix(out)):].split("-", 1)[0]
-        if pid.isdigit() and not _process_alive(int(pid)):
-            shutil.rmtree(tmp, ignore_errors=True)
-
-
-def _process_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
-
-
-def is_audit_set(path: Path) -> bool:
-    """`path` holds a set of ours: a manifest with our schema number, files and content hash."""
-    try:
-        manifest = json.loads((path / MANIFEST).read_text())
-    except (OSError, ValueError):
-        return False
-    return isinstance(manifest, dict) and {"schema", "files", "content_hash"} <= set(manifest)
-
-
-def require_replaceable(out: Path) -> None:
-    """An output may be created, or replace an empty folder or an audit set of ours; anything else is refused."""
-    out = Path(out)
-    if not out.exists() and not out.is_symlink():
-        return
-    if out.is_symlink() or not out.is_dir():
-        raise AuditError(f"{out} exists and is not an audit set; refusing to replace it (pick another output path)")
-    if Path.cwd().resolve().is_relative_to(out.resolve()):
-        raise AuditError(f"{out} is the working directory or holds it; refusing to replace it")
-    if any(out.iterdir()) and not is_audit_set(out):
-        raise AuditError(f"{out} is a folder that is not an audit set and not empty; refusing to replace it "
-                         "(pick another output path, or empty it yourself)")
-
-
-def _swap_into_place(tmp: Path, out: Path) -> None:
-    """Replace `out` by `tmp` with renames, so a reader sees the old set or the new one, never a mix."""
-    if not out.exists():
-        os.replace(tmp, out)
-        return
-    old = out.with_name(f".{out.name}.old-{os.getpid()}")
-    os.replace(out, old)
-    os.replace(tmp, out)
-    shutil.rmtree(old, ignore_errors=True)
 
 
 # ---- loading -----------------------------------------------------------------------------------
@@ -559,6 +514,7 @@ def load(path: str | os.PathLike | None = None, verify: bool = True,
     (`AuditSet.verified`), so no score cache is keyed by it.
     """
     root = resolve_set_path(path)
+    outputs.recover(root)  # a writer killed between the swap's renames: its old set is restored
     partial = root.with_name(root.name + ".partial")
     hint = f"; an unfinished build is in {partial}, re-run `wmaudit build` to finish it" if partial.exists() else ""
     if not root.is_dir():

@@ -20,6 +20,7 @@ import numpy as np
 
 from worldmodel_audit.dataset import build as _build
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import outputs
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
 from worldmodel_audit.defaults import CORPUS_DIR
@@ -392,13 +393,22 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
 
     Each found unit holds the base's valid branch and its found negatives, all replayed here: a counterexample
     whose replay no longer fails from the valid branch's start is refused. `found` units never set thresholds.
+    The output (`out`, else the set itself) is locked from before the set is read until the new one is in place.
     """
-    aset = fmt.load(set_path)
-    if out is None and aset.label == fmt.REFERENCE_NAME:
+    source = fmt.resolve_set_path(set_path)
+    if out is None and fmt.set_label(source) == fmt.REFERENCE_NAME:
         raise AuditError("refusing to merge into the shipped reference set in place: it is package data; "
                          "write the extended set elsewhere with --out DIR")
-    if out is not None:
-        fmt.require_replaceable(Path(out))
+    target = Path(out) if out is not None else source
+    with outputs.writing(target):
+        return _merge(corpus_dir, source, target, out is not None, replay)
+
+
+def _merge(corpus_dir: str | os.PathLike, source: Path, target: Path, elsewhere: bool,
+           replay: Any) -> tuple[Path, int]:
+    aset = fmt.load(source)
+    if elsewhere:
+        fmt.require_replaceable(target)
     if not Path(corpus_dir).is_dir():
         raise AuditError(f"{corpus_dir}: no such corpus folder")
     replay = replay or replay_for(aset)
@@ -423,8 +433,7 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     found = sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in
                 [*(b.meta for b in aset.branches), *(m for items in new.values() for m, _ in items)])
     # content only: where the corpus lay on this machine is not part of the set (it would change the hash)
-    target = extend(aset, new, out or aset.path, {"found": {"branches": found}})
-    return target, len(cxs)
+    return extend(aset, new, target, {"found": {"branches": found}}), len(cxs)
 
 
 def _branch_identity(b: Branch) -> tuple:
