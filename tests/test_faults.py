@@ -15,7 +15,7 @@ import stat
 import subprocess
 import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import h5py
@@ -273,6 +273,12 @@ CASES = [
     Case("merge in place into a set folder holding other files", lambda t: [
         "corpus", "merge", str(_corpus(t)), "--set", str(_with_other_files(t))], 0, "",
          lambda t: _other_files_kept(t), sim=True),
+    # 17. counterexamples are checked, not trusted
+    Case("merge two counterexamples of a unit, the second with an edited a+",
+         lambda t: ["corpus", "merge", str(hostile.with_other_valid(t)), "--set", "reference", "--out", str(t / "o")],
+         2, "its a⁺ is not the valid branch of PickCube", sim=True),
+    Case("show a set whose unit has two positive branches",
+         lambda t: ["show", "--set", str(hostile.duplicated_positive(t))], 2, "has two positive branches"),
     Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
          2, "declares shape"),
 ]
@@ -593,6 +599,34 @@ def test_sets_follow_the_umask_and_stale_temp_folders_are_removed(tmp_path: Path
         os.umask(old)
     assert stat.S_IMODE(out.stat().st_mode) == 0o755
     assert not stale.exists()
+
+
+def test_a_regression_test_scores_the_replayed_start_not_the_stored_obs0() -> None:
+    cx = hostile.counterexample()
+    stored = replace(cx, obs0=[v + 1.0 for v in cx.obs0])  # an obs0 that is not the start's observation
+    seen: list[np.ndarray] = []
+
+    class Recorder:
+        def score(self, batch: Batch) -> np.ndarray:
+            seen.append(batch.obs0.copy())
+            return np.zeros(len(batch))
+
+    replay = hostile.fake_replay()
+    corpus.recheck(stored, LoadedModel(Recorder(), "recorder", None), replay)
+    start = replay(cx.env_id, cx.seed, cx.valid_actions_array()).obs[0]
+    assert all(np.array_equal(row, start) for row in seen[0])
+
+
+def test_a_second_merge_into_a_unit_adds_to_its_found_unit(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
+    hostile.fake_sim(monkeypatch)
+    copy = _set_copy(tmp_path)
+    for steps in (20, 15):
+        merged = hostile.corpus_of(tmp_path, hostile.counterexample(steps).to_json(), name=f"corpus{steps}")
+        assert cli.main(["corpus", "merge", str(merged), "--set", str(copy)]) == 0, capsys.readouterr().err
+    found = [b for b in fmt.load(copy).branches if b.split == "found"]
+    assert [b.role for b in found].count("positive") == 1
+    assert sorted(b.params["open_steps"] for b in found if b.role == "negative") == [15, 20]
 
 
 def test_a_fifo_in_the_corpus_does_not_hang(tmp_path: Path) -> None:

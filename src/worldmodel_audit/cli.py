@@ -650,7 +650,8 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
         edge = Intervention(iv.unit, iv.operator, boundary.minimal).actions
         if cx.control_mode:  # the edit is an end-effector plan: the model sees it converted
             edge = replay(cx.env_id, cx.seed, edge).actions
-        q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0), np.asarray(cx.goal),
+        obs0, goal = corpus.replayed_start(cx, replay_for(cx))  # a⁺ in the set's own mode, not a plan
+        q = score_candidates(model, cx.env_id, cx.seed, obs0, goal,
                              np.stack([cx.valid_actions_array(), edge]), images)
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
     return EXIT_OK
@@ -669,7 +670,7 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_pat
 
     model, replay = load_model(spec, timeout=timeout), replay_for(cx)
     images = _counterexample_images(cx, model, set_path)
-    obs0, goal, valid = np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32), cx.valid_actions_array()
+    (obs0, goal), valid = corpus.replayed_start(cx, replay), cx.valid_actions_array()
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])
 
     def preferred(plan: np.ndarray) -> bool:

@@ -556,9 +556,14 @@ def _observations(root: Path, manifest: Mapping[str, Any]) -> observations.Obser
 
 
 def _check_splits(path: Path, branches: list[Branch]) -> None:
-    """Every branch of a unit shares its split; random failures are train-only."""
+    """Every branch of a unit shares its split, a unit has one positive branch; random failures are train-only."""
     unit_split: dict[str, str] = {}
+    positives: dict[str, int] = {}
     for b in branches:
+        if b.role == "positive":
+            _require(positives.setdefault(b.unit_id, b.episode_id) == b.episode_id, path,
+                     f"unit {b.unit_id} has two positive branches (episodes {positives[b.unit_id]} and "
+                     f"{b.episode_id}); a unit has one valid branch")
         _require(b.role in ROLES, path, f"episode {b.unit_id}/{b.episode_id} has unknown role {b.role!r}")
         _require(b.split in SPLITS, path, f"episode {b.unit_id}/{b.episode_id} has unknown split {b.split!r}")
         if b.role == "random_failure":

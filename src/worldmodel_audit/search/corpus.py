@@ -358,16 +358,28 @@ def _found_on(cx: Counterexample) -> fmt.AuditSet:
 
 def recheck(cx: Counterexample, model: Any, replay: Any, threshold: float | None = None,
             images: Images | None = None) -> Recheck:
-    """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model`; an image
-    model sees the start's camera `images` (default: read from the set the counterexample was found on)."""
+    """Replay a⁻ from its recorded start (is it still a verified failure?) and score a⁺ and a⁻ with `model` from the
+    observation and goal of the start that replay reached; an image model sees the start's camera `images`
+    (default: read from the set the counterexample was found on)."""
     if images is None:
         images = start_images_of(cx, model)
     rollout = replay(cx.env_id, cx.seed, cx.actions_array())
     same = same_start(rollout, cx.init_state_sha256, cx.goal)
-    q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32),
+    # the start's observation as this replay reached it, not the stored obs0 (a file's obs0 is not evidence)
+    q = score_candidates(model, cx.env_id, cx.seed, rollout.obs[0], rollout.goal,
                          np.stack([cx.valid_actions_array(), cx.actions_array()]), images)
     return Recheck(cx, rollout.succeeded, same, float(q[0]), float(q[1]),
                    threshold if threshold is not None else cx.threshold)
+
+
+def replayed_start(cx: Counterexample, replay: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The observation and goal of the counterexample's start as a replay of its a⁺ reaches it (what re-scoring
+    uses: the stored obs0 is not evidence); an AuditError when the replay does not reach the recorded start."""
+    rollout = replay(cx.env_id, cx.seed, cx.valid_actions_array())
+    if not same_start(rollout, cx.init_state_sha256, cx.goal):
+        raise AuditError(f"{cx.test_id}: unverified: the replay did not begin at its recorded start on this machine, "
+                         "so it cannot be re-scored here")
+    return rollout.obs[0], rollout.goal
 
 
 def intervention(cx: Counterexample) -> Intervention:
@@ -443,19 +455,28 @@ def _branch_identity(b: Branch) -> tuple:
 
 
 def _found_items(aset: Any, cxs: list[Counterexample], replay: Any) -> list[tuple[dict, dict]]:
+    """Each unit's found branches: its valid branch (unless an earlier merge added its found unit) and every
+    counterexample's a⁻, each replayed; every counterexample's own a⁺ must be the unit's valid branch in the set."""
     items: list[tuple[dict, dict]] = []
     by_unit: dict[str, list[Counterexample]] = {}
     for cx in cxs:
         by_unit.setdefault(cx.unit_id, []).append(cx)
+    merged = {b.unit_id for b in aset.branches if b.split == FOUND_SPLIT and b.role == "positive"}
     for unit_id, group in sorted(by_unit.items()):
         base = group[0]
+        template = _episode_template(aset, base)
+        valid = _base_positive(aset, base).actions
+        for cx in group:
+            if not np.array_equal(cx.valid_actions_array(), valid):
+                raise AuditError(f"{cx.test_id}: its a⁺ is not the valid branch of {unit_id} in {aset.label} (edited, "
+                                 "or found on another set); merge it into the set it was found on")
         positive = _with_source(replay(base.env_id, base.seed, base.valid_actions_array()), base, valid=True)
         if not positive.succeeded or not same_start(positive, base.init_state_sha256, base.goal):
             raise AuditError(f"{unit_id}: the valid branch no longer succeeds from the recorded start on replay")
-        template = _episode_template(aset, base)
         found_id = f"{unit_id}-{FOUND_SPLIT}"
-        rows = [(template | {"role": "positive", "operator": None, "family": None, "params": {},
-                             "success": True, "phases": base.phases}, positive)]
+        rows = [] if found_id in merged else [(template | {"role": "positive", "operator": None, "family": None,
+                                                           "params": {}, "success": True, "phases": base.phases},
+                                               positive)]  # a unit has one valid branch, however often merged
         for cx in group:
             rollout = _with_source(replay(cx.env_id, cx.seed, cx.actions_array()), cx, valid=False)
             if rollout.succeeded or not same_start(rollout, positive.init_state_sha256, positive.goal):
