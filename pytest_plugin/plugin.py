@@ -75,6 +75,8 @@ def pytest_configure(config: pytest.Config) -> None:
     for name in marker_names():
         config.addinivalue_line("markers", f"{name}: audit units of this task or family")
     session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
+    if str(REGRESSION_SUITE) in config.args:
+        session.counterexamples()  # a malformed counterexample too, before collection
 
 
 def _pasted(arg: str) -> str:
@@ -168,13 +170,7 @@ def _parametrize_attacks(metafunc: pytest.Metafunc) -> None:
 
 
 def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:
-    from worldmodel_audit.search import corpus
-
-    cfg = session_of(metafunc.config).cfg
-    try:
-        cxs = corpus.distinct(corpus.load(cfg.corpus_path()))
-    except Exception as exc:
-        raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+    cxs = session_of(metafunc.config).counterexamples()
     metafunc.parametrize("audit_counterexample", [pytest.param(cx, id=cx.test_id) for cx in cxs])
 
 

@@ -27,6 +27,7 @@ class Session:
         self._error: str | None = None
         self.search_stats: list[dict[str, Any]] = []
         self._attempts: dict[tuple[str, str, str], Any] = {}
+        self._counterexamples: list[Any] | None = None
 
     @cached_property
     def cfg(self) -> AuditConfig:
@@ -74,6 +75,18 @@ class Session:
             self._check_planners()
         except AuditError as exc:
             raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+
+    def counterexamples(self) -> list[Any]:
+        """The corpus's distinct counterexamples, read once; a malformed file is one usage error."""
+        if self._counterexamples is None:
+            from worldmodel_audit.errors import AuditError
+            from worldmodel_audit.search import corpus
+
+            try:
+                self._counterexamples = corpus.distinct(corpus.load(self.cfg.corpus_path()))
+            except AuditError as exc:
+                raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+        return self._counterexamples
 
     def _check_planners(self) -> None:
         """Every --audit-planner exists, and one that needs action gradients gets a model that gives them."""

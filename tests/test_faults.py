@@ -134,6 +134,20 @@ OUT_COMMANDS = {
     "build": lambda t: ["build", "--tasks", "PushCube-v1", "--bases-per-task", "1", "--fragility-draws", "0"],
 }
 
+SEEDED = {
+    "attack": lambda t: ["attack", "--world-model", f"{TOYS}:constant", "--tasks", "PushCube-v1", "--budget", "9"],
+    "train": lambda t: ["train", "--steps", "1", "--out", str(t / "m.safetensors")],
+    "search": lambda t: ["search", "--world-model", f"{TOYS}:constant", "--task", "PushCube-v1", "--operator",
+                         "push-short", "--budget", "1", "--no-save"],
+    "select": lambda t: ["select", "--out", str(t / "selection")],
+}
+UNWRITABLE = {  # what runs before the output is written (and is lost when it cannot be)
+    "audit": lambda t: ["audit", "--world-model", f"{TOYS}:constant"],
+    "attack": SEEDED["attack"],
+    "search": lambda t: ["search", "--world-model", f"{TOYS}:constant", "--task", "PushCube-v1", "--operator",
+                         "push-short", "--budget", "1"],
+}
+
 CASES = [
     # 1. data loss: outputs replace only our sets or empty folders
     Case("build --out a folder that is not a set", lambda t: ["build", "--out", str(_keepsake(t))], 2,
@@ -279,6 +293,47 @@ CASES = [
          2, "its a⁺ is not the valid branch of PickCube", sim=True),
     Case("show a set whose unit has two positive branches",
          lambda t: ["show", "--set", str(hostile.duplicated_positive(t))], 2, "has two positive branches"),
+    # 18. one line, not a traceback
+    *[Case(f"a checkpoint config with {text}", lambda t, c=config: ["audit", "--world-model",
+                                                                    str(_bad_checkpoint(t, c))], 2,
+           "not a finite number")
+      for text, config in [("hidden: Infinity", '{"hidden": Infinity}'), ("hidden: NaN", '{"hidden": NaN}'),
+                           ("hidden: 1e999", '{"hidden": 1e999}'),
+                           ("a nested -Infinity", '{"a": {"b": [-Infinity]}}')]],
+    *[Case(f"an ONNX record whose {key} is {value!r}", lambda t, k=key, v=value: [
+        "audit", "--world-model", hostile.onnx_with_record(t, {k: v})], 2, f"malformed at \\$.{key}")
+      for key, value in [("tasks", 5), ("tasks", "PushCube-v1"), ("tasks", [1, 2]), ("tasks", {"a": 1}),
+                         ("score_kind", 3), ("content_hash", {"a": 1})]],
+    *[Case(f"{command} --seed {seed}", lambda t, c=command, s=seed: [*SEEDED[c](t), "--seed", s], 2,
+           "--seed must be an integer from 0 to 4294967295", sim=True)
+      for command in SEEDED for seed in ("-1", "4294967296")],
+    Case("build --first-seed 4294967296", lambda t: ["build", "--first-seed", "4294967296", "--out", str(t / "o")], 2,
+         "--first-seed must be at most 4294967295"),
+    *[Case(f"{command} {flag} where nothing can be written", lambda t, c=command, f=flag: [
+        *UNWRITABLE[c](t), f, "/proc/wmaudit/out.json" if f in ("--json", "--html") else "/proc/wmaudit"], 2,
+        f"{flag} /proc/wmaudit.*: cannot write in /proc", sim=True)
+      for command, flag in [("audit", "--json"), ("audit", "--html"), ("attack", "--json"), ("attack", "--corpus"),
+                            ("search", "--json"), ("search", "--corpus")]],
+    Case("a deeply nested --world-model-arg", lambda t: ["audit", "--world-model", f"{TOYS}:constant",
+                                                         "--world-model-arg", f"x={hostile.deep_json()}"], 2,
+         "nested too deeply"),
+    Case("a deeply nested manifest", lambda t: ["show", "--set", str(_manifest_text(t, hostile.deep_json()))], 2,
+         "nested too deeply"),
+    Case("a deeply nested task JSON", lambda t: ["show", "--set", str(_task_text(t, hostile.deep_json()))], 2,
+         "nested too deeply"),
+    *[Case(f"{command} a deeply nested counterexample", lambda t, c=command: [
+        *c.split(), str(_corpus_text(t, hostile.deep_json()) / ("cx.json" if c != "corpus list" else ""))], 2,
+        "nested too deeply") for command in ("corpus list", "shrink", "replay")],
+    Case("render --width 100000000", lambda t: ["render", "PushCube-v1-seed0001", "--out", str(t / "x.png"),
+                                                "--width", "100000000"], 2, "--width must be from 16 to 4096"),
+    *[Case(f"corpus {command}: a counterexample whose {field} is {value!r}", lambda t, c=command, f=field, v=value: [
+        "corpus", c, str(_corpus(t, **{f: v})), *(["--set", "reference", "--out", str(t / "o")] if c == "merge"
+                                                  else [])], 2, "malformed at", sim=True)
+      for command in ("list", "merge")
+      for field, value in [("model", {}), ("model", {"spec": 5, "content_hash": "x"}), ("versions", [1]),
+                           ("final_predicates", [1]), ("extra", []), ("audit_set", {"path": 3}),
+                           ("phases", [{"name": 1, "start": "a", "stop": 0}]), ("found_by", 5),
+                           ("seed", 2**32)]],
     Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
          2, "declares shape"),
 ]
@@ -332,6 +387,25 @@ def _valid_plans_kept(tmp: Path) -> bool:
     saved = corpus.load(tmp / "cx")
     return bool(saved) and all(np.array_equal(cx.valid_actions_array(), REF.units[cx.unit_id].positive.actions)
                                for cx in saved)
+
+
+def _manifest_text(tmp: Path, text: str) -> Path:
+    copy = _set_copy(tmp)
+    (copy / fmt.MANIFEST).write_text(text)
+    return copy
+
+
+def _task_text(tmp: Path, text: str) -> Path:
+    copy = _set_copy(tmp)
+    (copy / "PushCube-v1.json").write_text(text)
+    return copy
+
+
+def _corpus_text(tmp: Path, text: str) -> Path:
+    root = tmp / "corpus"
+    root.mkdir()
+    (root / "cx.json").write_text(text)
+    return root
 
 
 def _edited_label(tmp: Path) -> Path:
@@ -705,6 +779,16 @@ def test_a_model_that_writes_into_its_batch_changes_nothing_of_the_callers() -> 
     model = LoadedModel(toy_models.Scribbler(), "scribbler", None)
     scoring.score_candidates(model, unit.env_id, unit.seed, obs0, goal, actions)
     assert all(np.array_equal(a, b) for a, b in zip((obs0, goal, actions), kept, strict=True))
+
+
+@pytest.mark.parametrize("field, value", [("model", {}), ("phases", [{"name": 1, "start": "a", "stop": 0}])])
+def test_plugin_refuses_a_malformed_counterexample_at_collection(field: str, value: object, pytester: pytest.Pytester,
+                                                                 tmp_path: Path) -> None:
+    saved = _corpus(tmp_path, **{field: value})
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", f"--audit-corpus={saved}",
+                                           "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    assert len([line for line in result.errlines if f"malformed at $.{field}" in line]) == 1, result.errlines[-5:]
 
 
 def test_plugin_refuses_an_edited_set(pytester: pytest.Pytester, tmp_path: Path) -> None:

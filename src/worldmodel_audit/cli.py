@@ -30,7 +30,7 @@ from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import summary_lines, verify
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit
-from worldmodel_audit.fileio import check_output_file, write_json
+from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, uncached_reason
@@ -60,6 +60,7 @@ from worldmodel_audit.sim.simulator import resolve_sim_backend
 from worldmodel_audit.sim.start import DIFFERS, EXACT, FROM_RESET, RESTORED
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
+from worldmodel_audit.validation import check_seed
 from worldmodel_audit.version import __version__
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -317,9 +318,21 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _outputs(args: argparse.Namespace, files: tuple[str, ...] = (), folders: tuple[str, ...] = ()) -> None:
+    """Refuse, before any work, the output paths given (`--json`, `--corpus`, ...) that cannot be written."""
+    for name in files:
+        if getattr(args, name, None):
+            check_writable_file(getattr(args, name), f"--{name.replace('_', '-')}")
+    for name in folders:
+        if getattr(args, name, None):
+            check_writable_folder(getattr(args, name), f"--{name.replace('_', '-')}")
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from worldmodel_audit.models import train as tr
 
+    check_seed(args.seed)
+    _outputs(args, files=("out",), folders=("mined_out",))
     aset = load(args.set)
     holdout = tuple(x for x in args.holdout_operators.split(",") if x)
     defaults = tr.default_config(args.model, args.regime)
@@ -341,7 +354,6 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
     from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
 
     mined_out = args.mined_out or str(Path(args.out).with_suffix("")) + "-mined"
-    check_output_file(args.out)
     mining = MiningConfig(args.rounds, tuple(_names(args.mine_planners)), tuple(_names(args.mine_starts)),
                           seed=args.seed)
 
@@ -360,9 +372,7 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
 
 def _cmd_audit(args: argparse.Namespace) -> int:
     bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
-    for path in (args.json, args.html):
-        if path:
-            check_output_file(path)
+    _outputs(args, files=("json", "html"))
     result = audit.run(_model_spec(args).load(), args.set, split=args.split, beta=args.beta, bounds=bounds,
                        tasks=args.tasks,
                        cache_dir=None if args.no_cache else default_cache_dir())
@@ -384,6 +394,7 @@ def _cmd_audit(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
+    _outputs(args, folders=("out",))
     start = time.perf_counter()
     try:
         result = rp.reproduce(args.out, seeds=args.seeds, quick=args.quick, workers=args.workers, set_path=args.set)
@@ -403,6 +414,8 @@ def _cmd_select(args: argparse.Namespace) -> int:
     from worldmodel_audit.evaluation import selection
     from worldmodel_audit.models import train as tr
 
+    check_seed(args.seed)
+    _outputs(args, folders=("out",))
     log = selection.select(load(args.set), tr.SELECTION_MODEL, tr.SELECTION_REGIME, tr.SELECTION_GRID,
                            seed=args.seed, workers=args.workers)
     print(selection.selection_markdown(log))
@@ -448,6 +461,7 @@ def _replay_counterexample(path: str) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
+    _outputs(args, files=("out",))
     if args.target.endswith(".json"):
 
         cx = corpus.read(args.target)
@@ -523,8 +537,10 @@ def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[
 
 
 def _cmd_search(args: argparse.Namespace) -> int:
-    if args.json:
-        check_output_file(args.json)
+    check_seed(args.seed)
+    _outputs(args, files=("json",), folders=() if args.no_save else ("corpus",))
+    if not args.no_save and not args.corpus:
+        check_writable_folder(D.CORPUS_DIR, "the corpus")
     spec = _model_spec(args)
     result = audit.run(spec.load(), args.set, split=args.split if args.split != "val" else "test",
                        cache_dir=default_cache_dir())
@@ -555,9 +571,7 @@ def _cmd_search(args: argparse.Namespace) -> int:
 
 
 def _cmd_attack(args: argparse.Namespace) -> int:
-    for path in (args.json, args.html):
-        if path:
-            check_output_file(path)
+    _outputs(args, files=("json", "html"), folders=("corpus",))
     plans = [(name, get_planner(name, args.sigma), AttackConfig(start, args.budget, args.noise_sigma, args.split,
                                                                  args.seed, args.shrink, args.shrink_budget))
              for name in _names(args.planner) for start in _names(args.start)]  # every setting checked first
@@ -823,6 +837,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except AuditError as exc:
+        print(f"wmaudit {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # the machine refused (disk full, permissions): one line too, not a traceback
         print(f"wmaudit {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

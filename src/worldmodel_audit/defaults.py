@@ -57,6 +57,9 @@ CONVERSION_MODES = ("pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pose")
 OBS_MODES = ("rgb", "rgbd")
 OBS_KINDS = {"rgb": ("rgb",), "rgbd": ("rgb", "depth")}
 
+# The widest panel `wmaudit render --width` draws (each frame is rendered at that width: memory grows with its square).
+MAX_RENDER_WIDTH = 4096
+
 # Searching λ: simulator calls per (task, operator) case; shrinking may use as many again.
 SEARCH_BUDGET = 30
 SEARCH_MODES = ("planner", "threshold")

@@ -16,7 +16,11 @@ def _where(path: Any) -> str:
 
 def check_document(doc: Any, schema: dict[str, Any], source: str, error: type[AuditError] = AuditError) -> None:
     """Raise `error` naming `source` and the first offending field when `doc` does not match `schema`."""
-    problems = sorted(Draft202012Validator(schema).iter_errors(doc), key=lambda e: (len(e.absolute_path), e.message))
+    try:
+        problems = sorted(Draft202012Validator(schema).iter_errors(doc),
+                          key=lambda e: (len(e.absolute_path), e.message))
+    except RecursionError:
+        raise error(f"{source}: nested too deeply to check") from None
     if problems:
         first = problems[0]
         raise error(f"{source}: malformed at {_where(first.absolute_path)}: {first.message}")

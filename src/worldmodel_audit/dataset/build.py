@@ -25,7 +25,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.admission import Candidate, Exclusion, UnitDecision
 from worldmodel_audit.dataset.fragility import Probe, fragile
 from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.defaults import BASES_PER_TASK, FRAGILITY_DRAWS, SIM_BACKEND, TASKS
+from worldmodel_audit.defaults import BASES_PER_TASK, FRAGILITY_DRAWS, MAX_SEED, SIM_BACKEND, TASKS
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path, write_text
 from worldmodel_audit.interventions import get_operator
@@ -61,6 +61,9 @@ class BuildConfig:
             raise AuditError(f"--fragility-draws must be at least 0, got {self.fragility_draws}")
         if self.first_seed < 0:
             raise AuditError(f"--first-seed must be at least 0 (seeds are non-negative), got {self.first_seed}")
+        if self.first_seed > MAX_SEED:
+            raise AuditError(f"--first-seed must be at most {MAX_SEED} (2**32 - 1, what resets take), got "
+                             f"{self.first_seed}")
         if self.random_failures_per_task is not None and self.random_failures_per_task < 0:
             raise AuditError(f"--random-failures-per-task must be at least 0, got {self.random_failures_per_task}")
         if len(self.split_fractions) != 3 or abs(sum(self.split_fractions) - 1.0) > 1e-9:
@@ -371,6 +374,9 @@ class Builder:
                 wave = []
                 for t, n in missing.items():
                     extra = n + max(1, n // 8)
+                    if next_seed[t] + extra - 1 > MAX_SEED:
+                        raise AuditError(f"{t}: no {cfg.bases_per_task} admitted bases among seeds from "
+                                         f"{cfg.first_seed} to {MAX_SEED} (2**32 - 1, the last seed a reset takes)")
                     wave += [self._job("unit", t, s) for s in range(next_seed[t], next_seed[t] + extra)]
                     next_seed[t] += extra
                 bar.total = max(bar.total, bar.n + len(wave))

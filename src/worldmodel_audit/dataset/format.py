@@ -435,6 +435,8 @@ def _read_json(path: Path) -> Any:
         return json.loads(path.read_text())
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise AuditSetError(f"{path}: not valid JSON ({exc}); the file is corrupted or truncated") from exc
+    except RecursionError:
+        raise AuditSetError(f"{path}: its JSON is nested too deeply to be ours (corrupted or crafted)") from None
 
 
 def _require(cond: bool, path: Path, what: str) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from worldmodel_audit.defaults import OBS_KINDS, OBS_MODES
+from worldmodel_audit.defaults import MAX_SEED, OBS_KINDS, OBS_MODES
 
 SHA256 = {"type": "string", "pattern": "^[0-9a-f]{64}$"}
 NAME = {"type": "string", "minLength": 1, "pattern": r"^[^/\\]+$"}  # file and unit names: no path separators
@@ -66,7 +66,7 @@ EPISODE: dict[str, Any] = {
                  "init_state_sha256", "goal", "data_sha256"],
     "properties": {
         "episode_id": COUNT,
-        "episode_seed": COUNT,
+        "episode_seed": {"type": "integer", "minimum": 0, "maximum": MAX_SEED},
         "unit_id": NAME,
         "role": {"enum": ["positive", "negative", "random_failure"]},
         "operator": {"type": ["string", "null"]},

@@ -33,7 +33,7 @@ def read(cache_dir: Path | None, content_hash: str) -> dict[str, Any]:
     try:
         doc = json.loads(stamp_path(cache_dir, content_hash).read_text())
         return doc["files"] if isinstance(doc, dict) and isinstance(doc.get("files"), dict) else {}
-    except (OSError, ValueError, KeyError):
+    except (OSError, ValueError, KeyError, RecursionError):
         return {}
 
 

@@ -9,6 +9,7 @@ A `.pt` file is read only with `torch.load(weights_only=True)` after its pickle 
 from __future__ import annotations
 
 import json
+import math
 import os
 from pathlib import Path
 from typing import Any
@@ -40,19 +41,37 @@ def save(path: str | os.PathLike, architecture: str, config: dict[str, Any], sta
     return path
 
 
+def _non_finite(config: Any) -> Any:
+    """The first number in a config (at any depth) that is not finite, else None (walked without recursion)."""
+    stack = [config]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, float) and not math.isfinite(item):
+            return item
+        if isinstance(item, dict):
+            stack += item.values()
+        elif isinstance(item, list | tuple):
+            stack += item
+    return None
+
+
 def _build(path: Path, header: dict[str, Any], state_dict: dict[str, Any]) -> Any:
     if not isinstance(header, dict) or header.get("format") != FORMAT_VERSION:
         raise AuditError(f"checkpoint {path}: not a worldmodel-audit checkpoint (format {FORMAT_VERSION} expected)")
     name, config = header.get("architecture"), header.get("config") or {}
     if not isinstance(config, dict):
         raise AuditError(f"checkpoint {path}: its config must be a JSON object, not {type(config).__name__}")
+    bad = _non_finite(config)
+    if bad is not None:
+        raise AuditError(f"checkpoint {path}: its config holds {bad}, not a finite number")
     architectures = all_architectures()
     if not isinstance(name, str) or name not in architectures:
         raise AuditError(f"checkpoint {path}: unknown architecture {name!r}; known: {', '.join(architectures)}")
     try:
         model = architectures[name](config)
         model.load_state_dict(state_dict)
-    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, RecursionError) as exc:
+    except (KeyError, TypeError, ValueError, RuntimeError, AttributeError, IndexError, RecursionError, OverflowError,
+            MemoryError) as exc:
         raise AuditError(f"checkpoint {path}: weights do not fit architecture {name!r} ({exc})") from exc
     return model
 

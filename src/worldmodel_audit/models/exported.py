@@ -26,10 +26,15 @@ import numpy as np
 
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import SCORE_KINDS, Batch
+from worldmodel_audit.validation import check_document
 
 INPUTS = ("obs0", "goal", "actions", "task_index", "seeds", "rgb0", "depth0")
 IMAGE_INPUTS = {"rgb0": "rgb", "depth0": "depth"}  # input name -> the image kind it observes
 RECORD = "worldmodel_audit.json"
+_TEXT = {"type": ["string", "null"]}
+RECORD_SCHEMA = {"type": "object", "properties": {
+    "tasks": {"type": ["array", "null"], "items": {"type": "string"}}, "score_kind": {"type": "string"},
+    "content_hash": _TEXT, "control_mode": _TEXT}}
 SIGNATURE_HINT = ("the calling convention is forward(obs0, goal, actions[, task_index]) -> scores [B] or [B, 1]; "
                   "see the README's 'Audit your own model'")
 
@@ -42,6 +47,8 @@ class NamedInputModel:
         unknown = [n for n in inputs if n not in INPUTS]
         if unknown:
             raise AuditError(f"{source}: inputs {unknown} are not Batch arrays; {SIGNATURE_HINT}")
+        check_document({k: list(v) if isinstance(v, tuple) else v for k, v in record.items()}, RECORD_SCHEMA,
+                       f"{source}: its {RECORD} record")
         self._call, self.inputs, self.source, self._module = call, inputs, source, module
         self.observes = tuple(kind for name, kind in IMAGE_INPUTS.items() if name in inputs)
         self.tasks = tuple(record["tasks"]) if record.get("tasks") else None

@@ -198,6 +198,8 @@ def parse_model_args(pairs: Sequence[str]) -> dict[str, Any]:
             out[key] = json.loads(value)
         except ValueError:
             out[key] = value
+        except RecursionError:
+            raise AuditError(f"--world-model-arg {key}=...: its JSON value is nested too deeply") from None
     return out
 
 

@@ -26,6 +26,7 @@ from worldmodel_audit.models.layout import TaskLayout
 from worldmodel_audit.models.registry import all_architectures
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.threads import one_torch_thread
+from worldmodel_audit.validation import check_seed
 
 DEFAULTS: dict[str, dict[str, Any]] = {"gru": {"steps": 400}, "rssm-lite": {"steps": 600, "hidden": 64}}
 
@@ -60,6 +61,7 @@ class TrainConfig:
             raise AuditError(f"unknown model {self.model!r}; choose from {', '.join(MODELS)}")
         if self.regime not in TRAIN_REGIMES:
             raise AuditError(f"unknown regime {self.regime!r}; choose from {', '.join(TRAIN_REGIMES)}")
+        check_seed(self.seed)
 
 
 def default_config(model: str, regime: str) -> TrainConfig:

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.defaults import MAX_RENDER_WIDTH
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.progress import progress_bar
@@ -190,6 +191,8 @@ def render_to(path: str | os.PathLike, env_id: str, seed: int, branches: Sequenc
     suffix = Path(path).suffix.lower()
     if suffix not in FORMATS:
         raise AuditError(f"{path}: output must end in {', '.join(FORMATS)}")
+    if width is not None and not 16 <= width <= MAX_RENDER_WIDTH:
+        raise AuditError(f"--width must be from 16 to {MAX_RENDER_WIDTH} pixels, got {width}")
     horizon = len(branches[0][1])
     at = filmstrip_steps(horizon) if suffix == ".png" else tuple(range(0, horizon + 1, max(1, stride)))
     clips = render_clips(env_id, seed, branches, at, source)

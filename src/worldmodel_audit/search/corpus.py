@@ -23,7 +23,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import outputs
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
-from worldmodel_audit.defaults import CORPUS_DIR
+from worldmodel_audit.defaults import CORPUS_DIR, MAX_SEED
 from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.fileio import publish_new
 from worldmodel_audit.interventions import get_operator
@@ -41,24 +41,35 @@ from worldmodel_audit.validation import check_document
 FORMAT = "worldmodel-audit/counterexample-v1"
 PLANNER_FAMILY = "planner"  # a planner's pick, not an operator's: `operator` reads `planner-<name>`
 _NUMBER = {"type": "number"}
+_TEXT = {"type": "string"}
 _ACTIONS = {"type": "array", "minItems": 1, "items": {"type": "array", "minItems": 1, "items": _NUMBER}}
 _VECTOR = {"type": "array", "items": _NUMBER}
+_STEP = {"type": "integer", "minimum": 0}
+# Every field is checked for its type, so no reader of a counterexample (list, merge, replay, pytest collection)
+# meets a value it cannot use.
 SCHEMA: dict[str, Any] = {
     "type": "object",
     "required": ["env_id", "seed", "unit_id", "operator", "family", "params", "actions", "valid_actions", "phases",
                  "obs0", "goal", "init_state_sha256", "score_valid", "score_invalid", "mode", "sim_success"],
     "properties": {
-        "env_id": {"type": "string"}, "seed": {"type": "integer", "minimum": 0},
+        "env_id": _TEXT, "seed": {"type": "integer", "minimum": 0, "maximum": MAX_SEED},
         "unit_id": {"type": "string", "pattern": r"^[A-Za-z0-9_.+-]+$"},
-        "operator": {"type": "string"}, "family": {"type": "string"},
+        "operator": _TEXT, "family": _TEXT,
         "params": {"type": "object", "additionalProperties": {"type": "integer"}},
         "actions": _ACTIONS, "valid_actions": _ACTIONS, "obs0": _VECTOR, "goal": _VECTOR,
-        "phases": {"type": "array", "items": {"type": "object", "required": ["name", "start", "stop"]}},
+        "phases": {"type": "array", "items": {"type": "object", "required": ["name", "start", "stop"],
+                                              "properties": {"name": _TEXT, "start": _STEP, "stop": _STEP}}},
         "init_state_sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
         "score_valid": _NUMBER, "score_invalid": _NUMBER, "threshold": {"type": ["number", "null"]},
         "mode": {"enum": ["planner", "threshold"]}, "sim_success": {"type": "boolean"},
-        "sim_backend": {"enum": ["cpu", "gpu"]}, "model": {"type": "object"}, "audit_set": {"type": "object"},
-        "control_mode": {"type": ["string", "null"]},
+        "final_predicates": {"type": "object", "additionalProperties": {"type": "boolean"}},
+        "sim_backend": {"enum": ["cpu", "gpu"]},
+        "model": {"type": "object", "required": ["spec", "content_hash"],
+                  "properties": {"spec": _TEXT, "content_hash": {"type": ["string", "null"]}}},
+        "audit_set": {"type": "object", "properties": {"path": _TEXT, "content_hash": _TEXT}},
+        "versions": {"type": "object", "additionalProperties": {"type": ["string", "null"]}},
+        "control_mode": {"type": ["string", "null"]}, "found_by": _TEXT, "found_at": _TEXT, "format": _TEXT,
+        "extra": {"type": "object"},
         "start_state": {"type": ["object", "null"], "additionalProperties": _VECTOR},
     },
 }
@@ -286,6 +297,8 @@ def read(path: str | os.PathLike) -> Counterexample:
         raise AuditError(f"{path}: no such counterexample file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise AuditError(f"{path}: not valid JSON ({exc}); the file is corrupted or truncated") from exc
+    except RecursionError:
+        raise AuditError(f"{path}: its JSON is nested too deeply to be a counterexample") from None
     try:
         return Counterexample.from_json(doc, str(path))
     except TypeError as exc:

@@ -31,6 +31,7 @@ from worldmodel_audit.search.intervention import Intervention, applicable_units,
 from worldmodel_audit.search.strategies import interventions
 from worldmodel_audit.search.verdict import BUDGET_SPENT, UNVERIFIED, VACUOUS, Evaluation, Evaluator, describe
 from worldmodel_audit.sim.replay import Replay, replay_for
+from worldmodel_audit.validation import check_seed
 
 
 class FalseSuccess(AssertionError):
@@ -87,6 +88,7 @@ class SearchConfig:
             raise AuditError("the search budget must be at least 1 simulator call")
         if self.mode not in SEARCH_MODES:
             raise AuditError(f"unknown search mode {self.mode!r}; choose from {', '.join(SEARCH_MODES)}")
+        check_seed(self.seed)
 
     @property
     def call_limit(self) -> int:
