@@ -23,12 +23,13 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import outputs
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
-from worldmodel_audit.defaults import CORPUS_DIR, MAX_SEED
+from worldmodel_audit.defaults import CORPUS_DIR
 from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.fileio import publish_new
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import Images, images_at, score_candidates, start_images
 from worldmodel_audit.provenance import library_versions
+from worldmodel_audit.search.counterexample_schema import SCHEMA
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import violation
 from worldmodel_audit.sim.replay import replay_for
@@ -40,41 +41,6 @@ from worldmodel_audit.validation import check_document
 
 FORMAT = "worldmodel-audit/counterexample-v1"
 PLANNER_FAMILY = "planner"  # a planner's pick, not an operator's: `operator` reads `planner-<name>`
-_NUMBER = {"type": "number"}
-_TEXT = {"type": "string"}
-_ACTIONS = {"type": "array", "minItems": 1, "items": {"type": "array", "minItems": 1, "items": _NUMBER}}
-_VECTOR = {"type": "array", "items": _NUMBER}
-_STEP = {"type": "integer", "minimum": 0}
-# Every field is checked for its type, so no reader of a counterexample (list, merge, replay, pytest collection)
-# meets a value it cannot use.
-SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "required": ["env_id", "seed", "unit_id", "operator", "family", "params", "actions", "valid_actions", "phases",
-                 "obs0", "goal", "init_state_sha256", "score_valid", "score_invalid", "mode", "sim_success"],
-    "properties": {
-        "env_id": _TEXT, "seed": {"type": "integer", "minimum": 0, "maximum": MAX_SEED},
-        "unit_id": {"type": "string", "pattern": r"^[A-Za-z0-9_.+-]+$"},
-        "operator": _TEXT, "family": _TEXT,
-        "params": {"type": "object", "additionalProperties": {"type": "integer"}},
-        "actions": _ACTIONS, "valid_actions": _ACTIONS, "obs0": _VECTOR, "goal": _VECTOR,
-        "phases": {"type": "array", "items": {"type": "object", "required": ["name", "start", "stop"],
-                                              "properties": {"name": _TEXT, "start": _STEP, "stop": _STEP}}},
-        "init_state_sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
-        "score_valid": _NUMBER, "score_invalid": _NUMBER, "threshold": {"type": ["number", "null"]},
-        "mode": {"enum": ["planner", "threshold"]}, "sim_success": {"type": "boolean"},
-        "final_predicates": {"type": "object", "additionalProperties": {"type": "boolean"}},
-        "sim_backend": {"enum": ["cpu", "gpu"]},
-        "model": {"type": "object", "required": ["spec", "content_hash"],
-                  "properties": {"spec": _TEXT, "content_hash": {"type": ["string", "null"]}}},
-        "audit_set": {"type": "object", "properties": {"path": _TEXT, "content_hash": _TEXT}},
-        "versions": {"type": "object", "additionalProperties": {"type": ["string", "null"]}},
-        "control_mode": {"type": ["string", "null"]}, "found_by": _TEXT, "found_at": _TEXT, "format": _TEXT,
-        "extra": {"type": "object"},
-        "start_state": {"type": ["object", "null"], "additionalProperties": _VECTOR},
-    },
-}
-
-
 @dataclass(frozen=True)
 class Counterexample:
     """A simulator-verified false success of one model."""
