@@ -137,5 +137,6 @@ def test_score_cache_scores_once(tmp_path: Path, ref: fmt.AuditSet) -> None:
     a = score_audit_set(model, ref, cache_dir=tmp_path)
     first = type(model.model).scored
     b = score_audit_set(model, ref, cache_dir=tmp_path)
-    assert first == len(ref.branches) and type(model.model).scored == first
+    repeated, _ = next(batches(ref.branches))  # scored again once, to see that the model repeats itself
+    assert first == len(ref.branches) + len(repeated) and type(model.model).scored == first
     np.testing.assert_array_equal(a, b)
