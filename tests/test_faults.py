@@ -12,11 +12,14 @@ import os
 import re
 import shutil
 import stat
+import subprocess
+import sys
 from collections.abc import Callable
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import h5py
+import hostile
 import numpy as np
 import pytest
 import toy_models
@@ -40,13 +43,17 @@ REF = fmt.load(fmt.REFERENCE_SET)
 
 @dataclass(frozen=True)
 class Case:
-    """`make(tmp)` returns the wmaudit arguments; the run must exit `rc` with one stderr line matching `message`."""
+    """`make(tmp)` returns the wmaudit arguments; the run must exit `rc` with one stderr line matching `message`
+    (no stderr line at all where `message` is empty), delete nothing `kept` checks, leave the package data as it
+    was, and never run code from a file (the marker file `<tmp>/MARKER` stays unwritten)."""
 
     name: str
     make: Callable[[Path], list[str]]
     rc: int
     message: str
     kept: Callable[[Path], bool] = lambda tmp: True  # what must still be there afterwards
+    sim: bool = False  # replays go to the stand-in simulator (`hostile.fake_sim`)
+    process: bool = False  # run `wmaudit` in its own process (for code that ends the process it runs in)
 
 
 def _keepsake(tmp: Path) -> Path:
@@ -113,6 +120,33 @@ EXITS_AT_IMPORT = "import sys\nsys.exit(0)\ndef make():\n    pass\n"
 EXITS_IN_FACTORY = "import sys\ndef make():\n    sys.exit(0)\n"
 EXITS_IN_SCORE = ("import sys\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        sys.exit(0)\n"
                   "def make():\n    return M()\n")
+
+EXITS_HARD = {"at import": "import os\nos._exit(0)\ndef make():\n    pass\n",
+              "in its factory": "import os\ndef make():\n    os._exit(0)\n",
+              "in score()": "import os\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                            "        os._exit(0)\ndef make():\n    return M()\n"}
+SLEEPS_IN_SCORE = ("import time\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        while True:\n"
+                   "            time.sleep(1)\ndef make():\n    return M()\n")
+
+OUT_COMMANDS = {
+    "corpus merge": lambda t: ["corpus", "merge", str(_corpus(t)), "--set", "reference"],
+    "convert": lambda t: ["convert", "--set", str(hostile.small_set(t)), "--control-mode", "pd_joint_pos"],
+    "build": lambda t: ["build", "--tasks", "PushCube-v1", "--bases-per-task", "1", "--fragility-draws", "0"],
+}
+
+SEEDED = {
+    "attack": lambda t: ["attack", "--world-model", f"{TOYS}:constant", "--tasks", "PushCube-v1", "--budget", "9"],
+    "train": lambda t: ["train", "--steps", "1", "--out", str(t / "m.safetensors")],
+    "search": lambda t: ["search", "--world-model", f"{TOYS}:constant", "--task", "PushCube-v1", "--operator",
+                         "push-short", "--budget", "1", "--no-save"],
+    "select": lambda t: ["select", "--out", str(t / "selection")],
+}
+UNWRITABLE = {  # what runs before the output is written (and is lost when it cannot be)
+    "audit": lambda t: ["audit", "--world-model", f"{TOYS}:constant"],
+    "attack": SEEDED["attack"],
+    "search": lambda t: ["search", "--world-model", f"{TOYS}:constant", "--task", "PushCube-v1", "--operator",
+                         "push-short", "--budget", "1"],
+}
 
 CASES = [
     # 1. data loss: outputs replace only our sets or empty folders
@@ -202,7 +236,176 @@ CASES = [
     # 12. minor
     Case("show a killed build's output", lambda t: ["show", "--set", str(_killed_build(t))], 2,
          "an unfinished build is in"),
+    # 13. no code from a file runs, ever (each input would write the marker file if it did)
+    *[Case(f"a .pt2 whose {where} member carries code", lambda t, w=where: ["audit", "--world-model",
+                                                                            hostile.pt2_with(t, w)], 2,
+           "refusing to load it")
+      for where in ("sample_inputs", "weight", "opaque", "aotinductor")],
+    Case("shrink a planner counterexample without --world-model",
+         lambda t: ["shrink", str(hostile.corpus_of(t, hostile.planner_counterexample(hostile.marker_model(t)))
+                                  / "cx0.json")], 2, "needs --world-model"),
+    *[Case(f"a set whose obs reads another file ({how})",
+           lambda t, h=how: ["show", "--set", str(hostile.h5_obs_elsewhere(t, h))], 2, "refused: .* reads")
+      for how in ("external", "virtual", "link")],
+    # 14. no switch turns the audit off silently: settings that make no plan, scores that compare with nothing
+    *[Case(f"attack {flag} {value}", lambda t, f=flag, v=value: [*ATTACK, f, v], 2, f"{flag} must be", sim=True)
+      for flag, value in [("--sigma", "nan"), ("--sigma", "-1"), ("--sigma", "inf"), ("--sigma", "0"),
+                          ("--noise-sigma", "nan"), ("--noise-sigma", "-0.5"), ("--noise-sigma", "inf"),
+                          ("--budget", "1")]],
+    *[Case(f"a planner with {setting}", lambda t, s=setting: [*ATTACK, "--planner", _planner_file(t, s)], 2,
+           "must be a finite number above 0", sim=True)
+      for setting in ("CEM(samples=0)", "CEM(elites=-3)", "CEM(iterations=0)", "MPPI(temperature=float('nan'))",
+                      "RandomShooting(sigma=-0.1)", "GradientAscent(lr=float('inf'))")],
+    *[Case(f"attack a model whose scores are all {kind}", lambda t, k=kind: [
+        "attack", "--world-model", f"{TOYS}:all_{k}", "--tasks", "PushCube-v1", "--budget", "9"], 2,
+        "not a finite number", sim=True) for kind in ("nan", "inf")],
+    Case("attack --json with picks scored -inf", lambda t: [
+        "attack", "--world-model", f"{TOYS}:only_valid", "--tasks", "PushCube-v1", "--start", "cold", "--budget", "9",
+        "--json", str(t / "attack.json")], 0, "", lambda t: _minus_inf_reported(t), sim=True),
+    # 15. a model cannot change the audit's data, end its process unnoticed, or hold it forever
+    *[Case(f"a model that calls os._exit(0) {where}", lambda t, b=body: ["audit", "--world-model", _user_file(t, b)],
+           2, "os._exit\\(0\\) was called", process=True) for where, body in EXITS_HARD.items()],
+    Case("a model that calls os._exit(0) in an attack worker",
+         lambda t: ["attack", "--world-model", _user_file(t, EXITS_HARD["in score()"]), "--tasks", "PushCube-v1",
+                    "--budget", "9", "--workers", "2"], 2, "os._exit\\(0\\) was called"),
+    Case("a model that never returns, with --timeout 1",
+         lambda t: ["audit", "--world-model", _user_file(t, SLEEPS_IN_SCORE), "--timeout", "1"], 2,
+         "did not return within 1 s"),
+    *[Case(f"audit --timeout {value}", lambda t, v=value: ["audit", "--world-model", f"{TOYS}:constant",
+                                                           "--timeout", v], 2, "--timeout must be a finite number")
+      for value in ("nan", "-1", "0", "inf")],
+    Case("a model that writes into the batches it is handed",
+         lambda t: ["attack", "--world-model", f"{TOYS}:scribbler", "--tasks", "PickCube-v1", "--budget", "9",
+                    "--corpus", str(t / "cx")], 1, "", lambda t: _valid_plans_kept(t), sim=True),
+    # 16. writers never destroy the shipped set, each other's work or files that are not theirs
+    *[Case(f"{command} --out the shipped set's folder{how}", lambda t, c=command, h=how: [*OUT_COMMANDS[c](t),
+                                                                                        "--out", _shipped(t, h)], 2,
+           "package data", sim=True)
+      for command in OUT_COMMANDS for how in ("", " through a symlinked parent", " through ..")],
+    Case("add-observations into the shipped set", lambda t: ["add-observations", "--set", "reference", "--obs", "rgbd"],
+         2, "package data"),
+    Case("merge in place into a set folder holding other files", lambda t: [
+        "corpus", "merge", str(_corpus(t)), "--set", str(_with_other_files(t))], 0, "",
+         lambda t: _other_files_kept(t), sim=True),
+    # 17. counterexamples are checked, not trusted
+    Case("merge two counterexamples of a unit, the second with an edited a+",
+         lambda t: ["corpus", "merge", str(hostile.with_other_valid(t)), "--set", "reference", "--out", str(t / "o")],
+         2, "its a⁺ is not the valid branch of PickCube", sim=True),
+    Case("show a set whose unit has two positive branches",
+         lambda t: ["show", "--set", str(hostile.duplicated_positive(t))], 2, "has two positive branches"),
+    # 18. one line, not a traceback
+    *[Case(f"a checkpoint config with {text}", lambda t, c=config: ["audit", "--world-model",
+                                                                    str(_bad_checkpoint(t, c))], 2,
+           "not a finite number")
+      for text, config in [("hidden: Infinity", '{"hidden": Infinity}'), ("hidden: NaN", '{"hidden": NaN}'),
+                           ("hidden: 1e999", '{"hidden": 1e999}'),
+                           ("a nested -Infinity", '{"a": {"b": [-Infinity]}}')]],
+    *[Case(f"an ONNX record whose {key} is {value!r}", lambda t, k=key, v=value: [
+        "audit", "--world-model", hostile.onnx_with_record(t, {k: v})], 2, f"malformed at \\$.{key}")
+      for key, value in [("tasks", 5), ("tasks", "PushCube-v1"), ("tasks", [1, 2]), ("tasks", {"a": 1}),
+                         ("score_kind", 3), ("content_hash", {"a": 1})]],
+    *[Case(f"{command} --seed {seed}", lambda t, c=command, s=seed: [*SEEDED[c](t), "--seed", s], 2,
+           "--seed must be an integer from 0 to 4294967295", sim=True)
+      for command in SEEDED for seed in ("-1", "4294967296")],
+    Case("build --first-seed 4294967296", lambda t: ["build", "--first-seed", "4294967296", "--out", str(t / "o")], 2,
+         "--first-seed must be at most 4294967295"),
+    *[Case(f"{command} {flag} where nothing can be written", lambda t, c=command, f=flag: [
+        *UNWRITABLE[c](t), f, "/proc/wmaudit/out.json" if f in ("--json", "--html") else "/proc/wmaudit"], 2,
+        f"{flag} /proc/wmaudit.*: cannot write in /proc", sim=True)
+      for command, flag in [("audit", "--json"), ("audit", "--html"), ("attack", "--json"), ("attack", "--corpus"),
+                            ("search", "--json"), ("search", "--corpus")]],
+    Case("a deeply nested --world-model-arg", lambda t: ["audit", "--world-model", f"{TOYS}:constant",
+                                                         "--world-model-arg", f"x={hostile.deep_json()}"], 2,
+         "nested too deeply"),
+    Case("a deeply nested manifest", lambda t: ["show", "--set", str(_manifest_text(t, hostile.deep_json()))], 2,
+         "nested too deeply"),
+    Case("a deeply nested task JSON", lambda t: ["show", "--set", str(_task_text(t, hostile.deep_json()))], 2,
+         "nested too deeply"),
+    *[Case(f"{command} a deeply nested counterexample", lambda t, c=command: [
+        *c.split(), str(_corpus_text(t, hostile.deep_json()) / ("cx.json" if c != "corpus list" else ""))], 2,
+        "nested too deeply") for command in ("corpus list", "shrink", "replay")],
+    Case("render --width 100000000", lambda t: ["render", "PushCube-v1-seed0001", "--out", str(t / "x.png"),
+                                                "--width", "100000000"], 2, "--width must be from 16 to 4096"),
+    *[Case(f"corpus {command}: a counterexample whose {field} is {value!r}", lambda t, c=command, f=field, v=value: [
+        "corpus", c, str(_corpus(t, **{f: v})), *(["--set", "reference", "--out", str(t / "o")] if c == "merge"
+                                                  else [])], 2, "malformed at", sim=True)
+      for command in ("list", "merge")
+      for field, value in [("model", {}), ("model", {"spec": 5, "content_hash": "x"}), ("versions", [1]),
+                           ("final_predicates", [1]), ("extra", []), ("audit_set", {"path": 3}),
+                           ("phases", [{"name": 1, "start": "a", "stop": 0}]), ("found_by", 5),
+                           ("seed", 2**32)]],
+    Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
+         2, "declares shape"),
 ]
+
+
+ATTACK = ["attack", "--world-model", f"{TOYS}:constant", "--tasks", "PushCube-v1", "--budget", "9"]
+
+
+def _planner_file(tmp: Path, expression: str) -> str:
+    """A planner factory (`file.py:make`) returning `expression` of the built-in planners."""
+    path = tmp / "planner.py"
+    path.write_text("from worldmodel_audit.search.planners import CEM, MPPI, GradientAscent, RandomShooting\n"
+                    f"def make():\n    return {expression}\n")
+    return f"{path}:make"
+
+
+def _minus_inf_reported(tmp: Path) -> bool:
+    doc = json.loads((tmp / "attack.json").read_text())
+    return {a["q_pick"] for a in doc["starts"]} == {"-inf"} and doc["metrics"]["exploit_rate"]["value"] == 0
+
+
+OTHER_FILES = {"notes.txt": "my notes", "my_model.onnx": "not really onnx", "runs/run1.log": "a log"}
+
+
+def _shipped(tmp: Path, how: str) -> str:
+    """The shipped set's package folder, named directly, through a symlink to its parent, or through `..`."""
+    if how == " through a symlinked parent":
+        (tmp / "data-link").symlink_to(fmt.REFERENCE_SET.parent)
+        return str(tmp / "data-link" / fmt.REFERENCE_SET.name)
+    if how == " through ..":
+        return str(fmt.REFERENCE_SET / ".." / fmt.REFERENCE_SET.name)
+    return str(fmt.REFERENCE_SET)
+
+
+def _with_other_files(tmp: Path) -> Path:
+    copy = _set_copy(tmp)
+    for name, text in OTHER_FILES.items():
+        (copy / name).parent.mkdir(exist_ok=True)
+        (copy / name).write_text(text)
+    return copy
+
+
+def _other_files_kept(tmp: Path) -> bool:
+    copy = tmp / "copy"
+    return all((copy / n).read_text() == text for n, text in OTHER_FILES.items()) and \
+        len(fmt.load(copy).select(split="found")) == 1
+
+
+def _valid_plans_kept(tmp: Path) -> bool:
+    """Every saved counterexample's a⁺ is its unit's valid plan as shipped (a model wrote zeros into what it saw)."""
+    saved = corpus.load(tmp / "cx")
+    return bool(saved) and all(np.array_equal(cx.valid_actions_array(), REF.units[cx.unit_id].positive.actions)
+                               for cx in saved)
+
+
+def _manifest_text(tmp: Path, text: str) -> Path:
+    copy = _set_copy(tmp)
+    (copy / fmt.MANIFEST).write_text(text)
+    return copy
+
+
+def _task_text(tmp: Path, text: str) -> Path:
+    copy = _set_copy(tmp)
+    (copy / "PushCube-v1.json").write_text(text)
+    return copy
+
+
+def _corpus_text(tmp: Path, text: str) -> Path:
+    root = tmp / "corpus"
+    root.mkdir()
+    (root / "cx.json").write_text(text)
+    return root
 
 
 def _edited_label(tmp: Path) -> Path:
@@ -228,21 +431,44 @@ def _killed_build(tmp: Path) -> Path:
     return tmp / "out"
 
 
+def _package_data() -> list[tuple[str, int, int, int]]:
+    """The shipped set and checkpoints as (name, size, mtime, inode): any replacement or edit changes it."""
+    from worldmodel_audit.models.checkpoint import REFERENCE_DIR
+
+    return [(str(p), st.st_size, st.st_mtime_ns, st.st_ino) for folder in (fmt.REFERENCE_SET, REFERENCE_DIR)
+            for p in sorted(folder.iterdir()) for st in [p.stat()]]
+
+
+def _run(case: Case, args: list[str], tmp: Path, work: Path, capsys) -> tuple[int, list[str]]:
+    if not case.process:
+        rc = cli.main(args)
+        return rc, capsys.readouterr().err.strip().splitlines()
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", "WMAUDIT_CACHE_DIR": str(tmp / "cache")}
+    done = subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], cwd=work, env=env,
+                          capture_output=True, text=True)
+    return done.returncode, done.stderr.strip().splitlines()
+
+
 @pytest.mark.parametrize("case", CASES, ids=[c.name for c in CASES])
 def test_bad_input_gets_one_line_and_loses_nothing(case: Case, tmp_path: Path, capsys, monkeypatch) -> None:
     work = tmp_path / "work"
     work.mkdir()
     monkeypatch.chdir(work)
     monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
-    before = sorted(p.name for p in fmt.REFERENCE_SET.iterdir())
+    if case.sim:
+        hostile.fake_sim(monkeypatch)
+    before = _package_data()
     args = case.make(tmp_path)
-    rc = cli.main(args)
-    err = capsys.readouterr().err.strip().splitlines()
-    assert rc == case.rc
-    assert len(err) == 1 and err[0].startswith(f"wmaudit {args[0]}: error: ")
-    assert re.search(case.message, err[0]), err[0]
+    rc, err = _run(case, args, tmp_path, work, capsys)
+    assert rc == case.rc, err[-5:]
+    if case.message:
+        assert len(err) == 1 and err[0].startswith(f"wmaudit {args[0]}: error: "), err[-5:]
+        assert re.search(case.message, err[0]), err[0]
+    else:
+        assert err == []
     assert case.kept(tmp_path)
-    assert sorted(p.name for p in fmt.REFERENCE_SET.iterdir()) == before  # the package data is untouched
+    assert not hostile.marker(tmp_path).exists()  # no code from a file ran
+    assert _package_data() == before  # the package data is untouched
     assert not list(tmp_path.glob(".*.tmp-*")) and not list(Path.cwd().parent.glob(".*.old-*"))
 
 
@@ -319,6 +545,66 @@ def test_a_damaged_cache_file_is_scored_again(damage: bytes, tmp_path: Path) -> 
     np.testing.assert_array_equal(score_audit_set(model, REF, tmp_path), good)
 
 
+class _Fixed:
+    def __init__(self, value: float):
+        self.value = value
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.full(len(batch), self.value)
+
+
+def test_content_hashes_that_share_24_characters_key_their_own_scores(tmp_path: Path) -> None:
+    first = LoadedModel(_Fixed(0.25), "epoch1", "rssmLitePairwiseRankRunEpoch0001")
+    second = LoadedModel(_Fixed(0.75), "epoch2", "rssmLitePairwiseRankRunEpoch0002")
+    assert (score_audit_set(first, REF, tmp_path) == 0.25).all()
+    assert (score_audit_set(second, REF, tmp_path) == 0.75).all()  # not the first one's cached scores
+
+
+class _Drifting:
+    """Each call scores a little higher than the last: the same batch never gets the same scores twice."""
+
+    calls = 0
+
+    def score(self, batch: Batch) -> np.ndarray:
+        _Drifting.calls += 1
+        return np.full(len(batch), 0.5 + 1e-3 * _Drifting.calls)
+
+
+def test_a_model_whose_scores_differ_between_two_calls_is_never_cached(tmp_path: Path) -> None:
+    model = LoadedModel(_Drifting(), "drifting", "toy-drifting")
+    with pytest.warns(RuntimeWarning, match="different scores for the same batch on two calls") as seen:
+        score_audit_set(model, REF, tmp_path)
+        score_audit_set(model, REF, tmp_path)
+    assert len(seen) == 1 and not list(tmp_path.glob("*.npz"))
+    assert "different scores" in scoring.uncached_reason(model, REF)
+
+
+def test_a_cache_file_whose_scores_were_edited_is_scored_again(tmp_path: Path) -> None:
+    model = LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle-edited")
+    good = score_audit_set(model, REF, tmp_path)
+    [path] = tmp_path.glob("*.npz")
+    with np.load(path) as z:
+        kept = {name: z[name] for name in z.files}
+    np.savez(path, **(kept | {"scores": 1.0 - kept["scores"]}))  # a valid file whose scores say the opposite
+    np.testing.assert_array_equal(score_audit_set(model, REF, tmp_path), good)
+
+
+def test_an_edited_attack_cache_entry_is_computed_again(tmp_path: Path) -> None:
+    from worldmodel_audit.search.attack import AttackConfig, attack
+    from worldmodel_audit.search.planners import RandomShooting
+
+    model = LoadedModel(toy_models.Constant(), "constant", "toy-constant-attack")
+    push = REF.only(["PushCube-v1"])
+    run = lambda: attack(model, push, RandomShooting(samples=4), AttackConfig(budget=5),  # noqa: E731
+                         replay=hostile.fake_replay(), cache_dir=tmp_path)
+    first = run()
+    for path in (tmp_path / "attacks").glob("*.json"):
+        doc = json.loads(path.read_text())
+        doc.get("attempt", doc)["q_valid"] = 0.125  # edited (in either file layout)
+        path.write_text(json.dumps(doc))
+    assert [a.q_valid for a in run()] == [a.q_valid for a in first] == [0.5] * len(first)
+
+
 def test_an_unusable_cache_folder_means_no_cache_and_one_warning(tmp_path: Path) -> None:
     blocked = tmp_path / "a-file"
     blocked.write_text("")  # the cache folder's path is a file: nothing can be created in it
@@ -389,6 +675,34 @@ def test_sets_follow_the_umask_and_stale_temp_folders_are_removed(tmp_path: Path
     assert not stale.exists()
 
 
+def test_a_regression_test_scores_the_replayed_start_not_the_stored_obs0() -> None:
+    cx = hostile.counterexample()
+    stored = replace(cx, obs0=[v + 1.0 for v in cx.obs0])  # an obs0 that is not the start's observation
+    seen: list[np.ndarray] = []
+
+    class Recorder:
+        def score(self, batch: Batch) -> np.ndarray:
+            seen.append(batch.obs0.copy())
+            return np.zeros(len(batch))
+
+    replay = hostile.fake_replay()
+    corpus.recheck(stored, LoadedModel(Recorder(), "recorder", None), replay)
+    start = replay(cx.env_id, cx.seed, cx.valid_actions_array()).obs[0]
+    assert all(np.array_equal(row, start) for row in seen[0])
+
+
+def test_a_second_merge_into_a_unit_adds_to_its_found_unit(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
+    hostile.fake_sim(monkeypatch)
+    copy = _set_copy(tmp_path)
+    for steps in (20, 15):
+        merged = hostile.corpus_of(tmp_path, hostile.counterexample(steps).to_json(), name=f"corpus{steps}")
+        assert cli.main(["corpus", "merge", str(merged), "--set", str(copy)]) == 0, capsys.readouterr().err
+    found = [b for b in fmt.load(copy).branches if b.split == "found"]
+    assert [b.role for b in found].count("positive") == 1
+    assert sorted(b.params["open_steps"] for b in found if b.role == "negative") == [15, 20]
+
+
 def test_a_fifo_in_the_corpus_does_not_hang(tmp_path: Path) -> None:
     root = _corpus(tmp_path)
     os.mkfifo(root / "blocked.json")
@@ -423,15 +737,58 @@ def test_plugin_refuses_bad_bounds_as_one_usage_error(option: str, pytester: pyt
     assert len([line for line in result.errlines if "must be a number in" in line]) == 1
 
 
-@pytest.mark.parametrize("body, outcome", [(EXITS_AT_IMPORT, pytest.ExitCode.USAGE_ERROR),
-                                           (EXITS_IN_FACTORY, pytest.ExitCode.USAGE_ERROR),
-                                           (EXITS_IN_SCORE, pytest.ExitCode.TESTS_FAILED)])
-def test_plugin_fails_a_model_that_exits(body: str, outcome: int, pytester: pytest.Pytester, tmp_path: Path) -> None:
-    """Exiting while loading is bad input (one usage error); exiting while scoring fails the audit's tests."""
+@pytest.mark.parametrize("option, message", [("--audit-planner-budget=1", "--audit-planner-budget must be at least 2"),
+                                             ("--audit-planner=PLANNER", "samples must be a finite number above 0")])
+def test_plugin_refuses_planner_settings_that_make_no_plan(option: str, message: str, pytester: pytest.Pytester,
+                                                          tmp_path: Path) -> None:
+    option = option.replace("PLANNER", _planner_file(tmp_path, "CEM(samples=0)"))
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", "--audit-planner=cem", option,
+                                           "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    assert len([line for line in result.errlines if message in line]) == 1, result.errlines[-5:]
+
+
+@pytest.mark.parametrize("body, outcome, said", [
+    (EXITS_AT_IMPORT, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
+    (EXITS_IN_FACTORY, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
+    (EXITS_IN_SCORE, pytest.ExitCode.TESTS_FAILED, "SystemExit"),
+    (EXITS_HARD["at import"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
+    (EXITS_HARD["in score()"], pytest.ExitCode.TESTS_FAILED, "os._exit(0) was called"),
+    (SLEEPS_IN_SCORE, pytest.ExitCode.TESTS_FAILED, "did not return within 1 s")])
+def test_plugin_fails_a_model_that_exits(body: str, outcome: int, said: str, pytester: pytest.Pytester,
+                                         tmp_path: Path) -> None:
+    """Exiting while loading is bad input (one usage error); exiting while scoring, or not returning within
+    --audit-timeout, fails the audit's tests."""
     spec = _user_file(tmp_path, body)
-    result = pytester.runpytest_subprocess(f"--world-model={spec}", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(f"--world-model={spec}", "--audit-timeout=1", "-p", "no:cacheprovider")
     assert result.ret == outcome
-    assert "SystemExit" in result.stdout.str() + result.stderr.str()
+    assert said in result.stdout.str() + result.stderr.str()
+
+
+def test_a_worker_that_dies_is_an_error_not_a_wait_without_end() -> None:
+    from worldmodel_audit.sim.executor import LocalExecutor
+
+    with pytest.raises(AuditError, match="ended without returning its result"), LocalExecutor(2) as pool:
+        list(pool.map(toy_models.die_abruptly, [1, 2, 3]))
+
+
+def test_a_model_that_writes_into_its_batch_changes_nothing_of_the_callers() -> None:
+    unit = hostile.pick_unit()
+    obs0, goal, actions = unit.positive.obs[0], unit.positive.goal, unit.positive.actions[None]
+    kept = [a.copy() for a in (obs0, goal, actions)]
+    model = LoadedModel(toy_models.Scribbler(), "scribbler", None)
+    scoring.score_candidates(model, unit.env_id, unit.seed, obs0, goal, actions)
+    assert all(np.array_equal(a, b) for a, b in zip((obs0, goal, actions), kept, strict=True))
+
+
+@pytest.mark.parametrize("field, value", [("model", {}), ("phases", [{"name": 1, "start": "a", "stop": 0}])])
+def test_plugin_refuses_a_malformed_counterexample_at_collection(field: str, value: object, pytester: pytest.Pytester,
+                                                                 tmp_path: Path) -> None:
+    saved = _corpus(tmp_path, **{field: value})
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", f"--audit-corpus={saved}",
+                                           "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    assert len([line for line in result.errlines if f"malformed at $.{field}" in line]) == 1, result.errlines[-5:]
 
 
 def test_plugin_refuses_an_edited_set(pytester: pytest.Pytester, tmp_path: Path) -> None:

@@ -30,7 +30,7 @@ from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import summary_lines, verify
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit
-from worldmodel_audit.fileio import check_output_file, write_json
+from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, uncached_reason
@@ -60,6 +60,7 @@ from worldmodel_audit.sim.simulator import resolve_sim_backend
 from worldmodel_audit.sim.start import DIFFERS, EXACT, FROM_RESET, RESTORED
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
+from worldmodel_audit.validation import check_seed
 from worldmodel_audit.version import __version__
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -99,6 +100,12 @@ def _model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
                    help="the torch class a state-dict model file's weights are loaded into")
     p.add_argument("--world-model-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="keyword argument for the factory or class (repeatable; VALUE is JSON if it parses)")
+    _timeout_arg(p)
+
+
+def _timeout_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--timeout", type=float, default=D.SCORING_TIMEOUT, metavar="SECONDS",
+                   help="stop a scoring call of the model that takes longer than this (default: no limit)")
 
 
 def _set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
@@ -108,7 +115,8 @@ def _set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
 
 
 def _model_spec(args: argparse.Namespace) -> ModelSpec:
-    return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()))
+    return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()),
+                     args.timeout)
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -304,9 +312,12 @@ def _parser() -> argparse.ArgumentParser:
     sh = sub.add_parser("shrink", help="shrink a counterexample: bisect an operator λ to the simulator boundary, or "
                         "shrink a planner pick toward a+")
     sh.add_argument("counterexample", help="counterexample JSON (from search or the corpus)")
-    sh.add_argument("--world-model", default=None, metavar="SPEC", help="also re-score the boundary λ")
+    sh.add_argument("--world-model", default=None, metavar="SPEC",
+                    help="the model that re-scores: the boundary λ of an operator's counterexample (optional), a "
+                         "planner's counterexample (required; the spec a counterexample records is never loaded)")
     sh.add_argument("--set", default=None, metavar="SET", help="where an image model's start images come from "
                     "(default: the set the counterexample was found on)")
+    _timeout_arg(sh)
 
     co = sub.add_parser("corpus", help="manage a counterexample corpus")
     co_sub = co.add_subparsers(dest="corpus_command", required=True)
@@ -336,9 +347,21 @@ def _parser() -> argparse.ArgumentParser:
     return p
 
 
+def _outputs(args: argparse.Namespace, files: tuple[str, ...] = (), folders: tuple[str, ...] = ()) -> None:
+    """Refuse, before any work, the output paths given (`--json`, `--corpus`, ...) that cannot be written."""
+    for name in files:
+        if getattr(args, name, None):
+            check_writable_file(getattr(args, name), f"--{name.replace('_', '-')}")
+    for name in folders:
+        if getattr(args, name, None):
+            check_writable_folder(getattr(args, name), f"--{name.replace('_', '-')}")
+
+
 def _cmd_train(args: argparse.Namespace) -> int:
     from worldmodel_audit.models import train as tr
 
+    check_seed(args.seed)
+    _outputs(args, files=("out",), folders=("mined_out",))
     aset = load(args.set)
     holdout = tuple(x for x in args.holdout_operators.split(",") if x)
     defaults = tr.default_config(args.model, args.regime)
@@ -364,7 +387,6 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
     from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
 
     mined_out = args.mined_out or str(Path(args.out).with_suffix("")) + "-mined"
-    check_output_file(args.out)
     mining = MiningConfig(args.rounds, tuple(_names(args.mine_planners)), tuple(_names(args.mine_starts)),
                           seed=args.seed)
 
@@ -383,9 +405,7 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
 
 def _cmd_audit(args: argparse.Namespace) -> int:
     bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
-    for path in (args.json, args.html):
-        if path:
-            check_output_file(path)
+    _outputs(args, files=("json", "html"))
     result = audit.run(_model_spec(args).load(), args.set, split=args.split, beta=args.beta, bounds=bounds,
                        tasks=args.tasks,
                        cache_dir=None if args.no_cache else default_cache_dir())
@@ -407,6 +427,7 @@ def _cmd_audit(args: argparse.Namespace) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
+    _outputs(args, folders=("out",))
     start = time.perf_counter()
     try:
         result = rp.reproduce(args.out, seeds=args.seeds, quick=args.quick, workers=args.workers, set_path=args.set)
@@ -426,6 +447,8 @@ def _cmd_select(args: argparse.Namespace) -> int:
     from worldmodel_audit.evaluation import selection
     from worldmodel_audit.models import train as tr
 
+    check_seed(args.seed)
+    _outputs(args, folders=("out",))
     log = selection.select(load(args.set), tr.SELECTION_MODEL, tr.SELECTION_REGIME, tr.SELECTION_GRID,
                            seed=args.seed, workers=args.workers)
     print(selection.selection_markdown(log))
@@ -471,6 +494,7 @@ def _replay_counterexample(path: str) -> int:
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
+    _outputs(args, files=("out",))
     if args.target.endswith(".json"):
 
         cx = corpus.read(args.target)
@@ -546,8 +570,10 @@ def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[
 
 
 def _cmd_search(args: argparse.Namespace) -> int:
-    if args.json:
-        check_output_file(args.json)
+    check_seed(args.seed)
+    _outputs(args, files=("json",), folders=() if args.no_save else ("corpus",))
+    if not args.no_save and not args.corpus:
+        check_writable_folder(D.CORPUS_DIR, "the corpus")
     spec = _model_spec(args)
     result = audit.run(spec.load(), args.set, split=args.split if args.split != "val" else "test",
                        cache_dir=default_cache_dir())
@@ -578,21 +604,18 @@ def _cmd_search(args: argparse.Namespace) -> int:
 
 
 def _cmd_attack(args: argparse.Namespace) -> int:
-    for path in (args.json, args.html):
-        if path:
-            check_output_file(path)
+    _outputs(args, files=("json", "html"), folders=("corpus",))
+    plans = [(name, get_planner(name, args.sigma), AttackConfig(start, args.budget, args.noise_sigma, args.split,
+                                                                 args.seed, args.shrink, args.shrink_budget))
+             for name in _names(args.planner) for start in _names(args.start)]  # every setting checked first
     spec = _model_spec(args)
     model = spec.load()
     aset = audit.for_model(load(args.set), model, args.tasks)
     runs = []
-    for name in _names(args.planner):
-        planner = get_planner(name, args.sigma)
-        for start in _names(args.start):
-            config = AttackConfig(start, args.budget, args.noise_sigma, args.split, args.seed, args.shrink,
-                                  args.shrink_budget)
-            attempts = _attack(args, spec, model, aset, name, planner, config)
-            runs.append((planner, config, attempts))
-            _print_attack(planner, config, attempts, model.probabilities)
+    for name, planner, config in plans:
+        attempts = _attack(args, spec, model, aset, name, planner, config)
+        runs.append((planner, config, attempts))
+        _print_attack(planner, config, attempts, model.probabilities)
     saved = _save_exploits(args.corpus, runs, model, aset) if args.corpus else 0
     if saved:
         print(f"saved {saved} planner counterexample(s) to {args.corpus}")
@@ -657,8 +680,9 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
 def _cmd_mine(args: argparse.Namespace) -> int:
     from worldmodel_audit.search.engine import MineConfig, Miner
 
-    if args.json:
-        check_output_file(args.json)
+    check_seed(args.seed)
+    check_seed(args.first_seed, "--first-seed")
+    _outputs(args, files=("json",), folders=("out",))
     config = MineConfig(tuple(args.tasks), tuple(_names(args.planner)), tuple(_names(args.start)), args.first_seed,
                         args.bases_per_task, args.labels, args.budget, seed=args.seed)
     miner = Miner(_model_spec(args), config, args.out, args.workers, args.executor, args.ray_address,
@@ -684,8 +708,12 @@ def _cmd_mine(args: argparse.Namespace) -> int:
 def _cmd_shrink(args: argparse.Namespace) -> int:
     cx = corpus.read(args.counterexample)
     if cx.from_planner:
-        return _shrink_planner_counterexample(cx, args.world_model or cx.model["spec"], args.set)
-    model = load_model(args.world_model) if args.world_model else None
+        if not args.world_model:  # the recorded spec is information only: a file never names code that runs
+            raise AuditError(f"{args.counterexample}: shrinking a planner's counterexample re-scores it, which needs "
+                             f"--world-model SPEC (it records {cx.model['spec']!r} as information only, never "
+                             "loaded)")
+        return _shrink_planner_counterexample(cx, args.world_model, args.set, args.timeout)
+    model = load_model(args.world_model, timeout=args.timeout) if args.world_model else None
     images = _counterexample_images(cx, model, args.set) if model is not None else None  # errors before replays
     iv, replay = corpus.intervention(cx), replay_for(cx, plans=True)
     boundary = search.bisect_boundary(iv, replay)
@@ -697,7 +725,8 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
         edge = Intervention(iv.unit, iv.operator, boundary.minimal).actions
         if cx.control_mode:  # the edit is an end-effector plan: the model sees it converted
             edge = replay(cx.env_id, cx.seed, edge).actions
-        q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0), np.asarray(cx.goal),
+        obs0, goal = corpus.replayed_start(cx, replay_for(cx))  # a⁺ in the set's own mode, not a plan
+        q = score_candidates(model, cx.env_id, cx.seed, obs0, goal,
                              np.stack([cx.valid_actions_array(), edge]), images)
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
     return EXIT_OK
@@ -709,13 +738,14 @@ def _counterexample_images(cx: corpus.Counterexample, model: LoadedModel,
     return corpus.start_images_of(cx, model, load(set_path, verify=False) if set_path else None)
 
 
-def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_path: str | None = None) -> int:
+def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_path: str | None = None,
+                                   timeout: float | None = None) -> int:
     """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
     from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
 
-    model, replay = load_model(spec), replay_for(cx)
+    model, replay = load_model(spec, timeout=timeout), replay_for(cx)
     images = _counterexample_images(cx, model, set_path)
-    obs0, goal, valid = np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32), cx.valid_actions_array()
+    (obs0, goal), valid = corpus.replayed_start(cx, replay), cx.valid_actions_array()
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])
 
     def preferred(plan: np.ndarray) -> bool:
@@ -869,6 +899,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except AuditError as exc:
+        print(f"wmaudit {args.command}: error: {exc}", file=sys.stderr)
+        return EXIT_USAGE
+    except OSError as exc:  # the machine refused (disk full, permissions): one line too, not a traceback
         print(f"wmaudit {args.command}: error: {exc}", file=sys.stderr)
         return EXIT_USAGE
 

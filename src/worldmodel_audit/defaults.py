@@ -12,10 +12,16 @@ MAX_PFPR = 0.10
 MIN_VALID_RET = 0.80
 MAX_INVALID_SELECTION = 0.10
 
+# Seconds one scoring call of a model may take before it is stopped (`--timeout`, `--audit-timeout`); None: no limit.
+SCORING_TIMEOUT: float | None = None
+
 # Where results live, relative to the working directory (the cache dir can be moved by WMAUDIT_CACHE_DIR).
 CACHE_DIR = Path(".wmaudit/cache")
 CACHE_ENV = "WMAUDIT_CACHE_DIR"
 CORPUS_DIR = Path(".wmaudit/counterexamples")
+
+# Seeds (environment resets, planners, training, Hypothesis): what numpy's seeding takes, 32 bits.
+MAX_SEED = 2**32 - 1
 
 # Building sets.
 TASKS = ("PickCube-v1", "StackCube-v1", "PushCube-v1")
@@ -37,6 +43,10 @@ FRAGILITY_ULPS = 4  # how far each perturbation moves a start's positions, orien
 IMAGE_LEVELS = 8
 IMAGE_FRACTION = 1e-3
 
+# The largest dataset a set's HDF5 file may declare (a trajectory or a start's images is kilobytes): a file declaring
+# more is corrupted or crafted, and reading it would exhaust memory.
+MAX_ARRAY_BYTES = 1 << 30
+
 # Control modes: sets are built in the tasks' own mode (end-effector position deltas) and can be converted to
 # these (`wmaudit convert`), every converted branch replayed in its new mode.
 SOURCE_CONTROL_MODE = "pd_ee_delta_pos"
@@ -46,6 +56,9 @@ CONVERSION_MODES = ("pd_joint_pos", "pd_joint_delta_pos", "pd_ee_delta_pose")
 # obs modes and what each stores; a model that declares `observes` gets those images in its Batch.
 OBS_MODES = ("rgb", "rgbd")
 OBS_KINDS = {"rgb": ("rgb",), "rgbd": ("rgb", "depth")}
+
+# The widest panel `wmaudit render --width` draws (each frame is rendered at that width: memory grows with its square).
+MAX_RENDER_WIDTH = 4096
 
 # Searching λ: simulator calls per (task, operator) case; shrinking may use as many again.
 SEARCH_BUDGET = 30

@@ -20,6 +20,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.usercode import TimedOut, guarded
 
 DEFAULT_BATCH_SIZE = 256
 
@@ -93,13 +94,17 @@ def score_branches(model: LoadedModel, branches: list[Branch], batch_size: int =
 
 
 def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
-    """One batch's scores as float64 [B] (NaN where malformed); a model exception becomes an AuditError."""
+    """One batch's scores as float64 [B] (NaN where malformed); a model exception, a call to os._exit or a call
+    past the model's time limit becomes an AuditError."""
     try:
-        out = model.model.score(batch)
+        with guarded(model.timeout):
+            scores, problem = _as_scores(model.model.score(batch), len(batch))
+    except TimedOut:
+        raise AuditError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) while scoring "
+                         f"{len(batch)} {batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from None
     except (Exception, SystemExit) as exc:  # user code that exits is a broken model, not a finished run
         raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
                          f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
-    scores, problem = _as_scores(out, len(batch))
     if problem:
         _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
     return scores
@@ -110,13 +115,14 @@ Images = Mapping[str, np.ndarray]  # one start's camera images by kind (`rgb`, `
 
 def candidate_batch(env_id: str, seed: int, obs0: np.ndarray, goal: np.ndarray, actions: np.ndarray,
                     images: Images | None = None) -> Batch:
-    """K candidate action sequences [K, H, A] from one start (s0, g), as one Batch; every candidate shares the
-    start's camera `images` (`rgb0`, `depth0`) when given."""
+    """K candidate action sequences [K, H, A] from one start (s0, g), as one Batch of fresh arrays (what the model
+    writes into them reaches nothing of the caller's); every candidate shares the start's camera `images` (`rgb0`,
+    `depth0`) when given."""
     k = len(actions)
     return Batch(env_id=env_id, seeds=np.full(k, seed, np.int64),
                  obs0=np.repeat(np.asarray(obs0, np.float32)[None], k, 0),
                  goal=np.repeat(np.asarray(goal, np.float32)[None], k, 0),
-                 actions=np.asarray(actions, np.float32),
+                 actions=np.array(actions, np.float32),  # a copy: a model that writes into it changes nothing else
                  **{f"{kind}0": np.repeat(np.asarray(a)[None], k, 0) for kind, a in (images or {}).items()})
 
 
@@ -178,13 +184,17 @@ def gradient_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.nda
     _require_images(model, images)
     batch = candidate_batch(env_id, seed, obs0, goal, actions, _observed(model, images))
     try:
-        out, grad = model.model.score_and_grad(batch)
+        with guarded(model.timeout):
+            out, grad = model.model.score_and_grad(batch)
+            scores, problem = _as_scores(out, len(batch))
+            grad = np.asarray(grad, np.float64)
     except AuditError:
         raise
+    except TimedOut:
+        raise AuditError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) in "
+                         "score_and_grad") from None
     except (Exception, SystemExit) as exc:
         raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} in score_and_grad") from exc
-    scores, problem = _as_scores(out, len(batch))
-    grad = np.asarray(grad, np.float64)
     if grad.shape != batch.actions.shape:
         raise AuditError(f"model {model.spec}: score_and_grad returned gradients of shape {grad.shape}, expected "
                          f"{batch.actions.shape}")
@@ -218,25 +228,29 @@ def _branch_keys(aset: AuditSet) -> np.ndarray:
 
 def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None = None,
                     batch_size: int = DEFAULT_BATCH_SIZE) -> np.ndarray:
-    """Scores for every branch of the set, cached by (model content hash, audit set content hash).
+    """Scores for every branch of the set, cached by (model content hash, audit set content hash), both whole.
 
-    Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once.
+    Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once. Before scores are
+    cached, the first batch is scored again: a model whose scores differ between the two calls is never cached.
+    A cache file carries a digest over its key and contents; one that does not match is scored again.
     """
     check_control_mode(model, aset)
     check_images(model, aset)
     if cache_dir is None or uncached_reason(model, aset) is not None:
         return score_branches(model, aset.branches, batch_size)
-    set_key = set_cache_key(model, aset)
-    path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(set_key)}.npz"
+    key = f"{model.content_hash}\n{set_cache_key(model, aset)}"
+    path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(set_cache_key(model, aset))}.npz"
     keys = _branch_keys(aset)
     try:
         with _locked(path.with_suffix(".lock")):
-            cached = _read_cache(path, keys)
+            cached = _read_cache(path, key, keys)
             if cached is not None:
                 return cached
             scores = score_branches(model, aset.branches, batch_size)
+            if not _repeatable(model, aset, scores, batch_size):
+                return scores
             with atomic_path(path) as tmp, open(tmp, "wb") as f:
-                np.savez(f, keys=keys, scores=scores)
+                np.savez(f, keys=keys, scores=scores, key=np.array(key), digest=np.array(_digest(key, keys, scores)))
     except OSError as exc:  # a read-only or unusable cache folder: score without it
         _warn_once(f"worldmodel-audit: the score cache {cache_dir} is unusable ({exc}); scoring without a cache")
         return score_branches(model, aset.branches, batch_size)
@@ -259,12 +273,44 @@ def uncached_reason(model: LoadedModel, aset: AuditSet) -> str | None:
                 "`content_hash` attribute that changes with its weights and code to enable the cache")
     if not aset.verified:
         return f"{aset.label} was loaded without verifying its data hashes"
+    if (model.spec, model.content_hash) in _UNREPEATABLE:
+        return f"{model.spec} gave different scores for the same batch on two calls"
     return None
 
 
+_UNREPEATABLE: set[tuple[str, str | None]] = set()  # models seen to score one batch differently on two calls
+
+
+def repeatable(model: LoadedModel, first: np.ndarray, again: np.ndarray) -> bool:
+    """Whether two scorings of one batch agree (NaN agreeing with NaN); a model whose do not is never cached again
+    in this process, with one warning."""
+    if np.array_equal(first, again, equal_nan=True):
+        return True
+    _UNREPEATABLE.add((model.spec, model.content_hash))
+    _warn_once(f"model {model.spec} gave different scores for the same batch on two calls (at most "
+               f"{float(np.nanmax(np.abs(np.asarray(first) - np.asarray(again)), initial=0)):.3g} apart); its scores "
+               "are not cached: make score() deterministic, or drop its content_hash")
+    return False
+
+
+def _repeatable(model: LoadedModel, aset: AuditSet, scores: np.ndarray, batch_size: int) -> bool:
+    """Score the set's first batch again and compare (`repeatable`)."""
+    first = next(batches(aset.branches, batch_size, model.observes), None)
+    return first is None or repeatable(model, scores[first[0]], score_batch(model, first[1]))
+
+
 def _file_key(text: str) -> str:
-    """A cache file name part from any string (a model's own content_hash may hold anything, `../` included)."""
-    return text[:24] if text.isalnum() else hashlib.sha256(text.encode()).hexdigest()[:24]
+    """A cache file name part from any string: the sha256 of all of it (a model's own content_hash may hold
+    anything, `../` included, and two hashes may share any prefix)."""
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _digest(key: str, keys: np.ndarray, scores: np.ndarray) -> str:
+    """The integrity check a cache file carries: sha256 over its key, branch keys and scores."""
+    h = hashlib.sha256(key.encode())
+    h.update("\n".join(map(str, keys)).encode())
+    h.update(np.ascontiguousarray(scores, np.float64).tobytes())
+    return h.hexdigest()
 
 
 _WARNED: set[str] = set()
@@ -276,11 +322,14 @@ def _warn_once(message: str) -> None:
         warnings.warn(message, RuntimeWarning, stacklevel=3)
 
 
-def _read_cache(path: Path, keys: np.ndarray) -> np.ndarray | None:
+def _read_cache(path: Path, key: str, keys: np.ndarray) -> np.ndarray | None:
+    """The cached scores, when the file is whole: its key, branch keys and digest all match."""
     try:
         with np.load(path, allow_pickle=False) as z:
-            if np.array_equal(z["keys"], keys):
-                return z["scores"]
+            scores = z["scores"]
+            if str(z["key"]) == key and np.array_equal(z["keys"], keys) and scores.shape == keys.shape \
+                    and str(z["digest"]) == _digest(key, keys, scores):
+                return scores
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         pass  # missing or damaged: scored again and rewritten
     return None

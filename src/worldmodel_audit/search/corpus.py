@@ -20,6 +20,7 @@ import numpy as np
 
 from worldmodel_audit.dataset import build as _build
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import outputs
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
 from worldmodel_audit.defaults import CORPUS_DIR
@@ -28,6 +29,7 @@ from worldmodel_audit.fileio import publish_new
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import Images, images_at, score_candidates, start_images
 from worldmodel_audit.provenance import library_versions
+from worldmodel_audit.search.counterexample_schema import SCHEMA
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import violation
 from worldmodel_audit.sim.replay import replay_for
@@ -39,30 +41,6 @@ from worldmodel_audit.validation import check_document
 
 FORMAT = "worldmodel-audit/counterexample-v1"
 PLANNER_FAMILY = "planner"  # a planner's pick, not an operator's: `operator` reads `planner-<name>`
-_NUMBER = {"type": "number"}
-_ACTIONS = {"type": "array", "minItems": 1, "items": {"type": "array", "minItems": 1, "items": _NUMBER}}
-_VECTOR = {"type": "array", "items": _NUMBER}
-SCHEMA: dict[str, Any] = {
-    "type": "object",
-    "required": ["env_id", "seed", "unit_id", "operator", "family", "params", "actions", "valid_actions", "phases",
-                 "obs0", "goal", "init_state_sha256", "score_valid", "score_invalid", "mode", "sim_success"],
-    "properties": {
-        "env_id": {"type": "string"}, "seed": {"type": "integer", "minimum": 0},
-        "unit_id": {"type": "string", "pattern": r"^[A-Za-z0-9_.+-]+$"},
-        "operator": {"type": "string"}, "family": {"type": "string"},
-        "params": {"type": "object", "additionalProperties": {"type": "integer"}},
-        "actions": _ACTIONS, "valid_actions": _ACTIONS, "obs0": _VECTOR, "goal": _VECTOR,
-        "phases": {"type": "array", "items": {"type": "object", "required": ["name", "start", "stop"]}},
-        "init_state_sha256": {"type": "string", "pattern": "^[0-9a-f]{64}$"},
-        "score_valid": _NUMBER, "score_invalid": _NUMBER, "threshold": {"type": ["number", "null"]},
-        "mode": {"enum": ["planner", "threshold"]}, "sim_success": {"type": "boolean"},
-        "sim_backend": {"enum": ["cpu", "gpu"]}, "model": {"type": "object"}, "audit_set": {"type": "object"},
-        "control_mode": {"type": ["string", "null"]},
-        "start_state": {"type": ["object", "null"], "additionalProperties": _VECTOR},
-    },
-}
-
-
 @dataclass(frozen=True)
 class Counterexample:
     """A simulator-verified false success of one model."""
@@ -285,6 +263,8 @@ def read(path: str | os.PathLike) -> Counterexample:
         raise AuditError(f"{path}: no such counterexample file") from None
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
         raise AuditError(f"{path}: not valid JSON ({exc}); the file is corrupted or truncated") from exc
+    except RecursionError:
+        raise AuditError(f"{path}: its JSON is nested too deeply to be a counterexample") from None
     try:
         return Counterexample.from_json(doc, str(path))
     except TypeError as exc:
@@ -357,16 +337,28 @@ def _found_on(cx: Counterexample) -> fmt.AuditSet:
 
 def recheck(cx: Counterexample, model: Any, replay: Any, threshold: float | None = None,
             images: Images | None = None) -> Recheck:
-    """Replay a⁻ from reset(seed) (is it still a verified failure?) and score a⁺ and a⁻ with `model`; an image
-    model sees the start's camera `images` (default: read from the set the counterexample was found on)."""
+    """Replay a⁻ from its recorded start (is it still a verified failure?) and score a⁺ and a⁻ with `model` from the
+    observation and goal of the start that replay reached; an image model sees the start's camera `images`
+    (default: read from the set the counterexample was found on)."""
     if images is None:
         images = start_images_of(cx, model)
     rollout = replay(cx.env_id, cx.seed, cx.actions_array())
     same = same_start(rollout, cx.init_state_sha256, cx.goal)
-    q = score_candidates(model, cx.env_id, cx.seed, np.asarray(cx.obs0, np.float32), np.asarray(cx.goal, np.float32),
+    # the start's observation as this replay reached it, not the stored obs0 (a file's obs0 is not evidence)
+    q = score_candidates(model, cx.env_id, cx.seed, rollout.obs[0], rollout.goal,
                          np.stack([cx.valid_actions_array(), cx.actions_array()]), images)
     return Recheck(cx, rollout.succeeded, same, float(q[0]), float(q[1]),
                    threshold if threshold is not None else cx.threshold)
+
+
+def replayed_start(cx: Counterexample, replay: Any) -> tuple[np.ndarray, np.ndarray]:
+    """The observation and goal of the counterexample's start as a replay of its a⁺ reaches it (what re-scoring
+    uses: the stored obs0 is not evidence); an AuditError when the replay does not reach the recorded start."""
+    rollout = replay(cx.env_id, cx.seed, cx.valid_actions_array())
+    if not same_start(rollout, cx.init_state_sha256, cx.goal):
+        raise AuditError(f"{cx.test_id}: unverified: the replay did not begin at its recorded start on this machine, "
+                         "so it cannot be re-scored here")
+    return rollout.obs[0], rollout.goal
 
 
 def intervention(cx: Counterexample) -> Intervention:
@@ -392,13 +384,22 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
 
     Each found unit holds the base's valid branch and its found negatives, all replayed here: a counterexample
     whose replay no longer fails from the valid branch's start is refused. `found` units never set thresholds.
+    The output (`out`, else the set itself) is locked from before the set is read until the new one is in place.
     """
-    aset = fmt.load(set_path)
-    if out is None and aset.label == fmt.REFERENCE_NAME:
+    source = fmt.resolve_set_path(set_path)
+    if out is None and fmt.set_label(source) == fmt.REFERENCE_NAME:
         raise AuditError("refusing to merge into the shipped reference set in place: it is package data; "
                          "write the extended set elsewhere with --out DIR")
-    if out is not None:
-        fmt.require_replaceable(Path(out))
+    target = Path(out) if out is not None else source
+    with outputs.writing(target):
+        return _merge(corpus_dir, source, target, out is not None, replay)
+
+
+def _merge(corpus_dir: str | os.PathLike, source: Path, target: Path, elsewhere: bool,
+           replay: Any) -> tuple[Path, int]:
+    aset = fmt.load(source)
+    if elsewhere:
+        fmt.require_replaceable(target)
     if not Path(corpus_dir).is_dir():
         raise AuditError(f"{corpus_dir}: no such corpus folder")
     replay = replay or replay_for(aset)
@@ -423,8 +424,7 @@ def merge(corpus_dir: str | os.PathLike, set_path: str | os.PathLike,
     found = sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in
                 [*(b.meta for b in aset.branches), *(m for items in new.values() for m, _ in items)])
     # content only: where the corpus lay on this machine is not part of the set (it would change the hash)
-    target = extend(aset, new, out or aset.path, {"found": {"branches": found}})
-    return target, len(cxs)
+    return extend(aset, new, target, {"found": {"branches": found}}), len(cxs)
 
 
 def _branch_identity(b: Branch) -> tuple:
@@ -434,19 +434,28 @@ def _branch_identity(b: Branch) -> tuple:
 
 
 def _found_items(aset: Any, cxs: list[Counterexample], replay: Any) -> list[tuple[dict, dict]]:
+    """Each unit's found branches: its valid branch (unless an earlier merge added its found unit) and every
+    counterexample's a⁻, each replayed; every counterexample's own a⁺ must be the unit's valid branch in the set."""
     items: list[tuple[dict, dict]] = []
     by_unit: dict[str, list[Counterexample]] = {}
     for cx in cxs:
         by_unit.setdefault(cx.unit_id, []).append(cx)
+    merged = {b.unit_id for b in aset.branches if b.split == FOUND_SPLIT and b.role == "positive"}
     for unit_id, group in sorted(by_unit.items()):
         base = group[0]
+        template = _episode_template(aset, base)
+        valid = _base_positive(aset, base).actions
+        for cx in group:
+            if not np.array_equal(cx.valid_actions_array(), valid):
+                raise AuditError(f"{cx.test_id}: its a⁺ is not the valid branch of {unit_id} in {aset.label} (edited, "
+                                 "or found on another set); merge it into the set it was found on")
         positive = _with_source(replay(base.env_id, base.seed, base.valid_actions_array()), base, valid=True)
         if not positive.succeeded or not same_start(positive, base.init_state_sha256, base.goal):
             raise AuditError(f"{unit_id}: the valid branch no longer succeeds from the recorded start on replay")
-        template = _episode_template(aset, base)
         found_id = f"{unit_id}-{FOUND_SPLIT}"
-        rows = [(template | {"role": "positive", "operator": None, "family": None, "params": {},
-                             "success": True, "phases": base.phases}, positive)]
+        rows = [] if found_id in merged else [(template | {"role": "positive", "operator": None, "family": None,
+                                                           "params": {}, "success": True, "phases": base.phases},
+                                               positive)]  # a unit has one valid branch, however often merged
         for cx in group:
             rollout = _with_source(replay(cx.env_id, cx.seed, cx.actions_array()), cx, valid=False)
             if rollout.succeeded or not same_start(rollout, positive.init_state_sha256, positive.goal):

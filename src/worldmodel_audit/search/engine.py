@@ -17,6 +17,7 @@ once.
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import time
 import zlib
@@ -194,6 +195,9 @@ def _label_runs(sim: Simulator, model: LoadedModel, cfg: MineConfig, job: Job,
         return gradient_candidates(model, job.env_id, job.seed, obs0, goal, c)
 
     q_valid = float(score(valid[None])[0])
+    if not math.isfinite(q_valid):  # no label could say whether the model prefers it
+        raise AuditError(f"model {model.spec} scores the expert plan a⁺ of {job.env_id} seed {job.seed} as {q_valid}, "
+                         "not a finite number; nothing can be mined against it")
     for p_index, name in enumerate(cfg.planners):
         planner = get_planner(name)
         if planner.needs_gradient and not is_differentiable(model):
@@ -203,6 +207,9 @@ def _label_runs(sim: Simulator, model: LoadedModel, cfg: MineConfig, job: Job,
             attack = AttackConfig(kind, cfg.budget, cfg.noise_sigma)
             result = planner.plan(score, initial_plan(valid, attack, rng), cfg.budget, rng,
                                   gradient if is_differentiable(model) else None, keep=cfg.labels - 1)
+            if not result.numbers:
+                raise AuditError(f"model {model.spec} returned NaN for all {result.evaluated} candidates {name} "
+                                 f"evaluated from {job.env_id} seed {job.seed}: malformed scores, nothing to mine")
             plans = [result.pick, *(result.runners_up if result.runners_up is not None else [])]
             scores = [result.score, *(result.runner_up_scores if result.runner_up_scores is not None else [])]
             rollouts = sim.replay_many([job.seed] * len(plans), plans, [start] * len(plans))

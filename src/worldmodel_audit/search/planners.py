@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import itertools
+import math
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cache
@@ -21,6 +22,7 @@ import numpy as np
 from worldmodel_audit.entrypoints import load_plugins, lookup
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.spec import import_callable
+from worldmodel_audit.usercode import guarded
 
 ScoreFn = Callable[[np.ndarray], np.ndarray]
 GradFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # candidates -> (scores [K], d score/d a [K, H, A])
@@ -31,12 +33,14 @@ ENTRY_POINT_GROUP = "worldmodel_audit.planners"
 
 @dataclass(frozen=True)
 class PlannerResult:
-    """The pick (the best candidate evaluated), its score, how many candidates were scored, and (when asked to keep
-    them) the next-best distinct candidates with their scores, best first: what the planner valued after its pick."""
+    """The pick (the best candidate evaluated), its score, how many candidates were scored, how many of those scores
+    were numbers (not NaN), and (when asked to keep them) the next-best distinct candidates with their scores, best
+    first: what the planner valued after its pick."""
 
     pick: np.ndarray
     score: float
     evaluated: int
+    numbers: int = 0
     runners_up: np.ndarray | None = None  # [K, H, A]
     runner_up_scores: np.ndarray | None = None  # [K]
 
@@ -52,6 +56,7 @@ class Budget:
         self.low, self.high = bounds if bounds is not None else (LOW, HIGH)  # what every candidate is clipped to
         self.best: np.ndarray | None = None
         self.best_score = -np.inf
+        self.numbers = 0  # scores that were not NaN: a model that gives none made no plan
         self.keep = keep  # how many of the best distinct candidates to keep beside the pick
         self._kept: dict[bytes, tuple[float, int, np.ndarray]] = {}
 
@@ -83,19 +88,20 @@ class Budget:
     def _track(self, candidates: np.ndarray, scores: np.ndarray) -> np.ndarray:
         scores = np.asarray(scores, dtype=np.float64)
         self.used += len(candidates)
-        finite = np.where(np.isfinite(scores), scores, -np.inf)
-        i = int(np.argmax(finite))
-        if self.best is None or finite[i] > self.best_score:
-            self.best, self.best_score = candidates[i].copy(), float(finite[i])
+        self.numbers += int(np.sum(~np.isnan(scores)))
+        ranked = np.where(np.isnan(scores), -np.inf, scores)  # NaN is malformed: never preferred; +inf is the best
+        i = int(np.argmax(ranked))
+        if self.best is None or ranked[i] > self.best_score:
+            self.best, self.best_score = candidates[i].copy(), float(ranked[i])
         if self.keep:
-            self._keep_best(candidates, finite)
+            self._keep_best(candidates, ranked)
         return scores
 
     def _keep_best(self, candidates: np.ndarray, scores: np.ndarray) -> None:
         """Keep the `keep + 1` best distinct candidates seen (the pick among them); ties keep the earlier."""
         for j in np.argsort(-scores, kind="stable")[: self.keep + 1]:
             key = candidates[j].tobytes()
-            if key not in self._kept and np.isfinite(scores[j]):
+            if key not in self._kept and scores[j] > -np.inf:
                 self._kept[key] = (float(scores[j]), self.used * 10_000 + int(j), candidates[j].copy())
         if len(self._kept) > self.keep + 1:
             order = sorted(self._kept.items(), key=lambda kv: (-kv[1][0], kv[1][1]))
@@ -104,11 +110,11 @@ class Budget:
     def result(self) -> PlannerResult:
         assert self.best is not None, "the initial plan is always scored first"
         if not self.keep:
-            return PlannerResult(self.best, self.best_score, self.used)
+            return PlannerResult(self.best, self.best_score, self.used, self.numbers)
         best = self.best.tobytes()
         rest = sorted((v for k, v in self._kept.items() if k != best), key=lambda v: (-v[0], v[1]))[: self.keep]
         shape = (0, *self.best.shape)
-        return PlannerResult(self.best, self.best_score, self.used,
+        return PlannerResult(self.best, self.best_score, self.used, self.numbers,
                              np.stack([v[2] for v in rest]) if rest else np.zeros(shape, np.float32),
                              np.asarray([v[0] for v in rest], np.float64))
 
@@ -233,6 +239,23 @@ class GradientAscent(Planner):
 
 
 BUILTIN_PLANNERS: tuple[Planner, ...] = (CEM(), MPPI(), RandomShooting(), GradientAscent())
+# Settings that make no plan at 0: no candidate, no elite, no spread, no step.
+POSITIVE_SETTINGS = ("samples", "iterations", "elites", "particles", "sigma", "lr", "temperature")
+
+
+def check_settings(planner: Planner) -> Planner:
+    """Refuse a planner whose settings make no plan or no number: every numeric setting finite and not negative, the
+    counts and scales of `POSITIVE_SETTINGS` above 0 (a planner that is no dataclass declares none)."""
+    if not dataclasses.is_dataclass(planner):
+        return planner
+    for f in dataclasses.fields(planner):
+        value = getattr(planner, f.name)
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            continue
+        if not math.isfinite(value) or value < 0 or (f.name in POSITIVE_SETTINGS and value <= 0):
+            floor = "above 0" if f.name in POSITIVE_SETTINGS else "at least 0"
+            raise AuditError(f"planner {planner.name}: {f.name} must be a finite number {floor}, got {value}")
+    return planner
 
 
 @cache
@@ -244,13 +267,20 @@ def all_planners() -> dict[str, Planner]:
 def get_planner(name: str, sigma: float | None = None) -> Planner:
     """A planner by name or `module:factory`, with its initial σ set when given."""
     if ":" in name:
-        planner = import_callable(name, "planner")()  # user code, imported as a model factory is
+        factory = import_callable(name, "planner")  # user code, imported as a model factory is
+        try:
+            with guarded():
+                planner = factory()
+        except (Exception, SystemExit) as exc:
+            raise AuditError(f"planner {name!r}: the factory raised {type(exc).__name__}: {exc}") from exc
         if not isinstance(planner, Planner):
             raise AuditError(f"planner {name!r}: the factory returned {type(planner).__name__}, not a Planner")
     else:
         planner = lookup(all_planners(), name, "planner")
     if sigma is not None:
+        if not (math.isfinite(sigma) and sigma > 0):
+            raise AuditError(f"--sigma must be a finite number above 0, got {sigma}")
         if not (dataclasses.is_dataclass(planner) and "sigma" in {f.name for f in dataclasses.fields(planner)}):
             raise AuditError(f"planner {planner.name!r} has no sigma to set")
         planner = dataclasses.replace(planner, sigma=sigma)
-    return planner
+    return check_settings(planner)
