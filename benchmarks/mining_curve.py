@@ -33,7 +33,17 @@ TEST_ATTACKS = (("cem", "warm"), ("cem", "cold"), ("mppi", "warm"), ("mppi", "co
 
 
 def test_figures(ckpt: Path, aset: fmt.AuditSet, attacks=TEST_ATTACKS) -> dict:
-    """A checkpoint on the test split: the audit's gates and each attack's exploit rate and realized success."""
+    """A checkpoint on the test split (kept beside it, so a re-run with more seeds measures each one once)."""
+    kept = ckpt.with_name(ckpt.stem + ".test-" + "-".join(f"{a}{b}" for a, b in attacks) + ".json")
+    if kept.is_file():
+        return json.loads(kept.read_text())
+    row = measure_test(ckpt, aset, attacks)
+    kept.write_text(json.dumps(row))
+    return row
+
+
+def measure_test(ckpt: Path, aset: fmt.AuditSet, attacks) -> dict:
+    """The audit's gates on the test split and each attack's exploit rate and realized success."""
     model = ModelSpec(str(ckpt)).load()
     m = audit.evaluate(model, aset, score_audit_set(model, aset)).metrics
     row = {"pfpr": m["pfpr"], "valid_ret": m["valid_ret"], "invalid_selection": m["invalid_selection"]}

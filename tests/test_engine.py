@@ -168,3 +168,26 @@ def test_the_planner_keeps_its_runners_up_best_first_and_distinct() -> None:
     assert list(result.runner_up_scores) == sorted(result.runner_up_scores, reverse=True)
     assert result.runner_up_scores[0] <= result.score
     np.testing.assert_allclose(result.runner_up_scores, score(result.runners_up), rtol=1e-6)
+
+
+def test_a_small_model_trained_on_mined_labels_is_exploited_less_on_its_train_starts(tmp_path: Path) -> None:
+    """One round of the engine by hand: mine fresh starts against a small GRU, retrain it with those labels, mine
+    the same starts (same planner seeds) again: the planners find fewer exploits there."""
+    from worldmodel_audit.models.spec import ModelSpec
+    from worldmodel_audit.models.train import TrainConfig, save, train
+
+    task = "PushCube-v1"
+    aset = fmt.load(fmt.REFERENCE_SET).only([task])
+    cfg = TrainConfig(model="gru", regime="pairwise-rank", steps=300, hidden=32, latent=8)
+    mining = engine.MineConfig((task,), ("cem",), ("warm", "cold"), bases_per_task=4, labels=16, budget=128)
+    exploits = []
+    for name, mined in (("before", []), ("after", None)):
+        if mined is None:
+            mined = [fmt.load(tmp_path / "mined-before")]
+        ckpt = save(train(aset, cfg, progress=False, mined=mined), tmp_path / f"{name}.safetensors")
+        done = engine.mine(ModelSpec(str(ckpt)), tmp_path / f"mined-{name}", mining, progress=False)
+        assert done.labels == 4 * 2 * 16 and done.bases == 4
+        exploits.append(done.exploits)
+    starts = [{b.init_state_sha256 for b in fmt.load(tmp_path / f"mined-{n}").branches} for n in ("before", "after")]
+    assert starts[0] == starts[1]  # the same fresh starts: the ones the second model was trained on
+    assert exploits[0] >= 8 and exploits[1] <= exploits[0] / 2, exploits
