@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.outputs import is_audit_set
 from worldmodel_audit.defaults import ATTACK_BUDGET, MINE_FIRST_SEED, MINE_LABELS
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.selection import trained_model_on_val
@@ -92,7 +93,7 @@ def engine_rounds(aset: fmt.AuditSet, train_cfg: TrainConfig, cfg: EngineConfig,
     for r in range(len(cfg.schedule) + 1):
         if r:
             mined_path = out / f"mined-r{r}"
-            if not fmt.is_audit_set(mined_path):
+            if not is_audit_set(mined_path):
                 Miner(ModelSpec(str(run.checkpoints[-1])), cfg.mining(r, first_seed, aset.env_ids), mined_path,
                       workers, progress=progress).run()
             run.mined.append(fmt.load(mined_path))
