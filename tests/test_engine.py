@@ -191,3 +191,25 @@ def test_a_small_model_trained_on_mined_labels_is_exploited_less_on_its_train_st
     starts = [{b.init_state_sha256 for b in fmt.load(tmp_path / f"mined-{n}").branches} for n in ("before", "after")]
     assert starts[0] == starts[1]  # the same fresh starts: the ones the second model was trained on
     assert exploits[0] >= 8 and exploits[1] <= exploits[0] / 2, exploits
+
+
+def test_the_engine_rounds_mine_fresh_seeds_retrain_choose_on_val_and_resume(tmp_path: Path) -> None:
+    """`search.dagger.engine_rounds` at its smallest: round 0 trains, round 1 mines fresh seeds against it and
+    retrains on them; a second call reuses every checkpoint, mined set and val figure."""
+    from worldmodel_audit.models.train import TrainConfig
+    from worldmodel_audit.search.dagger import EngineConfig, engine_rounds
+
+    aset = fmt.load(fmt.REFERENCE_SET).only(["PushCube-v1"])
+    cfg = EngineConfig(schedule=(1,), planners=("cem",), starts=("warm",), labels=2, budget=9)
+    train_cfg = TrainConfig(model="gru", steps=20, hidden=16)
+    run = engine_rounds(aset, train_cfg, cfg, tmp_path, progress=False)
+    assert [c.name for c in run.checkpoints] == ["round0.safetensors", "round1.safetensors"]
+    assert run.chosen in (0, 1) and [e["labels"] for e in run.log] == [0, 2]
+    assert set(run.val[1]["exploit_rate"]) == {"cem-warm"}
+    held = {u.seed for u in aset.units.values() if u.split in ("val", "test")}
+    mined_seeds = {b.seed for b in run.mined[0].branches}
+    assert min(mined_seeds) >= cfg.first_seed and not mined_seeds & held
+    stamps = {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("round*")}
+    again = engine_rounds(aset, train_cfg, cfg, tmp_path, progress=False)
+    assert {p.name: p.stat().st_mtime_ns for p in tmp_path.glob("round*")} == stamps  # nothing trained again
+    assert again.val == run.val and again.mined[0].content_hash == run.mined[0].content_hash
