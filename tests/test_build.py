@@ -47,7 +47,8 @@ def test_a_ray_build_has_the_content_hash_of_a_local_build(tiny: fmt.AuditSet, t
     pytest.importorskip("ray", reason="the Ray executor is an optional extra (pip install 'worldmodel-audit[ray]')")
     on_ray = build(tmp_path / "ray", "--executor", "ray", "--workers", "2")
     assert on_ray.content_hash == tiny.content_hash
-    verified = wmaudit("verify", "--set", str(on_ray.path), "--executor", "ray", "--workers", "2", "--json")
+    verified = wmaudit("verify", "--set", str(on_ray.path), "--executor", "ray", "--workers", "2", "--json",
+                       "--fragility-draws", "0")  # the draws are the same code on either executor
     assert verified.returncode == 0, verified.stderr[-2000:]
     assert json.loads(verified.stdout)["label_agreement"] == 1.0
 

@@ -20,7 +20,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.search import corpus
 
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
-TINY = ("--bases-per-task", "1", "--fragility-draws", "1")
+TINY = ("--bases-per-task", "1", "--fragility-draws", "0")  # kill points are renames and writes, not replays
 POINTS = 20
 SEED = 20261215
 

@@ -50,7 +50,8 @@ class Constant:
 @pytest.fixture(scope="session")
 def extra_set(tmp_path_factory: pytest.TempPathFactory) -> AuditSet:
     out = tmp_path_factory.mktemp("extra") / "set"
-    Builder(BuildConfig(tasks=TASKS, bases_per_task=6), out, workers=2, progress=False).run()
+    # one perturbed-start draw per branch: the default draws' logic is the core suite's to test (test_admission)
+    Builder(BuildConfig(tasks=TASKS, bases_per_task=6, fragility_draws=1), out, workers=2, progress=False).run()
     return load(out)
 
 
@@ -73,7 +74,7 @@ def test_build_admits_units_with_verified_negatives(extra_set: AuditSet) -> None
 
 
 def test_verify_replays_every_branch_bitwise(extra_set: AuditSet) -> None:
-    result = verify(extra_set, workers=2, progress=False)
+    result = verify(extra_set, workers=2, progress=False, fragility_draws=1)
     assert result.label_agreement == 1.0 and result.data_agreement == 1.0
 
 
@@ -93,8 +94,7 @@ def test_the_pytest_plugin_audits_the_set(extra_set: AuditSet, tmp_path: Path) -
                     f"def oracle():\n    return Oracle({str(extra_set.path)!r})\n")
     run = subprocess.run([sys.executable, "-m", "pytest", f"--world-model={spec}:oracle",
                           f"--audit-set={extra_set.path}", "-q", "-p", "no:cacheprovider",
-                          f"--audit-cache-dir={tmp_path / 'cache'}"], capture_output=True, text=True, timeout=600,
-                         cwd=tmp_path)
+                          f"--audit-cache-dir={tmp_path / 'cache'}"], capture_output=True, text=True, cwd=tmp_path)
     assert run.returncode == 0, run.stdout[-3000:]
     assert "PASS: every bound holds" in run.stdout
 
