@@ -8,6 +8,7 @@ import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -677,6 +678,16 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
     return saved
 
 
+
+def _resumable(runner: Any, what: str) -> Any:
+    """`runner.run()`; on Ctrl-C, say where its finished `what` are kept and return None (the caller exits 130)."""
+    try:
+        return runner.run()
+    except KeyboardInterrupt:
+        print(f"\ninterrupted: finished {what} are kept in {runner.partial}; re-run the same command to resume",
+              file=sys.stderr)
+        return None
+
 def _cmd_mine(args: argparse.Namespace) -> int:
     from worldmodel_audit.search.engine import MineConfig, Miner
 
@@ -687,11 +698,8 @@ def _cmd_mine(args: argparse.Namespace) -> int:
                         args.bases_per_task, args.labels, args.budget, seed=args.seed)
     miner = Miner(_model_spec(args), config, args.out, args.workers, args.executor, args.ray_address,
                   exclude=[load(path) for path in args.exclude])
-    try:
-        done = miner.run()
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: finished seeds are kept in {miner.partial}; re-run the same command to resume",
-              file=sys.stderr)
+    done = _resumable(miner, "seeds")
+    if done is None:
         return 130
     print(summary_text(load(done.path)))
     refused = ", ".join(f"{k} {v}" for k, v in sorted(done.refused.items())) or "none"
@@ -786,11 +794,8 @@ def _cmd_build(args: argparse.Namespace) -> int:
                          sim_backend=resolve_sim_backend(args.sim_backend), fragility_draws=args.fragility_draws)
     builder = Builder(config, args.out, workers=args.workers, executor=args.executor, address=args.ray_address,
                       num_envs=args.num_envs)
-    try:
-        out = builder.run()
-    except KeyboardInterrupt:
-        print(f"\ninterrupted: finished units are kept in {builder.partial}; re-run the same command to resume",
-              file=sys.stderr)
+    out = _resumable(builder, "units")
+    if out is None:
         return 130
     st = builder.stats
 
