@@ -53,3 +53,22 @@ def test_every_option_has_help_and_there_is_a_version() -> None:
     assert missing(_parser(), "wmaudit") == []
     res = wmaudit("--version")
     assert res.returncode == 0 and res.stdout.startswith("wmaudit (worldmodel-audit) ")
+
+
+def test_ctrl_c_in_a_resumable_run_says_where_its_finished_work_is_kept(capsys, tmp_path: Path) -> None:
+    from worldmodel_audit import cli
+
+    class Interrupted:
+        partial = tmp_path / "out.partial"
+
+        def run(self) -> None:
+            raise KeyboardInterrupt
+
+    class Finished(Interrupted):
+        def run(self) -> str:
+            return "done"
+
+    assert cli._resumable(Interrupted(), "seeds") is None
+    said = capsys.readouterr().err
+    assert f"finished seeds are kept in {tmp_path / 'out.partial'}" in said and "re-run the same command" in said
+    assert cli._resumable(Finished(), "units") == "done" and capsys.readouterr().err == ""
