@@ -22,6 +22,7 @@ import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import audit
+from worldmodel_audit.evaluation.metrics import mean_ci95
 from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.models.train import save, train
@@ -66,7 +67,20 @@ def markdown(doc: dict) -> str:
                      + " | ".join(f"{t[k]['exploit_rate']:.3f}" for k in ("cem-warm", "cem-cold", "mppi-warm",
                                                                           "mppi-cold"))
                      + f" | {t['cem-warm']['realized_success']:.3f} |")
-    return "\n".join(lines) + "\n"
+    return "\n".join(lines + seed_lines(doc.get("seeds", {}))) + "\n"
+
+
+def seed_lines(seeds: dict) -> list[str]:
+    """The chosen round retrained with every training seed: mean ± a 95 % t interval and the values."""
+    if not seeds or len(next(iter(seeds.values()))["values"]) < 2:
+        return []
+    n = len(next(iter(seeds.values()))["values"])
+    lines = ["", f"The chosen round, {n} training seeds (test split; mean ± 95 % t interval, then each seed):", "",
+             "| figure | mean | values |", "|---|---|---|"]
+    for key, s in seeds.items():
+        mean, half = mean_ci95(s["values"])
+        lines.append(f"| {key} | {mean:.3f} ± {half:.3f} | {', '.join(f'{v:.3f}' for v in s['values'])} |")
+    return lines
 
 
 def plot(doc: dict, path: Path) -> None:
