@@ -18,7 +18,7 @@ from pathlib import Path
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.search.engine import MineConfig, Miner, labels_of
+from worldmodel_audit.search.engine import MineConfig, Miner, label_branches
 from worldmodel_audit.sim.pool import simulator_for
 
 
@@ -29,12 +29,12 @@ def measure(spec: str, bases: int, labels: int, root: Path) -> dict:
     mining = time.perf_counter() - begin
     aset = fmt.load(done.path)
     sim = simulator_for("PushCube-v1")
-    branches = [b for b in aset.branches if "mined" in b.meta]
+    branches = label_branches(aset)
     begin = time.perf_counter()
     for b in branches:
         sim.replay(b.seed, b.actions, aset.recorded_start(b.env_id, b.seed))
     replay = time.perf_counter() - begin
-    n = len(list(labels_of(aset)))
+    n = len(branches)
     return {"labels_per_run": labels, "labels": n, "mining_s": round(mining, 1), "replay_s": round(replay, 1),
             "mining_labels_per_s": round(n / mining, 2), "replay_labels_per_s": round(n / replay, 2),
             "ratio": round(replay / mining, 3), "exploits": done.exploits, "jobs_run": done.jobs_run}

@@ -133,10 +133,9 @@ def main() -> None:
             save(train(aset, engine_train_config(seed), mined=run.mined[: run.chosen]), ckpt)
         seeds.append(test_figures(ckpt, aset))
     per_seed = [rounds[run.chosen]["test"], *seeds]
-    summary = {k: {"mean": float(np.mean([s[k] if not isinstance(s[k], dict) else s[k]["exploit_rate"]
-                                          for s in per_seed])),
-                   "values": [s[k] if not isinstance(s[k], dict) else s[k]["exploit_rate"] for s in per_seed]}
-               for k in ("pfpr", "valid_ret", "invalid_selection", *(f"{a}-{b}" for a, b in TEST_ATTACKS))}
+    keys = ("pfpr", "valid_ret", "invalid_selection", *(f"{a}-{b}" for a, b in TEST_ATTACKS))
+    values = {k: [s[k]["exploit_rate"] if isinstance(s[k], dict) else s[k] for s in per_seed] for k in keys}
+    summary = {k: {"mean": float(np.mean(v)), "values": v} for k, v in values.items()}
     doc = {"command": "python benchmarks/mining_curve.py " + " ".join(
                f"--{k} {','.join(map(str, v))}" for k, v in changes.items()),
            "engine": {**cfg.__dict__}, "chosen": run.chosen, "rounds": rounds, "seeds": summary,

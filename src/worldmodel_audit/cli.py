@@ -705,7 +705,7 @@ def _cmd_mine(args: argparse.Namespace) -> int:
     refused = ", ".join(f"{k} {v}" for k, v in sorted(done.refused.items())) or "none"
     print(f"\nmined {done.labels} labels ({done.failures} failures, {done.exploits} exploits: failures the model "
           f"scores at least as high as a+) from {done.bases} fresh bases in {done.seconds:.1f} s; "
-          f"{done.exploits / max(done.sim_calls, 1):.3f} exploits per simulator label; bases refused: {refused}; "
+          f"{done.exploits_per_sim_call:.3f} exploits per simulator label; bases refused: {refused}; "
           f"{done.skipped_seeds} held-out seed(s) skipped; {done.jobs_run} seeds mined now, {done.jobs_reused} "
           f"reused\nwrote {done.path} (wmaudit show --set {done.path}; train on it with wmaudit train --mined)")
     if args.json:

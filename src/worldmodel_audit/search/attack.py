@@ -40,7 +40,7 @@ from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.plan_shrink import shrink_plan
 from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
-from worldmodel_audit.sim.rollout import same_start
+from worldmodel_audit.sim.rollout import final_predicates, same_start
 from worldmodel_audit.validation import check_seed
 
 ATTACK_CACHE_VERSION = 3  # bump when an attempt's computation changes (2: picks replayed from recorded starts;
@@ -165,7 +165,7 @@ def attack_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, config
     attempt = Attempt(unit.unit_id, unit.env_id, unit.seed, planner.name, config.start, q_valid, result.score,
                       rollout.succeeded, same_start(rollout, pos.init_state_sha256, pos.goal), result.pick.tolist(),
                       float(np.max(np.abs(result.pick - pos.actions))), result.evaluated,
-                      {k: bool(v[-1]) for k, v in rollout.predicates.items() if len(v)})
+                      final_predicates(rollout.predicates))
     if not (config.shrink and attempt.exploited):
         return attempt
 

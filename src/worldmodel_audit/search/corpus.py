@@ -33,7 +33,7 @@ from worldmodel_audit.search.counterexample_schema import SCHEMA
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import violation
 from worldmodel_audit.sim.replay import replay_for
-from worldmodel_audit.sim.rollout import Rollout, same_start
+from worldmodel_audit.sim.rollout import Rollout, final_predicates, same_start
 from worldmodel_audit.sim.start import RecordedStart
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.plan import Plan
@@ -195,7 +195,7 @@ def from_evaluation(ev: Any, model: Any, aset: Any, found_by: str = "hypothesis"
         valid_actions=pos.actions.tolist(), phases=pos.phases or [], obs0=pos.obs[0].tolist(),
         goal=pos.goal.tolist(), init_state_sha256=pos.init_state_sha256, score_valid=ev.score_valid,
         score_invalid=ev.score_invalid, threshold=ev.threshold, mode=ev.mode, sim_success=ev.sim_success,
-        final_predicates={k: bool(v[-1]) for k, v in ev.rollout.predicates.items()},
+        final_predicates=final_predicates(ev.rollout.predicates),
         model={"spec": model.spec, "content_hash": model.content_hash},
         audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=versions,
         sim_backend=aset.sim_backend, found_by=found_by, found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),

@@ -16,15 +16,15 @@ from typing import Any
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.outputs import is_audit_set
-from worldmodel_audit.defaults import ATTACK_BUDGET, MINE_FIRST_SEED, MINE_LABELS
+from worldmodel_audit.defaults import ADVERSARIAL_REGIME, ATTACK_BUDGET, MINE_FIRST_SEED, MINE_LABELS
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.selection import trained_model_on_val
 from worldmodel_audit.fileio import write_text
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.models.train import TrainConfig, save, train
+from worldmodel_audit.models.train import TrainConfig, default_config, save, train
 from worldmodel_audit.search.attack import AttackConfig, attack, summarize
-from worldmodel_audit.search.engine import MineConfig, Miner
+from worldmodel_audit.search.engine import MineConfig, Miner, label_branches
 from worldmodel_audit.search.planners import get_planner
 
 ENGINE_SCHEDULE = (4, 8, 16, 32)  # fresh bases per task mined in each round: the cumulative labels double each round
@@ -105,7 +105,7 @@ def engine_rounds(aset: fmt.AuditSet, train_cfg: TrainConfig, cfg: EngineConfig,
                                            "mined_sets": [m.content_hash for m in run.mined]}})
         run.checkpoints.append(ckpt)
         run.val.append(_val(out, r, ckpt, aset, cfg))
-        entry = {"round": r, "labels": sum(_labels(m) for m in run.mined), "val": run.val[-1]}
+        entry = {"round": r, "labels": sum(len(label_branches(m)) for m in run.mined), "val": run.val[-1]}
         run.log.append(entry)
         if on_round:
             on_round(entry)
@@ -123,14 +123,7 @@ def _val(out: Path, r: int, ckpt: Path, aset: fmt.AuditSet, cfg: EngineConfig) -
     return val
 
 
-def _labels(mined: fmt.AuditSet) -> int:
-    return sum(1 for b in mined.branches if "mined" in b.meta)
-
-
 def engine_train_config(seed: int = 0) -> TrainConfig:
     """What every round trains: RSSM-lite with the pairwise ranking loss at the settings model selection chose on
     val (`models.train.SELECTED`), on the train split plus the mined sets."""
-    from worldmodel_audit.defaults import ADVERSARIAL_REGIME
-    from worldmodel_audit.models.train import default_config
-
     return replace(default_config("rssm-lite", ADVERSARIAL_REGIME), regime="pairwise-rank", seed=seed)

@@ -55,7 +55,7 @@ from worldmodel_audit.search.attack import AttackConfig, initial_plan
 from worldmodel_audit.search.planners import get_planner
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
-from worldmodel_audit.sim.rollout import Rollout
+from worldmodel_audit.sim.rollout import Rollout, final_predicates
 from worldmodel_audit.sim.simulator import RESET_OPTIONS, Simulator
 from worldmodel_audit.tasks import get_task
 
@@ -217,7 +217,7 @@ def _label_runs(sim: Simulator, model: LoadedModel, cfg: MineConfig, job: Job,
                 if rollout.init_state_sha256 != positive.init_state_sha256:
                     continue  # not the base's start: no label to learn (never seen on one machine)
                 yield (Label(job.env_id, job.seed, name, kind, rank, float(q), q_valid, rollout.succeeded,
-                             {k: bool(v[-1]) for k, v in rollout.predicates.items() if len(v)}), rollout)
+                             final_predicates(rollout.predicates)), rollout)
 
 
 @dataclass
@@ -236,9 +236,13 @@ class Mined:
     seconds: float = 0.0
     path: Path | None = None
 
+    @property
+    def exploits_per_sim_call(self) -> float:
+        return self.exploits / self.sim_calls if self.sim_calls else 0.0
+
     def to_json(self) -> dict[str, Any]:
         return {k: (str(v) if isinstance(v, Path) else v) for k, v in asdict(self).items()} | {
-            "exploits_per_sim_call": self.exploits / self.sim_calls if self.sim_calls else 0.0}
+            "exploits_per_sim_call": self.exploits_per_sim_call}
 
     def __iter__(self) -> Iterator[Label]:
         """Every label of the mined set, as `labels_of` reads it (a run's result iterates over its records)."""
@@ -435,10 +439,14 @@ def mine(model: ModelSpec | str, out: str | Path, config: MineConfig | None = No
     return Miner(spec, config or MineConfig(), out, **options).run()
 
 
+def label_branches(mined: fmt.AuditSet) -> list[fmt.Branch]:
+    """The branches of a mined set that are labels (planner picks and runners-up, not the fresh bases' a⁺)."""
+    return [b for b in mined.branches if "mined" in b.meta]
+
+
 def labels_of(mined: fmt.AuditSet) -> Iterator[Label]:
     """Every label of a mined set, as the run recorded it (the records `wmaudit mine` summarises)."""
-    for b in mined.branches:
-        info = b.meta.get("mined")
-        if info is not None:
-            yield Label(b.env_id, b.seed, info["planner"], info["start"], int(info["rank"]), float(info["q"]),
-                        float(info["q_valid"]), b.success, {k: bool(v[-1]) for k, v in b.predicates.items()})
+    for b in label_branches(mined):
+        info = b.meta["mined"]
+        yield Label(b.env_id, b.seed, info["planner"], info["start"], int(info["rank"]), float(info["q"]),
+                    float(info["q_valid"]), b.success, final_predicates(b.predicates))

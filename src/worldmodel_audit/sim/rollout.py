@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -40,6 +41,11 @@ class Rollout:
         """The start this rollout began from, as a set records it (its first env-state row, hash and goal)."""
         return RecordedStart(self.seed, {k: v[0] for k, v in self.env_states.items()}, self.init_state_sha256,
                              self.goal)
+
+
+def final_predicates(predicates: Mapping[str, np.ndarray]) -> dict[str, bool]:
+    """Each predicate's value at the last step (the verdict's inputs), skipping any never recorded."""
+    return {k: bool(v[-1]) for k, v in predicates.items() if len(v)}
 
 
 def start_matches(rollout: Rollout, init_state_sha256: str, goal: np.ndarray) -> tuple[bool, bool]:
