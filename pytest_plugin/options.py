@@ -17,6 +17,11 @@ OPTIONS = (
                                            "reference:<name>"),
     ("--world-model-class", "world_model_class", None,
      "the torch class (module:Class or file.py:Class) a state-dict --world-model file's weights are loaded into"),
+    ("--world-model-score-kind", "world_model_score_kind", None,
+     "what the model's scores are, over its own declaration: probability (in [0, 1]) or objective (any real planner "
+     "objective, e.g. a negative distance)"),
+    ("--world-model-tasks", "world_model_tasks", None,
+     "comma-separated env ids the model supports (in task_index order), over its own declaration"),
     ("--audit-set", "audit_set", None, "audit set directory (default: the shipped reference set)"),
     ("--audit-split", "audit_split", "SPLIT", "split whose units are audited"),
     ("--audit-tasks", "audit_tasks", None, "comma-separated env ids: audit only these tasks of the set "
@@ -156,6 +161,8 @@ class AuditConfig:
     max_exploit_rate: float = 0.0
     planner_shrink_budget: int = 0
     timeout: float | None = None  # seconds one scoring call may take (None: no limit)
+    model_score_kind: str | None = None  # declared from outside (--world-model-score-kind)
+    model_tasks: tuple[str, ...] | None = None  # declared from outside (--world-model-tasks)
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -180,7 +187,8 @@ class AuditConfig:
                       _names(v["audit_tasks"]) or None, _names(v["audit_planner"]), _names(v["audit_planner_start"]),
                       int(v["audit_planner_budget"]), float(v["audit_max_exploit_rate"]),
                       int(v["audit_planner_shrink_budget"]),
-                      check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None))
+                      check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None),
+                      v["world_model_score_kind"], _names(v["world_model_tasks"]) or None)
             cfg.bounds()
             cfg.check_attack_configs()
             if not 0 <= cfg.max_exploit_rate <= 1:

@@ -104,8 +104,12 @@ def pytest_collection_finish(session: pytest.Session) -> None:
         return
     reporter = session.config.pluginmanager.get_plugin("terminalreporter")
     if reporter is not None:
-        reporter.write_line(f"worldmodel-audit: scoring {len(state.audited_set().branches)} candidates with "
-                            f"{state.cfg.world_model} (cached scores are reused)")
+        from worldmodel_audit.models.scoring import uncached_reason
+
+        aset = state.audited_set()
+        cached = state.cfg.cache_path() is not None and uncached_reason(state._model, aset) is None
+        reporter.write_line(f"worldmodel-audit: scoring {len(aset.branches)} candidates with {state.cfg.world_model}"
+                            + (" (cached scores are reused)" if cached else " (score cache off: see the summary)"))
     with contextlib.suppress(pytest.fail.Exception, pytest.skip.Exception):
         state.result()  # an error here fails the tests that need the result, with its message
 
@@ -258,7 +262,7 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         return
     cfg = session_of(config).cfg
     from worldmodel_audit.evaluation.audit import table_row
-    from worldmodel_audit.models.scoring import uncached_reason
+    from worldmodel_audit.models.scoring import score_kind_hint, uncached_reason
 
     result, error = _final_result(config)
     terminalreporter.section("worldmodel-audit")
@@ -269,6 +273,9 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     reason = uncached_reason(result.model, result.aset) if cfg.cache_path() else None
     if reason:
         terminalreporter.write_line(f"score cache: off ({reason})")
+    hint = score_kind_hint(result.model, result.scores)
+    if hint:
+        terminalreporter.write_line(hint)
     failures = result.failures()
     terminalreporter.write_line("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures))
     for (_, start), (planner, _, attempts) in _attack_runs(config).items():

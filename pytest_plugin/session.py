@@ -61,7 +61,7 @@ class Session:
 
         try:
             self._model = load_model(self.cfg.world_model, self.cfg.model_class, dict(self.cfg.model_args),
-                                     self.cfg.timeout)
+                                     self.cfg.timeout, self.cfg.model_score_kind, self.cfg.model_tasks)
         except AuditError as exc:
             raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
         try:

@@ -24,6 +24,7 @@ LAYERS = (
     ("evaluation",),
     ("search",),
     ("present",),
+    ("api",),
     ("cli",),
     ("pytest_plugin",),
 )

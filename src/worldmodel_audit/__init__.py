@@ -6,8 +6,9 @@ The public API, re-exported from the modules that define it. Names are imported 
     import worldmodel_audit as wma
 
     aset = wma.load_audit_set()                      # the shipped reference set
-    result = wma.audit("reference:rssm-lite-pairwise-rank")
+    result = wma.audit("reference:rssm-lite-pairwise-rank")   # or a live torch.nn.Module / WorldModel object
     print(result.metrics.pfpr, result.passed)
+    wma.score(my_model, aset.select(split="test")[0], my_plans)   # scores of your own plans [K, H, A]
 """
 
 from __future__ import annotations
@@ -40,7 +41,9 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "Bounds": ("worldmodel_audit.evaluation.audit", "Bounds"),
     "AuditResult": ("worldmodel_audit.evaluation.audit", "AuditResult"),
     "AuditMetrics": ("worldmodel_audit.evaluation.audit", "AuditMetrics"),
-    "audit": ("worldmodel_audit.evaluation.audit", "run"),
+    "audit": ("worldmodel_audit.api", "audit"),
+    "score": ("worldmodel_audit.api", "score"),
+    "train_arrays": ("worldmodel_audit.api", "train_arrays"),
     "assertions": ("worldmodel_audit.evaluation.assertions", None),
     "metrics": ("worldmodel_audit.evaluation.metrics", None),
     "search": ("worldmodel_audit.search", None),
@@ -50,7 +53,7 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "Planner": ("worldmodel_audit.search.planners", "Planner"),
     "get_planner": ("worldmodel_audit.search.planners", "get_planner"),
     "AttackConfig": ("worldmodel_audit.search.attack", "AttackConfig"),
-    "attack": ("worldmodel_audit.search.attack", "attack"),
+    "attack": ("worldmodel_audit.api", "attack"),
     "shrink_plan": ("worldmodel_audit.search.plan_shrink", "shrink_plan"),
     "mine": ("worldmodel_audit.search.engine", "mine"),
     "MineConfig": ("worldmodel_audit.search.engine", "MineConfig"),
@@ -78,6 +81,7 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit import search
+    from worldmodel_audit.api import attack, audit, score, train_arrays
     from worldmodel_audit.dataset.add_observations import add_observations
     from worldmodel_audit.dataset.build import BuildConfig, Builder, build
     from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit
@@ -86,14 +90,13 @@ if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit.errors import AuditError, AuditSetError, SimulatorUnavailable
     from worldmodel_audit.evaluation import assertions, metrics
     from worldmodel_audit.evaluation.audit import AuditMetrics, AuditResult, Bounds
-    from worldmodel_audit.evaluation.audit import run as audit
     from worldmodel_audit.interventions.operators import Operator
     from worldmodel_audit.interventions.registry import get_operator
     from worldmodel_audit.models.protocol import Batch, LoadedModel, WorldModel
     from worldmodel_audit.models.scoring import score_audit_set
     from worldmodel_audit.models.spec import load_model
     from worldmodel_audit.search import corpus, strategies
-    from worldmodel_audit.search.attack import AttackConfig, attack
+    from worldmodel_audit.search.attack import AttackConfig
     from worldmodel_audit.search.engine import MineConfig, mine
     from worldmodel_audit.search.operator_search import SearchConfig
     from worldmodel_audit.search.plan_shrink import shrink_plan

@@ -34,7 +34,7 @@ from worldmodel_audit.evaluation import audit
 from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, uncached_reason
+from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, score_kind_hint, uncached_reason
 from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
 from worldmodel_audit.present import render, report
 from worldmodel_audit.present import reproduce as rp
@@ -101,7 +101,17 @@ def _model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
                    help="the torch class a state-dict model file's weights are loaded into")
     p.add_argument("--world-model-arg", action="append", default=[], metavar="KEY=VALUE",
                    help="keyword argument for the factory or class (repeatable; VALUE is JSON if it parses)")
+    _declaration_args(p)
     _timeout_arg(p)
+
+
+def _declaration_args(p: argparse.ArgumentParser) -> None:
+    """What a model file or code may not declare itself, declared here (no re-saving)."""
+    p.add_argument("--world-model-score-kind", default=None, choices=("probability", "objective"),
+                   help="what the scores are: success probabilities in [0, 1], or any real planner objective (a "
+                        "predicted return, a negative distance); over the model's own declaration")
+    p.add_argument("--world-model-tasks", default=None, metavar="ENV_ID,...",
+                   help="comma-separated env ids the model supports (in task_index order); over its own")
 
 
 def _timeout_arg(p: argparse.ArgumentParser) -> None:
@@ -116,8 +126,20 @@ def _set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
 
 
 def _model_spec(args: argparse.Namespace) -> ModelSpec:
+    tasks = _declared_tasks(args)
     return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()),
-                     args.timeout)
+                     args.timeout, args.world_model_score_kind, tasks)
+
+
+def _declared_tasks(args: argparse.Namespace) -> tuple[str, ...] | None:
+    return tuple(_names(args.world_model_tasks)) if args.world_model_tasks is not None else None
+
+
+def _load_declared(args: argparse.Namespace) -> LoadedModel:
+    """`--world-model SPEC` of a command that takes no class or factory arguments (shrink, replay), declarations
+    applied."""
+    return load_model(args.world_model, timeout=getattr(args, "timeout", None), score_kind=args.world_model_score_kind,
+                      tasks=_declared_tasks(args))
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -414,6 +436,9 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     reason = None if args.no_cache else uncached_reason(result.model, result.aset)
     if reason:
         print(f"score cache: off ({reason})")
+    hint = score_kind_hint(result.model, result.scores)
+    if hint:
+        print(hint)
     failures = result.failures()
     print("\n" + ("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures)))
     if args.json:

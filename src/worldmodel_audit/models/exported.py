@@ -128,7 +128,7 @@ def is_torchscript(path: Path) -> bool:
         return False
 
 
-def load_torchscript(path: Path) -> NamedInputModel:
+def load_torchscript(path: Path, declared: Mapping[str, Any] | None = None) -> NamedInputModel:
     import torch
 
     extra = {RECORD: ""}
@@ -138,7 +138,8 @@ def load_torchscript(path: Path) -> NamedInputModel:
         raise AuditError(f"{path}: not a loadable TorchScript file ({type(exc).__name__}: {exc})") from exc
     module.eval()
     inputs = [a.name for a in module.forward.schema.arguments[1:]]
-    return NamedInputModel(_torch_call(module), inputs, str(path), _record(extra[RECORD], str(path)), module)
+    return NamedInputModel(_torch_call(module), inputs, str(path),
+                           {**_record(extra[RECORD], str(path)), **(declared or {})}, module)
 
 
 # What a torch.export archive of plain tensors holds (below its root folder). torch unpickles other members (weights
@@ -192,7 +193,7 @@ def _pickled_payloads(config: bytes) -> list[str]:
         return ["its entries (unreadable)"]
 
 
-def load_exported_program(path: Path) -> NamedInputModel:
+def load_exported_program(path: Path, declared: Mapping[str, Any] | None = None) -> NamedInputModel:
     import torch
     from torch.export.graph_signature import InputKind
 
@@ -205,10 +206,11 @@ def load_exported_program(path: Path) -> NamedInputModel:
         raise AuditError(f"{path}: not a loadable torch.export program ({type(exc).__name__}: {exc})") from exc
     inputs = [s.arg.name for s in program.graph_signature.input_specs if s.kind == InputKind.USER_INPUT]
     module = program.module()
-    return NamedInputModel(_torch_call(module), inputs, str(path), _record(extra[RECORD], str(path)), module)
+    return NamedInputModel(_torch_call(module), inputs, str(path),
+                           {**_record(extra[RECORD], str(path)), **(declared or {})}, module)
 
 
-def load_onnx(path: Path) -> NamedInputModel:
+def load_onnx(path: Path, declared: Mapping[str, Any] | None = None) -> NamedInputModel:
     try:
         import onnxruntime as ort
     except ImportError as exc:
@@ -223,11 +225,12 @@ def load_onnx(path: Path) -> NamedInputModel:
     def call(feed: dict[str, np.ndarray]) -> Any:
         return session.run(None, feed)[0]
 
-    return NamedInputModel(call, inputs, str(path), _record(meta.get(RECORD, ""), str(path)))
+    return NamedInputModel(call, inputs, str(path), {**_record(meta.get(RECORD, ""), str(path)), **(declared or {})})
 
 
-def from_module(module: Any, source: str) -> Any:
-    """A user's torch module as a WorldModel: its own `score(batch)` if it has one, else its forward by input name."""
+def from_module(module: Any, source: str, declared: Mapping[str, Any] | None = None) -> Any:
+    """A user's torch module as a WorldModel: its own `score(batch)` if it has one, else its forward by input name
+    (`declared`: `tasks` and `score_kind` given from outside, over the module's own)."""
     if callable(getattr(module, "score", None)):
         return module
     if hasattr(module, "eval"):
@@ -235,4 +238,4 @@ def from_module(module: Any, source: str) -> Any:
     inputs = [p for p in inspect.signature(module.forward).parameters if p != "self"]
     record = {k: getattr(module, k) for k in ("tasks", "score_kind", "content_hash", "control_mode")
               if hasattr(module, k)}
-    return NamedInputModel(_torch_call(module), inputs, source, record, module)
+    return NamedInputModel(_torch_call(module), inputs, source, {**record, **(declared or {})}, module)

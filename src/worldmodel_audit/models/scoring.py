@@ -110,6 +110,19 @@ def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
     return scores
 
 
+def score_kind_hint(model: LoadedModel, scores: np.ndarray) -> str | None:
+    """One line when a probability model's finite scores do not look like probabilities (some outside [0, 1], or
+    all negative): a planner objective that should declare `score_kind: objective`. None otherwise."""
+    finite = np.asarray(scores, np.float64)
+    finite = finite[np.isfinite(finite)]
+    if not model.probabilities or not finite.size or (finite.min() >= 0 and finite.max() <= 1):
+        return None
+    return (f"hint: {model.spec} scores lie in [{finite.min():.3g}, {finite.max():.3g}], not [0, 1]; if they are a "
+            "planner objective (a predicted return, a negative distance), declare it: --world-model-score-kind "
+            "objective (or a `score_kind = \"objective\"` attribute, or score_kind in the file's "
+            "worldmodel_audit.json)")
+
+
 Images = Mapping[str, np.ndarray]  # one start's camera images by kind (`rgb`, `depth`): [cams, H, W, C]
 
 
