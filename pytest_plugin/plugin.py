@@ -53,8 +53,8 @@ def pytest_load_initial_conftests(early_config: pytest.Config, parser: pytest.Pa
 def pytest_configure(config: pytest.Config) -> None:
     session = config.stash[SESSION] = Session(config)
     config.pluginmanager.register(session, "worldmodel-audit-session")
-    config.addinivalue_line("markers", "audit_select(task=None, family=None, split=None): restrict the units an "
-                                       "`audit_unit` test is parametrised over")
+    config.addinivalue_line("markers", "audit_select(task=None, family=None, operator=None, split=None): restrict "
+                                       "the units an `audit_unit` test is parametrised over")
     if not session.auditing:
         return
     cfg = session.cfg
@@ -131,9 +131,10 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         return
     select = metafunc.definition.get_closest_marker("audit_select")
     kw = dict(select.kwargs) if select else {}
-    split = kw.pop("split", session.cfg.split)
+    split, operator = kw.pop("split", session.cfg.split), kw.pop("operator", None)
     try:
-        units = session.audited_set().select(split=split, **kw)
+        units = [u for u in session.audited_set().select(split=split, **kw)
+                 if operator is None or any(b.operator == operator for b in u.negatives)]
     except pytest.fail.Exception as exc:
         raise pytest.UsageError(str(exc)) from None
     params = [pytest.param(u, id=u.unit_id, marks=[getattr(pytest.mark, task_mark(u.env_id)),
@@ -235,10 +236,12 @@ def audit_metrics(audit_result: Any) -> dict[str, Any]:
 
 @pytest.fixture(scope="session")
 def audit_units(audit_set: Any, audit_config: AuditConfig) -> Any:
-    """`audit_units(task=None, family=None, split=<audited split>)` -> list of contrast units."""
+    """`audit_units(task=None, family=None, split=<audited split>, operator=None)` -> list of contrast units."""
 
-    def select(task: str | None = None, family: str | None = None, split: str | None = None) -> list[Any]:
-        return audit_set.select(split=split or audit_config.split, task=task, family=family)
+    def select(task: str | None = None, family: str | None = None, split: str | None = None,
+               operator: str | None = None) -> list[Any]:
+        return [u for u in audit_set.select(split=split or audit_config.split, task=task, family=family)
+                if operator is None or any(b.operator == operator for b in u.negatives)]
 
     return select
 

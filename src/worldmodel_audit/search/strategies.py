@@ -17,6 +17,7 @@ from hypothesis import strategies as st
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.interventions import Operator
+from worldmodel_audit.interventions.registry import all_operators
 from worldmodel_audit.search.intervention import Intervention, applicable_units, as_operator
 
 __all__ = ["Intervention", "applicable_units", "base_units", "interventions", "operator_params"]
@@ -49,9 +50,18 @@ def base_units(aset: AuditSet, task: str | None = None, split: str | None = None
     return st.sampled_from(units)
 
 
-def interventions(aset: AuditSet, operator: Operator | str, task: str | None = None, split: str | None = "test",
-                  nonzero: bool = True) -> st.SearchStrategy[Intervention]:
-    """An intervention T_k(a⁺, λ) of one operator on a base unit of the split (default: test)."""
-    op = as_operator(operator)
-    pairs = st.tuples(base_units(aset, task, split, operator=op), operator_params(op, nonzero=nonzero))
-    return pairs.map(lambda pair: Intervention(pair[0], op, pair[1]))
+def interventions(aset: AuditSet, operator: Operator | str | None = None, task: str | None = None,
+                  split: str | None = "test", nonzero: bool = True,
+                  family: str | None = None) -> st.SearchStrategy[Intervention]:
+    """An intervention T_k(a⁺, λ) on a base unit of the split (default: test): of one operator, or of any operator
+    of `family` (default: any operator) that applies to a unit of the set."""
+    ops = [as_operator(operator)] if operator is not None else [
+        op for op in all_operators().values() if family is None or op.family == family]
+    if family is not None and any(op.family != family for op in ops):
+        raise AuditError(f"operator {ops[0].name} is of family {ops[0].family}, not {family}")
+    per_op = [st.tuples(st.sampled_from(units), operator_params(op, nonzero=nonzero)).map(
+        lambda pair, op=op: Intervention(pair[0], op, pair[1]))
+        for op in ops if (units := applicable_units(aset, op, task, split))]
+    if not per_op:
+        raise AuditError(f"no units in {aset.path} for task={task} split={split} family={family} operator={operator}")
+    return per_op[0] if len(per_op) == 1 else st.one_of(per_op)
