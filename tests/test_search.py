@@ -228,21 +228,40 @@ def test_counterexamples_record_their_physics_and_merge_only_into_a_set_of_the_s
 
 def _write_many(root: str, start: int, count: int) -> None:
     base = _counterexample()
-    for i in range(start, start + count):
+    for i in reversed(range(start, start + count)):  # each smaller than the last: every save replaces
         corpus.save(corpus.Counterexample(**{**base.to_json(), "params": {"open_steps": i}}), root)
 
 
-def test_concurrent_writers_lose_and_tear_nothing(tmp_path: Path) -> None:
+def test_concurrent_writers_keep_the_smallest_and_tear_nothing(tmp_path: Path) -> None:
     ctx = multiprocessing.get_context("fork")
-    procs = [ctx.Process(target=_write_many, args=(str(tmp_path), start, 30)) for start in (0, 20)]
+    procs = [ctx.Process(target=_write_many, args=(str(tmp_path), start, 30)) for start in (1, 20)]
     for p in procs:
         p.start()
     for p in procs:
         p.join(60)
         assert p.exitcode == 0
     saved = corpus.load(tmp_path)
-    assert sorted(cx.params["open_steps"] for cx in saved) == list(range(50))  # 20 shared keys written once
+    assert [cx.params["open_steps"] for cx in saved] == [1]  # one file for the unit and operator: the smallest
     assert not list(tmp_path.glob(".*.tmp"))
+
+
+def test_one_file_per_unit_and_operator_keeps_the_smallest(tmp_path: Path) -> None:
+    base = _counterexample(20)
+    path, written = corpus.save(base, tmp_path)
+    assert written and path.name == f"{base.unit_id}-open-lift.json"
+    larger = corpus.Counterexample(**{**base.to_json(), "params": {"open_steps": 30}})
+    assert corpus.save(larger, tmp_path) == (path, False)
+    assert corpus.save(base, tmp_path) == (path, False)  # the same one again
+    smaller = corpus.Counterexample(**{**base.to_json(), "params": {"open_steps": 12}})
+    assert corpus.save(smaller, tmp_path) == (path, True)
+    assert corpus.load(tmp_path) == [smaller] and smaller.size < base.size < larger.size
+    planner = corpus.Counterexample(**{**base.to_json(), "operator": "planner-cem", "family": corpus.PLANNER_FAMILY,
+                                       "params": {}})
+    nearer = corpus.Counterexample(**{**planner.to_json(), "actions": (
+        (planner.actions_array() + planner.valid_actions_array()) / 2).tolist()})
+    assert corpus.save(planner, tmp_path)[1] and corpus.save(nearer, tmp_path)[1]  # nearer to a+: smaller
+    assert not corpus.save(planner, tmp_path)[1]
+    assert sorted(p.name for p in tmp_path.glob("*.json")) == sorted([path.name, f"{base.unit_id}-planner-cem.json"])
 
 
 # ---- with the simulator ------------------------------------------------------------------------------

@@ -28,18 +28,33 @@ def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
     assert "PickCube-v1 open-lift:" in out.stdout and "verified false success(es) found" in out.stdout
     found = json.loads(report.read_text())["counterexamples"]
     saved = corpus.load(root)
-    assert found and len(saved) == len(found)
+    units = {cx["unit_id"] for cx in found}
+    assert found and len(saved) == len(units) == len(list(root.glob("*.json")))  # one file per unit and operator
+    for cx in saved:  # each the smallest found for its unit
+        assert cx.params["open_steps"] == min(f["params"]["open_steps"] for f in found if f["unit_id"] == cx.unit_id)
     smallest = min(saved, key=lambda cx: cx.params["open_steps"])
     path = root / smallest.filename
 
-    shrink = wmaudit("shrink", str(path), "--world-model", f"{TOYS}:planted")
+    shrink = wmaudit("shrink", str(path), "--world-model", f"{TOYS}:planted", "--save")
     assert shrink.returncode == 0, shrink.stderr
     assert "minimal failing λ on the ray" in shrink.stdout and "bracket" in shrink.stdout
     assert shrink.stdout.count("replay {'open_steps'") >= 2
+    boundary = corpus.read(path)
+    if f"saved {path}" in shrink.stdout:  # the boundary λ is smaller, and still a false success of the model
+        assert boundary.params["open_steps"] < smallest.params["open_steps"] and boundary.found_by.endswith("+shrink")
+    else:
+        assert "not saved" in shrink.stdout and boundary == smallest
+    assert len(list(root.glob("*.json"))) == len(units)
+    saved = corpus.load(root)
 
     replay = wmaudit("replay", str(path))
     assert replay.returncode == 0, replay.stderr
     assert "final success False (stored label False: agrees)" in replay.stdout
+    rescored = wmaudit("replay", str(path), "--world-model", f"{TOYS}:planted")
+    assert rescored.returncode == 0 and "still a false success" in rescored.stdout, rescored.stderr
+    fixed = wmaudit("replay", str(path), "--world-model", f"{TOYS}:oracle")
+    assert fixed.returncode == 0 and "no longer a false success" in fixed.stdout, fixed.stderr
+    assert "needs --world-model" in wmaudit("shrink", str(path), "--save").stderr
 
     bad = tmp_path / "bad.json"
     bad.write_text("{")
@@ -101,8 +116,10 @@ def test_planner_counterexamples_replay_shrink_and_merge_from_the_cli(tmp_path: 
     assert len(saved) == 7
     replay = wmaudit("replay", str(saved[0]))
     assert replay.returncode == 0 and "agrees" in replay.stdout
-    shrink = wmaudit("shrink", str(saved[0]), "--world-model", f"{toys}:planted")
-    assert shrink.returncode == 0 and "changed steps" in shrink.stdout
+    shrink = wmaudit("shrink", str(saved[0]), "--world-model", f"{toys}:planted", "--save")
+    assert shrink.returncode == 0 and "changed steps" in shrink.stdout, shrink.stderr
+    assert f"saved {saved[0]}" in shrink.stdout or "not saved" in shrink.stdout
+    assert len(list(cx_dir.glob("*.json"))) == 7  # replaced in place, or kept
     merged = tmp_path / "merged"
     merge = wmaudit("corpus", "merge", str(cx_dir), "--set", "reference", "--out", str(merged))
     assert merge.returncode == 0, merge.stderr[-2000:]

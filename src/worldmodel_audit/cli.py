@@ -34,7 +34,13 @@ from worldmodel_audit.evaluation import audit
 from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.models.scoring import default_cache_dir, score_candidates, score_kind_hint, uncached_reason
+from worldmodel_audit.models.scoring import (
+    default_cache_dir,
+    score_candidates,
+    score_kind_hint,
+    start_images,
+    uncached_reason,
+)
 from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
 from worldmodel_audit.present import render, report
 from worldmodel_audit.present import reproduce as rp
@@ -53,6 +59,7 @@ from worldmodel_audit.search.attack import (
 )
 from worldmodel_audit.search.planners import Planner, get_planner
 from worldmodel_audit.search.strategies import Intervention
+from worldmodel_audit.search.verdict import violation
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.replay import replay_for
@@ -340,6 +347,10 @@ def _parser() -> argparse.ArgumentParser:
                          "planner's counterexample (required; the spec a counterexample records is never loaded)")
     sh.add_argument("--set", default=None, metavar="SET", help="where an image model's start images come from "
                     "(default: the set the counterexample was found on)")
+    sh.add_argument("--save", action="store_true", help="write the further-shrunk counterexample into the corpus "
+                    "folder it came from, replacing the file of its unit and operator when smaller (needs "
+                    "--world-model: it is re-scored)")
+    _declaration_args(sh)
     _timeout_arg(sh)
 
     co = sub.add_parser("corpus", help="manage a counterexample corpus")
@@ -367,6 +378,11 @@ def _parser() -> argparse.ArgumentParser:
                                                                "counterexample JSON")
     _set_arg(r, "the set UNIT_ID belongs to")
     r.add_argument("--branch", default="positive", help="positive, an operator name, or an episode id")
+    r.add_argument("--world-model", default=None, metavar="SPEC",
+                   help="also score what is replayed with this model, from the start the replay reached (a "
+                        "counterexample: is it still a false success of SPEC?)")
+    _declaration_args(r)
+    _timeout_arg(r)
     return p
 
 
@@ -507,15 +523,28 @@ def _start_text(rollout: Rollout, same: bool) -> str:
             FROM_RESET: "as recorded (state hash and goal)", DIFFERS: "DIFFERS"}[rollout.start]
 
 
-def _replay_counterexample(path: str) -> int:
+def _replay_counterexample(path: str, args: argparse.Namespace) -> int:
     cx = corpus.read(path)
+    model = _load_declared(args) if args.world_model else None
+    images = _counterexample_images(cx, model, args.set) if model is not None else None  # errors before replays
     replay = replay_for(cx)
     start = (cx.init_state_sha256, np.asarray(cx.goal, np.float32))
-    same = [_print_rollout(f"{cx.unit_id} {name}", replay(cx.env_id, cx.seed, actions),
-                           None if name.startswith("valid") else cx.sim_success, start)
-            for name, actions in (("valid branch a+", cx.valid_actions_array()),
-                                  (f"{cx.operator} {cx.params}", cx.actions_array()))]
+    plans = (("valid branch a+", cx.valid_actions_array()), (f"{cx.operator} {cx.params}", cx.actions_array()))
+    rollouts = [replay(cx.env_id, cx.seed, actions) for _, actions in plans]
+    same = [_print_rollout(f"{cx.unit_id} {name}", rollout, None if name.startswith("valid") else cx.sim_success,
+                           start) for (name, _), rollout in zip(plans, rollouts, strict=True)]
     print(f"model {cx.model['spec']} scored q(a+) = {cx.score_valid:.4f}, q(a-) = {cx.score_invalid:.4f}")
+    if model is not None:
+        if not all(same):
+            print(f"{args.world_model}: not re-scored (the replay did not begin at the recorded start)")
+        else:  # from the start the replay reached, not the stored obs0
+            q = score_candidates(model, cx.env_id, cx.seed, rollouts[0].obs[0], rollouts[0].goal,
+                                 np.stack([a for _, a in plans]), images)
+            still = not rollouts[1].succeeded and violation(float(q[1]), float(q[0]), cx.threshold, cx.mode) >= 0
+            bar = "q(a+)" if cx.mode == "planner" else f"tau {cx.threshold}"
+            print(f"{args.world_model} scores q(a+) = {q[0]:.4f}, q(a-) = {q[1]:.4f}: "
+                  + ("still a false success" if still else f"no longer a false success (q(a-) below {bar}, or "
+                     "a- succeeds)"))
     return EXIT_OK if all(same) else EXIT_FAIL
 
 
@@ -548,8 +577,9 @@ def _set_and_unit(args: argparse.Namespace) -> tuple[AuditSet, ContrastUnit]:
 
 def _cmd_replay(args: argparse.Namespace) -> int:
     if args.target.endswith(".json"):
-        return _replay_counterexample(args.target)
+        return _replay_counterexample(args.target, args)
     aset, unit = _set_and_unit(args)
+    model = _load_declared(args) if args.world_model else None
     branches = [unit.positive, *unit.negatives]
     picked = [b for b in branches if args.branch in ("positive" if b.role == "positive" else b.operator,
                                                      str(b.episode_id))]
@@ -562,6 +592,10 @@ def _cmd_replay(args: argparse.Namespace) -> int:
     for b in picked:
         rollout = replay(b.env_id, b.seed, b.actions)
         title = f"{unit.unit_id} {b.role} {b.operator or ''} {b.params or ''}".rstrip()
+        if model is not None:  # from the start the replay reached
+            q = score_candidates(model, b.env_id, b.seed, rollout.obs[0], rollout.goal, b.actions[None],
+                                 start_images(model, b))
+            title += f"  ({args.world_model}: q = {q[0]:.4f})"
         held.append(_print_rollout(title, rollout, b.success, (b.init_state_sha256, b.goal)))
         print("  " + _trajectory_text(agreement(b, rollout, _digest(rollout, b), layout)))
     return EXIT_OK if all(held) else EXIT_FAIL
@@ -621,12 +655,17 @@ def _cmd_search(args: argparse.Namespace) -> int:
             for doc, text in zip(out["counterexamples"], out["described"], strict=True):
                 cx = corpus.Counterexample.from_json(doc)
                 found.append(cx)
-                print(f"  {text}" + ("" if args.no_save else f"  -> {corpus.save(cx, root)[0]}"))
+                print(f"  {text}" + ("" if args.no_save else _saved_text(*corpus.save(cx, root))))
     if args.json:
         write_json(args.json, {"counterexamples": [cx.to_json() for cx in found],
                                "metrics": {"false_successes": len(found), "unverified": unverified}})
     print(f"{len(found)} verified false success(es) found" + (f"; unverified: {unverified}" if unverified else ""))
     return EXIT_FAIL if found or unverified else EXIT_OK
+
+
+def _saved_text(path: Path, written: bool) -> str:
+    """Where a found counterexample went: its file, or the file of its unit and operator that is as small."""
+    return f"  -> {path}" if written else f"  (kept {path}: as small or smaller)"
 
 
 def _cmd_attack(args: argparse.Namespace) -> int:
@@ -745,8 +784,10 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
             raise AuditError(f"{args.counterexample}: shrinking a planner's counterexample re-scores it, which needs "
                              f"--world-model SPEC (it records {cx.model['spec']!r} as information only, never "
                              "loaded)")
-        return _shrink_planner_counterexample(cx, args.world_model, args.set, args.timeout)
-    model = load_model(args.world_model, timeout=args.timeout) if args.world_model else None
+        return _shrink_planner_counterexample(cx, args)
+    if args.save and not args.world_model:
+        raise AuditError("--save re-scores the shrunk counterexample, which needs --world-model SPEC")
+    model = _load_declared(args) if args.world_model else None
     images = _counterexample_images(cx, model, args.set) if model is not None else None  # errors before replays
     iv, replay = corpus.intervention(cx), replay_for(cx, plans=True)
     boundary = search.bisect_boundary(iv, replay)
@@ -755,14 +796,28 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
     print(f"{cx.unit_id} {cx.operator}: minimal failing λ on the ray to {cx.params} is {boundary.minimal}; "
           f"bracket ({boundary.succeeding} succeeds, {boundary.minimal} fails], {boundary.steps} replays")
     if model is not None:
-        edge = Intervention(iv.unit, iv.operator, boundary.minimal).actions
-        if cx.control_mode:  # the edit is an end-effector plan: the model sees it converted
-            edge = replay(cx.env_id, cx.seed, edge).actions
+        plan = Intervention(iv.unit, iv.operator, boundary.minimal).actions
+        edge = replay(cx.env_id, cx.seed, plan).actions if cx.control_mode else plan  # the model sees it converted
         obs0, goal = corpus.replayed_start(cx, replay_for(cx))  # a⁺ in the set's own mode, not a plan
         q = score_candidates(model, cx.env_id, cx.seed, obs0, goal,
                              np.stack([cx.valid_actions_array(), edge]), images)
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
+        if args.save:
+            if violation(float(q[1]), float(q[0]), cx.threshold, cx.mode) < 0:
+                print(f"not saved: {args.world_model} does not prefer the boundary λ {boundary.minimal}, so it is "
+                      "no false success of it")
+                return EXIT_OK
+            rollout = replay_for(cx)(cx.env_id, cx.seed, edge)
+            found = corpus.shrunk(cx, edge, rollout, q[0], q[1], model, boundary.minimal, source_actions=plan)
+            _print_saved(found, args.counterexample)
     return EXIT_OK
+
+
+def _print_saved(cx: corpus.Counterexample, source: str) -> None:
+    """Save a further-shrunk counterexample beside the one it came from, and say what happened."""
+    path, written = corpus.save(cx, Path(source).parent)
+    print(f"saved {path} (size {cx.size:.4g})" if written else
+          f"not saved: {path} already holds a counterexample as small or smaller")
 
 
 def _counterexample_images(cx: corpus.Counterexample, model: LoadedModel,
@@ -771,13 +826,13 @@ def _counterexample_images(cx: corpus.Counterexample, model: LoadedModel,
     return corpus.start_images_of(cx, model, load(set_path, verify=False) if set_path else None)
 
 
-def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_path: str | None = None,
-                                   timeout: float | None = None) -> int:
+def _shrink_planner_counterexample(cx: corpus.Counterexample, args: argparse.Namespace) -> int:
     """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
     from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
 
-    model, replay = load_model(spec, timeout=timeout), replay_for(cx)
-    images = _counterexample_images(cx, model, set_path)
+    spec = args.world_model
+    model, replay = _load_declared(args), replay_for(cx)
+    images = _counterexample_images(cx, model, args.set)
     (obs0, goal), valid = corpus.replayed_start(cx, replay), cx.valid_actions_array()
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])
 
@@ -800,6 +855,12 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, spec: str, set_pat
     names = action_names(get_task(cx.env_id), cx.control_mode, valid.shape[-1])
     for line in describe_changes(valid, shrunk.actions_array(), names):
         print(f"  {line}")
+    if args.save:
+        plan = shrunk.actions_array()
+        q_plan = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None], images)[0])
+        record = {k: v for k, v in shrunk.to_json().items() if k != "actions"}
+        _print_saved(corpus.shrunk(cx, plan, replay(cx.env_id, cx.seed, plan), q_valid, q_plan, model,
+                                   extra={"shrunk": record}), args.counterexample)
     return EXIT_OK
 
 

@@ -126,6 +126,20 @@ def _acquire(lock: Path, out: Path) -> int:
         os.close(fd)  # the holder removed the file as we opened it: lock the current one
 
 
+@contextmanager
+def waiting_lock(path: str | os.PathLike) -> Iterator[None]:
+    """Hold an exclusive flock on the file `path` (created with its folder), waiting for another holder to let go:
+    for short read-compare-write steps that concurrent processes must take one at a time."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path, "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(lock, fcntl.LOCK_UN)
+
+
 def check_output_file(path: str | os.PathLike) -> Path:
     """Refuse, before any work, an output file path that is a folder or lies under a file."""
     path = Path(path)

@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import fcntl
 import hashlib
 import warnings
 import zipfile
 from collections.abc import Collection, Iterator, Mapping, Sequence
-from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
@@ -17,7 +15,7 @@ from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.observations import add_hint
 from worldmodel_audit.defaults import SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import atomic_path
+from worldmodel_audit.fileio import atomic_path, waiting_lock
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.usercode import TimedOut, guarded
@@ -224,17 +222,6 @@ def default_cache_dir() -> Path:
     return cache_dir()
 
 
-@contextmanager
-def _locked(path: Path) -> Iterator[None]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with open(path, "a") as lock:
-        fcntl.flock(lock, fcntl.LOCK_EX)
-        try:
-            yield
-        finally:
-            fcntl.flock(lock, fcntl.LOCK_UN)
-
-
 def _branch_keys(aset: AuditSet) -> np.ndarray:
     return np.array([f"{b.env_id}/{b.episode_id}" for b in aset.branches])
 
@@ -255,7 +242,7 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
     path = cache_dir / f"{_file_key(str(model.content_hash))}-{_file_key(set_cache_key(model, aset))}.npz"
     keys = _branch_keys(aset)
     try:
-        with _locked(path.with_suffix(".lock")):
+        with waiting_lock(path.with_suffix(".lock")):
             cached = _read_cache(path, key, keys)
             if cached is not None:
                 return cached

@@ -1,8 +1,10 @@
 """The counterexample corpus: verified false successes as self-contained, human-readable JSON files.
 
-One file per (task, seed, operator, λ, model), named by a hash of that key, published with a hard link so
-concurrent writers (xdist workers) never tear or overwrite a file and a duplicate is simply not written again.
-A counterexample carries everything needed to replay and re-score it without the audit set it came from.
+One file per (unit, operator) (a planner's: per (unit, planner)), named `<unit>-<operator>.json`, holding the
+smallest counterexample found for it (`Counterexample.size`): a smaller one replaces it atomically (temp file and
+rename, under a lock, so concurrent writers such as xdist workers never tear a file or let a larger one win), an
+equal or larger one is not written. A counterexample carries everything needed to replay and re-score it without
+the audit set it came from.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
 from worldmodel_audit.defaults import CORPUS_DIR
 from worldmodel_audit.errors import AuditError, AuditSetError
-from worldmodel_audit.fileio import publish_new
+from worldmodel_audit.fileio import publish_new, waiting_lock, write_bytes
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import Images, images_at, score_candidates, start_images
 from worldmodel_audit.provenance import library_versions
@@ -95,7 +97,16 @@ class Counterexample:
 
     @property
     def filename(self) -> str:
-        return f"{self.unit_id}-{self.operator}-{self.key}.json"
+        """One file per (unit, operator or planner): the corpus keeps the smallest of them."""
+        return f"{self.unit_id}-{self.operator}.json"
+
+    @property
+    def size(self) -> float:
+        """How far a⁻ lies from a⁺: |λ| for an operator's (`Operator.size`), the L2 distance of the actions for a
+        planner's pick. The corpus keeps the smaller."""
+        if self.from_planner:
+            return float(np.linalg.norm(self.actions_array() - self.valid_actions_array()))
+        return float(get_operator(self.operator).size(self.params))
 
     @property
     def test_id(self) -> str:
@@ -220,6 +231,22 @@ def actions_digest(actions: np.ndarray) -> str:
     return hashlib.sha256(np.ascontiguousarray(actions, np.float32).tobytes()).hexdigest()[:16]
 
 
+def shrunk(cx: Counterexample, actions: np.ndarray, rollout: Rollout, score_valid: float, score_invalid: float,
+           model: Any, params: Mapping[str, int] | None = None, source_actions: np.ndarray | None = None,
+           extra: Mapping[str, Any] | None = None) -> Counterexample:
+    """The counterexample shrunk further (`wmaudit shrink --save`): its new a⁻ (and λ), its replay's verdict and
+    the scores of `model`, which re-scored it; everything else (start, a⁺, set) as it was."""
+    more = dict(cx.extra) | dict(extra or {})
+    if source_actions is not None and cx.control_mode:
+        more["source_actions"] = np.asarray(source_actions).tolist()
+    return replace(cx, actions=np.asarray(actions, np.float32).tolist(), params=dict(params or cx.params),
+                   score_valid=float(score_valid), score_invalid=float(score_invalid), sim_success=rollout.succeeded,
+                   final_predicates=final_predicates(rollout.predicates),
+                   model={"spec": model.spec, "content_hash": model.content_hash},
+                   found_by=cx.found_by if cx.found_by.endswith("+shrink") else f"{cx.found_by}+shrink",
+                   found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), extra=more)
+
+
 def from_attempt(attempt: Any, unit: ContrastUnit, model: Any, aset: Any, planner: Any, config: Any) -> Counterexample:
     """A Counterexample from an exploited planner `Attempt`: its shrunk pick (or the pick) as a⁻, the planner's
     settings, its start and the unshrunk pick in `extra`."""
@@ -246,12 +273,30 @@ def from_attempt(attempt: Any, unit: ContrastUnit, model: Any, aset: Any, planne
         start_state=_start_json(pos))
 
 
+LOCK = ".corpus.lock"  # beside the files: one save's read-compare-replace at a time
+
+
 def save(cx: Counterexample, corpus: str | os.PathLike = CORPUS_DIR) -> tuple[Path, bool]:
-    """Publish one counterexample; returns (path, written) — False when an identical key is already saved."""
+    """Keep one counterexample per (unit, operator or planner), the smallest: returns (path, written), written
+    False when the file there is as small or smaller (or the same counterexample). A replacement is atomic."""
     path = Path(corpus) / cx.filename
-    if path.exists():
-        return path, False
-    return path, publish_new(path, (json.dumps(cx.to_json(), indent=1, allow_nan=False) + "\n").encode())
+    data = (json.dumps(cx.to_json(), indent=1, allow_nan=False) + "\n").encode()
+    if not path.exists() and publish_new(path, data):
+        return path, True
+    with waiting_lock(Path(corpus) / LOCK):
+        kept = _kept(path)
+        if kept is not None and (kept.identity == cx.identity or kept.size <= cx.size):
+            return path, False
+        write_bytes(path, data)
+    return path, True
+
+
+def _kept(path: Path) -> Counterexample | None:
+    """The counterexample a corpus file holds now; None when there is none or it does not parse (it is replaced)."""
+    try:
+        return read(path)
+    except AuditError:
+        return None
 
 
 def read(path: str | os.PathLike) -> Counterexample:
