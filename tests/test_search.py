@@ -306,3 +306,14 @@ def test_the_search_honours_the_loaded_hypothesis_profile_but_owns_its_budget() 
     assert s.verbosity == Verbosity.verbose  # the profile's choice
     assert s.max_examples == 7 and s.deadline is None and s.database is None  # the search's own
     assert previous is not None and settings.get_profile("wmaudit-ci").deadline is None
+
+
+def test_gathering_corpora_keeps_the_smallest_of_each(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    from worldmodel_audit.cli import main
+
+    base = _counterexample(20)
+    for folder, steps in (("a", 20), ("b", 14), ("c", 31)):
+        corpus.save(corpus.Counterexample(**{**base.to_json(), "params": {"open_steps": steps}}), tmp_path / folder)
+    assert main(["corpus", "gather", *(str(tmp_path / f) for f in "abc"), "--into", str(tmp_path / "all")]) == 0
+    assert [cx.params["open_steps"] for cx in corpus.load(tmp_path / "all")] == [14]
+    assert "gathered 3 counterexample(s) from 3 folder(s): wrote 2" in capsys.readouterr().out

@@ -360,6 +360,10 @@ def _parser() -> argparse.ArgumentParser:
     cm.add_argument("--set", required=True, metavar="SET", help="the audit set to extend (`reference` for the "
                                                                  "shipped one, with --out)")
     cm.add_argument("--out", default=None, help="write the extended set here (default: replace SET in place)")
+    cg = co_sub.add_parser("gather", help="gather corpus folders into one, keeping the smallest counterexample "
+                                          "of each (unit, operator or planner)")
+    cg.add_argument("sources", nargs="+", metavar="CORPUS", help="corpus folders")
+    cg.add_argument("--into", required=True, metavar="CORPUS", help="the corpus folder to gather them into")
     cl = co_sub.add_parser("list", help="print a corpus's counterexamples")
     cl.add_argument("corpus", nargs="?", default=str(D.CORPUS_DIR), help="corpus folder (default: %(default)s)")
 
@@ -868,6 +872,13 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
     if args.corpus_command == "list":
         for cx in corpus.load(args.corpus):
             print(f"{cx.test_id}  q(a+) {cx.score_valid:.4f}  q(a-) {cx.score_invalid:.4f}  model {cx.model['spec']}")
+        return EXIT_OK
+    if args.corpus_command == "gather":
+        _outputs(args, folders=("into",))
+        found = [cx for source in args.sources for cx in corpus.load(source)]
+        kept = sum(corpus.save(cx, args.into)[1] for cx in found)
+        print(f"gathered {len(found)} counterexample(s) from {len(args.sources)} folder(s): wrote {kept} into "
+              f"{args.into}, which holds {len(corpus.load(args.into))} (one per unit and operator, the smallest)")
         return EXIT_OK
     out, added = corpus.merge(args.corpus, args.set, args.out)
     print(f"added {added} counterexample branch(es) as split `found` units; wrote {out}")
