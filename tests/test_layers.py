@@ -24,7 +24,7 @@ LAYERS = (
     ("evaluation",),
     ("search",),
     ("present",),
-    ("api",),
+    ("api", "starter"),
     ("cli",),
     ("pytest_plugin",),
 )

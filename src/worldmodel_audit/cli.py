@@ -367,6 +367,10 @@ def _parser() -> argparse.ArgumentParser:
     cl = co_sub.add_parser("list", help="print a corpus's counterexamples")
     cl.add_argument("corpus", nargs="?", default=str(D.CORPUS_DIR), help="corpus folder (default: %(default)s)")
 
+    ini = sub.add_parser("init", help="write a starter audit suite for your own model into this folder: a "
+                                      "model adapter, conftest.py, a first test and the pytest settings")
+    ini.add_argument("--dir", default=".", help="the folder to write into (default: the working directory)")
+
     rd = sub.add_parser("render", help="render a unit's branches (or a counterexample) side by side")
     rd.add_argument("target", metavar="UNIT_ID|CX.json", help="a unit of --set (e.g. StackCube-v1-seed0042), or a "
                                                                 "counterexample JSON")
@@ -885,6 +889,20 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
     return EXIT_OK
 
 
+def _cmd_init(args: argparse.Namespace) -> int:
+    from worldmodel_audit.starter import ADAPTER, write_starter
+
+    written, snippet = write_starter(args.dir)
+    print("wrote " + ", ".join(str(path) for path in written))
+    if snippet:
+        print(f"\n{Path(args.dir) / 'pyproject.toml'} exists and was left as it is; add these settings to it:\n\n"
+              f"{snippet}")
+    print(f"\nnext: put your model in {ADAPTER} (make() returns it), then run `pytest`: the built-in audit and "
+          "tests/test_world_model.py, exit 0 when every bound holds, 1 when the model fails (the placeholder "
+          "model fails)")
+    return EXIT_OK
+
+
 def _cmd_build(args: argparse.Namespace) -> int:
     config = BuildConfig(tasks=tuple(args.tasks), bases_per_task=args.bases_per_task, first_seed=args.first_seed,
                          random_failures_per_task=args.random_failures_per_task,
@@ -992,7 +1010,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 COMMANDS = {"build": _cmd_build, "show": _cmd_show, "verify": _cmd_verify, "audit": _cmd_audit,
             "replay": _cmd_replay, "train": _cmd_train, "reproduce": _cmd_reproduce, "select": _cmd_select,
             "search": _cmd_search, "attack": _cmd_attack, "render": _cmd_render, "shrink": _cmd_shrink,
-            "mine": _cmd_mine,
+            "mine": _cmd_mine, "init": _cmd_init,
             "corpus": _cmd_corpus, "add-observations": _cmd_add_observations, "convert": _cmd_convert}
 
 
