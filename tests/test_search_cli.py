@@ -86,6 +86,15 @@ def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
     again = wmaudit("corpus", "merge", str(root), "--set", str(merged_dir))
     assert again.returncode == 0 and "added 0" in again.stdout
 
+    # a model that ties every plan prefers the boundary λ too: --save replaces the file with the smaller one
+    before = corpus.read(path)
+    tie = wmaudit("shrink", str(path), "--world-model", f"{TOYS}:constant", "--save")
+    assert tie.returncode == 0 and f"saved {path}" in tie.stdout, tie.stdout + tie.stderr
+    kept = corpus.read(path)
+    assert kept.size < before.size and kept.found_by.endswith("+shrink")
+    assert kept.model["spec"] == f"{TOYS}:constant" and not kept.sim_success
+    assert len(list(root.glob("*.json"))) == len(units)
+
 
 def test_search_cases_spread_over_ray_find_what_a_local_run_finds(tmp_path: Path) -> None:
     pytest.importorskip("ray", reason="the Ray executor is an optional extra (pip install 'worldmodel-audit[ray]')")
