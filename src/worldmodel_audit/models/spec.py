@@ -7,6 +7,9 @@ A model spec is one of:
   * `module.path:factory` or `path/to/file.py:factory`: user code whose factory returns a WorldModel (keyword
     arguments from `--world-model-arg KEY=VALUE`);
   * `reference:<name>`: a model shipped with the package.
+
+Any of them may be given `score_kind` and `tasks` from outside (`--world-model-score-kind`, `--world-model-tasks`)
+over what it declares itself, so a file need not be saved again; `as_loaded` also takes a live model object.
 """
 
 from __future__ import annotations
