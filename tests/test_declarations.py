@@ -74,8 +74,9 @@ def test_a_negative_distance_model_gets_a_hint_and_a_flag_declares_it(tmp_path: 
 
 def test_the_plugin_takes_the_declarations_too(tmp_path: Path) -> None:
     spec = _negative_distance(tmp_path)
+    (tmp_path / "pytest.ini").write_text("[pytest]\nworld_model_tasks = PushCube-v1\n")  # an ini name, and a flag
     res = subprocess.run([sys.executable, "-m", "pytest", f"--world-model={spec}", "--world-model-score-kind=objective",
-                          "--world-model-tasks=PushCube-v1", "--audit-report-only", "-q", "-p", "no:cacheprovider",
+                          "--audit-report-only", "-q", "-p", "no:cacheprovider",
                           f"--audit-cache-dir={tmp_path / 'cache'}"], capture_output=True, text=True, cwd=tmp_path,
                          env=ENV)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
