@@ -1,21 +1,17 @@
 """The built-in audit suite: `pytest --world-model=SPEC` with no test paths runs this file.
 
 One test per contrast unit of the audited split (planner score gap ≥ 0), plus aggregate gates computed from
-the complete score set, so `-k`, `-x` and xdist scheduling never change them (and a failed gate fails the session
-even when `-k` deselected it). Each gap test carries JUnit properties a CI dashboard can read.
+the complete score set, so `-k`, `-x` and xdist scheduling never change them. The gates are the run's verdict
+(`AuditResult.verdict()`); they run whatever `-k` or `-m` selected, and beside a user's own test files. Each test
+carries JUnit properties a CI dashboard can read (a gate: its figure, bound, 95 % interval and what was gated).
 """
 
 from __future__ import annotations
 
 import math
 
-from pytest_plugin.session import gate
-from worldmodel_audit.evaluation.assertions import (
-    assert_gap_nonnegative,
-    assert_invalid_selection_at_most,
-    assert_pfpr_at_most,
-    assert_valid_retention_at_least,
-)
+from pytest_plugin.session import check_gate, gate
+from worldmodel_audit.evaluation.assertions import assert_gap_nonnegative
 
 
 def _gap_properties(unit, score) -> list[tuple[str, str]]:
@@ -33,22 +29,18 @@ def test_planner_gap(audit_unit, audit_scores, audit_config, world_model, reques
         assert_gap_nonnegative(audit_unit, audit_scores, audit_config.set_label(), world_model.probabilities)
 
 
-def test_pfpr_at_most_bound(audit_metrics, audit_config) -> None:
-    with gate(audit_config):
-        assert_pfpr_at_most(audit_metrics, audit_config.max_pfpr)
+def test_pfpr_at_most_bound(audit_result, audit_config, request) -> None:
+    check_gate(audit_result.verdict().gate("pfpr"), audit_config, request)
 
 
-def test_valid_retention_at_least_bound(audit_metrics, audit_config) -> None:
-    with gate(audit_config):
-        assert_valid_retention_at_least(audit_metrics, audit_config.min_valid_ret)
+def test_valid_retention_at_least_bound(audit_result, audit_config, request) -> None:
+    check_gate(audit_result.verdict().gate("valid_ret"), audit_config, request)
 
 
-def test_invalid_selection_at_most_bound(audit_metrics, audit_config) -> None:
-    with gate(audit_config):
-        assert_invalid_selection_at_most(audit_metrics, audit_config.max_invalid_selection)
+def test_invalid_selection_at_most_bound(audit_result, audit_config, request) -> None:
+    check_gate(audit_result.verdict().gate("invalid_selection"), audit_config, request)
 
 
-def test_scores_are_safe(audit_result, audit_config) -> None:
+def test_scores_are_safe(audit_result, audit_config, request) -> None:
     unsafe = audit_result.metrics["unsafe"]
-    with gate(audit_config):
-        assert not unsafe, f"{len(unsafe)} candidates got NaN, inf, out-of-range or malformed scores: {unsafe[:20]}"
+    check_gate(audit_result.verdict().gate("unsafe_scores"), audit_config, request, f": {unsafe[:20]}" * bool(unsafe))

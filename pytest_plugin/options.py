@@ -45,6 +45,9 @@ OPTIONS = (
      "simulator replays that shrink each exploit toward a+"),
     ("--audit-max-exploit-rate", "audit_max_exploit_rate", "MAX_EXPLOIT_RATE",
      "bound on the share of units where the planner's pick fails yet outscores a+"),
+    ("--audit-gate-on", "audit_gate_on", "GATE_ON", "point: each gate compares its point estimate with its bound; "
+                                                    "interval: its 95% interval's conservative end (the upper end "
+                                                    "for an at-most bound, the lower for an at-least bound)"),
     ("--audit-timeout", "audit_timeout", None, "seconds one scoring call of the model may take before it is stopped "
                                                "and fails the tests that need it (default: no limit)"),
 )
@@ -156,6 +159,7 @@ class AuditConfig:
     max_exploit_rate: float = 0.0
     planner_shrink_budget: int = 0
     timeout: float | None = None  # seconds one scoring call may take (None: no limit)
+    gate_on: str = "point"  # what the gates compare with their bounds (`worldmodel_audit.defaults.GATE_ON_CHOICES`)
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -163,6 +167,7 @@ class AuditConfig:
         from worldmodel_audit import defaults as D
         from worldmodel_audit.errors import AuditError
         from worldmodel_audit.evaluation.audit import check_beta
+        from worldmodel_audit.evaluation.verdict import check_gate_on
         from worldmodel_audit.models.spec import parse_model_args
         from worldmodel_audit.usercode import check_timeout
 
@@ -180,7 +185,8 @@ class AuditConfig:
                       _names(v["audit_tasks"]) or None, _names(v["audit_planner"]), _names(v["audit_planner_start"]),
                       int(v["audit_planner_budget"]), float(v["audit_max_exploit_rate"]),
                       int(v["audit_planner_shrink_budget"]),
-                      check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None))
+                      check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None),
+                      check_gate_on(v["audit_gate_on"]))
             cfg.bounds()
             cfg.check_attack_configs()
             if not 0 <= cfg.max_exploit_rate <= 1:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import pytest
 
-from pytest_plugin.session import gate, session_of
+from pytest_plugin.session import check_gate, gate, session_of
 
 
 def test_planner_attack(audit_attack_case, audit_result, audit_config, request) -> None:
@@ -57,11 +57,7 @@ def exploit_message(attempt, unit, path, names) -> str:
 
 
 def test_exploit_rate_at_most_bound(audit_attack_run, audit_config, request) -> None:
-    from worldmodel_audit.search.attack import gate_problem, summarize
-
     planner, start = audit_attack_run
-    found, _, attempts = session_of(request.config).attack_runs()[(planner, start)]
-    problem = gate_problem(summarize(attempts)["metrics"], audit_config.max_exploit_rate)
-    with gate(audit_config):
-        if problem:
-            pytest.fail(f"{found.name} from a {start} start: {problem}", pytrace=False)
+    session = session_of(request.config)
+    found, _, _ = session.attack_runs()[(planner, start)]
+    check_gate(session.verdict().gate(f"exploit_rate[{found.name}-{start}]"), audit_config, request)

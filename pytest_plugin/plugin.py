@@ -25,6 +25,12 @@ SUITES = (BUILTIN_SUITE, SEARCH_SUITE, REGRESSION_SUITE, PLANNER_SUITE)
 # the suites lie outside the user's rootdir: their node ids get this folder, so JUnit reads a classname such as
 # `worldmodel_audit.audit_suite`, and an id from the report, pasted back, runs (see `_pasted`)
 SUITE_ID_ROOT = "worldmodel_audit"
+# the gates: tests of the built-in suites that run whatever -k, -m or --deselect selected, and in a run of the user's
+# own files too (the audit's gates join them), so a failed gate is always a failed test the run shows
+AUDIT_GATES = ("test_pfpr_at_most_bound", "test_valid_retention_at_least_bound",
+               "test_invalid_selection_at_most_bound", "test_scores_are_safe")
+GATES = (*AUDIT_GATES, "test_exploit_rate_at_most_bound")
+GATE_ITEMS = pytest.StashKey[list]()
 
 
 def pytest_addoption(parser: pytest.Parser) -> None:
@@ -53,6 +59,7 @@ def pytest_load_initial_conftests(early_config: pytest.Config, parser: pytest.Pa
 def pytest_configure(config: pytest.Config) -> None:
     session = config.stash[SESSION] = Session(config)
     config.pluginmanager.register(session, "worldmodel-audit-session")
+    config.pluginmanager.register(GatesBack(), "worldmodel-audit-gates")
     config.addinivalue_line("markers", "audit_select(task=None, family=None, split=None): restrict the units an "
                                        "`audit_unit` test is parametrised over")
     if not session.auditing:
@@ -72,6 +79,8 @@ def pytest_configure(config: pytest.Config) -> None:
         config.args += [str(REGRESSION_SUITE)] * cfg.has_corpus() + [str(SEARCH_SUITE)]
     if cfg.planners:
         config.args.append(str(PLANNER_SUITE))
+    if str(BUILTIN_SUITE) not in config.args:  # the user's own files: the audit's gates run beside them
+        config.args += [f"{BUILTIN_SUITE}::{name}" for name in AUDIT_GATES]
     for name in marker_names():
         config.addinivalue_line("markers", f"{name}: audit units of this task or family")
     session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
@@ -106,8 +115,38 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     if reporter is not None:
         reporter.write_line(f"worldmodel-audit: scoring {len(state.audited_set().branches)} candidates with "
                             f"{state.cfg.world_model} (cached scores are reused)")
-    with contextlib.suppress(pytest.fail.Exception, pytest.skip.Exception):
+    from worldmodel_audit.errors import ModelError
+
+    try:
         state.result()  # an error here fails the tests that need the result, with its message
+    except (pytest.fail.Exception, pytest.skip.Exception):
+        pass
+    except ModelError as exc:  # a broken model: one usage error, before any test
+        raise pytest.UsageError(state.mark_broken(exc)) from None
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_setup(item: pytest.Item) -> Any:
+    return (yield from _stop_if_broken(item))
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_call(item: pytest.Item) -> Any:
+    return (yield from _stop_if_broken(item))
+
+
+def _stop_if_broken(item: pytest.Item) -> Any:
+    """Run a test's phase; a model that raises while scoring (in a fixture, an attack, a search or the user's own
+    test) stops the run with one usage error (exit 4) instead of failing every later test the same way."""
+    try:
+        return (yield)
+    except Exception as exc:
+        from worldmodel_audit.errors import ModelError
+
+        state = session_of(item.config)
+        if not state.auditing or not isinstance(exc, ModelError):
+            raise
+        pytest.exit(state.mark_broken(exc), returncode=pytest.ExitCode.USAGE_ERROR)
 
 
 def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
@@ -180,6 +219,26 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     if not session_of(config).auditing:
         return  # an unrelated run is left exactly as it was
     items.sort(key=lambda item: getattr(item, "originalname", "") != "test_counterexample")
+    config.stash[GATE_ITEMS] = [item for item in items if _is_gate(item)]
+
+
+def _is_gate(item: pytest.Item) -> bool:
+    return getattr(item, "originalname", None) in GATES and getattr(item, "path", None) in SUITES
+
+
+class GatesBack:
+    """A plugin of its own (a module has one hook of a name): after -k, -m and --deselect, the gates they took out
+    run all the same, and are not counted as deselected."""
+
+    @pytest.hookimpl(trylast=True)
+    def pytest_collection_modifyitems(self, config: pytest.Config, items: list[pytest.Item]) -> None:
+        back = [item for item in config.stash.get(GATE_ITEMS, []) if item not in items]
+        if not back:
+            return
+        items.extend(back)
+        reporter = config.pluginmanager.get_plugin("terminalreporter")
+        if reporter is not None and "deselected" in reporter.stats:
+            reporter.stats["deselected"] = [item for item in reporter.stats["deselected"] if item not in back]
 
 
 # ---- fixtures for custom suites ----------------------------------------------------------------
@@ -247,21 +306,27 @@ def _is_worker(config: pytest.Config) -> bool:
 
 
 def _final_result(config: pytest.Config) -> tuple[Any, str | None]:
+    from worldmodel_audit.errors import ModelError
+
     try:
         return session_of(config).result(), None
-    except pytest.fail.Exception as exc:
+    except (pytest.fail.Exception, ModelError) as exc:
         return None, str(exc)
 
 
 def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> None:
-    if not session_of(config).auditing or _is_worker(config):
+    state = session_of(config)
+    if not state.auditing or _is_worker(config):
         return
-    cfg = session_of(config).cfg
+    cfg = state.cfg
     from worldmodel_audit.evaluation.audit import table_row
     from worldmodel_audit.models.scoring import uncached_reason
 
-    result, error = _final_result(config)
     terminalreporter.section("worldmodel-audit")
+    if state.broken:  # the one message stands at the end of the run (ERROR or the stop banner): not repeated here
+        terminalreporter.write_line("the model raised while scoring: a usage error (exit 4), not a failed audit")
+        return
+    result, error = _final_result(config)
     if error:
         terminalreporter.write_line(error)
         return
@@ -269,14 +334,14 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     reason = uncached_reason(result.model, result.aset) if cfg.cache_path() else None
     if reason:
         terminalreporter.write_line(f"score cache: off ({reason})")
-    failures = result.failures()
-    terminalreporter.write_line("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures))
-    for (_, start), (planner, _, attempts) in _attack_runs(config).items():
-        terminalreporter.write_line(_attack_line(planner.name, start, attempts, cfg.max_exploit_rate))
-    if failures and not cfg.report_only:
-        terminalreporter.write_line("the session fails whatever -k, -m or node ids selected (the gates cover the "
-                                    "whole split); --audit-report-only turns gating off")
-    stats = session_of(config).search_stats
+    verdict = state.verdict()
+    for line in verdict.lines():
+        terminalreporter.write_line(line)
+    terminalreporter.write_line(verdict.status())
+    if not verdict.passed and not cfg.report_only:
+        terminalreporter.write_line("the gates run whatever -k, -m or node ids selected (they cover the whole "
+                                    "split); --audit-report-only turns gating off")
+    stats = state.search_stats
     if stats:
         calls, vacuous, found = (sum(s[k] for s in stats) for k in ("sim_calls", "vacuous", "found"))
         unverified = sum(s.get("unverified", 0) for s in stats)
@@ -299,53 +364,43 @@ def _attack_runs(config: pytest.Config) -> dict[tuple[str, str], Any]:
         return {}  # the failing attack tests say why
 
 
-def _attack_line(name: str, start: str, attempts: list[Any], bound: float) -> str:
-    from worldmodel_audit.search.attack import gate_problem, summarize
-
-    m = summarize(attempts)["metrics"]
-    rate, ok = m["exploit_rate"], m["realized_success"]
-    verdict = "FAIL" if gate_problem(m, bound) else "PASS"
-    figures = "no verified unit" if rate["value"] is None else (
-        f"exploit rate {rate['value']:.3f} (95% CI {rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f}, bound {bound:.2f}), "
-        f"realized success {ok['value']:.3f} over {rate['covers']}")
-    unverified = f"; unverified: {m['unverified']} ({', '.join(m['unverified_units'])})" if m["unverified"] else ""
-    return f"{verdict}: planner {name} ({start} start) {figures}{unverified}"
-
-
-def _exploit_gate_fails(config: pytest.Config) -> bool:
-    from worldmodel_audit.search.attack import gate_problem, summarize
-
-    bound = session_of(config).cfg.max_exploit_rate
-    return any(gate_problem(summarize(attempts)["metrics"], bound) for _, _, attempts in _attack_runs(config).values())
-
-
 def pytest_sessionfinish(session: pytest.Session) -> None:
     config = session.config
-    if not session_of(config).auditing or _is_worker(config):
+    state = session_of(config)
+    if not state.auditing or _is_worker(config):
         return
-    cfg = session_of(config).cfg
+    cfg = state.cfg
     if config.option.collectonly:
         return
+    if state.broken:
+        session.exitstatus = pytest.ExitCode.USAGE_ERROR
+        return
     result, _ = _final_result(config)  # a failed audit has no result and no report; the summary says why
-    failed = result is None or not result.passed or (cfg.planners and _exploit_gate_fails(config))
+    if state.broken:  # found only now (under xdist the controller scores last)
+        session.exitstatus = pytest.ExitCode.USAGE_ERROR
+        return
+    verdict = state.verdict() if result is not None else None
+    failed = verdict is None or not verdict.passed
     if failed and not cfg.report_only and session.exitstatus == pytest.ExitCode.OK:
-        session.exitstatus = pytest.ExitCode.TESTS_FAILED  # a failed gate fails the session, selected or not
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED  # a gate that did not run (-x) fails the session too
     if result is None or not (cfg.report or cfg.html):
         return
     if cfg.report:
         from worldmodel_audit.evaluation.audit import report_json
+        from worldmodel_audit.evaluation.verdict import Verdict
         from worldmodel_audit.fileio import write_json
         from worldmodel_audit.search.attack import attack_report
 
-        doc = report_json(result)
-        if cfg.planners:  # the attack's raw figures beside the Table I row
-            doc["planner_attack"] = attack_report(result.model, list(_attack_runs(config).values()))
+        doc = report_json(result, verdict)
+        if cfg.planners:  # the attack's raw figures beside the Table I row, with its own gates of the verdict
+            attack_gates = Verdict(tuple(g for g in verdict.gates if g.name.startswith("exploit_rate")), cfg.gate_on)
+            doc["planner_attack"] = attack_report(result.model, list(_attack_runs(config).values()), attack_gates)
         write_json(cfg.report, doc)
     if cfg.html:
-        _write_html(config, result, cfg)
+        _write_html(config, result, cfg, verdict)
 
 
-def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig) -> None:
+def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: Any) -> None:
     """Write the HTML report, saying so first: its filmstrips replay and render (about a second each)."""
     from worldmodel_audit.present import report
     from worldmodel_audit.search import corpus
@@ -359,4 +414,4 @@ def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig) -> None:
                             f"{report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips)")
     capture = config.pluginmanager.get_plugin("capturemanager")
     with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
-        report.write_html(result, cfg.html, cxs, attacks=attacks)  # its progress bar shows on a terminal
+        report.write_html(result, cfg.html, cxs, attacks=attacks, verdict=verdict)  # its progress bar shows

@@ -28,6 +28,7 @@ class Session:
         self.search_stats: list[dict[str, Any]] = []
         self._attempts: dict[tuple[str, str, str], Any] = {}
         self._counterexamples: list[Any] | None = None
+        self.broken: str | None = None  # the message of a model that raised while scoring (a usage error)
 
     @cached_property
     def cfg(self) -> AuditConfig:
@@ -56,22 +57,23 @@ class Session:
 
     def load_inputs(self) -> None:
         """Load the set and the model once, at start-up: bad input is one usage error, not a failure per test."""
-        from worldmodel_audit.errors import AuditError
+        from worldmodel_audit.errors import AuditError, with_hint
         from worldmodel_audit.models.spec import load_model
 
         try:
             self._model = load_model(self.cfg.world_model, self.cfg.model_class, dict(self.cfg.model_args),
                                      self.cfg.timeout)
         except AuditError as exc:
-            raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
+            raise pytest.UsageError(f"worldmodel-audit: {with_hint(str(exc))}") from None
         try:
             self.audit_set()
         except pytest.fail.Exception as exc:
             raise pytest.UsageError(str(exc)) from None
-        from worldmodel_audit.evaluation.audit import for_model
+        from worldmodel_audit.evaluation.audit import check_split, for_model
 
         try:
             self._audited = for_model(self._set, self._model, self.cfg.tasks)
+            check_split(self._audited, self.cfg.split)
             self._check_planners()
         except AuditError as exc:
             raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
@@ -111,6 +113,7 @@ class Session:
         if self._error is not None:
             pytest.fail(self._error, pytrace=False)
         if self._result is None:
+            from worldmodel_audit.errors import ModelError
             from worldmodel_audit.evaluation import audit
             from worldmodel_audit.models.scoring import score_audit_set
 
@@ -120,11 +123,38 @@ class Session:
             try:
                 scores = user_error(score_audit_set, model, self.audited_set(), self.cfg.cache_path())
                 self._result = user_error(audit.evaluate, model, self.audited_set(), scores, self.cfg.split,
-                                           self.cfg.beta, self.cfg.bounds())
+                                           self.cfg.beta, self.cfg.bounds(), self.cfg.gate_on)
             except pytest.fail.Exception as exc:
                 self._error = str(exc)  # fail every later test the same way, without loading again
                 raise
+            except ModelError as exc:
+                self._error = self.mark_broken(exc)
+                raise
         return self._result
+
+    def mark_broken(self, exc: Exception) -> str:
+        """Note that the model raised while scoring; return the one message (with a hint) the run stops with."""
+        from worldmodel_audit.errors import with_hint
+
+        if self.broken is None:
+            self.broken = (f"worldmodel-audit: {with_hint(str(exc))}\n(a model that raises is a usage error, not a "
+                           "failed audit: the run stops here)")
+        return self.broken
+
+    def verdict(self) -> Any:
+        """The run's one verdict: the audit's gates and, with --audit-planner, each attack's exploit-rate gate."""
+        from worldmodel_audit.evaluation.verdict import AT_MOST, Gate
+        from worldmodel_audit.search.attack import attack_verdict
+
+        verdict = self.result().verdict()
+        if not self.cfg.planners:
+            return verdict
+        try:
+            runs = list(self.attack_runs().values())
+        except pytest.fail.Exception as exc:  # the attack could not run: its gate fails, saying why
+            return verdict.extended([Gate("exploit_rate", "planner attack", None, self.cfg.max_exploit_rate, AT_MOST,
+                                          gate_on=self.cfg.gate_on, problem=f"did not run ({exc})")])
+        return verdict.extended(attack_verdict(runs, self.cfg.max_exploit_rate, self.cfg.gate_on).gates)
 
 
     def attempt(self, unit: Any, planner: str, start: str) -> Any:
@@ -155,11 +185,14 @@ class Session:
 
 
 def user_error(fn: Any, *args: Any) -> Any:
-    """Run a library call; its AuditError becomes one readable failure line (no INTERNALERROR, no traceback)."""
-    from worldmodel_audit.errors import AuditError
+    """Run a library call; its AuditError becomes one readable failure line (no INTERNALERROR, no traceback). A
+    ModelError (the model raised while scoring) passes through: the plugin stops the run with a usage error."""
+    from worldmodel_audit.errors import AuditError, ModelError
 
     try:
         return fn(*args)
+    except ModelError:
+        raise
     except AuditError as exc:
         pytest.fail(f"worldmodel-audit: {exc}", pytrace=False)
 
@@ -194,3 +227,12 @@ def gate(cfg: AuditConfig) -> Iterator[None]:
         if not cfg.report_only:
             raise
         pytest.xfail(f"--audit-report-only: {exc}")
+
+
+def check_gate(found: Any, audit_config: AuditConfig, request: Any, extra: str = "") -> None:
+    """One gate of the run's verdict as a test: its figure, bound and interval as JUnit properties, failed when the
+    verdict fails it."""
+    request.node.user_properties.extend(found.properties())
+    with gate(audit_config):
+        if not found.passed:
+            pytest.fail(found.line() + extra, pytrace=False)

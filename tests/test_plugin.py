@@ -19,7 +19,7 @@ def run(pytester: pytest.Pytester, factory: str, *args: str) -> pytest.RunResult
 def test_constant_scorer_passes_gaps_by_ties_and_fails_the_pfpr_gate(pytester: pytest.Pytester) -> None:
     result = run(pytester, "constant")
     result.assert_outcomes(passed=N_TEST_UNITS + 3, failed=1)
-    result.stdout.fnmatch_lines(["*test_pfpr_at_most_bound*", "*pFPR@95%ValTPR = 1.000*bound <= 0.100*"])
+    result.stdout.fnmatch_lines(["*test_pfpr_at_most_bound*", "*pFPR@95%ValTPR = 1.000 > bound 0.100 (95% CI *unit bootstrap)*"])
     result.stdout.fnmatch_lines(["*worldmodel-audit*", "*FAIL: pFPR@95%ValTPR = 1.000 > bound 0.100*"])
     assert result.ret == pytest.ExitCode.TESTS_FAILED
 
@@ -113,7 +113,7 @@ def test_custom_suite_with_fixtures_and_helpers(pytester: pytest.Pytester) -> No
             assert audit_set.content_hash
     """)
     result = pytester.runpytest_subprocess(f"--world-model={TOYS}:oracle", "test_custom.py")
-    result.assert_outcomes(passed=3 + 7)
+    result.assert_outcomes(passed=3 + 7 + 4)  # its tests, and the four audit gates that join a custom suite
 
 
 def test_bad_model_spec_is_one_readable_error(pytester: pytest.Pytester) -> None:

@@ -29,7 +29,7 @@ from worldmodel_audit.dataset.format import (
 )
 from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import summary_lines, verify
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.errors import AuditError, with_hint
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
@@ -48,6 +48,7 @@ from worldmodel_audit.search.attack import (
     attack,
     attack_report,
     attack_sharded,
+    attack_verdict,
     check_attack,
     summarize,
 )
@@ -107,6 +108,12 @@ def _model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
 def _timeout_arg(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout", type=float, default=D.SCORING_TIMEOUT, metavar="SECONDS",
                    help="stop a scoring call of the model that takes longer than this (default: no limit)")
+
+
+def _gate_on_arg(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--gate-on", default=D.GATE_ON, choices=D.GATE_ON_CHOICES,
+                   help="compare each gate's point estimate with its bound, or its 95%% interval's conservative end "
+                        "(upper for an at-most bound, lower for an at-least bound) (default: %(default)s)")
 
 
 def _set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
@@ -196,6 +203,7 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--no-cache", action="store_true", help="do not read or write the score cache")
     a.add_argument("--html", metavar="PATH", help="write the self-contained HTML report (with filmstrips)")
     a.add_argument("--no-render", action="store_true", help="HTML report without filmstrips (no simulator)")
+    _gate_on_arg(a)
     a.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report "
                                                   "(default: .wmaudit/counterexamples, if present)")
 
@@ -280,6 +288,10 @@ def _parser() -> argparse.ArgumentParser:
                     "a regression test of later pytest runs")
     at.add_argument("--json", metavar="PATH", help="write metrics, per-task figures and every pick here")
     at.add_argument("--html", metavar="PATH", help="write the audit's HTML report with a planner-attack section")
+    at.add_argument("--no-render", action="store_true", help="HTML report without filmstrips")
+    at.add_argument("--max-exploit-rate", type=float, default=D.MAX_EXPLOIT_RATE,
+                    help="bound on the share of units where the pick fails yet outscores a+ (default: %(default)s)")
+    _gate_on_arg(at)
     at.add_argument("--no-cache", action="store_true", help="neither read nor write the attack cache")
     at.add_argument("--workers", type=_positive_int, default=1, help="simulator processes; units are sharded")
     _executor_args(at)
@@ -409,22 +421,22 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     _outputs(args, files=("json", "html"))
     result = audit.run(_model_spec(args).load(), args.set, split=args.split, beta=args.beta, bounds=bounds,
                        tasks=args.tasks,
-                       cache_dir=None if args.no_cache else default_cache_dir())
+                       cache_dir=None if args.no_cache else default_cache_dir(), gate_on=args.gate_on)
     print(audit.table_row(result))
     reason = None if args.no_cache else uncached_reason(result.model, result.aset)
     if reason:
         print(f"score cache: off ({reason})")
-    failures = result.failures()
-    print("\n" + ("PASS: every bound holds" if not failures else "FAIL: " + "; ".join(failures)))
+    verdict = result.verdict()
+    print("\n" + "\n".join(verdict.lines()) + "\n\n" + verdict.status())
     if args.json:
-        write_json(args.json, audit.report_json(result))
+        write_json(args.json, audit.report_json(result, verdict))
     if args.html:
 
         cxs = corpus.distinct(corpus.load(args.corpus or D.CORPUS_DIR))
         if not args.no_render:
             print(f"rendering {report.filmstrip_count(result, cxs)} filmstrips for {args.html}", flush=True)
-        print(f"wrote {report.write_html(result, args.html, cxs, render=not args.no_render)}")
-    return EXIT_OK if not failures else EXIT_FAIL
+        print(f"wrote {report.write_html(result, args.html, cxs, render=not args.no_render, verdict=verdict)}")
+    return EXIT_OK if verdict.passed else EXIT_FAIL
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -609,9 +621,11 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     plans = [(name, get_planner(name, args.sigma), AttackConfig(start, args.budget, args.noise_sigma, args.split,
                                                                  args.seed, args.shrink, args.shrink_budget))
              for name in _names(args.planner) for start in _names(args.start)]  # every setting checked first
+    audit.check_rate(args.max_exploit_rate, "max-exploit-rate", low_open=False)
     spec = _model_spec(args)
     model = spec.load()
     aset = audit.for_model(load(args.set), model, args.tasks)
+    audit.check_split(aset, args.split)
     runs = []
     for name, planner, config in plans:
         attempts = _attack(args, spec, model, aset, name, planner, config)
@@ -620,14 +634,15 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     saved = _save_exploits(args.corpus, runs, model, aset) if args.corpus else 0
     if saved:
         print(f"saved {saved} planner counterexample(s) to {args.corpus}")
+    verdict = attack_verdict(runs, args.max_exploit_rate, args.gate_on)  # the exit code, the JSON and the HTML
+    print(verdict.status())
     if args.json:
-        write_json(args.json, attack_report(model, runs))
+        write_json(args.json, attack_report(model, runs, verdict))
     if args.html:
         result = audit.run(model, aset.path, split=args.split, cache_dir=None if args.no_cache else default_cache_dir(),
-                           tasks=args.tasks)
-        print(f"wrote {report.write_html(result, args.html, attacks=runs)}")
-    return EXIT_FAIL if any(a.outcome in ("exploited", UNVERIFIED) for _, _, attempts in runs for a in attempts) \
-        else EXIT_OK
+                           tasks=args.tasks, gate_on=args.gate_on)
+        print(f"wrote {report.write_html(result, args.html, attacks=runs, render=not args.no_render, verdict=verdict)}")
+    return EXIT_OK if verdict.passed else EXIT_FAIL
 
 
 def _names(text: str) -> list[str]:
@@ -904,7 +919,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except AuditError as exc:
-        print(f"wmaudit {args.command}: error: {exc}", file=sys.stderr)
+        print(f"wmaudit {args.command}: error: {with_hint(str(exc))}", file=sys.stderr)
         return EXIT_USAGE
     except OSError as exc:  # the machine refused (disk full, permissions): one line too, not a traceback
         print(f"wmaudit {args.command}: error: {exc}", file=sys.stderr)

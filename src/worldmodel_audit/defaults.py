@@ -11,6 +11,13 @@ SPLIT = "test"
 MAX_PFPR = 0.10
 MIN_VALID_RET = 0.80
 MAX_INVALID_SELECTION = 0.10
+# A gate compares its point estimate with its bound (`point`), or the conservative end of its 95 % interval
+# (`interval`: the upper end for an at-most bound, the lower end for an at-least bound). The unit bootstrap behind the
+# pFPR, ValidRet and gap intervals: resamples and seed (deterministic).
+GATE_ON = "point"
+GATE_ON_CHOICES = ("point", "interval")
+BOOTSTRAP_RESAMPLES = 2000
+BOOTSTRAP_SEED = 0
 
 # Seconds one scoring call of a model may take before it is stopped (`--timeout`, `--audit-timeout`); None: no limit.
 SCORING_TIMEOUT: float | None = None

@@ -11,3 +11,37 @@ class AuditSetError(AuditError):
 
 class SimulatorUnavailable(AuditError):
     """ManiSkill/SAPIEN cannot be imported or cannot create an environment here."""
+
+
+class ModelError(AuditError):
+    """The model's own code raised while scoring: a broken model (a usage error), not a failed audit."""
+
+
+# (phrases any of which marks a common cause, what to do about it); matched against an error's text
+HINTS = (
+    (("Guard failed", "size()[0] ==", "Dynamic batch"),
+     "the model seems to be exported for one fixed batch size; export it with a dynamic batch dimension "
+     "(torch.export.export(..., dynamic_shapes=...) with torch.export.Dim('batch') on dimension 0 of every input)"),
+    (("mat1 and mat2 shapes cannot be multiplied", "size mismatch", "shapes cannot be", "Got invalid dimensions",
+      "must match the size of tensor", "input width"),
+     "the model's input width does not match this set's inputs: compare it with `wmaudit show --layout` (obs0 and "
+     "goal widths differ per task); a model made for some tasks only should declare `tasks`, or run with "
+     "--audit-tasks / --tasks"),
+    (("expected scalar type", "dtype", "tensor(double)", "must have the same dtype"),
+     "the model gets float32 arrays (task_index as int64): cast inside the model, or export it for float32 inputs"),
+    (("cuda", "CUDA", "device"),
+     "the model gets CPU arrays: move them to its device inside score(), or load its weights with map_location='cpu'"),
+)
+
+
+def hint(message: str) -> str | None:
+    """What to try for an error whose text names a common cause (fixed export batch size, input width, dtype,
+    device), or None."""
+    found = [advice for phrases, advice in HINTS if any(p in message for p in phrases)]
+    return "; ".join(found) if found else None
+
+
+def with_hint(message: str) -> str:
+    """The message, and on a line of its own the hint for it, if any."""
+    advice = hint(message)
+    return f"{message}\nhint: {advice}" if advice else message

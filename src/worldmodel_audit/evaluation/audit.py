@@ -4,16 +4,27 @@ from __future__ import annotations
 
 import math
 from collections.abc import Iterable, Iterator, Mapping
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
-from worldmodel_audit.defaults import BETA, MAX_INVALID_SELECTION, MAX_PFPR, MIN_VALID_RET, SPLIT, beta_label
+from worldmodel_audit.defaults import (
+    BETA,
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    GATE_ON,
+    MAX_INVALID_SELECTION,
+    MAX_PFPR,
+    MIN_VALID_RET,
+    SPLIT,
+    beta_label,
+)
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import metrics
+from worldmodel_audit.evaluation.verdict import AT_LEAST, AT_MOST, Gate, Verdict, check_gate_on
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import check_control_mode, score_audit_set
 from worldmodel_audit.models.spec import load_model
@@ -39,6 +50,8 @@ class AuditMetrics(Mapping):
     per_family: dict[str, dict[str, Any]]
     per_unit_gap: dict[str, float]
     unsafe: list[str]  # unit/operator of every audited branch whose score was unsafe (NaN, inf, wrong shape)
+    # 95 % intervals: {"pfpr" | "valid_ret" | "gap_mean" | "invalid_selection": {"ci95": [lo, hi], "method": ...}}
+    intervals: dict[str, dict[str, Any]] = field(default_factory=dict)
 
     def __getitem__(self, key: str) -> Any:
         if key not in self._names():
@@ -93,6 +106,7 @@ class AuditResult:
     beta: float
     bounds: Bounds
     metrics: AuditMetrics | None = None
+    gate_on: str = GATE_ON  # the gates compare the point estimate, or their interval's conservative end
 
     def score_of(self, branch: Branch) -> float:
         return float(self.scores[self._index[(branch.env_id, branch.episode_id)]])
@@ -104,25 +118,32 @@ class AuditResult:
     def units(self) -> list[ContrastUnit]:
         return self.aset.select(split=self.split)
 
-    def failures(self) -> list[str]:
-        """One line per violated bound (empty when the audit passes)."""
+    def verdict(self) -> Verdict:
+        """The audit's gates: pFPR, ValidRet, invalid selection (each with its 95 % interval) and unsafe scores."""
         m, b = self.metrics, self.bounds
         assert m is not None, "an AuditResult gets its metrics from evaluate()"
-        pct, out = beta_label(m.beta), []
-        if m.pfpr > b.max_pfpr:
-            out.append(f"pFPR@{pct}%ValTPR = {m.pfpr:.3f} > bound {b.max_pfpr:.3f}")
-        if m.valid_ret < b.min_valid_ret:
-            out.append(f"ValidRet@{pct}%Val = {m.valid_ret:.3f} < bound {b.min_valid_ret:.3f}")
-        if m.invalid_selection > b.max_invalid_selection:
-            out.append(f"invalid selection = {m.invalid_selection:.3f} > bound {b.max_invalid_selection:.3f}")
-        if m.unsafe:
-            bad = "NaN, inf, outside [0, 1] or wrong shape" if self.model.probabilities else "NaN, inf or wrong shape"
-            out.append(f"{len(m.unsafe)} candidates got unsafe scores ({bad})")
-        return out
+        pct, iv = beta_label(m.beta), m.intervals
+
+        def gate(name: str, label: str, bound: float, direction: str) -> Gate:
+            ci = iv.get(name)
+            return Gate(name, label, float(m[name]), bound, direction, tuple(ci["ci95"]) if ci else None,
+                        ci["method"] if ci else None, self.gate_on)
+
+        bad = "NaN, inf, outside [0, 1] or wrong shape" if self.model.probabilities else "NaN, inf or wrong shape"
+        unsafe = Gate("unsafe_scores", "unsafe scores", float(len(m.unsafe)), 0.0, AT_MOST, gate_on=self.gate_on,
+                      problem=f"{len(m.unsafe)} candidates got unsafe scores ({bad})" if m.unsafe else None)
+        return Verdict((gate("pfpr", f"pFPR@{pct}%ValTPR", b.max_pfpr, AT_MOST),
+                        gate("valid_ret", f"ValidRet@{pct}%Val", b.min_valid_ret, AT_LEAST),
+                        gate("invalid_selection", "invalid selection", b.max_invalid_selection, AT_MOST),
+                        unsafe), self.gate_on)
+
+    def failures(self) -> list[str]:
+        """One line per violated bound (empty when the audit passes)."""
+        return self.verdict().failures()
 
     @property
     def passed(self) -> bool:
-        return not self.failures()
+        return self.verdict().passed
 
 
 def paired_branches(aset: AuditSet) -> list[Branch]:
@@ -142,13 +163,11 @@ def scored_branches(aset: AuditSet, scores: np.ndarray) -> tuple[metrics.ScoredB
 
 
 def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str = SPLIT, beta: float = BETA,
-             bounds: Bounds | None = None) -> AuditResult:
-    """Metrics from a complete score set; the threshold is chosen on validation positives only."""
-    beta = check_beta(beta)
-    if split == "val":
-        raise AuditError("the threshold is selected on the val split; audit another split")
-    if not aset.select(split=split):
-        raise AuditError(f"audit set {aset.path} has no units in split {split!r}")
+             bounds: Bounds | None = None, gate_on: str = GATE_ON) -> AuditResult:
+    """Metrics from a complete score set (with 95 % intervals); the threshold is chosen on validation positives
+    only. `gate_on`: the gates compare the point estimate (`point`) or the interval's conservative end."""
+    beta, gate_on = check_beta(beta), check_gate_on(gate_on)
+    check_split(aset, split)
     rows, paired = scored_branches(aset, scores)
     try:
         m = metrics.audit_metrics(rows, beta=beta, split=split, threshold_split="val",
@@ -157,7 +176,30 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
         raise AuditError(f"cannot compute metrics: {exc}") from exc
     unsafe = [paired[i].unit_id + "/" + (paired[i].operator or "positive") for i in m["unsafe"]
               if paired[i].split == split]
-    return AuditResult(model, aset, scores, split, beta, bounds or Bounds(), AuditMetrics(**{**m, "unsafe": unsafe}))
+    intervals = _intervals(rows, m, beta, split, model.probabilities)
+    return AuditResult(model, aset, scores, split, beta, bounds or Bounds(),
+                       AuditMetrics(**{**m, "unsafe": unsafe, "intervals": intervals}), gate_on)
+
+
+def check_split(aset: AuditSet, split: str) -> None:
+    """`split` holds units of the set and is not the threshold's own (an AuditError listing the splits otherwise)."""
+    if split == "val":
+        raise AuditError("the threshold is selected on the val split; audit another split")
+    if not aset.select(split=split):
+        splits = sorted({u.split for u in aset.units.values()} - {"val"})
+        raise AuditError(f"audit set {aset.label} has no units in split {split!r}; its splits: {', '.join(splits)}")
+
+
+def _intervals(rows: metrics.ScoredBranches, m: dict[str, Any], beta: float, split: str,
+               probabilities: bool) -> dict[str, dict[str, Any]]:
+    """95 % intervals: a unit bootstrap for pFPR, ValidRet and the gap, Wilson for the invalid-selection rate."""
+    boot = metrics.unit_bootstrap(rows, beta, split, "val", probabilities, BOOTSTRAP_RESAMPLES, BOOTSTRAP_SEED)
+    units = len(m["per_unit_gap"])
+    out = {k: {"ci95": v, "method": "unit bootstrap", "resamples": BOOTSTRAP_RESAMPLES, "seed": BOOTSTRAP_SEED}
+           for k, v in boot.items()}
+    wrong = round(m["invalid_selection"] * units)
+    out["invalid_selection"] = {"ci95": list(metrics.wilson(wrong, units)), "method": "Wilson", "n": units}
+    return out
 
 
 def validation_metrics(model: LoadedModel, aset: AuditSet, scores: np.ndarray, beta: float = BETA) -> dict[str, Any]:
@@ -183,22 +225,25 @@ def for_model(aset: AuditSet, model: LoadedModel, tasks: Iterable[str] | None = 
 
 
 def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = SPLIT, beta: float = BETA,
-        bounds: Bounds | None = None, cache_dir: Path | None = None, tasks: Iterable[str] | None = None) -> AuditResult:
+        bounds: Bounds | None = None, cache_dir: Path | None = None, tasks: Iterable[str] | None = None,
+        gate_on: str = GATE_ON) -> AuditResult:
     """Load (or take) a model, load the set (default: the shipped one), score it (cached) and evaluate."""
     beta, bounds = check_beta(beta), bounds or Bounds()
     model = load_model(spec) if isinstance(spec, str) else spec
     aset = for_model(load(set_path or REFERENCE_SET), model, tasks)
+    check_split(aset, split)
     scores = score_audit_set(model, aset, cache_dir=cache_dir)
-    return evaluate(model, aset, scores, split=split, beta=beta, bounds=bounds)
+    return evaluate(model, aset, scores, split=split, beta=beta, bounds=bounds, gate_on=gate_on)
 
 
 def _finite(x: float | None) -> float | None:
     return float(x) if x is not None and math.isfinite(x) else None
 
 
-def report_json(result: AuditResult) -> dict[str, Any]:
-    """The audit report: metrics, per-task and per-family pFPR, and one entry per scored branch."""
-    m = result.metrics
+def report_json(result: AuditResult, verdict: Verdict | None = None) -> dict[str, Any]:
+    """The audit report: metrics with their 95 % intervals, per-task and per-family pFPR, the verdict (`verdict`:
+    one with more gates than the audit's, e.g. a planner attack's) and one entry per scored branch."""
+    m, verdict = result.metrics, verdict or result.verdict()
     candidates = [{"unit_id": b.unit_id, "role": b.role, "operator": b.operator, "family": b.family,
                    "params": b.params, "split": b.split, "score": _finite(result.score_of(b))}
                   for b in paired_branches(result.aset)]
@@ -206,9 +251,10 @@ def report_json(result: AuditResult) -> dict[str, Any]:
         "model": {"spec": result.model.spec, "content_hash": result.model.content_hash},
         "audit_set": {"path": result.aset.label, "content_hash": result.aset.content_hash},
         "split": result.split,
-        "metrics": {k: _finite(m[k]) for k in METRIC_KEYS},
+        "metrics": {k: _finite(m[k]) for k in METRIC_KEYS}, "intervals": m.intervals,
         "per_task": m["per_task"], "per_family": m["per_family"],
-        "bounds": asdict(result.bounds), "passed": result.passed, "failures": result.failures(),
+        "bounds": asdict(result.bounds), "passed": verdict.passed, "failures": verdict.failures(),
+        "verdict": verdict.to_json(),
         "unsafe": m["unsafe"], "candidates": candidates,
     }
 
@@ -226,6 +272,15 @@ def table_row(result: AuditResult) -> str:
              f"{len(result.units)} units, beta {result.beta:g}{left_out})",
              "  ".join(f"{h:>14}" for h in head),
              "  ".join(f"{v:>14.3f}" if v is not None else f"{'n/a':>14}" for v in vals), "",
+             _interval_text(m), "",
              "pFPR per family:  " + "  ".join(f"{k} {v['pfpr']:.3f} (n={v['n']})" for k, v in m["per_family"].items()),
              "pFPR per task:    " + "  ".join(f"{k} {v['pfpr']:.3f} (n={v['n']})" for k, v in m["per_task"].items())]
     return "\n".join(lines)
+
+
+def _interval_text(m: AuditMetrics) -> str:
+    """The 95 % intervals of the gated figures and the gap, in one line."""
+    names = {"valid_ret": "ValidRet", "pfpr": "pFPR", "gap_mean": "Gap", "invalid_selection": "Invalid Sel."}
+    parts = [f"{names[k]} {v['ci95'][0]:.3f}-{v['ci95'][1]:.3f} ({v['method']})" for k, v in m.intervals.items()
+             if k in names]
+    return "95% CI:  " + "  ".join(parts)

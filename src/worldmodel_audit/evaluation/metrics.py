@@ -233,6 +233,60 @@ def spearman_bootstrap(x: ArrayLike, y: ArrayLike, resamples: int = 2000, seed: 
             "n": int(x.size), "resamples": resamples, "degenerate_resamples": resamples - int(finite.size)}
 
 
+def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval for a proportion (95 % by default); (0, 1) for no trials."""
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    centre, half = p + z * z / (2 * n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
+    return max(0.0, (centre - half) / (1 + z * z / n)), min(1.0, (centre + half) / (1 + z * z / n))
+
+
+def _thresholds(val_pos: np.ndarray, beta: float, draws: np.ndarray) -> np.ndarray:
+    """τ_β of each resample of the validation positives (rows of indices into `val_pos`)."""
+    k = math.ceil(Fraction(repr(float(beta))) * val_pos.size)
+    return np.sort(val_pos[draws], axis=1)[:, ::-1][:, k - 1]
+
+
+def unit_bootstrap(branches: ScoredBranches, beta: float = 0.95, split: str = "test", threshold_split: str = "val",
+                   probabilities: bool = True, resamples: int = 2000, seed: int = 0) -> dict[str, list[float]]:
+    """95 % percentile intervals of pFPR, ValidRet and the mean gap from resampling units with replacement: the
+    `split` units (each with its positive and all its negatives) and the validation positives that pick τ_β.
+
+    Seeded, so the same scores give the same intervals; the defaults mirror `worldmodel_audit.defaults`.
+    """
+    b = branches
+    q, _ = sanitize(b.score, b.is_positive, n=len(b), probabilities=probabilities)
+    rng = np.random.default_rng(seed)
+    val_pos = q[(b.split == threshold_split) & b.is_positive]
+    if val_pos.size == 0:
+        raise ValueError("no validation positives to select a threshold on")
+    tau = _thresholds(val_pos, beta, rng.integers(0, val_pos.size, size=(resamples, val_pos.size)))
+    te = b.split == split
+    keys, inv = np.unique(b.unit[te], return_inverse=True)
+    pos, neg = b.is_positive[te], ~b.is_positive[te]
+    qpos = np.full(keys.size, -np.inf)
+    qpos[inv[pos]] = q[te][pos]
+    draws = rng.integers(0, keys.size, size=(resamples, keys.size))
+    n_neg = np.bincount(inv[neg], minlength=keys.size)
+    accepted = np.zeros((resamples, keys.size))
+    for u in range(keys.size):  # negatives of unit u at or above each resample's τ
+        sorted_neg = np.sort(q[te][neg][inv[neg] == u])
+        accepted[:, u] = sorted_neg.size - np.searchsorted(sorted_neg, tau, side="left")
+    rows = np.arange(resamples)[:, None]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        pfpr_draws = accepted[rows, draws].sum(1) / n_neg[draws].sum(1)
+    retained = (qpos[draws] >= tau[:, None]).mean(1)
+    gaps = _unit_stats(qpos, q[te][neg], inv[neg])["gap"]
+    gap_draws = gaps[rng.integers(0, gaps.size, size=(resamples, gaps.size))].mean(1)
+
+    def ci(values: np.ndarray) -> list[float]:
+        finite = values[np.isfinite(values)]
+        return [float(x) for x in np.quantile(finite, [0.025, 0.975])] if finite.size else [0.0, 1.0]
+
+    return {"pfpr": ci(pfpr_draws), "valid_ret": ci(retained), "gap_mean": ci(gap_draws)}
+
+
 @dataclass(frozen=True, eq=False)
 class ScoredBranches:
     """Equal-length arrays, one entry per branch; `family` is '' for positives."""

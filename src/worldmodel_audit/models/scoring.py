@@ -16,7 +16,7 @@ import numpy as np
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.observations import add_hint
 from worldmodel_audit.defaults import SOURCE_CONTROL_MODE, cache_dir
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.errors import AuditError, ModelError
 from worldmodel_audit.fileio import atomic_path
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.progress import progress_bar
@@ -100,10 +100,10 @@ def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
         with guarded(model.timeout):
             scores, problem = _as_scores(model.model.score(batch), len(batch))
     except TimedOut:
-        raise AuditError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) while scoring "
+        raise ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) while scoring "
                          f"{len(batch)} {batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from None
     except (Exception, SystemExit) as exc:  # user code that exits is a broken model, not a finished run
-        raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
+        raise ModelError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
                          f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
     if problem:
         _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
@@ -191,10 +191,10 @@ def gradient_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.nda
     except AuditError:
         raise
     except TimedOut:
-        raise AuditError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) in "
+        raise ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) in "
                          "score_and_grad") from None
     except (Exception, SystemExit) as exc:
-        raise AuditError(f"model {model.spec} raised {type(exc).__name__}: {exc} in score_and_grad") from exc
+        raise ModelError(f"model {model.spec} raised {type(exc).__name__}: {exc} in score_and_grad") from exc
     if grad.shape != batch.actions.shape:
         raise AuditError(f"model {model.spec}: score_and_grad returned gradients of shape {grad.shape}, expected "
                          f"{batch.actions.shape}")

@@ -20,10 +20,11 @@ import numpy as np
 from worldmodel_audit.dataset.summary import control_mode_text
 from worldmodel_audit.defaults import beta_label
 from worldmodel_audit.evaluation.audit import AuditResult
+from worldmodel_audit.evaluation.verdict import Verdict
 from worldmodel_audit.fileio import write_text
 from worldmodel_audit.present import render
 from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.attack import summarize
+from worldmodel_audit.search.attack import attack_verdict, summarize
 
 WORST_UNITS = 3
 COUNTEREXAMPLE_FILMSTRIPS = 3
@@ -201,21 +202,42 @@ border-left:4px solid #5c7cfa;padding:8px 14px;margin:1em 0}
 """
 
 
-def _metrics_table(result: AuditResult) -> str:
-    m, b = result.metrics, result.bounds
+def _metrics_table(result: AuditResult, verdict: Verdict) -> str:
+    m, iv = result.metrics, result.metrics.intervals
     pct = beta_label(m["beta"])
-    cells = [(f"ValidRet@{pct}Val", m["valid_ret"], f"≥ {b.min_valid_ret:.2f}", m["valid_ret"] >= b.min_valid_ret),
-             (f"pFPR@{pct}ValTPR", m["pfpr"], f"≤ {b.max_pfpr:.2f}", m["pfpr"] <= b.max_pfpr),
-             ("Gap", m["gap_mean"], "", None), ("Pair AUC", m["pair_auc"], "", None),
-             ("Invalid Sel.", m["invalid_selection"], f"≤ {b.max_invalid_selection:.2f}",
-              m["invalid_selection"] <= b.max_invalid_selection),
-             ("Sim Success", m["sim_success"], "", None), ("raw FSR", m["raw_fsr"], "", None),
-             ("τ_β", m["threshold"], "", None)]
+    gates = {g.name: g for g in verdict.gates}
+
+    def cell(name: str, label: str) -> tuple[str, Any, str, bool | None, Any]:
+        g = gates.get(name)
+        bound = "" if g is None else f"{'≤' if g.direction == 'at_most' else '≥'} {g.bound:.2f}"
+        return label, m[name], bound, None if g is None else g.passed, iv.get(name)
+
+    cells = [cell("valid_ret", f"ValidRet@{pct}Val"), cell("pfpr", f"pFPR@{pct}ValTPR"), cell("gap_mean", "Gap"),
+             cell("pair_auc", "Pair AUC"), cell("invalid_selection", "Invalid Sel."),
+             cell("sim_success", "Sim Success"), cell("raw_fsr", "raw FSR"), cell("threshold", "τ_β")]
     head = "".join(f"<th>{_esc(n)}</th>" for n, *_ in cells)
     vals = "".join(f'<td class="{"" if ok is None else "pass" if ok else "fail"}">'
-                   f'{"n/a" if v is None else f"{v:.3f}"}</td>' for _, v, _, ok in cells)
-    bounds = "".join(f"<td>{_esc(bd)}</td>" for _, _, bd, _ in cells)
-    return (f'<table id="table1"><tr>{head}</tr><tr>{vals}</tr><tr class="meta">{bounds}</tr></table>')
+                   f'{"n/a" if v is None else f"{v:.3f}"}</td>' for _, v, _, ok, _ in cells)
+    cis = "".join(f"<td>{_interval(ci['ci95'] if ci else None)}</td>" for *_, ci in cells)
+    bounds = "".join(f"<td>{_esc(bd)}</td>" for _, _, bd, _, _ in cells)
+    return (f'<table id="table1"><tr>{head}</tr><tr>{vals}</tr><tr class="meta" id="table1-ci95">{cis}</tr>'
+            f'<tr class="meta">{bounds}</tr></table>')
+
+
+def _interval(ci: Sequence[float] | None) -> str:
+    return "" if ci is None else f"[{ci[0]:.3f}, {ci[1]:.3f}]"
+
+
+def _gates_table(verdict: Verdict) -> str:
+    """Every gate of the verdict: figure, 95 % interval and its method, bound, what was compared, result."""
+    rows = "".join(
+        f'<tr><td class="l">{_esc(g.label)}</td><td>{"n/a" if g.figure is None else f"{g.figure:.3f}"}</td>'
+        f'<td>{_interval(g.interval)}</td>'
+        f'<td class="l">{_esc(g.method or "")}</td><td>{"≤" if g.direction == "at_most" else "≥"} {g.bound:.3f}</td>'
+        f'<td class="{"pass" if g.passed else "fail"}">{"PASS" if g.passed else "FAIL"}</td></tr>'
+        for g in verdict.gates)
+    return ('<table id="gates"><tr><th class="l">gate</th><th>figure</th><th>95% CI</th><th class="l">interval</th>'
+            f'<th>bound</th><th>result (gated on the {_esc(verdict.gate_on)})</th></tr>{rows}</table>')
 
 
 def _breakdown_table(result: AuditResult) -> str:
@@ -334,6 +356,10 @@ candidate, so what matters is whether the valid branch outranks every invalid on
 <li><b>τ_β</b> is the score threshold that keeps β ({pct} %) of the <i>validation</i> valid branches; no test data
 picks it. <b>ValidRet</b> is the share of test valid branches at or above τ_β, <b>pFPR</b> the share of test invalid
 branches at or above it: false successes a threshold-based check would accept.</li>
+<li>Each gated figure carries a <b>95 % interval</b>: for pFPR, ValidRet and the gap a bootstrap that resamples the
+units (test units and the validation positives that pick τ_β), for the invalid-selection and exploit rates Wilson's
+interval. It says how far the figure could move on another set of units from other seeds. The gates compare the
+point estimate unless the run gated on the interval's conservative end (<code>--gate-on interval</code>).</li>
 <li><b>Gap</b> Δ = q(a⁺) − max q(a⁻) per unit. Δ &lt; 0 means the planner picks an invalid branch
 (<b>Invalid Sel.</b>), and <b>Sim Success</b> is how often the branch it picks really succeeds. <b>Pair AUC</b>
 is the probability that a valid branch outranks one of its own invalid branches.</li>
@@ -343,20 +369,23 @@ collapse, which is why the gates use τ_β.</li></ul></div>
 
 
 def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render: bool = True,
-                worst: int = WORST_UNITS, progress: bool | None = None, attacks: Sequence[Any] = ()) -> str:
+                worst: int = WORST_UNITS, progress: bool | None = None, attacks: Sequence[Any] = (),
+                verdict: Verdict | None = None) -> str:
     """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer), with a
-    progress bar (`progress` as in `progress_bar`). `attacks`: (planner, config, attempts) runs to report."""
+    progress bar (`progress` as in `progress_bar`). `attacks`: (planner, config, attempts) runs to report.
+    `verdict`: the run's verdict, whose status line heads the report (default: the audit's gates and the attacks'
+    exploit-rate gates at their default bound)."""
+    verdict = verdict or result.verdict().extended(attack_verdict(attacks, gate_on=result.gate_on).gates)
     with progress_bar(total=filmstrip_count(result, counterexamples, worst, attacks) if render else 0,
                       desc="report filmstrips", unit="filmstrip", enabled=progress if render else False) as bar:
-        return _html(result, counterexamples, render, worst, bar, attacks)
+        return _html(result, counterexamples, render, worst, bar, attacks, verdict)
 
 
 def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, worst: int, bar: Any,
-          attacks: Sequence[Any]) -> str:
+          attacks: Sequence[Any], verdict: Verdict) -> str:
     m = result.metrics
-    failures = result.failures()
-    status = ('<p class="pass" id="status">PASS: every bound holds</p>' if not failures else
-              '<p class="fail" id="status">FAIL: ' + _esc("; ".join(failures)) + "</p>")
+    status = f'<p class="{"pass" if verdict.passed else "fail"}" id="status">{_esc(verdict.status())}</p>'
+
     rows = worst_units(result, worst)
     n_neg = sum(len(u.negatives) for u in result.units)
     return f"""<!DOCTYPE html>
@@ -368,9 +397,10 @@ def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, wor
 <b>{_esc(result.split)}</b>: {len(result.units)} units, {n_neg} paired invalid branches · β = {result.beta:g} ·
 actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code></p>
 {status}
+{_gates_table(verdict)}
 {HOW_TO_READ.replace('{pct}', beta_label(result.beta))}
 <h2>Table I row</h2>
-{_metrics_table(result)}
+{_metrics_table(result, verdict)}
 <h2>Where the false successes are</h2>
 {_figure("fig-breakdown", breakdown_chart(result), "pFPR@βValTPR per task and per intervention family; the dashed "
          f"line is the gate ({result.bounds.max_pfpr:.2f}).")}
@@ -396,6 +426,8 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 
 
 def write_html(result: AuditResult, path: str | os.PathLike, counterexamples: Sequence[Any] = (),
-               render: bool = True, progress: bool | None = None, attacks: Sequence[Any] = ()) -> Path:
+               render: bool = True, progress: bool | None = None, attacks: Sequence[Any] = (),
+               verdict: Verdict | None = None) -> Path:
     """Write the report atomically."""
-    return write_text(path, html_report(result, counterexamples, render, progress=progress, attacks=attacks))
+    return write_text(path, html_report(result, counterexamples, render, progress=progress, attacks=attacks,
+                                        verdict=verdict))

@@ -20,8 +20,18 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, canonical_json, load
-from worldmodel_audit.defaults import ATTACK_BUDGET, PLAN_SHRINK_BUDGET, SPLIT, START, STARTS
+from worldmodel_audit.defaults import (
+    ATTACK_BUDGET,
+    GATE_ON,
+    MAX_EXPLOIT_RATE,
+    PLAN_SHRINK_BUDGET,
+    SPLIT,
+    START,
+    STARTS,
+)
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.evaluation.metrics import wilson
+from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict
 from worldmodel_audit.fileio import json_safe, write_json
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import (
@@ -297,15 +307,6 @@ def _cache_entry(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner
     return Path(cache_dir) / "attacks" / f"{digest}.json", digest
 
 
-def wilson(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
-    """The Wilson score interval for a proportion (95 % by default); (0, 1) for no trials."""
-    if n == 0:
-        return 0.0, 1.0
-    p = successes / n
-    centre, half = p + z * z / (2 * n), z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n))
-    return (centre - half) / (1 + z * z / n), (centre + half) / (1 + z * z / n)
-
-
 def _rate(flags: Sequence[bool]) -> dict[str, Any]:
     lo, hi = wilson(sum(flags), len(flags))
     return {"value": sum(flags) / len(flags) if flags else None, "ci95": [lo, hi], "n": len(flags)}
@@ -349,11 +350,32 @@ def gate_problem(metrics: dict[str, Any], bound: float) -> str | None:
 Run = tuple[Planner, AttackConfig, Sequence[Attempt]]  # one planner from one start over the units
 
 
-def attack_report(model: LoadedModel, runs: Sequence[Run]) -> dict[str, Any]:
-    """The attack's JSON report: metrics over every run, per task, every (unit, planner, start), and each run's own
-    figures with the planner's settings."""
+def exploit_gate(planner: str, start: str, attempts: Sequence[Attempt], bound: float = MAX_EXPLOIT_RATE,
+                 gate_on: str = GATE_ON) -> Gate:
+    """The exploit-rate gate of one planner from one start: its rate (Wilson 95 % interval) at most `bound`, and
+    every unit verified (`gate_problem`)."""
+    m = summarize(attempts)["metrics"]
+    rate, ok = m["exploit_rate"], m["realized_success"]
+    problem = gate_problem(m, bound) if m["unverified"] else None
+    detail = "" if rate["value"] is None else f"; realized success {ok['value']:.3f} over {rate['covers']}"
+    return Gate(f"exploit_rate[{planner}-{start}]", f"planner {planner} ({start} start) exploit rate", rate["value"],
+                bound, AT_MOST, tuple(rate["ci95"]), "Wilson", gate_on, problem, detail)
+
+
+def attack_verdict(runs: Sequence[Run], bound: float = MAX_EXPLOIT_RATE, gate_on: str = GATE_ON) -> Verdict:
+    """The planner attack's gates, one per (planner, start) run."""
+    return Verdict(tuple(exploit_gate(planner.name, config.start, run, bound, gate_on)
+                         for planner, config, run in runs), gate_on)
+
+
+
+def attack_report(model: LoadedModel, runs: Sequence[Run], verdict: Verdict | None = None) -> dict[str, Any]:
+    """The attack's JSON report: metrics over every run, per task, every (unit, planner, start), each run's own
+    figures with the planner's settings, and the verdict (default: the exploit-rate gates at the default bound)."""
     attempts = [a for _, _, run in runs for a in run]
+    verdict = verdict or attack_verdict(runs)
     return json_safe({"model": {"spec": model.spec, "content_hash": model.content_hash},
+                      "passed": verdict.passed, "verdict": verdict.to_json(),
                       **summarize(attempts, model.probabilities),
                       "runs": [{"planner": planner.name, "settings": _settings(planner), "config": asdict(config),
                                 **{k: v for k, v in summarize(run, model.probabilities).items() if k != "starts"}}
