@@ -45,9 +45,9 @@ OPTIONS = (
      "simulator replays that shrink each exploit toward a+"),
     ("--audit-max-exploit-rate", "audit_max_exploit_rate", "MAX_EXPLOIT_RATE",
      "bound on the share of units where the planner's pick fails yet outscores a+"),
-    ("--audit-gate-on", "audit_gate_on", "GATE_ON", "point: each gate compares its point estimate with its bound; "
-                                                    "interval: its 95% interval's conservative end (the upper end "
-                                                    "for an at-most bound, the lower for an at-least bound)"),
+    ("--audit-gate-on", "audit_gate_on", "GATE_ON",
+     "point: each gate compares its point estimate with its bound; interval: its 95 percent interval's conservative "
+     "end (the upper end for an at-most bound, the lower for an at-least bound)"),
     ("--audit-timeout", "audit_timeout", None, "seconds one scoring call of the model may take before it is stopped "
                                                "and fails the tests that need it (default: no limit)"),
 )

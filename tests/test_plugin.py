@@ -19,7 +19,8 @@ def run(pytester: pytest.Pytester, factory: str, *args: str) -> pytest.RunResult
 def test_constant_scorer_passes_gaps_by_ties_and_fails_the_pfpr_gate(pytester: pytest.Pytester) -> None:
     result = run(pytester, "constant")
     result.assert_outcomes(passed=N_TEST_UNITS + 3, failed=1)
-    result.stdout.fnmatch_lines(["*test_pfpr_at_most_bound*", "*pFPR@95%ValTPR = 1.000 > bound 0.100 (95% CI *unit bootstrap)*"])
+    result.stdout.fnmatch_lines(["*test_pfpr_at_most_bound*",
+                                 "*pFPR@95%ValTPR = 1.000 > bound 0.100 (95% CI *unit bootstrap)*"])
     result.stdout.fnmatch_lines(["*worldmodel-audit*", "*FAIL: pFPR@95%ValTPR = 1.000 > bound 0.100*"])
     assert result.ret == pytest.ExitCode.TESTS_FAILED
 
