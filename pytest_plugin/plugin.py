@@ -324,7 +324,7 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
 
     terminalreporter.section("worldmodel-audit")
     if state.broken:  # the one message stands at the end of the run (ERROR or the stop banner): not repeated here
-        terminalreporter.write_line("the model raised while scoring: a usage error (exit 4), not a failed audit")
+        terminalreporter.write_line("the model is broken (see the error below): a usage error, not a failed audit")
         return
     result, error = _final_result(config)
     if error:
