@@ -234,3 +234,35 @@ def test_bad_split_task_and_planner_names_are_usage_errors_that_list_the_choices
     assert planner.returncode == 4 and "cme" in planner.stderr and "cem" in planner.stderr, planner.stderr
     cli = _cli(tmp_path, "audit", "--world-model", f"{TOYS}:constant", "--split", "tset")
     assert cli.returncode == 2 and "its splits: test" in cli.stderr
+
+
+PICKY = f"""
+import sys
+sys.path.insert(0, {str(REPO / "tests")!r})
+import toy_models
+
+
+class Picky(toy_models.LabelOracle):
+    '''Scores the set's own branches, and raises on any other plan (a planner's candidates).'''
+
+    content_hash = "toy-picky"
+
+    def score(self, batch):
+        known = [toy_models._key(batch.env_id, s, a) in self.labels for s, a in zip(batch.seeds, batch.actions)]
+        if not all(known):
+            raise ValueError("Expected all inputs on the same device, got cuda:0 and cpu")
+        return super().score(batch)
+"""
+
+
+def test_a_model_that_raises_during_the_attack_stops_the_run_once(tmp_path: Path) -> None:
+    (tmp_path / "picky.py").write_text(PICKY)
+    res = _pytest(tmp_path, "--world-model=picky.py:Picky", "--audit-planner=shooting", "--audit-planner-budget=3",
+                  "--audit-tasks=PickCube-v1", "-k", "planner_attack or exploit")
+    out = res.stdout + res.stderr
+    assert res.returncode == pytest.ExitCode.USAGE_ERROR, out[-3000:]
+    assert out.count("raised ValueError: Expected all inputs on the same device") == 1, out[-3000:]
+    assert "move them to its device inside score()" in out and not re.search(r"\d+ failed", res.stdout)
+    cli = _cli(tmp_path, "attack", "--world-model", "picky.py:Picky", "--planner", "shooting", "--budget", "3",
+               "--tasks", "PickCube-v1", "--no-cache")
+    assert cli.returncode == 2 and cli.stderr.count("same device") == 1, cli.stderr[-2000:]
