@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO
+from conftest import REPO, requires_sim
 
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.evaluation.verdict import AT_LEAST, AT_MOST, Gate, Verdict
@@ -266,3 +266,58 @@ def test_a_model_that_raises_during_the_attack_stops_the_run_once(tmp_path: Path
     cli = _cli(tmp_path, "attack", "--world-model", "picky.py:Picky", "--planner", "shooting", "--budget", "3",
                "--tasks", "PickCube-v1", "--no-cache")
     assert cli.returncode == 2 and cli.stderr.count("same device") == 1, cli.stderr[-2000:]
+
+
+# ---- the agreement test: five outputs, one verdict ----------------------------------------------------------------
+
+AGREE_SUITE = """
+def test_units_exist(audit_units):
+    assert audit_units()
+
+def test_left_out_by_k(audit_metrics):
+    assert audit_metrics is not None
+"""
+ATTACK = ("--tasks", "PickCube-v1", "--planner", f"{TOYS}:open_gripper", "--budget", "2")
+
+
+def _agrees(res: subprocess.CompletedProcess, report: dict, page: Path, passes: bool) -> list[dict]:
+    """Exit code, terminal status line, JSON and HTML status line tell one verdict; returns its gates."""
+    verdict = report["verdict"]
+    assert res.returncode == (0 if passes else 1), (res.stdout + res.stderr)[-3000:]
+    assert verdict["passed"] is passes and report["passed"] is passes
+    assert verdict["status"] in res.stdout.splitlines()
+    assert _status(page) == verdict["status"]
+    return verdict["gates"]
+
+
+def _figures(gates: list[dict]) -> dict[str, tuple]:
+    return {g["name"]: (g["figure"], g["ci95"], g["bound"], g["passed"]) for g in gates}
+
+
+@requires_sim
+@pytest.mark.sim
+@pytest.mark.slow
+@pytest.mark.parametrize("model, passes", [("planted", False), ("faithful", True)])
+def test_pytest_audit_and_attack_tell_one_verdict_in_all_five_outputs(tmp_path: Path, model: str,
+                                                                       passes: bool) -> None:
+    spec = f"{TOYS}:{model}"
+    (tmp_path / "test_agree.py").write_text(AGREE_SUITE)
+    res = _pytest(tmp_path, "test_agree.py", f"--world-model={spec}", "-k", "units_exist",
+                  "--audit-tasks=PickCube-v1", f"--audit-planner={TOYS}:open_gripper", "--audit-planner-budget=2",
+                  "--audit-planner-shrink-budget=2", "--junitxml=junit.xml", "--audit-report=pytest.json",
+                  "--audit-html=pytest.html")
+    doc = json.loads((tmp_path / "pytest.json").read_text())
+    gates = _agrees(res, doc, tmp_path / "pytest.html", passes)
+    failures, junit_gates, failing = _junit(tmp_path / "junit.xml")
+    assert set(junit_gates) == {g["name"] for g in gates}  # every gate a JUnit case, whatever -k selected
+    assert failing == {g["name"] for g in gates if not g["passed"]} and failures == len(failing)
+    assert doc["planner_attack"]["verdict"]["gates"] == [g for g in gates if g["name"].startswith("exploit_rate")]
+
+    cli = _cli(tmp_path, "audit", "--world-model", spec, "--tasks", "PickCube-v1", "--json", "audit.json", "--html",
+               "audit.html", "--no-render", "--no-cache")
+    audit_gates = _agrees(cli, json.loads((tmp_path / "audit.json").read_text()), tmp_path / "audit.html", passes)
+    attack = _cli(tmp_path, "attack", "--world-model", spec, *ATTACK, "--json", "attack.json", "--html",
+                  "attack.html", "--no-render", "--no-cache")
+    attack_gates = _agrees(attack, json.loads((tmp_path / "attack.json").read_text()), tmp_path / "attack.html",
+                           passes)
+    assert _figures(gates) == _figures(audit_gates) | _figures(attack_gates)  # the same gates, the same figures
