@@ -91,7 +91,7 @@ def test_registered_tasks_get_markers_under_strict_markers(pytester: pytest.Pyte
     """)
     result = pytester.runpytest("--world-model=reference:rssm-lite-pairwise-rank", "--strict-markers", "-p",
                                 "no:cacheprovider", "test_marks.py", "-W", "error::pytest.PytestUnknownMarkWarning")
-    result.assert_outcomes(passed=1)
+    result.assert_outcomes(passed=1 + 3, failed=1)  # the marked test, and the audit's gates (its pFPR fails)
 
 
 def test_report_renders_a_counterexample_on_its_own_physics(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -21,9 +21,9 @@ def run(pytester: pytest.Pytester, model: str, *args: str) -> pytest.RunResult:
 def test_deselecting_the_gates_does_not_pass_a_failing_model(pytester: pytest.Pytester) -> None:
     result = run(pytester, "constant", "-k", "PushCube")
     outcomes = result.parseoutcomes()
-    assert outcomes.get("failed", 0) == 0 and outcomes["passed"] > 0  # every selected test passed ...
-    assert result.ret == pytest.ExitCode.TESTS_FAILED  # ... and the session fails: the pFPR gate did not hold
-    result.stdout.fnmatch_lines(["*FAIL: pFPR*", "*the session fails whatever -k*"])
+    assert outcomes["failed"] == 1 and outcomes["passed"] > 0  # the selected tests pass; the pFPR gate, kept, fails
+    assert result.ret == pytest.ExitCode.TESTS_FAILED
+    result.stdout.fnmatch_lines(["*FAIL: pFPR*", "*the gates run whatever -k*", "*FAILED*test_pfpr_at_most_bound*"])
 
 
 def test_report_only_turns_gating_off_and_still_reports(pytester: pytest.Pytester, tmp_path: Path) -> None:
@@ -61,7 +61,7 @@ def test_node_ids_from_the_summary_can_be_pasted_back(pytester: pytest.Pytester)
     first = run(pytester, "oracle", "--collect-only", "-q")
     node = next(line for line in first.stdout.lines if "test_planner_gap[" in line).strip()
     again = run(pytester, "oracle", node)
-    again.assert_outcomes(passed=1)
+    again.assert_outcomes(passed=1 + 4)  # the node, and the four gates (they run whatever was selected)
 
 
 def test_a_conftest_that_defines_world_model_itself_wins(pytester: pytest.Pytester) -> None:
@@ -85,7 +85,7 @@ def test_a_clash_on_another_option_leaves_that_setting_to_the_ini_file(pytester:
             parser.addoption("--audit-split", default="theirs")
     """)
     result = run(pytester, "oracle", "-k", "bound", "--audit-split", "theirs")
-    result.assert_outcomes(passed=3)
+    result.assert_outcomes(passed=4)  # the gates
     result.stdout.fnmatch_lines(["*--audit-split already defined*from the ini file only*"])
 
 

@@ -25,7 +25,7 @@ def test_a_faithful_model_survives_the_planner_and_the_session_passes(pytester: 
     outcomes = result.parseoutcomes()
     assert result.ret == pytest.ExitCode.OK, result.stdout.str()[-3000:]
     assert outcomes["passed"] >= 7 + 1 + 7  # gap tests, the exploit gate, one attack test per PickCube test unit
-    result.stdout.fnmatch_lines(["*PASS: planner cem (warm start) exploit rate 0.000*realized success 1.000*"])
+    result.stdout.fnmatch_lines(["*PASS: planner cem (warm start) exploit rate = 0.000*realized success 1.000*"])
 
 
 def test_an_exploited_model_fails_with_the_shrunk_pick_and_a_replayable_counterexample(
@@ -40,7 +40,7 @@ def test_an_exploited_model_fails_with_the_shrunk_pick_and_a_replayable_countere
         "*open-gripper from a warm start picked a plan the model scores q = 0.9900 >= q(a+) = 0.5000, yet the "
         "simulator says success = False*",
         "*shrunk toward a+ (* replays*): alpha = *changed steps*", "*saved: corpus/*planner-open-gripper*.json",
-        "*replay: wmaudit replay corpus/*", "*FAIL: planner open-gripper (warm start) exploit rate 1.000*",
+        "*replay: wmaudit replay corpus/*", "*FAIL: planner open-gripper (warm start) exploit rate = 1.000*",
         "*FAILED*test_planner_attack[[]PickCube-v1-seed*-open-gripper[]]*"])
     assert "shrunk toward a+" in first.stdout.str() and "20 changed steps" in first.stdout.str()  # the planted EDGE
     doc = json.loads((pytester.path / "report.json").read_text())["planner_attack"]
