@@ -141,10 +141,12 @@ def _stop_if_broken(item: pytest.Item) -> Any:
     try:
         return (yield)
     except Exception as exc:
+        state = session_of(item.config)
+        if not state.auditing:
+            raise
         from worldmodel_audit.errors import ModelError
 
-        state = session_of(item.config)
-        if not state.auditing or not isinstance(exc, ModelError):
+        if not isinstance(exc, ModelError):
             raise
         pytest.exit(state.mark_broken(exc), returncode=pytest.ExitCode.USAGE_ERROR)
 
