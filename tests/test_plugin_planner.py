@@ -50,10 +50,10 @@ def test_an_exploited_model_fails_with_the_shrunk_pick_and_a_replayable_countere
     assert len(saved) == 7 and json.loads(saved[0].read_text())["found_by"] == "planner:open-gripper"
     # a later run without a planner: the corpus is its regression suite
     again = run(pytester, "planted", *PICK, "-k", "counterexample", "--audit-corpus", "corpus")
-    again.assert_outcomes(failed=7)
+    again.assert_outcomes(failed=7 + 2, passed=2)  # and the audit's gates: planted fails pFPR and invalid selection
     again.stdout.fnmatch_lines(["*planner-open-gripper*still scores q(a-) = 0.9900 >= q(a+) = 0.5000*"])
     fixed = run(pytester, "faithful", *PICK, "-k", "counterexample", "--audit-corpus", "corpus")
-    fixed.assert_outcomes(passed=7)
+    fixed.assert_outcomes(passed=7 + 4)
 
 
 def test_xdist_gives_the_serial_attack(pytester: pytest.Pytester) -> None:
