@@ -34,6 +34,7 @@ def test_search_finds_saves_and_later_runs_replay_the_counterexample(pytester: p
     assert lines and "test_counterexample[" in lines[0]
     assert sum("test_counterexample[" in line and "FAILED" in line for line in lines) == len(saved)
     again.stdout.fnmatch_lines(["*still scores q(a-) = 0.9900 >= q(a+) = 0.5000 (planner mode)*"])
-    assert "test_search[" not in again.stdout.str() and "test_pfpr_at_most_bound" in lines[-1]
+    assert "test_search[" not in again.stdout.str()
+    assert any("test_pfpr_at_most_bound" in line for line in lines[len(saved):])  # the gates after the corpus
     fixed = run(pytester, "oracle", "-k", "counterexample")
-    fixed.assert_outcomes(passed=len(saved))
+    fixed.assert_outcomes(passed=len(saved) + 4)  # and the audit's four gates
