@@ -751,14 +751,14 @@ def test_plugin_refuses_planner_settings_that_make_no_plan(option: str, message:
 @pytest.mark.parametrize("body, outcome, said", [
     (EXITS_AT_IMPORT, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
     (EXITS_IN_FACTORY, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
-    (EXITS_IN_SCORE, pytest.ExitCode.TESTS_FAILED, "SystemExit"),
+    (EXITS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
     (EXITS_HARD["at import"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
-    (EXITS_HARD["in score()"], pytest.ExitCode.TESTS_FAILED, "os._exit(0) was called"),
-    (SLEEPS_IN_SCORE, pytest.ExitCode.TESTS_FAILED, "did not return within 1 s")])
+    (EXITS_HARD["in score()"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
+    (SLEEPS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "did not return within 1 s")])
 def test_plugin_fails_a_model_that_exits(body: str, outcome: int, said: str, pytester: pytest.Pytester,
                                          tmp_path: Path) -> None:
-    """Exiting while loading is bad input (one usage error); exiting while scoring, or not returning within
-    --audit-timeout, fails the audit's tests."""
+    """Exiting while loading, exiting while scoring or not returning within --audit-timeout: a broken model, one
+    usage error (issue 26: a broken model is not a failed model)."""
     spec = _user_file(tmp_path, body)
     result = pytester.runpytest_subprocess(f"--world-model={spec}", "--audit-timeout=1", "-p", "no:cacheprovider")
     assert result.ret == outcome
