@@ -122,6 +122,7 @@ def pytest_collection_finish(session: pytest.Session) -> None:
     except (pytest.fail.Exception, pytest.skip.Exception):
         pass
     except ModelError as exc:  # a broken model: one usage error, before any test
+        state.broken_shown = True  # pytest prints it last, as ERROR
         raise pytest.UsageError(state.mark_broken(exc)) from None
 
 
@@ -148,6 +149,7 @@ def _stop_if_broken(item: pytest.Item) -> Any:
 
         if not isinstance(exc, ModelError):
             raise
+        state.broken_shown = True  # pytest prints it last, in its stop banner
         pytest.exit(state.mark_broken(exc), returncode=pytest.ExitCode.USAGE_ERROR)
 
 
@@ -325,10 +327,11 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     from worldmodel_audit.models.scoring import uncached_reason
 
     terminalreporter.section("worldmodel-audit")
-    if state.broken:  # the one message stands at the end of the run (ERROR or the stop banner): not repeated here
-        terminalreporter.write_line("the model is broken (see the error below): a usage error, not a failed audit")
+    result, error = (None, None) if state.broken else _final_result(config)  # xdist: the controller scores here
+    if state.broken:  # shown once: at the end of the run (ERROR, or the stop banner), else here
+        terminalreporter.write_line("the model is broken (see the error below): a usage error, not a failed audit"
+                                    if state.broken_shown else state.broken)
         return
-    result, error = _final_result(config)
     if error:
         terminalreporter.write_line(error)
         return

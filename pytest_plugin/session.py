@@ -29,6 +29,7 @@ class Session:
         self._attempts: dict[tuple[str, str, str], Any] = {}
         self._counterexamples: list[Any] | None = None
         self.broken: str | None = None  # the message of a model that raised while scoring (a usage error)
+        self.broken_shown = False  # pytest itself prints that message (a usage error or the stop banner)
 
     @cached_property
     def cfg(self) -> AuditConfig:

@@ -220,6 +220,9 @@ def test_a_model_that_raises_while_scoring_is_one_usage_error_with_a_hint(tmp_pa
         assert res.returncode == pytest.ExitCode.USAGE_ERROR, out[-3000:]
         assert out.count("while scoring") == 1 and out.count(hint) == 1, out[-3000:]
         assert not re.search(r"\d+ failed", res.stdout) and "INTERNALERROR" not in out
+    if kind == "wrong input width":  # under xdist too: the workers stop, the controller says why, once
+        res = _pytest(tmp_path, f"--world-model={spec}", "-n", "2")
+        assert res.returncode == pytest.ExitCode.USAGE_ERROR and res.stdout.count(hint) == 1, res.stdout[-3000:]
     cli = _cli(tmp_path, "audit", "--world-model", spec)
     assert cli.returncode == 2 and cli.stderr.count("while scoring") == 1 and hint in cli.stderr
 
