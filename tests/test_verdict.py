@@ -324,3 +324,13 @@ def test_pytest_audit_and_attack_tell_one_verdict_in_all_five_outputs(tmp_path: 
     attack_gates = _agrees(attack, json.loads((tmp_path / "attack.json").read_text()), tmp_path / "attack.html",
                            passes)
     assert _figures(gates) == _figures(audit_gates) | _figures(attack_gates)  # the same gates, the same figures
+
+
+def test_hints_name_the_common_causes_and_nothing_else() -> None:
+    from worldmodel_audit.errors import hint
+
+    assert "dynamic batch dimension" in hint("Guard failed: obs0.size()[0] == 5")
+    assert "wmaudit show --layout" in hint("mat1 and mat2 shapes cannot be multiplied (256x49 and 55x1)")
+    assert "float32" in hint("expected scalar type Double but found Float")
+    assert "its device" in hint("Expected all tensors to be on the same device, cuda:0 and cpu")
+    assert hint("audit set reference has no units in split 'tset'") is None

@@ -27,9 +27,9 @@ HINTS = (
      "the model's input width does not match this set's inputs: compare it with `wmaudit show --layout` (obs0 and "
      "goal widths differ per task); a model made for some tasks only should declare `tasks`, or run with "
      "--audit-tasks / --tasks"),
-    (("expected scalar type", "dtype", "tensor(double)", "must have the same dtype"),
+    (("expected scalar type", "expected dtype", "tensor(double)", "must have the same dtype"),
      "the model gets float32 arrays (task_index as int64): cast inside the model, or export it for float32 inputs"),
-    (("cuda", "CUDA", "device"),
+    (("cuda:", "CUDA", "same device", "device type"),
      "the model gets CPU arrays: move them to its device inside score(), or load its weights with map_location='cpu'"),
 )
 
