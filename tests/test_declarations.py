@@ -63,12 +63,12 @@ def test_a_negative_distance_model_gets_a_hint_and_a_flag_declares_it(tmp_path: 
     spec = _negative_distance(tmp_path)
     plain = _wmaudit("audit", "--world-model", spec, "--tasks", "PushCube-v1", "--no-cache")
     assert plain.returncode == 1, plain.stderr
-    assert "unsafe scores" in plain.stdout
+    assert "FAIL: unsafe scores" in plain.stdout, plain.stdout
     hints = [line for line in plain.stdout.splitlines() if line.startswith("hint:")]
     assert len(hints) == 1 and "--world-model-score-kind objective" in hints[0]
     declared = _wmaudit("audit", "--world-model", spec, "--tasks", "PushCube-v1", "--no-cache",
                         "--world-model-score-kind", "objective")
-    assert "unsafe scores" not in declared.stdout and "hint:" not in declared.stdout, declared.stdout
+    assert "FAIL: unsafe scores" not in declared.stdout and "hint:" not in declared.stdout, declared.stdout
     assert declared.returncode in (0, 1), declared.stderr
 
 
@@ -80,7 +80,7 @@ def test_the_plugin_takes_the_declarations_too(tmp_path: Path) -> None:
                           f"--audit-cache-dir={tmp_path / 'cache'}"], capture_output=True, text=True, cwd=tmp_path,
                          env=ENV)
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
-    assert "unsafe scores" not in res.stdout and "hint:" not in res.stdout
+    assert "FAIL: unsafe scores" not in res.stdout and "hint:" not in res.stdout
     assert "PushCube-v1" in res.stdout and "StackCube-v1-seed" not in res.stdout  # only the declared task
 
 
