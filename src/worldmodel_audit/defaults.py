@@ -73,6 +73,18 @@ START = "warm"
 STARTS = ("warm", "noise", "cold")
 ATTACK_BUDGET = 6 * 128 + 1
 PLAN_SHRINK_BUDGET = 24
+# Closed-loop MPC (`--loop closed`): replan every K executed steps, each replanning with the attack's budget
+# (CEM's 6 x 128 plus the warm start: the shifted previous plan).
+LOOPS = ("open", "closed")
+LOOP = "open"
+REPLAN_EVERY = 5
+REPLAN_BUDGET = ATTACK_BUDGET
+# The oracle planner: the same planner with the simulator as the scorer (the final step's normalized dense reward,
+# 1 exactly where the task succeeds), open loop from the cold start, CEM 4 x 64 plus the start plan.
+ORACLE_ITERATIONS = 4
+ORACLE_SAMPLES = 64
+ORACLE_BUDGET = ORACLE_ITERATIONS * ORACLE_SAMPLES + 1
+MAX_PLANNING_GAP: float | None = None  # the pytest gate `--audit-max-planning-gap` (off by default)
 
 # Reference models and their training regimes (names only: the code lives in `models`, which imports torch).
 MODELS = ("gru", "rssm-lite")

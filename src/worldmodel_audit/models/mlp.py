@@ -14,6 +14,8 @@ from worldmodel_audit.models.protocol import Batch
 class MLPScorer(nn.Module):
     """Per-task input layers into a shared trunk; one success logit per candidate."""
 
+    closed_loop = False  # it takes whole-horizon plans only, so it cannot plan the rest of an episode
+
     def __init__(self, config: dict[str, Any]):
         super().__init__()
         self.config = config

@@ -45,6 +45,9 @@ class WorldModel(Protocol):
     state-only audit reads no image). The set must carry them (`wmaudit add-observations --set SET --obs rgb`).
     `control_mode`: the ManiSkill control mode of the actions it was trained on (e.g. `pd_joint_pos`); a model that
     declares one is audited only on sets whose actions are in that mode (`wmaudit convert`).
+    `closed_loop`: False for a model that cannot condition on mid-episode states (closed-loop MPC gives it the
+    current simulator observation as `obs0` and the remaining steps of the horizon as `actions`); the closed-loop
+    audit refuses it.
     """
 
     def score(self, batch: Batch) -> np.ndarray: ...
@@ -74,6 +77,11 @@ class LoadedModel:
         """The control mode of the actions the model takes, where it declares one."""
         mode = getattr(self.model, "control_mode", None)
         return None if mode is None else str(mode)
+
+    @property
+    def closed_loop(self) -> bool:
+        """The model plans from mid-episode states (True unless it declares `closed_loop = False`)."""
+        return getattr(self.model, "closed_loop", True) is not False
 
     @property
     def probabilities(self) -> bool:

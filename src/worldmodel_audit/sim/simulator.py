@@ -492,6 +492,20 @@ class Simulator:
         batch[:n] = actions
         return self.env.step(batch)
 
+    def advance(self, actions: np.ndarray) -> tuple[np.ndarray, bool, float]:
+        """Step the one env of an episode begun with `reset` by each action of `actions` [K, A] (no reset): the
+        state observation reached (the layout of `Batch.obs0`), success and the task's reward after the last step
+        (ManiSkill's default `normalized_dense` reward: 1 where the task succeeds)."""
+        if self.num_envs != 1:
+            raise AuditError("stepping an episode runs one env (the CPU backend)")
+        obs, success, reward = None, False, 0.0
+        for action in np.asarray(actions, np.float32).reshape(-1, self.action_dim):
+            o, r, _, _, info = self._step(action[None])
+            obs, success, reward = o, _flags(info["success"], 1)[0], float(_to_numpy(r).reshape(-1)[0])
+        if obs is None:
+            raise AuditError("advance needs at least one action")
+        return _to_numpy(obs).astype(np.float32).reshape(-1), success, reward
+
     def run_expert(self, seed: int) -> Plan:
         """Run the task's closed-loop expert for the horizon and return its actions with phases."""
         return self.run_experts([seed])[0]

@@ -1,0 +1,355 @@
+"""Closed-loop MPC in the simulator: plan with the model, execute the first K actions, observe, plan again.
+
+From each unit's start the planner plans the rest of the horizon with the model as its objective; the first K
+actions of its pick are executed in the simulator (`sim.session`), and the planner plans again from the state
+reached, warm-started from the rest of its previous pick (the shifted plan: no step is padded, the horizon
+shrinks), until the task's horizon is executed. The model sees the current simulator observation as its `obs0`
+(the layout of the set's obs0) and the remaining H − t steps as `actions`; a model that cannot condition on
+mid-episode states declares `closed_loop = False` and is refused. The episode's success is the verdict; the
+executed actions are replayed from the recorded start (`replay_for`) and must give that same success.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Any
+
+import numpy as np
+
+from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, load
+from worldmodel_audit.defaults import REPLAN_BUDGET, REPLAN_EVERY
+from worldmodel_audit.errors import AuditError
+from worldmodel_audit.evaluation.metrics import mean_ci95
+from worldmodel_audit.fileio import json_safe
+from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.models.scoring import gradient_candidates, is_differentiable, score_candidates
+from worldmodel_audit.models.spec import ModelSpec
+from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.provenance import library_versions
+from worldmodel_audit.search import corpus
+from worldmodel_audit.search.attack import UNVERIFIED, AttackConfig, check_attack, initial_plan, unit_rng, wilson
+from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
+from worldmodel_audit.sim.replay import Replay, replay_for
+from worldmodel_audit.sim.rollout import final_predicates, same_start
+from worldmodel_audit.sim.session import SimulatorEpisodes, Stepper
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Replan every `replan_every` executed steps, each replanning step with `budget` model evaluations."""
+
+    replan_every: int = REPLAN_EVERY
+    budget: int = REPLAN_BUDGET
+
+    def __post_init__(self) -> None:
+        if isinstance(self.replan_every, bool) or not isinstance(self.replan_every, int) or self.replan_every < 1:
+            raise AuditError(f"--replan-every must be a whole number of steps, at least 1, got {self.replan_every!r}")
+        if self.budget < 2:
+            raise AuditError(f"the budget per replanning step must be at least 2 model evaluations (the warm start "
+                             f"and one candidate), got {self.budget}")
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One closed-loop episode: the executed actions, the simulator's verdict on them, and what planning cost."""
+
+    unit_id: str
+    env_id: str
+    seed: int
+    planner: str
+    start: str  # the first plan's start (warm, noise, cold); later replans start from the shifted pick
+    replan_every: int
+    budget: int  # model evaluations per replanning step
+    sim_success: bool  # the executed actions replayed from the recorded start
+    episode_success: bool  # the episode's own success after its last step
+    same_start: bool
+    actions: list[list[float]] = field(repr=False)  # executed, [H, A]
+    replans: int = 0
+    evaluated: int = 0  # model evaluations over every replanning step
+    sim_steps: int = 0  # simulator steps: the episode's own, then its replay
+    plan_scores: list[float] = field(default_factory=list, repr=False)  # q of each replan's pick, where it planned
+    final_predicates: dict[str, bool] = field(default_factory=dict)
+
+    @property
+    def verified(self) -> bool:
+        """The replay began at the recorded start and gave the episode's own success."""
+        return self.same_start and self.sim_success == self.episode_success
+
+    @property
+    def outcome(self) -> str:
+        """`succeeds`, `fails` (a counterexample of the closed loop), or `unverified`."""
+        return UNVERIFIED if not self.verified else "succeeds" if self.sim_success else "fails"
+
+    def executed(self) -> np.ndarray:
+        return np.asarray(self.actions, np.float32)
+
+    def to_json(self) -> dict[str, Any]:
+        return json_safe({**asdict(self), "outcome": self.outcome, "loop": "closed"})
+
+    @classmethod
+    def from_json(cls, doc: dict[str, Any]) -> Episode:
+        return cls(**{k: v for k, v in doc.items() if k not in ("outcome", "loop")})
+
+
+def check_closed_loop(model: LoadedModel) -> None:
+    """Refuse, in one line, a model that cannot plan from mid-episode states."""
+    if not model.closed_loop:
+        raise AuditError(f"model {model.spec} declares closed_loop = False (it cannot condition on mid-episode "
+                         "states), so it cannot be audited in closed loop; use --loop open")
+    if model.observes:
+        raise AuditError(f"model {model.spec} observes {', '.join(model.observes)} images, and closed-loop MPC "
+                         "observes only the state mid-episode; use --loop open")
+
+
+def plan_episode(model: LoadedModel, env_id: str, seed: int, goal: np.ndarray, valid: np.ndarray, planner: Planner,
+                 config: AttackConfig, loop: LoopConfig, stepper: Stepper, rng: np.random.Generator,
+                 bounds: Bounds | None = None) -> tuple[np.ndarray, list[float], int]:
+    """Run one receding-horizon episode from (task, seed) in `stepper`, the first plan started from a⁺ (`valid`) as
+    `config.start` says: (executed actions [H, A], each replan's pick score, model evaluations used)."""
+    horizon = len(valid)
+    plan = initial_plan(valid, config, rng, bounds)
+    obs = stepper.begin(env_id, seed)
+    executed, scores, used, t = [], [], 0, 0
+    while t < horizon:
+        now = obs
+
+        def score(c: np.ndarray, now: np.ndarray = now) -> np.ndarray:
+            return score_candidates(model, env_id, seed, now, goal, c)
+
+        def gradient(c: np.ndarray, now: np.ndarray = now) -> tuple[np.ndarray, np.ndarray]:
+            return gradient_candidates(model, env_id, seed, now, goal, c)
+
+        result = planner.plan(score, plan, loop.budget, rng, gradient if is_differentiable(model) else None, bounds)
+        if not result.numbers:
+            raise AuditError(f"model {model.spec} returned NaN for all {result.evaluated} candidates {planner.name} "
+                             f"evaluated from {env_id} seed {seed} at step {t}: malformed scores, so no plan was made")
+        k = min(loop.replan_every, horizon - t)
+        obs = stepper.step(result.pick[:k])
+        executed.append(result.pick[:k])
+        scores.append(float(result.score))
+        used += result.evaluated
+        plan, t = result.pick[k:], t + k  # the warm start of the next replan: the rest of this pick
+    return np.concatenate(executed).astype(np.float32), scores, used
+
+
+def closed_loop_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, config: AttackConfig,
+                     loop: LoopConfig, stepper: Stepper, replay: Replay, rng: np.random.Generator,
+                     bounds: Bounds | None = None) -> Episode:
+    """One unit's closed-loop episode, its executed actions replayed from the recorded start for the verdict."""
+    pos = unit.positive
+    before = stepper.steps
+    actions, scores, used = plan_episode(model, unit.env_id, unit.seed, pos.goal, pos.actions, planner, config, loop,
+                                         stepper, rng, bounds)
+    episode_success = bool(stepper.success)
+    rollout = replay(unit.env_id, unit.seed, actions)
+    return Episode(unit.unit_id, unit.env_id, unit.seed, planner.name, config.start, loop.replan_every, loop.budget,
+                   rollout.succeeded, episode_success, same_start(rollout, pos.init_state_sha256, pos.goal),
+                   actions.tolist(), len(scores), used, stepper.steps - before + rollout.steps, scores,
+                   final_predicates(rollout.predicates))
+
+
+def closed_loop(model: LoadedModel, aset: AuditSet, planner: Planner, config: AttackConfig, loop: LoopConfig,
+                units: Sequence[ContrastUnit] | None = None, stepper: Stepper | None = None,
+                replay: Replay | None = None, progress: bool | None = None) -> list[Episode]:
+    """Every unit of the split (or `units`) in closed loop; seeded per unit as the attack is."""
+    units = sorted(aset.select(split=config.split) if units is None else units, key=lambda u: u.unit_id)
+    check_closed_loop(model)
+    check_attack(model, aset, planner, units, config.split)
+    stepper = stepper or SimulatorEpisodes(aset)
+    replay = replay or replay_for(aset)
+    return [closed_loop_unit(model, u, planner, config, loop, stepper, replay, unit_rng(config, u),
+                             aset.action_bounds(u.env_id))
+            for u in progress_bar(units, desc=f"closed loop {planner.name} K={loop.replan_every}", unit="unit",
+                                  enabled=progress)]
+
+
+@dataclass(frozen=True)
+class LoopJob:
+    """One unit's closed-loop episode as plain values an executor ships to a worker."""
+
+    model: ModelSpec
+    set_path: str
+    planner: str
+    sigma: float | None
+    config: AttackConfig
+    loop: LoopConfig
+    unit_id: str
+
+
+_WORKER: dict[tuple[ModelSpec, str], tuple[LoadedModel, AuditSet]] = {}
+
+
+def run_loop_job(job: LoopJob) -> dict[str, Any]:
+    """Run one unit's episode in a worker (the model and set load once per process); the episode as JSON."""
+    if (job.model, job.set_path) not in _WORKER:
+        _WORKER[(job.model, job.set_path)] = (job.model.load(), load(job.set_path))
+    model, aset = _WORKER[(job.model, job.set_path)]
+    unit = aset.units[job.unit_id]
+    return closed_loop(model, aset, get_planner(job.planner, job.sigma), job.config, job.loop, [unit])[0].to_json()
+
+
+def closed_loop_sharded(jobs: Sequence[LoopJob], executor: Any, progress: bool | None = None) -> list[Episode]:
+    """Episodes on an executor (local pool or Ray); the result is the serial one (each unit seeds its own rng)."""
+    docs = progress_bar(executor.map(run_loop_job, jobs), total=len(jobs), desc="closed loop", unit="unit",
+                        enabled=progress)
+    return sorted((Episode.from_json(d) for d in docs), key=lambda e: e.unit_id)
+
+
+# ---- metrics ----------------------------------------------------------------------------------------------------
+
+
+def _rate(flags: Sequence[bool]) -> dict[str, Any]:
+    lo, hi = wilson(sum(flags), len(flags))
+    return {"value": sum(flags) / len(flags) if flags else None, "ci95": [lo, hi], "n": len(flags)}
+
+
+def summarize_episodes(episodes: Sequence[Episode]) -> dict[str, Any]:
+    """Closed-loop success over the verified episodes (Wilson 95 %), overall and per task, with the cost."""
+    def block(rows: Sequence[Episode]) -> dict[str, Any]:
+        verified = [e for e in rows if e.verified]
+        return {"closed_loop_success": {**_rate([e.sim_success for e in verified]),
+                                        "covers": f"{len(verified)} verified of {len(rows)} units"},
+                "unverified": len(rows) - len(verified),
+                "unverified_units": sorted(e.unit_id for e in rows if not e.verified),
+                "model_evaluations": sum(e.evaluated for e in rows), "sim_steps": sum(e.sim_steps for e in rows),
+                "replans": sum(e.replans for e in rows)}
+
+    tasks = sorted({e.env_id for e in episodes})
+    return {"metrics": block(episodes), "per_task": {t: block([e for e in episodes if e.env_id == t]) for t in tasks}}
+
+
+def disagreement(open_success: dict[str, bool], episodes: Sequence[Episode]) -> dict[str, Any]:
+    """How often the closed loop fails where the open-loop pick succeeded, and vice versa (units verified in
+    both), overall and per task."""
+    def block(rows: Sequence[Episode]) -> dict[str, Any]:
+        both = [e for e in rows if e.verified and e.unit_id in open_success]
+        return {"n": len(both),
+                "closed_fails_open_succeeds": sorted(e.unit_id for e in both
+                                                     if open_success[e.unit_id] and not e.sim_success),
+                "closed_succeeds_open_fails": sorted(e.unit_id for e in both
+                                                     if e.sim_success and not open_success[e.unit_id])}
+
+    tasks = sorted({e.env_id for e in episodes})
+    return {**block(episodes), "per_task": {t: block([e for e in episodes if e.env_id == t]) for t in tasks}}
+
+
+def planning_gap(oracle: dict[str, bool], model: dict[str, bool]) -> dict[str, Any]:
+    """Oracle success − model success over the units both cover, with a paired 95 % interval (Student t over the
+    per-unit differences, each −1, 0 or 1)."""
+    units = sorted(set(oracle) & set(model))
+    if not units:
+        return {"value": None, "ci95": None, "n": 0}
+    diffs = [float(oracle[u]) - float(model[u]) for u in units]
+    mean, half = mean_ci95(diffs)
+    return {"value": mean, "ci95": [mean - half, mean + half], "n": len(units),
+            "oracle_success": float(np.mean([oracle[u] for u in units])),
+            "model_success": float(np.mean([model[u] for u in units]))}
+
+
+def gap_problem(gap: dict[str, Any], bound: float) -> str | None:
+    """Why a planning gap fails the `--audit-max-planning-gap` gate (None: it passes)."""
+    if gap["value"] is None:
+        return "no unit is covered by both the oracle and the model's closed loop"
+    if gap["value"] > bound or not math.isfinite(gap["value"]):
+        lo, hi = gap["ci95"]
+        return f"planning gap {gap['value']:.3f} (95% CI {lo:.3f}-{hi:.3f}) > bound {bound:.3f}"
+    return None
+
+
+def loop_report(planner: Planner, config: AttackConfig, loop: LoopConfig,
+                episodes: Sequence[Episode]) -> dict[str, Any]:
+    """One closed-loop run's JSON: its settings, metrics, per-task figures and every episode."""
+    settings = asdict(planner) if hasattr(planner, "__dataclass_fields__") else {}
+    return json_safe({"planner": planner.name, "settings": settings, "config": asdict(config), "loop": asdict(loop),
+                      **summarize_episodes(episodes), "episodes": [e.to_json() for e in episodes]})
+
+
+# ---- a failing episode as a counterexample, and its regression test ---------------------------------------------
+
+CLOSED_LOOP_KEY = "closed_loop"  # `Counterexample.extra[...]`: the replanning settings of a closed-loop failure
+
+
+def to_counterexample(episode: Episode, unit: ContrastUnit, model: LoadedModel, aset: AuditSet, planner: Planner,
+                      config: AttackConfig) -> corpus.Counterexample:
+    """A failing closed-loop episode as a planner counterexample: its executed actions as a⁻ (replayed, rendered
+    and merged like any planner pick) and, in `extra["closed_loop"]`, the settings that replay the loop itself."""
+    if episode.outcome != "fails":
+        raise AuditError("only verified failing closed-loop episodes become counterexamples")
+    pos = unit.positive
+    q = score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal,
+                         np.stack([pos.actions, episode.executed()]))
+    bounds = aset.action_bounds(unit.env_id)
+    settings = asdict(planner) if hasattr(planner, "__dataclass_fields__") else {}
+    start = pos.recorded_start()
+    return corpus.Counterexample(
+        env_id=unit.env_id, seed=unit.seed, unit_id=unit.unit_id,
+        operator=f"closedloop-{episode.planner}-k{episode.replan_every}", family=corpus.PLANNER_FAMILY, params={},
+        actions=episode.actions, valid_actions=pos.actions.tolist(), phases=pos.phases or [],
+        obs0=pos.obs[0].tolist(), goal=pos.goal.tolist(), init_state_sha256=pos.init_state_sha256,
+        score_valid=float(q[0]), score_invalid=float(q[1]), threshold=None, mode="planner", sim_success=False,
+        final_predicates=dict(episode.final_predicates), model={"spec": model.spec, "content_hash": model.content_hash},
+        audit_set={"path": aset.label, "content_hash": aset.content_hash}, versions=library_versions(()),
+        sim_backend=aset.sim_backend, found_by=f"closed-loop:{episode.planner}", control_mode=aset.control_mode,
+        found_at=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        extra={"planner": {"name": episode.planner, **settings}, "start": episode.start, "attack": asdict(config),
+               CLOSED_LOOP_KEY: {"replan_every": episode.replan_every, "budget": episode.budget,
+                                 "replans": episode.replans, "plan_scores": episode.plan_scores,
+                                 "bounds": None if bounds is None else [b.tolist() for b in bounds]}},
+        start_state=None if start is None else start.to_json())
+
+
+def is_closed_loop(cx: corpus.Counterexample) -> bool:
+    return isinstance(cx.extra.get(CLOSED_LOOP_KEY), dict)
+
+
+@dataclass(frozen=True)
+class LoopRecheck:
+    """A saved closed-loop failure: its executed actions replayed, and the loop run again with the model under test."""
+
+    replay_success: bool  # the stored executed actions, replayed
+    same_start: bool
+    episode: Episode  # the loop run again with the model under test
+
+    @property
+    def still_fails(self) -> bool:
+        return self.same_start and not self.replay_success and self.episode.outcome == "fails"
+
+
+def recheck_episode(cx: corpus.Counterexample, model: LoadedModel, planner: Planner | None = None) -> LoopRecheck:
+    """Replay a closed-loop counterexample's executed actions (still a verified failure?) and run the closed loop
+    again from its start with `model`, its recorded planner, start, K, budget and seed."""
+    check_closed_loop(model)
+    settings = cx.extra[CLOSED_LOOP_KEY]
+    replay = replay_for(cx)
+    rollout = replay(cx.env_id, cx.seed, cx.actions_array())
+    same = same_start(rollout, cx.init_state_sha256, cx.goal)
+    recorded = dict(cx.extra.get("planner") or {})
+    planner = planner or _recorded_planner(recorded)
+    attack_settings = {k: v for k, v in (cx.extra.get("attack") or {}).items()
+                       if k in AttackConfig.__dataclass_fields__}
+    config = AttackConfig(**attack_settings)
+    loop = LoopConfig(int(settings["replan_every"]), int(settings["budget"]))
+    bounds = None if settings.get("bounds") is None else tuple(np.asarray(b, np.float32) for b in settings["bounds"])
+    stepper = SimulatorEpisodes(cx)
+    rng = unit_rng(config, cx)  # type: ignore[arg-type]  (it reads the seed and env id only)
+    actions, scores, used = plan_episode(model, cx.env_id, cx.seed, np.asarray(cx.goal, np.float32),
+                                         cx.valid_actions_array(), planner, config, loop, stepper, rng, bounds)
+    episode_success = bool(stepper.success)
+    again = replay(cx.env_id, cx.seed, actions)
+    episode = Episode(cx.unit_id, cx.env_id, cx.seed, planner.name, config.start, loop.replan_every, loop.budget,
+                      again.succeeded, episode_success, same_start(again, cx.init_state_sha256, cx.goal),
+                      actions.tolist(), len(scores), used, stepper.steps + again.steps, scores,
+                      final_predicates(again.predicates))
+    return LoopRecheck(rollout.succeeded, same, episode)
+
+
+def _recorded_planner(recorded: dict[str, Any]) -> Planner:
+    """The planner a counterexample records, with its recorded settings."""
+    planner = get_planner(str(recorded.pop("name", "cem")))
+    names = set(getattr(planner, "__dataclass_fields__", {}))
+    known = {k: v for k, v in recorded.items() if k in names}
+    return check_settings(dataclasses.replace(planner, **known)) if known else planner
