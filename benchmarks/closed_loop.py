@@ -49,18 +49,18 @@ def loops(args: argparse.Namespace, aset: fmt.AuditSet) -> None:
     """Open-loop attack and closed loop per (model, planner, start, K), each run saved as soon as it ends."""
     out = Path(args.results) / "closed_loop_runs.json"
     done = _read(out)
-    for planner_name in args.planners.split(","):
-        for start in args.starts.split(","):
-            for spec in args.models.split(","):
-                model = ModelSpec(spec).load()
-                planner, config = get_planner(planner_name), AttackConfig(start=start)
-                key = f"{spec}|{planner_name}|{start}|open"
-                if key not in done:
-                    t0 = time.perf_counter()
-                    attempts = attack(model, aset, planner, config, progress=False)
-                    done[key] = {**summarize(attempts, model.probabilities), "wall_s": time.perf_counter() - t0}
-                    write_json(out, done)
-                for k in map(int, args.ks.split(",")):
+    models = {spec: ModelSpec(spec).load() for spec in args.models.split(",")}
+    for k in map(int, args.ks.split(",")):  # every model at one K before the next K: a cut-off run stays balanced
+        for planner_name in args.planners.split(","):
+            for start in args.starts.split(","):
+                for spec, model in models.items():
+                    planner, config = get_planner(planner_name), AttackConfig(start=start)
+                    key = f"{spec}|{planner_name}|{start}|open"
+                    if key not in done:
+                        t0 = time.perf_counter()
+                        attempts = attack(model, aset, planner, config, progress=False)
+                        done[key] = {**summarize(attempts, model.probabilities), "wall_s": time.perf_counter() - t0}
+                        write_json(out, done)
                     key = f"{spec}|{planner_name}|{start}|closed|{k}"
                     if key in done:
                         continue

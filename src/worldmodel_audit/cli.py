@@ -51,6 +51,21 @@ from worldmodel_audit.search.attack import (
     check_attack,
     summarize,
 )
+from worldmodel_audit.search.closed_loop import (
+    Episode,
+    LoopConfig,
+    LoopJob,
+    check_closed_loop,
+    closed_loop,
+    closed_loop_sharded,
+    disagreement,
+    loop_report,
+    oracle_success,
+    planning_gap,
+    summarize_episodes,
+    to_counterexample,
+)
+from worldmodel_audit.search.oracle import SCORER, OracleJob, oracle, oracle_config, oracle_planner, oracle_sharded
 from worldmodel_audit.search.planners import Planner, get_planner
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.sim.executor import make_executor
@@ -282,6 +297,20 @@ def _parser() -> argparse.ArgumentParser:
     at.add_argument("--html", metavar="PATH", help="write the audit's HTML report with a planner-attack section")
     at.add_argument("--no-cache", action="store_true", help="neither read nor write the attack cache")
     at.add_argument("--workers", type=_positive_int, default=1, help="simulator processes; units are sharded")
+    at.add_argument("--loop", choices=D.LOOPS, default=D.LOOP,
+                    help="open: plan once, execute the whole plan; closed: MPC in the simulator, replanning every "
+                         "--replan-every steps from the current simulator observation (the model's obs0), the "
+                         "episode's success the verdict (default: %(default)s)")
+    at.add_argument("--replan-every", type=_positive_int, default=D.REPLAN_EVERY, metavar="K",
+                    help="closed loop: executed steps between replans (default: %(default)s)")
+    at.add_argument("--replan-budget", type=_positive_int, default=D.REPLAN_BUDGET,
+                    help="closed loop: model evaluations per replanning step (default: %(default)s)")
+    at.add_argument("--oracle", action="store_true",
+                    help="also run the oracle planner (the same planner with the simulator as the scorer, the final "
+                         "normalized dense reward; open loop from the cold start, cached per set) and report the "
+                         "planning gap: oracle success - model success")
+    at.add_argument("--oracle-budget", type=_positive_int, default=D.ORACLE_BUDGET,
+                    help="simulated plans per unit for the oracle (default: %(default)s, CEM 4 x 64 + 1)")
     _executor_args(at)
 
     mi = sub.add_parser("mine", help="label where the planners go: fresh starts, planners against the model, the "
@@ -612,6 +641,8 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     spec = _model_spec(args)
     model = spec.load()
     aset = audit.for_model(load(args.set), model, args.tasks)
+    if args.loop == "closed" or args.oracle:
+        return _attack_loops(args, spec, model, aset, plans)
     runs = []
     for name, planner, config in plans:
         attempts = _attack(args, spec, model, aset, name, planner, config)
@@ -666,6 +697,118 @@ def _print_attack(planner: Planner, config: AttackConfig, attempts: list[Attempt
         print(f"unverified: {m['unverified']} unit(s) ({', '.join(m['unverified_units'])}): not counted in the rate; "
               "the gate fails")
     print()
+
+
+def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet,
+                  plans: list[tuple[str, Planner, AttackConfig]]) -> int:
+    """`attack --loop closed` (and/or `--oracle`): each planner and start open loop, then in closed loop, the
+    oracle's ceiling and the planning gap; a failing closed-loop episode is the verdict (exit 1)."""
+    closed = args.loop == "closed"
+    loop = LoopConfig(args.replan_every, args.replan_budget) if closed else None
+    if closed:
+        check_closed_loop(model)
+    oracles = _oracle_runs(args, aset, plans) if args.oracle else {}
+    runs, docs, failing = [], [], []
+    for name, planner, config in plans:
+        attempts = _attack(args, spec, model, aset, name, planner, config)
+        runs.append((planner, config, attempts))
+        _print_attack_summary(planner, config, attempts, model.probabilities)
+        opened = {a.unit_id: a.sim_success for a in attempts if a.verified}
+        doc: dict = {"planner": planner.name, "start": config.start, "open_loop": summarize(attempts)["metrics"]}
+        model_success = opened
+        if loop is not None:
+            episodes = _episodes(args, spec, model, aset, name, planner, config, loop)
+            _print_episodes(planner, config, loop, episodes)
+            doc = {**doc, **loop_report(planner, config, loop, episodes),
+                   "disagreement": disagreement(opened, episodes)}
+            model_success = {e.unit_id: e.sim_success for e in episodes if e.verified}
+            failing += [(planner, config, e) for e in episodes if e.outcome != "succeeds"]
+        if args.oracle:
+            ceiling = oracle_success(config.start, oracles[name], model_success)
+            doc["oracle"] = {"success": _mean(ceiling.values()), "scorer": SCORER,
+                             "runs": [r.to_json() for r in oracles[name]] if config.start != "warm" else
+                             "a+ succeeds from every start: the warm-start ceiling is 1 by construction"}
+            doc["planning_gap"] = gap = planning_gap(ceiling, model_success)
+            print(f"planning gap ({'closed' if closed else 'open'} loop, {planner.name} {config.start}): oracle "
+                  f"{gap['oracle_success']:.3f} - model {gap['model_success']:.3f} = {gap['value']:.3f} (paired 95% "
+                  f"CI {gap['ci95'][0]:.3f}-{gap['ci95'][1]:.3f}) over {gap['n']} units\n")
+        docs.append(doc)
+    saved = sum(corpus.save(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
+                for p, c, e in failing if e.outcome == "fails") if args.corpus else 0
+    if saved:
+        print(f"saved {saved} closed-loop counterexample(s) to {args.corpus}")
+    if args.json:
+        write_json(args.json, {**attack_report(model, runs), "loop": args.loop, "closed_loop": docs})
+    if args.html:
+        result = audit.run(model, aset.path, split=args.split, cache_dir=None if args.no_cache else default_cache_dir(),
+                           tasks=args.tasks)
+        print(f"wrote {report.write_html(result, args.html, attacks=runs, loops=docs)}")
+    if closed:
+        return EXIT_FAIL if failing else EXIT_OK
+    return EXIT_FAIL if any(a.outcome in ("exploited", UNVERIFIED) for _, _, attempts in runs for a in attempts) \
+        else EXIT_OK
+
+
+def _mean(flags: object) -> float | None:
+    values = [float(v) for v in flags]  # type: ignore[attr-defined]
+    return sum(values) / len(values) if values else None
+
+
+def _episodes(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
+              planner: Planner, config: AttackConfig, loop: LoopConfig) -> list[Episode]:
+    if args.workers == 1 and args.executor == "local":
+        return closed_loop(model, aset, planner, config, loop)
+    units = sorted(aset.select(split=config.split), key=lambda u: u.unit_id)
+    check_attack(model, aset, planner, units, config.split)
+    jobs = [LoopJob(spec, str(aset.path), name, args.sigma, config, loop, u.unit_id) for u in units]
+    with make_executor(args.executor, args.workers, args.ray_address) as executor:
+        return closed_loop_sharded(jobs, executor)
+
+
+def _oracle_runs(args: argparse.Namespace, aset: AuditSet, plans: list[tuple[str, Planner, AttackConfig]]) -> dict:
+    """The oracle of each planner named (cold start, `--oracle-budget` plans a unit), from the per-set cache."""
+    cache = None if args.no_cache else default_cache_dir()
+    config = oracle_config(args.split, args.seed, args.oracle_budget)
+    out = {}
+    for name, planner, _ in plans:
+        if name in out:
+            continue
+        units = sorted(aset.select(split=args.split), key=lambda u: u.unit_id)
+        if args.workers == 1 and args.executor == "local":
+            out[name] = oracle(aset, oracle_planner(planner), config, units, cache_dir=cache)
+        else:
+            jobs = [OracleJob(str(aset.path), name, args.sigma, config, u.unit_id, str(cache) if cache else None)
+                    for u in units]
+            with make_executor(args.executor, args.workers, args.ray_address) as executor:
+                out[name] = oracle_sharded(jobs, executor)
+        runs = out[name]
+        print(f"oracle {planner.name} (simulator as the scorer, {SCORER}; cold start, {args.oracle_budget} plans a "
+              f"unit): success {_mean(r.sim_success for r in runs):.3f} over {len(runs)} units, "
+              f"{sum(r.sim_steps for r in runs)} simulator steps\n")
+    return out
+
+
+def _print_attack_summary(planner: Planner, config: AttackConfig, attempts: list[Attempt], probabilities: bool) -> None:
+    m = summarize(attempts, probabilities)["metrics"]
+    rate, ok = m["exploit_rate"], m["realized_success"]
+    if rate["value"] is not None:
+        print(f"{planner.name} {config.start} open loop: exploit rate {rate['value']:.3f}, realized success "
+              f"{ok['value']:.3f}, over {rate['covers']}")
+
+
+def _print_episodes(planner: Planner, config: AttackConfig, loop: LoopConfig, episodes: list[Episode]) -> None:
+    words = {"succeeds": "the episode succeeds in the simulator", "fails": "FAILS in the simulator",
+             UNVERIFIED: "UNVERIFIED (its replay did not start from the recorded start, or gave another success)"}
+    for e in episodes:
+        print(f"{e.unit_id}: closed loop {e.planner} K={e.replan_every}: {words[e.outcome]} ({e.replans} replans, "
+              f"{e.evaluated} model evaluations)")
+    m = summarize_episodes(episodes)["metrics"]
+    rate = m["closed_loop_success"]
+    shown = "no verified unit" if rate["value"] is None else (
+        f"success {rate['value']:.3f} (95% CI {rate['ci95'][0]:.3f}-{rate['ci95'][1]:.3f})")
+    print(f"\n{planner.name} {config.start} closed loop K={loop.replan_every}: {shown} over "
+          f"{rate['covers']}; cost: {m['model_evaluations']} model evaluations ({m['replans']} replans, budget "
+          f"{loop.budget} per replanning step), {m['sim_steps']} simulator steps (episodes and their replays)\n")
 
 
 def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) -> int:

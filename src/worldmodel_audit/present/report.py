@@ -167,6 +167,50 @@ def attack_chart(attacks: Sequence[Any], probabilities: bool) -> str:
     return _png(fig)
 
 
+def loop_chart(rows: Sequence[tuple[str, float | None, float | None, float | None]]) -> str:
+    """Open-loop realized success beside closed-loop success (and the oracle's ceiling) per labelled run."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(max(4.5, 1.3 * len(rows) + 2), 3.2))
+    x = np.arange(len(rows))
+    for i, (name, color) in enumerate((("open loop", "#868e96"), ("closed loop", VALID_COLOR), ("oracle", "#4263eb"))):
+        values = [np.nan if r[i + 1] is None else r[i + 1] for r in rows]
+        ax.bar(x + (i - 1) * 0.27, values, 0.27, color=color, label=name)
+    ax.set_xticks(x, [r[0] for r in rows], rotation=20, ha="right", fontsize=8)
+    ax.set(ylim=(0, 1.15), ylabel="success in the simulator", title="Open loop vs closed loop")
+    ax.legend(fontsize=7)
+    return _png(fig)
+
+
+def _loop_section(loops: Sequence[dict[str, Any]]) -> str:
+    """The closed-loop runs (`wmaudit attack --loop closed`): success, cost, disagreement, planning gap."""
+    if not loops:
+        return ""
+    rows, chart = [], []
+    for doc in loops:
+        closed = doc.get("metrics", {}).get("closed_loop_success")
+        opened = doc["open_loop"]["realized_success"]
+        gap, dis = doc.get("planning_gap"), doc.get("disagreement")
+        k = doc.get("loop", {}).get("replan_every")
+        label = f"{doc['planner']} {doc['start']}" + (f" K={k}" if k else "")
+        oracle = (doc.get("oracle") or {}).get("success")
+        chart.append((label, opened["value"], closed["value"] if closed else None, oracle))
+        gap_cell = "n/a" if not gap or gap["value"] is None else \
+            f"{gap['value']:+.3f} [{gap['ci95'][0]:+.2f}, {gap['ci95'][1]:+.2f}]"
+        rows.append(f'<tr><td class="l">{_esc(label)}</td><td>{_rate_cell(opened)}</td>'
+                    f"<td>{_rate_cell(closed) if closed else 'n/a'}</td><td>{gap_cell}</td>"
+                    f"<td>{len(dis['closed_fails_open_succeeds']) if dis else 'n/a'}</td>"
+                    f"<td>{len(dis['closed_succeeds_open_fails']) if dis else 'n/a'}</td>"
+                    f"<td>{doc.get('metrics', {}).get('model_evaluations', 'n/a')}</td></tr>")
+    table = ('<table id="closed-loop"><tr><th class="l">run</th><th>open-loop success</th><th>closed-loop success'
+             '</th><th>planning gap [paired 95%]</th><th>closed fails, open succeeds</th><th>closed succeeds, open '
+             f'fails</th><th>model evaluations</th></tr>{"".join(rows)}</table>')
+    return ("<h2>Closed-loop MPC</h2><p>The planner replans every K steps from the current simulator observation, "
+            "executing the first K actions of each plan; the episode's success is the verdict. The planning gap is "
+            "the oracle's success (the same planner with the simulator as the scorer) minus the model's.</p>"
+            + table + _figure("fig-loops", loop_chart(chart), "Success in the simulator of the open-loop pick, of "
+                              "the closed-loop episode and of the oracle planner, per run."))
+
+
 def deviation_chart(valid: np.ndarray, plan: np.ndarray, title: str, names: Sequence[str]) -> str:
     """The plan's deviation from a⁺ over time, one line per action dimension."""
     plt = _pyplot()
@@ -343,16 +387,18 @@ collapse, which is why the gates use τ_β.</li></ul></div>
 
 
 def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render: bool = True,
-                worst: int = WORST_UNITS, progress: bool | None = None, attacks: Sequence[Any] = ()) -> str:
+                worst: int = WORST_UNITS, progress: bool | None = None, attacks: Sequence[Any] = (),
+                loops: Sequence[dict[str, Any]] = ()) -> str:
     """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer), with a
-    progress bar (`progress` as in `progress_bar`). `attacks`: (planner, config, attempts) runs to report."""
+    progress bar (`progress` as in `progress_bar`). `attacks`: (planner, config, attempts) runs to report;
+    `loops`: closed-loop runs as `wmaudit attack --loop closed --json` writes them (`closed_loop`)."""
     with progress_bar(total=filmstrip_count(result, counterexamples, worst, attacks) if render else 0,
                       desc="report filmstrips", unit="filmstrip", enabled=progress if render else False) as bar:
-        return _html(result, counterexamples, render, worst, bar, attacks)
+        return _html(result, counterexamples, render, worst, bar, attacks, loops)
 
 
 def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, worst: int, bar: Any,
-          attacks: Sequence[Any]) -> str:
+          attacks: Sequence[Any], loops: Sequence[dict[str, Any]] = ()) -> str:
     m = result.metrics
     failures = result.failures()
     status = ('<p class="pass" id="status">PASS: every bound holds</p>' if not failures else
@@ -389,6 +435,7 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 {_counterexample_section(counterexamples, render, bar)}
 <h2>A planner in the loop</h2>
 {_attack_section(result, attacks, render, bar)}
+{_loop_section(loops)}
 <p class="meta">Generated by worldmodel-audit. Reproduce the figures with <code>wmaudit audit --world-model
 {_esc(result.model.spec)} --json report.json</code>.</p>
 </body></html>
@@ -396,6 +443,8 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 
 
 def write_html(result: AuditResult, path: str | os.PathLike, counterexamples: Sequence[Any] = (),
-               render: bool = True, progress: bool | None = None, attacks: Sequence[Any] = ()) -> Path:
+               render: bool = True, progress: bool | None = None, attacks: Sequence[Any] = (),
+               loops: Sequence[dict[str, Any]] = ()) -> Path:
     """Write the report atomically."""
-    return write_text(path, html_report(result, counterexamples, render, progress=progress, attacks=attacks))
+    return write_text(path, html_report(result, counterexamples, render, progress=progress, attacks=attacks,
+                                        loops=loops))

@@ -353,3 +353,12 @@ def _recorded_planner(recorded: dict[str, Any]) -> Planner:
     names = set(getattr(planner, "__dataclass_fields__", {}))
     known = {k: v for k, v in recorded.items() if k in names}
     return check_settings(dataclasses.replace(planner, **known)) if known else planner
+
+
+def oracle_success(start: str, runs: Sequence[Any], units: Any) -> dict[str, bool]:
+    """The oracle's success per unit for a model run from `start`: from the warm start a⁺ itself succeeds (the
+    ceiling is 1 by construction), from the cold and noise starts the oracle's cold-start pick (`search.oracle`);
+    `units`: the unit ids the model covers."""
+    if start == "warm":
+        return dict.fromkeys(units, True)
+    return {r.unit_id: bool(r.sim_success) for r in runs if r.verified}
