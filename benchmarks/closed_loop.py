@@ -17,6 +17,7 @@ report: both merged into closed_loop.json and closed_loop.md (success rates, the
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import time
 from pathlib import Path
@@ -34,7 +35,7 @@ from worldmodel_audit.search.closed_loop import (
     planning_gap,
     summarize_episodes,
 )
-from worldmodel_audit.search.oracle import OracleJob, oracle_config, oracle_sharded
+from worldmodel_audit.search.oracle import OracleJob, cached_runs, oracle_config, oracle_planner, oracle_sharded
 from worldmodel_audit.search.planners import get_planner
 from worldmodel_audit.sim.executor import make_executor
 
@@ -78,7 +79,7 @@ def oracle_part(args: argparse.Namespace, aset: fmt.AuditSet) -> None:
     """The oracle per planner on the test units, sharded over --workers, cached per set."""
     out = Path(args.results) / "closed_loop_oracle.json"
     done = _read(out)
-    units = sorted(aset.select(split="test"), key=lambda u: u.unit_id)
+    units = _interleaved(aset)
     cache = str(default_cache_dir())
     for planner_name in args.planners.split(","):
         t0 = time.perf_counter()
@@ -92,6 +93,20 @@ def oracle_part(args: argparse.Namespace, aset: fmt.AuditSet) -> None:
               " s)", flush=True)
 
 
+def _interleaved(aset: fmt.AuditSet) -> list:
+    """The test units one task after another in turn, so a cut-off oracle run covers every task alike."""
+    by_task = [sorted(aset.select(split="test", task=t), key=lambda u: u.unit_id) for t in aset.env_ids]
+    return [u for row in itertools.zip_longest(*by_task) for u in row if u is not None]
+
+
+def oracle_kept(planner_name: str) -> list[dict]:
+    """The oracle runs the per-set cache holds so far (a run cut off before it wrote its JSON)."""
+    aset = fmt.load(None)
+    runs = cached_runs(aset, oracle_planner(get_planner(planner_name)), oracle_config(), _interleaved(aset),
+                       default_cache_dir())
+    return [r.to_json() for r in runs]
+
+
 def _success(run: dict, closed: bool) -> dict[str, bool]:
     rows = run["episodes"] if closed else run["starts"]
     return {r["unit_id"]: bool(r["sim_success"]) for r in rows if r["outcome"] != "unverified"}
@@ -101,6 +116,12 @@ def report(args: argparse.Namespace) -> None:
     """closed_loop.json and closed_loop.md from the runs and the oracle measured so far."""
     results = Path(args.results)
     runs, oracles = _read(results / "closed_loop_runs.json"), _read(results / "closed_loop_oracle.json")
+    for planner in {key.split("|")[1] for key in runs}:
+        if planner not in oracles:  # cut off: what the cache kept, measured units only
+            kept = oracle_kept(planner)
+            if kept:
+                oracles[planner] = {"runs": kept, "wall_s": float("nan"), "partial": True,
+                                    "success": sum(r["sim_success"] for r in kept) / len(kept)}
     rows = []
     for key, run in runs.items():
         spec, planner, start, loop, *k = key.split("|")

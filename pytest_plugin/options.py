@@ -45,6 +45,17 @@ OPTIONS = (
      "simulator replays that shrink each exploit toward a+"),
     ("--audit-max-exploit-rate", "audit_max_exploit_rate", "MAX_EXPLOIT_RATE",
      "bound on the share of units where the planner's pick fails yet outscores a+"),
+    ("--audit-loop", "audit_loop", "LOOP", "how the planner attack executes: open (the whole pick) or closed (MPC in "
+                                           "the simulator: replan every --audit-replan-every steps from the current "
+                                           "observation, the episode's success the verdict)"),
+    ("--audit-replan-every", "audit_replan_every", "REPLAN_EVERY", "closed loop: executed steps between replans"),
+    ("--audit-replan-budget", "audit_replan_budget", "REPLAN_BUDGET",
+     "closed loop: model evaluations per replanning step"),
+    ("--audit-max-planning-gap", "audit_max_planning_gap", None,
+     "bound on the planning gap, oracle success (the planner with the simulator as the scorer) minus the model's, "
+     "per planner and start: adds test_planning_gap_at_most_bound (default: off)"),
+    ("--audit-oracle-budget", "audit_oracle_budget", "ORACLE_BUDGET",
+     "simulated plans per unit for the oracle planner of the planning-gap gate (cold start)"),
     ("--audit-timeout", "audit_timeout", None, "seconds one scoring call of the model may take before it is stopped "
                                                "and fails the tests that need it (default: no limit)"),
 )
@@ -156,6 +167,12 @@ class AuditConfig:
     max_exploit_rate: float = 0.0
     planner_shrink_budget: int = 0
     timeout: float | None = None  # seconds one scoring call may take (None: no limit)
+    # closed-loop MPC and the planning-gap gate (`with_loop` fills these)
+    loop: str = "open"
+    replan_every: int = 5
+    replan_budget: int = 769
+    max_planning_gap: float | None = None
+    oracle_budget: int = 257
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -181,6 +198,7 @@ class AuditConfig:
                       int(v["audit_planner_budget"]), float(v["audit_max_exploit_rate"]),
                       int(v["audit_planner_shrink_budget"]),
                       check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None))
+            cfg = cfg.with_loop(v)
             cfg.bounds()
             cfg.check_attack_configs()
             if not 0 <= cfg.max_exploit_rate <= 1:
@@ -194,6 +212,31 @@ class AuditConfig:
             raise pytest.UsageError("worldmodel-audit: --audit-search-mode is planner or threshold, "
                                     "--audit-search-budget at least 1")
         return cfg
+
+    def with_loop(self, v: dict[str, Any]) -> AuditConfig:
+        """These settings with the closed-loop ones of `v` (ini name -> value), checked."""
+        from dataclasses import replace
+
+        from worldmodel_audit import defaults as D
+
+        if v["audit_loop"] not in D.LOOPS:
+            raise ValueError(f"--audit-loop {v['audit_loop']!r}: choose from {', '.join(D.LOOPS)}")
+        gap = float(v["audit_max_planning_gap"]) if v["audit_max_planning_gap"] else None
+        if gap is not None and not -1 <= gap <= 1:
+            raise ValueError(f"--audit-max-planning-gap {gap} is not in [-1, 1]")
+        cfg = replace(self, loop=v["audit_loop"], replan_every=int(v["audit_replan_every"]),
+                      replan_budget=int(v["audit_replan_budget"]), max_planning_gap=gap,
+                      oracle_budget=int(v["audit_oracle_budget"]))
+        if cfg.oracle_budget < 2:
+            raise ValueError(f"--audit-oracle-budget {cfg.oracle_budget}: at least 2 simulated plans")
+        cfg.loop_config()
+        return cfg
+
+    def loop_config(self) -> Any:
+        """The closed loop's settings (an AuditError naming the bad one)."""
+        from worldmodel_audit.search.closed_loop import LoopConfig
+
+        return LoopConfig(self.replan_every, self.replan_budget)
 
     def check_attack_configs(self) -> None:
         """Every start's attack settings are valid (an AuditError naming the plugin's options otherwise)."""

@@ -21,6 +21,9 @@ def test_planner_attack(audit_attack_case, audit_result, audit_config, request) 
 
     unit, planner, start = audit_attack_case
     session = session_of(request.config)
+    if audit_config.loop == "closed":
+        closed_loop_verdict(session, unit, planner, start, audit_result, audit_config, request)
+        return
     attempt = session.attempt(unit, planner, start)
     request.node.user_properties.extend([("unit", unit.unit_id), ("planner", planner), ("start", start),
                                          ("q_valid", f"{attempt.q_valid:.6f}"), ("q_pick", f"{attempt.q_pick:.6f}"),
@@ -65,3 +68,45 @@ def test_exploit_rate_at_most_bound(audit_attack_run, audit_config, request) -> 
     with gate(audit_config):
         if problem:
             pytest.fail(f"{found.name} from a {start} start: {problem}", pytrace=False)
+
+
+def closed_loop_verdict(session, unit, planner, start, audit_result, audit_config, request) -> None:
+    """`--audit-loop closed`: the unit's MPC episode in the simulator; a failing episode fails the test and is
+    saved as a counterexample (its executed actions and the replanning settings)."""
+    from worldmodel_audit.search import corpus
+    from worldmodel_audit.search.closed_loop import to_counterexample
+    from worldmodel_audit.search.planners import get_planner
+
+    episode = session.episode(unit, planner, start)
+    request.node.user_properties.extend([("unit", unit.unit_id), ("planner", planner), ("start", start),
+                                         ("loop", "closed"), ("replan_every", str(episode.replan_every)),
+                                         ("replans", str(episode.replans)), ("evaluated", str(episode.evaluated)),
+                                         ("sim_success", str(episode.sim_success)), ("outcome", episode.outcome)])
+    if episode.outcome == "succeeds":
+        return
+    with gate(audit_config):
+        if episode.outcome != "fails":
+            pytest.fail(f"{unit.unit_id}: unverified: the closed-loop episode's replay did not start from the recorded "
+                        "start, or gave another success than the episode", pytrace=False)
+        cx = to_counterexample(episode, unit, audit_result.model, audit_result.aset, get_planner(planner),
+                               audit_config.attack_config(start))
+        path, _ = corpus.save(cx, audit_config.corpus_path())
+        held = ", ".join(f"{k}={v}" for k, v in sorted(episode.final_predicates.items())) or "none recorded"
+        pytest.fail(f"{episode.planner} from a {start} start in closed loop (replanning every {episode.replan_every} "
+                    f"steps, {episode.replans} replans, {episode.evaluated} model evaluations) fails in the simulator "
+                    f"(final predicates: {held})\nsaved: {path}\nreplay: wmaudit replay {path}", pytrace=False)
+
+
+def test_planning_gap_at_most_bound(audit_gap_run, audit_config, request) -> None:
+    """Oracle success minus the model's (closed loop with --audit-loop closed) at most --audit-max-planning-gap."""
+    from worldmodel_audit.search.closed_loop import gap_problem, oracle_success, planning_gap
+
+    planner, start = audit_gap_run
+    session = session_of(request.config)
+    model_ok = session.model_success(planner, start)
+    runs = session.oracle_runs(planner) if start != "warm" else []  # from a+ the ceiling is 1: nothing to run
+    gap = planning_gap(oracle_success(start, runs, model_ok), model_ok)
+    problem = gap_problem(gap, audit_config.max_planning_gap)
+    with gate(audit_config):
+        if problem:
+            pytest.fail(f"{planner} from a {start} start ({audit_config.loop} loop): {problem}", pytrace=False)

@@ -118,6 +118,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         _parametrize_counterexamples(metafunc)
     if "audit_attack_case" in metafunc.fixturenames or "audit_attack_run" in metafunc.fixturenames:
         _parametrize_attacks(metafunc)
+    if "audit_gap_run" in metafunc.fixturenames:
+        _parametrize_gaps(metafunc)
     if "audit_unit" not in metafunc.fixturenames:
         return
     session = session_of(metafunc.config)
@@ -167,6 +169,16 @@ def _parametrize_attacks(metafunc: pytest.Metafunc) -> None:
         pytest.param((u, planner, start), id=f"{u.unit_id}-{label[planner]}" + (f"-{start}" if several else ""),
                      marks=[getattr(pytest.mark, task_mark(u.env_id))])
         for u in units for planner, start in runs])
+
+
+def _parametrize_gaps(metafunc: pytest.Metafunc) -> None:
+    """One planning-gap gate per (planner, start), only with --audit-max-planning-gap."""
+    from worldmodel_audit.search.planners import get_planner
+
+    cfg = session_of(metafunc.config).cfg
+    runs = [(p, s) for p in cfg.planners for s in cfg.planner_starts] if cfg.max_planning_gap is not None else []
+    metafunc.parametrize("audit_gap_run", [pytest.param(r, id=f"{user_error(get_planner, r[0]).name}-{r[1]}")
+                                           for r in runs])
 
 
 def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:

@@ -27,6 +27,8 @@ class Session:
         self._error: str | None = None
         self.search_stats: list[dict[str, Any]] = []
         self._attempts: dict[tuple[str, str, str], Any] = {}
+        self._episodes: dict[tuple[str, str, str], Any] = {}  # closed loop, (unit, planner, start)
+        self._oracles: dict[str, list[Any]] = {}  # the oracle planner's runs over the split, per planner
         self._counterexamples: list[Any] | None = None
 
     @cached_property
@@ -152,6 +154,41 @@ class Session:
         return {(name, start): (user_error(get_planner, name), self.cfg.attack_config(start),
                                 [self.attempt(u, name, start) for u in units])
                 for name in self.cfg.planners for start in self.cfg.planner_starts}
+
+
+    def episode(self, unit: Any, planner: str, start: str) -> Any:
+        """One unit's closed-loop episode (`--audit-loop closed`), once per process."""
+        from worldmodel_audit.search.closed_loop import closed_loop
+        from worldmodel_audit.search.planners import get_planner
+
+        key = (unit.unit_id, planner, start)
+        if key not in self._episodes:
+            self._episodes[key] = user_error(closed_loop, self.result().model, self.audited_set(),
+                                             user_error(get_planner, planner), self.cfg.attack_config(start),
+                                             self.cfg.loop_config(), [unit])[0]
+        return self._episodes[key]
+
+    def oracle_runs(self, planner: str) -> list[Any]:
+        """The oracle planner over the split (cold start, the default oracle budget), from the per-set cache."""
+        from worldmodel_audit.search.oracle import oracle, oracle_config, oracle_planner
+        from worldmodel_audit.search.planners import get_planner
+
+        if planner not in self._oracles:
+            self._oracles[planner] = user_error(oracle, self.audited_set(),
+                                                oracle_planner(user_error(get_planner, planner)),
+                                                oracle_config(self.cfg.split, budget=self.cfg.oracle_budget), None,
+                                                None, None, self.cfg.cache_path())
+        return self._oracles[planner]
+
+    def model_success(self, planner: str, start: str) -> dict[str, bool]:
+        """The model's verified success per unit for one planner and start: its closed-loop episodes with
+        `--audit-loop closed`, else its open-loop picks."""
+        units = sorted(self.audited_set().select(split=self.cfg.split), key=lambda u: u.unit_id)
+        if self.cfg.loop == "closed":
+            rows = [self.episode(u, planner, start) for u in units]
+        else:
+            rows = [self.attempt(u, planner, start) for u in units]
+        return {r.unit_id: bool(r.sim_success) for r in rows if r.verified}
 
 
 def user_error(fn: Any, *args: Any) -> Any:

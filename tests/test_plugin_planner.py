@@ -66,3 +66,26 @@ def test_xdist_gives_the_serial_attack(pytester: pytest.Pytester) -> None:
     starts = [json.loads(Path(pytester.path / f).read_text())["planner_attack"]["starts"]
               for f in ("serial.json", "xdist.json")]
     assert starts[0] == starts[1] and len(starts[0]) == 7
+
+
+def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.Pytester) -> None:
+    """`--audit-loop closed`: one MPC episode per unit, failing ones saved and replayed as regression tests, and
+    the planning-gap gate against the oracle (cold start, a tiny oracle budget)."""
+    model = "--world-model=reference:rssm-lite-pairwise-rank"
+    args = ("-p", "no:cacheprovider", f"--audit-cache-dir={pytester.path / 'cache'}", "--audit-tasks", "PushCube-v1",
+            "--audit-planner", "cem", "--audit-planner-start", "cold", "--audit-planner-budget", "9",
+            "--audit-loop", "closed", "--audit-replan-every", "25", "--audit-replan-budget", "9",
+            "--audit-corpus", "corpus")
+    first = pytester.runpytest_subprocess(model, *args, "--audit-max-planning-gap", "1", "--audit-oracle-budget",
+                                          "3", "-k", "planner_attack or planning_gap")
+    outcomes = first.parseoutcomes()
+    assert outcomes.get("passed", 0) + outcomes.get("failed", 0) == 7 + 1  # 7 episodes, one gap gate
+    saved = sorted((pytester.path / "corpus").glob("*closedloop-cem-k25*.json"))
+    assert len(saved) == outcomes.get("failed", 0)  # every failing episode is a counterexample, nothing else fails
+    if not saved:
+        return
+    doc = json.loads(saved[0].read_text())
+    assert doc["extra"]["closed_loop"]["replan_every"] == 25 and len(doc["actions"]) == 50
+    again = pytester.runpytest_subprocess(model, *args[:5], "--audit-corpus", "corpus", "-k", "counterexample")
+    again.assert_outcomes(failed=len(saved))  # the same loop with the same model fails the same way
+    again.stdout.fnmatch_lines(["*the closed loop (cem, cold start, replanning every 25 steps*still fails*"])

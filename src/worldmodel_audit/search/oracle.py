@@ -149,6 +149,18 @@ def oracle(aset: AuditSet, planner: Planner, config: AttackConfig, units: Sequen
             for u in progress_bar(units, desc=f"oracle {planner.name}", unit="unit", enabled=progress)]
 
 
+def cached_runs(aset: AuditSet, planner: Planner, config: AttackConfig, units: Sequence[ContrastUnit],
+                cache_dir: Path) -> list[OracleRun]:
+    """The oracle runs of `units` already in the per-set cache (none computed): what a partial run has kept."""
+    found = []
+    for unit in units:
+        path, key = _cache_path(aset, unit, planner, config, cache_dir)
+        run = _read(path, key) if path is not None else None
+        if run is not None:
+            found.append(run)
+    return found
+
+
 @dataclass(frozen=True)
 class OracleJob:
     """One unit's oracle run as plain values an executor ships to a worker."""
