@@ -230,3 +230,14 @@ def test_one_real_episode_replays_to_its_own_success_and_rechecks(tmp_path) -> N
     assert cx.extra["closed_loop"]["replan_every"] == 25 and cx.actions == episode.actions
     again = recheck_episode(cx, model)
     assert again.still_fails and again.episode.actions == episode.actions  # the same loop, the same episode
+
+
+
+def test_the_cli_refuses_closed_loop_for_a_model_that_declares_it_cannot(tmp_path) -> None:
+    from tests.conftest import REPO, wmaudit
+
+    done = wmaudit("attack", "--world-model", f"{REPO / 'tests' / 'toy_models.py'}:open_loop_only", "--loop",
+                   "closed", "--json", str(tmp_path / "c.json"))
+    assert done.returncode == 2, done.stderr
+    assert "declares closed_loop = False" in done.stderr and "--loop open" in done.stderr
+    assert not (tmp_path / "c.json").exists()

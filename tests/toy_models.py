@@ -153,6 +153,12 @@ class Scribbler(PlantedGripperBlindSpot):
         return out
 
 
+class OpenLoopOnly(Constant):
+    """A model that declares it cannot condition on mid-episode states: closed-loop audits refuse it."""
+
+    closed_loop = False
+
+
 def die_abruptly(item: object) -> object:
     """A job that ends its worker process without a word (what a model calling os._exit does to a pool)."""
     os._exit(0)
@@ -177,3 +183,4 @@ def open_gripper() -> object:
 constant, oracle, action_blind, nan_some = Constant, LabelOracle, ActionBlind, NaNForSomeSeeds
 wrong_shape, counting, pick_only, planted = WrongShape, Counting, PickOnly, PlantedGripperBlindSpot
 faithful, all_nan, all_inf, only_valid, scribbler = Faithful, AllNaN, AllInf, OnlyTheValidPlan, Scribbler
+open_loop_only = OpenLoopOnly
