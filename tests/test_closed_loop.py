@@ -241,3 +241,21 @@ def test_the_cli_refuses_closed_loop_for_a_model_that_declares_it_cannot(tmp_pat
     assert done.returncode == 2, done.stderr
     assert "declares closed_loop = False" in done.stderr and "--loop open" in done.stderr
     assert not (tmp_path / "c.json").exists()
+
+
+def test_the_html_report_shows_open_against_closed_loop(fake_set) -> None:
+    from worldmodel_audit.present import report
+    from worldmodel_audit.search.closed_loop import loop_report
+
+    aset = fmt.load(fake_set)
+    units = _units(aset)
+    planner, config, loop = CEM(), AttackConfig(budget=5, split=None), LoopConfig(2, 5)
+    episodes = closed_loop(_model(Recording()), aset, planner, config, loop, units, StandIn(), stand_in_replay(aset))
+    ok = {e.unit_id: e.sim_success for e in episodes}
+    doc = {**loop_report(planner, config, loop, episodes), "start": "warm",
+           "open_loop": {"realized_success": {"value": 0.5, "ci95": [0.1, 0.9]}},
+           "disagreement": disagreement(ok, episodes), "planning_gap": planning_gap(dict.fromkeys(ok, True), ok),
+           "oracle": {"success": 1.0}}
+    html = report._loop_section([doc])
+    assert 'id="closed-loop"' in html and 'id="fig-loops"' in html and "cem warm K=2" in html
+    assert report._loop_section([]) == ""
