@@ -168,11 +168,11 @@ class AuditConfig:
     planner_shrink_budget: int = 0
     timeout: float | None = None  # seconds one scoring call may take (None: no limit)
     # closed-loop MPC and the planning-gap gate (`with_loop` fills these)
-    loop: str = "open"
-    replan_every: int = 5
-    replan_budget: int = 769
+    loop: str = ""
+    replan_every: int = 0
+    replan_budget: int = 0
     max_planning_gap: float | None = None
-    oracle_budget: int = 257
+    oracle_budget: int = 0
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
