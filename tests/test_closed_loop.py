@@ -5,6 +5,7 @@ the metrics, and one real ManiSkill episode replayed to the same success."""
 from __future__ import annotations
 
 import dataclasses
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -259,3 +260,17 @@ def test_the_html_report_shows_open_against_closed_loop(fake_set) -> None:
     html = report._loop_section([doc])
     assert 'id="closed-loop"' in html and 'id="fig-loops"' in html and "cem warm K=2" in html
     assert report._loop_section([]) == ""
+
+
+pytest_plugins = ["pytester"]
+
+
+@pytest.mark.parametrize(("flag", "value", "says"), [
+    ("--audit-loop", "sideways", "--audit-loop 'sideways': choose from open, closed"),
+    ("--audit-replan-every", "0", "--audit-replan-every must be a whole number of steps, at least 1"),
+    ("--audit-max-planning-gap", "2", "--audit-max-planning-gap 2.0 is not in [-1, 1]")])
+def test_bad_closed_loop_options_are_usage_errors(pytester: pytest.Pytester, flag: str, value: str, says: str) -> None:
+    result = pytester.runpytest_subprocess(f"--world-model={Path(__file__).with_name('toy_models.py')}:constant",
+                                           "-p", "no:cacheprovider", flag, value)
+    assert result.ret == pytest.ExitCode.USAGE_ERROR
+    assert says in result.stderr.str()
