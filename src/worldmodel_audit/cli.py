@@ -370,8 +370,9 @@ def _parser() -> argparse.ArgumentParser:
     rd.add_argument("--fps", type=_positive_int, default=10, help="frames per second of a GIF or MP4 (default: 10)")
 
     r = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
-    r.add_argument("target", metavar="UNIT_ID|CX.json", help="a unit of --set (e.g. StackCube-v1-seed0042), or a "
-                                                               "counterexample JSON")
+    r.add_argument("target", metavar="UNIT_ID|CX.json|C.json", help="a unit of --set (e.g. StackCube-v1-seed0042), a "
+                   "counterexample JSON, or the JSON of `wmaudit attack --loop closed` (every episode's executed "
+                   "actions replayed and checked against its verdict)")
     _set_arg(r, "the set UNIT_ID belongs to")
     r.add_argument("--branch", default="positive", help="positive, an operator name, or an episode id")
     return p
@@ -511,6 +512,35 @@ def _start_text(rollout: Rollout, same: bool) -> str:
             FROM_RESET: "as recorded (state hash and goal)", DIFFERS: "DIFFERS"}[rollout.start]
 
 
+def _is_loop_report(path: str) -> bool:
+    """`path` is what `wmaudit attack --loop closed --json` writes (not a counterexample)."""
+    try:
+        doc = json.loads(Path(path).read_text())
+    except (OSError, ValueError):
+        return False
+    return isinstance(doc, dict) and isinstance(doc.get("closed_loop"), list)
+
+
+def _replay_loop_report(path: str, set_path: str | None) -> int:
+    """Replay every closed-loop episode's executed actions from its recorded start on `set_path`'s physics; exit 1
+    unless each gives the success the report states, from the recorded start."""
+    aset, doc = load(set_path), json.loads(Path(path).read_text())
+    replay, held = replay_for(aset), True
+    for run in doc["closed_loop"]:
+        for e in run.get("episodes", []):
+            unit = aset.units.get(e["unit_id"])
+            if unit is None:
+                raise AuditError(f"{path}: unit {e['unit_id']} is not in {aset.label}; pass the set it ran on (--set)")
+            rollout = replay(unit.env_id, unit.seed, np.asarray(e["actions"], np.float32))
+            same = same_start(rollout, unit.positive.init_state_sha256, unit.positive.goal)
+            agrees = same and rollout.succeeded == bool(e["sim_success"])
+            held &= agrees
+            print(f"{e['unit_id']} closed loop {e['planner']} K={e['replan_every']}: replayed success "
+                  f"{rollout.succeeded} (verdict {e['sim_success']}: {'agrees' if agrees else 'DISAGREES'}); start: "
+                  f"{_start_text(rollout, same)}")
+    return EXIT_OK if held else EXIT_FAIL
+
+
 def _replay_counterexample(path: str) -> int:
     cx = corpus.read(path)
     replay = replay_for(cx)
@@ -551,6 +581,8 @@ def _set_and_unit(args: argparse.Namespace) -> tuple[AuditSet, ContrastUnit]:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
+    if args.target.endswith(".json") and _is_loop_report(args.target):
+        return _replay_loop_report(args.target, args.set)
     if args.target.endswith(".json"):
         return _replay_counterexample(args.target)
     aset, unit = _set_and_unit(args)
