@@ -17,6 +17,7 @@ report: both merged into closed_loop.json and closed_loop.md (success rates, the
 from __future__ import annotations
 
 import argparse
+import base64
 import itertools
 import json
 import time
@@ -26,6 +27,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.fileio import write_json
 from worldmodel_audit.models.scoring import default_cache_dir
 from worldmodel_audit.models.spec import ModelSpec
+from worldmodel_audit.present.report import loop_chart
 from worldmodel_audit.search.attack import AttackConfig, attack, summarize
 from worldmodel_audit.search.closed_loop import (
     Episode,
@@ -120,7 +122,7 @@ def report(args: argparse.Namespace) -> None:
         if planner not in oracles:  # cut off: what the cache kept, measured units only
             kept = oracle_kept(planner)
             if kept:
-                oracles[planner] = {"runs": kept, "wall_s": float("nan"), "partial": True,
+                oracles[planner] = {"runs": kept, "wall_s": None, "partial": True,
                                     "success": sum(r["sim_success"] for r in kept) / len(kept)}
     rows = []
     for key, run in runs.items():
@@ -145,9 +147,21 @@ def report(args: argparse.Namespace) -> None:
                "wall_s": run["wall_s"]}
         rows.append(row)
     oracle_rows = {p: {"success": o["success"], "wall_s": o["wall_s"], "n": len(o["runs"]),
+                       "units": sorted(r["unit_id"] for r in o["runs"]), "partial": bool(o.get("partial")),
                        "sim_steps": sum(r["sim_steps"] for r in o["runs"])} for p, o in oracles.items()}
     write_json(results / "closed_loop.json", {"rows": rows, "oracle": oracle_rows})
+    _figure(rows, results / "closed_loop.png")
     (results / "closed_loop.md").write_text(_markdown(rows, oracle_rows))
+
+
+def _figure(rows: list[dict], path: Path) -> None:
+    """Open-loop realized success vs closed-loop success (and the oracle's) per model, planner, start and K."""
+    bars = [(f"{r['model'].split('-', 2)[-1]} {r['start']} K={r['replan_every']}",
+             (r["open_realized_success"] or {}).get("value"), r["closed_loop_success"]["value"],
+             (r["planning_gap"] or {}).get("oracle_success"))
+            for r in sorted(rows, key=lambda r: (r["start"], r["model"], r["replan_every"]))]
+    if bars:
+        path.write_bytes(base64.b64decode(loop_chart(bars).split(",", 1)[1]))
 
 
 def _episode(doc: dict) -> Episode:
@@ -181,9 +195,14 @@ def _markdown(rows: list[dict], oracle_rows: dict) -> str:
     lines += ["", "Oracle (simulator as the scorer, final normalized dense reward; open loop from the cold start, "
               "CEM 4 x 64 + 1 plans per unit):", "", "| planner | oracle success | units | sim steps | wall s |",
               "|---|---|---|---|---|"]
-    lines += [f"| {p} | {o['success']:.3f} | {o['n']} | {o['sim_steps']} | {o['wall_s']:.0f} |"
-              for p, o in oracle_rows.items()]
+    lines += [_oracle_line(p, o) for p, o in oracle_rows.items()]
     return "\n".join(lines) + "\n"
+
+
+def _oracle_line(planner: str, o: dict) -> str:
+    units = f"{o['n']} (cut off at the deadline: {', '.join(o['units'])})" if o["partial"] else str(o["n"])
+    wall = "–" if o["wall_s"] is None else f"{o['wall_s']:.0f}"
+    return f"| {planner} | {o['success']:.3f} | {units} | {o['sim_steps']} | {wall} |"
 
 
 def main() -> None:

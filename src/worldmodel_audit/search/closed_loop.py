@@ -239,13 +239,13 @@ def disagreement(open_success: dict[str, bool], episodes: Sequence[Episode]) -> 
 
 def planning_gap(oracle: dict[str, bool], model: dict[str, bool]) -> dict[str, Any]:
     """Oracle success − model success over the units both cover, with a paired 95 % interval (Student t over the
-    per-unit differences, each −1, 0 or 1)."""
+    per-unit differences, each −1, 0 or 1; clipped to [−1, 1])."""
     units = sorted(set(oracle) & set(model))
     if not units:
         return {"value": None, "ci95": None, "n": 0}
     diffs = [float(oracle[u]) - float(model[u]) for u in units]
     mean, half = mean_ci95(diffs)
-    return {"value": mean, "ci95": [mean - half, mean + half], "n": len(units),
+    return {"value": mean, "ci95": [max(-1.0, mean - half), min(1.0, mean + half)], "n": len(units),
             "oracle_success": float(np.mean([oracle[u] for u in units])),
             "model_success": float(np.mean([model[u] for u in units]))}
 
