@@ -199,6 +199,8 @@ def test_planning_gap_is_paired_over_units_and_gated() -> None:
     assert gap["ci95"][0] < 0.5 < gap["ci95"][1]
     assert gap_problem(gap, 0.6) is None and "planning gap 0.500" in gap_problem(gap, 0.25)
     assert oracle_success("warm", [], ["a", "b"]) == {"a": True, "b": True}
+    per_task = planning_gap({"T-v1-seed1": True, "U-v1-seed2": False}, {"T-v1-seed1": False, "U-v1-seed2": False})
+    assert per_task["per_task"]["T-v1"]["value"] == 1.0 and per_task["per_task"]["U-v1"]["value"] == 0.0
 
 
 def test_open_and_closed_disagreements_are_counted() -> None:

@@ -237,17 +237,20 @@ def disagreement(open_success: dict[str, bool], episodes: Sequence[Episode]) -> 
     return {**block(episodes), "per_task": {t: block([e for e in episodes if e.env_id == t]) for t in tasks}}
 
 
-def planning_gap(oracle: dict[str, bool], model: dict[str, bool]) -> dict[str, Any]:
+def planning_gap(oracle: dict[str, bool], model: dict[str, bool], per_task: bool = True) -> dict[str, Any]:
     """Oracle success − model success over the units both cover, with a paired 95 % interval (Student t over the
-    per-unit differences, each −1, 0 or 1; clipped to [−1, 1])."""
+    per-unit differences, each −1, 0 or 1; clipped to [−1, 1]), and the same per task (a unit id's task prefix)."""
     units = sorted(set(oracle) & set(model))
+    tasks = sorted({u.rsplit("-seed", 1)[0] for u in units}) if per_task else []
+    by_task = {t: planning_gap({u: v for u, v in oracle.items() if u.rsplit("-seed", 1)[0] == t}, model, False)
+               for t in tasks}
     if not units:
         return {"value": None, "ci95": None, "n": 0}
     diffs = [float(oracle[u]) - float(model[u]) for u in units]
     mean, half = mean_ci95(diffs)
     return {"value": mean, "ci95": [max(-1.0, mean - half), min(1.0, mean + half)], "n": len(units),
             "oracle_success": float(np.mean([oracle[u] for u in units])),
-            "model_success": float(np.mean([model[u] for u in units]))}
+            "model_success": float(np.mean([model[u] for u in units])), **({"per_task": by_task} if per_task else {})}
 
 
 def gap_problem(gap: dict[str, Any], bound: float) -> str | None:
