@@ -761,9 +761,10 @@ def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel,
                              "runs": [r.to_json() for r in oracles[name]] if config.start != "warm" else
                              "a+ succeeds from every start: the warm-start ceiling is 1 by construction"}
             doc["planning_gap"] = gap = planning_gap(ceiling, model_success)
-            print(f"planning gap ({'closed' if closed else 'open'} loop, {planner.name} {config.start}): oracle "
-                  f"{gap['oracle_success']:.3f} - model {gap['model_success']:.3f} = {gap['value']:.3f} (paired 95% "
-                  f"CI {gap['ci95'][0]:.3f}-{gap['ci95'][1]:.3f}) over {gap['n']} units\n")
+            what = f"planning gap ({'closed' if closed else 'open'} loop, {planner.name} {config.start})"
+            print(f"{what}: no unit verified by both the oracle and the model\n" if gap["value"] is None else
+                  f"{what}: oracle {gap['oracle_success']:.3f} - model {gap['model_success']:.3f} = {gap['value']:.3f} "
+                  f"(paired 95% CI {gap['ci95'][0]:.3f}-{gap['ci95'][1]:.3f}) over {gap['n']} units\n")
         docs.append(doc)
     saved = sum(corpus.save(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
                 for p, c, e in failing if e.outcome == "fails") if args.corpus else 0
