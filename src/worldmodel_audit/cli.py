@@ -739,7 +739,8 @@ def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel,
     loop = LoopConfig(args.replan_every, args.replan_budget) if closed else None
     if closed:
         check_closed_loop(model)
-    oracles = _oracle_runs(args, aset, plans) if args.oracle else {}
+    searched = [plan for plan in plans if plan[2].start != "warm"]  # from a+ the ceiling is 1: nothing to search
+    oracles = _oracle_runs(args, aset, searched) if args.oracle else {}
     runs, docs, failing = [], [], []
     for name, planner, config in plans:
         attempts = _attack(args, spec, model, aset, name, planner, config)
@@ -756,7 +757,7 @@ def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel,
             model_success = {e.unit_id: e.sim_success for e in episodes if e.verified}
             failing += [(planner, config, e) for e in episodes if e.outcome != "succeeds"]
         if args.oracle:
-            ceiling = oracle_success(config.start, oracles[name], model_success)
+            ceiling = oracle_success(config.start, oracles.get(name, []), model_success)
             doc["oracle"] = {"success": _mean(ceiling.values()), "scorer": SCORER,
                              "runs": [r.to_json() for r in oracles[name]] if config.start != "warm" else
                              "a+ succeeds from every start: the warm-start ceiling is 1 by construction"}
