@@ -307,7 +307,8 @@ def _cache_entry(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner
     return Path(cache_dir) / "attacks" / f"{digest}.json", digest
 
 
-def _rate(flags: Sequence[bool]) -> dict[str, Any]:
+def rate_summary(flags: Sequence[bool]) -> dict[str, Any]:
+    """The share of true flags with its Wilson 95 % interval and count."""
     lo, hi = wilson(sum(flags), len(flags))
     return {"value": sum(flags) / len(flags) if flags else None, "ci95": [lo, hi], "n": len(flags)}
 
@@ -322,8 +323,8 @@ def summarize(attempts: Sequence[Attempt], probabilities: bool = True) -> dict[s
         surprise = float(np.mean([a.q_pick for a in verified]) - np.mean(success)) \
             if probabilities and verified else None
         covers = f"{len(verified)} verified of {len(rows)} units"
-        return {"exploit_rate": {**_rate([a.exploited for a in verified]), "covers": covers},
-                "realized_success": {**_rate(success), "covers": covers}, "surprise": surprise,
+        return {"exploit_rate": {**rate_summary([a.exploited for a in verified]), "covers": covers},
+                "realized_success": {**rate_summary(success), "covers": covers}, "surprise": surprise,
                 "unverified": len(rows) - len(verified),
                 "unverified_units": sorted(a.unit_id for a in rows if not a.verified),
                 "distance_linf_mean": float(np.mean([a.distance_linf for a in rows])) if rows else None}
