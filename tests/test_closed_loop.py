@@ -285,3 +285,20 @@ def test_bad_closed_loop_options_are_usage_errors(pytester: pytest.Pytester, fla
                                            "-p", "no:cacheprovider", flag, value)
     assert result.ret == pytest.ExitCode.USAGE_ERROR
     assert says in result.stderr.str()
+
+
+@requires_sim
+def test_a_sharded_episode_is_the_serial_one() -> None:
+    from worldmodel_audit.models.spec import ModelSpec
+    from worldmodel_audit.search.attack import worker_model, worker_set
+    from worldmodel_audit.search.closed_loop import LoopJob, run_loop_job
+    from worldmodel_audit.search.planners import get_planner
+
+    aset = fmt.load(None)
+    unit = sorted(aset.select(split="test", task="PushCube-v1"), key=lambda u: u.unit_id)[1]
+    spec = ModelSpec("reference:rssm-lite-pairwise-rank")
+    config, loop = AttackConfig(start="warm", budget=17), LoopConfig(replan_every=25, budget=17)
+    (serial,) = closed_loop(worker_model(spec), aset, get_planner("cem"), config, loop, [unit])
+    job = LoopJob(spec, str(aset.path), "cem", None, config, loop, unit.unit_id)
+    assert Episode.from_json(run_loop_job(job)) == serial  # what a worker ships back is the serial episode
+    assert worker_set(str(aset.path)) is worker_set(str(aset.path)) and worker_model(spec) is worker_model(spec)

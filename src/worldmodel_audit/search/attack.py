@@ -9,6 +9,7 @@ admission replays branches, on the set's own physics.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import hashlib
 import json
 import math
@@ -229,14 +230,21 @@ class AttackJob:
     cache_dir: str | None = None
 
 
-_WORKER_STATE: dict[tuple[ModelSpec, str], tuple[LoadedModel, AuditSet]] = {}
+@functools.cache
+def worker_set(set_path: str) -> AuditSet:
+    """A job's audit set, loaded once per worker process."""
+    return load(set_path)
+
+
+@functools.cache
+def worker_model(spec: ModelSpec) -> LoadedModel:
+    """A job's model, loaded once per worker process."""
+    return spec.load()
 
 
 def run_attack_job(job: AttackJob) -> dict[str, Any]:
     """Run one unit's attack in a worker; returns the attempt as JSON."""
-    if (job.model, job.set_path) not in _WORKER_STATE:
-        _WORKER_STATE[(job.model, job.set_path)] = (job.model.load(), load(job.set_path))
-    model, aset = _WORKER_STATE[(job.model, job.set_path)]
+    model, aset = worker_model(job.model), worker_set(job.set_path)
     unit = aset.units[job.unit_id]
     cache = Path(job.cache_dir) if job.cache_dir else None
     return cached_attempt(model, aset, unit, get_planner(job.planner, job.sigma), job.config,

@@ -19,7 +19,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, load
+from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
 from worldmodel_audit.defaults import GATE_ON, MAX_CLOSED_LOOP_FAILURE, REPLAN_BUDGET, REPLAN_EVERY
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import mean_ci95
@@ -38,6 +38,8 @@ from worldmodel_audit.search.attack import (
     initial_plan,
     rate_summary,
     unit_rng,
+    worker_model,
+    worker_set,
 )
 from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
@@ -187,14 +189,9 @@ class LoopJob:
     unit_id: str
 
 
-_WORKER: dict[tuple[ModelSpec, str], tuple[LoadedModel, AuditSet]] = {}
-
-
 def run_loop_job(job: LoopJob) -> dict[str, Any]:
     """Run one unit's episode in a worker (the model and set load once per process); the episode as JSON."""
-    if (job.model, job.set_path) not in _WORKER:
-        _WORKER[(job.model, job.set_path)] = (job.model.load(), load(job.set_path))
-    model, aset = _WORKER[(job.model, job.set_path)]
+    model, aset = worker_model(job.model), worker_set(job.set_path)
     unit = aset.units[job.unit_id]
     return closed_loop(model, aset, get_planner(job.planner, job.sigma), job.config, job.loop, [unit])[0].to_json()
 

@@ -21,12 +21,12 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, canonical_json, load
+from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, canonical_json
 from worldmodel_audit.defaults import ORACLE_BUDGET, ORACLE_ITERATIONS, ORACLE_SAMPLES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import json_safe, write_json
 from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.attack import AttackConfig, initial_plan, unit_rng
+from worldmodel_audit.search.attack import AttackConfig, initial_plan, unit_rng, worker_set
 from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import same_start
@@ -173,14 +173,9 @@ class OracleJob:
     cache_dir: str | None = None
 
 
-_SETS: dict[str, AuditSet] = {}
-
-
 def run_oracle_job(job: OracleJob) -> dict[str, Any]:
     """Run one unit's oracle in a worker (the set loads once per process); the run as JSON."""
-    if job.set_path not in _SETS:
-        _SETS[job.set_path] = load(job.set_path)
-    aset = _SETS[job.set_path]
+    aset = worker_set(job.set_path)
     cache = Path(job.cache_dir) if job.cache_dir else None
     planner = oracle_planner(get_planner(job.planner, job.sigma))
     return oracle(aset, planner, job.config, [aset.units[job.unit_id]], cache_dir=cache)[0].to_json()
