@@ -79,13 +79,16 @@ def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.
     first = pytester.runpytest_subprocess(model, *args, "--audit-max-planning-gap", "1", "--audit-oracle-budget",
                                           "3", "-k", "planner_attack or planning_gap")
     outcomes = first.parseoutcomes()
-    assert outcomes.get("passed", 0) + outcomes.get("failed", 0) == 7 + 1  # 7 episodes, one gap gate
+    gates = 4 + 1 + 1  # the audit's four gates and the exploit-rate gate join any -k selection; the gap gate
+    assert outcomes.get("passed", 0) + outcomes.get("failed", 0) == 7 + gates  # and 7 episodes
+    failed = [line for line in first.outlines if line.startswith("FAILED") and "test_planner_attack[" in line]
     saved = sorted((pytester.path / "corpus").glob("*closedloop-cem-k25*.json"))
-    assert len(saved) == outcomes.get("failed", 0)  # every failing episode is a counterexample, nothing else fails
+    assert len(saved) == len(failed)  # every failing episode is a counterexample
     if not saved:
         return
     doc = json.loads(saved[0].read_text())
     assert doc["extra"]["closed_loop"]["replan_every"] == 25 and len(doc["actions"]) == 50
     again = pytester.runpytest_subprocess(model, *args[:5], "--audit-corpus", "corpus", "-k", "counterexample")
-    again.assert_outcomes(failed=len(saved))  # the same loop with the same model fails the same way
+    rechecks = [line for line in again.outlines if line.startswith("FAILED") and "counterexample" in line]
+    assert len(rechecks) == len(saved)  # the same loop with the same model fails the same way
     again.stdout.fnmatch_lines(["*the closed loop (cem, cold start, replanning every 25 steps*still fails*"])

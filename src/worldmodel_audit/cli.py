@@ -585,7 +585,7 @@ def _is_loop_report(path: str) -> bool:
     """`path` is what `wmaudit attack --loop closed --json` writes (not a counterexample)."""
     try:
         doc = json.loads(Path(path).read_text())
-    except (OSError, ValueError):
+    except (OSError, ValueError, RecursionError):  # not a report: read as a counterexample, with its own errors
         return False
     return isinstance(doc, dict) and isinstance(doc.get("closed_loop"), list)
 
