@@ -198,7 +198,8 @@ def _markdown(rows: list[dict], oracle_rows: dict) -> str:
     lines += [_oracle_line(p, o) for p, o in oracle_rows.items()]
     lines += ["", "Commands (2 shared CPU cores, other jobs running beside them: wall times are this machine's, "
               "not the code's):", "", "```",
-              "python benchmarks/closed_loop.py --part loops --planners cem --starts warm --ks 5,10",
+              "python benchmarks/closed_loop.py --part loops --planners cem,mppi --starts warm --ks 1,5,10",
+              "python benchmarks/closed_loop.py --part loops --planners cem --starts cold --ks 5",
               "python benchmarks/closed_loop.py --part oracle --planners cem --workers 1",
               "python benchmarks/closed_loop.py --part report",
               "wmaudit attack --world-model reference:rssm-lite-pairwise-rank --planner cem --loop closed "
