@@ -116,7 +116,7 @@ def pytest_collection_finish(session: pytest.Session) -> None:
         from worldmodel_audit.models.scoring import uncached_reason
 
         aset = state.audited_set()
-        cached = state.cfg.cache_path() is not None and uncached_reason(state._model, aset) is None
+        cached = state.cfg.cache_path() is not None and uncached_reason(state.model, aset) is None
         reporter.write_line(f"worldmodel-audit: scoring {len(aset.branches)} candidates with {state.cfg.world_model}"
                             + (" (cached scores are reused)" if cached else " (score cache off: see the summary)"))
     from worldmodel_audit.errors import ModelError

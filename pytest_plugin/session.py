@@ -50,6 +50,11 @@ class Session:
         if report.when == "call":
             self.search_stats += [json.loads(value) for name, value in report.user_properties if name == SEARCH_STATS]
 
+    @property
+    def model(self) -> Any:
+        """The loaded model (None before `load_inputs`)."""
+        return self._model
+
     def audit_set(self) -> Any:
         if self._set is None:
             from worldmodel_audit.dataset.format import load
