@@ -59,6 +59,9 @@ OPTIONS = (
     ("--audit-replan-every", "audit_replan_every", "REPLAN_EVERY", "closed loop: executed steps between replans"),
     ("--audit-replan-budget", "audit_replan_budget", "REPLAN_BUDGET",
      "closed loop: model evaluations per replanning step"),
+    ("--audit-max-closed-loop-failure", "audit_max_closed_loop_failure", "MAX_CLOSED_LOOP_FAILURE",
+     "closed loop: bound on the share of starts where MPC with the model fails in the simulator, per planner and "
+     "start (test_closed_loop_failure_at_most_bound)"),
     ("--audit-max-planning-gap", "audit_max_planning_gap", None,
      "bound on the planning gap, oracle success (the planner with the simulator as the scorer) minus the model's, "
      "per planner and start: adds test_planning_gap_at_most_bound (default: off)"),
@@ -182,6 +185,7 @@ class AuditConfig:
     loop: str = ""
     replan_every: int = 0
     replan_budget: int = 0
+    max_closed_loop_failure: float = 0.0
     max_planning_gap: float | None = None
     oracle_budget: int = 0
 
@@ -238,9 +242,12 @@ class AuditConfig:
         gap = float(v["audit_max_planning_gap"]) if v["audit_max_planning_gap"] else None
         if gap is not None and not -1 <= gap <= 1:
             raise ValueError(f"--audit-max-planning-gap {gap} is not in [-1, 1]")
+        failure = float(v["audit_max_closed_loop_failure"])
+        if not 0 <= failure <= 1:
+            raise ValueError(f"--audit-max-closed-loop-failure {failure} is not in [0, 1]")
         cfg = replace(self, loop=v["audit_loop"], replan_every=int(v["audit_replan_every"]),
-                      replan_budget=int(v["audit_replan_budget"]), max_planning_gap=gap,
-                      oracle_budget=int(v["audit_oracle_budget"]))
+                      replan_budget=int(v["audit_replan_budget"]), max_closed_loop_failure=failure,
+                      max_planning_gap=gap, oracle_budget=int(v["audit_oracle_budget"]))
         if cfg.oracle_budget < 2:
             raise ValueError(f"--audit-oracle-budget {cfg.oracle_budget}: at least 2 simulated plans")
         cfg.loop_config()

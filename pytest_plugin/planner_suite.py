@@ -63,7 +63,8 @@ def test_exploit_rate_at_most_bound(audit_attack_run, audit_config, request) -> 
     planner, start = audit_attack_run
     session = session_of(request.config)
     found, _, _ = session.attack_runs()[(planner, start)]
-    check_gate(session.verdict().gate(f"exploit_rate[{found.name}-{start}]"), audit_config, request)
+    name = f"exploit_rate[{found.name}-{start}]"
+    check_gate(next(g for g in session.attack_gates() if g.name == name), audit_config, request)
 
 
 def closed_loop_verdict(session, unit, planner, start, audit_result, audit_config, request) -> None:
@@ -93,14 +94,22 @@ def closed_loop_verdict(session, unit, planner, start, audit_result, audit_confi
                     f"(final predicates: {held})\nsaved: {path}\nreplay: wmaudit replay {path}", pytrace=False)
 
 
+def test_closed_loop_failure_at_most_bound(audit_loop_run, audit_config, request) -> None:
+    """With --audit-loop closed: the share of starts where MPC with the model fails at most
+    --audit-max-closed-loop-failure (Wilson 95 %), every episode verified."""
+    _loop_gate("closed_loop_failure", audit_loop_run, audit_config, request, f"-K{audit_config.replan_every}")
+
+
 def test_planning_gap_at_most_bound(audit_gap_run, audit_config, request) -> None:
     """Oracle success minus the model's (closed loop with --audit-loop closed) at most --audit-max-planning-gap."""
-    from worldmodel_audit.search.closed_loop import oracle_success, planning_gap, planning_gap_gate
+    _loop_gate("planning_gap", audit_gap_run, audit_config, request)
 
-    planner, start = audit_gap_run
-    session = session_of(request.config)
-    model_ok = session.model_success(planner, start)
-    runs = session.oracle_runs(planner) if start != "warm" else []  # from a+ the ceiling is 1: nothing to run
-    gap = planning_gap(oracle_success(start, runs, model_ok), model_ok)
-    found = planning_gap_gate(planner, start, gap, audit_config.max_planning_gap, audit_config.gate_on)
+
+def _loop_gate(kind: str, run, audit_config, request, suffix: str = "") -> None:
+    """The run's verdict's gate of this kind for one (planner, start), as a test."""
+    from worldmodel_audit.search.planners import get_planner
+
+    planner, start = run
+    name = f"{kind}[{get_planner(planner).name}-{start}{suffix}]"
+    found = next(g for g in session_of(request.config).loop_gates((planner, start)) if g.name == name)
     check_gate(found, audit_config, request, f" ({audit_config.loop} loop)")

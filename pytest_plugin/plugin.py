@@ -29,7 +29,8 @@ SUITE_ID_ROOT = "worldmodel_audit"
 # own files too (the audit's gates join them), so a failed gate is always a failed test the run shows
 AUDIT_GATES = ("test_pfpr_at_most_bound", "test_valid_retention_at_least_bound",
                "test_invalid_selection_at_most_bound", "test_scores_are_safe")
-GATES = (*AUDIT_GATES, "test_exploit_rate_at_most_bound")
+GATES = (*AUDIT_GATES, "test_exploit_rate_at_most_bound", "test_closed_loop_failure_at_most_bound",
+         "test_planning_gap_at_most_bound")
 GATE_ITEMS = pytest.StashKey[list]()
 
 
@@ -165,8 +166,8 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
         _parametrize_counterexamples(metafunc)
     if "audit_attack_case" in metafunc.fixturenames or "audit_attack_run" in metafunc.fixturenames:
         _parametrize_attacks(metafunc)
-    if "audit_gap_run" in metafunc.fixturenames:
-        _parametrize_gaps(metafunc)
+    if "audit_gap_run" in metafunc.fixturenames or "audit_loop_run" in metafunc.fixturenames:
+        _parametrize_loop_gates(metafunc)
     if "audit_unit" not in metafunc.fixturenames:
         return
     session = session_of(metafunc.config)
@@ -219,14 +220,16 @@ def _parametrize_attacks(metafunc: pytest.Metafunc) -> None:
         for u in units for planner, start in runs])
 
 
-def _parametrize_gaps(metafunc: pytest.Metafunc) -> None:
-    """One planning-gap gate per (planner, start), only with --audit-max-planning-gap."""
+def _parametrize_loop_gates(metafunc: pytest.Metafunc) -> None:
+    """Per (planner, start): a closed-loop failure gate with --audit-loop closed, a planning-gap gate with
+    --audit-max-planning-gap (none otherwise)."""
     from worldmodel_audit.search.planners import get_planner
 
     cfg = session_of(metafunc.config).cfg
-    runs = [(p, s) for p in cfg.planners for s in cfg.planner_starts] if cfg.max_planning_gap is not None else []
-    metafunc.parametrize("audit_gap_run", [pytest.param(r, id=f"{user_error(get_planner, r[0]).name}-{r[1]}")
-                                           for r in runs])
+    wanted = cfg.loop == "closed" if "audit_loop_run" in metafunc.fixturenames else cfg.max_planning_gap is not None
+    runs = [(p, s) for p in cfg.planners for s in cfg.planner_starts] if wanted else []
+    name = "audit_loop_run" if "audit_loop_run" in metafunc.fixturenames else "audit_gap_run"
+    metafunc.parametrize(name, [pytest.param(r, id=f"{user_error(get_planner, r[0]).name}-{r[1]}") for r in runs])
 
 
 def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:
@@ -422,9 +425,20 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
         if cfg.planners:  # the attack's raw figures beside the Table I row, with its own gates of the verdict
             attack_gates = Verdict(tuple(g for g in verdict.gates if g.name.startswith("exploit_rate")), cfg.gate_on)
             doc["planner_attack"] = attack_report(result.model, list(_attack_runs(config).values()), attack_gates)
+        loops = _loop_docs(config)
+        if loops:
+            doc["closed_loop"] = loops
         write_json(cfg.report, doc)
     if cfg.html:
         _write_html(config, result, cfg, verdict)
+
+
+def _loop_docs(config: pytest.Config) -> list[dict[str, Any]]:
+    """The closed-loop and planning-gap figures of the report (none when they could not run: their tests say why)."""
+    try:
+        return session_of(config).loop_docs()
+    except pytest.fail.Exception:
+        return []
 
 
 def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: Any) -> None:
@@ -441,4 +455,5 @@ def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: A
                             f"{report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips)")
     capture = config.pluginmanager.get_plugin("capturemanager")
     with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
-        report.write_html(result, cfg.html, cxs, attacks=attacks, verdict=verdict)  # its progress bar shows
+        report.write_html(result, cfg.html, cxs, attacks=attacks, verdict=verdict,
+                          loops=_loop_docs(config))  # its progress bar shows

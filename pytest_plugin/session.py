@@ -150,20 +150,80 @@ class Session:
         return self.broken
 
     def verdict(self) -> Any:
-        """The run's one verdict: the audit's gates and, with --audit-planner, each attack's exploit-rate gate."""
-        from worldmodel_audit.evaluation.verdict import AT_MOST, Gate
-        from worldmodel_audit.search.attack import attack_verdict
-
+        """The run's one verdict: the audit's gates and, with --audit-planner, each attack's exploit-rate gate and
+        its closed-loop and planning-gap gates (`loop_gates`)."""
         verdict = self.result().verdict()
         if not self.cfg.planners:
             return verdict
+        return verdict.extended([*self.attack_gates(), *self.loop_gates()])
+
+    def attack_gates(self) -> list[Any]:
+        """Each (planner, start) attack's exploit-rate gate; an attack that could not run fails its gate."""
+        from worldmodel_audit.search.attack import attack_verdict
+
         try:
             runs = list(self.attack_runs().values())
         except pytest.fail.Exception as exc:  # the attack could not run: its gate fails, saying why
-            return verdict.extended([Gate("exploit_rate", "planner attack", None, self.cfg.max_exploit_rate, AT_MOST,
-                                          gate_on=self.cfg.gate_on, problem=f"did not run ({exc})")])
-        return verdict.extended(attack_verdict(runs, self.cfg.max_exploit_rate, self.cfg.gate_on).gates)
+            return [self._did_not_run("exploit_rate", self.cfg.max_exploit_rate, exc, "planner attack")]
+        return list(attack_verdict(runs, self.cfg.max_exploit_rate, self.cfg.gate_on).gates)
 
+    def loop_gates(self, only: tuple[str, str] | None = None) -> list[Any]:
+        """Per (planner, start), or for `only` that one: the closed-loop failure gate with --audit-loop closed, the
+        planning-gap gate with --audit-max-planning-gap; episodes and oracle runs come from the caches."""
+        from worldmodel_audit.search.closed_loop import closed_loop_gate, planning_gap_gate
+        from worldmodel_audit.search.planners import get_planner
+
+        cfg, gates = self.cfg, []
+        for name, start in [only] if only else [(n, s) for n in cfg.planners for s in cfg.planner_starts]:
+            label = user_error(get_planner, name).name
+            if cfg.loop == "closed":
+                try:
+                    gates.append(closed_loop_gate(label, start, cfg.replan_every, self.episodes(name, start),
+                                                  cfg.max_closed_loop_failure, cfg.gate_on))
+                except pytest.fail.Exception as exc:
+                    gates.append(self._did_not_run(f"closed_loop_failure[{label}-{start}-K{cfg.replan_every}]",
+                                                   cfg.max_closed_loop_failure, exc))
+            if cfg.max_planning_gap is not None:
+                try:
+                    gates.append(planning_gap_gate(label, start, self.planning_gap(name, start), cfg.max_planning_gap,
+                                                   cfg.gate_on))
+                except pytest.fail.Exception as exc:
+                    gates.append(self._did_not_run(f"planning_gap[{label}-{start}]", cfg.max_planning_gap, exc))
+        return gates
+
+    def loop_docs(self) -> list[dict[str, Any]]:
+        """The report's `closed_loop` entries, as `wmaudit attack --loop closed --oracle --json` writes them (none
+        without --audit-loop closed or --audit-max-planning-gap)."""
+        from worldmodel_audit.search.closed_loop import run_doc, with_gap
+        from worldmodel_audit.search.oracle import SCORER
+
+        cfg, docs = self.cfg, []
+        closed = cfg.loop == "closed"
+        if not closed and cfg.max_planning_gap is None:
+            return docs
+        for (name, start), (planner, config, attempts) in self.attack_runs().items():
+            doc = run_doc(planner, config, attempts, cfg.loop_config() if closed else None,
+                          self.episodes(name, start) if closed else [])
+            if cfg.max_planning_gap is not None:
+                runs = self.oracle_runs(name) if start != "warm" else []
+                doc = with_gap(doc, start, runs, self.model_success(name, start), SCORER)
+            docs.append(doc)
+        return docs
+
+    def _did_not_run(self, name: str, bound: float, exc: BaseException, label: str | None = None) -> Any:
+        """A gate whose figures could not be computed: it fails, saying why."""
+        from worldmodel_audit.evaluation.verdict import AT_MOST, Gate
+
+        return Gate(name, label or name, None, bound, AT_MOST, gate_on=self.cfg.gate_on,
+                    problem=f"did not run ({exc})")
+
+    def planning_gap(self, planner: str, start: str) -> dict[str, Any]:
+        """Oracle success minus the model's, paired over the split's units (closed loop with --audit-loop closed)."""
+        from worldmodel_audit.search.closed_loop import oracle_success, planning_gap
+
+        model_ok = self.model_success(planner, start)
+        runs = self.oracle_runs(planner) if start != "warm" else []  # from a+ the ceiling is 1: nothing to run
+        return planning_gap(oracle_success(start, runs, model_ok), model_ok)
 
     def attempt(self, unit: Any, planner: str, start: str) -> Any:
         """One unit attacked by one planner from one start, an exploit shrunk (once per process; the attack cache
@@ -193,7 +253,8 @@ class Session:
 
 
     def episode(self, unit: Any, planner: str, start: str) -> Any:
-        """One unit's closed-loop episode (`--audit-loop closed`), once per process."""
+        """One unit's closed-loop episode (`--audit-loop closed`), once per process (the episode cache spans
+        processes, so the controller's verdict reads what the xdist workers ran)."""
         from worldmodel_audit.search.closed_loop import closed_loop
         from worldmodel_audit.search.planners import get_planner
 
@@ -201,8 +262,14 @@ class Session:
         if key not in self._episodes:
             self._episodes[key] = user_error(closed_loop, self.result().model, self.audited_set(),
                                              user_error(get_planner, planner), self.cfg.attack_config(start),
-                                             self.cfg.loop_config(), [unit])[0]
+                                             self.cfg.loop_config(), [unit], None, None, None,
+                                             self.cfg.cache_path())[0]
         return self._episodes[key]
+
+    def episodes(self, planner: str, start: str) -> list[Any]:
+        """The closed-loop episode of every unit of the split, in unit order."""
+        units = sorted(self.audited_set().select(split=self.cfg.split), key=lambda u: u.unit_id)
+        return [self.episode(u, planner, start) for u in units]
 
     def oracle_runs(self, planner: str) -> list[Any]:
         """The oracle planner over the split (cold start, the default oracle budget), from the per-set cache."""
@@ -221,7 +288,7 @@ class Session:
         `--audit-loop closed`, else its open-loop picks."""
         units = sorted(self.audited_set().select(split=self.cfg.split), key=lambda u: u.unit_id)
         if self.cfg.loop == "closed":
-            rows = [self.episode(u, planner, start) for u in units]
+            rows = self.episodes(planner, start)
         else:
             rows = [self.attempt(u, planner, start) for u in units]
         return {r.unit_id: bool(r.sim_success) for r in rows if r.verified}

@@ -156,6 +156,35 @@ def test_closed_loop_episodes_are_verified_by_their_replay_and_summarised(fake_s
     assert m["closed_loop_success"]["n"] == len(units)
 
 
+def test_episodes_are_cached_per_model_and_loop_and_a_damaged_entry_runs_again(fake_set, tmp_path) -> None:
+    aset = fmt.load(fake_set)
+    units, cache = _units(aset)[:2], tmp_path / "cache"
+    stepper = StandIn()
+
+    def run(loop: LoopConfig, model: LoadedModel | None = None) -> list[Episode]:
+        return closed_loop(model or _model(Recording()), aset, CEM(), AttackConfig(budget=9, split=None), loop, units,
+                           stepper, stand_in_replay(aset), cache_dir=cache)
+
+    first = run(LoopConfig(2, 9))
+    steps = stepper.steps
+    assert run(LoopConfig(2, 9)) == first and stepper.steps == steps  # read back: the simulator is not asked again
+    entries = sorted((cache / "episodes").glob("*.json"))
+    assert len(entries) == len(units)
+    run(LoopConfig(3, 9))  # another loop is another entry
+    assert stepper.steps == 2 * steps and len(list((cache / "episodes").glob("*.json"))) == 2 * len(units)
+    entries[0].write_text(entries[0].read_text().replace('"replans": 3', '"replans": 4'))  # edited: run again
+    assert run(LoopConfig(2, 9)) == first and stepper.steps == 2 * steps + steps // len(units)
+
+    class Noisy(Recording):
+        def score(self, batch: Batch) -> np.ndarray:
+            return super().score(batch) + np.random.default_rng().normal(0, 1e-3, len(batch))
+
+    before = len(list((cache / "episodes").glob("*.json")))
+    with pytest.warns(RuntimeWarning, match="not cached"):  # it scores a+ differently twice
+        run(LoopConfig(2, 9), LoadedModel(Noisy(), "noisy-stand-in", "noisy-hash"))
+    assert len(list((cache / "episodes").glob("*.json"))) == before  # so none of its episodes is cached
+
+
 def test_a_model_that_cannot_condition_on_mid_episode_states_is_refused_in_one_line() -> None:
     class Blind(Recording):
         closed_loop = False

@@ -77,10 +77,16 @@ def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.
             "--audit-loop", "closed", "--audit-replan-every", "25", "--audit-replan-budget", "9",
             "--audit-corpus", "corpus")
     first = pytester.runpytest_subprocess(model, *args, "--audit-max-planning-gap", "1", "--audit-oracle-budget",
-                                          "3", "-k", "planner_attack or planning_gap")
+                                          "3", "-k", "planner_attack", "--audit-report", "r.json")
     outcomes = first.parseoutcomes()
-    gates = 4 + 1 + 1  # the audit's four gates and the exploit-rate gate join any -k selection; the gap gate
+    gates = 4 + 1 + 1 + 1  # the audit's four, the exploit-rate, closed-loop failure and planning-gap gates join -k
     assert outcomes.get("passed", 0) + outcomes.get("failed", 0) == 7 + gates  # and 7 episodes
+    first.stdout.fnmatch_lines(["*: planner cem (cold start) closed loop K=25 failure rate = *over * verified starts*",
+                                "*: planner cem (cold start) planning gap = *paired t*"])  # the summary's verdict
+    assert len(list((pytester.path / "cache" / "episodes").glob("*.json"))) == 7  # which read the cached episodes
+    (loop,) = json.loads((pytester.path / "r.json").read_text())["closed_loop"]  # as `wmaudit attack --json` has it
+    assert loop["metrics"]["closed_loop_success"]["n"] == 7 and loop["planning_gap"]["n"] == 7
+    assert len(loop["episodes"]) == 7 and loop["oracle"]["scorer"] == "normalized_dense"
     failed = [line for line in first.outlines if line.startswith("FAILED") and "test_planner_attack[" in line]
     saved = sorted((pytester.path / "corpus").glob("*closedloop-cem-k25*.json"))
     assert len(saved) == len(failed)  # every failing episode is a counterexample

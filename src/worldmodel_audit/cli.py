@@ -67,13 +67,11 @@ from worldmodel_audit.search.closed_loop import (
     closed_loop,
     closed_loop_gate,
     closed_loop_sharded,
-    disagreement,
-    loop_report,
-    oracle_success,
-    planning_gap,
     planning_gap_gate,
+    run_doc,
     summarize_episodes,
     to_counterexample,
+    with_gap,
 )
 from worldmodel_audit.search.oracle import SCORER, OracleJob, oracle, oracle_config, oracle_planner, oracle_sharded
 from worldmodel_audit.search.planners import Planner, get_planner
@@ -339,7 +337,8 @@ def _parser() -> argparse.ArgumentParser:
     at.add_argument("--max-exploit-rate", type=float, default=D.MAX_EXPLOIT_RATE,
                     help="bound on the share of units where the pick fails yet outscores a+ (default: %(default)s)")
     _gate_on_arg(at)
-    at.add_argument("--no-cache", action="store_true", help="neither read nor write the attack cache")
+    at.add_argument("--no-cache", action="store_true",
+                    help="neither read nor write the attack cache (open-loop attempts, closed-loop episodes, oracle)")
     at.add_argument("--workers", type=_positive_int, default=1, help="simulator processes; units are sharded")
     at.add_argument("--loop", choices=D.LOOPS, default=D.LOOP,
                     help="open: plan once, execute the whole plan; closed: MPC in the simulator, replanning every "
@@ -845,24 +844,18 @@ def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel,
         attempts = _attack(args, spec, model, aset, name, planner, config)
         runs.append((planner, config, attempts))
         _print_attack_summary(planner, config, attempts, model.probabilities)
-        opened = {a.unit_id: a.sim_success for a in attempts if a.verified}
-        doc: dict = {"planner": planner.name, "start": config.start, "open_loop": summarize(attempts)["metrics"]}
-        model_success = opened
+        model_success = {a.unit_id: a.sim_success for a in attempts if a.verified}
+        episodes = _episodes(args, spec, model, aset, name, planner, config, loop) if loop is not None else []
+        doc = run_doc(planner, config, attempts, loop, episodes)
         if loop is not None:
-            episodes = _episodes(args, spec, model, aset, name, planner, config, loop)
             _print_episodes(planner, config, loop, episodes)
-            doc = {**doc, **loop_report(planner, config, loop, episodes),
-                   "disagreement": disagreement(opened, episodes)}
             model_success = {e.unit_id: e.sim_success for e in episodes if e.verified}
             failing += [(planner, config, e) for e in episodes if e.outcome != "succeeds"]
             gates.append(closed_loop_gate(planner.name, config.start, loop.replan_every, episodes,
                                           args.max_closed_loop_failure, args.gate_on))
         if args.oracle:
-            ceiling = oracle_success(config.start, oracles.get(name, []), model_success)
-            doc["oracle"] = {"success": _mean(ceiling.values()), "scorer": SCORER,
-                             "runs": [r.to_json() for r in oracles[name]] if config.start != "warm" else
-                             "a+ succeeds from every start: the warm-start ceiling is 1 by construction"}
-            doc["planning_gap"] = gap = planning_gap(ceiling, model_success)
+            doc = with_gap(doc, config.start, oracles.get(name, []), model_success, SCORER)
+            gap = doc["planning_gap"]
             if args.max_planning_gap is not None:
                 gates.append(planning_gap_gate(planner.name, config.start, gap, args.max_planning_gap, args.gate_on))
             what = f"planning gap ({'closed' if closed else 'open'} loop, {planner.name} {config.start})"
@@ -894,11 +887,13 @@ def _mean(flags: object) -> float | None:
 
 def _episodes(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
               planner: Planner, config: AttackConfig, loop: LoopConfig) -> list[Episode]:
+    cache = None if args.no_cache else default_cache_dir()
     if args.workers == 1 and args.executor == "local":
-        return closed_loop(model, aset, planner, config, loop)
+        return closed_loop(model, aset, planner, config, loop, cache_dir=cache)
     units = sorted(aset.select(split=config.split), key=lambda u: u.unit_id)
     check_attack(model, aset, planner, units, config.split)
-    jobs = [LoopJob(spec, str(aset.path), name, args.sigma, config, loop, u.unit_id) for u in units]
+    jobs = [LoopJob(spec, str(aset.path), name, args.sigma, config, loop, u.unit_id, str(cache) if cache else None)
+            for u in units]
     with make_executor(args.executor, args.workers, args.ray_address) as executor:
         return closed_loop_sharded(jobs, executor)
 

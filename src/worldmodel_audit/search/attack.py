@@ -10,8 +10,6 @@ from __future__ import annotations
 
 import dataclasses
 import functools
-import hashlib
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
@@ -20,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, canonical_json, load
+from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, load
 from worldmodel_audit.defaults import (
     ATTACK_BUDGET,
     GATE_ON,
@@ -33,7 +31,7 @@ from worldmodel_audit.defaults import (
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import wilson
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict
-from worldmodel_audit.fileio import json_safe, write_json
+from worldmodel_audit.fileio import json_safe
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import (
     check_control_mode,
@@ -48,6 +46,7 @@ from worldmodel_audit.models.scoring import (
 )
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.search.entries import entry_path, read_entry, write_entry
 from worldmodel_audit.search.plan_shrink import shrink_plan
 from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
@@ -267,52 +266,40 @@ def cached_attempt(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, plann
                    replay: Replay, cache_dir: Path | None = None) -> Attempt:
     """One unit's attempt, from the attack cache when this model, set, planner and config ran it before (an entry
     whose key or digest does not match is computed again; a model that scores a⁺ differently twice is not cached)."""
-    path, key = _cache_entry(model, aset, unit, planner, config, cache_dir)
-    cached = _read_entry(path, key) if path is not None else None
+    path, key = cache_entry(model, aset, unit, planner, config, cache_dir)
+    cached = read_entry(path, key, "attempt") if path is not None else None
     if cached is not None:
-        return cached
+        return Attempt.from_json(cached)
     attempt = attack_unit(model, unit, planner, config, replay, unit_rng(config, unit), aset.action_bounds(unit.env_id))
-    if path is not None and math.isfinite(attempt.q_pick) and _repeatable(model, unit, attempt):
-        doc = attempt.to_json()
-        write_json(path, {"key": key, "attempt": doc, "sha256": _entry_digest(key, doc)})
+    if path is not None and math.isfinite(attempt.q_pick) and scores_valid_alike(model, unit, attempt.q_valid):
+        write_entry(path, key, "attempt", attempt.to_json())
     return attempt
 
 
-def _repeatable(model: LoadedModel, unit: ContrastUnit, attempt: Attempt) -> bool:
-    """The model scores a⁺ as it did in the attempt (else its attempts are never cached)."""
+def scores_valid_alike(model: LoadedModel, unit: ContrastUnit, q_valid: float | None = None) -> bool:
+    """The model scores a⁺ as it did before (`q_valid`, else a first scoring now): else nothing of it is cached."""
     pos = unit.positive
-    again = score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, pos.actions[None],
-                             start_images(model, pos))
-    return repeatable(model, np.array([attempt.q_valid]), again)
+
+    def q() -> np.ndarray:
+        return score_candidates(model, unit.env_id, unit.seed, pos.obs[0], pos.goal, pos.actions[None],
+                                start_images(model, pos))
+
+    first = q() if q_valid is None else np.array([q_valid])
+    return repeatable(model, first, q())
 
 
-def _entry_digest(key: str, doc: dict[str, Any]) -> str:
-    return hashlib.sha256(canonical_json([key, doc])).hexdigest()
-
-
-def _read_entry(path: Path, key: str) -> Attempt | None:
-    """A cached attempt whose key and digest match (None: missing, damaged or edited, so computed again)."""
-    try:
-        entry = json.loads(path.read_text())
-        if entry["key"] == key and entry["sha256"] == _entry_digest(key, entry["attempt"]):
-            return Attempt.from_json(entry["attempt"])
-    except (OSError, ValueError, TypeError, KeyError, RecursionError):
-        pass
-    return None
-
-
-def _cache_entry(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
-                 cache_dir: Path | None) -> tuple[Path | None, str]:
-    """Where an attempt is cached and the digest of everything it depends on (no path: not cached)."""
+def cache_entry(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
+                cache_dir: Path | None, folder: str = "attacks", extra: Sequence[Any] = ()) -> tuple[Path | None, str]:
+    """Where a model's result on a unit is cached (`folder` of the cache) and the digest of everything it depends
+    on, `extra` included (no path: not cached)."""
     if cache_dir is None or model.content_hash is None or not aset.verified or uncached_reason(model, aset):
         return None, ""
     settings = _settings(planner) or repr(planner)
     key = [ATTACK_CACHE_VERSION, model.content_hash, aset.content_hash, unit.unit_id, planner.name, settings,
-           asdict(config)]
+           asdict(config), *extra]
     if model.observes:  # an image model's attempt depends on the start images too
         key.append(set_cache_key(model, aset))
-    digest = hashlib.sha256(canonical_json(key)).hexdigest()
-    return Path(cache_dir) / "attacks" / f"{digest}.json", digest
+    return entry_path(Path(cache_dir) / folder, key)
 
 
 def rate_summary(flags: Sequence[bool]) -> dict[str, Any]:

@@ -12,9 +12,11 @@ executed actions are replayed from the recorded start (`replay_for`) and must gi
 from __future__ import annotations
 
 import dataclasses
+import math
 import time
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -34,17 +36,23 @@ from worldmodel_audit.search import corpus
 from worldmodel_audit.search.attack import (
     UNVERIFIED,
     AttackConfig,
+    cache_entry,
     check_attack,
     initial_plan,
     rate_summary,
+    scores_valid_alike,
+    summarize,
     unit_rng,
     worker_model,
     worker_set,
 )
+from worldmodel_audit.search.entries import read_entry, write_entry
 from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import final_predicates, same_start
 from worldmodel_audit.sim.session import SimulatorEpisodes, Stepper
+
+LOOP_CACHE_VERSION = 1  # bump when an episode's computation changes
 
 
 @dataclass(frozen=True)
@@ -161,17 +169,35 @@ def closed_loop_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, c
                    final_predicates(rollout.predicates))
 
 
+def cached_episode(model: LoadedModel, aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig,
+                   loop: LoopConfig, stepper: Stepper, replay: Replay, cache_dir: Path | None = None) -> Episode:
+    """One unit's episode, from the cache's `episodes` folder when this model, set, planner, start and loop ran it
+    before (keyed as the attack cache is, plus the loop's settings); a model that scores a⁺ differently twice, or
+    whose picks scored NaN, is not cached."""
+    path, key = cache_entry(model, aset, unit, planner, config, cache_dir, "episodes",
+                            [LOOP_CACHE_VERSION, asdict(loop)])
+    cached = read_entry(path, key, "episode") if path is not None else None
+    if cached is not None:
+        return Episode.from_json(cached)
+    episode = closed_loop_unit(model, unit, planner, config, loop, stepper, replay, unit_rng(config, unit),
+                               aset.action_bounds(unit.env_id))
+    if path is not None and all(map(math.isfinite, episode.plan_scores)) and scores_valid_alike(model, unit):
+        write_entry(path, key, "episode", episode.to_json())
+    return episode
+
+
 def closed_loop(model: LoadedModel, aset: AuditSet, planner: Planner, config: AttackConfig, loop: LoopConfig,
                 units: Sequence[ContrastUnit] | None = None, stepper: Stepper | None = None,
-                replay: Replay | None = None, progress: bool | None = None) -> list[Episode]:
-    """Every unit of the split (or `units`) in closed loop; seeded per unit as the attack is."""
+                replay: Replay | None = None, progress: bool | None = None,
+                cache_dir: Path | None = None) -> list[Episode]:
+    """Every unit of the split (or `units`) in closed loop, seeded per unit as the attack is; with `cache_dir`,
+    each episode is read from (or written to) the episode cache."""
     units = sorted(aset.select(split=config.split) if units is None else units, key=lambda u: u.unit_id)
     check_closed_loop(model)
     check_attack(model, aset, planner, units, config.split)
     stepper = stepper or SimulatorEpisodes(aset)
     replay = replay or replay_for(aset)
-    return [closed_loop_unit(model, u, planner, config, loop, stepper, replay, unit_rng(config, u),
-                             aset.action_bounds(u.env_id))
+    return [cached_episode(model, aset, u, planner, config, loop, stepper, replay, cache_dir)
             for u in progress_bar(units, desc=f"closed loop {planner.name} K={loop.replan_every}", unit="unit",
                                   enabled=progress)]
 
@@ -187,13 +213,16 @@ class LoopJob:
     config: AttackConfig
     loop: LoopConfig
     unit_id: str
+    cache_dir: str | None = None
 
 
 def run_loop_job(job: LoopJob) -> dict[str, Any]:
     """Run one unit's episode in a worker (the model and set load once per process); the episode as JSON."""
     model, aset = worker_model(job.model), worker_set(job.set_path)
     unit = aset.units[job.unit_id]
-    return closed_loop(model, aset, get_planner(job.planner, job.sigma), job.config, job.loop, [unit])[0].to_json()
+    cache = Path(job.cache_dir) if job.cache_dir else None
+    return closed_loop(model, aset, get_planner(job.planner, job.sigma), job.config, job.loop, [unit],
+                       cache_dir=cache)[0].to_json()
 
 
 def closed_loop_sharded(jobs: Sequence[LoopJob], executor: Any, progress: bool | None = None) -> list[Episode]:
@@ -375,3 +404,25 @@ def oracle_success(start: str, runs: Sequence[Any], units: Any) -> dict[str, boo
     if start == "warm":
         return dict.fromkeys(units, True)
     return {r.unit_id: bool(r.sim_success) for r in runs if r.verified}
+
+
+def run_doc(planner: Planner, config: AttackConfig, attempts: Sequence[Any], loop: LoopConfig | None = None,
+            episodes: Sequence[Episode] = ()) -> dict[str, Any]:
+    """One (planner, start) run's entry of a report's `closed_loop` list: the open-loop figures and, with `loop`,
+    the closed loop's (`loop_report`) and where the two disagree."""
+    doc: dict[str, Any] = {"planner": planner.name, "start": config.start, "open_loop": summarize(attempts)["metrics"]}
+    if loop is not None:
+        opened = {a.unit_id: a.sim_success for a in attempts if a.verified}
+        doc = {**doc, **loop_report(planner, config, loop, episodes), "disagreement": disagreement(opened, episodes)}
+    return doc
+
+
+def with_gap(doc: dict[str, Any], start: str, runs: Sequence[Any], model_success: dict[str, bool],
+             scorer: str) -> dict[str, Any]:
+    """A run's entry with the oracle's ceiling (`oracle`) and the planning gap (`planning_gap`) added."""
+    ceiling = oracle_success(start, runs, model_success)
+    values = [float(v) for v in ceiling.values()]
+    oracle = {"success": sum(values) / len(values) if values else None, "scorer": scorer,
+              "runs": [r.to_json() for r in runs] if start != "warm" else
+              "a+ succeeds from every start: the warm-start ceiling is 1 by construction"}
+    return {**doc, "oracle": oracle, "planning_gap": planning_gap(ceiling, model_success)}

@@ -12,8 +12,6 @@ results are cached per set (`cached_oracle`) and reused by every model's plannin
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,12 +19,13 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, canonical_json
+from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
 from worldmodel_audit.defaults import ORACLE_BUDGET, ORACLE_ITERATIONS, ORACLE_SAMPLES
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import json_safe, write_json
+from worldmodel_audit.fileio import json_safe
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import AttackConfig, initial_plan, unit_rng, worker_set
+from worldmodel_audit.search.entries import entry_path, read_entry, write_entry
 from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import same_start
@@ -110,18 +109,12 @@ def _cache_path(aset: AuditSet, unit: ContrastUnit, planner: Planner, config: At
         return None, ""
     settings = asdict(planner) if dataclasses.is_dataclass(planner) else repr(planner)
     key = [ORACLE_CACHE_VERSION, SCORER, aset.content_hash, unit.unit_id, planner.name, settings, asdict(config)]
-    digest = hashlib.sha256(canonical_json(key)).hexdigest()
-    return Path(cache_dir) / "oracle" / f"{digest}.json", digest
+    return entry_path(Path(cache_dir) / "oracle", key)
 
 
 def _read(path: Path, key: str) -> OracleRun | None:
-    try:
-        doc = json.loads(path.read_text())
-        if doc["key"] == key and doc["sha256"] == hashlib.sha256(canonical_json([key, doc["run"]])).hexdigest():
-            return OracleRun.from_json(doc["run"])
-    except (OSError, ValueError, TypeError, KeyError, RecursionError):
-        pass
-    return None
+    doc = read_entry(path, key, "run")
+    return None if doc is None else OracleRun.from_json(doc)
 
 
 def cached_oracle(aset: AuditSet, unit: ContrastUnit, planner: Planner, config: AttackConfig, stepper: Stepper,
@@ -133,8 +126,7 @@ def cached_oracle(aset: AuditSet, unit: ContrastUnit, planner: Planner, config: 
         return cached
     run = oracle_unit(unit, planner, config, stepper, replay, unit_rng(config, unit), aset.action_bounds(unit.env_id))
     if path is not None:
-        doc = run.to_json()
-        write_json(path, {"key": key, "run": doc, "sha256": hashlib.sha256(canonical_json([key, doc])).hexdigest()})
+        write_entry(path, key, "run", run.to_json())
     return run
 
 
