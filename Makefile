@@ -10,7 +10,7 @@ audit: setup  ## the main job on the embedded default: the shipped set's counts,
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-planner-robust
 
 test: setup-test  ## the test suite (simulator and browser tests included; 2 xdist workers)
-	.venv/bin/python -m pytest -n 2 tests
+	.venv/bin/python -m pytest -n 2 --durations=30 tests
 
 setup:
 	@scripts/setup.sh

@@ -193,14 +193,15 @@ def _markdown(rows: list[dict], oracle_rows: dict) -> str:
                      f"{len(d['closed_succeeds_open_fails']) if d else '–'} | {r['model_evaluations']} | "
                      f"{r['wall_s']:.0f} |")
     lines += ["", "Oracle (simulator as the scorer, final normalized dense reward; open loop from the cold start, "
-              "CEM 4 x 64 + 1 plans per unit):", "", "| planner | oracle success | units | sim steps | wall s |",
+              "the planner's own 4 x 64 + 1 plans per unit):", "", "| planner | oracle success | units | sim steps | wall s |",
               "|---|---|---|---|---|"]
     lines += [_oracle_line(p, o) for p, o in oracle_rows.items()]
     lines += ["", "Commands (2 shared CPU cores, other jobs running beside them: wall times are this machine's, "
               "not the code's):", "", "```",
               "python benchmarks/closed_loop.py --part loops --planners cem,mppi --starts warm --ks 1,5,10",
-              "python benchmarks/closed_loop.py --part loops --planners cem --starts cold --ks 5",
+              "python benchmarks/closed_loop.py --part loops --planners cem,mppi --starts cold --ks 1,5,10",
               "python benchmarks/closed_loop.py --part oracle --planners cem --workers 1",
+              "python benchmarks/closed_loop.py --part oracle --planners mppi --workers 2",
               "python benchmarks/closed_loop.py --part report",
               "wmaudit attack --world-model reference:rssm-lite-pairwise-rank --planner cem --loop closed "
               "--replan-every 5 --json c.json && wmaudit replay c.json", "```"]
