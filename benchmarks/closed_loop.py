@@ -24,7 +24,7 @@ import time
 from pathlib import Path
 
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.fileio import write_json
+from worldmodel_audit.fileio import write_json, write_text
 from worldmodel_audit.models.scoring import default_cache_dir
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.present.report import loop_chart
@@ -42,6 +42,11 @@ from worldmodel_audit.search.planners import get_planner
 from worldmodel_audit.sim.executor import make_executor
 
 MODELS = ("reference:rssm-lite-success-only", "reference:rssm-lite-pairwise-rank", "reference:rssm-lite-planner-robust")
+
+
+def write_compact(path: Path, obj: dict) -> None:
+    """The runs file without indentation (it keeps every executed action, for replay): atomically."""
+    write_text(path, json.dumps(obj, separators=(",", ":"), allow_nan=False) + "\n")
 
 
 def _read(path: Path) -> dict:
@@ -63,7 +68,7 @@ def loops(args: argparse.Namespace, aset: fmt.AuditSet) -> None:
                         t0 = time.perf_counter()
                         attempts = attack(model, aset, planner, config, progress=False)
                         done[key] = {**summarize(attempts, model.probabilities), "wall_s": time.perf_counter() - t0}
-                        write_json(out, done)
+                        write_compact(out, done)
                     key = f"{spec}|{planner_name}|{start}|closed|{k}"
                     if key in done:
                         continue
@@ -71,7 +76,7 @@ def loops(args: argparse.Namespace, aset: fmt.AuditSet) -> None:
                     eps = closed_loop(model, aset, planner, config, LoopConfig(replan_every=k), progress=False)
                     done[key] = {**summarize_episodes(eps), "episodes": [e.to_json() for e in eps],
                                  "wall_s": time.perf_counter() - t0}
-                    write_json(out, done)
+                    write_compact(out, done)
                     m = done[key]["metrics"]
                     print(f"{key}: closed-loop success {m['closed_loop_success']['value']:.3f} "
                           f"({done[key]['wall_s']:.0f} s)", flush=True)
@@ -193,8 +198,8 @@ def _markdown(rows: list[dict], oracle_rows: dict) -> str:
                      f"{len(d['closed_succeeds_open_fails']) if d else '–'} | {r['model_evaluations']} | "
                      f"{r['wall_s']:.0f} |")
     lines += ["", "Oracle (simulator as the scorer, final normalized dense reward; open loop from the cold start, "
-              "the planner's own 4 x 64 + 1 plans per unit):", "", "| planner | oracle success | units | sim steps | wall s |",
-              "|---|---|---|---|---|"]
+              "the planner's own 4 x 64 + 1 plans per unit):", "",
+              "| planner | oracle success | units | sim steps | wall s |", "|---|---|---|---|---|"]
     lines += [_oracle_line(p, o) for p, o in oracle_rows.items()]
     lines += ["", "Commands (2 shared CPU cores, other jobs running beside them: wall times are this machine's, "
               "not the code's):", "", "```",
