@@ -798,14 +798,29 @@ def _names(text: str) -> list[str]:
 def _attack(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
             planner: Planner, config: AttackConfig) -> list[Attempt]:
     cache = None if args.no_cache else default_cache_dir()
-    if args.workers == 1 and args.executor == "local":
+    if _serial(args):
         return attack(model, aset, planner, config, cache_dir=cache)
+    units = _checked_units(model, aset, planner, config)
+    return _sharded(args, attack_sharded, [AttackJob(spec, str(aset.path), name, args.sigma, config, u.unit_id,
+                                                     str(cache) if cache else None) for u in units])
+
+
+def _serial(args: argparse.Namespace) -> bool:
+    """One local worker: run in this process, not on an executor."""
+    return args.workers == 1 and args.executor == "local"
+
+
+def _checked_units(model: LoadedModel, aset: AuditSet, planner: Planner, config: AttackConfig) -> list[Any]:
+    """The split's units in order, the attack's checks run here rather than in each worker."""
     units = sorted(aset.select(split=config.split), key=lambda u: u.unit_id)
-    check_attack(model, aset, planner, units, config.split)  # here, not in each worker
-    jobs = [AttackJob(spec, str(aset.path), name, args.sigma, config, u.unit_id, str(cache) if cache else None)
-            for u in units]
+    check_attack(model, aset, planner, units, config.split)
+    return units
+
+
+def _sharded(args: argparse.Namespace, run: Any, jobs: list[Any]) -> Any:
+    """`run(jobs, executor)` on the executor `--executor`, `--workers` and `--ray-address` name."""
     with make_executor(args.executor, args.workers, args.ray_address) as executor:
-        return attack_sharded(jobs, executor)
+        return run(jobs, executor)
 
 
 def _print_attack(planner: Planner, config: AttackConfig, attempts: list[Attempt], probabilities: bool) -> None:
@@ -888,14 +903,11 @@ def _mean(flags: object) -> float | None:
 def _episodes(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
               planner: Planner, config: AttackConfig, loop: LoopConfig) -> list[Episode]:
     cache = None if args.no_cache else default_cache_dir()
-    if args.workers == 1 and args.executor == "local":
+    if _serial(args):
         return closed_loop(model, aset, planner, config, loop, cache_dir=cache)
-    units = sorted(aset.select(split=config.split), key=lambda u: u.unit_id)
-    check_attack(model, aset, planner, units, config.split)
-    jobs = [LoopJob(spec, str(aset.path), name, args.sigma, config, loop, u.unit_id, str(cache) if cache else None)
-            for u in units]
-    with make_executor(args.executor, args.workers, args.ray_address) as executor:
-        return closed_loop_sharded(jobs, executor)
+    units = _checked_units(model, aset, planner, config)
+    return _sharded(args, closed_loop_sharded, [LoopJob(spec, str(aset.path), name, args.sigma, config, loop,
+                                                        u.unit_id, str(cache) if cache else None) for u in units])
 
 
 def _oracle_runs(args: argparse.Namespace, aset: AuditSet, plans: list[tuple[str, Planner, AttackConfig]]) -> dict:
@@ -907,13 +919,11 @@ def _oracle_runs(args: argparse.Namespace, aset: AuditSet, plans: list[tuple[str
         if name in out:
             continue
         units = sorted(aset.select(split=args.split), key=lambda u: u.unit_id)
-        if args.workers == 1 and args.executor == "local":
+        if _serial(args):
             out[name] = oracle(aset, oracle_planner(planner), config, units, cache_dir=cache)
         else:
-            jobs = [OracleJob(str(aset.path), name, args.sigma, config, u.unit_id, str(cache) if cache else None)
-                    for u in units]
-            with make_executor(args.executor, args.workers, args.ray_address) as executor:
-                out[name] = oracle_sharded(jobs, executor)
+            out[name] = _sharded(args, oracle_sharded, [OracleJob(str(aset.path), name, args.sigma, config, u.unit_id,
+                                                                  str(cache) if cache else None) for u in units])
         runs = out[name]
         print(f"oracle {planner.name} (simulator as the scorer, {SCORER}; cold start, {args.oracle_budget} plans a "
               f"unit): success {_mean(r.sim_success for r in runs):.3f} over {len(runs)} units, "
