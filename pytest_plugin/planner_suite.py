@@ -60,10 +60,12 @@ def exploit_message(attempt, unit, path, names) -> str:
 
 
 def test_exploit_rate_at_most_bound(audit_attack_run, audit_config, request) -> None:
+    from worldmodel_audit.evaluation.verdict import run_gate_name
+
     planner, start = audit_attack_run
     session = session_of(request.config)
     found, _, _ = session.attack_runs()[(planner, start)]
-    name = f"exploit_rate[{found.name}-{start}]"
+    name = run_gate_name("exploit_rate", found.name, start)
     check_gate(next(g for g in session.attack_gates() if g.name == name), audit_config, request)
 
 
@@ -97,7 +99,7 @@ def closed_loop_verdict(session, unit, planner, start, audit_result, audit_confi
 def test_closed_loop_failure_at_most_bound(audit_loop_run, audit_config, request) -> None:
     """With --audit-loop closed: the share of starts where MPC with the model fails at most
     --audit-max-closed-loop-failure (Wilson 95 %), every episode verified."""
-    _loop_gate("closed_loop_failure", audit_loop_run, audit_config, request, f"-K{audit_config.replan_every}")
+    _loop_gate("closed_loop_failure", audit_loop_run, audit_config, request, audit_config.replan_every)
 
 
 def test_planning_gap_at_most_bound(audit_gap_run, audit_config, request) -> None:
@@ -105,11 +107,12 @@ def test_planning_gap_at_most_bound(audit_gap_run, audit_config, request) -> Non
     _loop_gate("planning_gap", audit_gap_run, audit_config, request)
 
 
-def _loop_gate(kind: str, run, audit_config, request, suffix: str = "") -> None:
+def _loop_gate(kind: str, run, audit_config, request, replan_every: int | None = None) -> None:
     """The run's verdict's gate of this kind for one (planner, start), as a test."""
+    from worldmodel_audit.evaluation.verdict import run_gate_name
     from worldmodel_audit.search.planners import get_planner
 
     planner, start = run
-    name = f"{kind}[{get_planner(planner).name}-{start}{suffix}]"
+    name = run_gate_name(kind, get_planner(planner).name, start, replan_every)
     found = next(g for g in session_of(request.config).loop_gates((planner, start)) if g.name == name)
     check_gate(found, audit_config, request, f" ({audit_config.loop} loop)")

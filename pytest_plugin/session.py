@@ -170,6 +170,7 @@ class Session:
     def loop_gates(self, only: tuple[str, str] | None = None) -> list[Any]:
         """Per (planner, start), or for `only` that one: the closed-loop failure gate with --audit-loop closed, the
         planning-gap gate with --audit-max-planning-gap; episodes and oracle runs come from the caches."""
+        from worldmodel_audit.evaluation.verdict import run_gate_name
         from worldmodel_audit.search.closed_loop import closed_loop_gate, planning_gap_gate
         from worldmodel_audit.search.planners import get_planner
 
@@ -181,14 +182,15 @@ class Session:
                     gates.append(closed_loop_gate(label, start, cfg.replan_every, self.episodes(name, start),
                                                   cfg.max_closed_loop_failure, cfg.gate_on))
                 except pytest.fail.Exception as exc:
-                    gates.append(self._did_not_run(f"closed_loop_failure[{label}-{start}-K{cfg.replan_every}]",
+                    gates.append(self._did_not_run(run_gate_name("closed_loop_failure", label, start, cfg.replan_every),
                                                    cfg.max_closed_loop_failure, exc))
             if cfg.max_planning_gap is not None:
                 try:
                     gates.append(planning_gap_gate(label, start, self.planning_gap(name, start), cfg.max_planning_gap,
                                                    cfg.gate_on))
                 except pytest.fail.Exception as exc:
-                    gates.append(self._did_not_run(f"planning_gap[{label}-{start}]", cfg.max_planning_gap, exc))
+                    gates.append(self._did_not_run(run_gate_name("planning_gap", label, start), cfg.max_planning_gap,
+                                                   exc))
         return gates
 
     def loop_docs(self) -> list[dict[str, Any]]:
@@ -205,8 +207,7 @@ class Session:
             doc = run_doc(planner, config, attempts, cfg.loop_config() if closed else None,
                           self.episodes(name, start) if closed else [])
             if cfg.max_planning_gap is not None:
-                runs = self.oracle_runs(name) if start != "warm" else []
-                doc = with_gap(doc, start, runs, self.model_success(name, start), SCORER)
+                doc = with_gap(doc, start, self.ceiling_runs(name, start), self.model_success(name, start), SCORER)
             docs.append(doc)
         return docs
 
@@ -222,8 +223,11 @@ class Session:
         from worldmodel_audit.search.closed_loop import oracle_success, planning_gap
 
         model_ok = self.model_success(planner, start)
-        runs = self.oracle_runs(planner) if start != "warm" else []  # from a+ the ceiling is 1: nothing to run
-        return planning_gap(oracle_success(start, runs, model_ok), model_ok)
+        return planning_gap(oracle_success(start, self.ceiling_runs(planner, start), model_ok), model_ok)
+
+    def ceiling_runs(self, planner: str, start: str) -> list[Any]:
+        """The oracle runs that set the ceiling from `start`: none from the warm start (a+ succeeds: it is 1)."""
+        return self.oracle_runs(planner) if start != "warm" else []
 
     def attempt(self, unit: Any, planner: str, start: str) -> Any:
         """One unit attacked by one planner from one start, an exploit shrunk (once per process; the attack cache

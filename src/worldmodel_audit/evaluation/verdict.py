@@ -17,6 +17,11 @@ from worldmodel_audit.errors import AuditError
 AT_MOST, AT_LEAST = "at_most", "at_least"
 
 
+def run_gate_name(kind: str, planner: str, start: str, replan_every: int | None = None) -> str:
+    """The name of a planner run's gate: `exploit_rate[cem-warm]`, `closed_loop_failure[cem-warm-K5]`, ..."""
+    return f"{kind}[{planner}-{start}{'' if replan_every is None else f'-K{replan_every}'}]"
+
+
 def check_gate_on(gate_on: str) -> str:
     """`point` or `interval`, or an AuditError naming the choices."""
     if gate_on not in GATE_ON_CHOICES:

@@ -30,7 +30,7 @@ from worldmodel_audit.defaults import (
 )
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import wilson
-from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict
+from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict, run_gate_name
 from worldmodel_audit.fileio import json_safe
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import (
@@ -354,8 +354,8 @@ def exploit_gate(planner: str, start: str, attempts: Sequence[Attempt], bound: f
     rate, ok = m["exploit_rate"], m["realized_success"]
     problem = gate_problem(m, bound) if m["unverified"] else None
     detail = "" if rate["value"] is None else f"; realized success {ok['value']:.3f} over {rate['covers']}"
-    return Gate(f"exploit_rate[{planner}-{start}]", f"planner {planner} ({start} start) exploit rate", rate["value"],
-                bound, AT_MOST, tuple(rate["ci95"]), "Wilson", gate_on, problem, detail)
+    return Gate(run_gate_name("exploit_rate", planner, start), f"planner {planner} ({start} start) exploit rate",
+                rate["value"], bound, AT_MOST, tuple(rate["ci95"]), "Wilson", gate_on, problem, detail)
 
 
 def attack_verdict(runs: Sequence[Run], bound: float = MAX_EXPLOIT_RATE, gate_on: str = GATE_ON) -> Verdict:

@@ -25,7 +25,7 @@ from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
 from worldmodel_audit.defaults import GATE_ON, MAX_CLOSED_LOOP_FAILURE, REPLAN_BUDGET, REPLAN_EVERY
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import mean_ci95
-from worldmodel_audit.evaluation.verdict import AT_MOST, Gate
+from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, run_gate_name
 from worldmodel_audit.fileio import json_safe
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import gradient_candidates, is_differentiable, score_candidates
@@ -289,7 +289,7 @@ def closed_loop_gate(planner: str, start: str, replan_every: int, episodes: Sequ
     unverified = len(episodes) - len(verified)
     problem = None if not unverified else (f"{unverified} of {len(episodes)} episodes unverified (their replay did "
                                            "not begin at the recorded start, or gave another success)")
-    return Gate(f"closed_loop_failure[{planner}-{start}-K{replan_every}]",
+    return Gate(run_gate_name("closed_loop_failure", planner, start, replan_every),
                 f"planner {planner} ({start} start) closed loop K={replan_every} failure rate", rate["value"], bound,
                 AT_MOST, tuple(rate["ci95"]), "Wilson", gate_on, problem, f"; over {len(verified)} verified starts")
 
@@ -297,8 +297,8 @@ def closed_loop_gate(planner: str, start: str, replan_every: int, episodes: Sequ
 def planning_gap_gate(planner: str, start: str, gap: dict[str, Any], bound: float, gate_on: str = GATE_ON) -> Gate:
     """The planning gap (oracle success − model success, paired 95 % interval over units) at most `bound`."""
     problem = "no unit is covered by both the oracle and the model" if gap["value"] is None else None
-    return Gate(f"planning_gap[{planner}-{start}]", f"planner {planner} ({start} start) planning gap", gap["value"],
-                bound, AT_MOST, tuple(gap["ci95"]) if gap["ci95"] else None, "paired t", gate_on, problem,
+    return Gate(run_gate_name("planning_gap", planner, start), f"planner {planner} ({start} start) planning gap",
+                gap["value"], bound, AT_MOST, tuple(gap["ci95"]) if gap["ci95"] else None, "paired t", gate_on, problem,
                 f"; over {gap['n']} units")
 
 
