@@ -148,6 +148,26 @@ def _names(text: str | None) -> tuple[str, ...]:
     return tuple(part.strip() for part in (text or "").split(",") if part.strip())
 
 
+# the comma-separated options, and what each takes
+LISTS = {"audit_planner": "cem, mppi, shooting, grad, a registered planner, or module:factory",
+         "audit_planner_start": "warm, noise, cold", "audit_tasks": "env ids of the set, e.g. PushCube-v1",
+         "world_model_tasks": "env ids, e.g. PushCube-v1"}
+
+
+def _check_given(config: pytest.Config) -> None:
+    """An option given an empty value, or a list naming nothing, is an AuditError (it would run nothing and pass,
+    or silently mean the default)."""
+    from worldmodel_audit.errors import AuditError
+    from worldmodel_audit.validation import name_list
+
+    for flag, dest, *_ in OPTIONS:
+        given = command_line(config, dest)
+        if given is not None and not str(given).strip():
+            raise AuditError(f"{flag} is empty: give it a value, or leave it out for its default")
+        if dest in LISTS and setting(config, dest):
+            name_list(setting(config, dest), flag, LISTS[dest])
+
+
 @dataclass(frozen=True)
 class AuditConfig:
     """The plugin's settings, resolved from the command line and the ini file."""
@@ -229,7 +249,21 @@ class AuditConfig:
         if cfg.search_mode not in D.SEARCH_MODES or cfg.search_budget < 1:
             raise pytest.UsageError("worldmodel-audit: --audit-search-mode is planner or threshold, "
                                     "--audit-search-budget at least 1")
+        try:  # after the checks above, whose messages get the plugin's option names
+            _check_given(config)
+            cfg.check_outputs()
+        except AuditError as exc:
+            raise pytest.UsageError(f"worldmodel-audit: {exc}") from exc
         return cfg
+
+    def check_outputs(self) -> None:
+        """Refuse, before any work, a report, HTML or corpus path that cannot be written or lies in the package."""
+        from worldmodel_audit.fileio import check_not_package_data, check_writable_file
+
+        for path, flag in ((self.report, "--audit-report"), (self.html, "--audit-html")):
+            if path:
+                check_writable_file(path, flag)
+        check_not_package_data(self.corpus, "--audit-corpus")
 
     def with_loop(self, v: dict[str, Any]) -> AuditConfig:
         """These settings with the closed-loop ones of `v` (ini name -> value), checked."""

@@ -35,6 +35,7 @@ from worldmodel_audit.models.scoring import score_audit_set, score_branches
 from worldmodel_audit.search import corpus
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.search.verdict import Evaluation
+from worldmodel_audit.sim.start import DIFFERS
 
 pytest_plugins = ["pytester"]
 TOYS = str(REPO / "tests" / "toy_models.py")
@@ -94,7 +95,7 @@ def _corpus(tmp: Path, **changes: object) -> Path:
     ev = Evaluation(iv, rollout, True, 0.4, 0.9, None, "planner")
     doc = corpus.from_evaluation(ev, LoadedModel(None, "toy", "toy"), REF).to_json() | changes
     root = tmp / "corpus"
-    root.mkdir(exist_ok=True)
+    root.mkdir(parents=True, exist_ok=True)
     (root / "cx.json").write_text(json.dumps(doc))
     return root
 
@@ -147,6 +148,58 @@ UNWRITABLE = {  # what runs before the output is written (and is lost when it ca
     "search": lambda t: ["search", "--world-model", f"{TOYS}:constant", "--task", "PushCube-v1", "--operator",
                          "push-short", "--budget", "1"],
 }
+
+AUDIT_CMD = ["audit", "--world-model", f"{TOYS}:constant"]
+ATTACK_CMD = ["attack", "--world-model", f"{TOYS}:constant", "--budget", "9"]
+SEARCH_CMD = ["search", "--world-model", f"{TOYS}:constant", "--task", "PushCube-v1", "--operator", "push-short",
+              "--budget", "1"]
+PACKAGE_DATA = fmt.REFERENCE_SET.parent  # the installed package's data folder
+
+
+def _notes_in(tmp: Path) -> Path:
+    """A folder holding a user's file named as the gathered counterexample's file will be."""
+    into = tmp / "into"
+    into.mkdir()
+    (into / corpus.read(tmp / "corpus" / "cx.json").filename).write_text("my notes")
+    return into
+
+
+def _notes_kept(tmp: Path) -> bool:
+    return [p.read_text() for p in (tmp / "into").iterdir()] == ["my notes"]
+
+
+def _succeeding_counterexample(tmp: Path) -> Path:
+    """A counterexample whose a- is its unit's a+: the replay succeeds where the stored label says it fails."""
+    valid = next(u for u in REF.select(split="test", task="PickCube-v1")).positive.actions.tolist()
+    return _corpus(tmp, actions=valid) / "cx.json"
+
+
+def _episode(**changes: object) -> dict:
+    unit = next(u for u in REF.select(split="test", task="PushCube-v1"))
+    return {"unit_id": unit.unit_id, "planner": "cem", "replan_every": 5, "actions": unit.positive.actions.tolist(),
+            "sim_success": True} | changes
+
+
+def _loop_report(tmp: Path, doc: dict) -> Path:
+    (tmp / "c.json").write_text(json.dumps(doc))
+    return tmp / "c.json"
+
+
+def _project(tmp: Path, files: dict[str, str]) -> Path:
+    folder = tmp / "project"
+    folder.mkdir()
+    for name, text in files.items():
+        (folder / name).write_text(text)
+    return folder
+
+
+def _settings_where_pytest_reads_them(tmp: Path, files: dict[str, str], reads: str) -> bool:
+    """The user's files are as they were, and a pyproject.toml is written only where pytest would read it."""
+    folder = tmp / "project"
+    kept = all((folder / name).read_text() == text for name, text in files.items())
+    written = (folder / "pyproject.toml").exists() and "pyproject.toml" not in files
+    return kept and written == (reads == "pyproject.toml") and (folder / "wm_adapter.py").is_file()
+
 
 CASES = [
     # 1. data loss: outputs replace only our sets or empty folders
@@ -336,8 +389,62 @@ CASES = [
                            ("seed", 2**32)]],
     Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
          2, "declares shape"),
+    # 19. issue 34, finding 10: options that name nothing, outputs in the package, gathers that lose a file, replays
+    # that disagree, reports that are malformed, limits out of range, misspelled tasks
+    *[Case(f"attack {flag} {value!r}", lambda t, f=flag, v=value: [*ATTACK, f, v], 2, f"{flag} .* names none: .*{w}",
+           sim=True) for flag, value, w in [("--planner", "", "cem, mppi"), ("--planner", ",", "module:factory"),
+                                           ("--start", "", "warm, noise, cold"), ("--start", " , ", "warm")]],
+    *[Case(f"{command[0]} --set ''", lambda t, c=command: [*c, "--set", ""], 2, "the set path '' is empty")
+      for command in (["audit", "--world-model", f"{TOYS}:constant"], ["show"])],
+    *[Case(f"{command[0]} {flag} into the installed package", lambda t, c=command, f=flag, n=name: [
+        *c, f, str(PACKAGE_DATA / n)], 2, f"{flag} .* lies in the installed worldmodel_audit package", sim=True)
+      for command, flag, name in [(ATTACK_CMD, "--corpus", "cx"), (ATTACK_CMD, "--json", "a.json"),
+                                  (ATTACK_CMD, "--html", "a.html"), (AUDIT_CMD, "--json", "a.json"),
+                                  (AUDIT_CMD, "--html", "reference/a.html"), (SEARCH_CMD, "--corpus", "cx"),
+                                  (SEARCH_CMD, "--json", "s.json")]],
+    Case("corpus gather --into a folder whose file of that name is not a counterexample",
+         lambda t: ["corpus", "gather", str(_corpus(t)), "--into", str(_notes_in(t))], 2,
+         "is not a counterexample .*refusing to replace it", lambda t: _notes_kept(t)),
+    Case("corpus gather two records of one counterexample that differ",
+         lambda t: ["corpus", "gather", str(_corpus(t / "a")), str(_corpus(t / "b", score_invalid=0.95)), "--into",
+                    str(t / "into")], 2, "with different score_invalid; refusing to gather",
+         lambda t: not (t / "into").exists()),
+    Case("corpus gather two records of one counterexample found at different times",
+         lambda t: ["corpus", "gather", str(_corpus(t / "a")), str(_corpus(t / "b", found_at="2000-01-01T00:00:00Z")),
+                    "--into", str(t / "into")], 0, "", lambda t: len(list((t / "into").glob("*.json"))) == 1),
+    Case("replay a counterexample whose a- now succeeds (stored label False: DISAGREES)",
+         lambda t: ["replay", str(_succeeding_counterexample(t))], 1, "", sim=True),
+    *[Case(f"replay a closed-loop report {name}", lambda t, d=doc: ["replay", str(_loop_report(t, d))], 2, message,
+           sim=True) for name, doc, message in [
+        ("that lists no run", {"closed_loop": []}, "malformed at \\$.closed_loop"),
+        ("whose run is a number", {"closed_loop": [1]}, "malformed at \\$.closed_loop\\[0\\]"),
+        ("whose episodes are a number", {"closed_loop": [{"episodes": 5}]}, "malformed at .*episodes"),
+        ("whose episode is empty", {"closed_loop": [{"episodes": [{}]}]}, "malformed at .*episodes\\[0\\]"),
+        ("whose unit id is a list", {"closed_loop": [{"episodes": [_episode(unit_id=["x"])]}]}, "malformed at"),
+        ("whose actions are ragged", {"closed_loop": [{"episodes": [_episode(actions=[[0.0], [0.0, 1.0]])]}]},
+         "actions must be finite numbers in rows of one length"),
+        ("whose actions are not its task's shape", {"closed_loop": [{"episodes": [_episode(actions=[[0.0]])]}]},
+         "actions are \\[1, 1\\], not its task's"),
+        ("of open-loop runs only", {"closed_loop": [{"planner": "cem", "start": "cold"}]},
+         "no closed-loop episode to replay")]],
+    *[Case(f"{command[0]} --timeout 1e300", lambda t, c=command: [*c, "--timeout", "1e300"], 2,
+           "--timeout must be a finite number of seconds above 0 and at most 604800")
+      for command in (["audit", "--world-model", f"{TOYS}:constant"],)],
+    *[Case(f"{command[0]} --tasks {typo} of a model that declares its tasks", lambda t, c=command, x=typo: [
+        *c, "--world-model-tasks", "PushCube-v1", "--tasks", x], 2, message, sim=True)
+      for command in (AUDIT_CMD, ATTACK_CMD) for typo, message in [
+        ("PushCub-v1", "reference has no task PushCub-v1; did you mean PushCube-v1\\?; it has PickCube-v1, "),
+        ("NoSuch-v1", "reference has no task NoSuch-v1; it has PickCube-v1, StackCube-v1, PushCube-v1$")]],
+    *[Case(f"init beside {name}", lambda t, f=files: ["init", "--dir", str(_project(t, f))], 0, "",
+           lambda t, f=files, r=reads: _settings_where_pytest_reads_them(t, f, r))
+      for name, files, reads in [
+        ("a pytest.ini", {"pytest.ini": "[pytest]\naddopts = -q\n"}, "pytest.ini"),
+        ("an empty pytest.ini", {"pytest.ini": ""}, "pytest.ini"),
+        ("a .pytest.ini and a pyproject.toml", {".pytest.ini": "", "pyproject.toml": "[project]\n"}, ".pytest.ini"),
+        ("a tox.ini with [pytest]", {"tox.ini": "[tox]\n[pytest]\naddopts = -q\n"}, "tox.ini"),
+        ("a setup.cfg with [tool:pytest]", {"setup.cfg": "[metadata]\nname = x\n[tool:pytest]\n"}, "setup.cfg"),
+        ("a tox.ini without [pytest]", {"tox.ini": "[tox]\n"}, "pyproject.toml")]],
 ]
-
 
 ATTACK = ["attack", "--world-model", f"{TOYS}:constant", "--tasks", "PushCube-v1", "--budget", "9"]
 
@@ -805,3 +912,40 @@ def test_plugin_no_cache_option(pytester: pytest.Pytester, tmp_path: Path) -> No
                                            f"--audit-cache-dir={tmp_path / 'cache'}", "-p", "no:cacheprovider")
     assert result.ret == pytest.ExitCode.OK
     assert not list((tmp_path / "cache").glob("*.npz"))
+
+
+def test_a_replay_that_did_not_reach_its_recorded_start_exits_1(tmp_path: Path, capsys, monkeypatch) -> None:
+    """A counterexample whose recorded start state is not the one its state hash names: the replay starts from
+    reset(seed) (the hash matches) but not from the recorded start, prints DIFFERS, and exits 1 (issue 34)."""
+    def differs(source: object = None, **_: object) -> Callable:
+        real = hostile.fake_replay(source)
+        return lambda env_id, seed, actions: replace(real(env_id, seed, actions), start=DIFFERS)
+
+    monkeypatch.setattr(cli, "replay_for", differs)
+    rc = cli.main(["replay", str(_corpus(tmp_path) / "cx.json")])
+    assert "start: DIFFERS" in capsys.readouterr().out
+    assert rc == 1
+
+
+@pytest.mark.parametrize("option, message", [
+    ("--audit-planner=", "--audit-planner is empty"), ("--audit-planner=,", "--audit-planner ',' names none"),
+    ("--audit-planner-start=", "--audit-planner-start is empty"),
+    ("--audit-planner-start= ,", "--audit-planner-start ' ,' names none: give one or more .* of warm"),
+    ("--audit-set=", "--audit-set is empty"),
+    ("--audit-report=PACKAGE/r.json", "--audit-report .* lies in the installed worldmodel_audit package"),
+    ("--audit-html=PACKAGE/r.html", "--audit-html .* lies in the installed worldmodel_audit package"),
+    ("--audit-corpus=PACKAGE/cx", "--audit-corpus .* lies in the installed worldmodel_audit package")])
+def test_plugin_refuses_options_that_name_nothing_or_write_into_the_package(option: str, message: str,
+                                                                            pytester: pytest.Pytester) -> None:
+    option = option.replace("PACKAGE", str(PACKAGE_DATA))
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", option, "-p", "no:cacheprovider")
+    assert result.ret == pytest.ExitCode.USAGE_ERROR, result.errlines[-5:]
+    assert len([line for line in result.errlines if re.search(message, line)]) == 1, result.errlines[-5:]
+
+
+def test_plugin_names_a_misspelled_task(pytester: pytest.Pytester, tmp_path: Path) -> None:
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS}:constant", "--world-model-tasks=PushCube-v1",
+                                           "--audit-tasks=PushCub-v1", f"--audit-cache-dir={tmp_path / 'cache'}",
+                                           "-p", "no:cacheprovider")
+    assert result.ret != pytest.ExitCode.OK
+    assert "reference has no task PushCub-v1; did you mean PushCube-v1?" in result.stdout.str() + result.stderr.str()

@@ -68,13 +68,14 @@ from worldmodel_audit.search.closed_loop import (
     closed_loop_gate,
     closed_loop_sharded,
     planning_gap_gate,
+    report_episodes,
     run_doc,
     summarize_episodes,
     to_counterexample,
     with_gap,
 )
 from worldmodel_audit.search.oracle import SCORER, OracleJob, oracle, oracle_config, oracle_planner, oracle_sharded
-from worldmodel_audit.search.planners import Planner, get_planner
+from worldmodel_audit.search.planners import Planner, all_planners, get_planner
 from worldmodel_audit.search.strategies import Intervention
 from worldmodel_audit.search.verdict import violation
 from worldmodel_audit.sim.executor import make_executor
@@ -85,7 +86,7 @@ from worldmodel_audit.sim.simulator import resolve_sim_backend
 from worldmodel_audit.sim.start import DIFFERS, EXACT, FROM_RESET, RESTORED
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
-from worldmodel_audit.validation import check_seed
+from worldmodel_audit.validation import check_seed, name_list
 from worldmodel_audit.version import __version__
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
@@ -162,7 +163,8 @@ def _model_spec(args: argparse.Namespace) -> ModelSpec:
 
 
 def _declared_tasks(args: argparse.Namespace) -> tuple[str, ...] | None:
-    return tuple(_names(args.world_model_tasks)) if args.world_model_tasks is not None else None
+    given = args.world_model_tasks
+    return tuple(_names(given, "--world-model-tasks")) if given is not None else None
 
 
 def _load_declared(args: argparse.Namespace) -> LoadedModel:
@@ -483,7 +485,8 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
     from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
 
     mined_out = args.mined_out or str(Path(args.out).with_suffix("")) + "-mined"
-    mining = MiningConfig(args.rounds, tuple(_names(args.mine_planners)), tuple(_names(args.mine_starts)),
+    mining = MiningConfig(args.rounds, tuple(_names(args.mine_planners, "--mine-planners")),
+                          tuple(_names(args.mine_starts, "--mine-starts")),
                           seed=args.seed)
 
     def report(entry: dict) -> None:
@@ -556,7 +559,8 @@ def _cmd_select(args: argparse.Namespace) -> int:
 
 
 def _print_rollout(title: str, rollout: Rollout, label: bool | None, start: tuple[str, np.ndarray]) -> bool:
-    """Print a replay; False when it did not start from the recorded start (state hash and goal)."""
+    """Print a replay; False when it did not start from the recorded start (state hash and goal) or its success
+    disagrees with the stored label (exit 1: the replay disagrees)."""
     print(title)
     same = same_start(rollout, *start)
     print(f"  success per step: {''.join('S' if s else '.' for s in rollout.success)}")
@@ -566,7 +570,7 @@ def _print_rollout(title: str, rollout: Rollout, label: bool | None, start: tupl
     verdict = "" if label is None else f" (stored label {label}: {agrees})"
     print(f"  final success {rollout.succeeded}{verdict}")
     print(f"  start: {_start_text(rollout, same)}")
-    return same
+    return same and (label is None or rollout.succeeded == label)
 
 
 def _start_text(rollout: Rollout, same: bool) -> str:
@@ -574,10 +578,11 @@ def _start_text(rollout: Rollout, same: bool) -> str:
     if not same:
         delta = "" if rollout.start_delta is None else f"; reset(seed) is {rollout.start_delta:.3g} from it"
         return f"DIFFERS from the recorded start (state hash or goal{delta}, tolerance {D.START_ATOL:g})"
-    return {EXACT: "as recorded (reset(seed) landed on it bitwise)",
-            RESTORED: f"as recorded (reset(seed) landed {rollout.start_delta:.2g} from it, within "
-                      f"{D.START_ATOL:g}; the recorded values were set)",
-            FROM_RESET: "as recorded (state hash and goal)", DIFFERS: "DIFFERS"}[rollout.start]
+    if rollout.start == RESTORED:
+        return (f"as recorded (reset(seed) landed {rollout.start_delta:.2g} from it, within {D.START_ATOL:g}; the "
+                "recorded values were set)")
+    return {EXACT: "as recorded (reset(seed) landed on it bitwise)", FROM_RESET: "as recorded (state hash and goal)",
+            DIFFERS: "DIFFERS"}[rollout.start]
 
 
 def _is_loop_report(path: str) -> bool:
@@ -586,26 +591,30 @@ def _is_loop_report(path: str) -> bool:
         doc = json.loads(Path(path).read_text())
     except (OSError, ValueError, RecursionError):  # not a report: read as a counterexample, with its own errors
         return False
-    return isinstance(doc, dict) and isinstance(doc.get("closed_loop"), list)
+    return isinstance(doc, dict) and "closed_loop" in doc
 
 
 def _replay_loop_report(path: str, set_path: str | None) -> int:
     """Replay every closed-loop episode's executed actions from its recorded start on `set_path`'s physics; exit 1
     unless each gives the success the report states, from the recorded start."""
-    aset, doc = load(set_path), json.loads(Path(path).read_text())
+    episodes = report_episodes(json.loads(Path(path).read_text()), path)
+    aset = load(set_path)
     replay, held = replay_for(aset), True
-    for run in doc["closed_loop"]:
-        for e in run.get("episodes", []):
-            unit = aset.units.get(e["unit_id"])
-            if unit is None:
-                raise AuditError(f"{path}: unit {e['unit_id']} is not in {aset.label}; pass the set it ran on (--set)")
-            rollout = replay(unit.env_id, unit.seed, np.asarray(e["actions"], np.float32))
-            same = same_start(rollout, unit.positive.init_state_sha256, unit.positive.goal)
-            agrees = same and rollout.succeeded == bool(e["sim_success"])
-            held &= agrees
-            print(f"{e['unit_id']} closed loop {e['planner']} K={e['replan_every']}: replayed success "
-                  f"{rollout.succeeded} (verdict {e['sim_success']}: {'agrees' if agrees else 'DISAGREES'}); start: "
-                  f"{_start_text(rollout, same)}")
+    for e in episodes:
+        unit = aset.units.get(e["unit_id"])
+        if unit is None:
+            raise AuditError(f"{path}: unit {e['unit_id']} is not in {aset.label}; pass the set it ran on (--set)")
+        actions = np.asarray(e["actions"], np.float32)
+        if actions.shape != unit.positive.actions.shape:
+            raise AuditError(f"{path}: {e['unit_id']}'s actions are {list(actions.shape)}, not its task's "
+                             f"{list(unit.positive.actions.shape)} ([H, A])")
+        rollout = replay(unit.env_id, unit.seed, actions)
+        same = same_start(rollout, unit.positive.init_state_sha256, unit.positive.goal)
+        agrees = same and rollout.succeeded == e["sim_success"]
+        held &= agrees
+        print(f"{e['unit_id']} closed loop {e['planner']} K={e['replan_every']}: replayed success "
+              f"{rollout.succeeded} (verdict {e['sim_success']}: {'agrees' if agrees else 'DISAGREES'}); start: "
+              f"{_start_text(rollout, same)}")
     return EXIT_OK if held else EXIT_FAIL
 
 
@@ -617,12 +626,13 @@ def _replay_counterexample(path: str, args: argparse.Namespace) -> int:
     start = (cx.init_state_sha256, np.asarray(cx.goal, np.float32))
     plans = (("valid branch a+", cx.valid_actions_array()), (f"{cx.operator} {cx.params}", cx.actions_array()))
     rollouts = [replay(cx.env_id, cx.seed, actions) for _, actions in plans]
-    same = [_print_rollout(f"{cx.unit_id} {name}", rollout, None if name.startswith("valid") else cx.sim_success,
+    held = [_print_rollout(f"{cx.unit_id} {name}", rollout, None if name.startswith("valid") else cx.sim_success,
                            start) for (name, _), rollout in zip(plans, rollouts, strict=True)]
     print(f"model {cx.model['spec']} scored q(a+) = {cx.score_valid:.4f}, q(a-) = {cx.score_invalid:.4f}")
     if model is not None:
-        if not all(same):
-            print(f"{args.world_model}: not re-scored (the replay did not begin at the recorded start)")
+        if not all(held):
+            print(f"{args.world_model}: not re-scored (the replay did not begin at the recorded start, or a- no "
+                  "longer gives its stored success)")
         else:  # from the start the replay reached, not the stored obs0
             q = score_candidates(model, cx.env_id, cx.seed, rollouts[0].obs[0], rollouts[0].goal,
                                  np.stack([a for _, a in plans]), images)
@@ -631,7 +641,7 @@ def _replay_counterexample(path: str, args: argparse.Namespace) -> int:
             print(f"{args.world_model} scores q(a+) = {q[0]:.4f}, q(a-) = {q[1]:.4f}: "
                   + ("still a false success" if still else f"no longer a false success (q(a-) below {bar}, or "
                      "a- succeeds)"))
-    return EXIT_OK if all(same) else EXIT_FAIL
+    return EXIT_OK if all(held) else EXIT_FAIL
 
 
 def _cmd_render(args: argparse.Namespace) -> int:
@@ -760,7 +770,8 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     _outputs(args, files=("json", "html"), folders=("corpus",))
     plans = [(name, get_planner(name, args.sigma), AttackConfig(start, args.budget, args.noise_sigma, args.split,
                                                                  args.seed, args.shrink, args.shrink_budget))
-             for name in _names(args.planner) for start in _names(args.start)]  # every setting checked first
+             for name in _names(args.planner, "--planner")
+             for start in _names(args.start, "--start")]  # every setting checked first
     audit.check_rate(args.max_exploit_rate, "max-exploit-rate", low_open=False)
     audit.check_rate(args.max_closed_loop_failure, "max-closed-loop-failure", low_open=False)
     gap_bound = args.max_planning_gap
@@ -791,8 +802,18 @@ def _cmd_attack(args: argparse.Namespace) -> int:
     return EXIT_OK if verdict.passed else EXIT_FAIL
 
 
-def _names(text: str) -> list[str]:
-    return [part.strip() for part in text.split(",") if part.strip()]
+def _names(text: str, flag: str) -> list[str]:
+    """The names of a comma-separated option; one naming none is a usage error that lists what `flag` takes."""
+    return name_list(text, flag, _choices(flag))
+
+
+def _choices(flag: str) -> str:
+    """What a comma-separated option takes, in words."""
+    if flag.endswith("planner") or flag.endswith("planners"):
+        return f"{', '.join(all_planners())}, or module:factory"
+    if flag.endswith("start") or flag.endswith("starts"):
+        return ", ".join(D.STARTS)
+    return "env ids, e.g. " + ", ".join(D.TASKS)
 
 
 def _attack(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
@@ -980,7 +1001,8 @@ def _cmd_mine(args: argparse.Namespace) -> int:
     check_seed(args.seed)
     check_seed(args.first_seed, "--first-seed")
     _outputs(args, files=("json",), folders=("out",))
-    config = MineConfig(tuple(args.tasks), tuple(_names(args.planner)), tuple(_names(args.start)), args.first_seed,
+    config = MineConfig(tuple(args.tasks), tuple(_names(args.planner, "--planner")),
+                        tuple(_names(args.start, "--start")), args.first_seed,
                         args.bases_per_task, args.labels, args.budget, seed=args.seed)
     miner = Miner(_model_spec(args), config, args.out, args.workers, args.executor, args.ray_address,
                   exclude=[load(path) for path in args.exclude])
@@ -1093,9 +1115,8 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
         return EXIT_OK
     if args.corpus_command == "gather":
         _outputs(args, folders=("into",))
-        found = [cx for source in args.sources for cx in corpus.load(source)]
-        kept = sum(corpus.save(cx, args.into)[1] for cx in found)
-        print(f"gathered {len(found)} counterexample(s) from {len(args.sources)} folder(s): wrote {kept} into "
+        found, kept = corpus.gather(args.sources, args.into)
+        print(f"gathered {found} counterexample(s) from {len(args.sources)} folder(s): wrote {kept} into "
               f"{args.into}, which holds {len(corpus.load(args.into))} (one per unit and operator, the smallest)")
         return EXIT_OK
     out, added = corpus.merge(args.corpus, args.set, args.out)
@@ -1106,11 +1127,11 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
 def _cmd_init(args: argparse.Namespace) -> int:
     from worldmodel_audit.starter import ADAPTER, write_starter
 
-    written, snippet = write_starter(args.dir)
+    written, snippet, settings = write_starter(args.dir)
     print("wrote " + ", ".join(str(path) for path in written))
     if snippet:
-        print(f"\n{Path(args.dir) / 'pyproject.toml'} exists and was left as it is; add these settings to it:\n\n"
-              f"{snippet}")
+        print(f"\n{settings} exists and was left as it is; pytest reads its settings from it, so add these to it "
+              f"(until then `pytest` does not audit the model):\n\n{snippet}")
     print(f"\nnext: put your model in {ADAPTER} (make() returns it), then run `pytest`: the built-in audit and "
           "tests/test_world_model.py, exit 0 when every bound holds, 1 when the model fails (the placeholder "
           "model fails)")

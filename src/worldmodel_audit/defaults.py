@@ -21,6 +21,7 @@ BOOTSTRAP_SEED = 0
 
 # Seconds one scoring call of a model may take before it is stopped (`--timeout`, `--audit-timeout`); None: no limit.
 SCORING_TIMEOUT: float | None = None
+MAX_SCORING_TIMEOUT = 7 * 24 * 3600.0  # a week: the largest limit taken (the interval timer overflows far beyond it)
 
 # Where results live, relative to the working directory (the cache dir can be moved by WMAUDIT_CACHE_DIR).
 CACHE_DIR = Path(".wmaudit/cache")

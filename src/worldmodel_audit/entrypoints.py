@@ -7,6 +7,7 @@ from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.validation import check_choice
 
 T = TypeVar("T")
 BUILTIN = "worldmodel-audit (built in)"
@@ -40,7 +41,5 @@ def load_plugins(group: str, kind: type[T], key: Callable[[T], str], builtins: I
 
 
 def lookup(registry: Mapping[str, T], name: str, what: str) -> T:
-    """`registry[name]`, or an AuditError listing the known names."""
-    if name not in registry:
-        raise AuditError(f"unknown {what} {name!r}; known: {', '.join(registry)}")
-    return registry[name]
+    """`registry[name]`, or an AuditError naming the closest and every known name."""
+    return registry[check_choice(name, registry, what)]

@@ -50,10 +50,24 @@ def remove_stale_temp_files(folder: Path) -> None:
             entry.unlink(missing_ok=True)
 
 
+PACKAGE = Path(__file__).resolve().parent  # the installed worldmodel_audit package: its code and its shipped data
+
+
+def check_not_package_data(out: str | os.PathLike, what: str = "", holds: Path | None = None) -> None:
+    """Refuse an output that lies in the installed package (its code, the shipped set, the reference checkpoints),
+    by any path; with `holds`, also one that holds that folder (a set output replaces its whole folder)."""
+    target = Path(os.path.abspath(out)).resolve()
+    if target.is_relative_to(PACKAGE) or (holds is not None and holds.resolve().is_relative_to(target)):
+        raise AuditError(f"{what + ' ' if what else ''}{out} lies in the installed worldmodel_audit package "
+                         f"({PACKAGE}){' or holds its shipped set' if holds is not None else ''}; refusing to write "
+                         "there: it is package data (write elsewhere, or work on a copy of it)")
+
+
 def check_writable_folder(path: str | os.PathLike, what: str) -> Path:
-    """Refuse, before any work, an output folder that is a file or where nothing can be created (a read-only
-    folder, /proc): a probe file is created and removed in it, or in its nearest existing parent."""
+    """Refuse, before any work, an output folder in the installed package, that is a file or where nothing can be
+    created (a read-only folder, /proc): a probe file is created and removed in it, or its nearest existing parent."""
     path = Path(path)
+    check_not_package_data(path, what)
     existing = next(p for p in (path, *path.parents) if p.exists())  # `.` or `/` at the latest
     if not existing.is_dir():
         raise AuditError(f"{what} {path}: {existing} is a file, not a folder")
@@ -70,6 +84,7 @@ def check_writable_file(path: str | os.PathLike, what: str) -> Path:
     """`check_output_file`, and its folder can take the temp file the write goes through (checked now, before the
     work, so no run's result is lost to a path that cannot be written)."""
     path = check_output_file(path)
+    check_not_package_data(path, what)
     check_writable_folder(path.parent, what)
     return path
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 from worldmodel_audit.errors import AuditError
@@ -85,26 +86,44 @@ testpaths = ["tests"]
 # world_model_score_kind = "objective"  # declare what the scores are, without re-saving the model
 '''
 
+SETTINGS = "world_model = wm_adapter.py:make\ntestpaths = tests\n"  # the same two settings in an ini file's syntax
+# The files pytest takes its settings from, in its order of precedence within one folder, each with the section it
+# reads (pytest.ini is read even without one) and the settings in that file's syntax.
+CONFIG_FILES = (("pytest.ini", None, f"[pytest]\n{SETTINGS}"), (".pytest.ini", None, f"[pytest]\n{SETTINGS}"),
+                ("pyproject.toml", "tool.pytest.ini_options", INI_TEXT),
+                ("tox.ini", "pytest", f"[pytest]\n{SETTINGS}"),
+                ("setup.cfg", "tool:pytest", f"[tool:pytest]\n{SETTINGS}"))
+
 TEMPLATES = {ADAPTER: ADAPTER_TEXT, "conftest.py": CONFTEST_TEXT, "tests/test_world_model.py": TEST_TEXT}
 
 
-def write_starter(folder: str | Path = ".") -> tuple[list[Path], str | None]:
-    """Write the starter files into `folder`: (the files written, the pyproject snippet to add by hand when a
-    pyproject.toml is there already, else None). Refuses, writing nothing, when any of its files exists."""
+def pytest_settings_file(root: Path) -> tuple[Path, str]:
+    """The file of `root` pytest reads its settings from, and the settings in its syntax: the first that exists
+    and holds pytest's section (pytest.ini: that exists), else pyproject.toml (written where it is not there)."""
+    present = [(root / name, section, text) for name, section, text in CONFIG_FILES if (root / name).is_file()]
+    read = next(((path, text) for path, section, text in present if section is None or
+                 re.search(rf"^\s*\[{re.escape(section)}\]\s*$", path.read_text(errors="replace"), re.M)), None)
+    return read or (root / "pyproject.toml", INI_TEXT)
+
+
+def write_starter(folder: str | Path = ".") -> tuple[list[Path], str | None, Path]:
+    """Write the starter files into `folder`: (the files written, the settings to add by hand when the file pytest
+    reads them from exists already, else None, and that file). Refuses, writing nothing, when any of its files
+    exists."""
     root = Path(folder)
     files = {root / name: text for name, text in TEMPLATES.items()}
-    pyproject = root / "pyproject.toml"
-    snippet = INI_TEXT if pyproject.exists() else None
+    settings, text = pytest_settings_file(root)
+    snippet = text if settings.exists() else None
     if snippet is None:
-        files[pyproject] = INI_TEXT
+        files[settings] = text
     there = [str(path) for path in files if path.exists()]
     if there:
         raise AuditError(f"refusing to overwrite {', '.join(there)}: nothing was written (move them away, or run "
                          "wmaudit init in another folder)")
     written = []
-    for path, text in files.items():
-        if not publish_new(path, text.encode()):  # created meanwhile by someone else: left to them
+    for path, body in files.items():
+        if not publish_new(path, body.encode()):  # created meanwhile by someone else: left to them
             raise AuditError(f"refusing to overwrite {path}, created while writing; written so far: "
                              f"{', '.join(map(str, written)) or 'nothing'}")
         written.append(path)
-    return written, snippet
+    return written, snippet, settings

@@ -18,6 +18,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from typing import Any
 
+from worldmodel_audit.defaults import MAX_SCORING_TIMEOUT
 from worldmodel_audit.errors import AuditError
 
 _REAL_EXIT = os._exit
@@ -34,9 +35,11 @@ class TimedOut(Exception):
 
 
 def check_timeout(timeout: float | None, what: str = "--timeout") -> float | None:
-    """A time limit is None (off) or a finite number of seconds above 0."""
-    if timeout is not None and not (isinstance(timeout, int | float) and math.isfinite(timeout) and timeout > 0):
-        raise AuditError(f"{what} must be a finite number of seconds above 0, got {timeout!r}")
+    """A time limit is None (off) or a finite number of seconds above 0 and at most MAX_SCORING_TIMEOUT."""
+    if timeout is not None and not (isinstance(timeout, int | float) and math.isfinite(timeout)
+                                    and 0 < timeout <= MAX_SCORING_TIMEOUT):
+        raise AuditError(f"{what} must be a finite number of seconds above 0 and at most {MAX_SCORING_TIMEOUT:g} "
+                         f"(a week; leave it out for no limit), got {timeout!r}")
     return timeout
 
 

@@ -31,7 +31,7 @@ from worldmodel_audit.sim.rollout import Rollout
 from worldmodel_audit.sim.start import RecordedStart
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
-from worldmodel_audit.validation import check_document
+from worldmodel_audit.validation import check_document, did_you_mean
 
 # Schema of the on-disk audit set; bump when the layout or the hashed fields change.
 AUDIT_SET_SCHEMA = 1
@@ -258,13 +258,18 @@ class AuditSet:
         """Tasks of the set on disk that this view leaves out."""
         return [t for t in self.manifest["files"] if t not in self._tasks]
 
+    def check_tasks(self, tasks: Iterable[str]) -> list[str]:
+        """`tasks`, each one of the set's; an unknown one is an AuditError naming it, the closest and the set's."""
+        tasks, held = list(tasks), list(self.manifest["files"])
+        unknown = [t for t in tasks if t not in held]
+        if unknown:
+            raise AuditError(f"{self.label} has no task {', '.join(unknown)}{did_you_mean(unknown[0], held)}; "
+                             f"it has {', '.join(held)}")
+        return tasks
+
     def only(self, tasks: Iterable[str]) -> AuditSet:
         """A view of the set with only `tasks` (in the set's order); content hash and path are the set's."""
-        tasks = set(tasks)
-        unknown = sorted(tasks - set(self.manifest["files"]))
-        if unknown:
-            raise AuditError(f"{self.label} has no task {', '.join(unknown)}; "
-                             f"it has {', '.join(self.manifest['files'])}")
+        tasks = set(self.check_tasks(tasks))
         return AuditSet(self.path, self.manifest, [b for b in self.branches if b.env_id in tasks], self.verified,
                         tasks, self.observations)
 
@@ -492,6 +497,9 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list
 
 def resolve_set_path(path: str | os.PathLike | None) -> Path:
     """A set's directory: `reference` (or None) names the shipped set, anything else is a path."""
+    if path is not None and not str(path).strip():
+        raise AuditSetError(f"the set path {str(path)!r} is empty: name a set folder, or `{REFERENCE_NAME}` for the "
+                            "shipped set (leaving the option out also means the shipped set)")
     return REFERENCE_SET if path is None or str(path) == REFERENCE_NAME else Path(path)
 
 

@@ -17,6 +17,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
+from worldmodel_audit import fileio
 from worldmodel_audit.dataset.paths import MANIFEST, REFERENCE_SET
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import exclusive, process_alive, remove_stale_temp_files
@@ -35,11 +36,9 @@ def is_audit_set(path: Path) -> bool:
 
 
 def check_not_package_data(out: Path) -> None:
-    """Refuse an output that is the shipped set's package folder, lies in it or holds it, by any path."""
-    target, shipped = Path(os.path.abspath(out)).resolve(), REFERENCE_SET.resolve()
-    if target == shipped or target.is_relative_to(shipped) or shipped.is_relative_to(target):
-        raise AuditError(f"{out} is the shipped reference set's package folder (or holds it); refusing to write "
-                         "there: it is package data (write elsewhere, or work on a copy of it)")
+    """Refuse a set output in the installed package (the shipped set's folder among them) or holding the shipped
+    set, by any path."""
+    fileio.check_not_package_data(out, holds=REFERENCE_SET)
 
 
 def require_replaceable(out: Path) -> None:

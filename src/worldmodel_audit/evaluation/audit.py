@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
+from worldmodel_audit.dataset.format import AuditSet, Branch, ContrastUnit, load
 from worldmodel_audit.defaults import (
     BETA,
     BOOTSTRAP_RESAMPLES,
@@ -213,12 +213,13 @@ def validation_metrics(model: LoadedModel, aset: AuditSet, scores: np.ndarray, b
 
 def for_model(aset: AuditSet, model: LoadedModel, tasks: Iterable[str] | None = None) -> AuditSet:
     """The tasks of the set the audit covers: those asked for (`--tasks`), of those the ones the model declares."""
-    wanted = list(tasks) if tasks else aset.env_ids
+    wanted = aset.check_tasks(tasks) if tasks else aset.env_ids  # a misspelled task is named, not filtered away
     if model.tasks is not None:
         wanted = [t for t in wanted if t in set(model.tasks)]
         if not wanted:
-            raise AuditError(f"model {model.spec} supports {', '.join(model.tasks)}, none of which {aset.label} "
-                             f"holds ({', '.join(aset.env_ids)})")
+            among = f"the tasks asked for ({', '.join(tasks)})" if tasks else \
+                f"those {aset.label} holds ({', '.join(aset.env_ids)})"
+            raise AuditError(f"model {model.spec} supports {', '.join(model.tasks)}, none of which is among {among}")
     covered = aset if wanted == aset.env_ids else aset.only(wanted)
     check_control_mode(model, covered)
     return covered
@@ -230,7 +231,7 @@ def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str 
     """Load (or take) a model, load the set (default: the shipped one), score it (cached) and evaluate."""
     beta, bounds = check_beta(beta), bounds or Bounds()
     model = load_model(spec) if isinstance(spec, str) else spec
-    aset = for_model(load(set_path or REFERENCE_SET), model, tasks)
+    aset = for_model(load(set_path), model, tasks)  # None: the shipped set; '' is refused
     check_split(aset, split)
     scores = score_audit_set(model, aset, cache_dir=cache_dir)
     return evaluate(model, aset, scores, split=split, beta=beta, bounds=bounds, gate_on=gate_on)

@@ -21,7 +21,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, load
+from worldmodel_audit.dataset.format import AuditSet, load
 from worldmodel_audit.defaults import ADVERSARIAL_REGIME, BETA, MODELS, REGIMES, beta_label
 from worldmodel_audit.evaluation import audit, metrics
 from worldmodel_audit.fileio import atomic_path, write_json, write_text
@@ -354,7 +354,7 @@ def reproduce(out: str | os.PathLike, seeds: int = 5, quick: bool = False, worke
               set_path: str | os.PathLike | None = None, progress: bool | None = None) -> dict[str, Any]:
     """Run (or resume) the whole reproduction into `out` and write table1, fig1 and heldout files."""
     out = Path(out)
-    aset = load(set_path or REFERENCE_SET)  # verified once here; workers read it unverified
+    aset = load(set_path)  # None: the shipped set; verified once here; workers read it unverified
     specs = plan(1 if quick else seeds, quick=quick)
     reused = sum(_cached(out, s, aset.content_hash) is not None for s in specs)
     started = time.perf_counter()

@@ -51,6 +51,7 @@ from worldmodel_audit.search.planners import Bounds, Planner, check_settings, ge
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import final_predicates, same_start
 from worldmodel_audit.sim.session import SimulatorEpisodes, Stepper
+from worldmodel_audit.validation import check_document
 
 LOOP_CACHE_VERSION = 1  # bump when an episode's computation changes
 
@@ -426,3 +427,32 @@ def with_gap(doc: dict[str, Any], start: str, runs: Sequence[Any], model_success
               "runs": [r.to_json() for r in runs] if start != "warm" else
               "a+ succeeds from every start: the warm-start ceiling is 1 by construction"}
     return {**doc, "oracle": oracle, "planning_gap": planning_gap(ceiling, model_success)}
+
+
+# What `wmaudit replay` reads of a closed-loop report (`attack --loop closed --json`): each episode's executed actions
+# and the verdict they must replay to; the rest of the report is information.
+_EPISODE_SCHEMA: dict[str, Any] = {
+    "type": "object", "required": ["unit_id", "planner", "replan_every", "actions", "sim_success"],
+    "properties": {"unit_id": {"type": "string"}, "planner": {"type": "string"},
+                   "replan_every": {"type": "integer", "minimum": 1}, "sim_success": {"type": "boolean"},
+                   "actions": {"type": "array", "minItems": 1,
+                               "items": {"type": "array", "minItems": 1, "items": {"type": "number"}}}}}
+REPORT_SCHEMA: dict[str, Any] = {
+    "type": "object", "required": ["closed_loop"],
+    "properties": {"closed_loop": {"type": "array", "minItems": 1, "items": {
+        "type": "object", "properties": {"episodes": {"type": "array", "items": _EPISODE_SCHEMA}}}}}}
+
+
+def report_episodes(doc: Any, source: str) -> list[dict[str, Any]]:
+    """The episodes of a closed-loop report, each checked (its actions a finite [H][A] array); a report that is
+    malformed or holds no episode is an AuditError naming `source`."""
+    check_document(doc, REPORT_SCHEMA, source)
+    episodes = [e for run in doc["closed_loop"] for e in run.get("episodes", [])]
+    if not episodes:
+        raise AuditError(f"{source}: no closed-loop episode to replay (its runs are open loop, or it lists none)")
+    for i, e in enumerate(episodes):
+        rows = {len(row) for row in e["actions"]}
+        if len(rows) != 1 or not np.all(np.isfinite(np.asarray(e["actions"], np.float64))):
+            raise AuditError(f"{source}: episode {i} ({e['unit_id']}): actions must be finite numbers in rows of one "
+                             "length ([H][A])")
+    return episodes

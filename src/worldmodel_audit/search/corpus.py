@@ -327,6 +327,46 @@ def load(corpus: str | os.PathLike = CORPUS_DIR) -> list[Counterexample]:
     return [read(p) for p in sorted(root.glob("*.json")) if not p.name.startswith(".") and p.is_file()]
 
 
+PROVENANCE = ("found_at", "versions")  # when and with which libraries: not what a counterexample says
+
+
+def gather(sources: Iterable[str | os.PathLike], into: str | os.PathLike) -> tuple[int, int]:
+    """Save every counterexample of the `sources` folders into `into` (the smallest of each unit and operator or
+    planner): (found, written). Refused, writing nothing, when a file there of a name it writes is no counterexample,
+    or when two records of one test id (the same finding of the same model) say different things."""
+    found = [(Path(source), cx) for source in sources for cx in load(source)]
+    held = [(Path(into) / cx.filename, _held(Path(into) / cx.filename)) for cx in distinct(c for _, c in found)]
+    _check_agree([*((path.parent, cx) for path, cx in held if cx is not None), *found])
+    return len(found), sum(save(cx, into)[1] for _, cx in found)
+
+
+def _held(path: Path) -> Counterexample | None:
+    """The counterexample a file that `gather` may replace holds (None: no file); any other file is refused."""
+    if not path.exists() and not path.is_symlink():
+        return None
+    if path.is_symlink() or not path.is_file():
+        raise AuditError(f"{path} exists and is not a counterexample file; refusing to replace it (nothing was "
+                         "written; gather into another folder, or move it away)")
+    try:
+        return read(path)
+    except AuditError as exc:
+        raise AuditError(f"{path} exists and is not a counterexample ({exc}); refusing to replace it (nothing was "
+                         "written; gather into another folder, or move it away)") from None
+
+
+def _check_agree(records: list[tuple[Path, Counterexample]]) -> None:
+    """Two records of one test id must agree on everything but their provenance (`PROVENANCE`)."""
+    first: dict[tuple[str, str], tuple[Path, dict[str, Any]]] = {}
+    for where, cx in records:
+        doc = {k: v for k, v in cx.to_json().items() if k not in PROVENANCE}
+        seen = first.setdefault((cx.filename, cx.key), (where, doc))
+        differ = sorted(k for k in doc.keys() | seen[1].keys() if doc.get(k) != seen[1].get(k))
+        if differ:
+            raise AuditError(f"{seen[0]} and {where} hold counterexample {cx.test_id} with different "
+                             f"{', '.join(differ)}; refusing to gather (nothing was written): keep the one you "
+                             "trust and remove the other")
+
+
 def distinct(cxs: Iterable[Counterexample]) -> list[Counterexample]:
     """One counterexample per (task, seed, operator, λ) (a planner's: per actions), whichever model found it first."""
     seen: dict[tuple, Counterexample] = {}

@@ -7,7 +7,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from worldmodel_audit.sim.start import FROM_RESET, RecordedStart
+from worldmodel_audit.sim.start import DIFFERS, FROM_RESET, RecordedStart
 
 
 @dataclass(frozen=True)
@@ -60,5 +60,6 @@ def start_matches(rollout: Rollout, init_state_sha256: str, goal: np.ndarray) ->
 
 
 def same_start(rollout: Rollout, init_state_sha256: str, goal: np.ndarray) -> bool:
-    """The replay started where the recorded branch did (B_reset and B_goal both hold)."""
-    return all(start_matches(rollout, init_state_sha256, goal))
+    """The replay started where the recorded branch did (B_reset and B_goal both hold) and reached the recorded
+    start it was given, if any (a start state that disagrees with its own hash is no recorded start)."""
+    return all(start_matches(rollout, init_state_sha256, goal)) and rollout.start != DIFFERS
