@@ -435,6 +435,9 @@ CASES = [
       for command in (AUDIT_CMD, ATTACK_CMD) for typo, message in [
         ("PushCub-v1", "reference has no task PushCub-v1; did you mean PushCube-v1\\?; it has PickCube-v1, "),
         ("NoSuch-v1", "reference has no task NoSuch-v1; it has PickCube-v1, StackCube-v1, PushCube-v1$")]],
+    Case("search --task PushCub-v1", lambda t: ["search", "--world-model", f"{TOYS}:constant", "--task", "PushCub-v1",
+                                                "--budget", "1", "--no-save"], 2,
+         "reference has no task PushCub-v1; did you mean PushCube-v1\\?", sim=True),
     *[Case(f"init beside {name}", lambda t, f=files: ["init", "--dir", str(_project(t, f))], 0, "",
            lambda t, f=files, r=reads: _settings_where_pytest_reads_them(t, f, r))
       for name, files, reads in [

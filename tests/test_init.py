@@ -60,3 +60,18 @@ def test_init_beside_a_pyproject_leaves_it_and_prints_the_settings(tmp_path: Pat
     assert (tmp_path / "pyproject.toml").read_text() == "[project]\nname = 'mine'\n"
     assert 'world_model = "wm_adapter.py:make"' in made.stdout and "left as it is" in made.stdout
     assert (tmp_path / "wm_adapter.py").is_file()
+
+
+def test_init_names_the_file_pytest_reads_and_prints_its_syntax(tmp_path: Path, capsys) -> None:
+    """Beside a .pytest.ini (which pytest reads before pyproject.toml), the settings to add are .pytest.ini's, in
+    its [pytest] syntax; neither file is changed (issue 34)."""
+    from worldmodel_audit import cli
+
+    (tmp_path / ".pytest.ini").write_text("")
+    (tmp_path / "pyproject.toml").write_text("[project]\nname = 'mine'\n")
+    assert cli.main(["init", "--dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"{tmp_path / '.pytest.ini'} exists and was left as it is" in out
+    assert "[pytest]\nworld_model = wm_adapter.py:make\ntestpaths = tests" in out and "[tool.pytest" not in out
+    assert (tmp_path / ".pytest.ini").read_text() == ""
+    assert "tool.pytest" not in (tmp_path / "pyproject.toml").read_text()

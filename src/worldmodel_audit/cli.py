@@ -717,7 +717,9 @@ def _trajectory_text(a: Agreement) -> str:
             f"non-velocity slices; a property of this machine's floating point); per slice: {parts}")
 
 
-def _search_pairs(aset: object, task: str | None, operator: str | None) -> list[tuple[str, str]]:
+def _search_pairs(aset: AuditSet, task: str | None, operator: str | None) -> list[tuple[str, str]]:
+    if task is not None:
+        aset.check_tasks([task])  # a misspelled task is named with the set's, not an empty search
     pairs = [(env_id, name) for env_id in aset.env_ids for name in get_task(env_id).operators
              if (task is None or env_id == task) and (operator is None or name == operator)]
     if operator is not None:
