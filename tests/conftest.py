@@ -11,9 +11,16 @@ import numpy as np
 import pytest
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.defaults import KEY_ENV
 from worldmodel_audit.sim.rollout import Rollout
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _own_cache_key(tmp_path_factory: pytest.TempPathFactory) -> None:
+    """The cache key of this test session (and its subprocesses): never the user's own under ~/.config."""
+    os.environ[KEY_ENV] = str(tmp_path_factory.mktemp("key") / "cache-key")
 
 
 def make_rollout(seed: int = 0, success: bool = True, digest: str = "a" * 64, goal=(0.1, 0.2, 0.3),

@@ -7,6 +7,8 @@ Each case builds its input from a small synthetic set or a copy of the shipped o
 
 from __future__ import annotations
 
+import hashlib
+import hmac
 import json
 import os
 import re
@@ -27,7 +29,10 @@ from conftest import REPO, make_rollout, synthetic_set
 
 from worldmodel_audit import cli
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.stamps import _stat
+from worldmodel_audit.defaults import KEY_ENV
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.fileio import sha256_file
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models import scoring
 from worldmodel_audit.models.protocol import Batch, LoadedModel
@@ -603,6 +608,122 @@ def test_an_edited_attack_cache_entry_is_computed_again(tmp_path: Path) -> None:
         doc.get("attempt", doc)["q_valid"] = 0.125  # edited (in either file layout)
         path.write_text(json.dumps(doc))
     assert [a.q_valid for a in run()] == [a.q_valid for a in first] == [0.5] * len(first)
+
+
+# Finding 6: a cache anyone can seal is a verdict anyone can write. A forger knows the format and the algorithm
+# (not the user's key): each forged file carries the plain sha256 seal the cache once trusted and an HMAC under a
+# key of the forger's own.
+FORGER_KEY = b"f" * 32
+
+
+def _forged_seal(content: bytes) -> str:
+    return hmac.new(FORGER_KEY, content, hashlib.sha256).hexdigest()
+
+
+def _forge_score_cache(path: Path, scores: np.ndarray) -> None:
+    """Rewrite a score-cache file to hold `scores`, sealed as a forger can."""
+    with np.load(path) as z:
+        kept = {name: z[name] for name in z.files}
+    key, keys = str(kept["key"]), kept["keys"]
+    h = hashlib.sha256(key.encode())
+    h.update("\n".join(map(str, keys)).encode())
+    h.update(np.ascontiguousarray(scores, np.float64).tobytes())
+    np.savez(path, keys=keys, scores=scores, key=np.array(key), digest=np.array(h.hexdigest()),
+             hmac=np.array(_forged_seal(h.digest())))
+
+
+def test_a_forged_score_cache_cannot_turn_a_fail_into_a_pass(tmp_path: Path, capsys, monkeypatch) -> None:
+    monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
+    args = ["audit", "--world-model", f"{TOYS}:constant"]
+    assert cli.main(args) == 1  # a constant model fails the gates
+    [path] = (tmp_path / "cache").glob("*.npz")
+    with np.load(path) as z:
+        keys = z["keys"]
+    labels = {f"{b.env_id}/{b.episode_id}": float(b.success) for b in REF.branches}
+    _forge_score_cache(path, np.array([labels[str(k)] for k in keys]))  # the scores of a perfect model
+    capsys.readouterr()
+    assert cli.main(args) == 1, capsys.readouterr().out  # scored again: still the constant model's FAIL
+
+
+def test_a_score_cache_sealed_under_another_users_key_is_scored_again(tmp_path: Path, monkeypatch) -> None:
+    model = LoadedModel(toy_models.Counting(), "counting", "toy-counting-restored")
+    score_audit_set(model, REF, tmp_path / "cache")
+    calls = toy_models.Counting.scored
+    score_audit_set(model, REF, tmp_path / "cache")
+    assert toy_models.Counting.scored == calls  # a hit under this user's key
+    monkeypatch.setenv(KEY_ENV, str(tmp_path / "another-user" / "cache-key"))  # a cache restored elsewhere
+    score_audit_set(model, REF, tmp_path / "cache")
+    assert toy_models.Counting.scored > calls
+
+
+def test_a_forged_attack_cache_entry_cannot_hide_an_exploit(tmp_path: Path) -> None:
+    from worldmodel_audit.search.attack import AttackConfig, attack, summarize
+    from worldmodel_audit.search.planners import RandomShooting
+
+    class StillIsBest:  # the planner's pick, near zero actions, fails; the model prefers it to a⁺
+        def score(self, batch: Batch) -> np.ndarray:
+            return -np.abs(np.asarray(batch.actions)).mean(axis=(1, 2))
+
+    model = LoadedModel(StillIsBest(), "still", "toy-still-forged")
+    push = REF.only(["PushCube-v1"])
+    run = lambda: attack(model, push, RandomShooting(samples=4), AttackConfig(start="cold", budget=5),  # noqa: E731
+                         replay=hostile.fake_replay(), cache_dir=tmp_path)
+    first = run()
+    assert summarize(first)["metrics"]["exploit_rate"]["value"] > 0
+    for path in (tmp_path / "attacks").glob("*.json"):
+        doc = json.loads(path.read_text())
+        doc["attempt"] |= {"sim_success": True, "exploited": False, "outcome": "succeeds"}
+        content = fmt.canonical_json([doc["key"], doc["attempt"]])
+        doc |= {"sha256": hashlib.sha256(content).hexdigest(), "hmac": _forged_seal(content)}
+        path.write_text(json.dumps(doc))
+    again = run()
+    assert [a.sim_success for a in again] == [a.sim_success for a in first]
+    assert summarize(again)["metrics"] == summarize(first)["metrics"]
+
+
+def test_a_forged_verification_stamp_does_not_skip_verification(tmp_path: Path) -> None:
+    stamps = tmp_path / "stamps"
+    copy = _set_copy(tmp_path)
+    fmt.load(copy, stamp_cache=stamps)
+    (tmp_path / "edited").mkdir()
+    edited = _flip_actions(tmp_path / "edited")
+    [stamp] = (stamps / "verified").glob("*.json")
+    doc = json.loads(stamp.read_text())
+    for name, record in doc["files"].items():  # the forger re-stamps the edited files' bytes
+        record.update(sha256=sha256_file(edited / name), **{k: v for k, v in _stat(edited / name).items()})
+    doc["hmac"] = _forged_seal(json.dumps([doc["content_hash"], doc["files"]], sort_keys=True,
+                                          separators=(",", ":")).encode())
+    stamp.write_text(json.dumps(doc))
+    with pytest.raises(AuditError):
+        fmt.load(edited, stamp_cache=stamps)
+
+
+def test_the_cache_key_is_created_once_for_its_owner_only(tmp_path: Path, monkeypatch) -> None:
+    from worldmodel_audit import fileio
+
+    monkeypatch.delenv(KEY_ENV)
+    monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))
+    path = tmp_path / "config" / "worldmodel-audit" / "cache-key"
+    assert fileio.key_path() == path
+    first = fileio.seal(b"entry")
+    st = path.stat()
+    assert stat.S_IMODE(st.st_mode) == 0o600 and st.st_size == 32
+    assert stat.S_IMODE(path.parent.stat().st_mode) == 0o700
+    fileio._KEYS.clear()  # a new process reads the same key
+    assert fileio.seal(b"entry") == first and path.stat().st_ino == st.st_ino
+    assert not list(path.parent.glob(".*.tmp*"))
+
+
+def test_a_key_file_others_can_read_is_not_used(tmp_path: Path, monkeypatch) -> None:
+    from worldmodel_audit import fileio
+
+    key = tmp_path / "shared-key"
+    key.write_bytes(FORGER_KEY)
+    key.chmod(0o644)
+    monkeypatch.setenv(KEY_ENV, str(key))
+    with pytest.warns(RuntimeWarning, match="other users"):
+        mine = fileio.seal(b"entry")
+    assert mine != _forged_seal(b"entry")
 
 
 def test_an_unusable_cache_folder_means_no_cache_and_one_warning(tmp_path: Path) -> None:

@@ -26,6 +26,12 @@ SCORING_TIMEOUT: float | None = None
 CACHE_DIR = Path(".wmaudit/cache")
 CACHE_ENV = "WMAUDIT_CACHE_DIR"
 CORPUS_DIR = Path(".wmaudit/counterexamples")
+# Every cache entry is sealed with an HMAC-SHA256 under a per-user key kept outside the cache (created on first use,
+# 32 random bytes, mode 0600): $WMAUDIT_CACHE_KEY names its file, else it is KEY_FILE under $XDG_CONFIG_HOME
+# (else ~/.config). An entry sealed under another key (a shared, forged or restored cache) reads as a miss.
+KEY_ENV = "WMAUDIT_CACHE_KEY"
+KEY_FILE = Path("worldmodel-audit/cache-key")
+KEY_BYTES = 32
 
 # Seeds (environment resets, planners, training, Hypothesis): what numpy's seeding takes, 32 bits.
 MAX_SEED = 2**32 - 1
@@ -118,6 +124,14 @@ REPRODUCE_SEEDS = 5
 def beta_label(beta: float) -> str:
     """β as a percentage for metric names: 0.95 -> "95", 0.975 -> "97.5"."""
     return f"{beta * 100:.10g}"
+
+
+def key_path() -> Path:
+    """The cache key's file: $WMAUDIT_CACHE_KEY, else KEY_FILE under $XDG_CONFIG_HOME (else ~/.config)."""
+    if os.environ.get(KEY_ENV):
+        return Path(os.environ[KEY_ENV])
+    config = os.environ.get("XDG_CONFIG_HOME") or Path.home() / ".config"
+    return Path(config) / KEY_FILE
 
 
 def cache_dir() -> Path:

@@ -3,19 +3,24 @@ that one process writes is locked against every other; temp files of killed writ
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import hashlib
+import hmac
 import json
 import math
 import os
 import re
+import stat
 import tempfile
 import time
+import warnings
 from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
+from worldmodel_audit.defaults import KEY_BYTES, key_path
 from worldmodel_audit.errors import AuditError
 
 
@@ -217,3 +222,72 @@ def sha256_file(path: str | os.PathLike) -> str:
         for chunk in iter(lambda: f.read(1 << 20), b""):
             h.update(chunk)
     return h.hexdigest()
+
+
+_KEYS: dict[str, bytes] = {}  # key file -> the key this process seals with
+
+
+def cache_key() -> bytes:
+    """The per-user key that seals cache entries (`defaults.key_path`), created on first use. An unusable key file
+    gives this process a random key of its own (what it caches is then read back by no other process), one warning."""
+    path = key_path()
+    if str(path) not in _KEYS:
+        _KEYS[str(path)] = _load_key(path)
+    return _KEYS[str(path)]
+
+
+def seal(data: bytes) -> str:
+    """HMAC-SHA256 of `data` under the user's cache key: what a cache entry carries to be read back."""
+    return hmac.new(cache_key(), data, hashlib.sha256).hexdigest()
+
+
+def sealed(data: bytes, mac: object) -> bool:
+    """Whether `mac` is `data`'s seal under this user's key (compared in constant time)."""
+    return isinstance(mac, str) and hmac.compare_digest(seal(data), mac)
+
+
+def _load_key(path: Path) -> bytes:
+    try:
+        key = _read_key(path)
+        if key is None:
+            _create_key(path)
+            key = _read_key(path)
+        if key is None:
+            raise AuditError(f"the cache key {path} vanished as it was created")
+        return key
+    except (OSError, AuditError) as exc:
+        warnings.warn(f"worldmodel-audit: the cache key is unusable ({exc}); this process seals with a key of its "
+                      "own, so nothing it caches is read back by another", RuntimeWarning, stacklevel=4)
+        return os.urandom(KEY_BYTES)
+
+
+def _read_key(path: Path) -> bytes | None:
+    """The key in `path` (None when there is no file): a regular file only its owner can use, of KEY_BYTES bytes."""
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        return None
+    if not stat.S_ISREG(st.st_mode):
+        raise AuditError(f"{path} is not a file")
+    if st.st_mode & 0o077:
+        raise AuditError(f"{path} can be used by other users (mode {stat.S_IMODE(st.st_mode):o}); chmod 600 it")
+    data = path.read_bytes()
+    if len(data) != KEY_BYTES:
+        raise AuditError(f"{path} holds {len(data)} bytes, not a {KEY_BYTES}-byte key")
+    return data
+
+
+def _create_key(path: Path) -> None:
+    """Create the key file atomically, mode 0600 in a 0700 folder; a key another process created first is kept."""
+    path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(os.urandom(KEY_BYTES))
+            f.flush()
+            os.fsync(f.fileno())
+        with contextlib.suppress(FileExistsError):  # another process created it first: its key is the key
+            os.link(tmp, path)  # atomic and never overwrites
+    finally:
+        tmp.unlink(missing_ok=True)

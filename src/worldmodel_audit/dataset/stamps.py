@@ -2,7 +2,8 @@
 
 A stamp records, per HDF5 file, its size, mtime, inode and sha256 at the moment every trajectory in it matched
 its data hash. A later load trusts a file whose stat is unchanged, or whose bytes still hash the same (an
-unchanged copy); any other file is verified again. Stamps live in the cache folder, keyed by content hash.
+unchanged copy); any other file is verified again. Stamps live in the cache folder, keyed by content hash, sealed
+with the user's HMAC (`fileio.seal`): a stamp sealed under another key (forged, shared, restored) is no stamp.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from worldmodel_audit.fileio import sha256_file, write_json
+from worldmodel_audit.fileio import seal, sealed, sha256_file, write_json
 
 STAMP_DIR = "verified"
 
@@ -32,9 +33,15 @@ def read(cache_dir: Path | None, content_hash: str) -> dict[str, Any]:
         return {}
     try:
         doc = json.loads(stamp_path(cache_dir, content_hash).read_text())
-        return doc["files"] if isinstance(doc, dict) and isinstance(doc.get("files"), dict) else {}
-    except (OSError, ValueError, KeyError, RecursionError):
+        files = doc["files"] if isinstance(doc, dict) and isinstance(doc.get("files"), dict) else {}
+        return files if sealed(_sealed_content(content_hash, files), doc.get("hmac")) else {}
+    except (OSError, ValueError, KeyError, TypeError, RecursionError):
         return {}
+
+
+def _sealed_content(content_hash: str, files: dict[str, Any]) -> bytes:
+    """What a stamp's seal covers: the content hash and every file record."""
+    return json.dumps([content_hash, files], sort_keys=True, separators=(",", ":")).encode()
 
 
 def already_verified(path: Path, record: Any) -> bool:
@@ -59,7 +66,8 @@ def write(cache_dir: Path | None, content_hash: str, files: dict[str, Any]) -> N
     if cache_dir is None:
         return
     try:
-        write_json(stamp_path(cache_dir, content_hash), {"content_hash": content_hash, "files": files})
+        write_json(stamp_path(cache_dir, content_hash), {"content_hash": content_hash, "files": files,
+                                                         "hmac": seal(_sealed_content(content_hash, files))})
     except OSError as exc:
         warnings.warn(f"worldmodel-audit: cannot write a verification stamp in {cache_dir} ({exc}); "
                       "every load will verify the whole set", RuntimeWarning, stacklevel=3)

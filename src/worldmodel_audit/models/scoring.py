@@ -15,7 +15,7 @@ from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.observations import add_hint
 from worldmodel_audit.defaults import SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.errors import AuditError, ModelError
-from worldmodel_audit.fileio import atomic_path, waiting_lock
+from worldmodel_audit.fileio import atomic_path, seal, sealed, waiting_lock
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.usercode import TimedOut, guarded
@@ -232,7 +232,8 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
 
     Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once. Before scores are
     cached, the first batch is scored again: a model whose scores differ between the two calls is never cached.
-    A cache file carries a digest over its key and contents; one that does not match is scored again.
+    A cache file carries an HMAC over its key and contents under the user's key (`fileio.seal`); one that does not
+    match (damaged, edited, or sealed under another key: a forged, shared or restored cache) is scored again.
     """
     check_control_mode(model, aset)
     check_images(model, aset)
@@ -250,7 +251,8 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
             if not _repeatable(model, aset, scores, batch_size):
                 return scores
             with atomic_path(path) as tmp, open(tmp, "wb") as f:
-                np.savez(f, keys=keys, scores=scores, key=np.array(key), digest=np.array(_digest(key, keys, scores)))
+                np.savez(f, keys=keys, scores=scores, key=np.array(key),
+                         hmac=np.array(seal(_content(key, keys, scores))))
     except OSError as exc:  # a read-only or unusable cache folder: score without it
         _warn_once(f"worldmodel-audit: the score cache {cache_dir} is unusable ({exc}); scoring without a cache")
         return score_branches(model, aset.branches, batch_size)
@@ -305,12 +307,12 @@ def _file_key(text: str) -> str:
     return hashlib.sha256(text.encode()).hexdigest()
 
 
-def _digest(key: str, keys: np.ndarray, scores: np.ndarray) -> str:
-    """The integrity check a cache file carries: sha256 over its key, branch keys and scores."""
+def _content(key: str, keys: np.ndarray, scores: np.ndarray) -> bytes:
+    """What a cache file's seal (the user's HMAC, `fileio.seal`) covers: sha256 of its key, branch keys and scores."""
     h = hashlib.sha256(key.encode())
     h.update("\n".join(map(str, keys)).encode())
     h.update(np.ascontiguousarray(scores, np.float64).tobytes())
-    return h.hexdigest()
+    return h.digest()
 
 
 _WARNED: set[str] = set()
@@ -323,12 +325,12 @@ def _warn_once(message: str) -> None:
 
 
 def _read_cache(path: Path, key: str, keys: np.ndarray) -> np.ndarray | None:
-    """The cached scores, when the file is whole: its key, branch keys and digest all match."""
+    """The cached scores, when the file is whole: its key, branch keys and seal all match."""
     try:
         with np.load(path, allow_pickle=False) as z:
             scores = z["scores"]
             if str(z["key"]) == key and np.array_equal(z["keys"], keys) and scores.shape == keys.shape \
-                    and str(z["digest"]) == _digest(key, keys, scores):
+                    and sealed(_content(key, keys, scores), str(z["hmac"])):
                 return scores
     except (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile):
         pass  # missing or damaged: scored again and rewritten
