@@ -192,10 +192,8 @@ def _plain_read(group: h5py.Group, prefix: str = ""):
             yield f"{prefix}{key}", item[()]
 
 
-def small_set(tmp: Path, name: str = "small") -> Path:
-    """A copy holding only the first PushCube unit's branches (and no images), hashes recomputed: a set whose
-    simulator work takes seconds."""
-    copy = set_copy(tmp, name)
+def push_only(copy: Path) -> dict:
+    """Remove every task but PushCube, and the start images, from a set copy; its manifest (not yet written)."""
     manifest = json.loads((copy / fmt.MANIFEST).read_text())
     manifest.pop("observations", None)
     for env_id in [t for t in manifest["files"] if t != "PushCube-v1"]:
@@ -204,6 +202,14 @@ def small_set(tmp: Path, name: str = "small") -> Path:
         del manifest["files"][env_id]
     for extra in copy.glob("*.obs.h5"):
         extra.unlink()
+    return manifest
+
+
+def small_set(tmp: Path, name: str = "small") -> Path:
+    """A copy holding only the first PushCube unit's branches (and no images), hashes recomputed: a set whose
+    simulator work takes seconds."""
+    copy = set_copy(tmp, name)
+    manifest = push_only(copy)
     doc = json.loads((copy / "PushCube-v1.json").read_text())
     first = doc["episodes"][0]["unit_id"]
     doc["episodes"] = [m for m in doc["episodes"] if m["unit_id"] == first]

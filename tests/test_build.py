@@ -108,6 +108,36 @@ def test_verify_reports_full_agreement(tiny: fmt.AuditSet) -> None:
     assert tiny.manifest["build"]["fragility_draws"] == 1
 
 
+def test_the_build_plan_is_complete_and_every_exclusion_is_replayed(tiny: fmt.AuditSet) -> None:
+    res = wmaudit("verify", "--set", str(tiny.path), "--json", "--fragility-draws", "0")
+    report = json.loads(res.stdout)
+    assert report["completeness"] == "checked" and report["ok"], report["problems"]
+    assert report["exclusions_replayed"] == len(tiny.manifest["excluded"])
+    assert set(tiny.manifest["build"]["task_operators"]) == set(tiny.env_ids)
+
+
+def test_verify_refuses_a_set_thinned_of_negatives_listed_as_exclusions(tiny: fmt.AuditSet, tmp_path: Path) -> None:
+    import shutil
+
+    import hostile
+
+    copy = Path(shutil.copytree(tiny.path, tmp_path / "thinned"))
+    manifest = json.loads((copy / fmt.MANIFEST).read_text())
+    doc = json.loads((copy / manifest["files"]["PushCube-v1"]["json"]).read_text())
+    removed = [m for m in doc["episodes"] if m["role"] == "negative"][1:]  # one negative left
+    doc["episodes"] = [m for m in doc["episodes"] if m not in removed]
+    manifest["excluded"] += [{"env_id": "PushCube-v1", "seed": m["episode_seed"], "reason": "B_neg",
+                              "operator": m["operator"], "params": m["params"]} for m in removed]
+    manifest["files"]["PushCube-v1"]["episodes"] = len(doc["episodes"])
+    (copy / manifest["files"]["PushCube-v1"]["json"]).write_text(json.dumps(doc))
+    (copy / fmt.MANIFEST).write_text(json.dumps(manifest))
+    hostile.rehash(copy)
+    res = wmaudit("verify", "--set", str(copy), "--fragility-draws", "0")
+    assert res.returncode == 1 and "CHECKS FAIL" in res.stdout, res.stdout + res.stderr[-2000:]
+    refuted = [line for line in res.stdout.splitlines() if "as B_neg, but the replay fails" in line]
+    assert len(refuted) == len(removed) > 0, res.stdout
+
+
 def test_a_job_group_gives_the_shards_of_single_jobs(tmp_path: Path) -> None:
     # What a GPU batch does (one simulator stage for several seeds), here on the CPU backend's one env.
     import numpy as np

@@ -15,6 +15,7 @@ import pytest
 from conftest import requires_sim, wmaudit
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.completeness import PLAN_KEYS
 from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.summary import summarize
 from worldmodel_audit.defaults import TRAJECTORY_ATOL
@@ -42,8 +43,9 @@ def reference_subset(out: Path, tasks: tuple[str, ...] | None = None, splits: tu
         branches = [b for b in ref.branches if b.env_id == env_id and b.unit_id in keep and b.role != "random_failure"]
         docs[env_id] = (doc, [({**b.meta, "episode_id": i}, b.arrays) for i, b in enumerate(branches)])
     manifest = {k: v for k, v in ref.manifest.items() if k not in ("files", "content_hash", "schema", "excluded")}
-    # a subset's splits are not what the split rule gives its own bases: it records no split fractions
-    manifest["build"] = {k: v for k, v in manifest["build"].items() if k != "split_fractions"}
+    # a subset's splits are not what the split rule gives its own bases, nor its units what the build plan makes:
+    # it records no split fractions and no plan
+    manifest["build"] = {k: v for k, v in manifest["build"].items() if k not in ("split_fractions", *PLAN_KEYS)}
     manifest.update(summarize([m for _, items in docs.values() for m, _ in items], []))
     return fmt.write(out, manifest, docs, observations_from=ref.path)  # its start images too
 

@@ -25,7 +25,7 @@ import hostile
 import numpy as np
 import pytest
 import toy_models
-from conftest import REPO, make_rollout, synthetic_set
+from conftest import REPO, make_rollout, requires_sim, synthetic_set
 
 from worldmodel_audit import cli
 from worldmodel_audit.dataset import format as fmt
@@ -341,6 +341,13 @@ CASES = [
                            ("seed", 2**32)]],
     Case("a set whose obs declares 27 TiB", lambda t: ["show", "--set", str(hostile.h5_obs_elsewhere(t, "terabytes"))],
          2, "declares shape"),
+    # finding 8: a "mined" set must be fresh evidence, not the audited data relabelled
+    Case("train --mined: the audit set's test split relabelled as mined", lambda t: [
+        "train", "--steps", "1", "--mined", str(_as_mined(t, "test")), "--out", str(t / "m.safetensors")], 2,
+        "mined branch\\(es\\) share a seed or start with data the model is audited on \\(first: PushCube-v1-seed"),
+    Case("train --mined: a mined set holding seeds of an --exclude set", lambda t: [
+        "train", "--steps", "1", "--mined", str(_as_mined(t, "train")), "--exclude", "reference",
+        "--out", str(t / "m.safetensors")], 2, "share a seed or start with data the model is audited on"),
 ]
 
 
@@ -724,6 +731,83 @@ def test_a_key_file_others_can_read_is_not_used(tmp_path: Path, monkeypatch) -> 
     with pytest.warns(RuntimeWarning, match="other users"):
         mine = fileio.seal(b"entry")
     assert mine != _forged_seal(b"entry")
+
+
+# Finding 7: a set thinned of the negatives a model fails, each listed as an exclusion, every hash recomputed.
+def _thinned(tmp: Path, listed: bool = True) -> Path:
+    """The shipped set without all but the first negative of every PushCube test unit; `listed`: each removed one
+    is an exclusion claiming its replay succeeded (B_neg)."""
+    copy = _set_copy(tmp, "thinned")
+    manifest = json.loads((copy / fmt.MANIFEST).read_text())
+    doc = json.loads((copy / "PushCube-v1.json").read_text())
+    test = {u.unit_id for u in REF.select(split="test", task="PushCube-v1")}
+    first = {m["unit_id"]: m["episode_id"] for m in reversed(doc["episodes"]) if m["role"] == "negative"}
+    removed = [m for m in doc["episodes"] if m["unit_id"] in test and m["role"] == "negative"
+               and m["episode_id"] != first[m["unit_id"]]]
+    doc["episodes"] = [m for m in doc["episodes"] if m not in removed]
+    if listed:
+        manifest["excluded"] += [{"env_id": "PushCube-v1", "seed": m["episode_seed"], "reason": "B_neg",
+                                  "operator": m["operator"], "params": m["params"]} for m in removed]
+    manifest["files"]["PushCube-v1"]["episodes"] = len(doc["episodes"])
+    (copy / "PushCube-v1.json").write_text(json.dumps(doc))
+    (copy / fmt.MANIFEST).write_text(json.dumps(manifest))
+    hostile.rehash(copy)
+    return copy
+
+
+def _as_mined(tmp: Path, split: str, flip: bool = False) -> Path:
+    """The shipped set's first PushCube unit of `split`, every branch relabelled as split `mined` (`flip`: every
+    label inverted too), hashes recomputed: a "mined" set that is not fresh evidence."""
+    copy = hostile.set_copy(tmp, f"mined-{split}{'-flipped' * flip}")
+    manifest = hostile.push_only(copy)
+    manifest["build"] = {"sim_backend": "cpu"}  # what `wmaudit mine` records
+    manifest.pop("excluded", None)
+    doc = json.loads((copy / "PushCube-v1.json").read_text())
+    unit = sorted(REF.select(split=split, task="PushCube-v1"), key=lambda u: u.unit_id)[0].unit_id
+    doc["episodes"] = [m | {"split": "mined", **({"success": not m["success"]} if flip else {})}
+                       for m in doc["episodes"] if m["unit_id"] == unit and m["role"] != "random_failure"]
+    manifest["files"]["PushCube-v1"]["episodes"] = len(doc["episodes"])
+    (copy / "PushCube-v1.json").write_text(json.dumps(doc))
+    (copy / fmt.MANIFEST).write_text(json.dumps(manifest))
+    hostile.rehash(copy)
+    return copy
+
+
+@requires_sim
+@pytest.mark.parametrize("flip", [False, True], ids=["as-labelled", "labels-flipped"])
+def test_mined_labels_are_replayed_before_training(flip: bool, tmp_path: Path, capsys) -> None:
+    mined = _as_mined(tmp_path, "train", flip)
+    assert (cli._mined_disagreement(fmt.load(mined)) is None) is not flip
+    if flip:
+        out = str(tmp_path / "m.safetensors")
+        assert cli.main(["train", "--steps", "1", "--mined", str(mined), "--out", out]) == 1
+        [line] = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith("wmaudit train: error: ") and "do not replay as stored" in line, line
+        assert not Path(out).exists()
+
+
+def test_a_set_thinned_of_its_test_negatives_is_incomplete(tmp_path: Path) -> None:
+    from worldmodel_audit.dataset.completeness import plan_problems
+
+    assert plan_problems(REF) == ([], plan_problems(REF)[1])  # the shipped set is complete
+    problems, _ = plan_problems(fmt.load(_thinned(tmp_path, listed=False)))
+    assert problems and all("and no exclusion of it" in p["detail"] for p in problems)
+    assert {p["unit_id"] for p in problems} == {u.unit_id for u in REF.select(split="test", task="PushCube-v1")}
+
+
+def test_exclusions_that_hide_failing_negatives_are_refuted_by_replay(tmp_path: Path, monkeypatch) -> None:
+    from worldmodel_audit.dataset import completeness
+    from worldmodel_audit.dataset.verify import Verification, completeness_problems
+
+    monkeypatch.setattr(completeness, "replay_for", hostile.fake_replay)  # every candidate fails, as it did
+    monkeypatch.setattr(completeness, "_borderline", lambda *_: False)  # ... from every start
+    thinned = fmt.load(_thinned(tmp_path))
+    result = Verification()
+    shipped = completeness_problems(REF, Verification())  # the stand-in refutes every real B_neg too
+    refuted = [p for p in completeness_problems(thinned, result) if p not in shipped]
+    removed = sum(len(u.negatives) - 1 for u in REF.select(split="test", task="PushCube-v1"))
+    assert len(refuted) == removed > 0 and result.completeness == "checked"
+    assert all(p["detail"].endswith("as B_neg, but the replay fails") for p in refuted)
 
 
 def test_an_unusable_cache_folder_means_no_cache_and_one_warning(tmp_path: Path) -> None:

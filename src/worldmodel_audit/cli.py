@@ -20,6 +20,7 @@ from worldmodel_audit.dataset.build import BuildConfig, Builder
 from worldmodel_audit.dataset.compare import Agreement, agreement
 from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.format import (
+    MINED_SPLIT,
     REFERENCE_NAME,
     SOURCE_ACTIONS,
     AuditSet,
@@ -273,7 +274,11 @@ def _parser() -> argparse.ArgumentParser:
     t.add_argument("--holdout-operators", default="", help="comma-separated operators left out of training")
     t.add_argument("--mined", action="append", default=[], metavar="DIR",
                    help="also learn from a mined set (wmaudit mine: fresh starts labelled where the planners go); "
-                        "repeatable")
+                        "repeatable. Each is refused if a mined branch shares a seed or start with a val/test unit "
+                        "of --set (or any unit of an --exclude set), and replayed before training: a label that "
+                        "does not replay refuses it (exit 1)")
+    t.add_argument("--exclude", action="append", default=[], metavar="SET",
+                   help="--mined: a set none of whose seeds or starts a mined set may hold (repeatable)")
     t.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
 
     rp = sub.add_parser("reproduce", help="train 2 models x 4 regimes x N seeds, audit each: Table I, Fig. 1, held-out")
@@ -469,6 +474,13 @@ def _cmd_train(args: argparse.Namespace) -> int:
         result, extra = _train_adversarial(args, aset, cfg)
     else:
         mined = [load(path) for path in args.mined]
+        excluded = [load(path) for path in args.exclude]
+        for m in mined:
+            tr.check_mined(m, tr.layout_of(aset), (aset,), excluded)
+        refused = next((line for m in mined if (line := _mined_disagreement(m))), None)
+        if refused:
+            print(f"wmaudit train: error: {refused}", file=sys.stderr)
+            return EXIT_FAIL
         result = tr.train(aset, cfg, mined=mined)
         extra = {"mined_sets": [m.content_hash for m in mined]} if mined else None
     path = tr.save(result, args.out, extra)
@@ -1180,6 +1192,24 @@ def _cmd_show(args: argparse.Namespace) -> int:
         return EXIT_OK
     print(json.dumps(summary_json(aset), indent=1) if args.json else summary_text(aset))
     return EXIT_OK
+
+
+def _mined_disagreement(mined: AuditSet) -> str | None:
+    """Why a mined set's labels are not evidence (None: every mined branch replays as stored, from its recorded
+    start): the `verify` replay of the mined branches and their seeds' positives, without the split and
+    completeness checks, which are the build's (a set extended with a mined split keeps its own)."""
+    seeds = {(b.env_id, b.seed) for b in mined.branches if b.split == MINED_SPLIT}
+    branches = [b for b in mined.branches if b.split == MINED_SPLIT or
+                (b.role == "positive" and (b.env_id, b.seed) in seeds)]
+    manifest = {**mined.manifest, "build": {"sim_backend": mined.sim_backend}}
+    tasks = [t for t in mined.env_ids if any(b.env_id == t for b in branches)]
+    result = verify(AuditSet(mined.path, manifest, branches, mined.verified, tasks), fragility_draws=0)
+    wrong = [p for p in result.problems if p["check"] in ("label", "start", "obs0", "goal")]
+    if not wrong:
+        return None
+    first = wrong[0]
+    return (f"{mined.label}: {len(wrong)} mined branch(es) do not replay as stored (first: {first['unit_id']} "
+            f"{first.get('role', '')}: {first['detail']}); train only on labels the simulator gives")
 
 
 def _cmd_verify(args: argparse.Namespace) -> int:

@@ -77,11 +77,13 @@ class BuildConfig:
         return self.bases_per_task if n is None else n
 
     def to_json(self) -> dict[str, Any]:
-        """The hashed build record, including each applicable operator's build grid."""
+        """The hashed build record (the plan `verify` checks a set's completeness against): each applicable
+        operator's build grid and the operators of each task."""
         operators = {name: [dict(p) for p in get_operator(name).build_grid]
                      for env_id in self.tasks for name in get_task(env_id).operators}
         return {**asdict(self), "tasks": list(self.tasks), "split_fractions": list(self.split_fractions),
-                "random_failures_per_task": self.random_failures, "operators": operators}
+                "random_failures_per_task": self.random_failures, "operators": operators,
+                "task_operators": {env_id: list(get_task(env_id).operators) for env_id in self.tasks}}
 
 
 # ---- shards: one small file per finished job, written atomically ------------------------------

@@ -3,7 +3,9 @@ agree on every machine checked (`dataset.compare`): the start against reset(seed
 against the observation of that start, the goal against the env's, the label exactly, each unit's split against
 the split rule, the camera images (if any) against a fresh render, and (with fragility draws) that no label flips
 when the start moves by a few ulps. Trajectories are compared too, and reported: bitwise, within
-`TRAJECTORY_ATOL`, and the largest |Δ| per observation slice.
+`TRAJECTORY_ATOL`, and the largest |Δ| per observation slice. Where the manifest records its build plan, the set
+must be complete: every planned base and branch present or excluded, each exclusion re-derived by replay
+(`dataset.completeness`).
 """
 
 from __future__ import annotations
@@ -17,6 +19,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.add_observations import image_problems, starts
 from worldmodel_audit.dataset.admission import B_CONVERT_POS, assign_splits
 from worldmodel_audit.dataset.compare import Agreement, agreement, is_velocity, worst
+from worldmodel_audit.dataset.completeness import build_plan, plan_problems, rederive
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.fragility import Probe, fragile
 from worldmodel_audit.defaults import FRAGILITY_DRAWS, START_ATOL, TRAJECTORY_ATOL
@@ -46,6 +49,8 @@ class Verification:
     drifted: list[dict[str, Any]] = field(default_factory=list)  # trajectories beyond the tolerance (reported)
     split_rule: str = "checked"  # or "not recorded": the manifest records no split fractions to check against
     images: int = 0  # starts whose stored camera images were compared with a fresh render
+    completeness: str = "checked"  # or "not recorded": the manifest records no build plan to check against
+    exclusions_replayed: int = 0  # exclusions standing in for planned bases and branches, re-derived by replay
 
     @property
     def label_agreement(self) -> float:
@@ -85,7 +90,8 @@ class Verification:
                 "trajectory_atol": TRAJECTORY_ATOL, "start_atol": START_ATOL, "starts": dict(self.starts),
                 "max_start_delta": self.max_start_delta, "max_delta_per_slice": self.slices,
                 "fragility_draws": self.fragility_draws, "fragile": self.fragile, "split_rule": self.split_rule,
-                "images_checked": self.images,
+                "images_checked": self.images, "completeness": self.completeness,
+                "exclusions_replayed": self.exclusions_replayed,
                 "problems": self.problems,
                 "drifted": self.drifted}
 
@@ -122,7 +128,7 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, execu
     size = batch_size(aset.sim_backend, num_envs)
     result = Verification(fragility_draws=fragility_draws,
                           split_rule="checked" if split_fractions(aset) else "not recorded")
-    result.problems += split_problems(aset) + start_problems(aset)
+    result.problems += split_problems(aset) + start_problems(aset) + completeness_problems(aset, result)
     by_key = {(b.env_id, b.episode_id): b for b in aset.branches}
     items = []
     for env_id in aset.env_ids:
@@ -142,6 +148,18 @@ def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, execu
         result.problems += image_problems(aset, workers, executor, address, progress)
         result.images = sum(len(seeds) for seeds in starts(aset).values())
     return result
+
+
+def completeness_problems(aset: AuditSet, result: Verification) -> list[dict[str, Any]]:
+    """What the build plan needs and the set lacks, and every exclusion standing in for it that a replay does not
+    bear out (recorded in `result`: whether a plan was checked, how many exclusions were replayed)."""
+    plan = build_plan(aset)
+    if plan is None:
+        result.completeness = "not recorded"
+        return []
+    problems, claims = plan_problems(aset)
+    result.exclusions_replayed = len(claims) if aset.control_mode is None else 0
+    return problems + rederive(aset, claims, int(plan.get("fragility_draws", FRAGILITY_DRAWS)))
 
 
 def split_problems(aset: AuditSet) -> list[dict[str, Any]]:
@@ -209,6 +227,11 @@ def summary_lines(result: Verification) -> list[str]:
         lines.append(f"camera images: {result.images} starts re-rendered and compared with the stored images")
     if result.split_rule != "checked":
         lines.append("split rule: not checked (the manifest records no split fractions)")
+    if result.completeness != "checked":
+        lines.append("completeness: not checked (the manifest records no build plan)")
+    else:
+        lines.append(f"completeness: every base and branch of the build plan present or excluded; "
+                     f"{result.exclusions_replayed} exclusion(s) re-derived by replay")
     if result.fragility_draws:
         lines.append(f"fragile labels: {len(result.fragile)} (each branch replayed from {result.fragility_draws} "
                      "starts moved by a few ulps)")

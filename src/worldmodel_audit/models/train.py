@@ -83,14 +83,31 @@ def layout_of(aset: AuditSet) -> TaskLayout:
                       tuple(tuple(sorted(first[t].predicates)) for t in tasks), action_dim=widths.pop())
 
 
-def check_mined(mined: AuditSet, layout: TaskLayout) -> None:
-    """A mined set trains a model of `layout` only with tasks and actions it knows."""
+def check_mined(mined: AuditSet, layout: TaskLayout, held: Sequence[AuditSet] = (),
+                excluded: Sequence[AuditSet] = ()) -> None:
+    """A mined set trains a model of `layout` only with tasks and actions it knows, and none of its mined branches
+    shares a seed or a start with a val/test unit of a `held` set (data the model is audited on) or with any unit
+    of an `excluded` set."""
     other = sorted(set(mined.env_ids) - set(layout.tasks))
     if other:
         raise AuditError(f"{mined.label} holds tasks the training set lacks: {', '.join(other)}")
     widths = {b.actions.shape[-1] for b in mined.branches}
     if widths - {layout.action_dim}:
         raise AuditError(f"{mined.label}: its actions are {sorted(widths)} wide, the model's {layout.action_dim}")
+    audited: dict[Any, str] = {}  # (task, seed) and start hash -> the val/test unit that holds it
+    for aset, splits in [*((a, ("val", "test")) for a in held), *((a, None) for a in excluded)]:
+        for u in aset.units.values():
+            if splits is None or u.split in splits:
+                audited[(u.env_id, u.seed)] = audited[u.positive.init_state_sha256] = \
+                    f"{u.split} unit {u.unit_id} of {aset.label}"
+    clash = [b for b in mined.branches if b.split == MINED_SPLIT
+             and ((b.env_id, b.seed) in audited or b.init_state_sha256 in audited)]  # found/mined units too
+    if clash:
+        first = clash[0]
+        where = audited.get((first.env_id, first.seed)) or audited[first.init_state_sha256]
+        raise AuditError(f"{mined.label}: {len(clash)} mined branch(es) share a seed or start with data the model "
+                         f"is audited on (first: {first.unit_id}, seed {first.seed}: {where}); mine fresh starts "
+                         "(wmaudit mine skips val/test seeds)")
 
 
 @dataclass
@@ -235,7 +252,7 @@ def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None, mined: Seque
     gen = seed_everything(cfg.seed)
     layout = layout_of(aset)
     for m in mined:
-        check_mined(m, layout)
+        check_mined(m, layout, (aset,))
     branches = regime_branches(aset, cfg.regime, cfg.holdout_operators, mined)
     data = tensors(branches, layout)
     ranked = cfg.regime in ("pairwise-rank", ADVERSARIAL_REGIME)
