@@ -579,6 +579,32 @@ def test_a_model_whose_scores_differ_between_two_calls_is_never_cached(tmp_path:
     assert "different scores" in scoring.uncached_reason(model, REF)
 
 
+class _RandomOnSecondBatch:
+    """Repeatable on every call but the second (the set's second batch on its first scoring)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def score(self, batch: Batch) -> np.ndarray:
+        self.calls += 1
+        noise = np.random.default_rng().random(len(batch)) if self.calls == 2 else 0.0
+        return np.full(len(batch), 0.5) + noise
+
+
+def test_a_model_random_on_the_second_batch_is_never_cached(tmp_path: Path) -> None:
+    model = LoadedModel(_RandomOnSecondBatch(), "random-second", "toy-random-second")
+    with pytest.warns(RuntimeWarning, match="different scores for the same batch on two calls"):
+        score_audit_set(model, REF, tmp_path)
+    assert not list(tmp_path.glob("*.npz"))
+
+
+def test_the_repeat_check_draws_a_batch_from_every_stretch_of_the_run() -> None:
+    assert scoring.repeat_sample(5, "key", 8) == [0, 1, 2, 3, 4]  # a short run is scored twice whole
+    drawn = scoring.repeat_sample(800, "key", 8)
+    assert [i // 100 for i in drawn] == list(range(8))  # one from each stretch, not the first batch 8 times
+    assert drawn == scoring.repeat_sample(800, "key", 8) and drawn != scoring.repeat_sample(800, "other", 8)
+
+
 def test_a_cache_file_whose_scores_were_edited_is_scored_again(tmp_path: Path) -> None:
     model = LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle-edited")
     good = score_audit_set(model, REF, tmp_path)

@@ -10,6 +10,7 @@ import pytest
 import torch
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.defaults import REPEAT_CHECK_BATCHES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint
 from worldmodel_audit.models.protocol import Batch
@@ -137,6 +138,6 @@ def test_score_cache_scores_once(tmp_path: Path, ref: fmt.AuditSet) -> None:
     a = score_audit_set(model, ref, cache_dir=tmp_path)
     first = type(model.model).scored
     b = score_audit_set(model, ref, cache_dir=tmp_path)
-    repeated, _ = next(batches(ref.branches))  # scored again once, to see that the model repeats itself
-    assert first == len(ref.branches) + len(repeated) and type(model.model).scored == first
+    assert len(list(batches(ref.branches))) <= REPEAT_CHECK_BATCHES  # so every batch is scored again, once, to see
+    assert first == 2 * len(ref.branches) and type(model.model).scored == first  # that the model repeats itself
     np.testing.assert_array_equal(a, b)

@@ -21,6 +21,9 @@ BOOTSTRAP_SEED = 0
 
 # Seconds one scoring call of a model may take before it is stopped (`--timeout`, `--audit-timeout`); None: no limit.
 SCORING_TIMEOUT: float | None = None
+# Batches scored a second time before a set's scores are cached, one drawn from each of this many stretches of the run
+# (seeded by the cache key); a set of at most this many batches is scored twice whole.
+REPEAT_CHECK_BATCHES = 8
 
 # Where results live, relative to the working directory (the cache dir can be moved by WMAUDIT_CACHE_DIR).
 CACHE_DIR = Path(".wmaudit/cache")

@@ -13,7 +13,7 @@ import numpy as np
 
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.observations import add_hint
-from worldmodel_audit.defaults import SOURCE_CONTROL_MODE, cache_dir
+from worldmodel_audit.defaults import REPEAT_CHECK_BATCHES, SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.errors import AuditError, ModelError
 from worldmodel_audit.fileio import atomic_path, waiting_lock
 from worldmodel_audit.models.protocol import Batch, LoadedModel
@@ -26,23 +26,32 @@ DEFAULT_BATCH_SIZE = 256
 # ---- batching and scoring ----------------------------------------------------------------------
 
 
+def _chunks(branches: list[Branch], batch_size: int) -> list[tuple[str, list[int]]]:
+    """(env id, indices into `branches`) of each batch, in scoring order: at most `batch_size`, never two tasks."""
+    by_task: dict[str, list[int]] = {}
+    for i, b in enumerate(branches):
+        by_task.setdefault(b.env_id, []).append(i)
+    return [(env_id, idx[start:start + batch_size]) for env_id, idx in by_task.items()
+            for start in range(0, len(idx), batch_size)]
+
+
+def _batch_of(branches: list[Branch], env_id: str, chunk: list[int], observes: Sequence[str]) -> Batch:
+    """The Batch of `branches[chunk]`, with the start images the model `observes`."""
+    picked = [branches[i] for i in chunk]
+    images = [b.start_images(observes) for b in picked] if observes else []
+    return Batch(env_id=env_id, seeds=np.array([b.seed for b in picked], dtype=np.int64),
+                 obs0=np.stack([b.obs[0] for b in picked]).astype(np.float32),
+                 goal=np.stack([b.goal for b in picked]).astype(np.float32),
+                 actions=np.stack([b.actions for b in picked]).astype(np.float32),
+                 **{f"{kind}0": np.stack([im[kind] for im in images]) for kind in observes})
+
+
 def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE,
             observes: Sequence[str] = ()) -> Iterator[tuple[list[int], Batch]]:
     """(indices into `branches`, Batch) chunks that never mix tasks; with `observes`, each candidate's start images
     (`rgb0`, `depth0`) from the set."""
-    by_task: dict[str, list[int]] = {}
-    for i, b in enumerate(branches):
-        by_task.setdefault(b.env_id, []).append(i)
-    for env_id, idx in by_task.items():
-        for start in range(0, len(idx), batch_size):
-            chunk = idx[start:start + batch_size]
-            picked = [branches[i] for i in chunk]
-            images = [b.start_images(observes) for b in picked] if observes else []
-            yield chunk, Batch(env_id=env_id, seeds=np.array([b.seed for b in picked], dtype=np.int64),
-                               obs0=np.stack([b.obs[0] for b in picked]).astype(np.float32),
-                               goal=np.stack([b.goal for b in picked]).astype(np.float32),
-                               actions=np.stack([b.actions for b in picked]).astype(np.float32),
-                               **{f"{kind}0": np.stack([im[kind] for im in images]) for kind in observes})
+    for env_id, chunk in _chunks(branches, batch_size):
+        yield chunk, _batch_of(branches, env_id, chunk, observes)
 
 
 def _as_scores(out: Any, n: int) -> tuple[np.ndarray, str | None]:
@@ -231,7 +240,8 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
     """Scores for every branch of the set, cached by (model content hash, audit set content hash), both whole.
 
     Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once. Before scores are
-    cached, the first batch is scored again: a model whose scores differ between the two calls is never cached.
+    cached, batches drawn across the run are scored again (`repeat_sample`): a model whose scores differ between
+    the two calls is never cached.
     A cache file carries a digest over its key and contents; one that does not match is scored again.
     """
     check_control_mode(model, aset)
@@ -247,7 +257,7 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
             if cached is not None:
                 return cached
             scores = score_branches(model, aset.branches, batch_size)
-            if not _repeatable(model, aset, scores, batch_size):
+            if not _repeatable(model, aset, scores, batch_size, key):
                 return scores
             with atomic_path(path) as tmp, open(tmp, "wb") as f:
                 np.savez(f, keys=keys, scores=scores, key=np.array(key), digest=np.array(_digest(key, keys, scores)))
@@ -293,10 +303,24 @@ def repeatable(model: LoadedModel, first: np.ndarray, again: np.ndarray) -> bool
     return False
 
 
-def _repeatable(model: LoadedModel, aset: AuditSet, scores: np.ndarray, batch_size: int) -> bool:
-    """Score the set's first batch again and compare (`repeatable`)."""
-    first = next(batches(aset.branches, batch_size, model.observes), None)
-    return first is None or repeatable(model, scores[first[0]], score_batch(model, first[1]))
+def repeat_sample(n_batches: int, seed_text: str, k: int = REPEAT_CHECK_BATCHES) -> list[int]:
+    """Which of `n_batches` batches to score again: one from each of `k` equal stretches of the run, drawn with a
+    seed from `seed_text` (every batch when there are at most `k`)."""
+    if n_batches <= 0:
+        return []
+    rng = np.random.default_rng(int(hashlib.sha256(seed_text.encode()).hexdigest()[:16], 16))
+    return [int(rng.choice(part)) for part in np.array_split(np.arange(n_batches), min(k, n_batches))]
+
+
+def _repeatable(model: LoadedModel, aset: AuditSet, scores: np.ndarray, batch_size: int, key: str) -> bool:
+    """Score batches drawn across the set again (`repeat_sample`) and compare each (`repeatable`)."""
+    chunks = _chunks(aset.branches, batch_size)
+    for i in repeat_sample(len(chunks), key):
+        env_id, chunk = chunks[i]
+        if not repeatable(model, scores[chunk], score_batch(model, _batch_of(aset.branches, env_id, chunk,
+                                                                              model.observes))):
+            return False
+    return True
 
 
 def _file_key(text: str) -> str:
