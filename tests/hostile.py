@@ -151,6 +151,27 @@ def onnx_with_record(tmp: Path, record: dict[str, Any]) -> str:
     return str(path)
 
 
+def onnx_with_external_data(tmp: Path, bias: float = 0.25) -> Path:
+    """A tiny ONNX graph (score = mean(goal) + bias) whose bias tensor lies in the external-data file `weights.bin`
+    beside it."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    inputs = [helper.make_tensor_value_info("obs0", TensorProto.FLOAT, ["B", "D"]),
+              helper.make_tensor_value_info("goal", TensorProto.FLOAT, ["B", 3]),
+              helper.make_tensor_value_info("actions", TensorProto.FLOAT, ["B", "H", "A"])]
+    out = helper.make_tensor_value_info("score", TensorProto.FLOAT, ["B"])
+    nodes = [helper.make_node("ReduceMean", ["goal"], ["mean"], keepdims=0, axes=[1]),
+             helper.make_node("Add", ["mean", "bias"], ["score"])]
+    bias_tensor = numpy_helper.from_array(np.array([bias], np.float32), "bias")
+    graph = helper.make_graph(nodes, "g", inputs, [out], initializer=[bias_tensor])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 13)])
+    model.ir_version = 8
+    path = tmp / "external.onnx"
+    onnx.save(model, str(path), save_as_external_data=True, location="weights.bin", size_threshold=0)
+    return path
+
+
 def checkpoint_with(tmp: Path, config: str) -> str:
     """A safetensors checkpoint of the mlp architecture whose config is the raw JSON text `config`."""
     import torch

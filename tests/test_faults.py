@@ -605,6 +605,26 @@ def test_the_repeat_check_draws_a_batch_from_every_stretch_of_the_run() -> None:
     assert drawn == scoring.repeat_sample(800, "key", 8) and drawn != scoring.repeat_sample(800, "other", 8)
 
 
+def test_editing_an_onnx_models_external_data_gives_new_scores_not_cached_ones(tmp_path: Path) -> None:
+    import onnx
+    from onnx.external_data_helper import _get_all_tensors
+
+    from worldmodel_audit.models.exported import onnx_external_data
+    from worldmodel_audit.models.spec import load_model
+
+    path = hostile.onnx_with_external_data(tmp_path)
+    proto = onnx.load(str(path), load_external_data=False)
+    named = {e.value for t in _get_all_tensors(proto) for e in t.external_data if e.key == "location"}
+    assert onnx_external_data(path.read_bytes()) == sorted(named) == ["weights.bin"]
+    push = REF.only(["PushCube-v1"])
+    before = load_model(str(path))
+    first = score_audit_set(before, push, tmp_path / "cache")
+    (tmp_path / "weights.bin").write_bytes(np.array([0.75], np.float32).tobytes())  # the .onnx file is untouched
+    after = load_model(str(path))
+    assert after.content_hash != before.content_hash
+    np.testing.assert_allclose(score_audit_set(after, push, tmp_path / "cache"), first + 0.5, rtol=1e-6)
+
+
 def test_a_cache_file_whose_scores_were_edited_is_scored_again(tmp_path: Path) -> None:
     model = LoadedModel(toy_models.LabelOracle(), "oracle", "toy-oracle-edited")
     good = score_audit_set(model, REF, tmp_path)

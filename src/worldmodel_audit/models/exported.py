@@ -13,18 +13,20 @@ a `.pt2` member that torch would unpickle or load as compiled code is refused be
 
 from __future__ import annotations
 
+import hashlib
 import inspect
 import io
 import json
 import re
 import zipfile
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.fileio import sha256_file
 from worldmodel_audit.models.protocol import SCORE_KINDS, Batch
 from worldmodel_audit.validation import check_document
 
@@ -226,6 +228,79 @@ def load_onnx(path: Path, declared: Mapping[str, Any] | None = None) -> NamedInp
         return session.run(None, feed)[0]
 
     return NamedInputModel(call, inputs, str(path), {**_record(meta.get(RECORD, ""), str(path)), **(declared or {})})
+
+
+# The ONNX messages that can hold tensors, as {message: {field number: message type of that field}}, and the tensor
+# field that lists external data (`external_data`: key/value entries, the key `location` naming the file).
+_ONNX_FIELDS = {"model": {7: "graph", 20: "training", 25: "function"}, "training": {1: "graph", 2: "graph"},
+                "graph": {1: "node", 5: "tensor", 15: "sparse"}, "function": {7: "node"}, "node": {5: "attribute"},
+                "attribute": {5: "tensor", 6: "graph", 10: "tensor", 11: "graph", 22: "sparse", 23: "sparse"},
+                "sparse": {1: "tensor", 2: "tensor"}, "tensor": {13: "entry"}}
+
+
+def _varint(data: bytes, at: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if at >= len(data) or shift > 63:
+            raise ValueError("a truncated varint")
+        byte = data[at]
+        value, at, shift = value | (byte & 0x7F) << shift, at + 1, shift + 7
+        if byte < 0x80:
+            return value, at
+
+
+def _fields(data: bytes) -> Iterator[tuple[int, bytes | None]]:
+    """(field number, bytes of a length-delimited field or None) of one protobuf message."""
+    at = 0
+    while at < len(data):
+        tag, at = _varint(data, at)
+        wire = tag & 7
+        if wire == 0:
+            _, at = _varint(data, at)
+        elif wire in (1, 5):
+            at += 8 if wire == 1 else 4
+        elif wire == 2:
+            size, at = _varint(data, at)
+            if at + size > len(data):
+                raise ValueError("a field runs past the end")
+            yield tag >> 3, data[at:at + size]
+            at += size
+            continue
+        else:
+            raise ValueError(f"wire type {wire}")
+        yield tag >> 3, None
+
+
+def onnx_external_data(data: bytes) -> list[str]:
+    """The external-data file names (`location`) of every tensor of an ONNX model's bytes, sorted, once each."""
+    found, stack = set(), [("model", data)]
+    while stack:
+        kind, body = stack.pop()
+        if kind == "entry":
+            entry = {number: value for number, value in _fields(body)}
+            if entry.get(1) == b"location" and entry.get(2) is not None:
+                found.add(entry[2].decode("utf-8", "replace"))
+            continue
+        fields = _ONNX_FIELDS[kind]
+        stack += [(fields[number], value) for number, value in _fields(body) if number in fields and value is not None]
+    return sorted(found)
+
+
+def onnx_content_hash(path: Path) -> str:
+    """What keys an ONNX model's cached scores: the sha256 of its file, and of each external-data file it names (so
+    editing the weights beside it gives new scores, not stale cached ones)."""
+    digest = sha256_file(path)
+    try:
+        names = onnx_external_data(path.read_bytes())
+    except (ValueError, UnicodeError) as exc:
+        raise AuditError(f"{path}: cannot read its tensors' external data ({exc})") from exc
+    if not names:
+        return digest
+    h = hashlib.sha256(digest.encode())
+    for name in names:
+        data = path.parent / name
+        h.update(f"\0{name}\0{sha256_file(data) if data.is_file() else 'missing'}".encode())
+    return h.hexdigest()
 
 
 def from_module(module: Any, source: str, declared: Mapping[str, Any] | None = None) -> Any:

@@ -223,6 +223,7 @@ def _load_file(path: Path, spec: str, model_class: str | None, args: Mapping[str
         return _load_into_class(path, spec, model_class, args, declared)
     if path.suffix == ".onnx":
         model: Any = exported.load_onnx(path, declared)
+        return LoadedModel(model, spec, exported.onnx_content_hash(path))
     elif path.suffix == ".pt2":
         model = exported.load_exported_program(path, declared)
     elif path.suffix == ".ts" or exported.is_torchscript(path):
