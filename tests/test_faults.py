@@ -125,6 +125,15 @@ EXITS_HARD = {"at import": "import os\nos._exit(0)\ndef make():\n    pass\n",
               "in its factory": "import os\ndef make():\n    os._exit(0)\n",
               "in score()": "import os\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
                             "        os._exit(0)\ndef make():\n    return M()\n"}
+# Ends its process below Python (no os._exit to refuse): the run must see its scoring process end, never exit 0.
+ENDS_ITS_PROCESS = {
+    "os.execv()s into /bin/true": "import os\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                                  "        os.execv('/bin/true', ['true'])\ndef make():\n    return M()\n",
+    "_exit(0)s through ctypes": "import ctypes\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                                "        ctypes.CDLL(None)._exit(0)\ndef make():\n    return M()\n"}
+IGNORES_SIGALRM = ("import signal, time\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                   "        signal.signal(signal.SIGALRM, signal.SIG_IGN)\n        while True:\n"
+                   "            time.sleep(0.05)\ndef make():\n    return M()\n")
 SLEEPS_IN_SCORE = ("import time\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        while True:\n"
                    "            time.sleep(1)\ndef make():\n    return M()\n")
 
@@ -268,6 +277,11 @@ CASES = [
     Case("a model that calls os._exit(0) in an attack worker",
          lambda t: ["attack", "--world-model", _user_file(t, EXITS_HARD["in score()"]), "--tasks", "PushCube-v1",
                     "--budget", "9", "--workers", "2"], 2, "os._exit\\(0\\) was called"),
+    *[Case(f"a model that {how} while scoring", lambda t, b=body: ["audit", "--world-model", _user_file(t, b)], 2,
+           "ended its scoring process .*status 0", process=True) for how, body in ENDS_ITS_PROCESS.items()],
+    Case("a model that ignores SIGALRM and never returns, with --timeout 1",
+         lambda t: ["audit", "--world-model", _user_file(t, IGNORES_SIGALRM), "--timeout", "1"], 2,
+         "did not return within 1 s", process=True),
     Case("a model that never returns, with --timeout 1",
          lambda t: ["audit", "--world-model", _user_file(t, SLEEPS_IN_SCORE), "--timeout", "1"], 2,
          "did not return within 1 s"),
@@ -800,7 +814,9 @@ def test_plugin_refuses_planner_settings_that_make_no_plan(option: str, message:
     (EXITS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
     (EXITS_HARD["at import"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
     (EXITS_HARD["in score()"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
-    (SLEEPS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "did not return within 1 s")])
+    (SLEEPS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "did not return within 1 s"),
+    *[(body, pytest.ExitCode.USAGE_ERROR, "ended its scoring process") for body in ENDS_ITS_PROCESS.values()],
+    (IGNORES_SIGALRM, pytest.ExitCode.USAGE_ERROR, "did not return within 1 s")])
 def test_plugin_fails_a_model_that_exits(body: str, outcome: int, said: str, pytester: pytest.Pytester,
                                          tmp_path: Path) -> None:
     """Exiting while loading, exiting while scoring or not returning within --audit-timeout: a broken model, one

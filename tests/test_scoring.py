@@ -15,7 +15,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint
 from worldmodel_audit.models.protocol import Batch
 from worldmodel_audit.models.scoring import batches, score_audit_set, score_branches
-from worldmodel_audit.models.spec import load_model
+from worldmodel_audit.models.spec import load_here, load_model
 
 TOYS = Path(__file__).with_name("toy_models.py")
 DIMS = {"PickCube-v1": 42, "StackCube-v1": 48, "PushCube-v1": 35}
@@ -132,7 +132,7 @@ def test_unsupported_task_is_a_clear_error(ref: fmt.AuditSet) -> None:
 def test_score_cache_scores_once(tmp_path: Path, ref: fmt.AuditSet) -> None:
     import toy_models
 
-    model = load_model(f"{TOYS}:counting")
+    model = load_here(f"{TOYS}:counting")  # in this process, so that its count is seen here
     toy_models.Counting.scored = 0
     type(model.model).scored = 0
     a = score_audit_set(model, ref, cache_dir=tmp_path)

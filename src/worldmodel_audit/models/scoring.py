@@ -16,9 +16,10 @@ from worldmodel_audit.dataset.observations import add_hint
 from worldmodel_audit.defaults import REPEAT_CHECK_BATCHES, SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.errors import AuditError, ModelError
 from worldmodel_audit.fileio import atomic_path, waiting_lock
+from worldmodel_audit.models.isolated import Raised
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.usercode import TimedOut, guarded
+from worldmodel_audit.usercode import ChildGone, TimedOut, guarded
 
 DEFAULT_BATCH_SIZE = 256
 
@@ -54,7 +55,7 @@ def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE,
         yield chunk, _batch_of(branches, env_id, chunk, observes)
 
 
-def _as_scores(out: Any, n: int) -> tuple[np.ndarray, str | None]:
+def as_scores(out: Any, n: int) -> tuple[np.ndarray, str | None]:
     """The model's output as float64 [n] ([n] or [n, 1] of real numbers), and what was wrong with it if anything:
     a malformed output becomes NaN (unsafe), never an exception. A score is a real number, so strings, complex
     numbers and objects are malformed even when they would convert."""
@@ -101,20 +102,40 @@ def score_branches(model: LoadedModel, branches: list[Branch], batch_size: int =
 
 
 def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
-    """One batch's scores as float64 [B] (NaN where malformed); a model exception, a call to os._exit or a call
-    past the model's time limit becomes an AuditError."""
+    """One batch's scores as float64 [B] (NaN where malformed); a model exception, a call to os._exit, an end of its
+    scoring process or a call past the model's time limit becomes a ModelError."""
     try:
-        with guarded(model.timeout):
-            scores, problem = _as_scores(model.model.score(batch), len(batch))
-    except TimedOut:
-        raise ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) while scoring "
-                         f"{len(batch)} {batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from None
-    except (Exception, SystemExit) as exc:  # user code that exits is a broken model, not a finished run
-        raise ModelError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
-                         f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
+        scores, problem = _scored(model, batch)
+    except Exception as exc:  # user code that exits is a broken model, not a finished run
+        raise _broken(model, exc, f"while scoring {len(batch)} {batch.env_id} candidates (seeds "
+                                  f"{batch.seeds[:5].tolist()}...)") from None
     if problem:
         _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
     return scores
+
+
+def _scored(model: LoadedModel, batch: Batch) -> tuple[np.ndarray, str | None]:
+    """(scores, what was malformed): in the model's scoring child, whose time limit its parent keeps, or here."""
+    if getattr(model.model, "isolated", False) is True:
+        return model.model.scores(batch, model.timeout)
+    try:
+        with guarded(model.timeout):
+            return as_scores(model.model.score(batch), len(batch))
+    except SystemExit as exc:
+        raise Raised(type(exc).__name__, str(exc)) from exc
+
+
+def _broken(model: LoadedModel, exc: Exception, where: str) -> ModelError:
+    """The one line for a model that raised, exited, ended its process or ran past its time limit."""
+    if isinstance(exc, TimedOut):
+        return ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) {where}")
+    if isinstance(exc, ChildGone):
+        return ModelError(f"model {model.spec} ended its scoring process ({exc}) {where}; a model may not end, "
+                          "exec or replace its process")
+    if isinstance(exc, ModelError):
+        return exc
+    kind = exc.kind if isinstance(exc, Raised) else type(exc).__name__
+    return ModelError(f"model {model.spec} raised {kind}: {exc} {where}")
 
 
 def score_kind_hint(model: LoadedModel, scores: np.ndarray) -> str | None:
@@ -204,23 +225,30 @@ def gradient_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.nda
     _require_images(model, images)
     batch = candidate_batch(env_id, seed, obs0, goal, actions, _observed(model, images))
     try:
-        with guarded(model.timeout):
-            out, grad = model.model.score_and_grad(batch)
-            scores, problem = _as_scores(out, len(batch))
-            grad = np.asarray(grad, np.float64)
-    except AuditError:
+        scores, problem, grad = _scored_with_grads(model, batch)
+    except AuditError:  # what a model's score_and_grad says it cannot do
         raise
-    except TimedOut:
-        raise ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) in "
-                         "score_and_grad") from None
-    except (Exception, SystemExit) as exc:
-        raise ModelError(f"model {model.spec} raised {type(exc).__name__}: {exc} in score_and_grad") from exc
+    except Exception as exc:
+        raise _broken(model, exc, "in score_and_grad") from None
     if grad.shape != batch.actions.shape:
         raise AuditError(f"model {model.spec}: score_and_grad returned gradients of shape {grad.shape}, expected "
                          f"{batch.actions.shape}")
     if problem:
         _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
     return scores, np.where(np.isfinite(grad), grad, 0.0)
+
+
+def _scored_with_grads(model: LoadedModel, batch: Batch) -> tuple[np.ndarray, str | None, np.ndarray]:
+    """(scores, what was malformed, action gradients float64) from the model's scoring child, or from here."""
+    if getattr(model.model, "isolated", False) is True:
+        return model.model.scores_and_grads(batch, model.timeout)
+    try:
+        with guarded(model.timeout):
+            out, grad = model.model.score_and_grad(batch)
+            scores, problem = as_scores(out, len(batch))
+            return scores, problem, np.asarray(grad, np.float64)
+    except SystemExit as exc:
+        raise Raised(type(exc).__name__, str(exc)) from exc
 
 
 # ---- score cache --------------------------------------------------------------------------------

@@ -27,7 +27,7 @@ from typing import Any
 
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.fileio import sha256_file
-from worldmodel_audit.models import checkpoint, exported
+from worldmodel_audit.models import checkpoint, exported, isolated
 from worldmodel_audit.models.protocol import OBSERVATION_KINDS, SCORE_KINDS, LoadedModel
 from worldmodel_audit.usercode import check_timeout, guarded
 
@@ -243,9 +243,36 @@ def load_model(spec: str, model_class: str | None = None, args: Mapping[str, Any
     are loaded into; `args` are keyword arguments for the factory or the class; `timeout` the seconds one scoring
     call may take (None: no limit). `score_kind` and `tasks` declare what the model's file or code does not (or
     replace what it does), for any kind of spec: no re-saving.
+
+    A spec that runs the user's code (a factory, a class), or any spec given a `timeout`, is loaded and called in a
+    child process (`isolated.IsolatedModel`): its exit, exec or hang is a broken model, never the end of the run.
+    Factory arguments that are not plain JSON (live objects) keep it in this process.
     """
-    args, declared = dict(args or {}), _declarations(score_kind, tasks)
+    args = dict(args or {})
     check_timeout(timeout)
+    _declarations(score_kind, tasks)  # refused here, before a child starts
+    if runs_user_code(spec, model_class) or timeout is not None:
+        try:
+            load = isolated.request(spec, model_class, args, score_kind, tasks)
+        except (TypeError, ValueError):
+            load = None  # arguments that are live objects cannot cross to a child
+        if load is not None:
+            model = isolated.IsolatedModel(load, timeout)
+            return _checked(LoadedModel(model, spec, model.content_hash, timeout))
+    return replace(load_here(spec, model_class, args, score_kind, tasks), timeout=timeout)
+
+
+def runs_user_code(spec: str, model_class: str | None = None) -> bool:
+    """Whether loading `spec` runs the user's Python code: a factory spec, or weights loaded into a user's class."""
+    if model_class is not None:
+        return True
+    return ":" in spec and not spec.startswith("reference:") and Path(spec).suffix not in MODEL_FILE_SUFFIXES
+
+
+def load_here(spec: str, model_class: str | None = None, args: Mapping[str, Any] | None = None,
+              score_kind: str | None = None, tasks: Sequence[str] | str | None = None) -> LoadedModel:
+    """`load_model` in this process, without a time limit (what the scoring child runs)."""
+    args, declared = dict(args or {}), _declarations(score_kind, tasks)
     if spec.startswith("reference:"):
         path = checkpoint.reference_checkpoint(spec.split(":", 1)[1])
         loaded = LoadedModel(checkpoint.load(path), spec, sha256_file(path))
@@ -256,7 +283,7 @@ def load_model(spec: str, model_class: str | None = None, args: Mapping[str, Any
     else:
         raise AuditError(f"model spec {spec!r}: expected a model file ({', '.join(MODEL_FILE_SUFFIXES)}), "
                          "module:factory, file.py:factory or reference:<name>")
-    return replace(_checked(_declare(loaded, declared)), timeout=timeout)
+    return _checked(_declare(loaded, declared))
 
 
 def _checked(loaded: LoadedModel) -> LoadedModel:
