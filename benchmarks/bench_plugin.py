@@ -5,6 +5,8 @@
 * wall time of `pytest --world-model=<small MLP checkpoint>` on the shipped set ÷ bare pytest running the same
   number of trivial parametrised tests, with the set verified on every run: first run (the whole set hashed and
   stamped, then scored), stamped but cold scores, and warm (stamp and scores cached);
+* the same checkpoint behind a `factory.py:make` spec, which runs in a scoring child process (user code): stamped
+  with cold scores, and warm;
 * batched scoring throughput of the same small torch model (candidates/s).
 """
 
@@ -36,6 +38,16 @@ def small_checkpoint(folder: Path) -> Path:
     return checkpoint.save(folder / "mlp.safetensors", "mlp", config, MLPScorer(config).state_dict())
 
 
+def factory_file(folder: Path, ckpt: Path) -> Path:
+    """A `file.py:make` spec that loads `ckpt` (user code: it runs in a scoring child), cached by the file's hash."""
+    path = folder / "factory.py"
+    path.write_text("from worldmodel_audit.fileio import sha256_file\n"
+                    "from worldmodel_audit.models import checkpoint\n\n\n"
+                    f"def make():\n    model = checkpoint.load({str(ckpt)!r})\n"
+                    f"    model.content_hash = 'bench-' + sha256_file({str(ckpt)!r})\n    return model\n")
+    return path
+
+
 def timed(cmd: list[str], cwd: Path) -> float:
     start = time.perf_counter()
     subprocess.run(cmd, cwd=cwd, capture_output=True, check=False)
@@ -52,7 +64,8 @@ def main() -> None:
     (tmp / "test_trivial.py").write_text(
         f"import pytest\n\n@pytest.mark.parametrize('i', range({n_tests}))\ndef test_trivial(i):\n    assert i >= 0\n")
     pytest = [sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider"]
-    bare, first, stamped, warm = [], [], [], []
+    code = f"{factory_file(tmp, ckpt)}:make"
+    bare, first, stamped, warm, child_cold, child_warm = [], [], [], [], [], []
     for r in range(args.repeats):
         cache = tmp / f"cache{r}"
         bare.append(timed([*pytest, "test_trivial.py"], tmp))
@@ -61,11 +74,15 @@ def main() -> None:
         for scores in cache.glob("*.npz"):
             scores.unlink()
         stamped.append(timed([*pytest, f"--world-model={ckpt}", f"--audit-cache-dir={cache}"], tmp))
-    b, f, s, w = (statistics.median(x) for x in (bare, first, stamped, warm))
+        child_cold.append(timed([*pytest, f"--world-model={code}", f"--audit-cache-dir={cache}"], tmp))
+        child_warm.append(timed([*pytest, f"--world-model={code}", f"--audit-cache-dir={cache}"], tmp))
+    b, f, s, w, cc, cw = (statistics.median(x) for x in (bare, first, stamped, warm, child_cold, child_warm))
     print(f"bare pytest, {n_tests} trivial tests            : {b:6.2f} s")
     print(f"pytest --world-model, first run (stamping) : {f:6.2f} s   ratio {f / b:.2f}")
     print(f"pytest --world-model, stamped, cold scores : {s:6.2f} s   ratio {s / b:.2f}  (target <= 5)")
     print(f"pytest --world-model, warm                 : {w:6.2f} s   ratio {w / b:.2f}")
+    print(f"factory.py:make (child), stamped, cold     : {cc:6.2f} s   ratio {cc / b:.2f}  (target <= 5)")
+    print(f"factory.py:make (child), warm              : {cw:6.2f} s   ratio {cw / b:.2f}")
 
     aset = load(REFERENCE_SET, verify=False)
     model = LoadedModel(checkpoint.load(ckpt), str(ckpt), "bench")

@@ -141,3 +141,31 @@ def test_score_cache_scores_once(tmp_path: Path, ref: fmt.AuditSet) -> None:
     assert len(list(batches(ref.branches))) <= REPEAT_CHECK_BATCHES  # so every batch is scored again, once, to see
     assert first == 2 * len(ref.branches) and type(model.model).scored == first  # that the model repeats itself
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_model_in_its_scoring_child_scores_as_it_does_in_this_process(tmp_path: Path, ref: fmt.AuditSet) -> None:
+    """A factory spec runs in a scoring child; its scores, gradients and declarations are those of the same model
+    loaded here, and the child is gone once the model is."""
+    from worldmodel_audit.models.isolated import IsolatedModel
+    from worldmodel_audit.models.scoring import gradient_candidates
+
+    path = tmp_path / "factory.py"
+    path.write_text("from worldmodel_audit.models import checkpoint\n\n\ndef make():\n    return checkpoint.load("
+                    "checkpoint.reference_checkpoint('rssm-lite-pairwise-rank'))\n")
+    spec = f"{path}:make"
+    child, here = load_model(spec, tasks="PushCube-v1,PickCube-v1"), load_here(spec, tasks="PushCube-v1,PickCube-v1")
+    assert isinstance(child.model, IsolatedModel) and not isinstance(here.model, IsolatedModel)
+    assert (child.tasks, child.control_mode, child.content_hash) == (here.tasks, here.control_mode, here.content_hash)
+    push = [b for b in ref.branches if b.env_id == "PushCube-v1"][:40]
+    np.testing.assert_array_equal(score_branches(child, push), score_branches(here, push))
+    b = push[0]
+    plans = np.stack([b.actions, b.actions * 0.5])
+    for got, want in zip(gradient_candidates(child, b.env_id, b.seed, b.obs[0], b.goal, plans),
+                         gradient_candidates(here, b.env_id, b.seed, b.obs[0], b.goal, plans), strict=True):
+        np.testing.assert_array_equal(got, want)
+    proc = child.model._child._proc
+    del child
+    import gc
+
+    gc.collect()
+    assert proc.poll() is not None  # the child ended with its model

@@ -163,14 +163,14 @@ def read_message(fd: int, deadline: float | None = None, alive: Callable[[], boo
 
 def _wait(fd: int, writing: bool, deadline: float | None, alive: Callable[[], bool] | None) -> None:
     """Return once `fd` is ready; TimedOut past the deadline, ChildGone when `alive()` turns False meanwhile."""
+    poller = select.poll()
+    poller.register(fd, select.POLLOUT if writing else select.POLLIN)
     while True:
         left = None if deadline is None else deadline - time.monotonic()
         if left is not None and left <= 0:
             raise TimedOut
-        ready = select.select([], [fd], [], POLL_S if left is None else min(left, POLL_S)) if writing else \
-            select.select([fd], [], [], POLL_S if left is None else min(left, POLL_S))
-        if ready[1 if writing else 0]:
-            return
+        if poller.poll(1000 * (POLL_S if left is None else min(left, POLL_S))):
+            return  # ready, or the other end closed (the read or write that follows says which)
         if alive is not None and not alive():
             raise ChildGone("it ended")
 
@@ -215,8 +215,9 @@ class Child:
         req_r, self._req = os.pipe()
         self._rep, rep_w = os.pipe()
         try:
-            self._proc = subprocess.Popen([sys.executable, "-c", BOOT, json.dumps(sys.path), module, str(req_r),
-                                           str(rep_w)], pass_fds=(req_r, rep_w), stdin=subprocess.DEVNULL)
+            path = json.dumps([str(p) for p in sys.path])
+            self._proc = subprocess.Popen([sys.executable, "-c", BOOT, path, module, str(req_r), str(rep_w)],
+                                          pass_fds=(req_r, rep_w), stdin=subprocess.DEVNULL)
         finally:
             os.close(req_r)
             os.close(rep_w)
