@@ -121,6 +121,7 @@ EXITS_IN_FACTORY = "import sys\ndef make():\n    sys.exit(0)\n"
 EXITS_IN_SCORE = ("import sys\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        sys.exit(0)\n"
                   "def make():\n    return M()\n")
 
+PROCESS_LIMIT_S = 900  # a run a model could hold forever fails the test after this long, instead of hanging it
 EXITS_HARD = {"at import": "import os\nos._exit(0)\ndef make():\n    pass\n",
               "in its factory": "import os\ndef make():\n    os._exit(0)\n",
               "in score()": "import os\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
@@ -459,7 +460,7 @@ def _run(case: Case, args: list[str], tmp: Path, work: Path, capsys) -> tuple[in
         return rc, capsys.readouterr().err.strip().splitlines()
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "WMAUDIT_CACHE_DIR": str(tmp / "cache")}
     done = subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], cwd=work, env=env,
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, timeout=PROCESS_LIMIT_S)
     return done.returncode, done.stderr.strip().splitlines()
 
 
@@ -822,7 +823,8 @@ def test_plugin_fails_a_model_that_exits(body: str, outcome: int, said: str, pyt
     """Exiting while loading, exiting while scoring or not returning within --audit-timeout: a broken model, one
     usage error (issue 26: a broken model is not a failed model)."""
     spec = _user_file(tmp_path, body)
-    result = pytester.runpytest_subprocess(f"--world-model={spec}", "--audit-timeout=1", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(f"--world-model={spec}", "--audit-timeout=1", "-p", "no:cacheprovider",
+                                           timeout=PROCESS_LIMIT_S)
     assert result.ret == outcome
     assert said in result.stdout.str() + result.stderr.str()
 
