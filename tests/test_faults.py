@@ -869,3 +869,22 @@ def test_plugin_no_cache_option(pytester: pytest.Pytester, tmp_path: Path) -> No
                                            f"--audit-cache-dir={tmp_path / 'cache'}", "-p", "no:cacheprovider")
     assert result.ret == pytest.ExitCode.OK
     assert not list((tmp_path / "cache").glob("*.npz"))
+
+
+@pytest.mark.parametrize("entry, why", [(["x", "|O", [1]], "malformed array entry"),
+                                        (["x", "<f8", [1 << 40]], "more than the 64 expected"),
+                                        (["x", "<f8", [-1]], "malformed array entry")])
+def test_a_scoring_reply_holds_only_plain_arrays_of_the_size_expected(entry: list, why: str) -> None:
+    """What a scoring child sends is read as JSON and raw numeric bytes: an object dtype (a pickle) or more bytes
+    than the reply can hold break the protocol, and nothing is unpickled or allocated."""
+    from worldmodel_audit.usercode import MAGIC, ChildGone, read_message
+
+    text = json.dumps({"arrays": [entry]}).encode()
+    read_fd, write_fd = os.pipe()
+    try:
+        os.write(write_fd, MAGIC + len(text).to_bytes(8, "little") + text + b"\0" * 64)
+        with pytest.raises(ChildGone, match=why):
+            read_message(read_fd, limit=64)
+    finally:
+        os.close(read_fd)
+        os.close(write_fd)

@@ -271,6 +271,6 @@ def serve_forever(request_fd: int, reply_fd: int, answer: Callable[[dict[str, An
     while True:
         try:
             header, arrays = read_message(request_fd)
-        except ChildGone:
+            write_message(reply_fd, encode(*answer(header, arrays)))
+        except ChildGone:  # the parent closed its pipe (it is done, or gone)
             return
-        write_message(reply_fd, encode(*answer(header, arrays)))
