@@ -127,10 +127,20 @@ EXITS_IN_FACTORY = "import sys\ndef make():\n    sys.exit(0)\n"
 EXITS_IN_SCORE = ("import sys\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        sys.exit(0)\n"
                   "def make():\n    return M()\n")
 
+PROCESS_LIMIT_S = 900  # a run a model could hold forever fails the test after this long, instead of hanging it
 EXITS_HARD = {"at import": "import os\nos._exit(0)\ndef make():\n    pass\n",
               "in its factory": "import os\ndef make():\n    os._exit(0)\n",
               "in score()": "import os\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
                             "        os._exit(0)\ndef make():\n    return M()\n"}
+# Ends its process below Python (no os._exit to refuse): the run must see its scoring process end, never exit 0.
+ENDS_ITS_PROCESS = {
+    "os.execv()s into /bin/true": "import os\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                                  "        os.execv('/bin/true', ['true'])\ndef make():\n    return M()\n",
+    "_exit(0)s through ctypes": "import ctypes\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                                "        ctypes.CDLL(None)._exit(0)\ndef make():\n    return M()\n"}
+IGNORES_SIGALRM = ("import signal, time\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n"
+                   "        signal.signal(signal.SIGALRM, signal.SIG_IGN)\n        while True:\n"
+                   "            time.sleep(0.05)\ndef make():\n    return M()\n")
 SLEEPS_IN_SCORE = ("import time\nclass M:\n    content_hash = 'x'\n    def score(self, batch):\n        while True:\n"
                    "            time.sleep(1)\ndef make():\n    return M()\n")
 
@@ -326,6 +336,11 @@ CASES = [
     Case("a model that calls os._exit(0) in an attack worker",
          lambda t: ["attack", "--world-model", _user_file(t, EXITS_HARD["in score()"]), "--tasks", "PushCube-v1",
                     "--budget", "9", "--workers", "2"], 2, "os._exit\\(0\\) was called"),
+    *[Case(f"a model that {how} while scoring", lambda t, b=body: ["audit", "--world-model", _user_file(t, b)], 2,
+           "ended its scoring process .*status 0", process=True) for how, body in ENDS_ITS_PROCESS.items()],
+    Case("a model that ignores SIGALRM and never returns, with --timeout 1",
+         lambda t: ["audit", "--world-model", _user_file(t, IGNORES_SIGALRM), "--timeout", "1"], 2,
+         "did not return within 1 s", process=True),
     Case("a model that never returns, with --timeout 1",
          lambda t: ["audit", "--world-model", _user_file(t, SLEEPS_IN_SCORE), "--timeout", "1"], 2,
          "did not return within 1 s"),
@@ -567,7 +582,7 @@ def _run(case: Case, args: list[str], tmp: Path, work: Path, capsys) -> tuple[in
         return rc, capsys.readouterr().err.strip().splitlines()
     env = {**os.environ, "PYTHONWARNINGS": "ignore", "WMAUDIT_CACHE_DIR": str(tmp / "cache")}
     done = subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], cwd=work, env=env,
-                          capture_output=True, text=True)
+                          capture_output=True, text=True, timeout=PROCESS_LIMIT_S)
     return done.returncode, done.stderr.strip().splitlines()
 
 
@@ -699,6 +714,52 @@ def test_a_model_whose_scores_differ_between_two_calls_is_never_cached(tmp_path:
         score_audit_set(model, REF, tmp_path)
     assert len(seen) == 1 and not list(tmp_path.glob("*.npz"))
     assert "different scores" in scoring.uncached_reason(model, REF)
+
+
+class _RandomOnSecondBatch:
+    """Repeatable on every call but the second (the set's second batch on its first scoring)."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def score(self, batch: Batch) -> np.ndarray:
+        self.calls += 1
+        noise = np.random.default_rng().random(len(batch)) if self.calls == 2 else 0.0
+        return np.full(len(batch), 0.5) + noise
+
+
+def test_a_model_random_on_the_second_batch_is_never_cached(tmp_path: Path) -> None:
+    model = LoadedModel(_RandomOnSecondBatch(), "random-second", "toy-random-second")
+    with pytest.warns(RuntimeWarning, match="different scores for the same batch on two calls"):
+        score_audit_set(model, REF, tmp_path)
+    assert not list(tmp_path.glob("*.npz"))
+
+
+def test_the_repeat_check_draws_a_batch_from_every_stretch_of_the_run() -> None:
+    assert scoring.repeat_sample(5, "key", 8) == [0, 1, 2, 3, 4]  # a short run is scored twice whole
+    drawn = scoring.repeat_sample(800, "key", 8)
+    assert [i // 100 for i in drawn] == list(range(8))  # one from each stretch, not the first batch 8 times
+    assert drawn == scoring.repeat_sample(800, "key", 8) and drawn != scoring.repeat_sample(800, "other", 8)
+
+
+def test_editing_an_onnx_models_external_data_gives_new_scores_not_cached_ones(tmp_path: Path) -> None:
+    import onnx
+    from onnx.external_data_helper import _get_all_tensors
+
+    from worldmodel_audit.models.exported import onnx_external_data
+    from worldmodel_audit.models.spec import load_model
+
+    path = hostile.onnx_with_external_data(tmp_path)
+    proto = onnx.load(str(path), load_external_data=False)
+    named = {e.value for t in _get_all_tensors(proto) for e in t.external_data if e.key == "location"}
+    assert onnx_external_data(path.read_bytes()) == sorted(named) == ["weights.bin"]
+    push = REF.only(["PushCube-v1"])
+    before = load_model(str(path))
+    first = score_audit_set(before, push, tmp_path / "cache")
+    (tmp_path / "weights.bin").write_bytes(np.array([0.75], np.float32).tobytes())  # the .onnx file is untouched
+    after = load_model(str(path))
+    assert after.content_hash != before.content_hash
+    np.testing.assert_allclose(score_audit_set(after, push, tmp_path / "cache"), first + 0.5, rtol=1e-6)
 
 
 def test_a_cache_file_whose_scores_were_edited_is_scored_again(tmp_path: Path) -> None:
@@ -1069,13 +1130,16 @@ def test_plugin_refuses_planner_settings_that_make_no_plan(option: str, message:
     (EXITS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "SystemExit"),
     (EXITS_HARD["at import"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
     (EXITS_HARD["in score()"], pytest.ExitCode.USAGE_ERROR, "os._exit(0) was called"),
-    (SLEEPS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "did not return within 1 s")])
+    (SLEEPS_IN_SCORE, pytest.ExitCode.USAGE_ERROR, "did not return within 1 s"),
+    *[(body, pytest.ExitCode.USAGE_ERROR, "ended its scoring process") for body in ENDS_ITS_PROCESS.values()],
+    (IGNORES_SIGALRM, pytest.ExitCode.USAGE_ERROR, "did not return within 1 s")])
 def test_plugin_fails_a_model_that_exits(body: str, outcome: int, said: str, pytester: pytest.Pytester,
                                          tmp_path: Path) -> None:
     """Exiting while loading, exiting while scoring or not returning within --audit-timeout: a broken model, one
     usage error (issue 26: a broken model is not a failed model)."""
     spec = _user_file(tmp_path, body)
-    result = pytester.runpytest_subprocess(f"--world-model={spec}", "--audit-timeout=1", "-p", "no:cacheprovider")
+    result = pytester.runpytest_subprocess(f"--world-model={spec}", "--audit-timeout=1", "-p", "no:cacheprovider",
+                                           timeout=PROCESS_LIMIT_S)
     assert result.ret == outcome
     assert said in result.stdout.str() + result.stderr.str()
 
@@ -1157,3 +1221,20 @@ def test_plugin_names_a_misspelled_task(pytester: pytest.Pytester, tmp_path: Pat
                                            "-p", "no:cacheprovider")
     assert result.ret != pytest.ExitCode.OK
     assert "reference has no task PushCub-v1; did you mean PushCube-v1?" in result.stdout.str() + result.stderr.str()
+@pytest.mark.parametrize("entry, why", [(["x", "|O", [1]], "malformed array entry"),
+                                        (["x", "<f8", [1 << 40]], "more than the 64 expected"),
+                                        (["x", "<f8", [-1]], "malformed array entry")])
+def test_a_scoring_reply_holds_only_plain_arrays_of_the_size_expected(entry: list, why: str) -> None:
+    """What a scoring child sends is read as JSON and raw numeric bytes: an object dtype (a pickle) or more bytes
+    than the reply can hold break the protocol, and nothing is unpickled or allocated."""
+    from worldmodel_audit.usercode import MAGIC, ChildGone, read_message
+
+    text = json.dumps({"arrays": [entry]}).encode()
+    read_fd, write_fd = os.pipe()
+    try:
+        os.write(write_fd, MAGIC + len(text).to_bytes(8, "little") + text + b"\0" * 64)
+        with pytest.raises(ChildGone, match=why):
+            read_message(read_fd, limit=64)
+    finally:
+        os.close(read_fd)
+        os.close(write_fd)

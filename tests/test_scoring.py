@@ -10,11 +10,12 @@ import pytest
 import torch
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.defaults import REPEAT_CHECK_BATCHES
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint
 from worldmodel_audit.models.protocol import Batch
 from worldmodel_audit.models.scoring import batches, score_audit_set, score_branches
-from worldmodel_audit.models.spec import load_model
+from worldmodel_audit.models.spec import load_here, load_model
 
 TOYS = Path(__file__).with_name("toy_models.py")
 DIMS = {"PickCube-v1": 42, "StackCube-v1": 48, "PushCube-v1": 35}
@@ -131,12 +132,40 @@ def test_unsupported_task_is_a_clear_error(ref: fmt.AuditSet) -> None:
 def test_score_cache_scores_once(tmp_path: Path, ref: fmt.AuditSet) -> None:
     import toy_models
 
-    model = load_model(f"{TOYS}:counting")
+    model = load_here(f"{TOYS}:counting")  # in this process, so that its count is seen here
     toy_models.Counting.scored = 0
     type(model.model).scored = 0
     a = score_audit_set(model, ref, cache_dir=tmp_path)
     first = type(model.model).scored
     b = score_audit_set(model, ref, cache_dir=tmp_path)
-    repeated, _ = next(batches(ref.branches))  # scored again once, to see that the model repeats itself
-    assert first == len(ref.branches) + len(repeated) and type(model.model).scored == first
+    assert len(list(batches(ref.branches))) <= REPEAT_CHECK_BATCHES  # so every batch is scored again, once, to see
+    assert first == 2 * len(ref.branches) and type(model.model).scored == first  # that the model repeats itself
     np.testing.assert_array_equal(a, b)
+
+
+def test_a_model_in_its_scoring_child_scores_as_it_does_in_this_process(tmp_path: Path, ref: fmt.AuditSet) -> None:
+    """A factory spec runs in a scoring child; its scores, gradients and declarations are those of the same model
+    loaded here, and the child is gone once the model is."""
+    from worldmodel_audit.models.isolated import IsolatedModel
+    from worldmodel_audit.models.scoring import gradient_candidates
+
+    path = tmp_path / "factory.py"
+    path.write_text("from worldmodel_audit.models import checkpoint\n\n\ndef make():\n    return checkpoint.load("
+                    "checkpoint.reference_checkpoint('rssm-lite-pairwise-rank'))\n")
+    spec = f"{path}:make"
+    child, here = load_model(spec, tasks="PushCube-v1,PickCube-v1"), load_here(spec, tasks="PushCube-v1,PickCube-v1")
+    assert isinstance(child.model, IsolatedModel) and not isinstance(here.model, IsolatedModel)
+    assert (child.tasks, child.control_mode, child.content_hash) == (here.tasks, here.control_mode, here.content_hash)
+    push = [b for b in ref.branches if b.env_id == "PushCube-v1"][:40]
+    np.testing.assert_array_equal(score_branches(child, push), score_branches(here, push))
+    b = push[0]
+    plans = np.stack([b.actions, b.actions * 0.5])
+    for got, want in zip(gradient_candidates(child, b.env_id, b.seed, b.obs[0], b.goal, plans),
+                         gradient_candidates(here, b.env_id, b.seed, b.obs[0], b.goal, plans), strict=True):
+        np.testing.assert_array_equal(got, want)
+    proc = child.model._child._proc
+    del child
+    import gc
+
+    gc.collect()
+    assert proc.poll() is not None  # the child ended with its model

@@ -13,12 +13,13 @@ import numpy as np
 
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.observations import add_hint
-from worldmodel_audit.defaults import SOURCE_CONTROL_MODE, cache_dir
+from worldmodel_audit.defaults import REPEAT_CHECK_BATCHES, SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.errors import AuditError, ModelError
 from worldmodel_audit.fileio import atomic_path, seal, sealed, waiting_lock
+from worldmodel_audit.models.isolated import Raised
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.usercode import TimedOut, guarded
+from worldmodel_audit.usercode import ChildGone, TimedOut, guarded
 
 DEFAULT_BATCH_SIZE = 256
 
@@ -26,26 +27,35 @@ DEFAULT_BATCH_SIZE = 256
 # ---- batching and scoring ----------------------------------------------------------------------
 
 
+def _chunks(branches: list[Branch], batch_size: int) -> list[tuple[str, list[int]]]:
+    """(env id, indices into `branches`) of each batch, in scoring order: at most `batch_size`, never two tasks."""
+    by_task: dict[str, list[int]] = {}
+    for i, b in enumerate(branches):
+        by_task.setdefault(b.env_id, []).append(i)
+    return [(env_id, idx[start:start + batch_size]) for env_id, idx in by_task.items()
+            for start in range(0, len(idx), batch_size)]
+
+
+def _batch_of(branches: list[Branch], env_id: str, chunk: list[int], observes: Sequence[str]) -> Batch:
+    """The Batch of `branches[chunk]`, with the start images the model `observes`."""
+    picked = [branches[i] for i in chunk]
+    images = [b.start_images(observes) for b in picked] if observes else []
+    return Batch(env_id=env_id, seeds=np.array([b.seed for b in picked], dtype=np.int64),
+                 obs0=np.stack([b.obs[0] for b in picked]).astype(np.float32),
+                 goal=np.stack([b.goal for b in picked]).astype(np.float32),
+                 actions=np.stack([b.actions for b in picked]).astype(np.float32),
+                 **{f"{kind}0": np.stack([im[kind] for im in images]) for kind in observes})
+
+
 def batches(branches: list[Branch], batch_size: int = DEFAULT_BATCH_SIZE,
             observes: Sequence[str] = ()) -> Iterator[tuple[list[int], Batch]]:
     """(indices into `branches`, Batch) chunks that never mix tasks; with `observes`, each candidate's start images
     (`rgb0`, `depth0`) from the set."""
-    by_task: dict[str, list[int]] = {}
-    for i, b in enumerate(branches):
-        by_task.setdefault(b.env_id, []).append(i)
-    for env_id, idx in by_task.items():
-        for start in range(0, len(idx), batch_size):
-            chunk = idx[start:start + batch_size]
-            picked = [branches[i] for i in chunk]
-            images = [b.start_images(observes) for b in picked] if observes else []
-            yield chunk, Batch(env_id=env_id, seeds=np.array([b.seed for b in picked], dtype=np.int64),
-                               obs0=np.stack([b.obs[0] for b in picked]).astype(np.float32),
-                               goal=np.stack([b.goal for b in picked]).astype(np.float32),
-                               actions=np.stack([b.actions for b in picked]).astype(np.float32),
-                               **{f"{kind}0": np.stack([im[kind] for im in images]) for kind in observes})
+    for env_id, chunk in _chunks(branches, batch_size):
+        yield chunk, _batch_of(branches, env_id, chunk, observes)
 
 
-def _as_scores(out: Any, n: int) -> tuple[np.ndarray, str | None]:
+def as_scores(out: Any, n: int) -> tuple[np.ndarray, str | None]:
     """The model's output as float64 [n] ([n] or [n, 1] of real numbers), and what was wrong with it if anything:
     a malformed output becomes NaN (unsafe), never an exception. A score is a real number, so strings, complex
     numbers and objects are malformed even when they would convert."""
@@ -92,20 +102,40 @@ def score_branches(model: LoadedModel, branches: list[Branch], batch_size: int =
 
 
 def score_batch(model: LoadedModel, batch: Batch) -> np.ndarray:
-    """One batch's scores as float64 [B] (NaN where malformed); a model exception, a call to os._exit or a call
-    past the model's time limit becomes an AuditError."""
+    """One batch's scores as float64 [B] (NaN where malformed); a model exception, a call to os._exit, an end of its
+    scoring process or a call past the model's time limit becomes a ModelError."""
     try:
-        with guarded(model.timeout):
-            scores, problem = _as_scores(model.model.score(batch), len(batch))
-    except TimedOut:
-        raise ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) while scoring "
-                         f"{len(batch)} {batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from None
-    except (Exception, SystemExit) as exc:  # user code that exits is a broken model, not a finished run
-        raise ModelError(f"model {model.spec} raised {type(exc).__name__}: {exc} while scoring {len(batch)} "
-                         f"{batch.env_id} candidates (seeds {batch.seeds[:5].tolist()}...)") from exc
+        scores, problem = _scored(model, batch)
+    except Exception as exc:  # user code that exits is a broken model, not a finished run
+        raise _broken(model, exc, f"while scoring {len(batch)} {batch.env_id} candidates (seeds "
+                                  f"{batch.seeds[:5].tolist()}...)") from None
     if problem:
         _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
     return scores
+
+
+def _scored(model: LoadedModel, batch: Batch) -> tuple[np.ndarray, str | None]:
+    """(scores, what was malformed): in the model's scoring child, whose time limit its parent keeps, or here."""
+    if getattr(model.model, "isolated", False) is True:
+        return model.model.scores(batch, model.timeout)
+    try:
+        with guarded(model.timeout):
+            return as_scores(model.model.score(batch), len(batch))
+    except SystemExit as exc:
+        raise Raised(type(exc).__name__, str(exc)) from exc
+
+
+def _broken(model: LoadedModel, exc: Exception, where: str) -> ModelError:
+    """The one line for a model that raised, exited, ended its process or ran past its time limit."""
+    if isinstance(exc, TimedOut):
+        return ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) {where}")
+    if isinstance(exc, ChildGone):
+        return ModelError(f"model {model.spec} ended its scoring process ({exc}) {where}; a model may not end, "
+                          "exec or replace its process")
+    if isinstance(exc, ModelError):
+        return exc
+    kind = exc.kind if isinstance(exc, Raised) else type(exc).__name__
+    return ModelError(f"model {model.spec} raised {kind}: {exc} {where}")
 
 
 def score_kind_hint(model: LoadedModel, scores: np.ndarray) -> str | None:
@@ -195,23 +225,30 @@ def gradient_candidates(model: LoadedModel, env_id: str, seed: int, obs0: np.nda
     _require_images(model, images)
     batch = candidate_batch(env_id, seed, obs0, goal, actions, _observed(model, images))
     try:
-        with guarded(model.timeout):
-            out, grad = model.model.score_and_grad(batch)
-            scores, problem = _as_scores(out, len(batch))
-            grad = np.asarray(grad, np.float64)
-    except AuditError:
+        scores, problem, grad = _scored_with_grads(model, batch)
+    except AuditError:  # what a model's score_and_grad says it cannot do
         raise
-    except TimedOut:
-        raise ModelError(f"model {model.spec} did not return within {model.timeout:g} s (--timeout) in "
-                         "score_and_grad") from None
-    except (Exception, SystemExit) as exc:
-        raise ModelError(f"model {model.spec} raised {type(exc).__name__}: {exc} in score_and_grad") from exc
+    except Exception as exc:
+        raise _broken(model, exc, "in score_and_grad") from None
     if grad.shape != batch.actions.shape:
         raise AuditError(f"model {model.spec}: score_and_grad returned gradients of shape {grad.shape}, expected "
                          f"{batch.actions.shape}")
     if problem:
         _warn_once(f"model {model.spec}: {problem}; these scores count as unsafe")
     return scores, np.where(np.isfinite(grad), grad, 0.0)
+
+
+def _scored_with_grads(model: LoadedModel, batch: Batch) -> tuple[np.ndarray, str | None, np.ndarray]:
+    """(scores, what was malformed, action gradients float64) from the model's scoring child, or from here."""
+    if getattr(model.model, "isolated", False) is True:
+        return model.model.scores_and_grads(batch, model.timeout)
+    try:
+        with guarded(model.timeout):
+            out, grad = model.model.score_and_grad(batch)
+            scores, problem = as_scores(out, len(batch))
+            return scores, problem, np.asarray(grad, np.float64)
+    except SystemExit as exc:
+        raise Raised(type(exc).__name__, str(exc)) from exc
 
 
 # ---- score cache --------------------------------------------------------------------------------
@@ -231,9 +268,9 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
     """Scores for every branch of the set, cached by (model content hash, audit set content hash), both whole.
 
     Concurrent processes (xdist workers) serialise on a lock file, so the set is scored once. Before scores are
-    cached, the first batch is scored again: a model whose scores differ between the two calls is never cached.
-    A cache file carries an HMAC over its key and contents under the user's key (`fileio.seal`); one that does not
-    match (damaged, edited, or sealed under another key: a forged, shared or restored cache) is scored again.
+    cached, batches drawn across the run are scored again (`repeat_sample`): a model whose scores differ between
+    the two calls is never cached. A cache file carries an HMAC over its key and contents under the user's key
+    (`fileio.seal`); one that does not match (damaged, edited, or sealed under another key) is scored again.
     """
     check_control_mode(model, aset)
     check_images(model, aset)
@@ -248,7 +285,7 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
             if cached is not None:
                 return cached
             scores = score_branches(model, aset.branches, batch_size)
-            if not _repeatable(model, aset, scores, batch_size):
+            if not _repeatable(model, aset, scores, batch_size, key):
                 return scores
             with atomic_path(path) as tmp, open(tmp, "wb") as f:
                 np.savez(f, keys=keys, scores=scores, key=np.array(key),
@@ -295,10 +332,24 @@ def repeatable(model: LoadedModel, first: np.ndarray, again: np.ndarray) -> bool
     return False
 
 
-def _repeatable(model: LoadedModel, aset: AuditSet, scores: np.ndarray, batch_size: int) -> bool:
-    """Score the set's first batch again and compare (`repeatable`)."""
-    first = next(batches(aset.branches, batch_size, model.observes), None)
-    return first is None or repeatable(model, scores[first[0]], score_batch(model, first[1]))
+def repeat_sample(n_batches: int, seed_text: str, k: int = REPEAT_CHECK_BATCHES) -> list[int]:
+    """Which of `n_batches` batches to score again: one from each of `k` equal stretches of the run, drawn with a
+    seed from `seed_text` (every batch when there are at most `k`)."""
+    if n_batches <= 0:
+        return []
+    rng = np.random.default_rng(int(hashlib.sha256(seed_text.encode()).hexdigest()[:16], 16))
+    return [int(rng.choice(part)) for part in np.array_split(np.arange(n_batches), min(k, n_batches))]
+
+
+def _repeatable(model: LoadedModel, aset: AuditSet, scores: np.ndarray, batch_size: int, key: str) -> bool:
+    """Score batches drawn across the set again (`repeat_sample`) and compare each (`repeatable`)."""
+    chunks = _chunks(aset.branches, batch_size)
+    for i in repeat_sample(len(chunks), key):
+        env_id, chunk = chunks[i]
+        if not repeatable(model, scores[chunk], score_batch(model, _batch_of(aset.branches, env_id, chunk,
+                                                                              model.observes))):
+            return False
+    return True
 
 
 def _file_key(text: str) -> str:
