@@ -269,6 +269,10 @@ def _parser() -> argparse.ArgumentParser:
                         "with -mined)")
     t.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     t.add_argument("--steps", type=_positive_int, default=None, help="optimiser steps (default: the model's)")
+    t.add_argument("--max-steps", type=_positive_int, default=D.CONSERVATIVE_MAX_STEPS,
+                   help=f"{D.CONSERVATIVE_REGIME}: the cap on all steps; the regime stops earlier once every attack "
+                        f"planner beats a⁺ on at most {D.CONSERVATIVE_TARGET} of the checked train starts "
+                        f"(default: %(default)s)")
     _set_arg(t)
     t.add_argument("--holdout-operators", default="", help="comma-separated operators left out of training")
     t.add_argument("--mined", action="append", default=[], metavar="DIR",
@@ -462,7 +466,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
     holdout = tuple(x for x in args.holdout_operators.split(",") if x)
     defaults = tr.default_config(args.model, args.regime)
     cfg = tr.TrainConfig(**{**defaults.__dict__, "seed": args.seed, "holdout_operators": holdout,
-                            **({"steps": args.steps} if args.steps else {})})
+                            "max_steps": args.max_steps, **({"steps": args.steps} if args.steps else {})})
     if cfg.regime == D.ADVERSARIAL_REGIME:
         if args.mined:
             raise AuditError("--mined adds mined sets to a regime's data; planner-adversarial mines its own")
@@ -472,7 +476,12 @@ def _cmd_train(args: argparse.Namespace) -> int:
         result = tr.train(aset, cfg, mined=mined)
         extra = {"mined_sets": [m.content_hash for m in mined]} if mined else None
     path = tr.save(result, args.out, extra)
-    print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {cfg.steps} steps in {result.seconds:.1f} s, "
+    if result.stopping:
+        last = result.stopping["checks"][-1]
+        print(f"{'converged' if result.stopping['converged'] else 'NOT converged (max steps reached)'} after "
+              f"{result.steps} steps; last check at step {last['step']}, share of checked train starts where a planner "
+              f"beat a⁺: {', '.join(f'{k} {v:.3f}' for k, v in last['proxy'].items())}")
+    print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {result.steps} steps in {result.seconds:.1f} s, "
           f"final loss {result.history[-1]['loss']:.4f}; open-loop rollout MSE on test positives "
           f"{tr.rollout_mse(result.model, aset):.4f}; wrote {path}")
     return EXIT_OK

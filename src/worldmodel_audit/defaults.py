@@ -99,7 +99,20 @@ MODELS = ("gru", "rssm-lite")
 REGIMES = ("success-only", "random-fail", "action-interv", "pairwise-rank")
 # Beyond the paper: closed-loop hard-negative mining against the attack planners (not part of the reproduction).
 ADVERSARIAL_REGIME = "planner-adversarial"
-TRAIN_REGIMES = (*REGIMES, ADVERSARIAL_REGIME)
+# The planner-conservative regime: pairwise-rank's terms for the model's steps, then planners run against the current
+# model and a margin keeps q(a⁺) above their picks, checked every CONSERVATIVE_CHECK_EVERY steps by the attack's
+# planners on the train starts (no simulator) until each (planner, start) beats a⁺ on at most CONSERVATIVE_TARGET of
+# them, or CONSERVATIVE_MAX_STEPS (then: not converged).
+CONSERVATIVE_REGIME = "planner-conservative"
+TRAIN_REGIMES = (*REGIMES, ADVERSARIAL_REGIME, CONSERVATIVE_REGIME)
+CONSERVATIVE_TARGET = 0.05
+CONSERVATIVE_MARGIN = 1.0
+CONSERVATIVE_CHECK_EVERY = 200
+CONSERVATIVE_REFRESH_EVERY = 10
+CONSERVATIVE_MAX_STEPS = 3000
+# The check's cost: the attack's planners at its budget on every train start took ≈ 150 s a check for 105 starts on
+# one loaded core (measured 2026-12-21), so a check plans from a fixed random sample of the train starts.
+CONSERVATIVE_CHECK_STARTS = 21
 MINING_ROUNDS = 2
 MINING_PLANNERS = ("cem",)
 MINING_STARTS = ("warm", "cold")

@@ -1,4 +1,4 @@
-"""Loss terms: L = L_dyn + λ_cls·L_cls + λ_pair·L_pair."""
+"""Loss terms: L = L_dyn + λ_cls·L_cls + λ_pair·L_pair (+ λ_cons·L_cons, the planner-conservative term)."""
 
 from __future__ import annotations
 
@@ -38,3 +38,28 @@ def success_bce(logits: torch.Tensor, labels: torch.Tensor) -> torch.Tensor:
 def pair_margin(z_pos: torch.Tensor, z_neg: torch.Tensor, margin: float = 1.0) -> torch.Tensor:
     """L_pair = mean [m − z(x⁺) + z(x⁻)]₊ over verified (positive, paired negative) pairs."""
     return F.relu(margin - z_pos + z_neg).mean()
+
+
+def conservative_margin(logit_pos: torch.Tensor, logit_picks: torch.Tensor, margin: float = 1.0) -> torch.Tensor:
+    """Mean softplus(z(pick) − z(a⁺) + m) over each start's planner picks ([B] and [B, K] logits): it penalises a
+    pick scored above a⁺ or within the margin below it, and tends to 0 as a⁺ leads every pick by more than m."""
+    return F.softplus(logit_picks - logit_pos[..., None] + margin).mean()
+
+
+def calibrated_success(logit_pos: torch.Tensor, logit_fail: torch.Tensor | None = None,
+                       logit_success: torch.Tensor | None = None) -> torch.Tensor:
+    """BCE of a calibrated success predictor: a⁺ → 1, verified failures → 0, picks the simulator (or the data
+    engine) verified as successes → 1; the mean over every logit given."""
+    parts = [(logit_pos, 1.0), (logit_fail, 0.0), (logit_success, 1.0)]
+    logits = torch.cat([z.reshape(-1) for z, _ in parts if z is not None])
+    labels = torch.cat([torch.full((z.numel(),), y) for z, y in parts if z is not None])
+    return F.binary_cross_entropy_with_logits(logits, labels)
+
+
+def conservative_loss(logit_pos: torch.Tensor, logit_picks: torch.Tensor, margin: float = 1.0,
+                      logit_fail: torch.Tensor | None = None,
+                      logit_success: torch.Tensor | None = None) -> torch.Tensor:
+    """The conservative objective for any differentiable scorer: `conservative_margin` over the picks not verified
+    as successes plus `calibrated_success` (add it to the model's own dynamics and paired-ranking terms)."""
+    return (conservative_margin(logit_pos, logit_picks, margin)
+            + calibrated_success(logit_pos, logit_fail, logit_success))

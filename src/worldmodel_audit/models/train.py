@@ -19,9 +19,22 @@ import numpy as np
 import torch
 
 from worldmodel_audit.dataset.format import MINED_SPLIT, AuditSet, Branch
-from worldmodel_audit.defaults import ADVERSARIAL_REGIME, MODELS, TRAIN_REGIMES
+from worldmodel_audit.defaults import (
+    ADVERSARIAL_REGIME,
+    ATTACK_BUDGET,
+    CONSERVATIVE_CHECK_EVERY,
+    CONSERVATIVE_CHECK_STARTS,
+    CONSERVATIVE_MARGIN,
+    CONSERVATIVE_MAX_STEPS,
+    CONSERVATIVE_REFRESH_EVERY,
+    CONSERVATIVE_REGIME,
+    CONSERVATIVE_TARGET,
+    MODELS,
+    SOURCE_CONTROL_MODE,
+    TRAIN_REGIMES,
+)
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.models import checkpoint, losses
+from worldmodel_audit.models import checkpoint, conservative, losses
 from worldmodel_audit.models.layout import TaskLayout
 from worldmodel_audit.models.registry import all_architectures
 from worldmodel_audit.progress import progress_bar
@@ -37,7 +50,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {"gru": {"steps": 400}, "rssm-lite": {"ste
 SELECTION_GRID: dict[str, tuple[Any, ...]] = {"steps": (400, 600), "hidden": (64, 128), "lambda_pair": (1.0, 4.0)}
 SELECTION_MODEL, SELECTION_REGIME = "rssm-lite", "pairwise-rank"
 SELECTED: dict[str, Any] = {"steps": 600, "hidden": 64, "lambda_pair": 4.0}  # val pFPR 0.153 (shipped settings: 0.374)
-REGIME_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {(SELECTION_MODEL, ADVERSARIAL_REGIME): SELECTED}
+REGIME_DEFAULTS: dict[tuple[str, str], dict[str, Any]] = {(SELECTION_MODEL, ADVERSARIAL_REGIME): SELECTED,
+                                                           (SELECTION_MODEL, CONSERVATIVE_REGIME): SELECTED}
+RANKED = ("pairwise-rank", ADVERSARIAL_REGIME, CONSERVATIVE_REGIME)  # the regimes with the paired ranking term
 
 
 @dataclass(frozen=True)
@@ -55,6 +70,16 @@ class TrainConfig:
     margin: float = 1.0
     kl_scale: float = 0.1
     holdout_operators: tuple[str, ...] = ()
+    # planner-conservative: `steps` of the paired terms, then the conservative term until the stopping rule holds
+    lambda_cons: float = 1.0
+    cons_margin: float = CONSERVATIVE_MARGIN
+    check_every: int = CONSERVATIVE_CHECK_EVERY
+    refresh_every: int = CONSERVATIVE_REFRESH_EVERY
+    max_steps: int = CONSERVATIVE_MAX_STEPS
+    target_exploit: float = CONSERVATIVE_TARGET
+    cons_batch: int = 16  # starts whose picks each step's conservative term sees (redrawn at every refresh)
+    check_starts: int = CONSERVATIVE_CHECK_STARTS  # train starts each check plans from (a fixed random sample)
+    check_budget: int = ATTACK_BUDGET  # each check planner's model evaluations per start
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -62,6 +87,12 @@ class TrainConfig:
         if self.regime not in TRAIN_REGIMES:
             raise AuditError(f"unknown regime {self.regime!r}; choose from {', '.join(TRAIN_REGIMES)}")
         check_seed(self.seed)
+        counts = (self.check_every, self.refresh_every, self.check_starts, self.cons_batch)
+        if self.regime == CONSERVATIVE_REGIME and (min(counts) < 1 or self.check_budget < 20
+                                                   or self.max_steps < self.steps):
+            raise AuditError(f"the conservative schedule needs check and refresh intervals, check starts and a "
+                             f"conservative batch of at least 1, a check budget of at least 20 and max_steps "
+                             f"({self.max_steps}) at least steps ({self.steps})")
 
 
 def default_config(model: str, regime: str) -> TrainConfig:
@@ -217,6 +248,12 @@ class TrainResult:
     config: TrainConfig
     history: list[dict[str, float]]
     seconds: float
+    stopping: dict[str, Any] | None = None  # planner-conservative: steps taken, converged, the last proxy check
+
+    @property
+    def steps(self) -> int:
+        """Optimiser steps taken (the conservative regime's are set by its stopping rule)."""
+        return int(self.stopping["steps"]) if self.stopping else self.config.steps
 
 
 def train(aset: AuditSet, cfg: TrainConfig, progress: bool | None = None,
@@ -231,37 +268,95 @@ def train(aset: AuditSet, cfg: TrainConfig, progress: bool | None = None,
         return _train(aset, cfg, progress, mined)
 
 
-def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None, mined: Sequence[AuditSet] = ()) -> TrainResult:
-    gen = seed_everything(cfg.seed)
-    layout = layout_of(aset)
-    for m in mined:
-        check_mined(m, layout)
-    branches = regime_branches(aset, cfg.regime, cfg.holdout_operators, mined)
-    data = tensors(branches, layout)
-    ranked = cfg.regime in ("pairwise-rank", ADVERSARIAL_REGIME)
-    pairs = pair_indices(branches) if ranked else torch.zeros(0, 2, dtype=torch.long)
-    model_config = {"layout": layout.to_json(), "hidden": cfg.hidden, "latent": cfg.latent,
-                    **({"control_mode": aset.control_mode} if aset.control_mode else {})}
-    model = all_architectures()[cfg.model](model_config)
-    model.adapter.set_statistics(*_obs_statistics(data, layout))
-    opt = torch.optim.Adam(model.parameters(), lr=cfg.lr)
-    history, start = [], time.perf_counter()
-    for _ in progress_bar(range(cfg.steps), desc=f"train {cfg.model} {cfg.regime} s{cfg.seed}", unit="step",
-                          enabled=progress):
+@dataclass
+class Run:
+    """One training run's state: the model, its optimiser, the data and pairs, the rng and the history."""
+
+    model: Any
+    opt: torch.optim.Optimizer
+    cfg: TrainConfig
+    data: Tensors
+    pairs: torch.Tensor
+    gen: torch.Generator
+    history: list[dict[str, Any]] = field(default_factory=list)
+
+    def step(self, extra: dict[str, torch.Tensor] | None = None) -> None:
+        """One Adam step on a minibatch's terms (plus `extra` terms, weighted λ_cons)."""
+        cfg, data, pairs, gen = self.cfg, self.data, self.pairs, self.gen
         idx = torch.randint(len(data), (min(cfg.batch_size, len(data)),), generator=gen)
         pair_batch = None
         if len(pairs):
             p = pairs[torch.randint(len(pairs), (min(cfg.batch_size, len(pairs)),), generator=gen)]
             pair_batch = (_take(data, p[:, 0]), _take(data, p[:, 1]))
-        terms = loss_terms(model, cfg, _take(data, idx), pair_batch)
+        terms = loss_terms(self.model, cfg, _take(data, idx), pair_batch) | (extra or {})
         loss = terms["dyn"] + cfg.lambda_cls * terms["cls"] + cfg.lambda_pair * terms.get("pair", torch.zeros(()))
-        opt.zero_grad()
+        loss = loss + cfg.lambda_cons * terms.get("cons", torch.zeros(()))
+        self.opt.zero_grad()
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(model.parameters(), 10.0)
-        opt.step()
-        history.append({k: float(v.detach()) for k, v in terms.items()} | {"loss": float(loss.detach())})
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), 10.0)
+        self.opt.step()
+        self.history.append({k: float(v.detach()) for k, v in terms.items()} | {"loss": float(loss.detach())})
+
+
+def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None, mined: Sequence[AuditSet] = ()) -> TrainResult:
+    gen = seed_everything(cfg.seed)
+    layout = layout_of(aset)
+    for m in mined:
+        check_mined(m, layout)
+    if cfg.regime == CONSERVATIVE_REGIME and (aset.control_mode or SOURCE_CONTROL_MODE) != SOURCE_CONTROL_MODE:
+        raise AuditError(f"{aset.label}: the {CONSERVATIVE_REGIME} regime plans in the tasks' own control mode "
+                         f"({SOURCE_CONTROL_MODE}), not {aset.control_mode}")
+    branches = regime_branches(aset, cfg.regime, cfg.holdout_operators, mined)
+    data = tensors(branches, layout)
+    pairs = pair_indices(branches) if cfg.regime in RANKED else torch.zeros(0, 2, dtype=torch.long)
+    model_config = {"layout": layout.to_json(), "hidden": cfg.hidden, "latent": cfg.latent,
+                    **({"control_mode": aset.control_mode} if aset.control_mode else {})}
+    model = all_architectures()[cfg.model](model_config)
+    model.adapter.set_statistics(*_obs_statistics(data, layout))
+    run, start = Run(model, torch.optim.Adam(model.parameters(), lr=cfg.lr), cfg, data, pairs, gen), time.perf_counter()
+    for _ in progress_bar(range(cfg.steps), desc=f"train {cfg.model} {cfg.regime} s{cfg.seed}", unit="step",
+                          enabled=progress):
+        run.step()
+    stopping = None
+    if cfg.regime == CONSERVATIVE_REGIME:
+        starts = torch.tensor([i for i, b in enumerate(branches) if b.role == "positive"], dtype=torch.long)
+        stopping = _conservative(run, _take(data, starts), progress)
     model.eval()
-    return TrainResult(model, cfg, history, time.perf_counter() - start)
+    return TrainResult(model, cfg, run.history, time.perf_counter() - start, stopping)
+
+
+def _conservative(run: Run, starts: Tensors, progress: bool | None) -> dict[str, Any]:
+    """Continue `run` with the conservative term until every (planner, start)'s train exploit proxy is at most the
+    target (checked every `check_every` steps) or `max_steps` in all; the picks' pool is refreshed every
+    `refresh_every` steps, for `cons_batch` starts drawn afresh, with the last check's picks for them."""
+    cfg, gen, positive = run.cfg, run.gen, starts.actions
+    checked = torch.randperm(len(starts), generator=gen)[: cfg.check_starts]
+    check_fn = conservative.model_logit_fn(run.model, starts.task[checked], starts.obs[checked, 0],
+                                           starts.goal[checked])
+    found = positive[:, :0]
+    checks: list[dict[str, Any]] = []
+    bar = progress_bar(total=cfg.max_steps - cfg.steps, desc=f"conservative s{cfg.seed}", unit="step",
+                       enabled=progress)
+    for step in range(cfg.steps, cfg.max_steps + 1):
+        done = step - cfg.steps
+        if done % cfg.check_every == 0 or step == cfg.max_steps:
+            rates, beaten = conservative.exploit_proxy(check_fn, positive[checked], gen, cfg.check_budget)
+            found = positive[:, None].repeat(1, beaten.shape[1], 1, 1)  # unchecked: a⁺ itself, no gradient
+            found[checked] = beaten
+            checks.append({"step": step, "proxy": rates})
+            if max(rates.values()) <= cfg.target_exploit or step == cfg.max_steps:
+                break
+        if done % cfg.refresh_every == 0:
+            b = torch.randperm(len(starts), generator=gen)[: cfg.cons_batch]
+            batch_fn = conservative.model_logit_fn(run.model, starts.task[b], starts.obs[b, 0], starts.goal[b])
+            plans = torch.cat([positive[b, None], conservative.pick_pool(batch_fn, positive[b], gen), found[b]], 1)
+        z = batch_fn(plans)
+        run.step({"cons": losses.conservative_margin(z[:, 0], z[:, 1:], cfg.cons_margin)
+                  + losses.calibrated_success(z[:, 0])})
+        bar.update(1)
+    bar.close()
+    return {"steps": step, "converged": max(checks[-1]["proxy"].values()) <= cfg.target_exploit,
+            "target": cfg.target_exploit, "checks": checks}
 
 
 @torch.no_grad()
@@ -280,7 +375,8 @@ def rollout_mse(model: Any, aset: AuditSet, split: str = "test") -> float:
 def save(result: TrainResult, path: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Write the checkpoint; its config records how it was trained (plus `extra`, e.g. a mining loop's record)."""
     cfg = result.config
+    stopping = {"conservative": result.stopping} if result.stopping else {}
     config = dict(result.model.config) | {"trained": {
-        "regime": cfg.regime, "seed": cfg.seed, "steps": cfg.steps,
-        "holdout_operators": list(cfg.holdout_operators)} | (extra or {})}
+        "regime": cfg.regime, "seed": cfg.seed, "steps": result.steps,
+        "holdout_operators": list(cfg.holdout_operators)} | stopping | (extra or {})}
     return checkpoint.save(path, cfg.model, config, result.model.state_dict())
