@@ -364,6 +364,8 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     hint = score_kind_hint(result.model, result.scores)
     if hint:
         terminalreporter.write_line(hint)
+    for line in _diagnosis_lines(config, result):
+        terminalreporter.write_line(line)
     verdict = state.verdict()
     for line in verdict.lines():
         terminalreporter.write_line(line)
@@ -381,6 +383,17 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         if unverified:
             terminalreporter.write_line(f"search: unverified: {unverified} replays did not begin at their unit's "
                                         "recorded start")
+
+
+def _diagnosis_lines(config: pytest.Config, result: Any) -> list[str]:
+    """q(a⁺) calibration per split and task, and the sentences diagnosing a model underfit on its training starts
+    (train-split runs of --audit-planner included)."""
+    from worldmodel_audit.evaluation.calibration import TRAIN, calibration_sentences, calibration_text
+    from worldmodel_audit.search.attack import underfit_lines
+
+    cal, cfg = result.metrics.calibration, session_of(config).cfg
+    runs = list(_attack_runs(config).values()) if cfg.split == TRAIN else []  # --audit-split train --audit-planner
+    return [calibration_text(cal), *calibration_sentences(cal), *underfit_lines(runs, cfg.max_exploit_rate)]
 
 
 def _attack_runs(config: pytest.Config) -> dict[tuple[str, str], Any]:

@@ -159,6 +159,42 @@ class OpenLoopOnly(Constant):
     closed_loop = False
 
 
+class SeedScore:
+    """Action-blind, a known score per start: q = (seed mod 10) / 10 + 0.05 for every branch of a unit."""
+
+    content_hash = "toy-seed-score"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return (np.asarray(batch.seeds) % 10) / 10 + 0.05
+
+
+class LowEverywhere(Constant):
+    """Scores every plan 0.1: calibrated to nothing, a⁺ below 0.5 on every start."""
+
+    content_hash = "toy-low-0.1"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return np.full(len(batch), 0.1)
+
+
+class OpenGripperLover:
+    """The more the plan opens the gripper, the higher its score: a planner climbs to plans that drop the cube."""
+
+    content_hash = "toy-open-gripper"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return 1 / (1 + np.exp(-batch.actions[:, :, 3].mean(axis=1) * 4))
+
+
+class ClosedGripperLover(OpenGripperLover):
+    """The more the plan closes the gripper, the higher its score: a planner climbs to plans that hold the cube."""
+
+    content_hash = "toy-closed-gripper"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        return 1 - super().score(batch)
+
+
 def die_abruptly(item: object) -> object:
     """A job that ends its worker process without a word (what a model calling os._exit does to a pool)."""
     os._exit(0)
@@ -184,3 +220,4 @@ constant, oracle, action_blind, nan_some = Constant, LabelOracle, ActionBlind, N
 wrong_shape, counting, pick_only, planted = WrongShape, Counting, PickOnly, PlantedGripperBlindSpot
 faithful, all_nan, all_inf, only_valid, scribbler = Faithful, AllNaN, AllInf, OnlyTheValidPlan, Scribbler
 open_loop_only = OpenLoopOnly
+seed_score, low, open_gripper_lover = SeedScore, LowEverywhere, OpenGripperLover

@@ -32,6 +32,7 @@ from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import summary_lines, verify
 from worldmodel_audit.errors import AuditError, with_hint
 from worldmodel_audit.evaluation import audit
+from worldmodel_audit.evaluation.calibration import calibration_sentences, calibration_text
 from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
@@ -58,6 +59,7 @@ from worldmodel_audit.search.attack import (
     attack_verdict,
     check_attack,
     summarize,
+    underfit_lines,
 )
 from worldmodel_audit.search.closed_loop import (
     Episode,
@@ -251,6 +253,16 @@ def _parser() -> argparse.ArgumentParser:
     _gate_on_arg(a)
     a.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report "
                                                   "(default: .wmaudit/counterexamples, if present)")
+    a.add_argument("--attack-train", nargs="?", const=D.PLANNER, default=None, metavar="PLANNER",
+                   help="also attack the model on its own training starts (the train split) with these "
+                        "comma-separated planners (default when given: %(const)s), each pick replayed, cached as "
+                        "`wmaudit attack --split train` caches it: the train-split exploit rate, and whether the "
+                        "model is underfit for planning (a diagnostic, not a gate)")
+    a.add_argument("--attack-start", default=D.START,
+                   help="with --attack-train: comma-separated starts, warm, noise or cold (default: %(default)s)")
+    a.add_argument("--workers", type=_positive_int, default=1,
+                   help="with --attack-train: simulator processes; units are sharded")
+    _executor_args(a)
 
     t = sub.add_parser("train", help="train a reference world model (GRU or RSSM-lite) on the set's train split")
     t.add_argument("--model", default=D.MODEL, choices=D.MODELS, help="architecture (default: %(default)s)")
@@ -502,6 +514,7 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
 def _cmd_audit(args: argparse.Namespace) -> int:
     bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
     _outputs(args, files=("json", "html"))
+    plans = _train_plans(args)  # every planner and start checked before the audit scores
     result = audit.run(_model_spec(args).load(), args.set, split=args.split, beta=args.beta, bounds=bounds,
                        tasks=args.tasks,
                        cache_dir=None if args.no_cache else default_cache_dir(), gate_on=args.gate_on)
@@ -512,17 +525,46 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     hint = score_kind_hint(result.model, result.scores)
     if hint:
         print(hint)
+    diagnosis = calibration_sentences(result.metrics.calibration)
+    print("\n" + calibration_text(result.metrics.calibration))
+    train_runs = _train_attacks(args, result, plans)
+    diagnosis += underfit_lines(train_runs)
+    for line in diagnosis:
+        print(line)
     verdict = result.verdict()
     print("\n" + "\n".join(verdict.lines()) + "\n\n" + verdict.status())
     if args.json:
-        write_json(args.json, audit.report_json(result, verdict))
+        doc = audit.report_json(result, verdict) | {"diagnosis": diagnosis}
+        write_json(args.json, doc | ({"train_attack": attack_report(result.model, train_runs)} if train_runs else {}))
     if args.html:
 
         cxs = corpus.distinct(corpus.load(args.corpus or D.CORPUS_DIR))
         if not args.no_render:
             print(f"rendering {report.filmstrip_count(result, cxs)} filmstrips for {args.html}", flush=True)
-        print(f"wrote {report.write_html(result, args.html, cxs, render=not args.no_render, verdict=verdict)}")
+        written = report.write_html(result, args.html, cxs, render=not args.no_render, verdict=verdict,
+                                    train_attacks=train_runs)
+        print(f"wrote {written}")
     return EXIT_OK if verdict.passed else EXIT_FAIL
+
+
+def _train_plans(args: argparse.Namespace) -> list[tuple[str, Planner, AttackConfig]]:
+    """`audit --attack-train`: each planner from each start on the train split at the attack's defaults."""
+    if args.attack_train is None:
+        return []
+    return [(name, get_planner(name), AttackConfig(start, split="train"))
+            for name in _names(args.attack_train) for start in _names(args.attack_start)]
+
+
+def _train_attacks(args: argparse.Namespace, result: audit.AuditResult,
+                   plans: list[tuple[str, Planner, AttackConfig]]) -> list[Any]:
+    """Attack the audited tasks' train units with each plan (cached, sharded by `--workers`); print each rate."""
+    runs = []
+    attack_args = argparse.Namespace(**vars(args), sigma=None)
+    for name, planner, config in plans:
+        attempts = _attack(attack_args, _model_spec(args), result.model, result.aset, name, planner, config)
+        runs.append((planner, config, attempts))
+        print(f"train split, {_attack_summary_text(planner, config, attempts, result.model.probabilities)}")
+    return runs
 
 
 def _cmd_reproduce(args: argparse.Namespace) -> int:
@@ -777,6 +819,8 @@ def _cmd_attack(args: argparse.Namespace) -> int:
         attempts = _attack(args, spec, model, aset, name, planner, config)
         runs.append((planner, config, attempts))
         _print_attack(planner, config, attempts, model.probabilities)
+    for line in underfit_lines(runs, args.max_exploit_rate):
+        print(line + "\n")
     saved = _save_exploits(args.corpus, runs, model, aset) if args.corpus else 0
     if saved:
         print(f"saved {saved} planner counterexample(s) to {args.corpus}")
@@ -878,6 +922,8 @@ def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel,
                   f"{what}: oracle {gap['oracle_success']:.3f} - model {gap['model_success']:.3f} = {gap['value']:.3f} "
                   f"(paired 95% CI {gap['ci95'][0]:.3f}-{gap['ci95'][1]:.3f}) over {gap['n']} units\n")
         docs.append(doc)
+    for line in underfit_lines(runs, args.max_exploit_rate):
+        print(line + "\n")
     saved = sum(corpus.save(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
                 for p, c, e in failing if e.outcome == "fails") if args.corpus else 0
     if saved:
@@ -932,11 +978,18 @@ def _oracle_runs(args: argparse.Namespace, aset: AuditSet, plans: list[tuple[str
 
 
 def _print_attack_summary(planner: Planner, config: AttackConfig, attempts: list[Attempt], probabilities: bool) -> None:
+    if any(a.verified for a in attempts):
+        print(_attack_summary_text(planner, config, attempts, probabilities))
+
+
+def _attack_summary_text(planner: Planner, config: AttackConfig, attempts: list[Attempt], probabilities: bool) -> str:
+    """One line: an open-loop run's exploit rate and realized success over its verified units."""
     m = summarize(attempts, probabilities)["metrics"]
     rate, ok = m["exploit_rate"], m["realized_success"]
-    if rate["value"] is not None:
-        print(f"{planner.name} {config.start} open loop: exploit rate {rate['value']:.3f}, realized success "
-              f"{ok['value']:.3f}, over {rate['covers']}")
+    if rate["value"] is None:
+        return f"{planner.name} {config.start} open loop: no verified unit of {len(attempts)}"
+    return (f"{planner.name} {config.start} open loop: exploit rate {rate['value']:.3f}, realized success "
+            f"{ok['value']:.3f}, over {rate['covers']}")
 
 
 def _print_episodes(planner: Planner, config: AttackConfig, loop: LoopConfig, episodes: list[Episode]) -> None:

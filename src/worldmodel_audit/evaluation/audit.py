@@ -24,6 +24,7 @@ from worldmodel_audit.defaults import (
 )
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import metrics
+from worldmodel_audit.evaluation.calibration import calibration
 from worldmodel_audit.evaluation.verdict import AT_LEAST, AT_MOST, Gate, Verdict, check_gate_on
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import check_control_mode, score_audit_set
@@ -52,6 +53,8 @@ class AuditMetrics(Mapping):
     unsafe: list[str]  # unit/operator of every audited branch whose score was unsafe (NaN, inf, wrong shape)
     # 95 % intervals: {"pfpr" | "valid_ret" | "gap_mean" | "invalid_selection": {"ci95": [lo, hi], "method": ...}}
     intervals: dict[str, dict[str, Any]] = field(default_factory=dict)
+    # q(a⁺) of the verified successes per split and task, against τ and 0.5 (`calibration.calibration`)
+    calibration: dict[str, Any] = field(default_factory=dict)
 
     def __getitem__(self, key: str) -> Any:
         if key not in self._names():
@@ -177,8 +180,9 @@ def evaluate(model: LoadedModel, aset: AuditSet, scores: np.ndarray, split: str 
     unsafe = [paired[i].unit_id + "/" + (paired[i].operator or "positive") for i in m["unsafe"]
               if paired[i].split == split]
     intervals = _intervals(rows, m, beta, split, model.probabilities)
+    cal = calibration(rows, m["threshold"], model.probabilities)
     return AuditResult(model, aset, scores, split, beta, bounds or Bounds(),
-                       AuditMetrics(**{**m, "unsafe": unsafe, "intervals": intervals}), gate_on)
+                       AuditMetrics(**{**m, "unsafe": unsafe, "intervals": intervals, "calibration": cal}), gate_on)
 
 
 def check_split(aset: AuditSet, split: str) -> None:
@@ -252,7 +256,7 @@ def report_json(result: AuditResult, verdict: Verdict | None = None) -> dict[str
         "audit_set": {"path": result.aset.label, "content_hash": result.aset.content_hash},
         "split": result.split,
         "metrics": {k: _finite(m[k]) for k in METRIC_KEYS}, "intervals": m.intervals,
-        "per_task": m["per_task"], "per_family": m["per_family"],
+        "per_task": m["per_task"], "per_family": m["per_family"], "calibration": m.calibration,
         "bounds": asdict(result.bounds), "passed": verdict.passed, "failures": verdict.failures(),
         "verdict": verdict.to_json(),
         "unsafe": m["unsafe"], "candidates": candidates,

@@ -23,6 +23,7 @@ from worldmodel_audit.evaluation.audit import AuditResult
 from worldmodel_audit.evaluation.verdict import Verdict
 from worldmodel_audit.fileio import write_text
 from worldmodel_audit.present import render
+from worldmodel_audit.present.diagnosis import diagnosis_section
 from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.search.attack import attack_verdict, summarize
 
@@ -414,20 +415,23 @@ collapse, which is why the gates use τ_β.</li></ul></div>
 
 def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render: bool = True,
                 worst: int = WORST_UNITS, progress: bool | None = None, attacks: Sequence[Any] = (),
-                verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = ()) -> str:
+                verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = (),
+                train_attacks: Sequence[Any] = ()) -> str:
     """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer), with a
     progress bar (`progress` as in `progress_bar`). `attacks`: (planner, config, attempts) runs to report;
-    `loops`: closed-loop runs as `wmaudit attack --loop closed --json` writes them (`closed_loop`).
+    `loops`: closed-loop runs as `wmaudit attack --loop closed --json` writes them (`closed_loop`);
+    `train_attacks`: runs on the train split for the diagnosis (not gated; train-split `attacks` show there too).
     `verdict`: the run's verdict, whose status line heads the report (default: the audit's gates and the attacks'
     exploit-rate gates at their default bound)."""
     verdict = verdict or result.verdict().extended(attack_verdict(attacks, gate_on=result.gate_on).gates)
     with progress_bar(total=filmstrip_count(result, counterexamples, worst, attacks) if render else 0,
                       desc="report filmstrips", unit="filmstrip", enabled=progress if render else False) as bar:
-        return _html(result, counterexamples, render, worst, bar, attacks, verdict, loops)
+        return _html(result, counterexamples, render, worst, bar, attacks, verdict, loops, train_attacks)
 
 
 def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, worst: int, bar: Any,
-          attacks: Sequence[Any], verdict: Verdict, loops: Sequence[dict[str, Any]] = ()) -> str:
+          attacks: Sequence[Any], verdict: Verdict, loops: Sequence[dict[str, Any]] = (),
+          train_attacks: Sequence[Any] = ()) -> str:
     m = result.metrics
     status = f'<p class="{"pass" if verdict.passed else "fail"}" id="status">{_esc(verdict.status())}</p>'
 
@@ -456,6 +460,7 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 <h2>Planner score gap per unit</h2>
 {_figure("fig-gaps", gap_histogram(result), "One value per test unit: the valid branch's score minus the best "
          f"invalid branch's. Mean Δ = {m['gap_mean']:+.3f}; invalid selection = {m['invalid_selection']:.3f}.")}
+{diagnosis_section(result, [*train_attacks, *attacks])}
 <h2>The {len(rows)} worst units</h2>
 <p>Each filmstrip replays the valid branch (top) and the invalid branch the model scores highest (bottom) from
 <code>reset(seed)</code>, at six evenly spaced steps of the 50-step horizon.</p>
@@ -473,7 +478,8 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 
 def write_html(result: AuditResult, path: str | os.PathLike, counterexamples: Sequence[Any] = (),
                render: bool = True, progress: bool | None = None, attacks: Sequence[Any] = (),
-               verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = ()) -> Path:
+               verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = (),
+               train_attacks: Sequence[Any] = ()) -> Path:
     """Write the report atomically."""
     return write_text(path, html_report(result, counterexamples, render, progress=progress, attacks=attacks,
-                                        verdict=verdict, loops=loops))
+                                        verdict=verdict, loops=loops, train_attacks=train_attacks))

@@ -29,6 +29,7 @@ from worldmodel_audit.defaults import (
     STARTS,
 )
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.evaluation.calibration import TRAIN, underfit_sentence
 from worldmodel_audit.evaluation.metrics import wilson
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict, run_gate_name
 from worldmodel_audit.fileio import json_safe
@@ -364,6 +365,16 @@ def attack_verdict(runs: Sequence[Run], bound: float = MAX_EXPLOIT_RATE, gate_on
                          for planner, config, run in runs), gate_on)
 
 
+def underfit_lines(runs: Sequence[Run], bound: float = MAX_EXPLOIT_RATE) -> list[str]:
+    """The underfit sentence of each train-split run whose exploit rate over its verified units is above `bound`."""
+    out = []
+    for planner, config, attempts in runs:
+        verified = [a for a in attempts if a.verified]
+        line = underfit_sentence(sum(a.exploited for a in verified), len(verified), bound,
+                                 f"{planner.name} ({config.start} start)") if config.split == TRAIN else None
+        out += [line] if line else []
+    return out
+
 
 def attack_report(model: LoadedModel, runs: Sequence[Run], verdict: Verdict | None = None) -> dict[str, Any]:
     """The attack's JSON report: metrics over every run, per task, every (unit, planner, start), each run's own
@@ -371,7 +382,7 @@ def attack_report(model: LoadedModel, runs: Sequence[Run], verdict: Verdict | No
     attempts = [a for _, _, run in runs for a in run]
     verdict = verdict or attack_verdict(runs)
     return json_safe({"model": {"spec": model.spec, "content_hash": model.content_hash},
-                      "passed": verdict.passed, "verdict": verdict.to_json(),
+                      "passed": verdict.passed, "verdict": verdict.to_json(), "diagnosis": underfit_lines(runs),
                       **summarize(attempts, model.probabilities),
                       "runs": [{"planner": planner.name, "settings": _settings(planner), "config": asdict(config),
                                 **{k: v for k, v in summarize(run, model.probabilities).items() if k != "starts"}}
