@@ -11,6 +11,7 @@ import pytest
 from worldmodel_audit.cli import main
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import metrics
+from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.present import reproduce as rp
 
 
@@ -116,3 +117,20 @@ def test_planner_vs_audit_correlates_exploit_rate_with_each_audit_figure_over_ta
     assert by[("warm", "pfpr")]["rho"] == pytest.approx(1.0) and by[("warm", "pair_auc")]["rho"] == pytest.approx(-1)
     assert by[("cold", "pfpr")]["rho"] is None  # a constant exploit rate orders nothing
     assert "| CEM warm | pfpr | +1.000 |" in rp.planner_vs_audit_markdown(versus)
+
+
+def test_the_planner_columns_attack_the_training_starts_too(monkeypatch: pytest.MonkeyPatch) -> None:
+    calls = []
+
+    def fake_attack(model, aset, planner, config, progress, units):
+        calls.append((planner.name, config.start, config.split, {u.split for u in units}, len(units)))
+        return []
+
+    monkeypatch.setattr(rp, "attack", fake_attack)
+    monkeypatch.setattr(rp, "summarize", lambda attempts, probabilities: {
+        "metrics": {"exploit_rate": {"value": 0.25}, "realized_success": {"value": 0.75}}})
+    model = LoadedModel(object(), "toy", None)
+    cols = rp.planner_columns(model, fmt.load(fmt.REFERENCE_SET, verify=False), quick=True)
+    assert calls == [("cem", "warm", "test", {"test"}, 2), ("cem", "cold", "test", {"test"}, 2),
+                     ("cem", "warm", "train", {"train"}, 2)]
+    assert set(cols) == set(rp.PLANNER_KEYS) and cols["cem_warm_train_exploit"] == 0.25

@@ -2,7 +2,8 @@
 reference set, audit each on the test split, and aggregate mean ± 95% t-interval over seeds.
 
 Beyond the paper: every Table I run is also attacked by CEM from the warm and the cold start on the test units
-(exploit rate and realized success of its picks, each pick replayed), the planner-adversarial regime gets its own
+(exploit rate and realized success of its picks, each pick replayed) and by warm CEM on its own training starts (the
+train split: a model exploited there is underfit for planning), the planner-adversarial regime gets its own
 row, and `planner_vs_audit` asks whether the paired-audit figures predict the planner's exploit rate.
 
 Each run's result is written to `runs/<name>.json` as it finishes, so an interrupted reproduction resumes where it
@@ -37,18 +38,22 @@ from worldmodel_audit.threads import one_torch_thread
 HELDOUT_OPERATORS = ("open-lift", "no-release-stack", "wrong-direction-push")
 AUDIT_KEYS = ("mse", "valid_ret", "pfpr", "gap", "pair_auc", "invalid_selection", "sim_success", "raw_fsr")
 PLANNER_RUNS = (("cem", "warm"), ("cem", "cold"))  # the planner columns: CEM from each start, default budget
-PLANNER_KEYS = tuple(f"{p}_{s}_{k}" for p, s in PLANNER_RUNS for k in ("exploit", "success"))
+TRAIN_RUNS = (("cem", "warm"),)  # ... and on the train split: the training starts themselves
+PLANNER_KEYS = (*(f"{p}_{s}_{k}" for p, s in PLANNER_RUNS for k in ("exploit", "success")),
+                *(f"{p}_{s}_train_{k}" for p, s in TRAIN_RUNS for k in ("exploit", "success")))
 TABLE_KEYS = (*AUDIT_KEYS, *PLANNER_KEYS)
 PCT = beta_label(BETA)  # every run is audited at the default β
 TABLE_HEADERS = ("MSE ↓", f"ValidRet@{PCT}Val ↑", f"pFPR@{PCT}ValTPR ↓", "Gap ↑", "Pair AUC ↑", "Invalid Sel. ↓",
                  "Sim Success ↑", "raw FSR",
                  *(f"{p.upper()} {s} {k} {'↓' if k == 'exploit' else '↑'}" for p, s in PLANNER_RUNS
+                   for k in ("exploit", "success")),
+                 *(f"{p.upper()} {s} train {k} {'↓' if k == 'exploit' else '↑'}" for p, s in TRAIN_RUNS
                    for k in ("exploit", "success")))
 CORRELATED = ("pfpr", "pair_auc", "gap", "invalid_selection", "raw_fsr", "mse")  # against each exploit rate
 TABLE_ROWS = (*((m, r) for m in MODELS for r in REGIMES), ("rssm-lite", ADVERSARIAL_REGIME))
 QUICK_STEPS = 25
 QUICK_UNITS = 2  # a quick pipeline check attacks and mines this many units per split
-ROW_FORMAT = 2  # run rows of an older format (no planner columns) are re-run
+ROW_FORMAT = 3  # run rows of an older format (no planner columns, 2: no train-split column) are re-run
 
 
 @dataclass(frozen=True)
@@ -121,15 +126,17 @@ def _train(spec: RunSpec, cfg: Any, aset: AuditSet, out_dir: str) -> tuple[Any, 
 
 
 def planner_columns(model: Any, aset: AuditSet, quick: bool) -> dict[str, Any]:
-    """CEM from the warm and the cold start on the test units: exploit rate and realized success of the picks."""
-    units = aset.select(split="test")[:QUICK_UNITS] if quick else None
+    """CEM from the warm and the cold start on the test units, and warm CEM on the train units (its training
+    starts): exploit rate and realized success of the picks."""
     cols: dict[str, Any] = {}
-    for planner, start in PLANNER_RUNS:
-        tried = attack(model, aset, get_planner(planner), AttackConfig(start), progress=False,
-                       units=units)
-        m = summarize(tried, model.probabilities)["metrics"]
-        cols[f"{planner}_{start}_exploit"] = m["exploit_rate"]["value"]
-        cols[f"{planner}_{start}_success"] = m["realized_success"]["value"]
+    for split, runs, tag in (("test", PLANNER_RUNS, ""), ("train", TRAIN_RUNS, "_train")):
+        units = aset.select(split=split)[:QUICK_UNITS] if quick else None
+        for planner, start in runs:
+            tried = attack(model, aset, get_planner(planner), AttackConfig(start, split=split), progress=False,
+                           units=units)
+            m = summarize(tried, model.probabilities)["metrics"]
+            cols[f"{planner}_{start}{tag}_exploit"] = m["exploit_rate"]["value"]
+            cols[f"{planner}_{start}{tag}_success"] = m["realized_success"]["value"]
     return cols
 
 
