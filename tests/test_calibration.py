@@ -4,6 +4,7 @@ model that is no success predictor on its training starts, and the train-split e
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -23,6 +24,8 @@ from worldmodel_audit.search.planners import get_planner
 REF = fmt.load(fmt.REFERENCE_SET)
 PICK = REF.only(["PickCube-v1"])
 TOYS = "tests/toy_models.py"
+TOYS_PATH = Path(__file__).with_name("toy_models.py")
+pytest_plugins = ["pytester"]
 
 
 def _result(model: object, aset: fmt.AuditSet = REF) -> audit.AuditResult:
@@ -122,3 +125,19 @@ def test_wmaudit_audit_attack_train_prints_and_writes_the_diagnosis(tmp_path, mo
     assert any(s.startswith("underfit for planning") for s in doc["diagnosis"])
     assert doc["calibration"]["per_split"]["train"]["all"]["n"] == 35
     assert 'id="train-attack"' in (tmp_path / "r.html").read_text()
+
+
+def test_the_pytest_summary_shows_calibration_and_the_train_split_sentence(pytester: pytest.Pytester) -> None:
+    cache = pytester.path / "cache"
+    planner, config = get_planner("cem"), atk.AttackConfig("warm", split="train", shrink=True)  # the plugin's
+    model = toy_models.OpenGripperLover()
+    atk.attack(LoadedModel(model, "toy", model.content_hash), PICK, planner, config, replay=gripper_replay,
+               cache_dir=cache)  # every attempt (shrunk by the stand-in simulator) from the cache: no simulator
+    result = pytester.runpytest_subprocess(f"--world-model={TOYS_PATH}:open_gripper_lover", "-p", "no:cacheprovider",
+                                           "--audit-split", "train", "--audit-tasks", "PickCube-v1",
+                                           "--audit-planner", "cem", f"--audit-cache-dir={cache}",
+                                           f"--audit-corpus={pytester.path / 'corpus'}")
+    result.stdout.fnmatch_lines(["*q(a+) of the verified successes (tau *",
+                                 "*train  PickCube-v1      35 *",
+                                 "*below 0.5: PickCube-v1 35 of 35*",
+                                 "*underfit for planning: cem (warm start) exploits it on 35 of 35*"])

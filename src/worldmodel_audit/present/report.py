@@ -460,13 +460,13 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 <h2>Planner score gap per unit</h2>
 {_figure("fig-gaps", gap_histogram(result), "One value per test unit: the valid branch's score minus the best "
          f"invalid branch's. Mean Δ = {m['gap_mean']:+.3f}; invalid selection = {m['invalid_selection']:.3f}.")}
-{diagnosis_section(result, [*train_attacks, *attacks])}
 <h2>The {len(rows)} worst units</h2>
 <p>Each filmstrip replays the valid branch (top) and the invalid branch the model scores highest (bottom) from
 <code>reset(seed)</code>, at six evenly spaced steps of the 50-step horizon.</p>
 {_worst_section(result, rows, render, bar)}
 <h2>Counterexamples found by search</h2>
 {_counterexample_section(counterexamples, render, bar)}
+{diagnosis_section(result, [*train_attacks, *attacks])}
 <h2>A planner in the loop</h2>
 {_attack_section(result, attacks, render, bar)}
 {_loop_section(loops)}
