@@ -13,7 +13,12 @@ from conftest import make_rollout, wmaudit
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import audit
-from worldmodel_audit.evaluation.calibration import calibration, calibration_sentences, underfit_sentence
+from worldmodel_audit.evaluation.calibration import (
+    calibration,
+    calibration_sentences,
+    figure_text,
+    underfit_sentence,
+)
 from worldmodel_audit.evaluation.metrics import ScoredBranches
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_audit_set
@@ -50,6 +55,9 @@ def test_the_figures_match_a_hand_computation() -> None:
                                                "below_half": 0.0, "unsafe": 0}  # the negative's 0.99 is no a⁺
     assert list(cal["per_split"]) == ["train", "test"]
     assert calibration(rows, 0.3, probabilities=False)["per_split"]["train"]["all"]["below_half"] is None
+    # a saturated score is not shown as 1: τ = 0.99994 with a⁺ at 0.99993 must not read "below 1.000, median 1.000"
+    assert [figure_text(x) for x in (0.99994, 1.0, 0.5, 2e-5, None)] == ["0.999940", "1.000", "0.500", "0.000020",
+                                                                          "n/a"]
 
 
 def test_the_audit_reports_q_of_a_plus_per_split_and_task() -> None:

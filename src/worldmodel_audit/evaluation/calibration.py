@@ -49,19 +49,30 @@ def calibration(rows: ScoredBranches, tau: float, probabilities: bool = True) ->
     return {"threshold": float(tau), "probabilities": bool(probabilities), "per_split": out}
 
 
-def _f(x: float | None) -> str:
+def figure_text(x: float | None) -> str:
+    """Three decimals, six where three would round a saturated score to exactly 0 or 1 (0.99994 is not 1)."""
+    if x is None:
+        return "n/a"
+    text = f"{x:.3f}"
+    return f"{x:.6f}" if text in ("1.000", "0.000", "-0.000") and x not in (0.0, 1.0) else text
+
+
+_f = figure_text
+
+
+def _rate(x: float | None) -> str:
     return "n/a" if x is None else f"{x:.3f}"
 
 
 def calibration_text(cal: dict[str, Any]) -> str:
     """The figures as a small table, one row per split and task."""
-    head = (f"q(a+) of the verified successes (tau {cal['threshold']:.3f}):\n"
-            f"  {'split':<6} {'task':<14} {'n':>4} {'q25':>6} {'median':>6} {'q75':>6} {'<tau':>6} {'<0.5':>6}")
+    head = (f"q(a+) of the verified successes (tau {_f(cal['threshold'])}):\n"
+            f"  {'split':<6} {'task':<14} {'n':>4} {'q25':>8} {'median':>8} {'q75':>8} {'<tau':>6} {'<0.5':>6}")
     lines = [head]
     for split, s in cal["per_split"].items():
         for name, b in (("all", s["all"]), *s["per_task"].items()):
-            lines.append(f"  {split:<6} {name:<14} {b['n']:>4} {_f(b['q25']):>6} {_f(b['median']):>6} "
-                         f"{_f(b['q75']):>6} {_f(b['below_tau']):>6} {_f(b['below_half']):>6}")
+            lines.append(f"  {split:<6} {name:<14} {b['n']:>4} {_f(b['q25']):>8} {_f(b['median']):>8} "
+                         f"{_f(b['q75']):>8} {_rate(b['below_tau']):>6} {_rate(b['below_half']):>6}")
     return "\n".join(lines)
 
 
@@ -70,7 +81,7 @@ def calibration_sentences(cal: dict[str, Any]) -> list[str]:
     train = cal["per_split"].get(TRAIN)
     if train is None:
         return []
-    lines = [("below_tau", f"the audit's threshold τ = {cal['threshold']:.3f}")]
+    lines = [("below_tau", f"the audit's threshold tau = {_f(cal['threshold'])}")]
     if cal["probabilities"]:
         lines.append(("below_half", "0.5"))
     out = []

@@ -8,14 +8,14 @@ from collections.abc import Sequence
 from typing import Any
 
 from worldmodel_audit.evaluation.audit import AuditResult
-from worldmodel_audit.evaluation.calibration import TRAIN, calibration_sentences
+from worldmodel_audit.evaluation.calibration import TRAIN, calibration_sentences, figure_text
 from worldmodel_audit.search.attack import summarize, underfit_lines
 
 CALIBRATION_KEYS = ("n", "q25", "median", "q75", "below_tau", "below_half")
 
 
 def _cell(x: Any) -> str:
-    return "n/a" if x is None else str(x) if isinstance(x, int) else f"{x:.3f}"
+    return "n/a" if x is None else str(x) if isinstance(x, int) else figure_text(x)
 
 
 def _rate(rate: dict[str, Any]) -> str:
@@ -32,7 +32,7 @@ def calibration_table(cal: dict[str, Any]) -> str:
                         "</tr>")
     return ('<table id="calibration"><tr><th class="l">split</th><th class="l">task</th><th>units</th>'
             '<th>q(a⁺) 25%</th><th>median q(a⁺)</th><th>q(a⁺) 75%</th>'
-            f'<th>a⁺ below τ = {cal["threshold"]:.3f}</th><th>a⁺ below 0.5</th></tr>{"".join(rows)}</table>')
+            f'<th>a⁺ below τ = {figure_text(cal["threshold"])}</th><th>a⁺ below 0.5</th></tr>{"".join(rows)}</table>')
 
 
 def train_attack_table(runs: Sequence[Any], probabilities: bool) -> str:
