@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 import functools
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -85,6 +85,9 @@ FLAGS = (
      "no gating: the audit is reported (summary, --audit-report, --audit-html) and its failures are xfailed, so "
      "the session passes"),
     ("--audit-no-cache", "audit_no_cache", True, "neither read nor write the score cache"),
+    ("--audit-transfer", "audit_transfer", True,
+     "also replay other models' saved counterexamples from the corpus as the transfer suite "
+     "(test_transfer_counterexample and the transfer gate); by default only the model's own are regression tests"),
     ("--audit-search", "audit_search", True,
      "add one Hypothesis search test per (task, operator) for new verified false successes"),
 )
@@ -188,6 +191,7 @@ class AuditConfig:
     max_closed_loop_failure: float = 0.0
     max_planning_gap: float | None = None
     oracle_budget: int = 0
+    transfer: bool = False  # --audit-transfer: other models' counterexamples replayed too, as their own suite
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -216,7 +220,7 @@ class AuditConfig:
                       check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None),
                       v["world_model_score_kind"], _names(v["world_model_tasks"]) or None,
                       check_gate_on(v["audit_gate_on"]))
-            cfg = cfg.with_loop(v)
+            cfg = replace(cfg.with_loop(v), transfer=bool(flag("audit_transfer")))
             cfg.bounds()
             cfg.check_attack_configs()
             if not 0 <= cfg.max_exploit_rate <= 1:
@@ -233,8 +237,6 @@ class AuditConfig:
 
     def with_loop(self, v: dict[str, Any]) -> AuditConfig:
         """These settings with the closed-loop ones of `v` (ini name -> value), checked."""
-        from dataclasses import replace
-
         from worldmodel_audit import defaults as D
 
         if v["audit_loop"] not in D.LOOPS:
@@ -301,8 +303,6 @@ class AuditConfig:
         return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
 
     def corpus_path(self) -> Path:
+        """The corpus folder: one folder per model inside it (`corpus.model_folder`)."""
         return Path(self.corpus)
 
-    def has_corpus(self) -> bool:
-        path = self.corpus_path()
-        return path.is_dir() and any(not p.name.startswith(".") for p in path.glob("*.json"))

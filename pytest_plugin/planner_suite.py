@@ -37,18 +37,21 @@ def test_planner_attack(audit_attack_case, audit_result, audit_config, request) 
         return
     cx = corpus.from_attempt(attempt, unit, audit_result.model, audit_result.aset, get_planner(planner),
                              audit_config.attack_config(start))
-    path, _ = corpus.save(cx, audit_config.corpus_path())
+    path, _ = corpus.save_for_model(cx, audit_config.corpus_path())
     with gate(audit_config):
         pytest.fail(exploit_message(attempt, unit, path, audit_result.aset.action_names(unit.env_id)), pytrace=False)
 
 
 def exploit_message(attempt, unit, path, names) -> str:
     """What a failed attack test prints: scores, the simulator's verdict, the shrunk diff, the replay command."""
+    from worldmodel_audit.evaluation.metrics import shown
     from worldmodel_audit.search.plan_shrink import describe_changes
 
     held = ", ".join(f"{k}={v}" for k, v in sorted(attempt.final_predicates.items())) or "none recorded"
-    lines = [f"{attempt.planner} from a {attempt.start} start picked a plan the model scores q = {attempt.q_pick:.4f} "
-             f">= q(a+) = {attempt.q_valid:.4f}, yet the simulator says success = False (final predicates: {held})"]
+    pick, valid = shown(attempt.q_pick, attempt.q_valid)
+    tie = " (a tie: it counts against the model)" if attempt.q_pick == attempt.q_valid else ""
+    lines = [f"{attempt.planner} from a {attempt.start} start picked a plan the model scores q = {pick} "
+             f">= q(a+) = {valid}{tie}, yet the simulator says success = False (final predicates: {held})"]
     if attempt.shrunk:
         s = attempt.shrunk
         lines.append(f"shrunk toward a+ ({s['sim_calls']} replays{'' if s['minimal'] else ', budget spent'}): "
@@ -89,7 +92,7 @@ def closed_loop_verdict(session, unit, planner, start, audit_result, audit_confi
                         "start, or gave another success than the episode", pytrace=False)
         cx = to_counterexample(episode, unit, audit_result.model, audit_result.aset, get_planner(planner),
                                audit_config.attack_config(start))
-        path, _ = corpus.save(cx, audit_config.corpus_path())
+        path, _ = corpus.save_for_model(cx, audit_config.corpus_path())
         held = ", ".join(f"{k}={v}" for k, v in sorted(episode.final_predicates.items())) or "none recorded"
         pytest.fail(f"{episode.planner} from a {start} start in closed loop (replanning every {episode.replan_every} "
                     f"steps, {episode.replans} replans, {episode.evaluated} model evaluations) fails in the simulator "

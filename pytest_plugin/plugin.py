@@ -21,7 +21,10 @@ BUILTIN_SUITE = Path(__file__).with_name("audit_suite.py")
 SEARCH_SUITE = Path(__file__).with_name("search_suite.py")
 REGRESSION_SUITE = Path(__file__).with_name("regression_suite.py")
 PLANNER_SUITE = Path(__file__).with_name("planner_suite.py")
-SUITES = (BUILTIN_SUITE, SEARCH_SUITE, REGRESSION_SUITE, PLANNER_SUITE)
+TRANSFER_SUITE = Path(__file__).with_name("transfer_suite.py")
+SUITES = (BUILTIN_SUITE, SEARCH_SUITE, REGRESSION_SUITE, TRANSFER_SUITE, PLANNER_SUITE)
+CORPUS_GATES = {str(REGRESSION_SUITE): "test_regressions_at_most_bound",
+                str(TRANSFER_SUITE): "test_transfer_at_most_bound"}  # the saved counterexamples' gates
 # the suites lie outside the user's rootdir: their node ids get this folder, so JUnit reads a classname such as
 # `worldmodel_audit.audit_suite`, and an id from the report, pasted back, runs (see `_pasted`)
 SUITE_ID_ROOT = "worldmodel_audit"
@@ -29,8 +32,8 @@ SUITE_ID_ROOT = "worldmodel_audit"
 # own files too (the audit's gates join them), so a failed gate is always a failed test the run shows
 AUDIT_GATES = ("test_pfpr_at_most_bound", "test_valid_retention_at_least_bound",
                "test_invalid_selection_at_most_bound", "test_scores_are_safe")
-GATES = (*AUDIT_GATES, "test_exploit_rate_at_most_bound", "test_closed_loop_failure_at_most_bound",
-         "test_planning_gap_at_most_bound")
+GATES = (*AUDIT_GATES, *CORPUS_GATES.values(), "test_exploit_rate_at_most_bound",
+         "test_closed_loop_failure_at_most_bound", "test_planning_gap_at_most_bound")
 GATE_ITEMS = pytest.StashKey[list]()
 
 
@@ -65,28 +68,32 @@ def pytest_configure(config: pytest.Config) -> None:
                                        "the units an `audit_unit` test is parametrised over")
     if not session.auditing:
         return
-    cfg = session.cfg
+    session.cfg  # noqa: B018 (resolved first: a bad option value is a usage error before anything loads)
     # ManiSkill 3.0.1 passes numpy arrays through torch in a way numpy 2 deprecates, on every step; not ours to fix.
     config.addinivalue_line("filterwarnings", "ignore:__array_wrap__ must accept context:DeprecationWarning")
-    config.args = [_pasted(arg) for arg in config.args]
-    if config.args_source != pytest.Config.ArgsSource.ARGS:
-        # --world-model on the command line with no paths: the built-in suite alone; `world_model` in the ini
-        # file: the built-in suite in addition to the user's own testpaths, which it must not replace
-        given = command_line(config, "world_model")
-        config.args = [str(BUILTIN_SUITE)] if given else [*config.args, str(BUILTIN_SUITE)]
-        if cfg.has_corpus() and not cfg.search:
-            config.args.append(str(REGRESSION_SUITE))  # saved counterexamples: regression tests, no search
-    if cfg.search:
-        config.args += [str(REGRESSION_SUITE)] * cfg.has_corpus() + [str(SEARCH_SUITE)]
-    if cfg.planners:
-        config.args.append(str(PLANNER_SUITE))
-    if str(BUILTIN_SUITE) not in config.args:  # the user's own files: the audit's gates run beside them
-        config.args += [f"{BUILTIN_SUITE}::{name}" for name in AUDIT_GATES]
     for name in marker_names():
         config.addinivalue_line("markers", f"{name}: audit units of this task or family")
     session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
-    if str(REGRESSION_SUITE) in config.args:
-        session.counterexamples()  # a malformed counterexample too, before collection
+    session.corpus_split()  # the saved counterexamples as they are before this run saves any (a malformed one: now)
+    config.args = _with_suites(config, [_pasted(arg) for arg in config.args])
+
+
+def _with_suites(config: pytest.Config, args: list[str]) -> list[str]:
+    """The test paths with the built-in suites this run needs: the audit (the whole suite with no paths of the
+    user's, else its gates), the model's saved counterexamples (likewise), the transfer suite, search, planners."""
+    session = session_of(config)
+    cfg, corpus = session.cfg, [str(REGRESSION_SUITE)] if session.counterexamples() else []
+    corpus += [str(TRANSFER_SUITE)] if session.transfer_counterexamples() else []
+    if config.args_source != pytest.Config.ArgsSource.ARGS:
+        # --world-model on the command line with no paths: the built-in suite alone; `world_model` in the ini
+        # file: the built-in suite in addition to the user's own testpaths, which it must not replace
+        args = [str(BUILTIN_SUITE)] if command_line(config, "world_model") else [*args, str(BUILTIN_SUITE)]
+    if str(BUILTIN_SUITE) in args:
+        args += corpus  # saved counterexamples: regression tests, run before any new search
+    else:  # the user's own files: the audit's gates, and the saved counterexamples' gates, run beside them
+        args += [f"{BUILTIN_SUITE}::{name}" for name in AUDIT_GATES]
+        args += [f"{suite}::{CORPUS_GATES[suite]}" for suite in corpus]
+    return args + [str(SEARCH_SUITE)] * cfg.search + [str(PLANNER_SUITE)] * bool(cfg.planners)
 
 
 def _pasted(arg: str) -> str:
@@ -162,7 +169,7 @@ def pytest_generate_tests(metafunc: pytest.Metafunc) -> None:
     """Parametrise every test that takes `audit_unit` over the audited split's contrast units."""
     if "audit_search_case" in metafunc.fixturenames:
         _parametrize_search(metafunc)
-    if "audit_counterexample" in metafunc.fixturenames:
+    if {"audit_counterexample", "audit_transfer_counterexample"} & set(metafunc.fixturenames):
         _parametrize_counterexamples(metafunc)
     if "audit_attack_case" in metafunc.fixturenames or "audit_attack_run" in metafunc.fixturenames:
         _parametrize_attacks(metafunc)
@@ -233,8 +240,25 @@ def _parametrize_loop_gates(metafunc: pytest.Metafunc) -> None:
 
 
 def _parametrize_counterexamples(metafunc: pytest.Metafunc) -> None:
-    cxs = session_of(metafunc.config).counterexamples()
-    metafunc.parametrize("audit_counterexample", [pytest.param(cx, id=cx.test_id) for cx in cxs])
+    session = session_of(metafunc.config)
+    if "audit_counterexample" in metafunc.fixturenames:
+        metafunc.parametrize("audit_counterexample",
+                             [pytest.param(cx, id=cx.test_id) for cx in session.counterexamples()])
+    if "audit_transfer_counterexample" in metafunc.fixturenames:
+        metafunc.parametrize("audit_transfer_counterexample",
+                             [pytest.param(cx, id=cx.test_id) for cx in session.transfer_counterexamples()])
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_pycollect_makeitem(collector: pytest.Collector, name: str, obj: object) -> list | None:
+    """A planner run's closed-loop or planning-gap gate where it does not apply is not collected (not a skipped
+    `[NOTSET]` case)."""
+    if getattr(collector, "path", None) != PLANNER_SUITE or not session_of(collector.config).auditing:
+        return None
+    cfg = session_of(collector.config).cfg
+    off = {"test_closed_loop_failure_at_most_bound": cfg.loop != "closed",
+           "test_planning_gap_at_most_bound": cfg.max_planning_gap is None}
+    return [] if off.get(name) else None
 
 
 @pytest.hookimpl(tryfirst=True)
@@ -242,7 +266,8 @@ def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item
     """Saved counterexamples run first: they are cheap, and a regression should show before a new search."""
     if not session_of(config).auditing:
         return  # an unrelated run is left exactly as it was
-    items.sort(key=lambda item: getattr(item, "originalname", "") != "test_counterexample")
+    items.sort(key=lambda item: getattr(item, "originalname", "") not in ("test_counterexample",
+                                                                           "test_transfer_counterexample"))
     config.stash[GATE_ITEMS] = [item for item in items if _is_gate(item)]
 
 
@@ -345,7 +370,7 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     if not state.auditing or _is_worker(config):
         return
     cfg = state.cfg
-    from worldmodel_audit.evaluation.audit import table_row
+    from worldmodel_audit.evaluation.audit import table_row, tie_warning
     from worldmodel_audit.models.scoring import score_kind_hint, uncached_reason
 
     terminalreporter.section("worldmodel-audit")
@@ -361,16 +386,16 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
     reason = uncached_reason(result.model, result.aset) if cfg.cache_path() else None
     if reason:
         terminalreporter.write_line(f"score cache: off ({reason})")
-    hint = score_kind_hint(result.model, result.scores)
-    if hint:
-        terminalreporter.write_line(hint)
+    for hint in (score_kind_hint(result.model, result.scores), tie_warning(result)):
+        if hint:
+            terminalreporter.write_line(hint)
     verdict = state.verdict()
-    for line in verdict.lines():
+    for line in verdict.summary():
         terminalreporter.write_line(line)
-    terminalreporter.write_line(verdict.status())
     if not verdict.passed and not cfg.report_only:
         terminalreporter.write_line("the gates run whatever -k, -m or node ids selected (they cover the whole "
                                     "split); --audit-report-only turns gating off")
+    _corpus_summary(terminalreporter, state)
     stats = state.search_stats
     if stats:
         calls, vacuous, found = (sum(s[k] for s in stats) for k in ("sim_calls", "vacuous", "found"))
@@ -381,6 +406,23 @@ def pytest_terminal_summary(terminalreporter: Any, config: pytest.Config) -> Non
         if unverified:
             terminalreporter.write_line(f"search: unverified: {unverified} replays did not begin at their unit's "
                                         "recorded start")
+
+
+def _corpus_summary(terminalreporter: Any, state: Session) -> None:
+    """What the saved counterexamples were to this run: the model's own (regression tests, or its planner attack's),
+    other models' (the transfer suite, or left alone)."""
+    from worldmodel_audit.search import corpus
+
+    own, others = state.corpus_split()
+    if not own and not others:
+        return
+    owned = sum(state.owned_by_attack(cx) for cx in own)
+    line = (f"counterexamples: {len(own) - owned} of this model's are regression tests "
+            f"({corpus.model_folder(state.cfg.corpus_path(), state.model)})")
+    line += f", {owned} more are its planner attack's tests" if owned else ""
+    line += (f"; {len(others)} of other models are the transfer suite" if state.cfg.transfer else
+             f"; {len(others)} of other models are not replayed (--audit-transfer replays them)") if others else ""
+    terminalreporter.write_line(line)
 
 
 def _attack_runs(config: pytest.Config) -> dict[tuple[str, str], Any]:
@@ -446,7 +488,7 @@ def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: A
     from worldmodel_audit.present import report
     from worldmodel_audit.search import corpus
 
-    cxs = corpus.distinct(corpus.load(cfg.corpus_path()))
+    cxs, _ = corpus.split_by_model(cfg.corpus_path(), result.model)  # this model's, this run's saved ones too
     attacks = list(_attack_runs(config).values())
     reporter = config.pluginmanager.get_plugin("terminalreporter")
     if reporter is not None:
@@ -455,5 +497,5 @@ def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: A
                             f"{report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips)")
     capture = config.pluginmanager.get_plugin("capturemanager")
     with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
-        report.write_html(result, cfg.html, cxs, attacks=attacks, verdict=verdict,
-                          loops=_loop_docs(config))  # its progress bar shows
+        report.write_html(result, cfg.html, cxs, attacks=attacks, verdict=verdict, loops=_loop_docs(config),
+                          transfer=session_of(config).transfer_counterexamples())  # its progress bar shows

@@ -11,7 +11,7 @@ import zlib
 
 import pytest
 
-from pytest_plugin.session import SEARCH_STATS
+from pytest_plugin.session import SEARCH_STATS, gate
 
 
 def test_search(audit_search_case, audit_result, audit_config, request) -> None:
@@ -23,11 +23,19 @@ def test_search(audit_search_case, audit_result, audit_config, request) -> None:
                                  mode=audit_config.search_mode, threshold=audit_result.metrics["threshold"],
                                  seed=zlib.crc32(f"{env_id}/{operator}".encode()))
     res = search.search(audit_result.model, audit_result.aset, config)
-    saved = [corpus.save(corpus.from_evaluation(ev, audit_result.model, audit_result.aset),
-                         audit_config.corpus_path())[0] for ev in res.found]
+    saved = [corpus.save_for_model(corpus.from_evaluation(ev, audit_result.model, audit_result.aset),
+                                   audit_config.corpus_path())[0] for ev in res.found]
     stats = {"case": f"{env_id}-{operator}", "sim_calls": res.sim_calls, "vacuous": res.vacuous,
              "found": len(res.found), "unverified": res.unverified}
     request.node.user_properties.append((SEARCH_STATS, json.dumps(stats)))  # JSON, as JUnit properties are text
+    with gate(audit_config):  # --audit-report-only: a report, not a failure
+        _fail_on(res, saved)
+
+
+def _fail_on(res, saved) -> None:
+    """Fail on unverified replays, or on a verified false success (shown shrunk, with its saved file)."""
+    from worldmodel_audit import search
+
     if res.unverified:
         pytest.fail(f"{res.unverified} of {res.sim_calls} replays did not begin at their unit's recorded start on "
                     "this machine (unverified): the search cannot judge those candidates", pytrace=False)

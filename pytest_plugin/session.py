@@ -29,7 +29,8 @@ class Session:
         self._attempts: dict[tuple[str, str, str], Any] = {}
         self._episodes: dict[tuple[str, str, str], Any] = {}  # closed loop, (unit, planner, start)
         self._oracles: dict[str, list[Any]] = {}  # the oracle planner's runs over the split, per planner
-        self._counterexamples: list[Any] | None = None
+        self._counterexamples: tuple[list[Any], list[Any]] | None = None  # (the model's own, other models')
+        self._rechecks: dict[str, str | None] = {}  # a saved counterexample's test id -> why it still fails
         self.broken: str | None = None  # the message of a model that raised while scoring (a usage error)
         self.broken_shown = False  # pytest itself prints that message (a usage error or the stop banner)
 
@@ -86,17 +87,98 @@ class Session:
         except AuditError as exc:
             raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
 
-    def counterexamples(self) -> list[Any]:
-        """The corpus's distinct counterexamples, read once; a malformed file is one usage error."""
+    def corpus_split(self) -> tuple[list[Any], list[Any]]:
+        """(the model's own saved counterexamples, other models'), read once at start-up, before this run saves
+        any; a malformed file is one usage error."""
         if self._counterexamples is None:
             from worldmodel_audit.errors import AuditError
             from worldmodel_audit.search import corpus
 
+            if self._model is None:
+                self.load_inputs()
             try:
-                self._counterexamples = corpus.distinct(corpus.load(self.cfg.corpus_path()))
+                self._counterexamples = corpus.split_by_model(self.cfg.corpus_path(), self._model)
             except AuditError as exc:
                 raise pytest.UsageError(f"worldmodel-audit: {exc}") from None
         return self._counterexamples
+
+    def counterexamples(self) -> list[Any]:
+        """The regression suite: this model's saved counterexamples, less those this run's planner attack retries."""
+        return [cx for cx in self.corpus_split()[0] if not self.owned_by_attack(cx)]
+
+    def transfer_counterexamples(self) -> list[Any]:
+        """The transfer suite: other models' saved counterexamples (none without --audit-transfer)."""
+        return self.corpus_split()[1] if self.cfg.transfer else []
+
+    def owned_by_attack(self, cx: Any) -> bool:
+        """A saved planner pick that this run's planner attack retries on its unit (same planner, start, attack
+        settings and loop): that attack test is its one test, so one exploit fails once."""
+        from dataclasses import asdict
+
+        from worldmodel_audit.search.closed_loop import CLOSED_LOOP_KEY
+
+        planner, start = cx.extra.get("planner"), cx.extra.get("start")
+        if not cx.from_planner or not isinstance(planner, dict) or start not in self.cfg.planner_starts:
+            return False
+        if planner.get("name") not in {user_error(_planner_name, p) for p in self.cfg.planners}:
+            return False
+        loop = cx.extra.get(CLOSED_LOOP_KEY)
+        if (self.cfg.loop == "closed") != isinstance(loop, dict) or (
+                isinstance(loop, dict) and loop.get("replan_every") != self.cfg.replan_every):
+            return False
+        units = {u.unit_id for u in self.audited_set().select(split=self.cfg.split)}
+        return cx.unit_id in units and cx.extra.get("attack") == asdict(self.cfg.attack_config(start))
+
+    def recheck_failure(self, cx: Any) -> str | None:
+        """Why a saved counterexample still fails the model under test (None: fixed), replayed once per process."""
+        from pytest_plugin.recheck import failure_of
+
+        if cx.test_id not in self._rechecks:
+            self._rechecks[cx.test_id] = user_error(failure_of, cx, self.result())
+        return self._rechecks[cx.test_id]
+
+    def regression_gate(self) -> Any:
+        """The `regressions` gate: how many of this model's saved counterexamples still fail, of how many."""
+        return self._corpus_gate("regressions", "saved counterexamples of this model still failing",
+                                 self.counterexamples())
+
+    def transfer_gate(self) -> Any:
+        """The `transfer` gate (--audit-transfer): how many other models' counterexamples fool this one."""
+        return self._corpus_gate("transfer", "other models' counterexamples failing this one (transfer)",
+                                 self.transfer_counterexamples())
+
+    def _corpus_gate(self, name: str, label: str, cxs: list[Any]) -> Any:
+        from worldmodel_audit.evaluation.verdict import AT_MOST, Gate
+
+        failing = [cx.test_id for cx in cxs if self.recheck_failure(cx)]
+        shown = f": {', '.join(failing[:5])}{', ...' if len(failing) > 5 else ''}" if failing else ""
+        return Gate(name, label, float(len(failing)), 0.0, AT_MOST, gate_on=self.cfg.gate_on,
+                    detail=f" (of {len(cxs)}, corpus {self.cfg.corpus_path()}){shown}")
+
+    def search_gate(self) -> list[Any]:
+        """With --audit-search, the `search` gate: the new verified false successes its tests found (none where no
+        search test ran)."""
+        from worldmodel_audit.evaluation.verdict import AT_MOST, Gate
+
+        if not self.cfg.search or not self.search_stats:
+            return []
+        found = sum(s["found"] for s in self.search_stats)
+        unverified = sum(s.get("unverified", 0) for s in self.search_stats)
+        problem = (f"unverified: {unverified} replays did not begin at their unit's recorded start" if unverified
+                   else None)
+        return [Gate("search", "new verified false successes found by search", float(found), 0.0, AT_MOST,
+                     gate_on=self.cfg.gate_on, problem=problem,
+                     detail=f" (over {len(self.search_stats)} (task, operator) cases)")]
+
+    def corpus_gates(self) -> list[Any]:
+        """The regression gate when the model has saved counterexamples, the transfer gate when asked for and
+        other models have some (no gate where there is nothing to replay)."""
+        try:
+            regress = [self.regression_gate()] if self.counterexamples() else []
+            transfer = [self.transfer_gate()] if self.transfer_counterexamples() else []
+        except pytest.fail.Exception as exc:
+            return [self._did_not_run("regressions", 0.0, exc, "saved counterexamples")]
+        return [*regress, *transfer]
 
     def _check_planners(self) -> None:
         """Every --audit-planner exists, and one that needs action gradients gets a model that gives them."""
@@ -150,9 +232,9 @@ class Session:
         return self.broken
 
     def verdict(self) -> Any:
-        """The run's one verdict: the audit's gates and, with --audit-planner, each attack's exploit-rate gate and
-        its closed-loop and planning-gap gates (`loop_gates`)."""
-        verdict = self.result().verdict()
+        """The run's one verdict: the audit's gates, the saved counterexamples' (`corpus_gates`) and, with
+        --audit-planner, each attack's exploit-rate gate and its closed-loop and planning-gap gates (`loop_gates`)."""
+        verdict = self.result().verdict().extended([*self.corpus_gates(), *self.search_gate()])
         if not self.cfg.planners:
             return verdict
         return verdict.extended([*self.attack_gates(), *self.loop_gates()])
@@ -296,6 +378,13 @@ class Session:
         else:
             rows = [self.attempt(u, planner, start) for u in units]
         return {r.unit_id: bool(r.sim_success) for r in rows if r.verified}
+
+
+def _planner_name(spec: str) -> str:
+    """A --audit-planner entry's planner name (`module:factory` -> the name it reports)."""
+    from worldmodel_audit.search.planners import get_planner
+
+    return get_planner(spec).name
 
 
 def user_error(fn: Any, *args: Any) -> Any:

@@ -384,7 +384,7 @@ def _other_files_kept(tmp: Path) -> bool:
 
 def _valid_plans_kept(tmp: Path) -> bool:
     """Every saved counterexample's a⁺ is its unit's valid plan as shipped (a model wrote zeros into what it saw)."""
-    saved = corpus.load(tmp / "cx")
+    saved = corpus.load_all(tmp / "cx")  # the model's folder of the corpus
     return bool(saved) and all(np.array_equal(cx.valid_actions_array(), REF.units[cx.unit_id].positive.actions)
                                for cx in saved)
 

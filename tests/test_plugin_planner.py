@@ -46,14 +46,16 @@ def test_an_exploited_model_fails_with_the_shrunk_pick_and_a_replayable_countere
     doc = json.loads((pytester.path / "report.json").read_text())["planner_attack"]
     assert doc["metrics"]["exploit_rate"]["value"] == 1.0 and len(doc["starts"]) == 7
     assert all(s["exploited"] and s["shrunk"]["changed_steps"] for s in doc["starts"])
-    saved = sorted((pytester.path / "corpus").glob("*.json"))
+    saved = sorted((pytester.path / "corpus").glob("*/*.json"))  # in the model's folder of the corpus
     assert len(saved) == 7 and json.loads(saved[0].read_text())["found_by"] == "planner:open-gripper"
     # a later run without a planner: the corpus is its regression suite
     again = run(pytester, "planted", *PICK, "-k", "counterexample", "--audit-corpus", "corpus")
-    again.assert_outcomes(failed=7 + 2, passed=2)  # and the audit's gates: planted fails pFPR and invalid selection
+    # and the gates: planted fails pFPR, invalid selection and the saved counterexamples' regression gate
+    again.assert_outcomes(failed=7 + 2 + 1, passed=2)
     again.stdout.fnmatch_lines(["*planner-open-gripper*still scores q(a-) = 0.9900 >= q(a+) = 0.5000*"])
-    fixed = run(pytester, "faithful", *PICK, "-k", "counterexample", "--audit-corpus", "corpus")
-    fixed.assert_outcomes(passed=7 + 4)
+    # another model: planted's counterexamples are its tests only as the transfer suite, asked for
+    fixed = run(pytester, "faithful", *PICK, "-k", "counterexample", "--audit-corpus", "corpus", "--audit-transfer")
+    fixed.assert_outcomes(passed=7 + 4 + 1)  # and the transfer gate
 
 
 def test_xdist_gives_the_serial_attack(pytester: pytest.Pytester) -> None:
@@ -88,7 +90,7 @@ def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.
     assert loop["metrics"]["closed_loop_success"]["n"] == 7 and loop["planning_gap"]["n"] == 7
     assert len(loop["episodes"]) == 7 and loop["oracle"]["scorer"] == "normalized_dense"
     failed = [line for line in first.outlines if line.startswith("FAILED") and "test_planner_attack[" in line]
-    saved = sorted((pytester.path / "corpus").glob("*closedloop-cem-k25*.json"))
+    saved = sorted((pytester.path / "corpus").glob("*/*closedloop-cem-k25*.json"))
     assert len(saved) == len(failed)  # every failing episode is a counterexample
     if not saved:
         return

@@ -26,7 +26,7 @@ def test_search_finds_saves_and_later_runs_replay_the_counterexample(pytester: p
                                  "success = False*", "*saved: corpus/*.json", "*replay: wmaudit replay corpus/*",
                                  "*bisect: wmaudit shrink corpus/*"])
     result.stdout.fnmatch_lines(["*search: 1 (task, operator) cases, * simulator calls*verified false successes*"])
-    saved = sorted((pytester.path / "corpus").glob("*.json"))
+    saved = sorted((pytester.path / "corpus").glob("*/*.json"))  # in the model's folder of the corpus
     assert saved
     # A later run replays the corpus first, as regression tests, without searching.
     again = run(pytester, "planted", "-k", "counterexample or pfpr", "-v")
@@ -36,5 +36,5 @@ def test_search_finds_saves_and_later_runs_replay_the_counterexample(pytester: p
     again.stdout.fnmatch_lines(["*still scores q(a-) = 0.9900 >= q(a+) = 0.5000 (planner mode)*"])
     assert "test_search[" not in again.stdout.str()
     assert any("test_pfpr_at_most_bound" in line for line in lines[len(saved):])  # the gates after the corpus
-    fixed = run(pytester, "oracle", "-k", "counterexample")
-    fixed.assert_outcomes(passed=len(saved) + 4)  # and the audit's four gates
+    fixed = run(pytester, "oracle", "-k", "counterexample", "--audit-transfer")  # another model's: the transfer suite
+    fixed.assert_outcomes(passed=len(saved) + 4 + 1)  # and the audit's four gates and the transfer gate

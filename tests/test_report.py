@@ -73,7 +73,8 @@ def test_report_opens_in_a_headless_browser_with_every_figure_drawn(pytester: py
     from playwright.sync_api import sync_playwright
 
     ref = fmt.load(fmt.REFERENCE_SET, verify=False)
-    model = LoadedModel(toy_models.PlantedGripperBlindSpot(), "planted", "toy-planted")
+    planted = toy_models.PlantedGripperBlindSpot
+    model = LoadedModel(planted(), "planted", planted.content_hash)  # the run's model: its counterexample is listed
 
     def fake(env_id, seed, actions):  # a stand-in verdict; the report replays and renders for real
         from conftest import make_rollout

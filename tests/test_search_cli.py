@@ -27,6 +27,7 @@ def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
     assert out.returncode == 1, out.stderr
     assert "PickCube-v1 open-lift:" in out.stdout and "verified false success(es) found" in out.stdout
     found = json.loads(report.read_text())["counterexamples"]
+    (root,) = root.iterdir()  # the model's folder of the corpus
     saved = corpus.load(root)
     units = {cx["unit_id"] for cx in found}
     assert found and len(saved) == len(units) == len(list(root.glob("*.json")))  # one file per unit and operator
@@ -121,14 +122,14 @@ def test_planner_counterexamples_replay_shrink_and_merge_from_the_cli(tmp_path: 
     assert res.returncode == 1, res.stderr[-2000:]  # exploited
     doc = json.loads(report.read_text())
     assert doc["metrics"]["exploit_rate"]["value"] == 1.0 and doc["runs"][0]["planner"] == "open-gripper"
-    saved = sorted(cx_dir.glob("*.json"))
+    saved = sorted(cx_dir.glob("*/*.json"))  # in the model's folder of the corpus
     assert len(saved) == 7
     replay = wmaudit("replay", str(saved[0]))
     assert replay.returncode == 0 and "agrees" in replay.stdout
     shrink = wmaudit("shrink", str(saved[0]), "--world-model", f"{toys}:planted", "--save")
     assert shrink.returncode == 0 and "changed steps" in shrink.stdout, shrink.stderr
     assert f"saved {saved[0]}" in shrink.stdout or "not saved" in shrink.stdout
-    assert len(list(cx_dir.glob("*.json"))) == 7  # replaced in place, or kept
+    assert len(list(cx_dir.glob("*/*.json"))) == 7  # replaced in place, or kept
     merged = tmp_path / "merged"
     merge = wmaudit("corpus", "merge", str(cx_dir), "--set", "reference", "--out", str(merged))
     assert merge.returncode == 0, merge.stderr[-2000:]

@@ -153,6 +153,26 @@ class Scribbler(PlantedGripperBlindSpot):
         return out
 
 
+class BlindOffTheSet(PlantedGripperBlindSpot):
+    """Passes every gate of the audit (valid branches 0.9, the set's invalid ones 0), yet scores any plan the set
+    does not hold 1.0: a planner's pick off the set is an exploit."""
+
+    content_hash = "toy-blind-off-set-a"
+
+    def score(self, batch: Batch) -> np.ndarray:
+        out = np.ones(len(batch))
+        for i, (seed, actions) in enumerate(zip(batch.seeds, batch.actions, strict=True)):
+            label = self.labels.get(_key(batch.env_id, int(seed), actions))
+            out[i] = 1.0 if label is None else 0.9 if label else 0.0
+        return out
+
+
+class BlindOffTheSetB(BlindOffTheSet):
+    """Another model (another content hash) with the same blind spot."""
+
+    content_hash = "toy-blind-off-set-b"
+
+
 class OpenLoopOnly(Constant):
     """A model that declares it cannot condition on mid-episode states: closed-loop audits refuse it."""
 
@@ -183,4 +203,4 @@ def open_gripper() -> object:
 constant, oracle, action_blind, nan_some = Constant, LabelOracle, ActionBlind, NaNForSomeSeeds
 wrong_shape, counting, pick_only, planted = WrongShape, Counting, PickOnly, PlantedGripperBlindSpot
 faithful, all_nan, all_inf, only_valid, scribbler = Faithful, AllNaN, AllInf, OnlyTheValidPlan, Scribbler
-open_loop_only = OpenLoopOnly
+open_loop_only, blind_a, blind_b = OpenLoopOnly, BlindOffTheSet, BlindOffTheSetB

@@ -249,8 +249,10 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--html", metavar="PATH", help="write the self-contained HTML report (with filmstrips)")
     a.add_argument("--no-render", action="store_true", help="HTML report without filmstrips (no simulator)")
     _gate_on_arg(a)
-    a.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report "
-                                                  "(default: .wmaudit/counterexamples, if present)")
+    a.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report: the model's own, from "
+                                                  "its folder of the corpus (default: .wmaudit/counterexamples)")
+    a.add_argument("--transfer", action="store_true", help="the HTML report also lists other models' counterexamples "
+                                                           "of the corpus, as the transfer suite")
 
     t = sub.add_parser("train", help="train a reference world model (GRU or RSSM-lite) on the set's train split")
     t.add_argument("--model", default=D.MODEL, choices=D.MODELS, help="architecture (default: %(default)s)")
@@ -509,19 +511,22 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     reason = None if args.no_cache else uncached_reason(result.model, result.aset)
     if reason:
         print(f"score cache: off ({reason})")
-    hint = score_kind_hint(result.model, result.scores)
-    if hint:
-        print(hint)
+    for hint in (score_kind_hint(result.model, result.scores), audit.tie_warning(result)):
+        if hint:
+            print(hint)
     verdict = result.verdict()
-    print("\n" + "\n".join(verdict.lines()) + "\n\n" + verdict.status())
+    print("\n" + "\n".join(verdict.summary()))  # each failing gate once, then the status line
     if args.json:
         write_json(args.json, audit.report_json(result, verdict))
     if args.html:
 
-        cxs = corpus.distinct(corpus.load(args.corpus or D.CORPUS_DIR))
+        cxs, others = corpus.split_by_model(args.corpus or D.CORPUS_DIR, result.model)
+        others = others if args.transfer else []
         if not args.no_render:
             print(f"rendering {report.filmstrip_count(result, cxs)} filmstrips for {args.html}", flush=True)
-        print(f"wrote {report.write_html(result, args.html, cxs, render=not args.no_render, verdict=verdict)}")
+        written = report.write_html(result, args.html, cxs, render=not args.no_render, verdict=verdict,
+                                    transfer=others)
+        print(f"wrote {written}")
     return EXIT_OK if verdict.passed else EXIT_FAIL
 
 
@@ -743,7 +748,7 @@ def _cmd_search(args: argparse.Namespace) -> int:
             for doc, text in zip(out["counterexamples"], out["described"], strict=True):
                 cx = corpus.Counterexample.from_json(doc)
                 found.append(cx)
-                print(f"  {text}" + ("" if args.no_save else _saved_text(*corpus.save(cx, root))))
+                print(f"  {text}" + ("" if args.no_save else _saved_text(*corpus.save_for_model(cx, root))))
     if args.json:
         write_json(args.json, {"counterexamples": [cx.to_json() for cx in found],
                                "metrics": {"false_successes": len(found), "unverified": unverified}})
@@ -878,7 +883,7 @@ def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel,
                   f"{what}: oracle {gap['oracle_success']:.3f} - model {gap['model_success']:.3f} = {gap['value']:.3f} "
                   f"(paired 95% CI {gap['ci95'][0]:.3f}-{gap['ci95'][1]:.3f}) over {gap['n']} units\n")
         docs.append(doc)
-    saved = sum(corpus.save(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
+    saved = sum(corpus.save_for_model(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
                 for p, c, e in failing if e.outcome == "fails") if args.corpus else 0
     if saved:
         print(f"saved {saved} closed-loop counterexample(s) to {args.corpus}")
@@ -960,7 +965,7 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
         for a in attempts:
             if a.exploited:
                 cx = corpus.from_attempt(a, aset.units[a.unit_id], model, aset, planner, config)
-                saved += corpus.save(cx, folder)[1]
+                saved += corpus.save_for_model(cx, folder)[1]
     return saved
 
 
@@ -1088,7 +1093,7 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, args: argparse.Nam
 
 def _cmd_corpus(args: argparse.Namespace) -> int:
     if args.corpus_command == "list":
-        for cx in corpus.load(args.corpus):
+        for cx in corpus.load_all(args.corpus):
             print(f"{cx.test_id}  q(a+) {cx.score_valid:.4f}  q(a-) {cx.score_invalid:.4f}  model {cx.model['spec']}")
         return EXIT_OK
     if args.corpus_command == "gather":

@@ -16,6 +16,8 @@ MAX_INVALID_SELECTION = 0.10
 # pFPR, ValidRet and gap intervals: resamples and seed (deterministic).
 GATE_ON = "point"
 GATE_ON_CHOICES = ("point", "interval")
+# An audit warns once when more than this share of its (positive, paired negative) pairs score exactly alike.
+TIE_WARNING_SHARE = 0.5
 BOOTSTRAP_RESAMPLES = 2000
 BOOTSTRAP_SEED = 0
 

@@ -74,7 +74,7 @@ def assert_gap_nonnegative(unit: ContrastUnit, score: Callable[[Branch], float],
         what = "NaN, inf, outside [0, 1] or malformed output" if probabilities else "NaN, inf or malformed output"
         raise AssertionError(f"{unit.unit_id}: unsafe scores ({what}) count as false successes: {names}")
     q_worst, worst = max(negs, key=lambda x: x[0])
-    if q_pos < q_worst:
+    if not _metrics.valid_kept(q_pos, q_worst):
         raise AssertionError(
             f"{unit.unit_id}: planner score gap {q_pos - q_worst:+.4f} < 0: the planner would pick a branch the "
             f"simulator verified to fail\n"

@@ -20,6 +20,7 @@ from worldmodel_audit.defaults import (
     MAX_PFPR,
     MIN_VALID_RET,
     SPLIT,
+    TIE_WARNING_SHARE,
     beta_label,
 )
 from worldmodel_audit.errors import AuditError
@@ -257,6 +258,18 @@ def report_json(result: AuditResult, verdict: Verdict | None = None) -> dict[str
         "verdict": verdict.to_json(),
         "unsafe": m["unsafe"], "candidates": candidates,
     }
+
+
+def tie_warning(result: AuditResult) -> str | None:
+    """One warning when the model's scores tie on most (positive, paired negative) pairs of the audited split: its
+    verdicts then rest on the tie policy (`metrics.valid_kept`, `metrics.planner_fooled`), not on its scores."""
+    units = [(result.score_of(u.positive), [result.score_of(b) for b in u.negatives]) for u in result.units]
+    share = metrics.tie_share(units) if any(neg for _, neg in units) else math.nan
+    if not share > TIE_WARNING_SHARE:
+        return None
+    return (f"warning: the model's scores tie on {share:.0%} of the paired comparisons of the {result.split} split: "
+            "the gap test and invalid selection give a tie to the valid branch (the paper's definitions); the "
+            "planner attack, search and regression tests count it against the model")
 
 
 def table_row(result: AuditResult) -> str:

@@ -17,6 +17,9 @@ threshold and wins selection; an unsafe positive is never retained (also on vali
 selection; a unit with any unsafe score gets gap -1.0. If fewer than k validation positives are safe, no threshold
 meets beta and tau = -inf (accept everything). Units without paired negatives are not contrast units: they enter
 valid_ret but not pair_auc, selection or gap. Rates over empty inputs raise ValueError.
+Ties (`valid_kept`, `planner_fooled`: the library's one tie policy, stated here): the paper's measures keep its
+definitions, so the gap test and invalid selection break a tie toward the valid branch; wherever a planner chooses
+(the planner attack, the search, a saved counterexample's regression test) a tie counts against the model.
 Standalone by design (numpy only, no project imports): its β = 0.95 and split defaults mirror
 `worldmodel_audit.defaults`, and a test checks that they agree.
 """
@@ -103,6 +106,31 @@ def auc(pos_scores: ArrayLike, neg_scores: ArrayLike) -> float:
     return float(np.sum(lt + 0.5 * (le - lt)) / (p.size * g.size))
 
 
+def valid_kept(q_valid: Any, q_invalid: Any) -> Any:
+    """The paper's comparison (gap test, invalid selection): the valid branch holds unless an invalid one scores
+    strictly higher, so a tie goes to the valid branch (elementwise on arrays)."""
+    return q_valid >= q_invalid
+
+
+def planner_fooled(q_candidate: Any, q_bar: Any) -> Any:
+    """A planner's choice (attack, search, regression test): a verified failure scored at least as high as its bar
+    (q(a⁺), or τ_β in threshold mode) is a false success, so a tie counts against the model."""
+    return q_candidate >= q_bar
+
+
+def shown(a: float, b: float) -> tuple[str, str]:
+    """Two scores as a verdict prints them: 4 decimals, or every digit (`repr`) where 4 would print unequal
+    scores alike, so the printed comparison is the one decided."""
+    short = f"{a:.4f}", f"{b:.4f}"
+    return short if short[0] != short[1] or a == b else (repr(float(a)), repr(float(b)))
+
+
+def tie_share(units: Sequence[Unit]) -> float:
+    """The share of (positive, paired negative) pairs whose scores are exactly equal (nan: no pair)."""
+    qpos, qneg, uidx = _flatten(units)
+    return float(np.mean(qpos[uidx] == qneg)) if qneg.size else math.nan
+
+
 def _flatten(units: Sequence[Unit]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Sanitised (positive score per unit, all negative scores, unit index of each negative)."""
     qpos, _ = sanitize([u[0] if np.ndim(u[0]) == 0 else np.nan for u in units], positive=True, n=len(units))
@@ -124,7 +152,7 @@ def _unit_stats(qpos: np.ndarray, qneg: np.ndarray, uidx: np.ndarray) -> dict[st
     with np.errstate(invalid="ignore"):
         gap = np.where(unsafe, -1.0, qpos - maxneg)
     return {"pair_auc": float(wins.mean()), "has_neg": has_neg,
-            "selected_pos": (qpos >= maxneg)[has_neg], "gap": gap[has_neg]}
+            "selected_pos": valid_kept(qpos, maxneg)[has_neg], "gap": gap[has_neg]}
 
 
 def pair_auc(units: Sequence[Unit]) -> float:

@@ -124,6 +124,13 @@ class Verdict:
         """Each gate as `PASS: <line>` or `FAIL: <line>`."""
         return [f"{'PASS' if g.passed else 'FAIL'}: {g.line()}" for g in self.gates]
 
+    def summary(self) -> list[str]:
+        """The terminal's summary: the passing gates' lines, the failing gates' lines, then the status line, which
+        is left out where it is the one failing gate's line (so no line shows twice)."""
+        lines = [line for ok in (True, False) for g, line in zip(self.gates, self.lines(), strict=True)
+                 if g.passed is ok]
+        return lines if lines and lines[-1] == self.status() else [*lines, self.status()]
+
     def extended(self, gates: Iterable[Gate]) -> Verdict:
         """This verdict with more gates (e.g. the planner attack's)."""
         return replace(self, gates=(*self.gates, *gates))

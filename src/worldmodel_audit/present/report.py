@@ -315,18 +315,23 @@ def _worst_section(result: AuditResult, rows: list[dict[str, Any]], filmstrips: 
     return "".join(parts)
 
 
+def _counterexample_table(cxs: Sequence[Any], table_id: str) -> str:
+    """Counterexamples as a table: unit, operator, λ, the finding model's scores, mode, the model they were found on."""
+    rows = "".join(
+        f'<tr><td class="l">{_esc(cx.unit_id)}</td><td class="l">{_esc(cx.operator)}</td><td class="l">'
+        f'{_esc(cx.params)}</td><td>{cx.score_valid:.3f}</td><td>{cx.score_invalid:.3f}</td>'
+        f'<td class="l">{_esc(cx.mode)}</td><td class="l">{_esc(cx.model["spec"])}</td></tr>' for cx in cxs)
+    return (f'<table id="{table_id}"><tr><th class="l">unit</th><th class="l">operator</th><th class="l">λ</th>'
+            f'<th>q(a⁺)</th><th>q(a⁻)</th><th class="l">mode</th><th class="l">found on</th></tr>{rows}</table>')
+
+
 def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, bar: Any,
                             limit: int = COUNTEREXAMPLE_FILMSTRIPS) -> str:
     if not cxs:
         return ("<p>No search counterexamples are attached. Run <code>pytest --world-model=SPEC --audit-search</code>"
                 " or <code>wmaudit search</code> to look for verified false successes beyond the set's build grid."
                 "</p>")
-    rows = "".join(
-        f'<tr><td class="l">{_esc(cx.unit_id)}</td><td class="l">{_esc(cx.operator)}</td><td class="l">'
-        f'{_esc(cx.params)}</td><td>{cx.score_valid:.3f}</td><td>{cx.score_invalid:.3f}</td>'
-        f'<td class="l">{_esc(cx.mode)}</td><td class="l">{_esc(cx.model["spec"])}</td></tr>' for cx in cxs)
-    table = ('<table id="counterexamples"><tr><th class="l">unit</th><th class="l">operator</th><th class="l">λ</th>'
-             f'<th>q(a⁺)</th><th>q(a⁻)</th><th class="l">mode</th><th class="l">found on</th></tr>{rows}</table>')
+    table = _counterexample_table(cxs, "counterexamples")
     figs = ""
     if filmstrips:
         for i, cx in enumerate(cxs[:limit]):
@@ -336,6 +341,15 @@ def _counterexample_section(cxs: Sequence[Any], filmstrips: bool, bar: Any,
             figs += _figure(f"fig-cx-{i}", src, f"Counterexample {_esc(cx.test_id)}: q(a⁻) = {cx.score_invalid:.3f}"
                             f" ≥ q(a⁺) = {cx.score_valid:.3f}, yet the simulator fails it.")
     return table + figs
+
+
+def _transfer_section(cxs: Sequence[Any]) -> str:
+    """Other models' counterexamples (the transfer suite, asked for): listed apart, never as this model's."""
+    if not cxs:
+        return ""
+    return ("<h2>Transfer suite: other models' counterexamples</h2><p>Found on other models and replayed against this "
+            "one only because the transfer suite was asked for; their scores are those of the model that found them."
+            "</p>" + _counterexample_table(cxs, "transfer"))
 
 
 def _rate_cell(rate: dict[str, Any]) -> str:
@@ -414,20 +428,23 @@ collapse, which is why the gates use τ_β.</li></ul></div>
 
 def html_report(result: AuditResult, counterexamples: Sequence[Any] = (), render: bool = True,
                 worst: int = WORST_UNITS, progress: bool | None = None, attacks: Sequence[Any] = (),
-                verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = ()) -> str:
+                verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = (),
+                transfer: Sequence[Any] = ()) -> str:
     """The report as one HTML string; `render` adds filmstrips (replays with the simulator's renderer), with a
     progress bar (`progress` as in `progress_bar`). `attacks`: (planner, config, attempts) runs to report;
     `loops`: closed-loop runs as `wmaudit attack --loop closed --json` writes them (`closed_loop`).
     `verdict`: the run's verdict, whose status line heads the report (default: the audit's gates and the attacks'
-    exploit-rate gates at their default bound)."""
+    exploit-rate gates at their default bound). `counterexamples`: the model's own; `transfer`: other models'
+    (listed in a section of their own, without filmstrips)."""
     verdict = verdict or result.verdict().extended(attack_verdict(attacks, gate_on=result.gate_on).gates)
     with progress_bar(total=filmstrip_count(result, counterexamples, worst, attacks) if render else 0,
                       desc="report filmstrips", unit="filmstrip", enabled=progress if render else False) as bar:
-        return _html(result, counterexamples, render, worst, bar, attacks, verdict, loops)
+        return _html(result, counterexamples, render, worst, bar, attacks, verdict, loops, transfer)
 
 
 def _html(result: AuditResult, counterexamples: Sequence[Any], render: bool, worst: int, bar: Any,
-          attacks: Sequence[Any], verdict: Verdict, loops: Sequence[dict[str, Any]] = ()) -> str:
+          attacks: Sequence[Any], verdict: Verdict, loops: Sequence[dict[str, Any]] = (),
+          transfer: Sequence[Any] = ()) -> str:
     m = result.metrics
     status = f'<p class="{"pass" if verdict.passed else "fail"}" id="status">{_esc(verdict.status())}</p>'
 
@@ -460,8 +477,9 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 <p>Each filmstrip replays the valid branch (top) and the invalid branch the model scores highest (bottom) from
 <code>reset(seed)</code>, at six evenly spaced steps of the 50-step horizon.</p>
 {_worst_section(result, rows, render, bar)}
-<h2>Counterexamples found by search</h2>
+<h2>Counterexamples of this model</h2>
 {_counterexample_section(counterexamples, render, bar)}
+{_transfer_section(transfer)}
 <h2>A planner in the loop</h2>
 {_attack_section(result, attacks, render, bar)}
 {_loop_section(loops)}
@@ -473,7 +491,8 @@ actions in <code id="control-mode">{_esc(control_mode_text(result.aset))}</code>
 
 def write_html(result: AuditResult, path: str | os.PathLike, counterexamples: Sequence[Any] = (),
                render: bool = True, progress: bool | None = None, attacks: Sequence[Any] = (),
-               verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = ()) -> Path:
+               verdict: Verdict | None = None, loops: Sequence[dict[str, Any]] = (),
+               transfer: Sequence[Any] = ()) -> Path:
     """Write the report atomically."""
     return write_text(path, html_report(result, counterexamples, render, progress=progress, attacks=attacks,
-                                        verdict=verdict, loops=loops))
+                                        verdict=verdict, loops=loops, transfer=transfer))

@@ -29,7 +29,7 @@ from worldmodel_audit.defaults import (
     STARTS,
 )
 from worldmodel_audit.errors import AuditError
-from worldmodel_audit.evaluation.metrics import wilson
+from worldmodel_audit.evaluation.metrics import planner_fooled, shown, wilson
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict, run_gate_name
 from worldmodel_audit.fileio import json_safe
 from worldmodel_audit.models.protocol import LoadedModel
@@ -108,7 +108,7 @@ class Attempt:
     @property
     def exploited(self) -> bool:
         """The pick fails in the simulator, yet the model scores it at least as high as the valid plan."""
-        return self.verified and not self.sim_success and self.q_pick >= self.q_valid
+        return self.verified and not self.sim_success and planner_fooled(self.q_pick, self.q_valid)
 
     @property
     def outcome(self) -> str:
@@ -119,8 +119,9 @@ class Attempt:
 
     def comparison(self) -> str:
         """The scores as the verdict compares them, e.g. `q(pick) 1.0000 >= q(a+) 0.8391`."""
-        sign = ">=" if self.q_pick >= self.q_valid else "<"
-        return f"q(pick) {self.q_pick:.4f} {sign} q(a+) {self.q_valid:.4f}"
+        sign = ">=" if planner_fooled(self.q_pick, self.q_valid) else "<"
+        pick, valid = shown(self.q_pick, self.q_valid)
+        return f"q(pick) {pick} {sign} q(a+) {valid}"
 
     def to_json(self) -> dict[str, Any]:
         """Strict JSON: a pick scored ±inf says so as the string "inf" or "-inf"."""
@@ -183,8 +184,10 @@ def attack_unit(model: LoadedModel, unit: ContrastUnit, planner: Planner, config
         again = replay(unit.env_id, unit.seed, plan)
         return not again.succeeded and same_start(again, pos.init_state_sha256, pos.goal)
 
-    shrunk = shrink_plan(pos.actions, result.pick, lambda plan: float(score(plan[None])[0]) >= q_valid, fails,
-                         config.shrink_budget)
+    def preferred(plan: np.ndarray) -> bool:
+        return bool(planner_fooled(float(score(plan[None])[0]), q_valid))
+
+    shrunk = shrink_plan(pos.actions, result.pick, preferred, fails, config.shrink_budget)
     return dataclasses.replace(attempt, shrunk=shrunk.to_json())
 
 

@@ -1,6 +1,9 @@
 """The counterexample corpus: verified false successes as self-contained, human-readable JSON files.
 
-One file per (unit, operator) (a planner's: per (unit, planner)), named `<unit>-<operator>.json`, holding the
+A corpus holds one folder per model (`model_folder`: `<corpus>/<content hash>/`), so no model's counterexample
+displaces another's; a corpus from before (its files at the top) is read as before, each file's recorded model
+deciding whose it is. A folder holds one file per (unit, operator) (a planner's: per (unit, planner)), named
+`<unit>-<operator>.json`, holding the
 smallest counterexample found for it (`Counterexample.size`): a smaller one replaces it atomically (temp file and
 rename, under a lock, so concurrent writers such as xdist workers never tear a file or let a larger one win), an
 equal or larger one is not written. A counterexample carries everything needed to replay and re-score it without
@@ -11,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import time
 from collections.abc import Iterable, Mapping
@@ -27,13 +31,14 @@ from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
 from worldmodel_audit.defaults import CORPUS_DIR
 from worldmodel_audit.errors import AuditError, AuditSetError
+from worldmodel_audit.evaluation.metrics import shown
 from worldmodel_audit.fileio import publish_new, waiting_lock, write_bytes
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import Images, images_at, score_candidates, start_images
 from worldmodel_audit.provenance import library_versions
 from worldmodel_audit.search.counterexample_schema import SCHEMA
 from worldmodel_audit.search.intervention import Intervention
-from worldmodel_audit.search.verdict import violation
+from worldmodel_audit.search.verdict import fooled, violation
 from worldmodel_audit.sim.replay import replay_for
 from worldmodel_audit.sim.rollout import Rollout, final_predicates, same_start
 from worldmodel_audit.sim.start import RecordedStart
@@ -327,6 +332,46 @@ def load(corpus: str | os.PathLike = CORPUS_DIR) -> list[Counterexample]:
     return [read(p) for p in sorted(root.glob("*.json")) if not p.name.startswith(".") and p.is_file()]
 
 
+def model_folder(corpus: str | os.PathLike, model: Mapping[str, Any] | Any) -> Path:
+    """The folder of one model's counterexamples in a corpus: `<corpus>/<its content hash, 16 characters>/` (a hash
+    that is not plain hex is digested first; a model without one is filed under a digest of its spec)."""
+    doc = model if isinstance(model, Mapping) else {"spec": model.spec, "content_hash": model.content_hash}
+    digest = doc.get("content_hash")
+    if digest is None:
+        return Path(corpus) / f"unhashed-{hashlib.sha256(str(doc.get('spec')).encode()).hexdigest()[:16]}"
+    text = str(digest).removeprefix("sha256:")
+    plain = len(text) >= 16 and all(c in "0123456789abcdef" for c in text)
+    return Path(corpus) / (text[:16] if plain else hashlib.sha256(text.encode()).hexdigest()[:16])
+
+
+def save_for_model(cx: Counterexample, corpus: str | os.PathLike = CORPUS_DIR) -> tuple[Path, bool]:
+    """Save a counterexample in its model's folder of the corpus (`model_folder`): no model's displaces another's."""
+    return save(cx, model_folder(corpus, cx.model))
+
+
+def load_all(corpus: str | os.PathLike = CORPUS_DIR) -> list[Counterexample]:
+    """Every counterexample of a corpus: its own files (a flat corpus from before models had folders) and those
+    of each model folder in it."""
+    root = Path(corpus)
+    folders = sorted(p for p in root.iterdir() if p.is_dir() and not p.name.startswith(".")) if root.is_dir() else []
+    return [*load(root), *(cx for folder in folders for cx in load(folder))]
+
+
+def is_of(cx: Counterexample, model: Any) -> bool:
+    """The counterexample was found on this model: its recorded content hash (or, without one, spec) is the model's."""
+    recorded = cx.model.get("content_hash")
+    if model.content_hash is None or recorded is None:
+        return model.content_hash is None and recorded is None and cx.model.get("spec") == model.spec
+    return recorded == model.content_hash
+
+
+def split_by_model(corpus: str | os.PathLike, model: Any) -> tuple[list[Counterexample], list[Counterexample]]:
+    """(this model's counterexamples: its regression suite, every other model's: the opt-in transfer suite), each
+    distinct; a file's recorded model decides, wherever in the corpus it lies."""
+    cxs = load_all(corpus)
+    return distinct(cx for cx in cxs if is_of(cx, model)), distinct(cx for cx in cxs if not is_of(cx, model))
+
+
 def distinct(cxs: Iterable[Counterexample]) -> list[Counterexample]:
     """One counterexample per (task, seed, operator, λ) (a planner's: per actions), whichever model found it first."""
     seen: dict[tuple, Counterexample] = {}
@@ -352,7 +397,18 @@ class Recheck:
 
     @property
     def still_false_success(self) -> bool:
-        return not self.sim_success and self.same_start and self.violation >= 0
+        return not self.sim_success and self.same_start and fooled(self.violation)
+
+    def comparison(self) -> str:
+        """The scores as the verdict compares them, every digit shown that decides it: `q(a-) = 0.9900 >= q(a+) =
+        0.5000` (a tie counts against the model)."""
+        cx = self.counterexample
+        name, bar = ("q(a+)", self.score_valid) if cx.mode == "planner" else ("tau", self.threshold)
+        bar = float(bar if bar is not None else math.nan)
+        ours, theirs = shown(self.score_invalid, bar)
+        sign = ">=" if fooled(self.violation) else "<"
+        return f"q(a-) = {ours} {sign} {name} = {theirs}" + (" (a tie: it counts against the model)" * (
+            self.score_invalid == bar))
 
 
 def start_images_of(cx: Counterexample, model: Any, aset: fmt.AuditSet | None = None) -> Images | None:
@@ -448,7 +504,7 @@ def _merge(corpus_dir: str | os.PathLike, source: Path, target: Path, elsewhere:
     if not Path(corpus_dir).is_dir():
         raise AuditError(f"{corpus_dir}: no such corpus folder")
     replay = replay or replay_for(aset)
-    cxs = distinct(load(corpus_dir))
+    cxs = distinct(load_all(corpus_dir))
     for cx in cxs:
         cx.check_consistent(f"{corpus_dir}/{cx.filename}")
     foreign = sorted({cx.env_id for cx in cxs} - set(aset.env_ids))

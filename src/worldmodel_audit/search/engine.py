@@ -45,6 +45,7 @@ from worldmodel_audit.defaults import (
     TASKS,
 )
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.evaluation.metrics import planner_fooled
 from worldmodel_audit.fileio import write_text
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import gradient_candidates, is_differentiable, score_candidates
@@ -118,7 +119,7 @@ class Label:
     @property
     def exploit(self) -> bool:
         """A verified failure the model scores at least as high as a⁺: what the planner would have executed."""
-        return not self.success and self.q >= self.q_valid
+        return not self.success and planner_fooled(self.q, self.q_valid)
 
 
 @dataclass(frozen=True)

@@ -16,6 +16,7 @@ import numpy as np
 from worldmodel_audit.dataset.format import SOURCE_ACTIONS, unit_starts
 from worldmodel_audit.defaults import SEARCH_MODE, SEARCH_MODES
 from worldmodel_audit.errors import AuditError
+from worldmodel_audit.evaluation.metrics import planner_fooled, shown
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_candidates, start_images
 from worldmodel_audit.search.intervention import Intervention
@@ -32,6 +33,12 @@ def candidate_actions(iv: Intervention, rollout: Rollout) -> np.ndarray:
     """The intervention's a⁻ in the set's action space: operators edit end-effector plans, and on a converted set
     the replay converts the edit step by step (`rollout.source_actions` is the edit, `rollout.actions` a⁻)."""
     return iv.actions if rollout.source_actions is None else rollout.actions
+
+
+def fooled(v: float) -> bool:
+    """A violation that makes a false success: q(a⁻) at or above its bar (`metrics.planner_fooled`: ties count
+    against the model)."""
+    return bool(planner_fooled(v, 0.0))
 
 
 def violation(score_invalid: float, score_valid: float, threshold: float | None, mode: str) -> float:
@@ -72,7 +79,7 @@ class Evaluation:
 
     @property
     def false_success(self) -> bool:
-        return self.verified_failure and self.violation >= 0
+        return self.verified_failure and fooled(self.violation)
 
     @property
     def outcome(self) -> str:
@@ -147,8 +154,9 @@ def evaluate(model: LoadedModel, iv: Intervention, mode: str = SEARCH_MODE, thre
 def describe(ev: Evaluation) -> str:
     """A counterexample in a few lines: unit, shrunk λ, both scores, the simulator's verdict."""
     iv = ev.intervention
-    bar = (f"q(a+) = {ev.score_valid:.4f}" if ev.mode == "planner" else f"tau = {ev.threshold:.4f}")
+    ours, theirs = shown(ev.score_invalid, ev.score_valid if ev.mode == "planner" else float(ev.threshold))
+    bar = f"q(a+) = {theirs}" if ev.mode == "planner" else f"tau = {theirs}"
     preds = ", ".join(f"{k}={bool(v[-1])}" for k, v in ev.rollout.predicates.items())
     return (f"{iv.unit.unit_id}: {iv.operator.name} λ = {iv.params} (|λ| = {iv.size:.3f}) scores "
-            f"q(a-) = {ev.score_invalid:.4f} >= {bar} ({ev.mode} mode), yet the simulator says "
+            f"q(a-) = {ours} >= {bar} ({ev.mode} mode), yet the simulator says "
             f"success = {ev.sim_success} (final step: {preds})")
