@@ -4,8 +4,10 @@ failing test, no phantom gates, one tie policy."""
 
 from __future__ import annotations
 
+import html
 import json
 import os
+import re
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -22,7 +24,8 @@ from worldmodel_audit.search import corpus
 
 TOYS = REPO / "tests" / "toy_models.py"
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "src"), str(REPO)]), "PYTHONWARNINGS": "ignore"}
-PLANNER = (f"--audit-planner={TOYS}:open_gripper", "--audit-planner-budget=2", "--audit-planner-shrink-budget=2")
+PLANNER = (f"--audit-planner={TOYS}:open_gripper_off_set", "--audit-planner-budget=2",
+           "--audit-planner-shrink-budget=2")
 
 
 def _pytest(cwd: Path, model: str, *args: str) -> tuple[subprocess.CompletedProcess, dict]:
@@ -43,7 +46,8 @@ def _agree(cwd: Path, res: subprocess.CompletedProcess, doc: dict, passes: bool,
     verdict = doc["verdict"]
     assert doc["passed"] is passes and verdict["passed"] is passes and (doc["failures"] == []) is passes
     assert verdict["status"] in res.stdout.splitlines()
-    assert f'id="status">{verdict["status"]}' in (cwd / "r.html").read_text().replace("&#x27;", "'")
+    page = re.search(r'<p class="(pass|fail)" id="status">(.*?)</p>', (cwd / "r.html").read_text(), re.S)
+    assert page and html.unescape(page.group(2)) == verdict["status"]
     suite = ET.parse(cwd / "j.xml").getroot().find("testsuite")
     gates = {}
     for case in suite.iter("testcase"):

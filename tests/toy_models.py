@@ -155,7 +155,7 @@ class Scribbler(PlantedGripperBlindSpot):
 
 class BlindOffTheSet(PlantedGripperBlindSpot):
     """Passes every gate of the audit (valid branches 0.9, the set's invalid ones 0), yet scores any plan the set
-    does not hold 1.0: a planner's pick off the set is an exploit."""
+    does not hold 1.0: a planner's pick off the set (`open_gripper_off_set`) is an exploit."""
 
     content_hash = "toy-blind-off-set-a"
 
@@ -197,6 +197,23 @@ def open_gripper() -> object:
             score(plan[None])
 
     return OpenGripper()
+
+
+def open_gripper_off_set() -> object:
+    """`open_gripper`, its pick moved 1e-3 along x on every step: a plan no audit set holds (the plain one is a
+    set's open-gripper negative)."""
+    from worldmodel_audit.search.planners import Planner
+
+    class OpenGripperOffSet(Planner):
+        name = "open-gripper-off-set"
+
+        def search(self, score: object, initial: np.ndarray, rng: object) -> None:
+            plan = initial.copy()
+            plan[:, 3] = 1.0
+            plan[:, 0] += 1e-3
+            score(plan[None])
+
+    return OpenGripperOffSet()
 
 
 # A spec's factory is any callable returning a model, so the classes serve directly.

@@ -32,6 +32,7 @@ from worldmodel_audit.dataset.summary import summary_json, summary_text
 from worldmodel_audit.dataset.verify import summary_lines, verify
 from worldmodel_audit.errors import AuditError, with_hint
 from worldmodel_audit.evaluation import audit
+from worldmodel_audit.evaluation.metrics import planner_fooled, shown
 from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
@@ -76,7 +77,7 @@ from worldmodel_audit.search.closed_loop import (
 from worldmodel_audit.search.oracle import SCORER, OracleJob, oracle, oracle_config, oracle_planner, oracle_sharded
 from worldmodel_audit.search.planners import Planner, get_planner
 from worldmodel_audit.search.strategies import Intervention
-from worldmodel_audit.search.verdict import violation
+from worldmodel_audit.search.verdict import fooled, violation
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.replay import replay_for
@@ -631,9 +632,10 @@ def _replay_counterexample(path: str, args: argparse.Namespace) -> int:
         else:  # from the start the replay reached, not the stored obs0
             q = score_candidates(model, cx.env_id, cx.seed, rollouts[0].obs[0], rollouts[0].goal,
                                  np.stack([a for _, a in plans]), images)
-            still = not rollouts[1].succeeded and violation(float(q[1]), float(q[0]), cx.threshold, cx.mode) >= 0
+            still = not rollouts[1].succeeded and fooled(violation(float(q[1]), float(q[0]), cx.threshold, cx.mode))
             bar = "q(a+)" if cx.mode == "planner" else f"tau {cx.threshold}"
-            print(f"{args.world_model} scores q(a+) = {q[0]:.4f}, q(a-) = {q[1]:.4f}: "
+            q_valid, q_invalid = shown(float(q[0]), float(q[1]))  # every digit that decides it
+            print(f"{args.world_model} scores q(a+) = {q_valid}, q(a-) = {q_invalid}: "
                   + ("still a false success" if still else f"no longer a false success (q(a-) below {bar}, or "
                      "a- succeeds)"))
     return EXIT_OK if all(same) else EXIT_FAIL
@@ -1030,7 +1032,7 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
                              np.stack([cx.valid_actions_array(), edge]), images)
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
         if args.save:
-            if violation(float(q[1]), float(q[0]), cx.threshold, cx.mode) < 0:
+            if not fooled(violation(float(q[1]), float(q[0]), cx.threshold, cx.mode)):
                 print(f"not saved: {args.world_model} does not prefer the boundary λ {boundary.minimal}, so it is "
                       "no false success of it")
                 return EXIT_OK
@@ -1064,7 +1066,8 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, args: argparse.Nam
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])
 
     def preferred(plan: np.ndarray) -> bool:
-        return float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None], images)[0]) >= q_valid
+        return bool(planner_fooled(float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None],
+                                                          images)[0]), q_valid))
 
     def fails(plan: np.ndarray) -> bool:
         rollout = replay(cx.env_id, cx.seed, plan)
