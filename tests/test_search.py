@@ -315,5 +315,5 @@ def test_gathering_corpora_keeps_the_smallest_of_each(tmp_path: Path, capsys: py
     for folder, steps in (("a", 20), ("b", 14), ("c", 31)):
         corpus.save(corpus.Counterexample(**{**base.to_json(), "params": {"open_steps": steps}}), tmp_path / folder)
     assert main(["corpus", "gather", *(str(tmp_path / f) for f in "abc"), "--into", str(tmp_path / "all")]) == 0
-    assert [cx.params["open_steps"] for cx in corpus.load(tmp_path / "all")] == [14]
+    assert [cx.params["open_steps"] for cx in corpus.load_all(tmp_path / "all")] == [14]  # in its model's folder
     assert "gathered 3 counterexample(s) from 3 folder(s): wrote 2" in capsys.readouterr().out

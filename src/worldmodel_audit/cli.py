@@ -1101,10 +1101,11 @@ def _cmd_corpus(args: argparse.Namespace) -> int:
         return EXIT_OK
     if args.corpus_command == "gather":
         _outputs(args, folders=("into",))
-        found = [cx for source in args.sources for cx in corpus.load(source)]
-        kept = sum(corpus.save(cx, args.into)[1] for cx in found)
+        found = [cx for source in args.sources for cx in corpus.load_all(source)]  # every model's folder
+        kept = sum(corpus.save_for_model(cx, args.into)[1] for cx in found)  # each into its model's folder
         print(f"gathered {len(found)} counterexample(s) from {len(args.sources)} folder(s): wrote {kept} into "
-              f"{args.into}, which holds {len(corpus.load(args.into))} (one per unit and operator, the smallest)")
+              f"{args.into}, which holds {len(corpus.load_all(args.into))} (one per model, unit and operator, the "
+              "smallest)")
         return EXIT_OK
     out, added = corpus.merge(args.corpus, args.set, args.out)
     print(f"added {added} counterexample branch(es) as split `found` units; wrote {out}")
