@@ -113,10 +113,10 @@ def test_a_killed_xdist_search_leaves_only_complete_counterexamples(tmp_path: Pa
                              "--audit-search-budget=6", f"--audit-corpus={store}", "-n", "2", "-p", "no:cacheprovider",
                              "-q", "-k", "search and open-lift"], cwd=tmp_path, stdout=subprocess.DEVNULL,
                             stderr=subprocess.DEVNULL, start_new_session=True)
-    while not list(store.glob("*.json")) and proc.poll() is None:  # bounded by the run's end
+    while not list(store.glob("*/*.json")) and proc.poll() is None:  # in the model's folder; bounded by the run's end
         time.sleep(0.05)
     os.killpg(proc.pid, signal.SIGKILL)  # the controller and both workers, mid-write
     proc.wait()
-    saved = corpus.load(store)  # every file that is there parses
+    saved = corpus.load_all(store)  # every file that is there parses
     assert saved, "the search wrote no counterexample before it was killed"
     assert all(cx.operator == "open-lift" for cx in saved)
