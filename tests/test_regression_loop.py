@@ -55,7 +55,7 @@ def _agree(cwd: Path, res: subprocess.CompletedProcess, doc: dict, passes: bool,
         if "gate" in props:
             gates[props["gate"]] = props["passed"] == "true"
     assert gates == {g["name"]: g["passed"] for g in verdict["gates"]}  # every gate a JUnit case, agreeing
-    assert "NOTSET" not in out  # no phantom gate
+    assert "NOTSET" not in out and not [c for c in suite.iter("testcase") if "NOTSET" in c.get("name")]  # no phantom
     failing = [line for line in res.stdout.splitlines() if line.startswith("FAIL: ")]
     assert len(failing) == len(set(failing))  # one line per failing gate
 
@@ -103,7 +103,7 @@ def test_two_models_each_keep_their_own_exploits_and_every_output_agrees(tmp_pat
     assert len(list(b_folder.glob("*.json"))) == len(_failed(b_run, "test_planner_attack"))
     assert all(json.loads(p.read_text())["model"]["content_hash"] == "toy-blind-off-set-b"
                for p in b_folder.glob("*.json"))
-    assert "toy-blind-off-set-a" not in (tmp_path / "r.html").read_text()  # B's report lists none of A's
+    assert "toy_models.py:blind_a" not in (tmp_path / "r.html").read_text()  # B's report lists none of A's
     # the transfer suite, asked for: A's counterexamples against B, under their own test and gate names
     transfer, t_doc = _pytest(tmp_path, "blind_b", "--audit-transfer")
     _agree(tmp_path, transfer, t_doc, passes=False)
