@@ -34,6 +34,7 @@ from worldmodel_audit.dataset.verify import summary_lines, verify
 from worldmodel_audit.errors import AuditError, with_hint
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.evaluation.calibration import calibration_sentences, calibration_text
+from worldmodel_audit.evaluation.metrics import planner_fooled, shown
 from worldmodel_audit.fileio import check_writable_file, check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
@@ -80,7 +81,7 @@ from worldmodel_audit.search.closed_loop import (
 from worldmodel_audit.search.oracle import SCORER, OracleJob, oracle, oracle_config, oracle_planner, oracle_sharded
 from worldmodel_audit.search.planners import Planner, all_planners, get_planner
 from worldmodel_audit.search.strategies import Intervention
-from worldmodel_audit.search.verdict import violation
+from worldmodel_audit.search.verdict import fooled, violation
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.replay import replay_for
@@ -254,8 +255,10 @@ def _parser() -> argparse.ArgumentParser:
     a.add_argument("--html", metavar="PATH", help="write the self-contained HTML report (with filmstrips)")
     a.add_argument("--no-render", action="store_true", help="HTML report without filmstrips (no simulator)")
     _gate_on_arg(a)
-    a.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report "
-                                                  "(default: .wmaudit/counterexamples, if present)")
+    a.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report: the model's own, from "
+                                                  "its folder of the corpus (default: .wmaudit/counterexamples)")
+    a.add_argument("--transfer", action="store_true", help="the HTML report also lists other models' counterexamples "
+                                                           "of the corpus, as the transfer suite")
     a.add_argument("--attack-train", nargs="?", const=D.PLANNER, default=None, metavar="PLANNER",
                    help="also attack the model on its own training starts (the train split) with these "
                         "comma-separated planners (default when given: %(const)s), each pick replayed, cached as "
@@ -546,9 +549,9 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     reason = None if args.no_cache else uncached_reason(result.model, result.aset)
     if reason:
         print(f"score cache: off ({reason})")
-    hint = score_kind_hint(result.model, result.scores)
-    if hint:
-        print(hint)
+    for hint in (score_kind_hint(result.model, result.scores), audit.tie_warning(result)):
+        if hint:
+            print(hint)
     diagnosis = calibration_sentences(result.metrics.calibration)
     print("\n" + calibration_text(result.metrics.calibration))
     train_runs = _train_attacks(args, result, plans)
@@ -556,17 +559,18 @@ def _cmd_audit(args: argparse.Namespace) -> int:
     for line in diagnosis:
         print(line)
     verdict = result.verdict()
-    print("\n" + "\n".join(verdict.lines()) + "\n\n" + verdict.status())
+    print("\n" + "\n".join(verdict.summary()))  # each failing gate once, then the status line
     if args.json:
         doc = audit.report_json(result, verdict) | {"diagnosis": diagnosis}
         write_json(args.json, doc | ({"train_attack": attack_report(result.model, train_runs)} if train_runs else {}))
     if args.html:
 
-        cxs = corpus.distinct(corpus.load(args.corpus or D.CORPUS_DIR))
+        cxs, others = corpus.split_by_model(args.corpus or D.CORPUS_DIR, result.model)
+        others = others if args.transfer else []
         if not args.no_render:
             print(f"rendering {report.filmstrip_count(result, cxs)} filmstrips for {args.html}", flush=True)
         written = report.write_html(result, args.html, cxs, render=not args.no_render, verdict=verdict,
-                                    train_attacks=train_runs)
+                                    train_attacks=train_runs, transfer=others)
         print(f"wrote {written}")
     return EXIT_OK if verdict.passed else EXIT_FAIL
 
@@ -699,9 +703,10 @@ def _replay_counterexample(path: str, args: argparse.Namespace) -> int:
         else:  # from the start the replay reached, not the stored obs0
             q = score_candidates(model, cx.env_id, cx.seed, rollouts[0].obs[0], rollouts[0].goal,
                                  np.stack([a for _, a in plans]), images)
-            still = not rollouts[1].succeeded and violation(float(q[1]), float(q[0]), cx.threshold, cx.mode) >= 0
+            still = not rollouts[1].succeeded and fooled(violation(float(q[1]), float(q[0]), cx.threshold, cx.mode))
             bar = "q(a+)" if cx.mode == "planner" else f"tau {cx.threshold}"
-            print(f"{args.world_model} scores q(a+) = {q[0]:.4f}, q(a-) = {q[1]:.4f}: "
+            q_valid, q_invalid = shown(float(q[0]), float(q[1]))  # every digit that decides it
+            print(f"{args.world_model} scores q(a+) = {q_valid}, q(a-) = {q_invalid}: "
                   + ("still a false success" if still else f"no longer a false success (q(a-) below {bar}, or "
                      "a- succeeds)"))
     return EXIT_OK if all(held) else EXIT_FAIL
@@ -818,7 +823,7 @@ def _cmd_search(args: argparse.Namespace) -> int:
             for doc, text in zip(out["counterexamples"], out["described"], strict=True):
                 cx = corpus.Counterexample.from_json(doc)
                 found.append(cx)
-                print(f"  {text}" + ("" if args.no_save else _saved_text(*corpus.save(cx, root))))
+                print(f"  {text}" + ("" if args.no_save else _saved_text(*corpus.save_for_model(cx, root))))
     if args.json:
         write_json(args.json, {"counterexamples": [cx.to_json() for cx in found],
                                "metrics": {"false_successes": len(found), "unverified": unverified}})
@@ -968,7 +973,7 @@ def _attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel,
         docs.append(doc)
     for line in underfit_lines(runs, args.max_exploit_rate):
         print(line + "\n")
-    saved = sum(corpus.save(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
+    saved = sum(corpus.save_for_model(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
                 for p, c, e in failing if e.outcome == "fails") if args.corpus else 0
     if saved:
         print(f"saved {saved} closed-loop counterexample(s) to {args.corpus}")
@@ -1057,7 +1062,7 @@ def _save_exploits(folder: str, runs: list, model: LoadedModel, aset: AuditSet) 
         for a in attempts:
             if a.exploited:
                 cx = corpus.from_attempt(a, aset.units[a.unit_id], model, aset, planner, config)
-                saved += corpus.save(cx, folder)[1]
+                saved += corpus.save_for_model(cx, folder)[1]
     return saved
 
 
@@ -1123,7 +1128,7 @@ def _cmd_shrink(args: argparse.Namespace) -> int:
                              np.stack([cx.valid_actions_array(), edge]), images)
         print(f"{args.world_model}: q(a+) = {q[0]:.4f}, q(a- at the boundary) = {q[1]:.4f}")
         if args.save:
-            if violation(float(q[1]), float(q[0]), cx.threshold, cx.mode) < 0:
+            if not fooled(violation(float(q[1]), float(q[0]), cx.threshold, cx.mode)):
                 print(f"not saved: {args.world_model} does not prefer the boundary λ {boundary.minimal}, so it is "
                       "no false success of it")
                 return EXIT_OK
@@ -1157,7 +1162,8 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, args: argparse.Nam
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])
 
     def preferred(plan: np.ndarray) -> bool:
-        return float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None], images)[0]) >= q_valid
+        return bool(planner_fooled(float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, plan[None],
+                                                          images)[0]), q_valid))
 
     def fails(plan: np.ndarray) -> bool:
         rollout = replay(cx.env_id, cx.seed, plan)
@@ -1186,14 +1192,15 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, args: argparse.Nam
 
 def _cmd_corpus(args: argparse.Namespace) -> int:
     if args.corpus_command == "list":
-        for cx in corpus.load(args.corpus):
+        for cx in corpus.load_all(args.corpus):
             print(f"{cx.test_id}  q(a+) {cx.score_valid:.4f}  q(a-) {cx.score_invalid:.4f}  model {cx.model['spec']}")
         return EXIT_OK
     if args.corpus_command == "gather":
         _outputs(args, folders=("into",))
         found, kept = corpus.gather(args.sources, args.into)
         print(f"gathered {found} counterexample(s) from {len(args.sources)} folder(s): wrote {kept} into "
-              f"{args.into}, which holds {len(corpus.load(args.into))} (one per unit and operator, the smallest)")
+              f"{args.into}, which holds {len(corpus.load_all(args.into))} (one per model, unit and operator, the "
+              "smallest)")
         return EXIT_OK
     out, added = corpus.merge(args.corpus, args.set, args.out)
     print(f"added {added} counterexample branch(es) as split `found` units; wrote {out}")
