@@ -172,15 +172,15 @@ PACKAGE_DATA = fmt.REFERENCE_SET.parent  # the installed package's data folder
 
 
 def _notes_in(tmp: Path) -> Path:
-    """A folder holding a user's file named as the gathered counterexample's file will be."""
-    into = tmp / "into"
-    into.mkdir()
-    (into / corpus.read(tmp / "corpus" / "cx.json").filename).write_text("my notes")
+    """A folder holding a user's file named as the gathered counterexample's file will be (in its model's folder)."""
+    into, cx = tmp / "into", corpus.read(tmp / "corpus" / "cx.json")
+    corpus.model_folder(into, cx.model).mkdir(parents=True)
+    (corpus.model_folder(into, cx.model) / cx.filename).write_text("my notes")
     return into
 
 
 def _notes_kept(tmp: Path) -> bool:
-    return [p.read_text() for p in (tmp / "into").iterdir()] == ["my notes"]
+    return [p.read_text() for p in (tmp / "into").rglob("*") if p.is_file()] == ["my notes"]
 
 
 def _succeeding_counterexample(tmp: Path) -> Path:
@@ -431,7 +431,7 @@ CASES = [
          lambda t: not (t / "into").exists()),
     Case("corpus gather two records of one counterexample found at different times",
          lambda t: ["corpus", "gather", str(_corpus(t / "a")), str(_corpus(t / "b", found_at="2000-01-01T00:00:00Z")),
-                    "--into", str(t / "into")], 0, "", lambda t: len(list((t / "into").glob("*.json"))) == 1),
+                    "--into", str(t / "into")], 0, "", lambda t: len(list((t / "into").rglob("*.json"))) == 1),
     Case("replay a counterexample whose a- now succeeds (stored label False: DISAGREES)",
          lambda t: ["replay", str(_succeeding_counterexample(t))], 1, "", sim=True),
     *[Case(f"replay a closed-loop report {name}", lambda t, d=doc: ["replay", str(_loop_report(t, d))], 2, message,

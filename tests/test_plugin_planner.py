@@ -83,8 +83,9 @@ def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.
     outcomes = first.parseoutcomes()
     gates = 4 + 1 + 1 + 1  # the audit's four, the exploit-rate, closed-loop failure and planning-gap gates join -k
     assert outcomes.get("passed", 0) + outcomes.get("failed", 0) == 7 + gates  # and 7 episodes
-    first.stdout.fnmatch_lines(["*: planner cem (cold start) closed loop K=25 failure rate = *over * verified starts*",
-                                "*: planner cem (cold start) planning gap = *paired t*"])  # the summary's verdict
+    for gate in ("*: planner cem (cold start) closed loop K=25 failure rate = *over * verified starts*",
+                 "*: planner cem (cold start) planning gap = *paired t*"):  # the summary: passing gates first
+        first.stdout.fnmatch_lines([gate])
     assert len(list((pytester.path / "cache" / "episodes").glob("*.json"))) == 7  # which read the cached episodes
     (loop,) = json.loads((pytester.path / "r.json").read_text())["closed_loop"]  # as `wmaudit attack --json` has it
     assert loop["metrics"]["closed_loop_success"]["n"] == 7 and loop["planning_gap"]["n"] == 7

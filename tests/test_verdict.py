@@ -232,7 +232,8 @@ def test_bad_split_task_and_planner_names_are_usage_errors_that_list_the_choices
     split = _pytest(tmp_path, model, "--audit-split=tset")
     assert split.returncode == 4 and "no units in split 'tset'; its splits: test" in split.stderr, split.stderr
     task = _pytest(tmp_path, model, "--audit-tasks=PushCub-v1")
-    assert task.returncode == 4 and "no task PushCub-v1; it has PickCube-v1, StackCube-v1, PushCube-v1" in task.stderr
+    assert task.returncode == 4 and ("no task PushCub-v1; did you mean PushCube-v1?; it has PickCube-v1, "
+                                       "StackCube-v1, PushCube-v1") in task.stderr
     planner = _pytest(tmp_path, model, "--audit-planner=cme")
     assert planner.returncode == 4 and "cme" in planner.stderr and "cem" in planner.stderr, planner.stderr
     cli = _cli(tmp_path, "audit", "--world-model", f"{TOYS}:constant", "--split", "tset")

@@ -580,7 +580,8 @@ def _train_plans(args: argparse.Namespace) -> list[tuple[str, Planner, AttackCon
     if args.attack_train is None:
         return []
     return [(name, get_planner(name), AttackConfig(start, split="train"))
-            for name in _names(args.attack_train) for start in _names(args.attack_start)]
+            for name in _names(args.attack_train, "--attack-train")
+            for start in _names(args.attack_start, "--attack-start")]
 
 
 def _train_attacks(args: argparse.Namespace, result: audit.AuditResult,
@@ -881,7 +882,7 @@ def _names(text: str, flag: str) -> list[str]:
 
 def _choices(flag: str) -> str:
     """What a comma-separated option takes, in words."""
-    if flag.endswith("planner") or flag.endswith("planners"):
+    if flag.endswith(("planner", "planners", "--attack-train")):
         return f"{', '.join(all_planners())}, or module:factory"
     if flag.endswith("start") or flag.endswith("starts"):
         return ", ".join(D.STARTS)
