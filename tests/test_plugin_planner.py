@@ -98,6 +98,6 @@ def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.
     doc = json.loads(saved[0].read_text())
     assert doc["extra"]["closed_loop"]["replan_every"] == 25 and len(doc["actions"]) == 50
     again = pytester.runpytest_subprocess(model, *args[:5], "--audit-corpus", "corpus", "-k", "counterexample")
-    rechecks = [line for line in again.outlines if line.startswith("FAILED") and "counterexample" in line]
+    rechecks = [line for line in again.outlines if line.startswith("FAILED") and "test_counterexample[" in line]
     assert len(rechecks) == len(saved)  # the same loop with the same model fails the same way
     again.stdout.fnmatch_lines(["*the closed loop (cem, cold start, replanning every 25 steps*still fails*"])
