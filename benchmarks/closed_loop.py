@@ -27,7 +27,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.fileio import write_json, write_text
 from worldmodel_audit.models.scoring import default_cache_dir
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.present.report import loop_chart
+from worldmodel_audit.present.charts import loop_chart
 from worldmodel_audit.search.attack import AttackConfig, attack, summarize
 from worldmodel_audit.search.closed_loop import (
     Episode,
