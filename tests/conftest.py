@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import writing
 from worldmodel_audit.defaults import KEY_ENV
 from worldmodel_audit.sim.rollout import Rollout
 
@@ -51,10 +52,10 @@ def synthetic_set(out: Path, units: int = 3, negatives: int = 2, backend: str = 
             items.append(({**base, "episode_id": len(items), "success": False, "role": "negative",
                            "operator": f"op{k}", "family": "contact", "params": {"x": k + 1}},
                           fmt.rollout_arrays(make_rollout(u, False, value=u + 0.5 * k))))
-    doc = fmt.trajectory_json("Fake-v1", {"obs_mode": "state"}, 5, [])
+    doc = writing.trajectory_json("Fake-v1", {"obs_mode": "state"}, 5, [])
     manifest = {"complete": True, "build": {"sim_backend": backend}, "versions": {},
                 "counts": {"bases": units, "negatives": units * negatives, "random_failures": 0}}
-    return fmt.write(out, manifest, {"Fake-v1": (doc, items)})
+    return writing.write(out, manifest, {"Fake-v1": (doc, items)})
 
 
 @pytest.fixture

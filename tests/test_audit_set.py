@@ -12,6 +12,7 @@ import pytest
 from conftest import synthetic_set
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import writing
 from worldmodel_audit.errors import AuditSetError
 
 
@@ -28,8 +29,8 @@ def test_round_trip(fake_set: Path) -> None:
 
 def test_content_hash_ignores_file_bytes_and_compression(tmp_path: Path, monkeypatch) -> None:
     a = fmt.load(synthetic_set(tmp_path / "a")).content_hash
-    monkeypatch.setattr(fmt, "_COMPRESSION", {"compression": "lzf"})
-    monkeypatch.setattr(fmt, "_MIN_COMPRESSED_BYTES", 0)
+    monkeypatch.setattr(writing, "_COMPRESSION", {"compression": "lzf"})
+    monkeypatch.setattr(writing, "_MIN_COMPRESSED_BYTES", 0)
     b_path = synthetic_set(tmp_path / "b")
     assert (tmp_path / "a" / "Fake-v1.h5").read_bytes() != (b_path / "Fake-v1.h5").read_bytes()
     assert fmt.load(b_path).content_hash == a
@@ -119,14 +120,14 @@ def test_wrong_schema(fake_set: Path) -> None:
 
 
 def test_a_unit_crossing_splits_is_refused(tmp_path: Path, monkeypatch) -> None:
-    real_write = fmt.write
+    real_write = writing.write
 
     def cross(out, manifest, tasks):  # a negative of a train unit labelled test, with valid hashes
         doc, items = tasks["Fake-v1"]
         items[1] = ({**items[1][0], "split": "test"}, items[1][1])
         return real_write(out, manifest, {"Fake-v1": (doc, items)})
 
-    monkeypatch.setattr(fmt, "write", cross)
+    monkeypatch.setattr(writing, "write", cross)
     path = synthetic_set(tmp_path / "s")
     with pytest.raises(AuditSetError, match="crosses splits"):
         fmt.load(path)
@@ -160,9 +161,10 @@ def test_rewrite_replaces_atomically_and_leaves_no_temp_dirs(tmp_path: Path) -> 
 def test_failed_write_keeps_the_old_set(tmp_path: Path) -> None:
     out = synthetic_set(tmp_path / "s", units=2)
     before = fmt.load(out).content_hash
-    bad = {"Fake-v1": (fmt.trajectory_json("Fake-v1", {}, 5, []), [({"episode_id": 0}, {"x": np.array([object()])})])}
+    doc = writing.trajectory_json("Fake-v1", {}, 5, [])
+    bad = {"Fake-v1": (doc, [({"episode_id": 0}, {"x": np.array([object()])})])}
     with pytest.raises(TypeError):
-        fmt.write(out, {"counts": {}}, bad)
+        writing.write(out, {"counts": {}}, bad)
     assert fmt.load(out).content_hash == before
     assert sorted(p.name for p in tmp_path.iterdir()) == ["s"]
     shutil.rmtree(out)

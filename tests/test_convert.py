@@ -15,6 +15,7 @@ import pytest
 from conftest import requires_sim, wmaudit
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import writing
 from worldmodel_audit.dataset.completeness import PLAN_KEYS
 from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.summary import summarize
@@ -47,7 +48,7 @@ def reference_subset(out: Path, tasks: tuple[str, ...] | None = None, splits: tu
     # it records no split fractions and no plan
     manifest["build"] = {k: v for k, v in manifest["build"].items() if k not in ("split_fractions", *PLAN_KEYS)}
     manifest.update(summarize([m for _, items in docs.values() for m, _ in items], []))
-    return fmt.write(out, manifest, docs, observations_from=ref.path)  # its start images too
+    return writing.write(out, manifest, docs, observations_from=ref.path)  # its start images too
 
 
 @pytest.fixture(scope="module")

@@ -15,6 +15,7 @@ from conftest import requires_sim, wmaudit
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import observations as obs
+from worldmodel_audit.dataset import writing
 from worldmodel_audit.dataset.add_observations import add_observations
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.summary import summarize
@@ -57,7 +58,7 @@ def subset(aset: fmt.AuditSet, unit_ids: set[str], out: Path, images: bool = Tru
             tasks[env_id] = (doc, [({**m, "episode_id": i}, a) for i, (m, a) in enumerate(items)])
     manifest = {k: v for k, v in aset.manifest.items() if k not in ("files", "content_hash", "schema")}
     manifest.update(summarize([m for _, items in tasks.values() for m, _ in items], []))
-    return fmt.load(fmt.write(out, manifest, tasks, observations_from=aset.path if images else None))
+    return fmt.load(writing.write(out, manifest, tasks, observations_from=aset.path if images else None))
 
 
 def copy_set(aset: fmt.AuditSet, out: Path) -> Path:

@@ -12,6 +12,7 @@ import pytest
 from conftest import requires_sim
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import writing
 from worldmodel_audit.defaults import START_ATOL, TRAJECTORY_ATOL
 from worldmodel_audit.sim import start as st
 from worldmodel_audit.sim.nudge import nudged_resets
@@ -76,7 +77,7 @@ def rewritten(aset: fmt.AuditSet, out: Path, edit) -> fmt.AuditSet:
                 items.append((meta, arrays))
         tasks[env_id] = (doc, items)
     manifest = {k: v for k, v in aset.manifest.items() if k not in ("files", "content_hash", "schema")}
-    return fmt.load(fmt.write(out, manifest, tasks), stamp_cache=None)
+    return fmt.load(writing.write(out, manifest, tasks), stamp_cache=None)
 
 
 def test_verify_holds_on_another_machine(small: fmt.AuditSet) -> None:

@@ -20,7 +20,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from worldmodel_audit.dataset import admission, outputs
+from worldmodel_audit.dataset import admission, outputs, writing
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.admission import Candidate, Exclusion, UnitDecision
 from worldmodel_audit.dataset.fragility import Probe, fragile
@@ -310,7 +310,7 @@ class Builder:
     def run(self) -> Path:
         start = time.perf_counter()
         with outputs.writing(self.out):  # one build of `out` at a time, from its partial folder to the swap
-            fmt.require_replaceable(self.out)  # before any work: an output path that is not ours is never replaced
+            outputs.require_replaceable(self.out)  # before any work: an output path that is not ours is never replaced
             self._prepare_partial()
             with make_executor(self.executor, self.workers, self.address) as execute:
                 bases = self._collect_bases(execute)
@@ -446,10 +446,10 @@ class Builder:
                     items.append((self._episode(task, job.seed, "train", b, len(items)), a))
             excluded += self._considered_exclusions(env_id, bases[env_id])
             env_kwargs = Simulator(task, sim_backend=self.config.sim_backend, num_envs=self.num_envs).env_kwargs
-            tasks_out[env_id] = (fmt.trajectory_json(env_id, env_kwargs, task.horizon, []), items)
+            tasks_out[env_id] = (writing.trajectory_json(env_id, env_kwargs, task.horizon, []), items)
         manifest = {"complete": True, "build": self.config.to_json(), "versions": library_versions(),
                     **summarize([m for _, items in tasks_out.values() for m, _ in items], excluded)}
-        fmt.write(self.out, manifest, {t: (doc, items) for t, (doc, items) in tasks_out.items()})
+        writing.write(self.out, manifest, {t: (doc, items) for t, (doc, items) in tasks_out.items()})
 
     @staticmethod
     def _episode(task: Task, seed: int, split: str, branch: dict, episode_id: int) -> dict[str, Any]:

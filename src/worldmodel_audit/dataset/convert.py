@@ -18,7 +18,7 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.dataset import outputs
+from worldmodel_audit.dataset import outputs, writing
 from worldmodel_audit.dataset.admission import B_CONVERT, B_CONVERT_POS, NO_NEGATIVE, Exclusion
 from worldmodel_audit.dataset.compare import slice_deltas, trajectory_delta
 from worldmodel_audit.dataset.format import AuditSet, Branch
@@ -200,7 +200,7 @@ def write_converted(aset: AuditSet, kept: list[Branch], replayed: dict, conv: Co
     metas = [m for _, items in tasks.values() for m, _ in items]
     manifest.update(summarize(metas, [*aset.manifest.get("excluded", []), *(x.to_json() for x in excluded)]))
     manifest["conversion"] = conv.record(aset)
-    return fmt.write(out, manifest, tasks, observations_from=aset.path)  # the same starts: their images too
+    return writing.write(out, manifest, tasks, observations_from=aset.path)  # the same starts: their images too
 
 
 def convert(aset: AuditSet, control_mode: str, out: str | os.PathLike, workers: int = 1, executor: str = "local",
@@ -208,7 +208,7 @@ def convert(aset: AuditSet, control_mode: str, out: str | os.PathLike, workers: 
     """Convert `aset` to `control_mode`, replaying every branch there, and write the kept ones to `out`."""
     check_convertible(aset, control_mode)
     with outputs.writing(out):  # one writer of `out`, from the check to the swap
-        fmt.require_replaceable(Path(out))
+        outputs.require_replaceable(Path(out))
         if Path(out).resolve() == aset.path.resolve():
             raise AuditError(f"refusing to write the converted set over its source {aset.label}; pick another --out")
         replayed, bounds, layouts = replay_converted(aset, control_mode, workers, executor, address, progress)

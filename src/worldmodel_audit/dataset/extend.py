@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import writing
 from worldmodel_audit.dataset.summary import summarize
 
 Item = tuple[dict[str, Any], Mapping[str, np.ndarray]]  # (episode meta, trajectory arrays)
@@ -33,4 +34,4 @@ def extend(aset: fmt.AuditSet, new: Mapping[str, list[Item]], out: str | os.Path
     metas = [m for _, items in tasks.values() for m, _ in items]
     manifest.update(summarize(metas, aset.manifest.get("excluded", [])))
     manifest.update(record or {})
-    return fmt.write(out, manifest, tasks, observations_from=aset.path)  # the start images come along
+    return writing.write(out, manifest, tasks, observations_from=aset.path)  # the start images come along

@@ -11,8 +11,6 @@ from __future__ import annotations
 import hashlib
 import json
 import os
-import shutil
-import tempfile
 from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -22,8 +20,8 @@ import h5py
 import numpy as np
 
 from worldmodel_audit.dataset import hdf5, observations, outputs, schema, stamps
-from worldmodel_audit.dataset.outputs import require_replaceable
 from worldmodel_audit.dataset.paths import MANIFEST, REFERENCE_NAME, REFERENCE_SET
+from worldmodel_audit.dataset.reading import check_episodes, read_episodes, read_json, require
 from worldmodel_audit.defaults import cache_dir
 from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.sim.replay import Starts
@@ -52,8 +50,6 @@ SOURCE_ACTIONS = "source_actions"
 # Manifest keys that are not part of the content hash (they do not change the data or its labels). The start images
 # (`observations`) carry their own hashes and are re-rendered from the seeds, so adding them keeps the set's hash.
 UNHASHED_MANIFEST_KEYS = ("content_hash", "versions", "created", "build_host", observations.MANIFEST_KEY)
-_COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
-_MIN_COMPRESSED_BYTES = 1024
 
 
 def canonical_json(obj: Any) -> bytes:
@@ -347,125 +343,7 @@ def _group_units(branches: Iterable[Branch]) -> dict[str, ContrastUnit]:
             for uid, p in positives.items()}
 
 
-# ---- writing -----------------------------------------------------------------------------------
-
-
-def trajectory_json(env_id: str, env_kwargs: Mapping[str, Any], max_episode_steps: int,
-                    episodes: list[dict]) -> dict[str, Any]:
-    """The `<EnvId>.json` document in ManiSkill's trajectory layout."""
-    return {"env_info": {"env_id": env_id, "env_kwargs": dict(env_kwargs), "max_episode_steps": max_episode_steps},
-            "commit_info": None, "source_type": "worldmodel-audit",
-            "source_desc": "simulator-verified paired action-intervention contrast units", "episodes": episodes}
-
-
-def _write_h5(path: Path, trajectories: Iterable[tuple[int, Mapping[str, np.ndarray]]]) -> None:
-    # HDF5 1.10+ object headers and single-chunk indexes: half the size of the default (1.8-compatible) layout.
-    def fill(f: h5py.File) -> None:
-        for episode_id, arrays in trajectories:
-            group = f.create_group(f"traj_{episode_id}")
-            for key, a in arrays.items():
-                kw = _COMPRESSION if a.nbytes >= _MIN_COMPRESSED_BYTES else {}
-                group.create_dataset(key, data=a, **kw)
-
-    path.write_bytes(hdf5.file_bytes(fill))  # built in memory: a full disk is one OSError here
-
-
-def _write_json(path: Path, obj: Any) -> None:
-    path.write_text(json.dumps(obj, indent=1, sort_keys=False) + "\n")
-
-
-def write(out: str | os.PathLike, manifest: dict[str, Any],
-          tasks: Mapping[str, tuple[dict[str, Any], list[tuple[dict, Mapping[str, np.ndarray]]]]],
-          observations_from: Path | None = None) -> Path:
-    """Write a complete set atomically: into a sibling temp dir, then swapped into place (`outputs`: one writer
-    at a time, files in the folder that are not the set's kept, a full disk one error with `out` as it was).
-
-    `tasks` maps env id -> (env_info document without episodes, [(episode meta, arrays)]). Episode metas
-    get their `data_sha256`; the manifest gets `files`, `schema` and the `content_hash`. The manifest's start images
-    (`observations`) are kept only with `observations_from`, the set whose image files are copied along.
-    """
-    out = Path(out)
-    with outputs.writing(out):
-        require_replaceable(out)
-        out.parent.mkdir(parents=True, exist_ok=True)
-        tmp = Path(tempfile.mkdtemp(prefix=f"{outputs.temp_prefix(out)}{os.getpid()}-", dir=out.parent))
-        try:
-            _write_into(tmp, out, manifest, tasks, observations_from)
-        except OSError as exc:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise AuditSetError(f"cannot write the set {out} ({exc.strerror or exc}); {out} is as it was") from exc
-        except BaseException:
-            shutil.rmtree(tmp, ignore_errors=True)
-            raise
-    return out
-
-
-def _write_into(tmp: Path, out: Path, manifest: dict[str, Any],
-                tasks: Mapping[str, tuple[dict[str, Any], list[tuple[dict, Mapping[str, np.ndarray]]]]],
-                observations_from: Path | None) -> None:
-    """Write the set into the temp folder `tmp`, then swap it in for `out`."""
-    os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700; a set is as readable as any folder the user makes
-    all_episodes: dict[str, list[dict]] = {}
-    files = {}
-    for env_id, (doc, items) in tasks.items():
-        metas = []
-        for meta, arrays in items:
-            metas.append({**meta, "data_sha256": data_sha256(arrays)})
-        _write_h5(tmp / f"{env_id}.h5", ((m["episode_id"], a) for m, (_, a) in zip(metas, items, strict=True)))
-        _write_json(tmp / f"{env_id}.json", {**doc, "episodes": metas})
-        all_episodes[env_id] = metas
-        files[env_id] = {"h5": f"{env_id}.h5", "json": f"{env_id}.json", "episodes": len(metas)}
-    manifest = {"schema": AUDIT_SET_SCHEMA, **manifest, "files": files}
-    images = observations.carry(manifest.pop(observations.MANIFEST_KEY, None), observations_from, tmp, files)
-    manifest.update({observations.MANIFEST_KEY: images} if images else {})
-    manifest["content_hash"] = content_hash(manifest, all_episodes)
-    _write_json(tmp / MANIFEST, manifest)  # written last: a set without it never loads
-    outputs.keep_foreign(out, tmp)
-    outputs.swap_into_place(tmp, out)
-
-
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 # ---- loading -----------------------------------------------------------------------------------
-
-
-def _read_json(path: Path) -> Any:
-    if not path.is_file():
-        raise AuditSetError(f"{path}: file is missing")
-    try:
-        return json.loads(path.read_text())
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise AuditSetError(f"{path}: not valid JSON ({exc}); the file is corrupted or truncated") from exc
-    except RecursionError:
-        raise AuditSetError(f"{path}: its JSON is nested too deeply to be ours (corrupted or crafted)") from None
-
-
-def _require(cond: bool, path: Path, what: str) -> None:
-    if not cond:
-        raise AuditSetError(f"{path}: {what}")
-
-
-def _read_episodes(root: Path, env_id: str, entry: Mapping[str, Any]) -> list[dict]:
-    """A task's episode entries, with the document's shape checked (the entries themselves: `_check_episodes`)."""
-    json_path = root / entry["json"]
-    doc = _read_json(json_path)
-    check_document({**doc, "episodes": []} if isinstance(doc, dict) else doc, schema.TRAJECTORY, str(json_path),
-                   AuditSetError)
-    _require(isinstance(doc["episodes"], list), json_path, "malformed at $.episodes: not a list")
-    _require(doc["env_info"]["env_id"] == env_id, json_path, f"env_info.env_id is not {env_id}")
-    episodes = doc["episodes"]
-    _require(len(episodes) == entry["episodes"], json_path,
-             f"{len(episodes)} episodes, the manifest says {entry['episodes']} (truncated or mismatched)")
-    return episodes
-
-
-def _check_episodes(root: Path, entry: Mapping[str, Any], episodes: list[dict]) -> None:
-    check_document({"env_info": {"env_id": "", "env_kwargs": {}}, "episodes": episodes}, schema.TRAJECTORY,
-                   str(root / entry["json"]), AuditSetError)
 
 
 def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list[dict], verify: bool,
@@ -478,7 +356,7 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list
         with h5py.File(h5_path, "r") as f:
             for meta in episodes:
                 key = f"traj_{meta['episode_id']}"
-                _require(key in f, h5_path, f"{key} is missing (truncated or mismatched with {json_path.name})")
+                require(key in f, h5_path, f"{key} is missing (truncated or mismatched with {json_path.name})")
                 group, where = hdf5.member(f, key, str(h5_path)), f"{h5_path}: {key}"
                 if verify:
                     arrays = dict(hdf5.read_group(group, where))
@@ -488,7 +366,7 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list
                 else:
                     names = [n for n in (*CORE_ARRAYS, SOURCE_ACTIONS) if n in group]  # source: a converted plan
                     arrays = {n: hdf5.read_dataset(hdf5.member(group, n, where), f"{where}/{n}") for n in names}
-                    _require(set(CORE_ARRAYS) <= set(arrays), h5_path, f"{key} lacks {CORE_ARRAYS}")
+                    require(set(CORE_ARRAYS) <= set(arrays), h5_path, f"{key} lacks {CORE_ARRAYS}")
                 branches.append(Branch(env_id, meta, arrays, (h5_path, key), images))
     except OSError as exc:
         raise AuditSetError(f"{h5_path}: cannot read HDF5 ({exc}); the file is corrupted or truncated") from exc
@@ -532,20 +410,20 @@ def load(path: str | os.PathLike | None = None, verify: bool = True,
     manifest_path = root / MANIFEST
     if not manifest_path.is_file():
         raise AuditSetError(f"{manifest_path}: file is missing (not a complete audit set){hint}")
-    manifest = _read_json(manifest_path)
-    _require(isinstance(manifest, dict), manifest_path, "not a JSON object")
-    _require(manifest.get("schema") == AUDIT_SET_SCHEMA, manifest_path,
-             f"schema {manifest.get('schema')!r}, this version reads schema {AUDIT_SET_SCHEMA}")
+    manifest = read_json(manifest_path)
+    require(isinstance(manifest, dict), manifest_path, "not a JSON object")
+    require(manifest.get("schema") == AUDIT_SET_SCHEMA, manifest_path,
+            f"schema {manifest.get('schema')!r}, this version reads schema {AUDIT_SET_SCHEMA}")
     check_document(manifest, schema.MANIFEST, str(manifest_path), AuditSetError)
     files = manifest["files"]
-    all_episodes = {env_id: _read_episodes(root, env_id, entry) for env_id, entry in files.items()}
+    all_episodes = {env_id: read_episodes(root, env_id, entry) for env_id, entry in files.items()}
     if content_hash(manifest, all_episodes) != manifest["content_hash"]:
         raise AuditSetError(f"{manifest_path}: content hash mismatch: the manifest or an episode entry was edited")
     stamp_dir = cache_dir() if stamp_cache is DEFAULT_STAMPS else stamp_cache
     stamp = stamps.read(stamp_dir, manifest["content_hash"])
     if not stamp:  # a stamp exists only for entries that were checked, and the content hash says they are those
         for env_id, entry in files.items():
-            _check_episodes(root, entry, all_episodes[env_id])
+            check_episodes(root, entry, all_episodes[env_id])
     branches, verified = [], {}
     images = _observations(root, manifest)
     for env_id, entry in files.items():
@@ -571,12 +449,12 @@ def _check_splits(path: Path, branches: list[Branch]) -> None:
     positives: dict[str, int] = {}
     for b in branches:
         if b.role == "positive":
-            _require(positives.setdefault(b.unit_id, b.episode_id) == b.episode_id, path,
-                     f"unit {b.unit_id} has two positive branches (episodes {positives[b.unit_id]} and "
-                     f"{b.episode_id}); a unit has one valid branch")
-        _require(b.role in ROLES, path, f"episode {b.unit_id}/{b.episode_id} has unknown role {b.role!r}")
-        _require(b.split in SPLITS, path, f"episode {b.unit_id}/{b.episode_id} has unknown split {b.split!r}")
+            require(positives.setdefault(b.unit_id, b.episode_id) == b.episode_id, path,
+                    f"unit {b.unit_id} has two positive branches (episodes {positives[b.unit_id]} and "
+                    f"{b.episode_id}); a unit has one valid branch")
+        require(b.role in ROLES, path, f"episode {b.unit_id}/{b.episode_id} has unknown role {b.role!r}")
+        require(b.split in SPLITS, path, f"episode {b.unit_id}/{b.episode_id} has unknown split {b.split!r}")
         if b.role == "random_failure":
-            _require(b.split == "train", path, f"random failure {b.unit_id}/{b.episode_id} is not in train")
+            require(b.split == "train", path, f"random failure {b.unit_id}/{b.episode_id} is not in train")
             continue
-        _require(unit_split.setdefault(b.unit_id, b.split) == b.split, path, f"unit {b.unit_id} crosses splits")
+        require(unit_split.setdefault(b.unit_id, b.split) == b.split, path, f"unit {b.unit_id} crosses splits")

@@ -541,7 +541,7 @@ def _merge(corpus_dir: str | os.PathLike, source: Path, target: Path, elsewhere:
            replay: Any) -> tuple[Path, int]:
     aset = fmt.load(source)
     if elsewhere:
-        fmt.require_replaceable(target)
+        outputs.require_replaceable(target)
     if not Path(corpus_dir).is_dir():
         raise AuditError(f"{corpus_dir}: no such corpus folder")
     replay = replay or replay_for(aset)

@@ -28,7 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset import admission
+from worldmodel_audit.dataset import admission, outputs, writing
 from worldmodel_audit.dataset import build as _build
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.fragility import Probe, fragile
@@ -282,7 +282,7 @@ class Miner:
     def run(self) -> Mined:
         """Mine until every task has `bases_per_task` admitted fresh bases, write the set, and say what it did."""
         begin = time.perf_counter()
-        fmt.require_replaceable(self.out)  # before any work
+        outputs.require_replaceable(self.out)  # before any work
         model = self.spec.load()
         check_minable(model, self.config)
         self._prepare_partial(model)
@@ -365,8 +365,8 @@ class Miner:
                 if seed in chosen[env_id]:
                     items += unit_items(env_id, seed, meta, arrays, len(items))
                     self._count(meta["branches"][1:])
-            doc = fmt.trajectory_json(env_id, Simulator(get_task(env_id), self.config.sim_backend).env_kwargs,
-                                      get_task(env_id).horizon, [])
+            doc = writing.trajectory_json(env_id, Simulator(get_task(env_id), self.config.sim_backend).env_kwargs,
+                                          get_task(env_id).horizon, [])
             tasks[env_id] = (doc, items)
         self.stats.bases, self.stats.refused = sum(len(c) for c in chosen.values()), refused
         metas = [m for _, items in tasks.values() for m, _ in items]
@@ -377,7 +377,7 @@ class Miner:
                                    " and every unit of " + ", ".join(a.content_hash[:16] for a in self.exclude)
                                    if self.exclude else "")},
                     "versions": library_versions(), **summarize(metas, [])}
-        fmt.write(self.out, manifest, tasks)
+        writing.write(self.out, manifest, tasks)
 
     def _count(self, labels: list[dict[str, Any]]) -> None:
         self.stats.labels += len(labels)
