@@ -408,6 +408,11 @@ def session_of(config: pytest.Config) -> Session:
     return config.stash[SESSION]
 
 
+def is_worker(config: pytest.Config) -> bool:
+    """Whether this process is an xdist worker (the controller, or the only process, summarises and reports)."""
+    return hasattr(config, "workerinput")
+
+
 def task_mark(env_id: str) -> str:
     """Marker name of a task: `StackCube-v1` -> `stackcube`."""
     return env_id.split("-")[0].lower()
