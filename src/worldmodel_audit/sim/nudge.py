@@ -9,7 +9,8 @@ from collections.abc import Iterator
 
 import numpy as np
 
-from worldmodel_audit.sim.simulator import Simulator, _flatten_state_dict
+from worldmodel_audit.sim.arrays import flatten_state_dict
+from worldmodel_audit.sim.simulator import Simulator
 from worldmodel_audit.sim.start import ulp_shift
 
 
@@ -20,7 +21,7 @@ def nudged_resets(ulps: int = 2, offset: float = 0.0) -> Iterator[None]:
     reach = Simulator._reach
 
     def nudged(self: Simulator, starts):
-        current = _flatten_state_dict(self.env.unwrapped.get_state_dict())
+        current = flatten_state_dict(self.env.unwrapped.get_state_dict())
         moved = {}
         for key, part in self.perturbable().items():
             value = current[key][0].copy()

@@ -8,58 +8,29 @@ replay reaches it after the reset (`sim.start`), so that another machine's 1-ulp
 from __future__ import annotations
 
 import gc
-import hashlib
 import os
 import tempfile
 from collections.abc import Sequence
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from functools import cache
 from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import CONVERSION_MODES, OBS_MODES, SIM_BACKENDS
+from worldmodel_audit.defaults import OBS_MODES, SIM_BACKENDS
 from worldmodel_audit.errors import AuditError, SimulatorUnavailable
 from worldmodel_audit.sim import start as starts_
+from worldmodel_audit.sim.arrays import attr_path, flags, flatten_state_dict, named_leaves, to_numpy
+from worldmodel_audit.sim.records import ResetState, StartImages, Trace, state_hash
 from worldmodel_audit.sim.rollout import Rollout
 from worldmodel_audit.sim.start import RecordedStart
+from worldmodel_audit.sim.step_converter import StepConverter
 from worldmodel_audit.tasks.base import Scene, Task
 from worldmodel_audit.tasks.plan import Plan
 
 RESET_OPTIONS = {"reconfigure": True}
 GC_EVERY_RECONFIGURES = 32
 SETUP_HINT = "run `make setup` (installs Mesa >= 24 lavapipe from bookworm-backports and ManiSkill)"
-
-
-@dataclass(frozen=True)
-class ResetState:
-    """Where an episode starts: the first observation, the flat env state, its hash and the goal, and how it relates
-    to the recorded start it was asked to reach (`sim.start`: reset, exact, restored or differs; max |Δ| of the
-    reset from it)."""
-
-    obs: np.ndarray
-    env_state: np.ndarray
-    init_state_sha256: str
-    goal: np.ndarray
-    start: str = starts_.FROM_RESET
-    start_delta: float | None = None
-
-
-@dataclass(frozen=True)
-class StartImages:
-    """The task's sensor camera images after reset(seed), with the start they show (its state hash and goal)."""
-
-    cameras: tuple[str, ...]
-    rgb: np.ndarray  # uint8 [cams, H, W, 3]
-    depth: np.ndarray | None  # int16 [cams, H, W, 1] in millimetres (obs_mode rgbd), else None
-    init_state_sha256: str
-    goal: np.ndarray
-
-
-def state_hash(env_state: np.ndarray) -> str:
-    """sha256 of a flat env state as float32 bytes (with -0.0 folded into 0.0)."""
-    flat = np.ascontiguousarray(np.asarray(env_state, dtype=np.float32).ravel() + np.float32(0.0))
-    return hashlib.sha256(flat.tobytes()).hexdigest()
 
 
 class _PeriodicGC:
@@ -112,132 +83,6 @@ def require_backend(backend: str) -> None:
         raise SimulatorUnavailable(
             "GPU physics needs an NVIDIA GPU with CUDA (torch.cuda.is_available() is False here); a set whose "
             "labels came from GPU physics is only replayed on GPU physics, because CPU physics differs")
-
-
-def _to_numpy(x: Any) -> np.ndarray:
-    if hasattr(x, "detach"):
-        x = x.detach().cpu().numpy()
-    return np.asarray(x)
-
-
-def _flags(x: Any, n: int) -> list[bool]:
-    """The first `n` entries of a per-env boolean (tensor, array or scalar) as Python bools."""
-    flat = _to_numpy(x).reshape(-1)
-    return [bool(v) for v in (flat[:n] if flat.size > 1 else np.repeat(flat, n))]
-
-
-def _flatten_state_dict(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
-    """ManiSkill's nested state dict as flat "actors/cube" -> [num_envs, ...] float32 arrays."""
-    out: dict[str, np.ndarray] = {}
-    for key, value in state.items():
-        if isinstance(value, dict):
-            out.update(_flatten_state_dict(value, f"{prefix}{key}/"))
-        else:
-            out[f"{prefix}{key}"] = _to_numpy(value).astype(np.float32)
-    return out
-
-
-def _named_leaves(d: dict, prefix: str = "") -> list[tuple[str, Any]]:
-    out = []
-    for key, value in d.items():
-        out += _named_leaves(value, f"{prefix}{key}/") if isinstance(value, dict) else [(f"{prefix}{key}", value)]
-    return out
-
-
-def _resolve(obj: Any, path: str) -> Any:
-    for part in path.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-class _Trace:
-    """Per-env step records of one batch, turned into one Rollout per env at the end."""
-
-    def __init__(self, starts: list[ResetState], predicate_names: list[str]):
-        self.starts = starts
-        self.obs = [[s.obs] for s in starts]
-        self.states: list[list[dict[str, np.ndarray]]] = [[] for _ in starts]
-        self.flags = {k: [[] for _ in starts] for k in ("success", "terminated", "truncated", *predicate_names)}
-
-    def add_states(self, states: dict[str, np.ndarray]) -> None:
-        for i, rows in enumerate(self.states):
-            rows.append({k: v[i] for k, v in states.items()})
-
-    def add_flags(self, name: str, values: list[bool]) -> None:
-        for row, value in zip(self.flags[name], values, strict=False):
-            row.append(value)
-
-    def rollout(self, i: int, seed: int, actions: np.ndarray) -> Rollout:
-        states, flag = self.states[i], {k: np.array(v[i], dtype=bool) for k, v in self.flags.items()}
-        return Rollout(
-            seed=int(seed), actions=actions, obs=np.stack(self.obs[i]),
-            env_states={k: np.stack([s[k] for s in states]) for k in states[0]},
-            success=flag.pop("success"), terminated=flag.pop("terminated"), truncated=flag.pop("truncated"),
-            predicates=flag, init_state_sha256=self.starts[i].init_state_sha256, goal=self.starts[i].goal,
-            start=self.starts[i].start, start_delta=self.starts[i].start_delta,
-        )
-
-
-def _ulp_neighbours(x: np.ndarray, k: int) -> np.ndarray:
-    """x and the float32 values up to k ulps below and above it, elementwise: [2k + 1, *x.shape]."""
-    down, up = [x], [x]
-    for _ in range(k):
-        down.append(np.nextafter(down[-1], np.float32(-np.inf)))
-        up.append(np.nextafter(up[-1], np.float32(np.inf)))
-    return np.stack([*down[::-1], *up[1:]])
-
-
-class _StepConverter:
-    """Turns each end-effector step into the env's control mode from the state reached: the arm's joint targets are
-    what a shadow of the end-effector arm controller computes there (its own IK, driving nothing); the gripper's
-    command passes through, its controller being the same in both modes."""
-
-    def __init__(self, env: Any, source_mode: str):
-        agent = env.unwrapped.agent
-        self.mode, self.target = agent.control_mode, agent.controller
-        configs = {k: v for k, v in agent._controller_configs[source_mode].items() if k != "balance_passive_force"}
-        own = getattr(self.target, "configs", {})
-        if (self.mode not in CONVERSION_MODES or "arm" not in configs or set(configs) != set(own)
-                or any(configs[k] != own[k] for k in configs if k != "arm")):
-            raise AuditError(f"cannot convert {source_mode} actions to {self.mode} for {agent.uid}: converting needs "
-                             f"an arm and controllers otherwise equal in both modes (modes: {CONVERSION_MODES})")
-        arm = configs["arm"]
-        self.shadow = arm.controller_cls(arm, agent.robot, agent._control_freq, scene=agent.scene)
-        self.shadow.set_drive_targets = lambda targets: None
-        self.source_slices, start = {}, 0
-        for uid in configs:
-            ctrl = self.shadow if uid == "arm" else self.target.controllers[uid]
-            width = int(ctrl.single_action_space.shape[0])
-            self.source_slices[uid], start = slice(start, start + width), start + width
-        self.width = int(self.target.single_action_space.shape[0])
-
-    def __call__(self, source_action: np.ndarray) -> np.ndarray:
-        out = np.zeros(self.width, np.float32)
-        for uid, part in self.source_slices.items():
-            lo, hi = self.target.action_mapping[uid]
-            out[lo:hi] = self._arm(source_action[part]) if uid == "arm" else source_action[part]
-        return out
-
-    def _arm(self, delta: np.ndarray) -> np.ndarray:
-        if self.mode == "pd_ee_delta_pose":
-            return np.concatenate([delta, np.zeros(3, np.float32)])  # the same position delta, no rotation
-        import torch
-
-        self.shadow.set_action(torch.from_numpy(np.array(delta[None], np.float32)))
-        target = _to_numpy(self.shadow._target_qpos)[0].astype(np.float32)
-        return target if self.mode == "pd_joint_pos" else self._delta_reaching(target, torch)
-
-    def _delta_reaching(self, target: np.ndarray, torch: Any) -> np.ndarray:
-        """The normalised joint delta whose scaled value added to the current joint positions gives `target` in
-        float32 exactly where one exists (searched over a few ulps), else the nearest (e.g. past the bounds)."""
-        arm = self.target.controllers["arm"]
-        q = arm.qpos
-        low, high = (_to_numpy(x).astype(np.float64) for x in (arm.action_space_low, arm.action_space_high))
-        guess = (target - _to_numpy(q)[0] - (high + low) / 2) / ((high - low) / 2)
-        candidates = _ulp_neighbours(np.clip(guess, -1, 1).astype(np.float32), 4)
-        reached = _to_numpy(q + arm._clip_and_scale_action(torch.from_numpy(candidates)))
-        best = np.argmin(np.abs(reached.astype(np.float64) - target), axis=0)
-        return candidates[best, np.arange(len(target))]
 
 
 class Simulator:
@@ -310,7 +155,7 @@ class Simulator:
         self.reset(0)
         base = self.env.unwrapped
         layout, start = [], 0
-        for name, value in _named_leaves(base._get_obs_state_dict(base.get_info())):
+        for name, value in named_leaves(base._get_obs_state_dict(base.get_info())):
             width = int(np.prod(tuple(value.shape)[1:])) if len(value.shape) > 1 else 1
             layout.append((name, start, start + width))
             start += width
@@ -323,7 +168,7 @@ class Simulator:
     def _scenes(self, n: int) -> list[Scene]:
         """The scenes of the first `n` envs, one device-to-host copy per body."""
         base = self.env.unwrapped
-        poses = {key: _to_numpy(_resolve(base, path).pose.p).astype(np.float64)
+        poses = {key: to_numpy(attr_path(base, path).pose.p).astype(np.float64)
                  for key, path in self.task.bodies.items()}
         return [{key: p[i] for key, p in poses.items()} for i in range(n)]
 
@@ -347,8 +192,8 @@ class Simulator:
         seed only, not on which seeds share the batch.
         """
         obs, reached = self._reset_and_reach(seeds, starts)
-        obs = _to_numpy(obs).astype(np.float32)
-        states = _to_numpy(self.env.unwrapped.get_state()).astype(np.float32)
+        obs = to_numpy(obs).astype(np.float32)
+        states = to_numpy(self.env.unwrapped.get_state()).astype(np.float32)
         return [ResetState(obs=obs[i], env_state=states[i], init_state_sha256=state_hash(states[i]),
                            goal=self.task.goal(scene), start=reached[i][0], start_delta=reached[i][1])
                 for i, scene in enumerate(self._scenes(len(seeds)))]
@@ -374,7 +219,7 @@ class Simulator:
         """Compare each env's reset state with its recorded start and set the differing entries where the reset
         is within `START_ATOL`; (kind, max |Δ|) per env (`sim.start`)."""
         base = self.env.unwrapped
-        current = _flatten_state_dict(base.get_state_dict())
+        current = flatten_state_dict(base.get_state_dict())
         out: list[tuple[str, float | None]] = []
         restore: dict[int, dict[str, np.ndarray]] = {}
         for i, start in enumerate(starts):
@@ -456,7 +301,7 @@ class Simulator:
         non-static bodies and the robots' joint positions, as slices of each state-dict entry."""
         base = self.env.unwrapped
         out: dict[str, slice] = {}
-        for key, value in _flatten_state_dict(base.get_state_dict()).items():
+        for key, value in flatten_state_dict(base.get_state_dict()).items():
             kind, name = key.split("/", 1)
             if kind == "actors" and base.scene.actors[name].px_body_type != "static":
                 out[key] = slice(0, 7)
@@ -471,11 +316,11 @@ class Simulator:
         if self.obs_mode == "state":
             raise AuditError("this simulator observes state only (Simulator(..., obs_mode='rgb') renders images)")
         obs, _ = self._reset_and_reach([seed], [start])
-        state = _to_numpy(self.env.unwrapped.get_state()).astype(np.float32)[0]
+        state = to_numpy(self.env.unwrapped.get_state()).astype(np.float32)[0]
         sensors = obs["sensor_data"]
         cameras = tuple(sensors)
-        rgb = np.stack([_to_numpy(sensors[c]["rgb"])[0] for c in cameras]).astype(np.uint8)
-        depth = np.stack([_to_numpy(sensors[c]["depth"])[0] for c in cameras]).astype(np.int16) \
+        rgb = np.stack([to_numpy(sensors[c]["rgb"])[0] for c in cameras]).astype(np.uint8)
+        depth = np.stack([to_numpy(sensors[c]["depth"])[0] for c in cameras]).astype(np.int16) \
             if self.obs_mode == "rgbd" else None
         return StartImages(cameras, rgb, depth, state_hash(state), self.task.goal(self.scene()))
 
@@ -501,10 +346,10 @@ class Simulator:
         obs, success, reward = None, False, 0.0
         for action in np.asarray(actions, np.float32).reshape(-1, self.action_dim):
             o, r, _, _, info = self._step(action[None])
-            obs, success, reward = o, _flags(info["success"], 1)[0], float(_to_numpy(r).reshape(-1)[0])
+            obs, success, reward = o, flags(info["success"], 1)[0], float(to_numpy(r).reshape(-1)[0])
         if obs is None:
             raise AuditError("advance needs at least one action")
-        return _to_numpy(obs).astype(np.float32).reshape(-1), success, reward
+        return to_numpy(obs).astype(np.float32).reshape(-1), success, reward
 
     def run_expert(self, seed: int) -> Plan:
         """Run the task's closed-loop expert for the horizon and return its actions with phases."""
@@ -582,23 +427,23 @@ class Simulator:
     def _replay_batch(self, seeds: list[int], actions: list[np.ndarray], starts: list[RecordedStart | None],
                       convert: bool = False) -> list[Rollout]:
         n = len(seeds)
-        trace = _Trace(self._start(seeds, starts), self._predicate_names())
+        trace = Trace(self._start(seeds, starts), self._predicate_names())
         trace.add_states(self._state_dicts())
         stacked = np.stack(actions)
         if convert:
             stacked, source = np.zeros((1, self.task.horizon, self.action_dim), np.float32), stacked
-            to_mode = _StepConverter(self.env, self.task.control_mode)
+            to_mode = StepConverter(self.env, self.task.control_mode)
         for t in range(self.task.horizon):
             if convert:
                 stacked[0, t] = to_mode(source[0, t])
             o, _, term, trunc, info = self._step(stacked[:, t])
-            obs = _to_numpy(o).astype(np.float32)
+            obs = to_numpy(o).astype(np.float32)
             for i in range(n):
                 trace.obs[i].append(obs[i])
             trace.add_states(self._state_dicts())
-            trace.add_flags("success", _flags(info["success"], n))
-            trace.add_flags("terminated", _flags(term, n))
-            trace.add_flags("truncated", _flags(trunc, n))
+            trace.add_flags("success", flags(info["success"], n))
+            trace.add_flags("terminated", flags(term, n))
+            trace.add_flags("truncated", flags(trunc, n))
             self._record_predicates(info, trace, n)
         if convert:
             return [replace(trace.rollout(0, seeds[0], stacked[0]), source_actions=source[0])]
@@ -617,23 +462,23 @@ class Simulator:
         frames, success = [self._frame()] if 0 in wanted else [], False
         for t, action in enumerate(actions, start=1):
             _, _, _, _, info = self._step(action[None])
-            success = _flags(info["success"], 1)[0]
+            success = flags(info["success"], 1)[0]
             if t in wanted:
                 frames.append(self._frame())
         return np.stack(frames), success
 
     def _frame(self) -> np.ndarray:
-        return _to_numpy(self.env.render())[0].astype(np.uint8)
+        return to_numpy(self.env.render())[0].astype(np.uint8)
 
     def _state_dicts(self) -> dict[str, np.ndarray]:
-        return _flatten_state_dict(self.env.unwrapped.get_state_dict())
+        return flatten_state_dict(self.env.unwrapped.get_state_dict())
 
     def _predicate_names(self) -> list[str]:
         return [*self.task.predicates, *(self.task.derived_predicates or {})]
 
-    def _record_predicates(self, info: dict, trace: _Trace, n: int) -> None:
+    def _record_predicates(self, info: dict, trace: Trace, n: int) -> None:
         for name in self.task.predicates:
-            trace.add_flags(name, _flags(info[name], n))
+            trace.add_flags(name, flags(info[name], n))
         if self.task.derived_predicates:
             scenes = self._scenes(n)
             for name, fn in self.task.derived_predicates.items():
