@@ -4,15 +4,13 @@ set's record, ManiSkill's replay tool on a converted file, and what the rest of 
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 from conftest import requires_sim, wmaudit
+from replay_tool import run_replay_tool
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import writing
@@ -144,11 +142,7 @@ def test_manifest_records_the_conversion_and_unit_ids_and_splits_hold(source: fm
 
 
 def test_maniskill_replay_tool_reads_a_converted_task_file(joint_pos: fmt.AuditSet, tmp_path: Path) -> None:
-    for suffix in (".h5", ".json"):
-        shutil.copy(joint_pos.path / f"PickCube-v1{suffix}", tmp_path)
-    cmd = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
-           str(tmp_path / "PickCube-v1.h5"), "-b", "physx_cpu", "--save-traj", "--allow-failure", "--count", "3"]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    res = run_replay_tool(joint_pos.path, "PickCube-v1", tmp_path, 3)
     assert res.returncode == 0, res.stderr[-2000:]
     episodes = json.loads((tmp_path / "PickCube-v1.json").read_text())["episodes"][:3]
     with h5py.File(tmp_path / "PickCube-v1.state.pd_joint_pos.physx_cpu.h5") as replayed, \

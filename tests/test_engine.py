@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 import torch
 from conftest import requires_sim, wmaudit
+from replay_tool import run_replay_tool
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.search import engine
@@ -68,18 +69,12 @@ def test_a_mined_set_holds_the_labels_the_run_reports(mined: tuple[fmt.AuditSet,
 
 def test_show_and_maniskill_replay_trajectory_read_a_mined_set(mined: tuple[fmt.AuditSet, dict],
                                                               tmp_path: Path) -> None:
-    import shutil
-
     import h5py
 
     aset, _ = mined
     shown = wmaudit("show", "--set", str(aset.path))
     assert shown.returncode == 0 and "mined" in shown.stdout, shown.stderr[-2000:]
-    for suffix in (".h5", ".json"):
-        shutil.copy(aset.path / f"PushCube-v1{suffix}", tmp_path)
-    cmd = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
-           str(tmp_path / "PushCube-v1.h5"), "-b", "physx_cpu", "--save-traj", "--allow-failure", "--count", "4"]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    res = run_replay_tool(aset.path, "PushCube-v1", tmp_path, 4)
     assert res.returncode == 0, res.stderr[-2000:]
     episodes = json.loads((tmp_path / "PushCube-v1.json").read_text())["episodes"][:4]
     with h5py.File(tmp_path / "PushCube-v1.state.pd_ee_delta_pos.physx_cpu.h5") as replayed:

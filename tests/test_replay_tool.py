@@ -4,15 +4,13 @@ cube trajectories (within the tolerance: the file was recorded on another machin
 from __future__ import annotations
 
 import json
-import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 from conftest import requires_sim
+from replay_tool import run_replay_tool
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.defaults import TRAJECTORY_ATOL
@@ -22,12 +20,7 @@ COUNT = 16  # a prefix of the file keeps the test short; benchmarks/replay_shipp
 
 
 def test_replay_trajectory_reproduces_labels(tmp_path: Path) -> None:
-    for suffix in (".h5", ".json"):
-        shutil.copy(fmt.REFERENCE_SET / f"PushCube-v1{suffix}", tmp_path)
-    cmd = [sys.executable, "-m", "mani_skill.trajectory.replay_trajectory", "--traj-path",
-           str(tmp_path / "PushCube-v1.h5"), "-b", "physx_cpu", "--save-traj", "--allow-failure",
-           "--count", str(COUNT)]
-    res = subprocess.run(cmd, capture_output=True, text=True)
+    res = run_replay_tool(fmt.REFERENCE_SET, "PushCube-v1", tmp_path, COUNT)
     assert res.returncode == 0, res.stderr[-2000:]
     episodes = json.loads((tmp_path / "PushCube-v1.json").read_text())["episodes"][:COUNT]
     out = tmp_path / "PushCube-v1.state.pd_ee_delta_pos.physx_cpu.h5"
