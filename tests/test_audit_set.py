@@ -2,9 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import h5py
 import numpy as np
@@ -14,6 +17,14 @@ from conftest import synthetic_set
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import writing
 from worldmodel_audit.errors import AuditSetError
+
+
+@contextlib.contextmanager
+def _edited_json(path: Path) -> Iterator[Any]:
+    """A set file's JSON document to edit in the block, written back after it."""
+    doc = json.loads(path.read_text())
+    yield doc
+    path.write_text(json.dumps(doc))
 
 
 def test_round_trip(fake_set: Path) -> None:
@@ -93,28 +104,22 @@ def test_missing_trajectory(fake_set: Path) -> None:
 
 
 def test_edited_episode_entry_breaks_the_content_hash(fake_set: Path) -> None:
-    path = fake_set / "Fake-v1.json"
-    doc = json.loads(path.read_text())
-    doc["episodes"][1]["success"] = True  # relabel a negative
-    path.write_text(json.dumps(doc))
+    with _edited_json(fake_set / "Fake-v1.json") as doc:
+        doc["episodes"][1]["success"] = True  # relabel a negative
     with pytest.raises(AuditSetError, match="content hash mismatch"):
         fmt.load(fake_set)
 
 
 def test_dropped_episode_is_a_count_mismatch(fake_set: Path) -> None:
-    path = fake_set / "Fake-v1.json"
-    doc = json.loads(path.read_text())
-    doc["episodes"].pop()
-    path.write_text(json.dumps(doc))
+    with _edited_json(fake_set / "Fake-v1.json") as doc:
+        doc["episodes"].pop()
     with pytest.raises(AuditSetError, match="8 episodes, the manifest says 9"):
         fmt.load(fake_set)
 
 
 def test_wrong_schema(fake_set: Path) -> None:
-    path = fake_set / "manifest.json"
-    m = json.loads(path.read_text())
-    m["schema"] = 999
-    path.write_text(json.dumps(m))
+    with _edited_json(fake_set / "manifest.json") as m:
+        m["schema"] = 999
     with pytest.raises(AuditSetError, match="schema 999"):
         fmt.load(fake_set)
 
@@ -142,10 +147,8 @@ def test_lazy_load_reads_the_rest_on_first_use(fake_set: Path) -> None:
 
 
 def test_lazy_load_still_checks_the_content_hash(fake_set: Path) -> None:
-    path = fake_set / "Fake-v1.json"
-    doc = json.loads(path.read_text())
-    doc["episodes"][2]["operator"] = "renamed"
-    path.write_text(json.dumps(doc))
+    with _edited_json(fake_set / "Fake-v1.json") as doc:
+        doc["episodes"][2]["operator"] = "renamed"
     with pytest.raises(AuditSetError, match="content hash mismatch"):
         fmt.load(fake_set, verify=False)
 
