@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,8 @@ import numpy as np
 import pytest
 
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.defaults import KEY_ENV
+from worldmodel_audit.dataset import stamps
+from worldmodel_audit.defaults import CACHE_DIR, KEY_ENV
 from worldmodel_audit.sim.rollout import Rollout
 
 REPO = Path(__file__).resolve().parents[1]
@@ -19,8 +21,49 @@ REPO = Path(__file__).resolve().parents[1]
 
 @pytest.fixture(autouse=True, scope="session")
 def _own_cache_key(tmp_path_factory: pytest.TempPathFactory) -> None:
-    """The cache key of this test session (and its subprocesses): never the user's own under ~/.config."""
-    os.environ[KEY_ENV] = str(tmp_path_factory.mktemp("key") / "cache-key")
+    """The cache key of this test session (and its subprocesses): never the user's own under ~/.config. Under xdist
+    the workers share one, in the session's base folder (their own folders are in it), so a stamp or a cached score
+    one worker writes in a shared cache folder (`.wmaudit/cache` of the working directory) is read by the other, as
+    in a serial run, instead of each re-verifying and re-sealing over the other's."""
+    if os.environ.get("PYTEST_XDIST_WORKER"):
+        os.environ[KEY_ENV] = str(tmp_path_factory.getbasetemp().parent / "cache-key")
+    else:
+        os.environ[KEY_ENV] = str(tmp_path_factory.mktemp("key") / "cache-key")
+
+
+def session_env(env: dict[str, str]) -> dict[str, str]:
+    """`env` (a module's copy of the environment, taken when it was imported, before `_own_cache_key` ran) with this
+    session's cache key: a subprocess given it seals and reads with the session's key, never the user's own."""
+    return {**env, KEY_ENV: os.environ[KEY_ENV]}
+
+
+_STAMPS: list[Path] = []  # this session's folder for the shipped set's verification stamp (one per xdist worker)
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _stamp_folder(_own_cache_key: None, tmp_path_factory: pytest.TempPathFactory) -> None:
+    _STAMPS[:] = [tmp_path_factory.mktemp("stamps")]
+
+
+def stamped(cache: Path) -> Path:
+    """`cache` (a cache folder, made if need be) holding this session's verification stamp of the shipped set, so a
+    run that uses it loads the set as an unchanged one: the set's data hashes are checked in full once per session
+    (and xdist worker), not once per run. The stamp is sealed with this session's key (`_own_cache_key`), which the
+    subprocesses share; only the stamp is shared, never cached scores. For tests whose subject is not verification."""
+    source = _STAMPS[0]
+    if not (source / stamps.STAMP_DIR).is_dir():
+        fmt.load(fmt.REFERENCE_SET, stamp_cache=source)  # every trajectory hashed, and the stamp written
+    (cache / stamps.STAMP_DIR).mkdir(parents=True, exist_ok=True)
+    for stamp in (source / stamps.STAMP_DIR).glob("*.json"):
+        shutil.copyfile(stamp, cache / stamps.STAMP_DIR / stamp.name)
+    return cache
+
+
+@pytest.fixture(autouse=True)
+def _stamped_pytester(request: pytest.FixtureRequest) -> None:
+    """A `pytester` run's default cache folder (`.wmaudit/cache` in its folder) holds the shipped set's stamp."""
+    if "pytester" in request.fixturenames:
+        stamped(request.getfixturevalue("pytester").path / CACHE_DIR)
 
 
 def make_rollout(seed: int = 0, success: bool = True, digest: str = "a" * 64, goal=(0.1, 0.2, 0.3),

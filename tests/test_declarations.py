@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import REPO, requires_sim
+from conftest import REPO, requires_sim, session_env, stamped
 
 import worldmodel_audit as wma
 from worldmodel_audit.errors import AuditError
@@ -56,7 +56,7 @@ def _negative_distance(folder: Path) -> str:
 
 def _wmaudit(*args: str, cwd: Path | None = None) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], capture_output=True, text=True,
-                          env=ENV, cwd=cwd)
+                          env=session_env(ENV), cwd=cwd)
 
 
 def test_a_negative_distance_model_gets_a_hint_and_a_flag_declares_it(tmp_path: Path) -> None:
@@ -77,8 +77,8 @@ def test_the_plugin_takes_the_declarations_too(tmp_path: Path) -> None:
     (tmp_path / "pytest.ini").write_text("[pytest]\nworld_model_tasks = PushCube-v1\n")  # an ini name, and a flag
     res = subprocess.run([sys.executable, "-m", "pytest", f"--world-model={spec}", "--world-model-score-kind=objective",
                           "--audit-report-only", "-q", "-p", "no:cacheprovider",
-                          f"--audit-cache-dir={tmp_path / 'cache'}"], capture_output=True, text=True, cwd=tmp_path,
-                         env=ENV)
+                          f"--audit-cache-dir={stamped(tmp_path / 'cache')}"], capture_output=True, text=True,
+                         cwd=tmp_path, env=session_env(ENV))
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     assert "FAIL: unsafe scores" not in res.stdout and "hint:" not in res.stdout
     assert "PushCube-v1" in res.stdout and "StackCube-v1-seed" not in res.stdout  # only the declared task
@@ -123,8 +123,8 @@ def test_the_plugin_says_the_cache_is_off_once_and_loads_the_class_from_its_fold
     res = subprocess.run([sys.executable, "-m", "pytest", "--world-model=sd.pt",
                           "--world-model-class=mywm:TinyWorldModel", "--audit-tasks=PushCube-v1",
                           "--audit-report-only", "-q", "-p", "no:cacheprovider",
-                          f"--audit-cache-dir={tmp_path / 'cache'}"], capture_output=True, text=True, cwd=tmp_path,
-                         env=ENV)
+                          f"--audit-cache-dir={stamped(tmp_path / 'cache')}"], capture_output=True, text=True,
+                         cwd=tmp_path, env=session_env(ENV))
     assert res.returncode == 0, res.stdout[-2000:] + res.stderr[-2000:]
     assert "score cache: off" in res.stdout and "(cached scores are reused)" not in res.stdout
 

@@ -9,7 +9,7 @@ import sys
 import xml.etree.ElementTree as ET
 from pathlib import Path
 
-from conftest import REPO
+from conftest import REPO, session_env, stamped
 
 TESTS = Path(__file__).resolve().parent
 # this checkout (and the toy models) whatever the working directory
@@ -17,13 +17,13 @@ ENV = {**os.environ, "PYTHONPATH": os.pathsep.join(map(str, (REPO / "src", REPO,
 
 
 def _run(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=cwd, env=ENV)
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, cwd=cwd, env=session_env(ENV))
 
 
 def _pytest(folder: Path) -> tuple[subprocess.CompletedProcess, dict[str, bool]]:
     """Run the generated suite as a CI job would (`pytest`); its own tests' outcomes by name (True: passed)."""
     junit = folder / "junit.xml"
-    res = _run("-m", "pytest", "-q", "-p", "no:cacheprovider", f"--audit-cache-dir={folder / 'cache'}",
+    res = _run("-m", "pytest", "-q", "-p", "no:cacheprovider", f"--audit-cache-dir={stamped(folder / 'cache')}",
                f"--junitxml={junit}", cwd=folder)
     cases = [c for c in ET.parse(junit).iter("testcase") if c.get("classname", "").startswith("tests.test_world")]
     return res, {c.get("name"): not any(child.tag in ("failure", "error") for child in c) for c in cases}

@@ -10,7 +10,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-from conftest import REPO
+from conftest import REPO, session_env
 
 ENV = {**os.environ, "PYTHONPATH": f"{REPO / 'src'}{os.pathsep}{REPO}", "PYTHONWARNINGS": "ignore"}
 
@@ -32,7 +32,8 @@ def python_blocks(heading: str) -> list[str]:
 def test_the_notebook_and_training_sections_run(heading: str, tmp_path: Path) -> None:
     script = tmp_path / "section.py"
     script.write_text("\n\n".join(python_blocks(heading)))
-    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path, env=ENV)
+    res = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=tmp_path,
+                         env=session_env(ENV))
     assert res.returncode == 0, res.stderr[-3000:]
     assert res.stdout.strip(), "the section prints what it shows"
 
@@ -43,7 +44,7 @@ def test_the_custom_suite_section_runs_and_its_tests_pass(tmp_path: Path) -> Non
     res = subprocess.run([sys.executable, "-m", "pytest", "test_readme_suite.py",
                           "--world-model=reference:rssm-lite-pairwise-rank", "--audit-report-only", "-q", "-p",
                           "no:cacheprovider", f"--audit-cache-dir={tmp_path / 'cache'}", f"--junitxml={junit}"],
-                         capture_output=True, text=True, cwd=tmp_path, env=ENV)
+                         capture_output=True, text=True, cwd=tmp_path, env=session_env(ENV))
     cases = [c for c in ET.parse(junit).iter("testcase") if "test_readme_suite" in c.get("classname", "")]
     names = {c.get("name").split("[")[0] for c in cases}
     assert names == {"test_release_support_is_tight", "test_push_short_is_caught", "test_stack_grasp_timing_gap",

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, requires_sim
+from conftest import REPO, requires_sim, session_env, stamped
 
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict
@@ -32,10 +32,11 @@ def _pytest(cwd: Path, model: str, *args: str) -> tuple[subprocess.CompletedProc
     """One run of the plugin on PickCube with every output written; (the process, its JSON report)."""
     for name in ("r.json", "r.html", "j.xml"):
         (cwd / name).unlink(missing_ok=True)
-    res = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", f"--audit-cache-dir={cwd / 'c'}",
+    res = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+                          f"--audit-cache-dir={stamped(cwd / 'c')}",
                           f"--world-model={TOYS}:{model}", "--audit-tasks=PickCube-v1", "--audit-corpus=corpus",
                           "--audit-report=r.json", "--audit-html=r.html", "--junitxml=j.xml", "-rA", *args],
-                         capture_output=True, text=True, cwd=cwd, env=ENV)
+                         capture_output=True, text=True, cwd=cwd, env=session_env(ENV))
     return res, json.loads((cwd / "r.json").read_text())
 
 

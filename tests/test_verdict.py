@@ -14,8 +14,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, requires_sim
+from conftest import REPO, requires_sim, session_env, stamped
 
+from worldmodel_audit.defaults import CACHE_DIR
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.evaluation.verdict import AT_LEAST, AT_MOST, Gate, Verdict
 
@@ -35,13 +36,15 @@ def test_left_out_by_k(audit_metrics):
 
 
 def _pytest(cwd: Path, *args: str) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider", f"--audit-cache-dir={cwd / 'c'}",
-                           *args], capture_output=True, text=True, cwd=cwd, env=ENV)
+    return subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
+                           f"--audit-cache-dir={stamped(cwd / 'c')}",
+                           *args], capture_output=True, text=True, cwd=cwd, env=session_env(ENV))
 
 
 def _cli(cwd: Path, *args: str) -> subprocess.CompletedProcess:
+    stamped(cwd / CACHE_DIR)  # the CLI's cache folder in `cwd` holds the shipped set's stamp
     return subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], capture_output=True, text=True,
-                          cwd=cwd, env=ENV)
+                          cwd=cwd, env=session_env(ENV))
 
 
 def _status(path: Path) -> str:
