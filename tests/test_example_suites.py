@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from conftest import REPO
+from conftest import REPO, stamped
 
 SUITES = sorted((REPO / "example_suites").glob("test_*.py"))
 ORACLE = f"{Path(__file__).with_name('toy_models.py')}:oracle"
@@ -20,7 +20,7 @@ def test_there_are_at_least_three_suites() -> None:
 @pytest.mark.parametrize("suite", SUITES, ids=[s.name for s in SUITES])
 def test_example_suite_passes_with_the_label_oracle(suite: Path, tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "pytest", str(suite), f"--world-model={ORACLE}", "-q",
-                          "-p", "no:cacheprovider", f"--audit-cache-dir={tmp_path}"],
+                          "-p", "no:cacheprovider", f"--audit-cache-dir={stamped(tmp_path)}"],
                          capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stdout[-3000:]
     assert " passed" in res.stdout
@@ -29,7 +29,7 @@ def test_example_suite_passes_with_the_label_oracle(suite: Path, tmp_path: Path)
 def test_family_bounds_suite_catches_a_constant_scorer(tmp_path: Path) -> None:
     res = subprocess.run([sys.executable, "-m", "pytest", str(REPO / "example_suites" / "test_family_bounds.py"),
                           f"--world-model={Path(__file__).with_name('toy_models.py')}:constant", "-q",
-                          "-p", "no:cacheprovider", f"--audit-cache-dir={tmp_path}"],
+                          "-p", "no:cacheprovider", f"--audit-cache-dir={stamped(tmp_path)}"],
                          capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 1 and "pFPR[release_support]@95%ValTPR = 1.000" in res.stdout
 
@@ -46,7 +46,7 @@ def test_the_image_model_example_trains_and_is_audited(tmp_path: Path) -> None:
                             "--out", str(model), "--steps", "20"], capture_output=True, text=True, env=env)
     assert train.returncode == 0 and "trained 20 steps" in train.stdout, train.stderr[-3000:]
     res = subprocess.run([sys.executable, "-m", "pytest", f"--world-model={model}", "-q", "-p", "no:cacheprovider",
-                          f"--audit-cache-dir={tmp_path / 'cache'}", "--audit-report-only",
+                          f"--audit-cache-dir={stamped(tmp_path / 'cache')}", "--audit-report-only",
                           f"--audit-report={tmp_path / 'report.json'}", "--audit-planner", "cem",
                           "--audit-planner-budget", "16", "--audit-planner-shrink-budget", "1"],
                          capture_output=True, text=True, cwd=tmp_path, env=env)

@@ -14,9 +14,10 @@ import time
 from pathlib import Path
 
 import pytest
-from conftest import REPO, requires_sim, wmaudit
+from conftest import REPO, requires_sim, stamped, wmaudit
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.defaults import CACHE_DIR
 from worldmodel_audit.search import corpus
 
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
@@ -109,6 +110,7 @@ def test_builds_killed_at_twenty_points_resume_to_the_same_hash(uninterrupted: s
 def test_a_killed_xdist_search_leaves_only_complete_counterexamples(tmp_path: Path) -> None:
     toys = REPO / "tests" / "toy_models.py"
     store = tmp_path / "corpus"
+    stamped(tmp_path / CACHE_DIR)  # the run's cache folder (in its working directory) holds the shipped set's stamp
     proc = subprocess.Popen([sys.executable, "-m", "pytest", f"--world-model={toys}:planted", "--audit-search",
                              "--audit-search-budget=6", f"--audit-corpus={store}", "-n", "2", "-p", "no:cacheprovider",
                              "-q", "-k", "search and open-lift"], cwd=tmp_path, stdout=subprocess.DEVNULL,

@@ -7,7 +7,7 @@ import xml.etree.ElementTree as ET
 from pathlib import Path
 
 import pytest
-from conftest import REPO
+from conftest import REPO, stamped
 
 pytest_plugins = ["pytester"]
 TOYS = REPO / "tests" / "toy_models.py"
@@ -15,7 +15,7 @@ TOYS = REPO / "tests" / "toy_models.py"
 
 def run(pytester: pytest.Pytester, model: str, *args: str) -> pytest.RunResult:
     return pytester.runpytest_subprocess(f"--world-model={TOYS}:{model}", "-p", "no:cacheprovider",
-                                         f"--audit-cache-dir={pytester.path / 'cache'}", *args)
+                                         f"--audit-cache-dir={stamped(pytester.path / 'cache')}", *args)
 
 
 def test_deselecting_the_gates_does_not_pass_a_failing_model(pytester: pytest.Pytester) -> None:

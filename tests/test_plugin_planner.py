@@ -7,7 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
-from conftest import REPO, requires_sim
+from conftest import REPO, requires_sim, stamped
 
 pytest_plugins = ["pytester"]
 TOYS = REPO / "tests" / "toy_models.py"
@@ -17,7 +17,7 @@ pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
 
 def run(pytester: pytest.Pytester, model: str, *args: str) -> pytest.RunResult:
     return pytester.runpytest_subprocess(f"--world-model={TOYS}:{model}", "-p", "no:cacheprovider",
-                                         f"--audit-cache-dir={pytester.path / 'cache'}", *args)
+                                         f"--audit-cache-dir={stamped(pytester.path / 'cache')}", *args)
 
 
 def test_a_faithful_model_survives_the_planner_and_the_session_passes(pytester: pytest.Pytester) -> None:
@@ -74,8 +74,8 @@ def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.
     """`--audit-loop closed`: one MPC episode per unit, failing ones saved and replayed as regression tests, and
     the planning-gap gate against the oracle (cold start, a tiny oracle budget)."""
     model = "--world-model=reference:rssm-lite-pairwise-rank"
-    args = ("-p", "no:cacheprovider", f"--audit-cache-dir={pytester.path / 'cache'}", "--audit-tasks", "PushCube-v1",
-            "--audit-planner", "cem", "--audit-planner-start", "cold", "--audit-planner-budget", "9",
+    args = ("-p", "no:cacheprovider", f"--audit-cache-dir={stamped(pytester.path / 'cache')}", "--audit-tasks",
+            "PushCube-v1", "--audit-planner", "cem", "--audit-planner-start", "cold", "--audit-planner-budget", "9",
             "--audit-loop", "closed", "--audit-replan-every", "25", "--audit-replan-budget", "9",
             "--audit-corpus", "corpus")
     first = pytester.runpytest_subprocess(model, *args, "--audit-max-planning-gap", "1", "--audit-oracle-budget",

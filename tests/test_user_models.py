@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import REPO
+from conftest import REPO, stamped
 
 HERE = Path(__file__).resolve().parent / "user_models"
 sys.path.insert(0, str(HERE))
@@ -56,8 +56,8 @@ def write_formats(folder: Path) -> dict[str, list[str]]:
 def audit(args: list[str], tmp: Path, name: str) -> tuple[dict, subprocess.CompletedProcess]:
     report = tmp / f"{name.replace(' ', '_')}.json"
     res = subprocess.run([sys.executable, "-m", "pytest", *args, f"--audit-report={report}", "-q", "-p",
-                          "no:cacheprovider", f"--audit-cache-dir={tmp / 'cache'}"], capture_output=True, text=True,
-                         cwd=tmp)
+                          "no:cacheprovider", f"--audit-cache-dir={stamped(tmp / 'cache')}"], capture_output=True,
+                         text=True, cwd=tmp)
     assert report.exists(), res.stdout[-3000:] + res.stderr[-3000:]
     return json.loads(report.read_text()), res
 

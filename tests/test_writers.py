@@ -16,6 +16,7 @@ from pathlib import Path
 
 import hostile
 import pytest
+from conftest import stamped
 
 from worldmodel_audit import cli
 from worldmodel_audit.dataset import add_observations as ao
@@ -25,6 +26,7 @@ DRIVER = Path(__file__).with_name("fault_driver.py")
 
 
 def _env(tmp: Path) -> dict[str, str]:
+    stamped(tmp / "cache")  # the shipped set's stamp: its copies are recognised by their bytes, not re-verified
     return {**os.environ, "PYTHONWARNINGS": "ignore", "WMAUDIT_CACHE_DIR": str(tmp / "cache")}
 
 
