@@ -9,8 +9,10 @@ audit: setup  ## the main job on the embedded default: the shipped set's counts,
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-pairwise-rank
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-planner-robust
 
+# --dist worksteal: a worker that runs out of tests takes half of the other's queued ones, so no long test waits in
+# a busy worker's queue while the other worker idles (plain `-n 2` hands out tests in chunks it never takes back).
 test: setup-test  ## the test suite (simulator and browser tests included; 2 xdist workers)
-	.venv/bin/python -m pytest -n 2 --durations=30 tests
+	.venv/bin/python -m pytest -n 2 --dist worksteal --durations=30 tests
 
 setup:
 	@scripts/setup.sh
