@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).parent))
 import hostile
 
 from worldmodel_audit import cli
+from worldmodel_audit.cli import common as cli_common
 from worldmodel_audit.search import attack, corpus
 
 
@@ -50,7 +51,7 @@ def pause(folder: Path) -> None:
 def main(argv: list[str]) -> int:
     split = argv.index("--")
     how, options, args = argv[0], argv[1:split], argv[split + 1:]
-    for module in (cli, attack, corpus):
+    for module in (cli_common, attack, corpus):
         module.replay_for = hostile.fake_replay
     if how == "kill-at-swap":
         kill_at_swap()

@@ -361,7 +361,7 @@ def fake_replay(source: Any = None, **_: Any) -> Callable[[str, int, np.ndarray]
 
 def fake_sim(monkeypatch: Any) -> None:
     """Every replay the CLI, the attack and the corpus build is `fake_replay`."""
-    from worldmodel_audit import cli
+    from worldmodel_audit.cli import common as cli
     from worldmodel_audit.search import attack
 
     for module in (cli, attack, corpus):

@@ -38,7 +38,7 @@ def test_build_rejects_unknown_task(tmp_path: Path) -> None:
 def test_every_option_has_help_and_there_is_a_version() -> None:
     import argparse
 
-    from worldmodel_audit.cli import _parser
+    from worldmodel_audit.cli.app import _parser
 
     def missing(p: argparse.ArgumentParser, path: str) -> list[str]:
         out = []
@@ -56,7 +56,7 @@ def test_every_option_has_help_and_there_is_a_version() -> None:
 
 
 def test_ctrl_c_in_a_resumable_run_says_where_its_finished_work_is_kept(capsys, tmp_path: Path) -> None:
-    from worldmodel_audit import cli
+    from worldmodel_audit.cli import common as cli
 
     class Interrupted:
         partial = tmp_path / "out.partial"

@@ -14,7 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from worldmodel_audit.cli import _parser, main
+from worldmodel_audit.cli import main
+from worldmodel_audit.cli.app import _parser
 
 GOLDEN = Path(__file__).parent / "data" / "cli_help"
 UPDATE = os.environ.get("WMAUDIT_UPDATE_HELP") == "1"

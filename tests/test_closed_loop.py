@@ -259,7 +259,8 @@ def test_one_real_episode_replays_to_its_own_success_and_rechecks(tmp_path) -> N
     (episode,) = closed_loop(model, aset, planner, config, loop, [unit])
     assert episode.verified  # the executed actions, replayed from the recorded start, give the episode's success
     assert episode.replans == 2 and episode.evaluated == 34 and episode.sim_steps == 100
-    from worldmodel_audit.cli import EXIT_OK, _replay_loop_report
+    from worldmodel_audit.cli.common import EXIT_OK
+    from worldmodel_audit.cli.replay import _replay_loop_report
     from worldmodel_audit.fileio import write_json
 
     report = write_json(tmp_path / "c.json", {"closed_loop": [{"episodes": [episode.to_json()]}]})

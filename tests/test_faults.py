@@ -28,6 +28,8 @@ import toy_models
 from conftest import REPO, make_rollout, requires_sim, synthetic_set
 
 from worldmodel_audit import cli
+from worldmodel_audit.cli import common as cli_common
+from worldmodel_audit.cli import train as cli_train
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.stamps import _stat
 from worldmodel_audit.defaults import KEY_ENV
@@ -948,7 +950,7 @@ def _as_mined(tmp: Path, split: str, flip: bool = False) -> Path:
 @pytest.mark.parametrize("flip", [False, True], ids=["as-labelled", "labels-flipped"])
 def test_mined_labels_are_replayed_before_training(flip: bool, tmp_path: Path, capsys) -> None:
     mined = _as_mined(tmp_path, "train", flip)
-    assert (cli._mined_disagreement(fmt.load(mined)) is None) is not flip
+    assert (cli_train._mined_disagreement(fmt.load(mined)) is None) is not flip
     if flip:
         out = str(tmp_path / "m.safetensors")
         assert cli.main(["train", "--steps", "1", "--mined", str(mined), "--out", out]) == 1
@@ -1193,7 +1195,7 @@ def test_a_replay_that_did_not_reach_its_recorded_start_exits_1(tmp_path: Path, 
         real = hostile.fake_replay(source)
         return lambda env_id, seed, actions: replace(real(env_id, seed, actions), start=DIFFERS)
 
-    monkeypatch.setattr(cli, "replay_for", differs)
+    monkeypatch.setattr(cli_common, "replay_for", differs)
     rc = cli.main(["replay", str(_corpus(tmp_path) / "cx.json")])
     assert "start: DIFFERS" in capsys.readouterr().out
     assert rc == 1

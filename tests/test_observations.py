@@ -325,12 +325,13 @@ def test_shrink_scores_an_image_model_on_the_start_images(ref: fmt.AuditSet, tmp
                                                           monkeypatch: pytest.MonkeyPatch,
                                                           capsys: pytest.CaptureFixture) -> None:
     from worldmodel_audit import cli
+    from worldmodel_audit.cli import common as cli_common
     from worldmodel_audit.search import corpus
 
     unit = ref.units["StackCube-v1-seed0000"]
     path, _ = corpus.save(planner_counterexample(unit, str(tmp_path / "gone")), tmp_path / "corpus")
     (tmp_path / "image_model.py").write_text(IMAGE_MODEL)
-    monkeypatch.setattr(cli, "replay_for", lambda *a, **kw: failing_replay(unit))
+    monkeypatch.setattr(cli_common, "replay_for", lambda *a, **kw: failing_replay(unit))
     spec = f"{tmp_path / 'image_model.py'}:make"
     assert cli.main(["shrink", str(path), "--world-model", spec, "--set", "reference"]) == 0
     assert "changed steps" in capsys.readouterr().out

@@ -1,0 +1,7 @@
+"""`python -m worldmodel_audit.cli`, as `wmaudit`."""
+
+import sys
+
+from worldmodel_audit.cli.app import main
+
+sys.exit(main())
