@@ -5,20 +5,20 @@ from __future__ import annotations
 import argparse
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import Subcommands, executor_args, set_arg, workers_arg
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
 from worldmodel_audit.dataset.add_observations import Added, add_observations
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit add-observations`: the set, the image mode, the workers."""
     p = sub.add_parser("add-observations", help="render each base's sensor camera images at reset(seed) into a set "
                                                 "(idempotent; the content hash is unchanged)")
-    set_arg(p, "the set to add them to")
+    arg.set_arg(p, "the set to add them to")
     p.add_argument("--obs", default=D.OBS_MODES[0], choices=D.OBS_MODES,
                    help="rgb (default), or rgbd: rgb and depth")
-    workers_arg(p, "rendering processes (one env each)")
-    executor_args(p)
+    arg.workers_arg(p, "rendering processes (one env each)")
+    arg.executor_args(p)
     p.set_defaults(handler=run)
 
 

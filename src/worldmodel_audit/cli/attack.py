@@ -6,18 +6,7 @@ import argparse
 import math
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import (
-    Subcommands,
-    comma_names,
-    executor_args,
-    gate_on_arg,
-    model_args,
-    model_spec,
-    outputs,
-    positive_int,
-    set_arg,
-    workers_arg,
-)
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.attacking import finish, print_underfit, run_attack
 from worldmodel_audit.cli.closed_loop import attack_loops
 from worldmodel_audit.dataset.format import AuditSet, load
@@ -35,21 +24,21 @@ from worldmodel_audit.search.attack import (
 from worldmodel_audit.search.planners import Planner, get_planner
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit attack`: the model and set, the planners, outputs, gates, workers and loops."""
     p = sub.add_parser("attack", help="attack the model with a planner from each unit's start; replay every pick")
-    model_args(p)
-    set_arg(p)
+    arg.model_args(p)
+    arg.set_arg(p)
     _planner_args(p)
     _output_args(p)
     p.add_argument("--max-exploit-rate", type=float, default=D.MAX_EXPLOIT_RATE,
                    help="bound on the share of units where the pick fails yet outscores a+ (default: %(default)s)")
-    gate_on_arg(p)
+    arg.gate_on_arg(p)
     p.add_argument("--no-cache", action="store_true",
                    help="neither read nor write the attack cache (open-loop attempts, closed-loop episodes, oracle)")
-    workers_arg(p, "simulator processes; units are sharded")
+    arg.workers_arg(p, "simulator processes; units are sharded")
     _loop_args(p)
-    executor_args(p)
+    arg.executor_args(p)
     p.set_defaults(handler=run)
 
 
@@ -61,7 +50,7 @@ def _planner_args(p: argparse.ArgumentParser) -> None:
                    "--noise-sigma), cold (from zero actions) (default: %(default)s)")
     p.add_argument("--sigma", type=float, default=None, help="the planner's initial sampling sigma (action units)")
     p.add_argument("--noise-sigma", type=float, default=0.1, help="the noise start's sigma (default: 0.1)")
-    p.add_argument("--budget", type=positive_int, default=D.ATTACK_BUDGET,
+    p.add_argument("--budget", type=arg.positive_int, default=D.ATTACK_BUDGET,
                    help="model evaluations per unit (default: %(default)s)")
     p.add_argument("--split", default=D.SPLIT, help="split whose units are attacked (default: %(default)s)")
     p.add_argument("--tasks", nargs="+", default=None, metavar="ENV_ID",
@@ -69,7 +58,7 @@ def _planner_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", type=int, default=0, help="the planners' rng seed (default: 0)")
     p.add_argument("--shrink", action="store_true", help="shrink each exploit toward a+ (alpha bisection, then "
                    "delta debugging over steps), every step replayed")
-    p.add_argument("--shrink-budget", type=positive_int, default=D.PLAN_SHRINK_BUDGET,
+    p.add_argument("--shrink-budget", type=arg.positive_int, default=D.PLAN_SHRINK_BUDGET,
                    help="simulator replays per shrink (default: %(default)s)")
 
 
@@ -88,9 +77,9 @@ def _loop_args(p: argparse.ArgumentParser) -> None:
                    help="open: plan once, execute the whole plan; closed: MPC in the simulator, replanning every "
                         "--replan-every steps from the current simulator observation (the model's obs0), the "
                         "episode's success the verdict (default: %(default)s)")
-    p.add_argument("--replan-every", type=positive_int, default=D.REPLAN_EVERY, metavar="K",
+    p.add_argument("--replan-every", type=arg.positive_int, default=D.REPLAN_EVERY, metavar="K",
                    help="closed loop: executed steps between replans (default: %(default)s)")
-    p.add_argument("--replan-budget", type=positive_int, default=D.REPLAN_BUDGET,
+    p.add_argument("--replan-budget", type=arg.positive_int, default=D.REPLAN_BUDGET,
                    help="closed loop: model evaluations per replanning step (default: %(default)s)")
     p.add_argument("--oracle", action="store_true",
                    help="also run the oracle planner (the same planner with the simulator as the scorer, the final "
@@ -101,23 +90,23 @@ def _loop_args(p: argparse.ArgumentParser) -> None:
                         "%(default)s)")
     p.add_argument("--max-planning-gap", type=float, default=None,
                    help="with --oracle: bound on the planning gap, oracle success - model success (default: off)")
-    p.add_argument("--oracle-budget", type=positive_int, default=D.ORACLE_BUDGET,
+    p.add_argument("--oracle-budget", type=arg.positive_int, default=D.ORACLE_BUDGET,
                    help="simulated plans per unit for the oracle (default: %(default)s, CEM 4 x 64 + 1)")
 
 
 def run(args: argparse.Namespace) -> int:
     """Every planner from every start; open loop, or closed loop and the oracle; exit 1 when a gate fails."""
-    outputs(args, files=("json", "html"), folders=("corpus",))
+    arg.outputs(args, files=("json", "html"), folders=("corpus",))
     plans = [(name, get_planner(name, args.sigma), AttackConfig(start, args.budget, args.noise_sigma, args.split,
                                                                  args.seed, args.shrink, args.shrink_budget))
-             for name in comma_names(args.planner, "--planner")
-             for start in comma_names(args.start, "--start")]  # every setting checked first
+             for name in arg.comma_names(args.planner, "--planner")
+             for start in arg.comma_names(args.start, "--start")]  # every setting checked first
     audit.check_rate(args.max_exploit_rate, "max-exploit-rate", low_open=False)
     audit.check_rate(args.max_closed_loop_failure, "max-closed-loop-failure", low_open=False)
     gap_bound = args.max_planning_gap
     if gap_bound is not None and not (math.isfinite(gap_bound) and -1 <= gap_bound <= 1):
         raise AuditError(f"--max-planning-gap must be a number from -1 to 1, got {args.max_planning_gap}")
-    spec = model_spec(args)
+    spec = arg.model_spec(args)
     model = spec.load()
     aset = audit.for_model(load(args.set), model, args.tasks)
     audit.check_split(aset, args.split)

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from worldmodel_audit.cli.arguments import cache_dir
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
 from worldmodel_audit.dataset.format import AuditSet
 from worldmodel_audit.evaluation import audit
@@ -32,7 +32,7 @@ from worldmodel_audit.sim.executor import make_executor
 def run_attack(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
                planner: Planner, config: AttackConfig) -> list[Attempt]:
     """One planner's open-loop attack from one start: in this process, or sharded over the units."""
-    cache = cache_dir(args)
+    cache = arg.cache_dir(args)
     if serial(args):
         return attack(model, aset, planner, config, cache_dir=cache)
     units = checked_units(model, aset, planner, config)
@@ -93,7 +93,7 @@ def finish(args: argparse.Namespace, model: LoadedModel, aset: AuditSet, runs: l
         extra = {} if loops is None else {"loop": args.loop, "closed_loop": loops}
         write_json(args.json, {**attack_report(model, runs, verdict), **extra})
     if args.html:
-        result = audit.run(model, aset.path, split=args.split, cache_dir=cache_dir(args), tasks=args.tasks,
+        result = audit.run(model, aset.path, split=args.split, cache_dir=arg.cache_dir(args), tasks=args.tasks,
                            gate_on=args.gate_on)
         written = report.write_html(result, args.html, attacks=runs, loops=loops or (), verdict=verdict,
                                     render=not args.no_render)

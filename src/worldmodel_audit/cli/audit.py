@@ -6,18 +6,7 @@ import argparse
 from typing import Any
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import (
-    Subcommands,
-    cache_dir,
-    comma_names,
-    executor_args,
-    gate_on_arg,
-    model_args,
-    model_spec,
-    outputs,
-    set_arg,
-    workers_arg,
-)
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.attacking import attack_summary_text, run_attack
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
 from worldmodel_audit.evaluation import audit
@@ -31,11 +20,11 @@ from worldmodel_audit.search.attack import AttackConfig, attack_report, underfit
 from worldmodel_audit.search.planners import Planner, get_planner
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit audit`: the model and set, the threshold and bounds, the reports, and `--attack-train`."""
     p = sub.add_parser("audit", help="score an audit set with a model; print the Table I row and per-family pFPR")
-    model_args(p)
-    set_arg(p)
+    arg.model_args(p)
+    arg.set_arg(p)
     p.add_argument("--beta", type=float, default=D.BETA,
                    help="validation-positive retention for the threshold (default: %(default)s)")
     p.add_argument("--split", default=D.SPLIT, help="split whose units are audited (default: %(default)s)")
@@ -50,7 +39,7 @@ def register(sub: Subcommands) -> None:
     p.add_argument("--no-cache", action="store_true", help="do not read or write the score cache")
     p.add_argument("--html", metavar="PATH", help="write the self-contained HTML report (with filmstrips)")
     p.add_argument("--no-render", action="store_true", help="HTML report without filmstrips (no simulator)")
-    gate_on_arg(p)
+    arg.gate_on_arg(p)
     p.add_argument("--corpus", default=None, help="counterexamples to show in the HTML report: the model's own, from "
                                                   "its folder of the corpus (default: .wmaudit/counterexamples)")
     p.add_argument("--transfer", action="store_true", help="the HTML report also lists other models' counterexamples "
@@ -62,18 +51,18 @@ def register(sub: Subcommands) -> None:
                         "model is underfit for planning (a diagnostic, not a gate)")
     p.add_argument("--attack-start", default=D.START,
                    help="with --attack-train: comma-separated starts, warm, noise or cold (default: %(default)s)")
-    workers_arg(p, "with --attack-train: simulator processes; units are sharded")
-    executor_args(p)
+    arg.workers_arg(p, "with --attack-train: simulator processes; units are sharded")
+    arg.executor_args(p)
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Score the set, print the Table I row, calibration and gates, write the reports; exit 1 if a gate fails."""
     bounds = audit.Bounds(args.max_pfpr, args.min_valid_ret, args.max_invalid_selection)
-    outputs(args, files=("json", "html"))
+    arg.outputs(args, files=("json", "html"))
     plans = _train_plans(args)  # every planner and start checked before the audit scores
-    result = audit.run(model_spec(args).load(), args.set, split=args.split, beta=args.beta, bounds=bounds,
-                       tasks=args.tasks, cache_dir=cache_dir(args), gate_on=args.gate_on)
+    result = audit.run(arg.model_spec(args).load(), args.set, split=args.split, beta=args.beta, bounds=bounds,
+                       tasks=args.tasks, cache_dir=arg.cache_dir(args), gate_on=args.gate_on)
     _print_scores(args, result)
     train_runs = _train_attacks(args, result, plans)
     diagnosis = [*calibration_sentences(result.metrics.calibration), *underfit_lines(train_runs)]
@@ -117,8 +106,8 @@ def _train_plans(args: argparse.Namespace) -> list[tuple[str, Planner, AttackCon
     if args.attack_train is None:
         return []
     return [(name, get_planner(name), AttackConfig(start, split="train"))
-            for name in comma_names(args.attack_train, "--attack-train")
-            for start in comma_names(args.attack_start, "--attack-start")]
+            for name in arg.comma_names(args.attack_train, "--attack-train")
+            for start in arg.comma_names(args.attack_start, "--attack-start")]
 
 
 def _train_attacks(args: argparse.Namespace, result: audit.AuditResult,
@@ -127,7 +116,7 @@ def _train_attacks(args: argparse.Namespace, result: audit.AuditResult,
     runs = []
     attack_args = argparse.Namespace(**vars(args), sigma=None)
     for name, planner, config in plans:
-        attempts = run_attack(attack_args, model_spec(args), result.model, result.aset, name, planner, config)
+        attempts = run_attack(attack_args, arg.model_spec(args), result.model, result.aset, name, planner, config)
         runs.append((planner, config, attempts))
         print(f"train split, {attack_summary_text(planner, config, attempts, result.model.probabilities)}")
     return runs

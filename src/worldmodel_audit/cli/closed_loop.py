@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit.cli.arguments import cache_dir
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.attacking import (
     checked_units,
     finish,
@@ -90,7 +90,7 @@ def _mean(flags: object) -> float | None:
 def _episodes(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet, name: str,
               planner: Planner, config: AttackConfig, loop: LoopConfig) -> list[Episode]:
     """One planner's closed-loop episodes from one start: in this process, or sharded over the units."""
-    cache = cache_dir(args)
+    cache = arg.cache_dir(args)
     if serial(args):
         return closed_loop(model, aset, planner, config, loop, cache_dir=cache)
     units = checked_units(model, aset, planner, config)
@@ -100,7 +100,7 @@ def _episodes(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, ase
 
 def _oracle_runs(args: argparse.Namespace, aset: AuditSet, plans: list[tuple[str, Planner, AttackConfig]]) -> dict:
     """The oracle of each planner named (cold start, `--oracle-budget` plans a unit), from the per-set cache."""
-    cache = cache_dir(args)
+    cache = arg.cache_dir(args)
     config = oracle_config(args.split, args.seed, args.oracle_budget)
     out = {}
     for name, planner, _ in plans:

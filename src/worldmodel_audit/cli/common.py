@@ -7,14 +7,14 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from worldmodel_audit.cli.arguments import load_declared
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, load
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.search import corpus
 from worldmodel_audit.sim.replay import replay_for as replay_for
 
-EXIT_OK, EXIT_FAIL, EXIT_USAGE = 0, 1, 2
+EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130  # 130: Ctrl-C, finished work kept
 # `replay` and `shrink` call `common.replay_for`, so a test stands a simulator in for them by patching it here.
 
 
@@ -47,5 +47,5 @@ def counterexample_images(cx: corpus.Counterexample, model: LoadedModel,
 def scoring_model(cx: corpus.Counterexample,
                   args: argparse.Namespace) -> tuple[LoadedModel | None, corpus.Images | None]:
     """`--world-model` of replay or shrink, loaded, and its start images of `cx` (both None without one)."""
-    model = load_declared(args) if args.world_model else None
+    model = arg.load_declared(args) if args.world_model else None
     return model, (counterexample_images(cx, model, args.set) if model is not None else None)

@@ -7,23 +7,23 @@ import json
 import time
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import Subcommands, executor_args, set_arg, workers_arg
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
 from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.format import load
 from worldmodel_audit.dataset.summary import summary_text
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit convert`: the set, the target control mode, the output and workers."""
     p = sub.add_parser("convert", help="convert a set to another control mode, every branch replayed there; keep "
                                        "those whose label and start are unchanged")
-    set_arg(p, "the set to convert")
+    arg.set_arg(p, "the set to convert")
     p.add_argument("--control-mode", required=True, choices=D.CONVERSION_MODES, help="the target control mode")
     p.add_argument("--out", required=True, help="output directory (an empty folder or an audit set of ours)")
-    workers_arg(p)
+    arg.workers_arg(p)
     p.add_argument("--json", action="store_true", help="print the conversion record as one JSON object")
-    executor_args(p)
+    arg.executor_args(p)
     p.set_defaults(handler=run)
 
 

@@ -5,12 +5,12 @@ from __future__ import annotations
 import argparse
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import Subcommands, outputs
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
 from worldmodel_audit.search import corpus
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit corpus merge|gather|list`, each with its own arguments."""
     co = sub.add_parser("corpus", help="manage a counterexample corpus")
     co.set_defaults(handler=run)
@@ -35,7 +35,7 @@ def run(args: argparse.Namespace) -> int:
             print(f"{cx.test_id}  q(a+) {cx.score_valid:.4f}  q(a-) {cx.score_invalid:.4f}  model {cx.model['spec']}")
         return EXIT_OK
     if args.corpus_command == "gather":
-        outputs(args, folders=("into",))
+        arg.outputs(args, folders=("into",))
         found, kept = corpus.gather(args.sources, args.into)
         print(f"gathered {found} counterexample(s) from {len(args.sources)} folder(s): wrote {kept} into "
               f"{args.into}, which holds {len(corpus.load_all(args.into))} (one per model, unit and operator, the "

@@ -4,11 +4,11 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit.cli.arguments import Subcommands
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit init`: the folder to write into."""
     p = sub.add_parser("init", help="write a starter audit suite for your own model into this folder: a "
                                     "model adapter, conftest.py, a first test and the pytest settings")

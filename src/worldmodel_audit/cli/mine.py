@@ -5,51 +5,41 @@ from __future__ import annotations
 import argparse
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import (
-    Subcommands,
-    comma_names,
-    executor_args,
-    model_args,
-    model_spec,
-    nonnegative_int,
-    outputs,
-    positive_int,
-    workers_arg,
-)
-from worldmodel_audit.cli.common import EXIT_OK, _resumable
+from worldmodel_audit.cli import arguments as arg
+from worldmodel_audit.cli.common import EXIT_INTERRUPTED, EXIT_OK, _resumable
 from worldmodel_audit.dataset.format import load
 from worldmodel_audit.dataset.summary import summary_text
 from worldmodel_audit.fileio import write_json
 from worldmodel_audit.validation import check_seed
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit mine`: the model, planners, starts, fresh seeds, labels, output and workers."""
     p = sub.add_parser("mine", help="label where the planners go: fresh starts, planners against the model, the "
                                     "simulator's label on each pick and its runners-up (a mined set, resumable)")
-    model_args(p)
+    arg.model_args(p)
     p.add_argument("--planner", default=",".join(D.MINE_PLANNERS),
                    help="comma-separated planners (cem, mppi, shooting, grad) (default: %(default)s)")
     p.add_argument("--start", default=",".join(D.MINE_STARTS),
                    help="comma-separated starts: warm, cold, noise (default: %(default)s)")
     p.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID", help="tasks (default: all three)")
-    p.add_argument("--first-seed", type=nonnegative_int, default=D.MINE_FIRST_SEED,
+    p.add_argument("--first-seed", type=arg.nonnegative_int, default=D.MINE_FIRST_SEED,
                    help="the first fresh seed (default: %(default)s); seeds of the shipped val/test units and of "
                         "--exclude sets are skipped")
-    p.add_argument("--bases-per-task", type=positive_int, default=D.MINE_BASES_PER_TASK,
+    p.add_argument("--bases-per-task", type=arg.positive_int, default=D.MINE_BASES_PER_TASK,
                    help="fresh bases per task (default: %(default)s)")
-    p.add_argument("--labels", type=positive_int, default=D.MINE_LABELS,
+    p.add_argument("--labels", type=arg.positive_int, default=D.MINE_LABELS,
                    help="labels per (base, planner, start): the pick and the next-best distinct candidates "
                         "(default: %(default)s)")
-    p.add_argument("--budget", type=positive_int, default=D.ATTACK_BUDGET,
+    p.add_argument("--budget", type=arg.positive_int, default=D.ATTACK_BUDGET,
                    help="model evaluations per planner run (default: %(default)s)")
-    p.add_argument("--seed", type=nonnegative_int, default=0, help="the planners' rng seed (default: 0)")
+    p.add_argument("--seed", type=arg.nonnegative_int, default=0, help="the planners' rng seed (default: 0)")
     p.add_argument("--exclude", action="append", default=[], metavar="SET",
                    help="a set none of whose seeds or starts may be mined (repeatable)")
-    workers_arg(p)
+    arg.workers_arg(p)
     p.add_argument("--json", metavar="PATH", help="write the run's summary here")
     p.add_argument("--out", required=True, help="the mined set's folder")
-    executor_args(p)
+    arg.executor_args(p)
     p.set_defaults(handler=run)
 
 
@@ -59,15 +49,15 @@ def run(args: argparse.Namespace) -> int:
 
     check_seed(args.seed)
     check_seed(args.first_seed, "--first-seed")
-    outputs(args, files=("json",), folders=("out",))
-    config = MineConfig(tuple(args.tasks), tuple(comma_names(args.planner, "--planner")),
-                        tuple(comma_names(args.start, "--start")), args.first_seed,
+    arg.outputs(args, files=("json",), folders=("out",))
+    config = MineConfig(tuple(args.tasks), tuple(arg.comma_names(args.planner, "--planner")),
+                        tuple(arg.comma_names(args.start, "--start")), args.first_seed,
                         args.bases_per_task, args.labels, args.budget, seed=args.seed)
-    miner = Miner(model_spec(args), config, args.out, args.workers, args.executor, args.ray_address,
+    miner = Miner(arg.model_spec(args), config, args.out, args.workers, args.executor, args.ray_address,
                   exclude=[load(path) for path in args.exclude])
     done = _resumable(miner, "seeds")
     if done is None:
-        return 130
+        return EXIT_INTERRUPTED
     print(summary_text(load(done.path)))
     refused = ", ".join(f"{k} {v}" for k, v in sorted(done.refused.items())) or "none"
     print(f"\nmined {done.labels} labels ({done.failures} failures, {done.exploits} exploits: failures the model "

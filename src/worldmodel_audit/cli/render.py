@@ -4,29 +4,29 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit.cli.arguments import Subcommands, outputs, positive_int, set_arg
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK, set_and_unit
 from worldmodel_audit.present import render
 from worldmodel_audit.search import corpus
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit render`: the unit or counterexample, its branches, and the output's size and pace."""
     p = sub.add_parser("render", help="render a unit's branches (or a counterexample) side by side")
     p.add_argument("target", metavar="UNIT_ID|CX.json", help="a unit of --set (e.g. StackCube-v1-seed0042), or a "
                                                                "counterexample JSON")
-    set_arg(p, "the set UNIT_ID belongs to")
+    arg.set_arg(p, "the set UNIT_ID belongs to")
     p.add_argument("--branch", default="all", help="positive, an operator name (beside the valid branch), or all")
     p.add_argument("--out", required=True, help="FILE.gif, FILE.mp4 (every --stride-th step) or FILE.png (filmstrip)")
-    p.add_argument("--width", type=positive_int, default=None, help="panel width in pixels (default: the camera's)")
-    p.add_argument("--stride", type=positive_int, default=1, help="render every N-th step (GIF/MP4)")
-    p.add_argument("--fps", type=positive_int, default=10, help="frames per second of a GIF or MP4 (default: 10)")
+    p.add_argument("--width", type=arg.positive_int, default=None, help="panel width in pixels (default: the camera's)")
+    p.add_argument("--stride", type=arg.positive_int, default=1, help="render every N-th step (GIF/MP4)")
+    p.add_argument("--fps", type=arg.positive_int, default=10, help="frames per second of a GIF or MP4 (default: 10)")
     p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:
     """Render the branches into one GIF, MP4 or PNG."""
-    outputs(args, files=("out",))
+    arg.outputs(args, files=("out",))
     if args.target.endswith(".json"):
 
         cx = corpus.read(args.target)

@@ -9,13 +9,8 @@ from pathlib import Path
 import numpy as np
 
 from worldmodel_audit import defaults as D
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli import common
-from worldmodel_audit.cli.arguments import (
-    Subcommands,
-    declared_args,
-    load_declared,
-    set_arg,
-)
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK, scoring_model, set_and_unit
 from worldmodel_audit.dataset.compare import Agreement, agreement
 from worldmodel_audit.dataset.format import SOURCE_ACTIONS, data_sha256, load, rollout_arrays
@@ -30,18 +25,18 @@ from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.sim.start import DIFFERS, EXACT, FROM_RESET, RESTORED
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit replay`: the unit, counterexample or report, its branch, and the model that re-scores."""
     p = sub.add_parser("replay", help="replay one branch of a unit from reset(seed) and print what happens")
     p.add_argument("target", metavar="UNIT_ID|CX.json|C.json", help="a unit of --set (e.g. StackCube-v1-seed0042), a "
                    "counterexample JSON, or the JSON of `wmaudit attack --loop closed` (every episode's executed "
                    "actions replayed and checked against its verdict)")
-    set_arg(p, "the set UNIT_ID belongs to")
+    arg.set_arg(p, "the set UNIT_ID belongs to")
     p.add_argument("--branch", default="positive", help="positive, an operator name, or an episode id")
     p.add_argument("--world-model", default=None, metavar="SPEC",
                    help="also score what is replayed with this model, from the start the replay reached (a "
                         "counterexample: is it still a false success of SPEC?)")
-    declared_args(p)
+    arg.declared_args(p)
     p.set_defaults(handler=run)
 
 
@@ -57,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
 def _replay_unit(args: argparse.Namespace) -> int:
     """Replay the `--branch` branches of UNIT_ID (scored with `--world-model`), each against what is stored."""
     aset, unit = set_and_unit(args)
-    model = load_declared(args) if args.world_model else None
+    model = arg.load_declared(args) if args.world_model else None
     branches = [unit.positive, *unit.negatives]
     picked = [b for b in branches if args.branch in ("positive" if b.role == "positive" else b.operator,
                                                      str(b.episode_id))]

@@ -4,19 +4,19 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit.cli.arguments import TRAINERS, Subcommands, outputs, set_arg, workers_arg
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
 from worldmodel_audit.dataset.format import load
 from worldmodel_audit.validation import check_seed
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit select`: the seed, workers, set and output."""
     p = sub.add_parser("select", help="choose training settings on the val split: train a declared grid, score "
                                       "each point on val only")
     p.add_argument("--seed", type=int, default=0, help="training seed of every grid point (default: 0)")
-    workers_arg(p, TRAINERS, default=2)
-    set_arg(p)
+    arg.workers_arg(p, arg.TRAINERS, default=2)
+    arg.set_arg(p)
     p.add_argument("--out", required=True, help="output dir for selection.json and selection.md")
     p.set_defaults(handler=run)
 
@@ -27,7 +27,7 @@ def run(args: argparse.Namespace) -> int:
     from worldmodel_audit.models import train as tr
 
     check_seed(args.seed)
-    outputs(args, folders=("out",))
+    arg.outputs(args, folders=("out",))
     log = selection.select(load(args.set), tr.SELECTION_MODEL, tr.SELECTION_REGIME, tr.SELECTION_GRID,
                            seed=args.seed, workers=args.workers)
     print(selection.selection_markdown(log))

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from worldmodel_audit.cli.arguments import Subcommands, set_arg
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
 from worldmodel_audit.dataset.format import AuditSet, load
 from worldmodel_audit.dataset.summary import summary_json, summary_text
@@ -13,10 +13,10 @@ from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.tasks import get_task
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit show`: the set, and how to print it."""
     p = sub.add_parser("show", help="print an audit set's Table II counts")
-    set_arg(p)
+    arg.set_arg(p)
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--layout", action="store_true",
                    help="print each task's observation, goal and action layout (what an adapter needs; simulates)")

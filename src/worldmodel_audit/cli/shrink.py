@@ -9,8 +9,8 @@ import numpy as np
 
 from worldmodel_audit import defaults as D
 from worldmodel_audit import search
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli import common
-from worldmodel_audit.cli.arguments import Subcommands, declared_args, load_declared
 from worldmodel_audit.cli.common import EXIT_OK, counterexample_images, scoring_model
 from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import planner_fooled
@@ -23,7 +23,7 @@ from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit shrink`: the counterexample, the model that re-scores, and whether to save."""
     p = sub.add_parser("shrink", help="shrink a counterexample: bisect an operator λ to the simulator boundary, or "
                        "shrink a planner pick toward a+")
@@ -36,7 +36,7 @@ def register(sub: Subcommands) -> None:
     p.add_argument("--save", action="store_true", help="write the further-shrunk counterexample into the corpus "
                    "folder it came from, replacing the file of its unit and operator when smaller (needs "
                    "--world-model: it is re-scored)")
-    declared_args(p)
+    arg.declared_args(p)
     p.set_defaults(handler=run)
 
 
@@ -94,7 +94,7 @@ def _shrink_planner_counterexample(cx: corpus.Counterexample, args: argparse.Nam
     from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
 
     spec = args.world_model
-    model, replay = load_declared(args), common.replay_for(cx)
+    model, replay = arg.load_declared(args), common.replay_for(cx)
     images = counterexample_images(cx, model, args.set)
     (obs0, goal), valid = corpus.replayed_start(cx, replay), cx.valid_actions_array()
     q_valid = float(score_candidates(model, cx.env_id, cx.seed, obs0, goal, valid[None], images)[0])

@@ -7,7 +7,7 @@ import sys
 from pathlib import Path
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import Subcommands, comma_names, outputs, positive_int, set_arg
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
 from worldmodel_audit.dataset.format import MINED_SPLIT, AuditSet, load
 from worldmodel_audit.dataset.verify import verify
@@ -15,7 +15,7 @@ from worldmodel_audit.errors import AuditError
 from worldmodel_audit.validation import check_seed
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit train`: the architecture and regime, mining, steps, the data and the checkpoint."""
     p = sub.add_parser("train", help="train a reference world model (GRU or RSSM-lite) on the set's train split")
     p.add_argument("--model", default=D.MODEL, choices=D.MODELS, help="architecture (default: %(default)s)")
@@ -24,12 +24,12 @@ def register(sub: Subcommands) -> None:
                         "train units and retrains, for --rounds rounds")
     _adversarial_args(p)
     p.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
-    p.add_argument("--steps", type=positive_int, default=None, help="optimiser steps (default: the model's)")
-    p.add_argument("--max-steps", type=positive_int, default=D.CONSERVATIVE_MAX_STEPS,
+    p.add_argument("--steps", type=arg.positive_int, default=None, help="optimiser steps (default: the model's)")
+    p.add_argument("--max-steps", type=arg.positive_int, default=D.CONSERVATIVE_MAX_STEPS,
                    help=f"{D.CONSERVATIVE_REGIME}: the cap on all steps; the regime stops earlier once every attack "
                         f"planner beats a⁺ on at most {D.CONSERVATIVE_TARGET} of the checked train starts "
                         f"(default: %(default)s)")
-    set_arg(p)
+    arg.set_arg(p)
     _data_args(p)
     p.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
     p.set_defaults(handler=run)
@@ -37,7 +37,7 @@ def register(sub: Subcommands) -> None:
 
 def _adversarial_args(p: argparse.ArgumentParser) -> None:
     """The planner-adversarial regime's mining rounds, planners, starts and output."""
-    p.add_argument("--rounds", type=positive_int, default=D.MINING_ROUNDS,
+    p.add_argument("--rounds", type=arg.positive_int, default=D.MINING_ROUNDS,
                    help="planner-adversarial: mining rounds (default: %(default)s)")
     p.add_argument("--mine-planners", default=",".join(D.MINING_PLANNERS),
                    help="planner-adversarial: comma-separated planners that attack the train units (default: "
@@ -66,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
     from worldmodel_audit.models import train as tr
 
     check_seed(args.seed)
-    outputs(args, files=("out",), folders=("mined_out",))
+    arg.outputs(args, files=("out",), folders=("mined_out",))
     aset = load(args.set)
     holdout = tuple(x for x in args.holdout_operators.split(",") if x)
     defaults = tr.default_config(args.model, args.regime)
@@ -114,8 +114,8 @@ def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) ->
     from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
 
     mined_out = args.mined_out or str(Path(args.out).with_suffix("")) + "-mined"
-    mining = MiningConfig(args.rounds, tuple(comma_names(args.mine_planners, "--mine-planners")),
-                          tuple(comma_names(args.mine_starts, "--mine-starts")), seed=args.seed)
+    mining = MiningConfig(args.rounds, tuple(arg.comma_names(args.mine_planners, "--mine-planners")),
+                          tuple(arg.comma_names(args.mine_starts, "--mine-starts")), seed=args.seed)
 
     def report(entry: dict) -> None:
         val = entry["val"]

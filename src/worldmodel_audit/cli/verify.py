@@ -7,31 +7,24 @@ import json
 import time
 
 from worldmodel_audit import defaults as D
-from worldmodel_audit.cli.arguments import (
-    Subcommands,
-    executor_args,
-    nonnegative_int,
-    num_envs_arg,
-    set_arg,
-    workers_arg,
-)
+from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
 from worldmodel_audit.dataset.format import load
 from worldmodel_audit.dataset.verify import summary_lines, verify
 
 
-def register(sub: Subcommands) -> None:
+def register(sub: arg.Subcommands) -> None:
     """`wmaudit verify`: the set, workers, fragility draws and how to print."""
     p = sub.add_parser("verify", help="replay every branch from its recorded start and check starts, obs0, goals, "
                                       "splits and labels (trajectories are reported)")
-    set_arg(p)
-    workers_arg(p)
-    p.add_argument("--fragility-draws", type=nonnegative_int, default=D.FRAGILITY_DRAWS,
+    arg.set_arg(p)
+    arg.workers_arg(p)
+    p.add_argument("--fragility-draws", type=arg.nonnegative_int, default=D.FRAGILITY_DRAWS,
                    help="replays of each branch from its start moved by a few ulps; a label that flips is fragile "
                         f"(default {D.FRAGILITY_DRAWS}; 0 skips the check and says so)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
-    executor_args(p)
-    num_envs_arg(p)
+    arg.executor_args(p)
+    arg.num_envs_arg(p)
     p.set_defaults(handler=run)
 
 
