@@ -9,6 +9,7 @@ from worldmodel_audit import defaults as D
 from worldmodel_audit.dataset.format import REFERENCE_NAME
 from worldmodel_audit.fileio import check_writable_file, check_writable_folder
 from worldmodel_audit.models.protocol import LoadedModel
+from worldmodel_audit.models.scoring import default_cache_dir
 from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
 from worldmodel_audit.search.planners import all_planners
 from worldmodel_audit.validation import name_list
@@ -138,4 +139,4 @@ def outputs(args: argparse.Namespace, files: tuple[str, ...] = (), folders: tupl
 
 def cache_dir(args: argparse.Namespace) -> Path | None:
     """The score and attack cache, unless `--no-cache`."""
-    return cache_dir(args)
+    return None if args.no_cache else default_cache_dir()
