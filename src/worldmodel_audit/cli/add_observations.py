@@ -29,6 +29,7 @@ def run(args: argparse.Namespace) -> int:
 
 
 def print_added(added: Added) -> None:
+    """What rendering wrote or kept, its size and time."""
     what = f"wrote {added.rendered} start(s) (missing, damaged or not agreeing with a fresh render), kept " \
         f"{added.kept}" if added.rendered else \
         f"all {added.kept} start(s) already present and intact; nothing written (each agrees with a fresh render)"

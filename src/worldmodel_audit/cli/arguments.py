@@ -36,6 +36,7 @@ def nonnegative_int(text: str) -> int:
 
 
 def num_envs_arg(p: argparse.ArgumentParser) -> None:
+    """`--num-envs N`: parallel envs per simulator on the gpu backend."""
     p.add_argument("--num-envs", type=positive_int, default=None,
                    help=f"parallel envs per simulator on the gpu backend (default {D.GPU_ENVS}); "
                         "the cpu backend runs one")
@@ -47,12 +48,14 @@ def workers_arg(p: argparse.ArgumentParser, help: str = SIMULATORS, default: int
 
 
 def executor_args(p: argparse.ArgumentParser) -> None:
+    """`--executor` and `--ray-address`: where the jobs run."""
     p.add_argument("--executor", default=D.EXECUTORS[0], choices=D.EXECUTORS,
                    help="local process pool (default) or Ray (a local instance of --workers CPUs, or --ray-address)")
     p.add_argument("--ray-address", default=None, help="an existing Ray cluster, e.g. auto or ray://host:10001")
 
 
 def model_args(p: argparse.ArgumentParser, required: bool = True) -> None:
+    """`--world-model SPEC`, its class and factory arguments, its declarations and `--timeout`."""
     p.add_argument("--world-model", required=required, metavar="SPEC",
                    help="model file (.pt .ts .pt2 .onnx .safetensors), module:factory, file.py:factory or "
                         "reference:<name>")
@@ -79,11 +82,13 @@ def declared_args(p: argparse.ArgumentParser) -> None:
 
 
 def timeout_arg(p: argparse.ArgumentParser) -> None:
+    """`--timeout SECONDS` of one scoring call."""
     p.add_argument("--timeout", type=float, default=D.SCORING_TIMEOUT, metavar="SECONDS",
                    help="stop a scoring call of the model that takes longer than this (default: no limit)")
 
 
 def gate_on_arg(p: argparse.ArgumentParser) -> None:
+    """`--gate-on`: a gate compares its point estimate, or its interval's conservative end."""
     p.add_argument("--gate-on", default=D.GATE_ON, choices=D.GATE_ON_CHOICES,
                    help="compare each gate's point estimate with its bound, or its 95%% interval's conservative end "
                         "(upper for an at-most bound, lower for an at-least bound) (default: %(default)s)")
@@ -96,12 +101,14 @@ def set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
 
 
 def model_spec(args: argparse.Namespace) -> ModelSpec:
+    """The model that `model_args` name, not loaded yet."""
     tasks = declared_tasks(args)
     return ModelSpec(args.world_model, args.world_model_class, tuple(parse_model_args(args.world_model_arg).items()),
                      args.timeout, args.world_model_score_kind, tasks)
 
 
 def declared_tasks(args: argparse.Namespace) -> tuple[str, ...] | None:
+    """`--world-model-tasks` as env ids (None: the model's own declaration)."""
     given = args.world_model_tasks
     return tuple(comma_names(given, "--world-model-tasks")) if given is not None else None
 

@@ -44,6 +44,12 @@ def register(sub: arg.Subcommands) -> None:
                                                   "its folder of the corpus (default: .wmaudit/counterexamples)")
     p.add_argument("--transfer", action="store_true", help="the HTML report also lists other models' counterexamples "
                                                            "of the corpus, as the transfer suite")
+    _attack_train_args(p)
+    p.set_defaults(handler=run)
+
+
+def _attack_train_args(p: argparse.ArgumentParser) -> None:
+    """`--attack-train`: the planners and starts that attack the model's own train split, and where they run."""
     p.add_argument("--attack-train", nargs="?", const=D.PLANNER, default=None, metavar="PLANNER",
                    help="also attack the model on its own training starts (the train split) with these "
                         "comma-separated planners (default when given: %(const)s), each pick replayed, cached as "
@@ -53,7 +59,6 @@ def register(sub: arg.Subcommands) -> None:
                    help="with --attack-train: comma-separated starts, warm, noise or cold (default: %(default)s)")
     arg.workers_arg(p, "with --attack-train: simulator processes; units are sharded")
     arg.executor_args(p)
-    p.set_defaults(handler=run)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -64,13 +64,7 @@ def attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, 
                                           args.max_closed_loop_failure, args.gate_on))
         if args.oracle:
             doc = with_gap(doc, config.start, oracles.get(name, []), model_success, SCORER)
-            gap = doc["planning_gap"]
-            if args.max_planning_gap is not None:
-                gates.append(planning_gap_gate(planner.name, config.start, gap, args.max_planning_gap, args.gate_on))
-            what = f"planning gap ({'closed' if closed else 'open'} loop, {planner.name} {config.start})"
-            print(f"{what}: no unit verified by both the oracle and the model\n" if gap["value"] is None else
-                  f"{what}: oracle {gap['oracle_success']:.3f} - model {gap['model_success']:.3f} = {gap['value']:.3f} "
-                  f"(paired 95% CI {gap['ci95'][0]:.3f}-{gap['ci95'][1]:.3f}) over {gap['n']} units\n")
+            gates += _gap_gate(args, planner, config, doc["planning_gap"])
         docs.append(doc)
     print_underfit(runs, args.max_exploit_rate)
     saved = sum(corpus.save_for_model(to_counterexample(e, aset.units[e.unit_id], model, aset, p, c), args.corpus)[1]
@@ -79,6 +73,17 @@ def attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, 
         print(f"saved {saved} closed-loop counterexample(s) to {args.corpus}")
     verdict = attack_verdict(runs, args.max_exploit_rate, args.gate_on).extended(gates)  # exit, JSON and HTML
     return finish(args, model, aset, runs, verdict, loops=docs)
+
+
+def _gap_gate(args: argparse.Namespace, planner: Planner, config: AttackConfig, gap: dict) -> list:
+    """Print a run's planning gap; its gate, when `--max-planning-gap` bounds it."""
+    what = f"planning gap ({args.loop} loop, {planner.name} {config.start})"
+    print(f"{what}: no unit verified by both the oracle and the model\n" if gap["value"] is None else
+          f"{what}: oracle {gap['oracle_success']:.3f} - model {gap['model_success']:.3f} = {gap['value']:.3f} "
+          f"(paired 95% CI {gap['ci95'][0]:.3f}-{gap['ci95'][1]:.3f}) over {gap['n']} units\n")
+    if args.max_planning_gap is None:
+        return []
+    return [planning_gap_gate(planner.name, config.start, gap, args.max_planning_gap, args.gate_on)]
 
 
 def _mean(flags: object) -> float | None:
