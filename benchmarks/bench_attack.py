@@ -25,8 +25,8 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import candidate_batch, score_candidates
 from worldmodel_audit.models.spec import ModelSpec, load_model
-from worldmodel_audit.search.attack import AttackConfig, AttackJob, attack, attack_sharded, unit_rng
-from worldmodel_audit.search.planners import CEM, get_planner
+from worldmodel_audit.planning.attack import AttackConfig, AttackJob, attack, attack_sharded, unit_rng
+from worldmodel_audit.planning.planners import CEM, get_planner
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.replay import replay_for
 from worldmodel_audit.tasks import get_task

@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 
+from worldmodel_audit.core.threads import limit_threads
 from worldmodel_audit.dataset.build import BuildConfig, Builder
 from worldmodel_audit.sim.simulator import Simulator
 from worldmodel_audit.tasks import get_task
-from worldmodel_audit.threads import limit_threads
 
 
 def bare_steps_per_second(env_id: str, steps: int) -> float:

@@ -18,11 +18,11 @@ import time
 from pathlib import Path
 from typing import Any
 
+from worldmodel_audit.core.defaults import CONVERSION_MODES
 from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.format import REFERENCE_SET, load
 from worldmodel_audit.dataset.summary import summary_json
 from worldmodel_audit.dataset.verify import verify
-from worldmodel_audit.defaults import CONVERSION_MODES
 from worldmodel_audit.sim.simulator import _maniskill
 
 

@@ -17,8 +17,8 @@ import time
 from pathlib import Path
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.engine.labeling import MineConfig, Miner, label_branches
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.search.engine import MineConfig, Miner, label_branches
 from worldmodel_audit.sim.pool import simulator_for
 
 

@@ -41,7 +41,7 @@ def small_checkpoint(folder: Path) -> Path:
 def factory_file(folder: Path, ckpt: Path) -> Path:
     """A `file.py:make` spec that loads `ckpt` (user code: it runs in a scoring child), cached by the file's hash."""
     path = folder / "factory.py"
-    path.write_text("from worldmodel_audit.fileio import sha256_file\n"
+    path.write_text("from worldmodel_audit.core.fileio import sha256_file\n"
                     "from worldmodel_audit.models import checkpoint\n\n\n"
                     f"def make():\n    model = checkpoint.load({str(ckpt)!r})\n"
                     f"    model.content_hash = 'bench-' + sha256_file({str(ckpt)!r})\n    return model\n")

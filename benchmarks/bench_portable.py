@@ -18,8 +18,8 @@ from collections import Counter
 
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.models.spec import load_model
-from worldmodel_audit.search import attack as atk
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning import attack as atk
+from worldmodel_audit.planning.planners import get_planner
 from worldmodel_audit.sim.nudge import nudged_resets
 from worldmodel_audit.sim.pool import simulator_for
 

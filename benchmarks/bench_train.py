@@ -17,8 +17,8 @@ from dataclasses import replace
 
 import torch
 
+from worldmodel_audit.core.defaults import ADVERSARIAL_REGIME
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.defaults import ADVERSARIAL_REGIME
 from worldmodel_audit.models import rssm
 from worldmodel_audit.models import train as tr
 

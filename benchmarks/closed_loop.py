@@ -8,7 +8,7 @@
 loops:  for each shipped model, planner and start, the open-loop attack (exploit rate, realized success) and the
         closed loop at every K, on the shipped set's 21 test units; each finished run is written at once to
         closed_loop_runs.json (a re-run skips the runs it holds).
-oracle: the oracle planner (`search.oracle`: CEM 4 x 64 from the cold start, scored by the final normalized dense
+oracle: the oracle planner (`planning.oracle`: CEM 4 x 64 from the cold start, scored by the final normalized dense
         reward) on the same units, cached per set; written to closed_loop_oracle.json.
 report: both merged into closed_loop.json and closed_loop.md (success rates, the planning gap with paired
         intervals, open-vs-closed disagreement, per task).
@@ -23,13 +23,12 @@ import json
 import time
 from pathlib import Path
 
+from worldmodel_audit.core.fileio import write_json, write_text
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.fileio import write_json, write_text
 from worldmodel_audit.models.scoring import default_cache_dir
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.present.charts import loop_chart
-from worldmodel_audit.search.attack import AttackConfig, attack, summarize
-from worldmodel_audit.search.closed_loop import (
+from worldmodel_audit.planning.attack import AttackConfig, attack, summarize
+from worldmodel_audit.planning.closed_loop import (
     Episode,
     LoopConfig,
     closed_loop,
@@ -37,8 +36,9 @@ from worldmodel_audit.search.closed_loop import (
     planning_gap,
     summarize_episodes,
 )
-from worldmodel_audit.search.oracle import OracleJob, cached_runs, oracle_config, oracle_planner, oracle_sharded
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning.oracle import OracleJob, cached_runs, oracle_config, oracle_planner, oracle_sharded
+from worldmodel_audit.planning.planners import get_planner
+from worldmodel_audit.present.charts import loop_chart
 from worldmodel_audit.sim.executor import make_executor
 
 MODELS = ("reference:rssm-lite-success-only", "reference:rssm-lite-pairwise-rank", "reference:rssm-lite-planner-robust")

@@ -3,7 +3,7 @@
     python benchmarks/mining_curve.py [--out .wmaudit/engine] [--workers 2] [--seeds 3] [--results benchmarks/results]
                                       [--schedule 4,8,16,32] [--planners cem,mppi,grad] [--starts warm,cold]
 
-Runs `search.dagger.engine_rounds` (round 0: RSSM-lite pairwise-rank on the shipped train split; round r: mine the
+Runs `engine.dagger.engine_rounds` (round 0: RSSM-lite pairwise-rank on the shipped train split; round r: mine the
 schedule's fresh bases per task against round r-1's model, retrain on everything mined so far), chooses the round
 on val, then measures every round's checkpoint on the test split: the audit's pFPR, ValidRet and invalid
 selection, and CEM's and MPPI's warm and cold exploit rates (gradient ascent too for the chosen round). Seeds 1..N-1
@@ -21,14 +21,14 @@ from pathlib import Path
 import numpy as np
 
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.engine.dagger import ROUND_CHOICE, EngineConfig, engine_rounds, engine_train_config
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.evaluation.metrics import mean_ci95
 from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.models.train import save, train
-from worldmodel_audit.search.attack import AttackConfig, attack, summarize
-from worldmodel_audit.search.dagger import ROUND_CHOICE, EngineConfig, engine_rounds, engine_train_config
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning.attack import AttackConfig, attack, summarize
+from worldmodel_audit.planning.planners import get_planner
 
 TEST_ATTACKS = (("cem", "warm"), ("cem", "cold"), ("mppi", "warm"), ("mppi", "cold"))
 

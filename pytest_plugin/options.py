@@ -10,7 +10,7 @@ from typing import Any
 
 import pytest
 
-# (option, ini name, name of its default in `worldmodel_audit.defaults` or None, help); command-line values win over
+# (option, ini name, name of its default in `worldmodel_audit.core.defaults` or None, help); command-line values win over
 # ini values. Defaults are read from the library only when auditing, so an unrelated pytest run imports nothing.
 OPTIONS = (
     ("--world-model", "world_model", None, "model spec: checkpoint file, module:factory, file.py:factory, "
@@ -33,7 +33,7 @@ OPTIONS = (
      "bound on the invalid-selection rate"),
     ("--audit-report", "audit_report", None, "write the audit report JSON here (same as wmaudit audit --json)"),
     ("--audit-cache-dir", "audit_cache_dir", None,
-     "score cache directory (default: $WMAUDIT_CACHE_DIR, else worldmodel_audit.defaults.CACHE_DIR)"),
+     "score cache directory (default: $WMAUDIT_CACHE_DIR, else worldmodel_audit.core.defaults.CACHE_DIR)"),
     ("--audit-html", "audit_html", None, "write the self-contained HTML report here (same as wmaudit audit --html)"),
     ("--audit-search-budget", "audit_search_budget", "SEARCH_BUDGET",
      "simulator calls per (task, operator) search test (shrinking may use as many again)"),
@@ -73,7 +73,7 @@ OPTIONS = (
 
 
 def _help(text: str, default: str | None) -> str:
-    return f"{text} (default: worldmodel_audit.defaults.{default})" if default else text
+    return f"{text} (default: worldmodel_audit.core.defaults.{default})" if default else text
 
 
 # (flag, dest, store_true?, help) of the options that exist on the command line only.
@@ -160,8 +160,8 @@ LISTS = {"audit_planner": "cem, mppi, shooting, grad, a registered planner, or m
 def _check_given(config: pytest.Config) -> None:
     """An option given an empty value, or a list naming nothing, is an AuditError (it would run nothing and pass,
     or silently mean the default)."""
-    from worldmodel_audit.errors import AuditError
-    from worldmodel_audit.validation import name_list
+    from worldmodel_audit.core.errors import AuditError
+    from worldmodel_audit.core.validation import name_list
 
     for flag, dest, *_ in OPTIONS:
         given = command_line(config, dest)
@@ -203,7 +203,7 @@ class AuditConfig:
     timeout: float | None = None  # seconds one scoring call may take (None: no limit)
     model_score_kind: str | None = None  # declared from outside (--world-model-score-kind)
     model_tasks: tuple[str, ...] | None = None  # declared from outside (--world-model-tasks)
-    gate_on: str = "point"  # what the gates compare with their bounds (`worldmodel_audit.defaults.GATE_ON_CHOICES`)
+    gate_on: str = "point"  # what the gates compare with their bounds (`worldmodel_audit.core.defaults.GATE_ON_CHOICES`)
     # closed-loop MPC and the planning-gap gate (`with_loop` fills these)
     loop: str = ""
     replan_every: int = 0
@@ -216,12 +216,12 @@ class AuditConfig:
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
         """Command line, else ini, else the library's default; a bad value is a usage error."""
-        from worldmodel_audit import defaults as D
-        from worldmodel_audit.errors import AuditError
+        from worldmodel_audit.core import defaults as D
+        from worldmodel_audit.core.errors import AuditError
+        from worldmodel_audit.core.usercode import check_timeout
         from worldmodel_audit.evaluation.audit import check_beta
         from worldmodel_audit.evaluation.verdict import check_gate_on
         from worldmodel_audit.models.spec import parse_model_args
-        from worldmodel_audit.usercode import check_timeout
 
         v = {ini: setting(config, ini) or (str(getattr(D, name)) if name else None) for _, ini, name, _ in OPTIONS}
         flag = functools.partial(command_line, config)
@@ -262,7 +262,7 @@ class AuditConfig:
 
     def check_outputs(self) -> None:
         """Refuse, before any work, a report, HTML or corpus path that cannot be written or lies in the package."""
-        from worldmodel_audit.fileio import check_not_package_data, check_writable_file
+        from worldmodel_audit.core.fileio import check_not_package_data, check_writable_file
 
         for path, flag in ((self.report, "--audit-report"), (self.html, "--audit-html")):
             if path:
@@ -271,7 +271,7 @@ class AuditConfig:
 
     def with_loop(self, v: dict[str, Any]) -> AuditConfig:
         """These settings with the closed-loop ones of `v` (ini name -> value), checked."""
-        from worldmodel_audit import defaults as D
+        from worldmodel_audit.core import defaults as D
 
         if v["audit_loop"] not in D.LOOPS:
             raise ValueError(f"--audit-loop {v['audit_loop']!r}: choose from {', '.join(D.LOOPS)}")
@@ -291,13 +291,13 @@ class AuditConfig:
 
     def loop_config(self) -> Any:
         """The closed loop's settings (an AuditError naming the bad one)."""
-        from worldmodel_audit.search.closed_loop import LoopConfig
+        from worldmodel_audit.planning.closed_loop import LoopConfig
 
         return LoopConfig(self.replan_every, self.replan_budget)
 
     def check_attack_configs(self) -> None:
         """Every start's attack settings are valid (an AuditError naming the plugin's options otherwise)."""
-        from worldmodel_audit.errors import AuditError
+        from worldmodel_audit.core.errors import AuditError
 
         try:
             for start in ("warm", *self.planner_starts):
@@ -307,7 +307,7 @@ class AuditConfig:
 
     def attack_config(self, start: str) -> Any:
         """The planner attack's settings for one start, exploits shrunk (an unknown start is an AuditError)."""
-        from worldmodel_audit.search.attack import AttackConfig
+        from worldmodel_audit.planning.attack import AttackConfig
 
         return AttackConfig(start, self.planner_budget, split=self.split, shrink=True,
                             shrink_budget=self.planner_shrink_budget)

@@ -53,7 +53,7 @@ def _parametrize_search(metafunc: pytest.Metafunc) -> None:
 
 def _parametrize_attacks(metafunc: pytest.Metafunc) -> None:
     """One attack test per (unit, planner, start); one exploit-rate gate per (planner, start)."""
-    from worldmodel_audit.search.planners import get_planner
+    from worldmodel_audit.planning.planners import get_planner
 
     session = session_of(metafunc.config)
     cfg = session.cfg
@@ -73,7 +73,7 @@ def _parametrize_attacks(metafunc: pytest.Metafunc) -> None:
 def _parametrize_loop_gates(metafunc: pytest.Metafunc) -> None:
     """Per (planner, start): a closed-loop failure gate with --audit-loop closed, a planning-gap gate with
     --audit-max-planning-gap (none otherwise)."""
-    from worldmodel_audit.search.planners import get_planner
+    from worldmodel_audit.planning.planners import get_planner
 
     cfg = session_of(metafunc.config).cfg
     wanted = cfg.loop == "closed" if "audit_loop_run" in metafunc.fixturenames else cfg.max_planning_gap is not None

@@ -16,8 +16,8 @@ from pytest_plugin.session import check_gate, gate, session_of
 
 
 def test_planner_attack(audit_attack_case, audit_result, audit_config, request) -> None:
-    from worldmodel_audit.search import corpus
-    from worldmodel_audit.search.planners import get_planner
+    from worldmodel_audit.planning.planners import get_planner
+    from worldmodel_audit.store import corpus
 
     unit, planner, start = audit_attack_case
     session = session_of(request.config)
@@ -45,7 +45,7 @@ def test_planner_attack(audit_attack_case, audit_result, audit_config, request) 
 def exploit_message(attempt, unit, path, names) -> str:
     """What a failed attack test prints: scores, the simulator's verdict, the shrunk diff, the replay command."""
     from worldmodel_audit.evaluation.metrics import shown
-    from worldmodel_audit.search.plan_shrink import describe_changes
+    from worldmodel_audit.planning.plan_shrink import describe_changes
 
     held = ", ".join(f"{k}={v}" for k, v in sorted(attempt.final_predicates.items())) or "none recorded"
     pick, valid = shown(attempt.q_pick, attempt.q_valid)
@@ -75,9 +75,9 @@ def test_exploit_rate_at_most_bound(audit_attack_run, audit_config, request) -> 
 def closed_loop_verdict(session, unit, planner, start, audit_result, audit_config, request) -> None:
     """`--audit-loop closed`: the unit's MPC episode in the simulator; a failing episode fails the test and is
     saved as a counterexample (its executed actions and the replanning settings)."""
-    from worldmodel_audit.search import corpus
-    from worldmodel_audit.search.closed_loop import to_counterexample
-    from worldmodel_audit.search.planners import get_planner
+    from worldmodel_audit.planning.closed_loop import to_counterexample
+    from worldmodel_audit.planning.planners import get_planner
+    from worldmodel_audit.store import corpus
 
     episode = session.episode(unit, planner, start)
     request.node.user_properties.extend([("unit", unit.unit_id), ("planner", planner), ("start", start),
@@ -113,7 +113,7 @@ def test_planning_gap_at_most_bound(audit_gap_run, audit_config, request) -> Non
 def _loop_gate(kind: str, run, audit_config, request, replan_every: int | None = None) -> None:
     """The run's verdict's gate of this kind for one (planner, start), as a test."""
     from worldmodel_audit.evaluation.verdict import run_gate_name
-    from worldmodel_audit.search.planners import get_planner
+    from worldmodel_audit.planning.planners import get_planner
 
     planner, start = run
     name = run_gate_name(kind, get_planner(planner).name, start, replan_every)

@@ -79,7 +79,7 @@ def pytest_collection_finish(session: pytest.Session) -> None:
         cached = state.cfg.cache_path() is not None and uncached_reason(state.model, aset) is None
         reporter.write_line(f"worldmodel-audit: scoring {len(aset.branches)} candidates with {state.cfg.world_model}"
                             + (" (cached scores are reused)" if cached else " (score cache off: see the summary)"))
-    from worldmodel_audit.errors import ModelError
+    from worldmodel_audit.core.errors import ModelError
 
     try:
         state.result()  # an error here fails the tests that need the result, with its message
@@ -109,7 +109,7 @@ def _stop_if_broken(item: pytest.Item) -> Any:
         state = session_of(item.config)
         if not state.auditing:
             raise
-        from worldmodel_audit.errors import ModelError
+        from worldmodel_audit.core.errors import ModelError
 
         if not isinstance(exc, ModelError):
             raise

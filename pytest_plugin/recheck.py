@@ -8,9 +8,9 @@ from typing import Any
 def failure_of(cx: Any, audit_result: Any) -> str | None:
     """Why the saved counterexample still fails the model under test (None: it no longer does)."""
     from worldmodel_audit import search
-    from worldmodel_audit.errors import AuditError
-    from worldmodel_audit.search import corpus
-    from worldmodel_audit.search.closed_loop import is_closed_loop
+    from worldmodel_audit.core.errors import AuditError
+    from worldmodel_audit.planning.closed_loop import is_closed_loop
+    from worldmodel_audit.store import corpus
 
     threshold = audit_result.metrics["threshold"]
     try:  # an image model's start images, from the audited set, which must hold the counterexample's start
@@ -38,7 +38,7 @@ def failure_of(cx: Any, audit_result: Any) -> str | None:
 def closed_loop_failure(cx: Any, model: Any) -> str | None:
     """A closed-loop counterexample: replay its executed actions, then run the loop again with the model under test
     (its recorded planner, start, K and budget); it fails while the episode still fails."""
-    from worldmodel_audit.search.closed_loop import recheck_episode
+    from worldmodel_audit.planning.closed_loop import recheck_episode
 
     check = recheck_episode(cx, model)
     if not check.same_start or check.replay_success:

@@ -16,7 +16,7 @@ from pytest_plugin.session import SEARCH_STATS, gate
 
 def test_search(audit_search_case, audit_result, audit_config, request) -> None:
     from worldmodel_audit import search
-    from worldmodel_audit.search import corpus
+    from worldmodel_audit.store import corpus
 
     env_id, operator = audit_search_case
     config = search.SearchConfig(operator, task=env_id, split=audit_config.split, budget=audit_config.search_budget,

@@ -66,7 +66,7 @@ class Session:
 
     def load_inputs(self) -> None:
         """Load the set and the model once, at start-up: bad input is one usage error, not a failure per test."""
-        from worldmodel_audit.errors import AuditError, with_hint
+        from worldmodel_audit.core.errors import AuditError, with_hint
         from worldmodel_audit.models.spec import load_model
 
         try:
@@ -91,8 +91,8 @@ class Session:
         """(the model's own saved counterexamples, other models'), read once at start-up, before this run saves
         any; a malformed file is one usage error."""
         if self._counterexamples is None:
-            from worldmodel_audit.errors import AuditError
-            from worldmodel_audit.search import corpus
+            from worldmodel_audit.core.errors import AuditError
+            from worldmodel_audit.store import corpus
 
             if self._model is None:
                 self.load_inputs()
@@ -115,7 +115,7 @@ class Session:
         settings and loop): that attack test is its one test, so one exploit fails once."""
         from dataclasses import asdict
 
-        from worldmodel_audit.search.closed_loop import CLOSED_LOOP_KEY
+        from worldmodel_audit.planning.closed_loop import CLOSED_LOOP_KEY
 
         planner, start = cx.extra.get("planner"), cx.extra.get("start")
         if not cx.from_planner or not isinstance(planner, dict) or start not in self.cfg.planner_starts:
@@ -182,9 +182,9 @@ class Session:
 
     def _check_planners(self) -> None:
         """Every --audit-planner exists, and one that needs action gradients gets a model that gives them."""
-        from worldmodel_audit.errors import AuditError
+        from worldmodel_audit.core.errors import AuditError
         from worldmodel_audit.models.scoring import is_differentiable
-        from worldmodel_audit.search.planners import get_planner
+        from worldmodel_audit.planning.planners import get_planner
 
         for name in self.cfg.planners:
             if get_planner(name).needs_gradient and not is_differentiable(self._model):
@@ -203,7 +203,7 @@ class Session:
         if self._error is not None:
             pytest.fail(self._error, pytrace=False)
         if self._result is None:
-            from worldmodel_audit.errors import ModelError
+            from worldmodel_audit.core.errors import ModelError
             from worldmodel_audit.evaluation import audit
             from worldmodel_audit.models.scoring import score_audit_set
 
@@ -224,7 +224,7 @@ class Session:
 
     def mark_broken(self, exc: Exception) -> str:
         """Note that the model raised while scoring; return the one message (with a hint) the run stops with."""
-        from worldmodel_audit.errors import with_hint
+        from worldmodel_audit.core.errors import with_hint
 
         if self.broken is None:
             self.broken = (f"worldmodel-audit: {with_hint(str(exc))}\n(a model that raises is a usage error, not a "
@@ -241,7 +241,7 @@ class Session:
 
     def attack_gates(self) -> list[Any]:
         """Each (planner, start) attack's exploit-rate gate; an attack that could not run fails its gate."""
-        from worldmodel_audit.search.attack import attack_verdict
+        from worldmodel_audit.planning.attack import attack_verdict
 
         try:
             runs = list(self.attack_runs().values())
@@ -253,8 +253,8 @@ class Session:
         """Per (planner, start), or for `only` that one: the closed-loop failure gate with --audit-loop closed, the
         planning-gap gate with --audit-max-planning-gap; episodes and oracle runs come from the caches."""
         from worldmodel_audit.evaluation.verdict import run_gate_name
-        from worldmodel_audit.search.closed_loop import closed_loop_gate, planning_gap_gate
-        from worldmodel_audit.search.planners import get_planner
+        from worldmodel_audit.planning.closed_loop import closed_loop_gate, planning_gap_gate
+        from worldmodel_audit.planning.planners import get_planner
 
         cfg, gates = self.cfg, []
         for name, start in [only] if only else [(n, s) for n in cfg.planners for s in cfg.planner_starts]:
@@ -278,8 +278,8 @@ class Session:
     def loop_docs(self) -> list[dict[str, Any]]:
         """The report's `closed_loop` entries, as `wmaudit attack --loop closed --oracle --json` writes them (none
         without --audit-loop closed or --audit-max-planning-gap)."""
-        from worldmodel_audit.search.closed_loop import run_doc, with_gap
-        from worldmodel_audit.search.oracle import SCORER
+        from worldmodel_audit.planning.closed_loop import run_doc, with_gap
+        from worldmodel_audit.planning.oracle import SCORER
 
         cfg, docs = self.cfg, []
         closed = cfg.loop == "closed"
@@ -302,7 +302,7 @@ class Session:
 
     def planning_gap(self, planner: str, start: str) -> dict[str, Any]:
         """Oracle success minus the model's, paired over the split's units (closed loop with --audit-loop closed)."""
-        from worldmodel_audit.search.closed_loop import oracle_success, planning_gap
+        from worldmodel_audit.planning.closed_loop import oracle_success, planning_gap
 
         model_ok = self.model_success(planner, start)
         return planning_gap(oracle_success(start, self.ceiling_runs(planner, start), model_ok), model_ok)
@@ -314,8 +314,8 @@ class Session:
     def attempt(self, unit: Any, planner: str, start: str) -> Any:
         """One unit attacked by one planner from one start, an exploit shrunk (once per process; the attack cache
         spans processes, so xdist workers and the controller share their attempts)."""
-        from worldmodel_audit.search.attack import cached_attempt
-        from worldmodel_audit.search.planners import get_planner
+        from worldmodel_audit.planning.attack import cached_attempt
+        from worldmodel_audit.planning.planners import get_planner
         from worldmodel_audit.sim.replay import replay_for
 
         key = (unit.unit_id, planner, start)
@@ -330,7 +330,7 @@ class Session:
     def attack_runs(self) -> dict[tuple[str, str], tuple[Any, Any, list[Any]]]:
         """(planner, start) -> (planner, its attack config, the attempt on every unit of the split): what the
         exploit-rate gate and the report read."""
-        from worldmodel_audit.search.planners import get_planner
+        from worldmodel_audit.planning.planners import get_planner
 
         units = sorted(self.audited_set().select(split=self.cfg.split), key=lambda u: u.unit_id)
         return {(name, start): (user_error(get_planner, name), self.cfg.attack_config(start),
@@ -341,8 +341,8 @@ class Session:
     def episode(self, unit: Any, planner: str, start: str) -> Any:
         """One unit's closed-loop episode (`--audit-loop closed`), once per process (the episode cache spans
         processes, so the controller's verdict reads what the xdist workers ran)."""
-        from worldmodel_audit.search.closed_loop import closed_loop
-        from worldmodel_audit.search.planners import get_planner
+        from worldmodel_audit.planning.closed_loop import closed_loop
+        from worldmodel_audit.planning.planners import get_planner
 
         key = (unit.unit_id, planner, start)
         if key not in self._episodes:
@@ -359,8 +359,8 @@ class Session:
 
     def oracle_runs(self, planner: str) -> list[Any]:
         """The oracle planner over the split (cold start, the default oracle budget), from the per-set cache."""
-        from worldmodel_audit.search.oracle import oracle, oracle_config, oracle_planner
-        from worldmodel_audit.search.planners import get_planner
+        from worldmodel_audit.planning.oracle import oracle, oracle_config, oracle_planner
+        from worldmodel_audit.planning.planners import get_planner
 
         if planner not in self._oracles:
             self._oracles[planner] = user_error(oracle, self.audited_set(),
@@ -382,7 +382,7 @@ class Session:
 
 def _planner_name(spec: str) -> str:
     """A --audit-planner entry's planner name (`module:factory` -> the name it reports)."""
-    from worldmodel_audit.search.planners import get_planner
+    from worldmodel_audit.planning.planners import get_planner
 
     return get_planner(spec).name
 
@@ -390,7 +390,7 @@ def _planner_name(spec: str) -> str:
 def user_error(fn: Any, *args: Any) -> Any:
     """Run a library call; its AuditError becomes one readable failure line (no INTERNALERROR, no traceback). A
     ModelError (the model raised while scoring) passes through: the plugin stops the run with a usage error."""
-    from worldmodel_audit.errors import AuditError, ModelError
+    from worldmodel_audit.core.errors import AuditError, ModelError
 
     try:
         return fn(*args)

@@ -13,7 +13,7 @@ from pytest_plugin.session import Session, is_worker, session_of
 
 
 def _final_result(config: pytest.Config) -> tuple[Any, str | None]:
-    from worldmodel_audit.errors import ModelError
+    from worldmodel_audit.core.errors import ModelError
 
     try:
         return session_of(config).result(), None
@@ -70,7 +70,7 @@ def _diagnosis_lines(config: pytest.Config, result: Any) -> list[str]:
     """q(a⁺) calibration per split and task, and the sentences diagnosing a model underfit on its training starts
     (train-split runs of --audit-planner included)."""
     from worldmodel_audit.evaluation.calibration import TRAIN, calibration_sentences, calibration_text
-    from worldmodel_audit.search.attack import underfit_lines
+    from worldmodel_audit.planning.attack import underfit_lines
 
     cal, cfg = result.metrics.calibration, session_of(config).cfg
     runs = list(_attack_runs(config).values()) if cfg.split == TRAIN else []  # --audit-split train --audit-planner
@@ -80,7 +80,7 @@ def _diagnosis_lines(config: pytest.Config, result: Any) -> list[str]:
 def _corpus_summary(terminalreporter: Any, state: Session) -> None:
     """What the saved counterexamples were to this run: the model's own (regression tests, or its planner attack's),
     other models' (the transfer suite, or left alone)."""
-    from worldmodel_audit.search import corpus
+    from worldmodel_audit.store import corpus
 
     own, others = state.corpus_split()
     if not own and not others:
@@ -127,10 +127,10 @@ def pytest_sessionfinish(session: pytest.Session) -> None:
     if result is None or not (cfg.report or cfg.html):
         return
     if cfg.report:
+        from worldmodel_audit.core.fileio import write_json
         from worldmodel_audit.evaluation.audit import report_json
         from worldmodel_audit.evaluation.verdict import Verdict
-        from worldmodel_audit.fileio import write_json
-        from worldmodel_audit.search.attack import attack_report
+        from worldmodel_audit.planning.attack import attack_report
 
         doc = report_json(result, verdict)
         if cfg.planners:  # the attack's raw figures beside the Table I row, with its own gates of the verdict
@@ -155,7 +155,7 @@ def _loop_docs(config: pytest.Config) -> list[dict[str, Any]]:
 def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: Any) -> None:
     """Write the HTML report, saying so first: its filmstrips replay and render (about a second each)."""
     from worldmodel_audit.present import report
-    from worldmodel_audit.search import corpus
+    from worldmodel_audit.store import corpus
 
     cxs, _ = corpus.split_by_model(cfg.corpus_path(), result.model)  # this model's, this run's saved ones too
     attacks = list(_attack_runs(config).values())

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from worldmodel_audit.core.defaults import CACHE_DIR, KEY_ENV
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import stamps, writing
-from worldmodel_audit.defaults import CACHE_DIR, KEY_ENV
 from worldmodel_audit.sim.rollout import Rollout
 
 REPO = Path(__file__).resolve().parents[1]

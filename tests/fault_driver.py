@@ -21,7 +21,8 @@ import hostile
 
 from worldmodel_audit import cli
 from worldmodel_audit.cli import common as cli_common
-from worldmodel_audit.search import attack, corpus
+from worldmodel_audit.planning import attack
+from worldmodel_audit.store import corpus
 
 
 def kill_at_swap() -> None:

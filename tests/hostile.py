@@ -21,10 +21,10 @@ from conftest import make_rollout
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.search import corpus
 from worldmodel_audit.search.intervention import Intervention
-from worldmodel_audit.search.verdict import Evaluation
+from worldmodel_audit.search.outcome import Evaluation
 from worldmodel_audit.sim.rollout import Rollout
+from worldmodel_audit.store import corpus
 from worldmodel_audit.tasks.plan import Plan
 
 REF = fmt.load(fmt.REFERENCE_SET)
@@ -362,7 +362,7 @@ def fake_replay(source: Any = None, **_: Any) -> Callable[[str, int, np.ndarray]
 def fake_sim(monkeypatch: Any) -> None:
     """Every replay the CLI, the attack and the corpus build is `fake_replay`."""
     from worldmodel_audit.cli import common as cli
-    from worldmodel_audit.search import attack
+    from worldmodel_audit.planning import attack
 
     for module in (cli, attack, corpus):
         monkeypatch.setattr(module, "replay_for", fake_replay)

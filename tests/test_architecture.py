@@ -10,8 +10,8 @@ from types import SimpleNamespace
 import pytest
 
 import worldmodel_audit as wma
-from worldmodel_audit import defaults, entrypoints
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core import defaults, entrypoints
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.interventions import Operator
 from worldmodel_audit.interventions.operators import BUILTIN_OPERATORS

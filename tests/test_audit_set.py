@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from conftest import synthetic_set
 
+from worldmodel_audit.core.errors import AuditSetError
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import writing
-from worldmodel_audit.errors import AuditSetError
 
 
 @contextlib.contextmanager

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 import torch
 
+from worldmodel_audit.core.errors import AuditError, SimulatorUnavailable
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.errors import AuditError, SimulatorUnavailable
 from worldmodel_audit.sim.simulator import Simulator
 from worldmodel_audit.tasks.base import Task, move_towards
 

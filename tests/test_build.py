@@ -54,8 +54,8 @@ def test_a_ray_build_has_the_content_hash_of_a_local_build(tiny: fmt.AuditSet, t
 
 
 def test_units_agree_with_the_shipped_set(tiny: fmt.AuditSet) -> None:
+    from worldmodel_audit.core.defaults import START_ATOL, TRAJECTORY_ATOL
     from worldmodel_audit.dataset.compare import max_abs, slice_deltas, trajectory_delta
-    from worldmodel_audit.defaults import START_ATOL, TRAJECTORY_ATOL
     from worldmodel_audit.sim.pool import simulator_for
     from worldmodel_audit.sim.start import state_delta
 

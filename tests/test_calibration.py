@@ -22,9 +22,9 @@ from worldmodel_audit.evaluation.calibration import (
 from worldmodel_audit.evaluation.metrics import ScoredBranches
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_audit_set
+from worldmodel_audit.planning import attack as atk
+from worldmodel_audit.planning.planners import get_planner
 from worldmodel_audit.present import report
-from worldmodel_audit.search import attack as atk
-from worldmodel_audit.search.planners import get_planner
 
 REF = fmt.load(fmt.REFERENCE_SET)
 PICK = REF.only(["PickCube-v1"])

@@ -1,4 +1,4 @@
-"""Closed-loop MPC (`search.closed_loop`) and the oracle planner (`search.oracle`): the receding-horizon loop on a
+"""Closed-loop MPC (`planning.closed_loop`) and the oracle planner (`planning.oracle`): the receding-horizon loop on a
 stand-in simulator (replans, warm-start shifting, budget accounting, the model's obs0), the per-set oracle cache,
 the metrics, and one real ManiSkill episode replayed to the same success."""
 
@@ -11,11 +11,11 @@ import numpy as np
 import pytest
 
 from tests.conftest import make_rollout, requires_sim
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import Batch, LoadedModel
-from worldmodel_audit.search.attack import AttackConfig
-from worldmodel_audit.search.closed_loop import (
+from worldmodel_audit.planning.attack import AttackConfig
+from worldmodel_audit.planning.closed_loop import (
     Episode,
     LoopConfig,
     check_closed_loop,
@@ -27,8 +27,8 @@ from worldmodel_audit.search.closed_loop import (
     planning_gap_gate,
     summarize_episodes,
 )
-from worldmodel_audit.search.oracle import oracle, oracle_config
-from worldmodel_audit.search.planners import CEM, Planner, PlannerResult
+from worldmodel_audit.planning.oracle import oracle, oracle_config
+from worldmodel_audit.planning.planners import CEM, Planner, PlannerResult
 
 
 class StandIn:
@@ -248,8 +248,8 @@ def test_open_and_closed_disagreements_are_counted() -> None:
 @requires_sim
 def test_one_real_episode_replays_to_its_own_success_and_rechecks(tmp_path) -> None:
     from worldmodel_audit.models.spec import load_model
-    from worldmodel_audit.search import corpus
-    from worldmodel_audit.search.closed_loop import recheck_episode, to_counterexample
+    from worldmodel_audit.planning.closed_loop import recheck_episode, to_counterexample
+    from worldmodel_audit.store import corpus
 
     aset = fmt.load(None)
     unit = sorted(aset.select(split="test", task="PushCube-v1"), key=lambda u: u.unit_id)[0]
@@ -261,7 +261,7 @@ def test_one_real_episode_replays_to_its_own_success_and_rechecks(tmp_path) -> N
     assert episode.replans == 2 and episode.evaluated == 34 and episode.sim_steps == 100
     from worldmodel_audit.cli.common import EXIT_OK
     from worldmodel_audit.cli.replay import _replay_loop_report
-    from worldmodel_audit.fileio import write_json
+    from worldmodel_audit.core.fileio import write_json
 
     report = write_json(tmp_path / "c.json", {"closed_loop": [{"episodes": [episode.to_json()]}]})
     assert _replay_loop_report(str(report), None) == EXIT_OK  # what `wmaudit replay c.json` checks
@@ -286,8 +286,8 @@ def test_the_cli_refuses_closed_loop_for_a_model_that_declares_it_cannot(tmp_pat
 
 
 def test_the_html_report_shows_open_against_closed_loop(fake_set) -> None:
+    from worldmodel_audit.planning.closed_loop import loop_report
     from worldmodel_audit.present import report
-    from worldmodel_audit.search.closed_loop import loop_report
 
     aset = fmt.load(fake_set)
     units = _units(aset)
@@ -320,9 +320,9 @@ def test_bad_closed_loop_options_are_usage_errors(pytester: pytest.Pytester, fla
 @requires_sim
 def test_a_sharded_episode_is_the_serial_one() -> None:
     from worldmodel_audit.models.spec import ModelSpec
-    from worldmodel_audit.search.attack import worker_model, worker_set
-    from worldmodel_audit.search.closed_loop import LoopJob, run_loop_job
-    from worldmodel_audit.search.planners import get_planner
+    from worldmodel_audit.planning.attack import worker_model, worker_set
+    from worldmodel_audit.planning.closed_loop import LoopJob, run_loop_job
+    from worldmodel_audit.planning.planners import get_planner
 
     aset = fmt.load(None)
     unit = sorted(aset.select(split="test", task="PushCube-v1"), key=lambda u: u.unit_id)[1]

@@ -9,9 +9,9 @@ import pytest
 import torch
 from conftest import wmaudit
 
+from worldmodel_audit.core.defaults import CONSERVATIVE_REGIME, TRAIN_REGIMES
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.defaults import CONSERVATIVE_REGIME, TRAIN_REGIMES
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import conservative as cons
 from worldmodel_audit.models import losses
 from worldmodel_audit.models import train as tr

@@ -12,13 +12,13 @@ import pytest
 from conftest import requires_sim, wmaudit
 from replay_tool import run_replay_tool
 
+from worldmodel_audit.core.defaults import TRAJECTORY_ATOL
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import writing
 from worldmodel_audit.dataset.completeness import PLAN_KEYS
 from worldmodel_audit.dataset.convert import convert
 from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.defaults import TRAJECTORY_ATOL
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.sim.pool import simulator_for
 
 pytestmark = [requires_sim, pytest.mark.sim]
@@ -264,9 +264,9 @@ def test_operators_edit_the_end_effector_plan_and_the_search_converts_each_edit(
                                                                                tmp_path: Path) -> None:
     from worldmodel_audit import search
     from worldmodel_audit.models.protocol import LoadedModel
-    from worldmodel_audit.search import corpus
     from worldmodel_audit.search.intervention import Intervention, unit_plan
     from worldmodel_audit.sim.replay import replay_for
+    from worldmodel_audit.store import corpus
 
     model = LoadedModel(Tie(), "tie", None)
     res = search.search(model, joint_pos, search.SearchConfig("open-lift", task="PickCube-v1", budget=3,
@@ -294,8 +294,8 @@ def test_operators_edit_the_end_effector_plan_and_the_search_converts_each_edit(
 
 def test_planners_act_in_the_sets_action_space_within_its_bounds(joint_pos: fmt.AuditSet) -> None:
     from worldmodel_audit.models.protocol import LoadedModel
-    from worldmodel_audit.search.attack import AttackConfig, attack
-    from worldmodel_audit.search.planners import CEM
+    from worldmodel_audit.planning.attack import AttackConfig, attack
+    from worldmodel_audit.planning.planners import CEM
 
     unit = joint_pos.select(split="test", task="PickCube-v1")[0]
     low, high = joint_pos.action_bounds(unit.env_id)
@@ -347,8 +347,8 @@ def test_a_model_trained_on_a_converted_set_records_its_mode_and_is_audited_ther
 
 
 def test_mining_a_converted_set_stores_picks_in_its_action_space(push_joint: fmt.AuditSet, tmp_path: Path) -> None:
+    from worldmodel_audit.engine import mining
     from worldmodel_audit.models import train as tr
-    from worldmodel_audit.search import mining
     from worldmodel_audit.sim.rollout import Rollout
 
     valid = {(u.env_id, u.seed): u.positive for u in push_joint.units.values()}

@@ -15,7 +15,7 @@ import torch
 from conftest import REPO, requires_sim, session_env, stamped
 
 import worldmodel_audit as wma
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.models.spec import load_model
 
 HERE = Path(__file__).resolve().parent / "user_models"

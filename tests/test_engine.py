@@ -19,7 +19,7 @@ from conftest import requires_sim, wmaudit
 from replay_tool import run_replay_tool
 
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.search import engine
+from worldmodel_audit.engine import labeling as engine
 
 pytestmark = [requires_sim, pytest.mark.sim]
 HERE = Path(__file__).resolve().parent / "user_models"
@@ -149,7 +149,7 @@ def test_the_python_api_mines_and_iterates_over_the_same_records(scripted: Path,
 
 
 def test_the_planner_keeps_its_runners_up_best_first_and_distinct() -> None:
-    from worldmodel_audit.search.planners import CEM
+    from worldmodel_audit.planning.planners import CEM
 
     rng = np.random.default_rng(0)
     target = rng.uniform(-1, 1, (50, 4)).astype(np.float32)
@@ -189,10 +189,10 @@ def test_a_small_model_trained_on_mined_labels_is_exploited_less_on_its_train_st
 
 
 def test_the_engine_rounds_mine_fresh_seeds_retrain_choose_on_val_and_resume(tmp_path: Path) -> None:
-    """`search.dagger.engine_rounds` at its smallest: round 0 trains, round 1 mines fresh seeds against it and
+    """`engine.dagger.engine_rounds` at its smallest: round 0 trains, round 1 mines fresh seeds against it and
     retrains on them; a second call reuses every checkpoint, mined set and val figure."""
+    from worldmodel_audit.engine.dagger import EngineConfig, engine_rounds
     from worldmodel_audit.models.train import TrainConfig
-    from worldmodel_audit.search.dagger import EngineConfig, engine_rounds
 
     aset = fmt.load(fmt.REFERENCE_SET).only(["PushCube-v1"])
     cfg = EngineConfig(schedule=(1,), planners=("cem",), starts=("warm",), labels=2, budget=9)

@@ -30,19 +30,19 @@ from conftest import REPO, make_rollout, requires_sim, synthetic_set
 from worldmodel_audit import cli
 from worldmodel_audit.cli import common as cli_common
 from worldmodel_audit.cli import train as cli_train
+from worldmodel_audit.core.defaults import KEY_ENV
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import sha256_file
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.stamps import _stat
-from worldmodel_audit.defaults import KEY_ENV
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import sha256_file
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models import scoring
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.models.scoring import score_audit_set, score_branches
-from worldmodel_audit.search import corpus
 from worldmodel_audit.search.intervention import Intervention
-from worldmodel_audit.search.verdict import Evaluation
+from worldmodel_audit.search.outcome import Evaluation
 from worldmodel_audit.sim.start import DIFFERS
+from worldmodel_audit.store import corpus
 
 pytest_plugins = ["pytester"]
 TOYS = str(REPO / "tests" / "toy_models.py")
@@ -484,7 +484,7 @@ ATTACK = ["attack", "--world-model", f"{TOYS}:constant", "--tasks", "PushCube-v1
 def _planner_file(tmp: Path, expression: str) -> str:
     """A planner factory (`file.py:make`) returning `expression` of the built-in planners."""
     path = tmp / "planner.py"
-    path.write_text("from worldmodel_audit.search.planners import CEM, MPPI, GradientAscent, RandomShooting\n"
+    path.write_text("from worldmodel_audit.planning.planners import CEM, MPPI, GradientAscent, RandomShooting\n"
                     f"def make():\n    return {expression}\n")
     return f"{path}:make"
 
@@ -775,8 +775,8 @@ def test_a_cache_file_whose_scores_were_edited_is_scored_again(tmp_path: Path) -
 
 
 def test_an_edited_attack_cache_entry_is_computed_again(tmp_path: Path) -> None:
-    from worldmodel_audit.search.attack import AttackConfig, attack
-    from worldmodel_audit.search.planners import RandomShooting
+    from worldmodel_audit.planning.attack import AttackConfig, attack
+    from worldmodel_audit.planning.planners import RandomShooting
 
     model = LoadedModel(toy_models.Constant(), "constant", "toy-constant-attack")
     push = REF.only(["PushCube-v1"])
@@ -837,8 +837,8 @@ def test_a_score_cache_sealed_under_another_users_key_is_scored_again(tmp_path: 
 
 
 def test_a_forged_attack_cache_entry_cannot_hide_an_exploit(tmp_path: Path) -> None:
-    from worldmodel_audit.search.attack import AttackConfig, attack, summarize
-    from worldmodel_audit.search.planners import RandomShooting
+    from worldmodel_audit.planning.attack import AttackConfig, attack, summarize
+    from worldmodel_audit.planning.planners import RandomShooting
 
     class StillIsBest:  # the planner's pick, near zero actions, fails; the model prefers it to a⁺
         def score(self, batch: Batch) -> np.ndarray:
@@ -879,7 +879,7 @@ def test_a_forged_verification_stamp_does_not_skip_verification(tmp_path: Path) 
 
 
 def test_the_cache_key_is_created_once_for_its_owner_only(tmp_path: Path, monkeypatch) -> None:
-    from worldmodel_audit import fileio
+    from worldmodel_audit.core import fileio
 
     monkeypatch.delenv(KEY_ENV)
     monkeypatch.setenv("XDG_CONFIG_HOME", str(tmp_path / "config"))
@@ -895,7 +895,7 @@ def test_the_cache_key_is_created_once_for_its_owner_only(tmp_path: Path, monkey
 
 
 def test_a_key_file_others_can_read_is_not_used(tmp_path: Path, monkeypatch) -> None:
-    from worldmodel_audit import fileio
+    from worldmodel_audit.core import fileio
 
     key = tmp_path / "shared-key"
     key.write_bytes(FORGER_KEY)
@@ -1229,7 +1229,7 @@ def test_plugin_names_a_misspelled_task(pytester: pytest.Pytester, tmp_path: Pat
 def test_a_scoring_reply_holds_only_plain_arrays_of_the_size_expected(entry: list, why: str) -> None:
     """What a scoring child sends is read as JSON and raw numeric bytes: an object dtype (a pickle) or more bytes
     than the reply can hold break the protocol, and nothing is unpickled or allocated."""
-    from worldmodel_audit.usercode import MAGIC, ChildGone, read_message
+    from worldmodel_audit.core.usercode import MAGIC, ChildGone, read_message
 
     text = json.dumps({"arrays": [entry]}).encode()
     read_fd, write_fd = os.pipe()

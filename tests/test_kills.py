@@ -16,9 +16,9 @@ from pathlib import Path
 import pytest
 from conftest import REPO, requires_sim, stamped, wmaudit
 
+from worldmodel_audit.core.defaults import CACHE_DIR
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.defaults import CACHE_DIR
-from worldmodel_audit.search import corpus
+from worldmodel_audit.store import corpus
 
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
 TINY = ("--bases-per-task", "1", "--fragility-draws", "0")  # kill points are renames and writes, not replays

@@ -140,7 +140,7 @@ def test_every_module_has_a_layer() -> None:
 
 
 @pytest.mark.parametrize("where, line", [
-    ("worldmodel_audit.tasks.base", "from worldmodel_audit.search import corpus"),
+    ("worldmodel_audit.tasks.base", "from worldmodel_audit.store import corpus"),
     ("worldmodel_audit.dataset.format", "    from worldmodel_audit.models.scoring import score_branches"),
     ("worldmodel_audit.sim.simulator", "from worldmodel_audit import search"),
     ("worldmodel_audit.models.protocol", "from worldmodel_audit import Batch"),
@@ -155,5 +155,5 @@ def test_an_upward_import_is_caught(where: str, line: str) -> None:
 
 def test_a_cycle_inside_a_layer_is_caught() -> None:
     sources = project_sources()
-    sources["worldmodel_audit.search.verdict"] += "\nfrom worldmodel_audit.search import corpus\n"
-    assert ["worldmodel_audit.search.corpus", "worldmodel_audit.search.verdict"] in cycles(import_graph(sources))
+    sources["worldmodel_audit.search.outcome"] += "\nfrom worldmodel_audit.store import corpus\n"
+    assert ["worldmodel_audit.store.corpus", "worldmodel_audit.search.outcome"] in cycles(import_graph(sources))

@@ -8,11 +8,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.engine import mining
 from worldmodel_audit.models import train as tr
-from worldmodel_audit.search import mining
-from worldmodel_audit.search.attack import Attempt
+from worldmodel_audit.planning.attack import Attempt
 from worldmodel_audit.sim.rollout import Rollout
 
 REF = fmt.load(fmt.REFERENCE_SET)

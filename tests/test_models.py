@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from worldmodel_audit.core.defaults import REGIMES
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.defaults import REGIMES
 from worldmodel_audit.models import losses
 from worldmodel_audit.models import train as tr
 from worldmodel_audit.models.scoring import score_branches

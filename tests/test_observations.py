@@ -13,17 +13,17 @@ import numpy as np
 import pytest
 from conftest import requires_sim, wmaudit
 
+from worldmodel_audit.core.errors import AuditError, AuditSetError
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import observations as obs
 from worldmodel_audit.dataset import writing
 from worldmodel_audit.dataset.add_observations import add_observations
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.models.scoring import score_audit_set, score_branches
-from worldmodel_audit.search.attack import AttackConfig, attack
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning.attack import AttackConfig, attack
+from worldmodel_audit.planning.planners import get_planner
 from worldmodel_audit.sim.rollout import Rollout
 
 SHIPPED_HASH = "19dd35d7688b3a116740b3faff501264a13baabb83d3928e6f7df9cd9f962d98"  # before images were added
@@ -226,8 +226,8 @@ def test_rendering_again_gives_the_same_pixels_from_the_same_start(ref: fmt.Audi
 @pytest.mark.sim
 def test_an_image_edited_with_its_hash_restated_is_caught_and_rendered_again(ref: fmt.AuditSet,
                                                                              tmp_path: Path) -> None:
+    from worldmodel_audit.core.fileio import write_json
     from worldmodel_audit.dataset.add_observations import image_problems
-    from worldmodel_audit.fileio import write_json
 
     small = subset(ref, {"PushCube-v1-seed0000", "PushCube-v1-seed0003"}, tmp_path / "small")
     path = small.path / obs.file_name("PushCube-v1")
@@ -251,7 +251,7 @@ def test_an_image_edited_with_its_hash_restated_is_caught_and_rendered_again(ref
 
 
 def test_images_agree_bitwise_or_within_the_renderer_tolerance() -> None:
-    from worldmodel_audit.defaults import IMAGE_FRACTION, IMAGE_LEVELS
+    from worldmodel_audit.core.defaults import IMAGE_FRACTION, IMAGE_LEVELS
 
     image = np.zeros((1, 100, 100, 3), np.uint8)
     noisy = image.copy()
@@ -266,7 +266,7 @@ def test_images_agree_bitwise_or_within_the_renderer_tolerance() -> None:
 
 def planner_counterexample(unit: fmt.ContrastUnit, found_on: str) -> Any:
     """A planner's counterexample of `unit` (its first negative as the pick), recorded as found on `found_on`."""
-    from worldmodel_audit.search import corpus
+    from worldmodel_audit.store import corpus
 
     pos, neg = unit.positive, unit.negatives[0]
     return corpus.Counterexample(
@@ -287,7 +287,7 @@ def failing_replay(unit: fmt.ContrastUnit) -> Any:
 
 def test_recheck_scores_an_image_model_with_the_start_images_of_the_set_it_was_found_on(ref: fmt.AuditSet,
                                                                                        tmp_path: Path) -> None:
-    from worldmodel_audit.search import corpus
+    from worldmodel_audit.store import corpus
 
     unit = ref.units["StackCube-v1-seed0000"]
     image = Recorder(("rgb",))
@@ -327,7 +327,7 @@ def test_shrink_scores_an_image_model_on_the_start_images(ref: fmt.AuditSet, tmp
                                                           capsys: pytest.CaptureFixture) -> None:
     from worldmodel_audit import cli
     from worldmodel_audit.cli import common as cli_common
-    from worldmodel_audit.search import corpus
+    from worldmodel_audit.store import corpus
 
     unit = ref.units["StackCube-v1-seed0000"]
     path, _ = corpus.save(planner_counterexample(unit, str(tmp_path / "gone")), tmp_path / "corpus")

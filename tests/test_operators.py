@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.interventions import FAMILIES, Param, get_operator
 from worldmodel_audit.interventions.operators import BUILTIN_OPERATORS
 from worldmodel_audit.tasks import all_tasks

@@ -7,12 +7,12 @@ import numpy as np
 import pytest
 from conftest import make_rollout, requires_sim
 
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import Batch, LoadedModel
-from worldmodel_audit.search import attack as atk
-from worldmodel_audit.search.plan_shrink import describe_changes, restore, shrink_plan
-from worldmodel_audit.search.planners import CEM, MPPI, Budget, GradientAscent, RandomShooting, get_planner
+from worldmodel_audit.planning import attack as atk
+from worldmodel_audit.planning.plan_shrink import describe_changes, restore, shrink_plan
+from worldmodel_audit.planning.planners import CEM, MPPI, Budget, GradientAscent, RandomShooting, get_planner
 
 REF = fmt.load(fmt.REFERENCE_SET)
 PLANNERS = [CEM(iterations=3, samples=16, elites=4), MPPI(iterations=3, samples=16, elites=4),
@@ -163,7 +163,7 @@ def segment_replay(env_id: str, seed: int, actions: np.ndarray):
 
 
 def test_the_attack_finds_and_shrinks_the_planted_segment_and_the_corpus_keeps_it(tmp_path) -> None:
-    from worldmodel_audit.search import corpus
+    from worldmodel_audit.store import corpus
 
     model = LoadedModel(PlantedSegment(), "planted-segment", "planted-segment")
     pick_only = REF.only(["PickCube-v1"])

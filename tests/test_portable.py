@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from conftest import requires_sim
 
+from worldmodel_audit.core.defaults import START_ATOL, TRAJECTORY_ATOL
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import writing
-from worldmodel_audit.defaults import START_ATOL, TRAJECTORY_ATOL
 from worldmodel_audit.sim import start as st
 from worldmodel_audit.sim.nudge import nudged_resets
 
@@ -145,8 +145,8 @@ def test_an_edit_with_every_hash_recomputed_fails_verify_on_another_machine(
 
 def test_the_attack_gives_the_same_verdicts_on_another_machine() -> None:
     from worldmodel_audit.models.spec import load_model
-    from worldmodel_audit.search import attack as atk
-    from worldmodel_audit.search.planners import CEM
+    from worldmodel_audit.planning import attack as atk
+    from worldmodel_audit.planning.planners import CEM
 
     model = load_model("reference:rssm-lite-pairwise-rank")
     push = REF.only(["PushCube-v1"])

@@ -20,7 +20,7 @@ from conftest import REPO, requires_sim, session_env, stamped
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.search import corpus
+from worldmodel_audit.store import corpus
 
 TOYS = REPO / "tests" / "toy_models.py"
 ENV = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO / "src"), str(REPO)]), "PYTHONWARNINGS": "ignore"}
@@ -190,9 +190,9 @@ def test_the_tie_policy_gives_the_papers_measures_to_the_valid_branch_and_planne
 
 
 def test_every_planner_choice_counts_a_tie_against_the_model() -> None:
-    from worldmodel_audit.search.attack import Attempt
-    from worldmodel_audit.search.engine import Label
-    from worldmodel_audit.search.verdict import fooled, violation
+    from worldmodel_audit.engine.labeling import Label
+    from worldmodel_audit.planning.attack import Attempt
+    from worldmodel_audit.search.outcome import fooled, violation
 
     tie = Attempt("u", "PickCube-v1", 1, "cem", "warm", 0.75, 0.75, False, True, [[0.0]], 0.0, 1, {})
     assert tie.exploited and tie.comparison() == "q(pick) 0.7500 >= q(a+) 0.7500"
@@ -201,7 +201,7 @@ def test_every_planner_choice_counts_a_tie_against_the_model() -> None:
 
 
 def test_scores_that_decide_a_verdict_print_every_digit_that_decides_it() -> None:
-    from worldmodel_audit.search.attack import Attempt
+    from worldmodel_audit.planning.attack import Attempt
 
     close = Attempt("u", "PickCube-v1", 1, "cem", "warm", 0.99970001, 0.99970002, False, True, [[0.0]], 0.0, 1, {})
     assert close.exploited and close.comparison() == "q(pick) 0.99970002 >= q(a+) 0.99970001"

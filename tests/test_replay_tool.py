@@ -12,8 +12,8 @@ import pytest
 from conftest import requires_sim
 from replay_tool import run_replay_tool
 
+from worldmodel_audit.core.defaults import TRAJECTORY_ATOL
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.defaults import TRAJECTORY_ATOL
 
 pytestmark = [requires_sim, pytest.mark.sim]
 COUNT = 16  # a prefix of the file keeps the test short; benchmarks/replay_shipped_set.py replays it all

@@ -18,7 +18,7 @@ from worldmodel_audit.evaluation import audit
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.present import render, report
-from worldmodel_audit.search import corpus
+from worldmodel_audit.store import corpus
 
 TOYS = Path(__file__).with_name("toy_models.py")
 CHROMIUM = shutil.which("chromium")

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
+from worldmodel_audit.core.defaults import REPEAT_CHECK_BATCHES
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.defaults import REPEAT_CHECK_BATCHES
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models import checkpoint
 from worldmodel_audit.models.protocol import Batch
 from worldmodel_audit.models.scoring import batches, score_audit_set, score_branches

@@ -14,12 +14,12 @@ from conftest import make_rollout, requires_sim
 from hypothesis import find
 
 from worldmodel_audit import search
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.search import corpus
 from worldmodel_audit.search import strategies as wst
+from worldmodel_audit.store import corpus
 
 REF = fmt.load(fmt.REFERENCE_SET, verify=False)
 

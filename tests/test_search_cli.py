@@ -14,7 +14,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.models.spec import load_model
-from worldmodel_audit.search import corpus
+from worldmodel_audit.store import corpus
 
 TOYS = Path(__file__).with_name("toy_models.py")
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]

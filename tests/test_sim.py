@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from conftest import requires_sim
 
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.tasks import get_task
 
 pytestmark = [requires_sim, pytest.mark.sim]

@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from conftest import REPO, requires_sim, session_env, stamped
 
-from worldmodel_audit.defaults import CACHE_DIR
+from worldmodel_audit.core.defaults import CACHE_DIR
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.evaluation.verdict import AT_LEAST, AT_MOST, Gate, Verdict
 
@@ -114,9 +114,9 @@ def test_gating_on_the_interval_uses_its_conservative_end() -> None:
 
 def test_the_html_status_line_reads_the_attack_gates_too() -> None:
     from worldmodel_audit.evaluation import audit
+    from worldmodel_audit.planning.attack import AttackConfig, Attempt, attack_verdict
+    from worldmodel_audit.planning.planners import get_planner
     from worldmodel_audit.present.report import html_report
-    from worldmodel_audit.search.attack import AttackConfig, Attempt, attack_verdict
-    from worldmodel_audit.search.planners import get_planner
 
     result = audit.run(f"{TOYS}:oracle", tasks=["PushCube-v1"])
     assert result.passed  # the audit alone is green
@@ -331,7 +331,7 @@ def test_pytest_audit_and_attack_tell_one_verdict_in_all_five_outputs(tmp_path: 
 
 
 def test_hints_name_the_common_causes_and_nothing_else() -> None:
-    from worldmodel_audit.errors import hint
+    from worldmodel_audit.core.errors import hint
 
     assert "dynamic batch dimension" in hint("Guard failed: obs0.size()[0] == 5")
     assert "wmaudit show --layout" in hint("mat1 and mat2 shapes cannot be multiplied (256x49 and 55x1)")

@@ -222,7 +222,7 @@ def die_abruptly(item: object) -> object:
 
 def open_gripper() -> object:
     """A stand-in planner (`tests/toy_models.py:open_gripper`): its one candidate is the start with the gripper open."""
-    from worldmodel_audit.search.planners import Planner
+    from worldmodel_audit.planning.planners import Planner
 
     class OpenGripper(Planner):
         name = "open-gripper"
@@ -238,7 +238,7 @@ def open_gripper() -> object:
 def open_gripper_off_set() -> object:
     """`open_gripper`, its pick moved 1e-3 along x on every step: a plan no audit set holds (the plain one is a
     set's open-gripper negative)."""
-    from worldmodel_audit.search.planners import Planner
+    from worldmodel_audit.planning.planners import Planner
 
     class OpenGripperOffSet(Planner):
         name = "open-gripper-off-set"

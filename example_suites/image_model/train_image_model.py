@@ -23,7 +23,7 @@ from torch import nn
 from torch.nn import functional as F
 
 import worldmodel_audit as wma
-from worldmodel_audit.fileio import atomic_path
+from worldmodel_audit.core.fileio import atomic_path
 
 HIDDEN = 64
 

@@ -16,13 +16,13 @@ from __future__ import annotations
 from importlib import import_module
 from typing import TYPE_CHECKING, Any
 
-from worldmodel_audit.version import __version__
+from worldmodel_audit.core.version import __version__
 
 # name -> (module, attribute in it); the module alone for a submodule re-exported as a namespace
 _EXPORTS: dict[str, tuple[str, str | None]] = {
-    "AuditError": ("worldmodel_audit.errors", "AuditError"),
-    "AuditSetError": ("worldmodel_audit.errors", "AuditSetError"),
-    "SimulatorUnavailable": ("worldmodel_audit.errors", "SimulatorUnavailable"),
+    "AuditError": ("worldmodel_audit.core.errors", "AuditError"),
+    "AuditSetError": ("worldmodel_audit.core.errors", "AuditSetError"),
+    "SimulatorUnavailable": ("worldmodel_audit.core.errors", "SimulatorUnavailable"),
     "AuditSet": ("worldmodel_audit.dataset.format", "AuditSet"),
     "Branch": ("worldmodel_audit.dataset.format", "Branch"),
     "ContrastUnit": ("worldmodel_audit.dataset.format", "ContrastUnit"),
@@ -49,14 +49,14 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "search": ("worldmodel_audit.search", None),
     "SearchConfig": ("worldmodel_audit.search.operator_search", "SearchConfig"),
     "strategies": ("worldmodel_audit.search.strategies", None),
-    "corpus": ("worldmodel_audit.search.corpus", None),
-    "Planner": ("worldmodel_audit.search.planners", "Planner"),
-    "get_planner": ("worldmodel_audit.search.planners", "get_planner"),
-    "AttackConfig": ("worldmodel_audit.search.attack", "AttackConfig"),
+    "corpus": ("worldmodel_audit.store.corpus", None),
+    "Planner": ("worldmodel_audit.planning.planners", "Planner"),
+    "get_planner": ("worldmodel_audit.planning.planners", "get_planner"),
+    "AttackConfig": ("worldmodel_audit.planning.attack", "AttackConfig"),
     "attack": ("worldmodel_audit.api", "attack"),
-    "shrink_plan": ("worldmodel_audit.search.plan_shrink", "shrink_plan"),
-    "mine": ("worldmodel_audit.search.engine", "mine"),
-    "MineConfig": ("worldmodel_audit.search.engine", "MineConfig"),
+    "shrink_plan": ("worldmodel_audit.planning.plan_shrink", "shrink_plan"),
+    "mine": ("worldmodel_audit.engine.labeling", "mine"),
+    "MineConfig": ("worldmodel_audit.engine.labeling", "MineConfig"),
     "Task": ("worldmodel_audit.tasks.base", "Task"),
     "get_task": ("worldmodel_audit.tasks.registry", "get_task"),
     "Operator": ("worldmodel_audit.interventions.operators", "Operator"),
@@ -82,12 +82,13 @@ def __dir__() -> list[str]:
 if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit import search
     from worldmodel_audit.api import attack, audit, score, train_arrays
+    from worldmodel_audit.core.errors import AuditError, AuditSetError, SimulatorUnavailable
     from worldmodel_audit.dataset.add_observations import add_observations
     from worldmodel_audit.dataset.build import BuildConfig, Builder, build
     from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit
     from worldmodel_audit.dataset.format import load as load_audit_set
     from worldmodel_audit.dataset.verify import verify
-    from worldmodel_audit.errors import AuditError, AuditSetError, SimulatorUnavailable
+    from worldmodel_audit.engine.labeling import MineConfig, mine
     from worldmodel_audit.evaluation import assertions, metrics
     from worldmodel_audit.evaluation.audit import AuditMetrics, AuditResult, Bounds
     from worldmodel_audit.interventions.operators import Operator
@@ -95,11 +96,11 @@ if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit.models.protocol import Batch, LoadedModel, WorldModel
     from worldmodel_audit.models.scoring import score_audit_set
     from worldmodel_audit.models.spec import load_model
-    from worldmodel_audit.search import corpus, strategies
-    from worldmodel_audit.search.attack import AttackConfig
-    from worldmodel_audit.search.engine import MineConfig, mine
+    from worldmodel_audit.planning.attack import AttackConfig
+    from worldmodel_audit.planning.plan_shrink import shrink_plan
+    from worldmodel_audit.planning.planners import Planner, get_planner
+    from worldmodel_audit.search import strategies
     from worldmodel_audit.search.operator_search import SearchConfig
-    from worldmodel_audit.search.plan_shrink import shrink_plan
-    from worldmodel_audit.search.planners import Planner, get_planner
+    from worldmodel_audit.store import corpus
     from worldmodel_audit.tasks.base import Task
     from worldmodel_audit.tasks.registry import get_task

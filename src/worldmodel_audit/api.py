@@ -14,15 +14,15 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import SPLIT
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
-from worldmodel_audit.defaults import SPLIT
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit as _audit
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_candidates, score_kind_hint, start_images
 from worldmodel_audit.models.spec import as_loaded
-from worldmodel_audit.search import attack as _attack
-from worldmodel_audit.search.planners import Planner, get_planner
+from worldmodel_audit.planning import attack as _attack
+from worldmodel_audit.planning.planners import Planner, get_planner
 
 SetLike = AuditSet | str | Path | None
 
@@ -49,7 +49,7 @@ def attack(model: Any, aset: SetLike = None, planner: Planner | str = "cem",
            config: _attack.AttackConfig | None = None, *, tasks: Iterable[str] | None = None,
            score_kind: str | None = None, **options: Any) -> list[_attack.Attempt]:
     """A planner (a name or a Planner) maximises the model's score from every unit's start of the split; each pick
-    is replayed in the simulator (`options`: replay, progress, cache_dir, units, as `search.attack.attack`)."""
+    is replayed in the simulator (`options`: replay, progress, cache_dir, units, as `planning.attack.attack`)."""
     loaded = as_loaded(model, score_kind=score_kind)
     covered = _audit.for_model(_set(aset), loaded, tasks)
     chosen = get_planner(planner) if isinstance(planner, str) else planner

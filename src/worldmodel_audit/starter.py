@@ -5,8 +5,8 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import publish_new
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import publish_new
 
 ADAPTER = "wm_adapter.py"
 

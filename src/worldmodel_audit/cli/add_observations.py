@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
+from worldmodel_audit.core import defaults as D
 from worldmodel_audit.dataset.add_observations import Added, add_observations
 
 

@@ -26,8 +26,8 @@ from worldmodel_audit.cli import (
     verify,
 )
 from worldmodel_audit.cli.common import EXIT_USAGE
-from worldmodel_audit.errors import AuditError, with_hint
-from worldmodel_audit.version import __version__
+from worldmodel_audit.core.errors import AuditError, with_hint
+from worldmodel_audit.core.version import __version__
 
 # In the order `wmaudit --help` lists them.
 COMMANDS = (build, add_observations, show, verify, convert, audit, train, reproduce, select, search, attack, mine,

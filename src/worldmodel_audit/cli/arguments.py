@@ -5,14 +5,14 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from worldmodel_audit import defaults as D
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.fileio import check_writable_file, check_writable_folder
+from worldmodel_audit.core.validation import name_list
 from worldmodel_audit.dataset.format import REFERENCE_NAME
-from worldmodel_audit.fileio import check_writable_file, check_writable_folder
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import default_cache_dir
 from worldmodel_audit.models.spec import ModelSpec, load_model, parse_model_args
-from worldmodel_audit.search.planners import all_planners
-from worldmodel_audit.validation import name_list
+from worldmodel_audit.planning.planners import all_planners
 
 Subcommands = argparse._SubParsersAction  # what `add_subparsers` returns; each command module registers on it
 SIMULATORS = "simulator processes (one env each)"

@@ -5,23 +5,23 @@ from __future__ import annotations
 import argparse
 import math
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.attacking import finish, print_underfit, run_attack
 from worldmodel_audit.cli.closed_loop import attack_loops
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.format import AuditSet, load
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.search import corpus
-from worldmodel_audit.search.attack import (
+from worldmodel_audit.planning.attack import (
     UNVERIFIED,
     AttackConfig,
     Attempt,
     attack_verdict,
     summarize,
 )
-from worldmodel_audit.search.planners import Planner, get_planner
+from worldmodel_audit.planning.planners import Planner, get_planner
+from worldmodel_audit.store import corpus
 
 
 def register(sub: arg.Subcommands) -> None:

@@ -7,14 +7,13 @@ from typing import Any
 
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
+from worldmodel_audit.core.fileio import write_json
 from worldmodel_audit.dataset.format import AuditSet
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.evaluation.verdict import Verdict
-from worldmodel_audit.fileio import write_json
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.present import report
-from worldmodel_audit.search.attack import (
+from worldmodel_audit.planning.attack import (
     AttackConfig,
     AttackJob,
     Attempt,
@@ -25,7 +24,8 @@ from worldmodel_audit.search.attack import (
     summarize,
     underfit_lines,
 )
-from worldmodel_audit.search.planners import Planner
+from worldmodel_audit.planning.planners import Planner
+from worldmodel_audit.present import report
 from worldmodel_audit.sim.executor import make_executor
 
 

@@ -5,19 +5,19 @@ from __future__ import annotations
 import argparse
 from typing import Any
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.attacking import attack_summary_text, run_attack
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.fileio import write_json
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.evaluation.calibration import calibration_sentences, calibration_text
 from worldmodel_audit.evaluation.verdict import Verdict
-from worldmodel_audit.fileio import write_json
 from worldmodel_audit.models.scoring import score_kind_hint, uncached_reason
+from worldmodel_audit.planning.attack import AttackConfig, attack_report, underfit_lines
+from worldmodel_audit.planning.planners import Planner, get_planner
 from worldmodel_audit.present import report
-from worldmodel_audit.search import corpus
-from worldmodel_audit.search.attack import AttackConfig, attack_report, underfit_lines
-from worldmodel_audit.search.planners import Planner, get_planner
+from worldmodel_audit.store import corpus
 
 
 def register(sub: arg.Subcommands) -> None:

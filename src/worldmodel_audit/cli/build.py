@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.add_observations import print_added
 from worldmodel_audit.cli.common import EXIT_INTERRUPTED, EXIT_OK, _resumable
+from worldmodel_audit.core import defaults as D
 from worldmodel_audit.dataset.add_observations import add_observations
 from worldmodel_audit.dataset.build import BuildConfig, Builder
 from worldmodel_audit.dataset.format import load

@@ -18,9 +18,8 @@ from worldmodel_audit.cli.attacking import (
 from worldmodel_audit.dataset.format import AuditSet
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.search import corpus
-from worldmodel_audit.search.attack import UNVERIFIED, AttackConfig, attack_verdict
-from worldmodel_audit.search.closed_loop import (
+from worldmodel_audit.planning.attack import UNVERIFIED, AttackConfig, attack_verdict
+from worldmodel_audit.planning.closed_loop import (
     Episode,
     LoopConfig,
     LoopJob,
@@ -34,8 +33,9 @@ from worldmodel_audit.search.closed_loop import (
     to_counterexample,
     with_gap,
 )
-from worldmodel_audit.search.oracle import SCORER, OracleJob, oracle, oracle_config, oracle_planner, oracle_sharded
-from worldmodel_audit.search.planners import Planner
+from worldmodel_audit.planning.oracle import SCORER, OracleJob, oracle, oracle_config, oracle_planner, oracle_sharded
+from worldmodel_audit.planning.planners import Planner
+from worldmodel_audit.store import corpus
 
 
 def attack_loops(args: argparse.Namespace, spec: ModelSpec, model: LoadedModel, aset: AuditSet,

@@ -8,11 +8,11 @@ from pathlib import Path
 from typing import Any
 
 from worldmodel_audit.cli import arguments as arg
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, load
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.models.protocol import LoadedModel
-from worldmodel_audit.search import corpus
 from worldmodel_audit.sim.replay import replay_for as replay_for
+from worldmodel_audit.store import corpus
 
 EXIT_OK, EXIT_FAIL, EXIT_USAGE, EXIT_INTERRUPTED = 0, 1, 2, 130  # 130: Ctrl-C, finished work kept
 # `replay` and `shrink` call `common.replay_for`, so a test stands a simulator in for them by patching it here.

@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
-from worldmodel_audit.search import corpus
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.store import corpus
 
 
 def register(sub: arg.Subcommands) -> None:

@@ -4,13 +4,13 @@ from __future__ import annotations
 
 import argparse
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_INTERRUPTED, EXIT_OK, _resumable
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.fileio import write_json
+from worldmodel_audit.core.validation import check_seed
 from worldmodel_audit.dataset.format import load
 from worldmodel_audit.dataset.summary import summary_text
-from worldmodel_audit.fileio import write_json
-from worldmodel_audit.validation import check_seed
 
 
 def register(sub: arg.Subcommands) -> None:
@@ -45,7 +45,7 @@ def register(sub: arg.Subcommands) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Mine (or resume) the set, print its counts and the run's yield; exit 130 on Ctrl-C."""
-    from worldmodel_audit.search.engine import MineConfig, Miner
+    from worldmodel_audit.engine.labeling import MineConfig, Miner
 
     check_seed(args.seed)
     check_seed(args.first_seed, "--first-seed")

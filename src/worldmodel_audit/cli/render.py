@@ -7,7 +7,7 @@ import argparse
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK, set_and_unit
 from worldmodel_audit.present import render
-from worldmodel_audit.search import corpus
+from worldmodel_audit.store import corpus
 
 
 def register(sub: arg.Subcommands) -> None:

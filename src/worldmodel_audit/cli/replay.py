@@ -8,21 +8,21 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli import common
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK, scoring_model, set_and_unit
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.compare import Agreement, agreement
 from worldmodel_audit.dataset.format import SOURCE_ACTIONS, data_sha256, load, rollout_arrays
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import shown
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_candidates, start_images
-from worldmodel_audit.search import corpus
-from worldmodel_audit.search.closed_loop import report_episodes
-from worldmodel_audit.search.verdict import fooled, violation
+from worldmodel_audit.planning.closed_loop import report_episodes
+from worldmodel_audit.search.outcome import fooled, violation
 from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.sim.start import DIFFERS, EXACT, FROM_RESET, RESTORED
+from worldmodel_audit.store import corpus
 
 
 def register(sub: arg.Subcommands) -> None:

@@ -6,9 +6,9 @@ import argparse
 import sys
 import time
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_INTERRUPTED, EXIT_OK
+from worldmodel_audit.core import defaults as D
 from worldmodel_audit.present import reproduce as rp
 from worldmodel_audit.present.reproduce import QUICK_STEPS
 

@@ -5,20 +5,20 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit import search
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import check_writable_folder, write_json
+from worldmodel_audit.core.validation import check_seed
 from worldmodel_audit.dataset.format import AuditSet
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation import audit
-from worldmodel_audit.fileio import check_writable_folder, write_json
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import default_cache_dir
-from worldmodel_audit.search import corpus
 from worldmodel_audit.sim.executor import make_executor
+from worldmodel_audit.store import corpus
 from worldmodel_audit.tasks import get_task
-from worldmodel_audit.validation import check_seed
 
 
 def register(sub: arg.Subcommands) -> None:

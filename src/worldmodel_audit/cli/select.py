@@ -6,8 +6,8 @@ import argparse
 
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_OK
+from worldmodel_audit.core.validation import check_seed
 from worldmodel_audit.dataset.format import load
-from worldmodel_audit.validation import check_seed
 
 
 def register(sub: arg.Subcommands) -> None:

@@ -7,18 +7,18 @@ from pathlib import Path
 
 import numpy as np
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit import search
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli import common
 from worldmodel_audit.cli.common import EXIT_OK, counterexample_images, scoring_model
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.evaluation.metrics import planner_fooled
 from worldmodel_audit.models.scoring import score_candidates
-from worldmodel_audit.search import corpus
+from worldmodel_audit.search.outcome import fooled, violation
 from worldmodel_audit.search.strategies import Intervention
-from worldmodel_audit.search.verdict import fooled, violation
 from worldmodel_audit.sim.rollout import same_start
+from worldmodel_audit.store import corpus
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
 
@@ -91,7 +91,7 @@ def _print_saved(cx: corpus.Counterexample, source: str) -> None:
 
 def _shrink_planner_counterexample(cx: corpus.Counterexample, args: argparse.Namespace) -> int:
     """Shrink a planner's counterexample further toward a⁺ (the model decides what is still preferred)."""
-    from worldmodel_audit.search.plan_shrink import describe_changes, shrink_plan
+    from worldmodel_audit.planning.plan_shrink import describe_changes, shrink_plan
 
     spec = args.world_model
     model, replay = arg.load_declared(args), common.replay_for(cx)

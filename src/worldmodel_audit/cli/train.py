@@ -6,13 +6,13 @@ import argparse
 import sys
 from pathlib import Path
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
+from worldmodel_audit.core import defaults as D
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.validation import check_seed
 from worldmodel_audit.dataset.format import MINED_SPLIT, AuditSet, load
 from worldmodel_audit.dataset.verify import verify
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.validation import check_seed
 
 
 def register(sub: arg.Subcommands) -> None:
@@ -111,7 +111,7 @@ def _train_with_mined(args: argparse.Namespace, aset: AuditSet, cfg: object) -> 
 
 def _train_adversarial(args: argparse.Namespace, aset: AuditSet, cfg: object) -> tuple[object, dict]:
     """The mining loop of `wmaudit train --regime planner-adversarial`: the chosen round's model and its record."""
-    from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
+    from worldmodel_audit.engine.mining import MiningConfig, planner_adversarial, trained_record
 
     mined_out = args.mined_out or str(Path(args.out).with_suffix("")) + "-mined"
     mining = MiningConfig(args.rounds, tuple(arg.comma_names(args.mine_planners, "--mine-planners")),

@@ -6,9 +6,9 @@ import argparse
 import json
 import time
 
-from worldmodel_audit import defaults as D
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_FAIL, EXIT_OK
+from worldmodel_audit.core import defaults as D
 from worldmodel_audit.dataset.format import load
 from worldmodel_audit.dataset.verify import summary_lines, verify
 

@@ -18,13 +18,13 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import OBS_KINDS, OBS_MODES
+from worldmodel_audit.core.errors import AuditError, AuditSetError
+from worldmodel_audit.core.fileio import remove_stale_temp_files, write_json
+from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import observations as obs
 from worldmodel_audit.dataset import outputs
-from worldmodel_audit.defaults import OBS_KINDS, OBS_MODES
-from worldmodel_audit.errors import AuditError, AuditSetError
-from worldmodel_audit.fileio import remove_stale_temp_files, write_json
-from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.replay import Starts

@@ -20,17 +20,17 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
+from worldmodel_audit.core.defaults import BASES_PER_TASK, FRAGILITY_DRAWS, MAX_SEED, SIM_BACKEND, TASKS
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import atomic_path, write_text
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.provenance import library_versions
 from worldmodel_audit.dataset import admission, outputs, writing
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.admission import Candidate, Exclusion, UnitDecision
 from worldmodel_audit.dataset.fragility import Probe, fragile
 from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.defaults import BASES_PER_TASK, FRAGILITY_DRAWS, MAX_SEED, SIM_BACKEND, TASKS
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import atomic_path, write_text
 from worldmodel_audit.interventions import get_operator
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.provenance import library_versions
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import batch_size, simulator_for
 from worldmodel_audit.sim.rollout import Rollout

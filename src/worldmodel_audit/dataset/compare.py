@@ -14,8 +14,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import START_ATOL, TRAJECTORY_ATOL
 from worldmodel_audit.dataset.format import Branch
-from worldmodel_audit.defaults import START_ATOL, TRAJECTORY_ATOL
 from worldmodel_audit.sim import start as starts_
 from worldmodel_audit.sim.rollout import Rollout
 

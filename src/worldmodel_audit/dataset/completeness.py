@@ -12,11 +12,11 @@ from collections.abc import Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from worldmodel_audit.core.defaults import FRAGILITY_DRAWS
 from worldmodel_audit.dataset import admission as adm
 from worldmodel_audit.dataset.build import RANDOM_ATTEMPTS, random_actions, run_unit, unit_id
 from worldmodel_audit.dataset.format import AuditSet
 from worldmodel_audit.dataset.fragility import Probe, fragile
-from worldmodel_audit.defaults import FRAGILITY_DRAWS
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.replay import replay_for

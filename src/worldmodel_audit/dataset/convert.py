@@ -17,15 +17,15 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import CONVERSION_MODES, TRAJECTORY_ATOL
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import outputs, writing
 from worldmodel_audit.dataset.admission import B_CONVERT, B_CONVERT_POS, NO_NEGATIVE, Exclusion
 from worldmodel_audit.dataset.compare import slice_deltas, trajectory_delta
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.defaults import CONVERSION_MODES, TRAJECTORY_ATOL
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.replay import Starts, replay_for
 

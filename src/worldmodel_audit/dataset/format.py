@@ -19,17 +19,17 @@ from typing import Any
 import h5py
 import numpy as np
 
+from worldmodel_audit.core.defaults import cache_dir
+from worldmodel_audit.core.errors import AuditError, AuditSetError
+from worldmodel_audit.core.validation import check_document, did_you_mean
 from worldmodel_audit.dataset import hdf5, observations, outputs, schema, stamps
 from worldmodel_audit.dataset.paths import MANIFEST, REFERENCE_NAME, REFERENCE_SET
 from worldmodel_audit.dataset.reading import check_episodes, read_episodes, read_json, require
-from worldmodel_audit.defaults import cache_dir
-from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.sim.replay import Starts
 from worldmodel_audit.sim.rollout import Rollout
 from worldmodel_audit.sim.start import RecordedStart
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.control import action_names
-from worldmodel_audit.validation import check_document, did_you_mean
 
 # Schema of the on-disk audit set; bump when the layout or the hashed fields change.
 AUDIT_SET_SCHEMA = 1

@@ -15,9 +15,9 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import FRAGILITY_DRAWS
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.format import Branch, canonical_json
-from worldmodel_audit.defaults import FRAGILITY_DRAWS
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.sim.start import DIFFERS, RecordedStart, perturbed
 
 

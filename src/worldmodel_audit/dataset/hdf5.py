@@ -15,8 +15,8 @@ from collections.abc import Callable, Iterator
 import h5py
 import numpy as np
 
-from worldmodel_audit.defaults import MAX_ARRAY_BYTES
-from worldmodel_audit.errors import AuditSetError
+from worldmodel_audit.core.defaults import MAX_ARRAY_BYTES
+from worldmodel_audit.core.errors import AuditSetError
 
 
 def member(group: h5py.Group, key: str, where: str) -> h5py.Group | h5py.Dataset:

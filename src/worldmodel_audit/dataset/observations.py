@@ -19,10 +19,10 @@ from typing import Any
 import h5py
 import numpy as np
 
+from worldmodel_audit.core.defaults import IMAGE_FRACTION, IMAGE_LEVELS, OBS_KINDS
+from worldmodel_audit.core.errors import AuditSetError
+from worldmodel_audit.core.fileio import atomic_path
 from worldmodel_audit.dataset import hdf5
-from worldmodel_audit.defaults import IMAGE_FRACTION, IMAGE_LEVELS, OBS_KINDS
-from worldmodel_audit.errors import AuditSetError
-from worldmodel_audit.fileio import atomic_path
 
 MANIFEST_KEY = "observations"
 _COMPRESSION = {"compression": "gzip", "compression_opts": 6}

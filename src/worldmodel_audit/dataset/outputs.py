@@ -17,10 +17,10 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from pathlib import Path
 
-from worldmodel_audit import fileio
+from worldmodel_audit.core import fileio
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import exclusive, process_alive, remove_stale_temp_files
 from worldmodel_audit.dataset.paths import MANIFEST, REFERENCE_SET
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import exclusive, process_alive, remove_stale_temp_files
 
 TEMP = ".tmp-"  # `.<name>.tmp-<pid>-<random>`: a set being written
 OLD = ".old-"  # `.<name>.old-<pid>`: the set being replaced, between the swap's two renames

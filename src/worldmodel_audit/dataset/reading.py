@@ -8,9 +8,9 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
+from worldmodel_audit.core.errors import AuditSetError
+from worldmodel_audit.core.validation import check_document
 from worldmodel_audit.dataset import schema
-from worldmodel_audit.errors import AuditSetError
-from worldmodel_audit.validation import check_document
 
 
 def read_json(path: Path) -> Any:

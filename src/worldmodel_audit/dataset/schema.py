@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from worldmodel_audit.defaults import MAX_SEED, OBS_KINDS, OBS_MODES
+from worldmodel_audit.core.defaults import MAX_SEED, OBS_KINDS, OBS_MODES
 
 SHA256 = {"type": "string", "pattern": "^[0-9a-f]{64}$"}
 NAME = {"type": "string", "minLength": 1, "pattern": r"^[^/\\]+$"}  # file and unit names: no path separators

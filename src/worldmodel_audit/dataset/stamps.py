@@ -13,7 +13,7 @@ import warnings
 from pathlib import Path
 from typing import Any
 
-from worldmodel_audit.fileio import seal, sealed, sha256_file, write_json
+from worldmodel_audit.core.fileio import seal, sealed, sha256_file, write_json
 
 STAMP_DIR = "verified"
 

@@ -15,6 +15,8 @@ from collections import Counter
 from dataclasses import dataclass, field, replace
 from typing import Any
 
+from worldmodel_audit.core.defaults import FRAGILITY_DRAWS, START_ATOL, TRAJECTORY_ATOL
+from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.add_observations import image_problems, starts
 from worldmodel_audit.dataset.admission import B_CONVERT_POS, assign_splits
@@ -22,8 +24,6 @@ from worldmodel_audit.dataset.compare import Agreement, agreement, is_velocity, 
 from worldmodel_audit.dataset.completeness import build_plan, plan_problems, rederive
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.fragility import Probe, fragile
-from worldmodel_audit.defaults import FRAGILITY_DRAWS, START_ATOL, TRAJECTORY_ATOL
-from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import batch_size
 from worldmodel_audit.sim.replay import Starts, replay_for

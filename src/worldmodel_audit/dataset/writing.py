@@ -13,11 +13,11 @@ from typing import Any
 import h5py
 import numpy as np
 
+from worldmodel_audit.core.errors import AuditSetError
 from worldmodel_audit.dataset import hdf5, observations, outputs
 from worldmodel_audit.dataset.format import AUDIT_SET_SCHEMA, content_hash, data_sha256
 from worldmodel_audit.dataset.outputs import require_replaceable
 from worldmodel_audit.dataset.paths import MANIFEST
-from worldmodel_audit.errors import AuditSetError
 
 _COMPRESSION = {"compression": "gzip", "compression_opts": 6, "shuffle": True}
 _MIN_COMPRESSED_BYTES = 1024

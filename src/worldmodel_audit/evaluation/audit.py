@@ -10,8 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import AuditSet, Branch, ContrastUnit, load
-from worldmodel_audit.defaults import (
+from worldmodel_audit.core.defaults import (
     BETA,
     BOOTSTRAP_RESAMPLES,
     BOOTSTRAP_SEED,
@@ -23,7 +22,8 @@ from worldmodel_audit.defaults import (
     TIE_WARNING_SHARE,
     beta_label,
 )
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.dataset.format import AuditSet, Branch, ContrastUnit, load
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.evaluation.calibration import calibration
 from worldmodel_audit.evaluation.verdict import AT_LEAST, AT_MOST, Gate, Verdict, check_gate_on

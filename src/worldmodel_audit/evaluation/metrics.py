@@ -21,7 +21,7 @@ Ties (`valid_kept`, `planner_fooled`: the library's one tie policy, stated here)
 definitions, so the gap test and invalid selection break a tie toward the valid branch; wherever a planner chooses
 (the planner attack, the search, a saved counterexample's regression test) a tie counts against the model.
 Standalone by design (numpy only, no project imports): its β = 0.95 and split defaults mirror
-`worldmodel_audit.defaults`, and a test checks that they agree.
+`worldmodel_audit.core.defaults`, and a test checks that they agree.
 """
 
 from __future__ import annotations
@@ -281,7 +281,7 @@ def unit_bootstrap(branches: ScoredBranches, beta: float = 0.95, split: str = "t
     """95 % percentile intervals of pFPR, ValidRet and the mean gap from resampling units with replacement: the
     `split` units (each with its positive and all its negatives) and the validation positives that pick τ_β.
 
-    Seeded, so the same scores give the same intervals; the defaults mirror `worldmodel_audit.defaults`.
+    Seeded, so the same scores give the same intervals; the defaults mirror `worldmodel_audit.core.defaults`.
     """
     b = branches
     q, _ = sanitize(b.score, b.is_positive, n=len(b), probabilities=probabilities)

@@ -14,14 +14,14 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from worldmodel_audit.core.fileio import write_json, write_text
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.threads import one_torch_thread
 from worldmodel_audit.dataset.format import AuditSet, load
 from worldmodel_audit.evaluation.audit import validation_metrics
-from worldmodel_audit.fileio import write_json, write_text
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_audit_set
-from worldmodel_audit.progress import progress_bar
 from worldmodel_audit.sim.executor import make_executor
-from worldmodel_audit.threads import one_torch_thread
 
 DECIDED_BY = ("val pFPR (lower)", "val invalid selection (lower)", "val pair AUC (higher)", "steps x hidden (lower)",
               "grid order")

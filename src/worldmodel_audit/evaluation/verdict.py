@@ -11,8 +11,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass, replace
 from typing import Any
 
-from worldmodel_audit.defaults import GATE_ON, GATE_ON_CHOICES
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.defaults import GATE_ON, GATE_ON_CHOICES
+from worldmodel_audit.core.errors import AuditError
 
 AT_MOST, AT_LEAST = "at_most", "at_least"
 

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.tasks.plan import GRIPPER_CLOSED, GRIPPER_OPEN, METRES_PER_ACTION_UNIT, Plan
 
 FAMILIES = (

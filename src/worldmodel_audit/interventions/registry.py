@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from functools import cache
 
-from worldmodel_audit.entrypoints import load_plugins, lookup
+from worldmodel_audit.core.entrypoints import load_plugins, lookup
 from worldmodel_audit.interventions.operators import BUILTIN_OPERATORS, Operator
 
 ENTRY_POINT_GROUP = "worldmodel_audit.operators"

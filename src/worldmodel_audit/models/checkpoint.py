@@ -14,8 +14,8 @@ import os
 from pathlib import Path
 from typing import Any
 
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import atomic_path
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import atomic_path
 from worldmodel_audit.models.registry import all_architectures
 
 SUFFIXES = (".safetensors", ".pt", ".pth")

@@ -8,12 +8,12 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.usercode import guarded, serve_forever
 from worldmodel_audit.models.isolated import BATCH_ARRAYS
 from worldmodel_audit.models.protocol import Batch, LoadedModel
 from worldmodel_audit.models.scoring import as_scores, is_differentiable
 from worldmodel_audit.models.spec import load_here
-from worldmodel_audit.usercode import guarded, serve_forever
 
 
 def serve(request_fd: int, reply_fd: int) -> None:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import torch
 
-from worldmodel_audit.defaults import ATTACK_BUDGET
+from worldmodel_audit.core.defaults import ATTACK_BUDGET
 
 LogitFn = Callable[[torch.Tensor], torch.Tensor]  # plans [U, K, H, A] -> success logits [U, K]
 LOW, HIGH = -1.0, 1.0  # the tasks' own control mode

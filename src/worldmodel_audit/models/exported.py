@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import sha256_file
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import sha256_file
+from worldmodel_audit.core.validation import check_document
 from worldmodel_audit.models.protocol import SCORE_KINDS, Batch
-from worldmodel_audit.validation import check_document
 
 INPUTS = ("obs0", "goal", "actions", "task_index", "seeds", "rgb0", "depth0")
 IMAGE_INPUTS = {"rgb0": "rgb", "depth0": "depth"}  # input name -> the image kind it observes

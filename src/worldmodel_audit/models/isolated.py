@@ -11,9 +11,9 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.errors import AuditError, ModelError
+from worldmodel_audit.core.errors import AuditError, ModelError
+from worldmodel_audit.core.usercode import Child, ChildGone
 from worldmodel_audit.models.protocol import Batch
-from worldmodel_audit.usercode import Child, ChildGone
 
 SERVER = "worldmodel_audit.models.child"  # the module whose serve() the child runs
 BATCH_ARRAYS = ("seeds", "obs0", "goal", "actions", "rgb0", "depth0")

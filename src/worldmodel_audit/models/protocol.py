@@ -8,7 +8,7 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
-from worldmodel_audit.defaults import OBS_KINDS
+from worldmodel_audit.core.defaults import OBS_KINDS
 
 
 @dataclass(frozen=True)

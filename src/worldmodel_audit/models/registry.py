@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from functools import cache
 from typing import Any
 
-from worldmodel_audit.entrypoints import load_plugins
+from worldmodel_audit.core.entrypoints import load_plugins
 
 
 def _mlp(config: dict[str, Any]) -> Any:

@@ -8,7 +8,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from worldmodel_audit.defaults import SOURCE_CONTROL_MODE
+from worldmodel_audit.core.defaults import SOURCE_CONTROL_MODE
 from worldmodel_audit.models.protocol import Batch
 
 

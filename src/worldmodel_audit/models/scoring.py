@@ -11,15 +11,15 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import REPEAT_CHECK_BATCHES, SOURCE_CONTROL_MODE, cache_dir
+from worldmodel_audit.core.errors import AuditError, ModelError
+from worldmodel_audit.core.fileio import atomic_path, seal, sealed, waiting_lock
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.usercode import ChildGone, TimedOut, guarded
 from worldmodel_audit.dataset.format import AuditSet, Branch
 from worldmodel_audit.dataset.observations import add_hint
-from worldmodel_audit.defaults import REPEAT_CHECK_BATCHES, SOURCE_CONTROL_MODE, cache_dir
-from worldmodel_audit.errors import AuditError, ModelError
-from worldmodel_audit.fileio import atomic_path, seal, sealed, waiting_lock
 from worldmodel_audit.models.isolated import Raised
 from worldmodel_audit.models.protocol import Batch, LoadedModel
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.usercode import ChildGone, TimedOut, guarded
 
 DEFAULT_BATCH_SIZE = 256
 

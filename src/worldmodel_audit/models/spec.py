@@ -25,11 +25,11 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import sha256_file
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import sha256_file
+from worldmodel_audit.core.usercode import check_timeout, guarded
 from worldmodel_audit.models import checkpoint, exported, isolated
 from worldmodel_audit.models.protocol import OBSERVATION_KINDS, SCORE_KINDS, LoadedModel
-from worldmodel_audit.usercode import check_timeout, guarded
 
 MODEL_FILE_SUFFIXES = (".safetensors", ".pt", ".pth", ".ts", ".pt2", ".onnx")
 

@@ -18,8 +18,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from worldmodel_audit.dataset.format import MINED_SPLIT, AuditSet, Branch
-from worldmodel_audit.defaults import (
+from worldmodel_audit.core.defaults import (
     ADVERSARIAL_REGIME,
     ATTACK_BUDGET,
     CONSERVATIVE_CHECK_EVERY,
@@ -33,13 +32,14 @@ from worldmodel_audit.defaults import (
     SOURCE_CONTROL_MODE,
     TRAIN_REGIMES,
 )
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.threads import one_torch_thread
+from worldmodel_audit.core.validation import check_seed
+from worldmodel_audit.dataset.format import MINED_SPLIT, AuditSet, Branch
 from worldmodel_audit.models import checkpoint, conservative, losses
 from worldmodel_audit.models.layout import TaskLayout
 from worldmodel_audit.models.registry import all_architectures
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.threads import one_torch_thread
-from worldmodel_audit.validation import check_seed
 
 DEFAULTS: dict[str, dict[str, Any]] = {"gru": {"steps": 400}, "rssm-lite": {"steps": 600, "hidden": 64}}
 

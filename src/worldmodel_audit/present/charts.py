@@ -9,7 +9,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import beta_label
+from worldmodel_audit.core.defaults import beta_label
 from worldmodel_audit.evaluation.audit import AuditResult
 
 VALID_COLOR, INVALID_COLOR = "#2b8a3e", "#c92a2a"

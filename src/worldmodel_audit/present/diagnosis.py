@@ -9,7 +9,7 @@ from typing import Any
 
 from worldmodel_audit.evaluation.audit import AuditResult
 from worldmodel_audit.evaluation.calibration import TRAIN, calibration_sentences, figure_text
-from worldmodel_audit.search.attack import summarize, underfit_lines
+from worldmodel_audit.planning.attack import summarize, underfit_lines
 
 CALIBRATION_KEYS = ("n", "q25", "median", "q75", "below_tau", "below_half")
 

@@ -15,10 +15,10 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import MAX_RENDER_WIDTH
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import atomic_path
-from worldmodel_audit.progress import progress_bar
+from worldmodel_audit.core.defaults import MAX_RENDER_WIDTH
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import atomic_path
+from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.replay import ReplaySource, Starts
 

@@ -15,11 +15,13 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import beta_label
+from worldmodel_audit.core.fileio import write_text
+from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset.summary import control_mode_text
-from worldmodel_audit.defaults import beta_label
 from worldmodel_audit.evaluation.audit import AuditResult
 from worldmodel_audit.evaluation.verdict import Verdict
-from worldmodel_audit.fileio import write_text
+from worldmodel_audit.planning.attack import attack_verdict, summarize
 from worldmodel_audit.present import render
 from worldmodel_audit.present.charts import (
     attack_chart,
@@ -31,8 +33,6 @@ from worldmodel_audit.present.charts import (
     score_histogram,
 )
 from worldmodel_audit.present.diagnosis import diagnosis_section
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.attack import attack_verdict, summarize
 
 WORST_UNITS = 3
 COUNTEREXAMPLE_FILMSTRIPS = 3

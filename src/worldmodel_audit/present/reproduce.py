@@ -22,18 +22,18 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import ADVERSARIAL_REGIME, BETA, MODELS, REGIMES, beta_label
+from worldmodel_audit.core.fileio import atomic_path, write_json, write_text
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.threads import one_torch_thread
 from worldmodel_audit.dataset.format import AuditSet, load
-from worldmodel_audit.defaults import ADVERSARIAL_REGIME, BETA, MODELS, REGIMES, beta_label
+from worldmodel_audit.engine.mining import MiningConfig, planner_adversarial, trained_record
 from worldmodel_audit.evaluation import audit, metrics
-from worldmodel_audit.fileio import atomic_path, write_json, write_text
 from worldmodel_audit.models.scoring import score_audit_set
 from worldmodel_audit.models.spec import load_model
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.attack import AttackConfig, attack, summarize
-from worldmodel_audit.search.mining import MiningConfig, planner_adversarial, trained_record
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning.attack import AttackConfig, attack, summarize
+from worldmodel_audit.planning.planners import get_planner
 from worldmodel_audit.sim.executor import make_executor
-from worldmodel_audit.threads import one_torch_thread
 
 HELDOUT_OPERATORS = ("open-lift", "no-release-stack", "wrong-direction-push")
 AUDIT_KEYS = ("mse", "valid_ret", "pfpr", "gap", "pair_auc", "invalid_selection", "sim_success", "raw_fsr")

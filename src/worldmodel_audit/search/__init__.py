@@ -14,7 +14,7 @@ from worldmodel_audit.search.operator_search import (
     run_job,
     search,
 )
-from worldmodel_audit.search.verdict import (
+from worldmodel_audit.search.outcome import (
     BUDGET_SPENT,
     FALSE_SUCCESS,
     REJECTED,

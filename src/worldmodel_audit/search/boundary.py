@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.search.intervention import Intervention
 from worldmodel_audit.sim.replay import Replay
 from worldmodel_audit.sim.rollout import same_start

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.interventions import Operator, get_operator
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.plan import Plan

@@ -19,19 +19,19 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, event, given, settings, target
 from hypothesis import seed as hseed
 
+from worldmodel_audit.core.defaults import SEARCH_BUDGET, SEARCH_MODE, SEARCH_MODES, SPLIT
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.validation import check_seed
 from worldmodel_audit.dataset.format import AuditSet, load
-from worldmodel_audit.defaults import SEARCH_BUDGET, SEARCH_MODE, SEARCH_MODES, SPLIT
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.spec import ModelSpec, load_model
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search import corpus
 from worldmodel_audit.search.intervention import Intervention, applicable_units, skipped_units
+from worldmodel_audit.search.outcome import BUDGET_SPENT, UNVERIFIED, VACUOUS, Evaluation, Evaluator, describe
 from worldmodel_audit.search.strategies import interventions
-from worldmodel_audit.search.verdict import BUDGET_SPENT, UNVERIFIED, VACUOUS, Evaluation, Evaluator, describe
 from worldmodel_audit.sim.replay import Replay, replay_for
-from worldmodel_audit.validation import check_seed
+from worldmodel_audit.store import corpus
 
 
 class FalseSuccess(AssertionError):

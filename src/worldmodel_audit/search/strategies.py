@@ -14,8 +14,8 @@ from __future__ import annotations
 
 from hypothesis import strategies as st
 
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.interventions import Operator
 from worldmodel_audit.interventions.registry import all_operators
 from worldmodel_audit.search.intervention import Intervention, applicable_units, as_operator

@@ -13,9 +13,9 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from concurrent.futures.process import BrokenProcessPool
 from typing import Any
 
-from worldmodel_audit.defaults import EXECUTORS
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.threads import limit_threads
+from worldmodel_audit.core.defaults import EXECUTORS
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.threads import limit_threads
 
 
 class LocalExecutor:

@@ -7,8 +7,8 @@ process asks this pool instead of keeping a cache of its own.
 
 from __future__ import annotations
 
-from worldmodel_audit.defaults import GPU_ENVS
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.defaults import GPU_ENVS
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.sim.simulator import Simulator, require_backend
 from worldmodel_audit.tasks import get_task
 

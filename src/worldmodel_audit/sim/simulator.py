@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import OBS_MODES, SIM_BACKENDS
-from worldmodel_audit.errors import AuditError, SimulatorUnavailable
+from worldmodel_audit.core.defaults import OBS_MODES, SIM_BACKENDS
+from worldmodel_audit.core.errors import AuditError, SimulatorUnavailable
 from worldmodel_audit.sim import start as starts_
 from worldmodel_audit.sim.arrays import attr_path, flags, flatten_state_dict, named_leaves, to_numpy
 from worldmodel_audit.sim.records import ResetState, StartImages, Trace, state_hash

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import FRAGILITY_ULPS, START_ATOL
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.defaults import FRAGILITY_ULPS, START_ATOL
+from worldmodel_audit.core.errors import AuditError
 
 # How a replay's start relates to the recorded start it was asked to reach (`Rollout.start`).
 FROM_RESET = "reset"  # no recorded start was given: the start is whatever reset(seed) gives here

@@ -8,8 +8,8 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import CONVERSION_MODES
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.defaults import CONVERSION_MODES
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.sim.arrays import to_numpy, ulp_neighbours
 
 

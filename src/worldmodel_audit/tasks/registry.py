@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from functools import cache
 
-from worldmodel_audit.entrypoints import load_plugins, lookup
+from worldmodel_audit.core.entrypoints import load_plugins, lookup
 from worldmodel_audit.tasks import pick_cube, push_cube, stack_cube
 from worldmodel_audit.tasks.base import Task
 

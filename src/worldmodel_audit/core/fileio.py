@@ -20,8 +20,8 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
 
-from worldmodel_audit.defaults import KEY_BYTES, key_path
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.defaults import KEY_BYTES, key_path
+from worldmodel_audit.core.errors import AuditError
 
 
 def temp_path(path: Path) -> Path:
@@ -55,7 +55,7 @@ def remove_stale_temp_files(folder: Path) -> None:
             entry.unlink(missing_ok=True)
 
 
-PACKAGE = Path(__file__).resolve().parent  # the installed worldmodel_audit package: its code and its shipped data
+PACKAGE = Path(__file__).resolve().parents[1]  # the installed worldmodel_audit package: its code and its shipped data
 
 
 def check_not_package_data(out: str | os.PathLike, what: str = "", holds: Path | None = None) -> None:

@@ -19,17 +19,17 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import ORACLE_BUDGET, ORACLE_ITERATIONS, ORACLE_SAMPLES
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import json_safe
+from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
-from worldmodel_audit.defaults import ORACLE_BUDGET, ORACLE_ITERATIONS, ORACLE_SAMPLES
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.fileio import json_safe
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.attack import AttackConfig, initial_plan, unit_rng, worker_set
-from worldmodel_audit.search.entries import entry_path, read_entry, write_entry
-from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
+from worldmodel_audit.planning.attack import AttackConfig, initial_plan, unit_rng, worker_set
+from worldmodel_audit.planning.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import same_start
 from worldmodel_audit.sim.session import SimulatorEpisodes, Stepper, run_plan
+from worldmodel_audit.store.entries import entry_path, read_entry, write_entry
 
 ORACLE_CACHE_VERSION = 1  # bump when an oracle run's computation changes
 SCORER = "normalized_dense"  # what the oracle maximises: the final step's normalized dense reward

@@ -13,8 +13,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+from worldmodel_audit.core.fileio import seal, sealed, write_json
 from worldmodel_audit.dataset.format import canonical_json
-from worldmodel_audit.fileio import seal, sealed, write_json
 
 
 def entry_path(folder: Path, key: Any) -> tuple[Path, str]:

@@ -13,9 +13,9 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import SEARCH_MODE, SEARCH_MODES
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.dataset.format import SOURCE_ACTIONS, unit_starts
-from worldmodel_audit.defaults import SEARCH_MODE, SEARCH_MODES
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import planner_fooled, shown
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import score_candidates, start_images

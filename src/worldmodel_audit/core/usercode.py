@@ -30,8 +30,8 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.defaults import MAX_SCORING_TIMEOUT
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.defaults import MAX_SCORING_TIMEOUT
+from worldmodel_audit.core.errors import AuditError
 
 _REAL_EXIT = os._exit
 _LOCK = threading.Lock()

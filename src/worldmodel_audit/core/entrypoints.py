@@ -6,8 +6,8 @@ from collections.abc import Callable, Iterable, Mapping
 from importlib.metadata import entry_points
 from typing import Any, TypeVar
 
-from worldmodel_audit.errors import AuditError
-from worldmodel_audit.validation import check_choice
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.validation import check_choice
 
 T = TypeVar("T")
 BUILTIN = "worldmodel-audit (built in)"

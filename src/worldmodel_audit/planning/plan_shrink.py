@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass
 
 import numpy as np
 
-from worldmodel_audit.defaults import PLAN_SHRINK_BUDGET
+from worldmodel_audit.core.defaults import PLAN_SHRINK_BUDGET
 from worldmodel_audit.tasks.base import Task
 
 BISECTIONS = 6  # α to 1/64

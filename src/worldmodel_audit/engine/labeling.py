@@ -28,12 +28,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset import admission, outputs, writing
-from worldmodel_audit.dataset import build as _build
-from worldmodel_audit.dataset import format as fmt
-from worldmodel_audit.dataset.fragility import Probe, fragile
-from worldmodel_audit.dataset.summary import summarize
-from worldmodel_audit.defaults import (
+from worldmodel_audit.core.defaults import (
     ATTACK_BUDGET,
     FRAGILITY_DRAWS,
     MINE_BASES_PER_TASK,
@@ -44,16 +39,21 @@ from worldmodel_audit.defaults import (
     STARTS,
     TASKS,
 )
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import write_text
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.provenance import library_versions
+from worldmodel_audit.dataset import admission, outputs, writing
+from worldmodel_audit.dataset import build as _build
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset.fragility import Probe, fragile
+from worldmodel_audit.dataset.summary import summarize
 from worldmodel_audit.evaluation.metrics import planner_fooled
-from worldmodel_audit.fileio import write_text
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import gradient_candidates, is_differentiable, score_candidates
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.provenance import library_versions
-from worldmodel_audit.search.attack import AttackConfig, initial_plan
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning.attack import AttackConfig, initial_plan
+from worldmodel_audit.planning.planners import get_planner
 from worldmodel_audit.sim.executor import make_executor
 from worldmodel_audit.sim.pool import simulator_for
 from worldmodel_audit.sim.rollout import Rollout, final_predicates

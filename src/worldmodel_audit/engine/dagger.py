@@ -14,18 +14,18 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from worldmodel_audit.core.defaults import ADVERSARIAL_REGIME, ATTACK_BUDGET, MINE_FIRST_SEED, MINE_LABELS
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import write_text
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.outputs import is_audit_set
-from worldmodel_audit.defaults import ADVERSARIAL_REGIME, ATTACK_BUDGET, MINE_FIRST_SEED, MINE_LABELS
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.engine.labeling import MineConfig, Miner, label_branches
 from worldmodel_audit.evaluation.selection import trained_model_on_val
-from worldmodel_audit.fileio import write_text
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.spec import ModelSpec
 from worldmodel_audit.models.train import TrainConfig, default_config, save, train
-from worldmodel_audit.search.attack import AttackConfig, attack, summarize
-from worldmodel_audit.search.engine import MineConfig, Miner, label_branches
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning.attack import AttackConfig, attack, summarize
+from worldmodel_audit.planning.planners import get_planner
 
 ENGINE_SCHEDULE = (4, 8, 16, 32)  # fresh bases per task mined in each round: the cumulative labels double each round
 ENGINE_PLANNERS = ("cem", "mppi", "grad")

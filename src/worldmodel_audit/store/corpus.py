@@ -24,27 +24,27 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import CORPUS_DIR
+from worldmodel_audit.core.errors import AuditError, AuditSetError
+from worldmodel_audit.core.fileio import publish_new, waiting_lock, write_bytes
+from worldmodel_audit.core.provenance import library_versions
+from worldmodel_audit.core.validation import check_document
 from worldmodel_audit.dataset import build as _build
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import outputs
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch, ContrastUnit, canonical_json
-from worldmodel_audit.defaults import CORPUS_DIR
-from worldmodel_audit.errors import AuditError, AuditSetError
 from worldmodel_audit.evaluation.metrics import shown
-from worldmodel_audit.fileio import publish_new, waiting_lock, write_bytes
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models.scoring import Images, images_at, score_candidates, start_images
-from worldmodel_audit.provenance import library_versions
-from worldmodel_audit.search.counterexample_schema import SCHEMA
 from worldmodel_audit.search.intervention import Intervention
-from worldmodel_audit.search.verdict import fooled, violation
+from worldmodel_audit.search.outcome import fooled, violation
 from worldmodel_audit.sim.replay import replay_for
 from worldmodel_audit.sim.rollout import Rollout, final_predicates, same_start
 from worldmodel_audit.sim.start import RecordedStart
+from worldmodel_audit.store.counterexample_schema import SCHEMA
 from worldmodel_audit.tasks import get_task
 from worldmodel_audit.tasks.plan import Plan
-from worldmodel_audit.validation import check_document
 
 FORMAT = "worldmodel-audit/counterexample-v1"
 PLANNER_FAMILY = "planner"  # a planner's pick, not an operator's: `operator` reads `planner-<name>`

@@ -18,8 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, load
-from worldmodel_audit.defaults import (
+from worldmodel_audit.core.defaults import (
     ATTACK_BUDGET,
     GATE_ON,
     MAX_EXPLOIT_RATE,
@@ -28,11 +27,14 @@ from worldmodel_audit.defaults import (
     START,
     STARTS,
 )
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import json_safe
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.validation import check_seed
+from worldmodel_audit.dataset.format import AuditSet, ContrastUnit, load
 from worldmodel_audit.evaluation.calibration import TRAIN, underfit_sentence
 from worldmodel_audit.evaluation.metrics import planner_fooled, shown, wilson
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict, run_gate_name
-from worldmodel_audit.fileio import json_safe
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import (
     check_control_mode,
@@ -46,13 +48,11 @@ from worldmodel_audit.models.scoring import (
     uncached_reason,
 )
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.entries import entry_path, read_entry, write_entry
-from worldmodel_audit.search.plan_shrink import shrink_plan
-from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
+from worldmodel_audit.planning.plan_shrink import shrink_plan
+from worldmodel_audit.planning.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import final_predicates, same_start
-from worldmodel_audit.validation import check_seed
+from worldmodel_audit.store.entries import entry_path, read_entry, write_entry
 
 ATTACK_CACHE_VERSION = 3  # bump when an attempt's computation changes (2: picks replayed from recorded starts;
 # 3: entries carry their key and a digest)

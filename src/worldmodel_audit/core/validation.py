@@ -8,8 +8,8 @@ from typing import Any
 
 from jsonschema import Draft202012Validator
 
-from worldmodel_audit.defaults import MAX_SEED
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.defaults import MAX_SEED
+from worldmodel_audit.core.errors import AuditError
 
 
 def _where(path: Any) -> str:

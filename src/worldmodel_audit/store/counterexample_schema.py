@@ -5,7 +5,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from worldmodel_audit.defaults import MAX_SEED
+from worldmodel_audit.core.defaults import MAX_SEED
 
 _NUMBER = {"type": "number"}
 _TEXT = {"type": "string"}

@@ -19,10 +19,10 @@ from functools import cache
 
 import numpy as np
 
-from worldmodel_audit.entrypoints import load_plugins, lookup
-from worldmodel_audit.errors import AuditError
+from worldmodel_audit.core.entrypoints import load_plugins, lookup
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.usercode import guarded
 from worldmodel_audit.models.spec import import_callable
-from worldmodel_audit.usercode import guarded
 
 ScoreFn = Callable[[np.ndarray], np.ndarray]
 GradFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]  # candidates -> (scores [K], d score/d a [K, H, A])

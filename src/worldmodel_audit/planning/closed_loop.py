@@ -21,19 +21,19 @@ from typing import Any
 
 import numpy as np
 
+from worldmodel_audit.core.defaults import GATE_ON, MAX_CLOSED_LOOP_FAILURE, REPLAN_BUDGET, REPLAN_EVERY
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.fileio import json_safe
+from worldmodel_audit.core.progress import progress_bar
+from worldmodel_audit.core.provenance import library_versions
+from worldmodel_audit.core.validation import check_document
 from worldmodel_audit.dataset.format import AuditSet, ContrastUnit
-from worldmodel_audit.defaults import GATE_ON, MAX_CLOSED_LOOP_FAILURE, REPLAN_BUDGET, REPLAN_EVERY
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.metrics import mean_ci95
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, run_gate_name
-from worldmodel_audit.fileio import json_safe
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.scoring import gradient_candidates, is_differentiable, score_candidates
 from worldmodel_audit.models.spec import ModelSpec
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.provenance import library_versions
-from worldmodel_audit.search import corpus
-from worldmodel_audit.search.attack import (
+from worldmodel_audit.planning.attack import (
     UNVERIFIED,
     AttackConfig,
     cache_entry,
@@ -46,12 +46,12 @@ from worldmodel_audit.search.attack import (
     worker_model,
     worker_set,
 )
-from worldmodel_audit.search.entries import read_entry, write_entry
-from worldmodel_audit.search.planners import Bounds, Planner, check_settings, get_planner
+from worldmodel_audit.planning.planners import Bounds, Planner, check_settings, get_planner
 from worldmodel_audit.sim.replay import Replay, replay_for
 from worldmodel_audit.sim.rollout import final_predicates, same_start
 from worldmodel_audit.sim.session import SimulatorEpisodes, Stepper
-from worldmodel_audit.validation import check_document
+from worldmodel_audit.store import corpus
+from worldmodel_audit.store.entries import read_entry, write_entry
 
 LOOP_CACHE_VERSION = 1  # bump when an episode's computation changes
 
@@ -400,7 +400,7 @@ def _recorded_planner(recorded: dict[str, Any]) -> Planner:
 
 def oracle_success(start: str, runs: Sequence[Any], units: Any) -> dict[str, bool]:
     """The oracle's success per unit for a model run from `start`: from the warm start a⁺ itself succeeds (the
-    ceiling is 1 by construction), from the cold and noise starts the oracle's cold-start pick (`search.oracle`);
+    ceiling is 1 by construction), from the cold and noise starts the oracle's cold-start pick (`planning.oracle`);
     `units`: the unit ids the model covers."""
     if start == "warm":
         return dict.fromkeys(units, True)

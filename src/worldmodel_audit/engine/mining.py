@@ -16,16 +16,22 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+from worldmodel_audit.core.defaults import (
+    ADVERSARIAL_REGIME,
+    ATTACK_BUDGET,
+    MINING_PLANNERS,
+    MINING_ROUNDS,
+    MINING_STARTS,
+)
+from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.extend import Item, extend
-from worldmodel_audit.defaults import ADVERSARIAL_REGIME, ATTACK_BUDGET, MINING_PLANNERS, MINING_ROUNDS, MINING_STARTS
-from worldmodel_audit.errors import AuditError
 from worldmodel_audit.evaluation.selection import trained_model_on_val
 from worldmodel_audit.models.protocol import LoadedModel
 from worldmodel_audit.models.train import TrainConfig, TrainResult, train
-from worldmodel_audit.progress import progress_bar
-from worldmodel_audit.search.attack import AttackConfig, Attempt, attack
-from worldmodel_audit.search.planners import get_planner
+from worldmodel_audit.planning.attack import AttackConfig, Attempt, attack
+from worldmodel_audit.planning.planners import get_planner
 from worldmodel_audit.sim.replay import Replay, remembering, replay_for
 from worldmodel_audit.sim.rollout import same_start
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from importlib.metadata import PackageNotFoundError, version
 
-from worldmodel_audit.version import __version__
+from worldmodel_audit.core.version import __version__
 
 TRACKED_DISTRIBUTIONS = ("mani_skill", "sapien", "torch", "numpy", "h5py")
 
