@@ -10,8 +10,8 @@ from typing import Any
 
 import pytest
 
-# (option, ini name, name of its default in `worldmodel_audit.core.defaults` or None, help); command-line values win over
-# ini values. Defaults are read from the library only when auditing, so an unrelated pytest run imports nothing.
+# (option, ini name, name of its default in `worldmodel_audit.core.defaults` or None, help); command-line values win
+# over ini values. Defaults are read from the library only when auditing, so an unrelated pytest run imports nothing.
 OPTIONS = (
     ("--world-model", "world_model", None, "model spec: checkpoint file, module:factory, file.py:factory, "
                                            "reference:<name>"),
@@ -203,7 +203,7 @@ class AuditConfig:
     timeout: float | None = None  # seconds one scoring call may take (None: no limit)
     model_score_kind: str | None = None  # declared from outside (--world-model-score-kind)
     model_tasks: tuple[str, ...] | None = None  # declared from outside (--world-model-tasks)
-    gate_on: str = "point"  # what the gates compare with their bounds (`worldmodel_audit.core.defaults.GATE_ON_CHOICES`)
+    gate_on: str = "point"  # what the gates compare with their bounds (`core.defaults.GATE_ON_CHOICES`)
     # closed-loop MPC and the planning-gap gate (`with_loop` fills these)
     loop: str = ""
     replan_every: int = 0
