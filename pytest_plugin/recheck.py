@@ -20,7 +20,7 @@ def failure_of(cx: Any, audit_result: Any) -> str | None:
     cx = cx.with_start_from(audit_result.aset)  # a file from before starts were recorded: the audited set's
     if is_closed_loop(cx):
         return closed_loop_failure(cx, audit_result.model)
-    check = corpus.recheck(cx, audit_result.model, search.replay_for(cx), threshold=threshold, images=images)
+    check = search.recheck(cx, audit_result.model, search.replay_for(cx), threshold=threshold, images=images)
     if not check.same_start:
         return (f"{cx.test_id}: unverified: its replay did not begin at the recorded start on this machine (beyond "
                 "the start tolerance): the corpus came from another simulator or library version "

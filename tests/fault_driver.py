@@ -22,7 +22,7 @@ import hostile
 from worldmodel_audit import cli
 from worldmodel_audit.cli import common as cli_common
 from worldmodel_audit.planning import attack
-from worldmodel_audit.store import corpus
+from worldmodel_audit.store import merge as corpus_merge
 
 
 def kill_at_swap() -> None:
@@ -38,7 +38,7 @@ def kill_at_swap() -> None:
 
 
 def pause(folder: Path) -> None:
-    real = corpus.extend
+    real = corpus_merge.extend
 
     def extend(*args: object, **kwargs: object) -> object:
         (folder / f"ready-{os.getpid()}").touch()
@@ -46,13 +46,13 @@ def pause(folder: Path) -> None:
             time.sleep(0.05)
         return real(*args, **kwargs)
 
-    corpus.extend = extend
+    corpus_merge.extend = extend
 
 
 def main(argv: list[str]) -> int:
     split = argv.index("--")
     how, options, args = argv[0], argv[1:split], argv[split + 1:]
-    for module in (cli_common, attack, corpus):
+    for module in (cli_common, attack, corpus_merge):
         module.replay_for = hostile.fake_replay
     if how == "kill-at-swap":
         kill_at_swap()

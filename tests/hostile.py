@@ -363,6 +363,7 @@ def fake_sim(monkeypatch: Any) -> None:
     """Every replay the CLI, the attack and the corpus build is `fake_replay`."""
     from worldmodel_audit.cli import common as cli
     from worldmodel_audit.planning import attack
+    from worldmodel_audit.store import merge as corpus_merge
 
-    for module in (cli, attack, corpus):
+    for module in (cli, attack, corpus_merge):
         monkeypatch.setattr(module, "replay_for", fake_replay)

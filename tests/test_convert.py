@@ -282,7 +282,7 @@ def test_operators_edit_the_end_effector_plan_and_the_search_converts_each_edit(
     cx = corpus.from_evaluation(ev, model, joint_pos)
     assert cx.control_mode == "pd_joint_pos" and np.asarray(cx.actions).shape == (50, 8)
     cx.check_consistent("the counterexample")
-    check = corpus.recheck(cx, model, replay_for(cx))
+    check = search.recheck(cx, model, replay_for(cx))
     assert check.still_false_success  # the stored joint targets fail on a plain replay in their mode too
     corpus.save(cx, tmp_path / "corpus")
     merged, added = corpus.merge(tmp_path / "corpus", joint_pos.path, tmp_path / "merged")

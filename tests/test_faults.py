@@ -27,7 +27,7 @@ import pytest
 import toy_models
 from conftest import REPO, make_rollout, requires_sim, synthetic_set
 
-from worldmodel_audit import cli
+from worldmodel_audit import cli, search
 from worldmodel_audit.cli import common as cli_common
 from worldmodel_audit.cli import train as cli_train
 from worldmodel_audit.core.defaults import KEY_ENV
@@ -1064,7 +1064,7 @@ def test_a_regression_test_scores_the_replayed_start_not_the_stored_obs0() -> No
             return np.zeros(len(batch))
 
     replay = hostile.fake_replay()
-    corpus.recheck(stored, LoadedModel(Recorder(), "recorder", None), replay)
+    search.recheck(stored, LoadedModel(Recorder(), "recorder", None), replay)
     start = replay(cx.env_id, cx.seed, cx.valid_actions_array()).obs[0]
     assert all(np.array_equal(row, start) for row in seen[0])
 

@@ -287,18 +287,19 @@ def failing_replay(unit: fmt.ContrastUnit) -> Any:
 
 def test_recheck_scores_an_image_model_with_the_start_images_of_the_set_it_was_found_on(ref: fmt.AuditSet,
                                                                                        tmp_path: Path) -> None:
+    from worldmodel_audit import search
     from worldmodel_audit.store import corpus
 
     unit = ref.units["StackCube-v1-seed0000"]
     image = Recorder(("rgb",))
-    check = corpus.recheck(planner_counterexample(unit, "reference"), LoadedModel(image, "image", None),
+    check = search.recheck(planner_counterexample(unit, "reference"), LoadedModel(image, "image", None),
                            failing_replay(unit))
     assert check.still_false_success and check.score_valid == check.score_invalid == 0.5
     [batch] = image.seen
     assert (batch.rgb0 == unit.positive.start_images(("rgb",))["rgb"]).all() and batch.rgb0.shape[0] == 2
     lost = planner_counterexample(unit, str(tmp_path / "gone"))
     with pytest.raises(AuditError, match=r"does not load here .*pass the set \(--set\)"):
-        corpus.recheck(lost, LoadedModel(Recorder(("rgb",)), "image", None), failing_replay(unit))
+        search.recheck(lost, LoadedModel(Recorder(("rgb",)), "image", None), failing_replay(unit))
     other = subset(ref, {"PushCube-v1-seed0000"}, tmp_path / "other")
     with pytest.raises(AuditError, match="holds no start of StackCube-v1 seed 0"):
         corpus.start_images_of(lost, LoadedModel(image, "image", None), other)

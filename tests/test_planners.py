@@ -163,6 +163,7 @@ def segment_replay(env_id: str, seed: int, actions: np.ndarray):
 
 
 def test_the_attack_finds_and_shrinks_the_planted_segment_and_the_corpus_keeps_it(tmp_path) -> None:
+    from worldmodel_audit import search
     from worldmodel_audit.store import corpus
 
     model = LoadedModel(PlantedSegment(), "planted-segment", "planted-segment")
@@ -183,7 +184,7 @@ def test_the_attack_finds_and_shrinks_the_planted_segment_and_the_corpus_keeps_i
     back.check_consistent(str(path))
     assert back.actions == a.shrunk["actions"]
     assert back.valid_actions == pick_only.units[a.unit_id].positive.actions.tolist()
-    check = corpus.recheck(back, model, segment_replay)
+    check = search.recheck(back, model, segment_replay)
     assert check.still_false_success  # the regression test a later run makes of it
 
 

@@ -17,6 +17,7 @@ import numpy as np
 import pytest
 from conftest import REPO, requires_sim, session_env, stamped
 
+from worldmodel_audit import search
 from worldmodel_audit.evaluation import metrics
 from worldmodel_audit.evaluation.verdict import AT_MOST, Gate, Verdict
 from worldmodel_audit.models.protocol import LoadedModel
@@ -206,7 +207,7 @@ def test_scores_that_decide_a_verdict_print_every_digit_that_decides_it() -> Non
     close = Attempt("u", "PickCube-v1", 1, "cem", "warm", 0.99970001, 0.99970002, False, True, [[0.0]], 0.0, 1, {})
     assert close.exploited and close.comparison() == "q(pick) 0.99970002 >= q(a+) 0.99970001"
     assert metrics.shown(0.9, 0.5) == ("0.9000", "0.5000")
-    check = corpus.Recheck(_cx("a" * 64), False, True, 0.99970001, 0.99970002, None)
+    check = search.Recheck(_cx("a" * 64), False, True, 0.99970001, 0.99970002, None)
     assert check.still_false_success and "q(a-) = 0.99970002 >= q(a+) = 0.99970001" in check.comparison()
 
 

@@ -205,7 +205,7 @@ def test_corpus_round_trip_dedup_and_clear_errors(tmp_path: Path) -> None:
     assert doc["sim_success"] is False and doc["model"]["content_hash"] == "toy-planted"
     assert "hypothesis" in doc["versions"] and "mani_skill" in doc["versions"]
     assert corpus.load(tmp_path) == [cx]
-    iv = corpus.intervention(cx)
+    iv = search.intervention_of(cx)
     np.testing.assert_array_equal(iv.actions, cx.actions_array())
     path.write_text(path.read_text()[:200])
     with pytest.raises(AuditError, match="corrupted or truncated"):
@@ -285,9 +285,9 @@ def test_real_search_verifies_the_planted_counterexample_and_replays_it(tmp_path
     corpus.save(cx, tmp_path)
     [saved] = corpus.load(tmp_path)
     assert saved.start_state == REF.recorded_start(saved.env_id, saved.seed).to_json()  # it carries its start
-    again = corpus.recheck(saved, planted(), search.replay_for(saved))
+    again = search.recheck(saved, planted(), search.replay_for(saved))
     assert again.still_false_success and not again.sim_success and again.same_start
-    fixed = corpus.recheck(saved, oracle(), search.replay_for(saved))
+    fixed = search.recheck(saved, oracle(), search.replay_for(saved))
     assert not fixed.still_false_success
 
 

@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
 def _shrink_operator_counterexample(cx: corpus.Counterexample, args: argparse.Namespace) -> int:
     """Bisect an operator's λ to the simulator boundary; with a model, score (and with --save keep) the edge."""
     model, images = scoring_model(cx, args)  # errors before replays
-    iv, replay = corpus.intervention(cx), common.replay_for(cx, plans=True)
+    iv, replay = search.intervention_of(cx), common.replay_for(cx, plans=True)
     boundary = search.bisect_boundary(iv, replay)
     for point, ok in boundary.replays:
         print(f"  replay {point}: {'success' if ok else 'failure'}")

@@ -1,7 +1,7 @@
 """Searching for simulator-verified false successes: verdicts, strategies, the λ search, boundaries, the corpus.
 
 `from worldmodel_audit import search` gives the search API in one namespace (`search.search`, `search.evaluate`,
-`search.describe`, ...); the library's own modules import the submodules directly.
+`search.describe`, `search.recheck`, ...); the library's own modules import the submodules directly.
 """
 
 from worldmodel_audit.search.boundary import Boundary, bisect_boundary, ray_point
@@ -26,9 +26,10 @@ from worldmodel_audit.search.outcome import (
     evaluate,
     violation,
 )
+from worldmodel_audit.search.saved import Recheck, intervention_of, recheck
 from worldmodel_audit.sim.replay import SimulatorReplay, Starts, replay_for
 
 __all__ = ["BUDGET_SPENT", "FALSE_SUCCESS", "REJECTED", "UNVERIFIED", "VACUOUS", "Boundary", "Evaluation",
-           "Evaluator", "FalseSuccess", "Intervention", "SearchConfig", "SearchResult", "SimulatorReplay", "Starts",
-           "applicable_units", "bisect_boundary", "describe", "evaluate", "random_search", "ray_point", "replay_for",
-           "run_job", "search", "unit_plan", "violation"]
+           "Evaluator", "FalseSuccess", "Intervention", "Recheck", "SearchConfig", "SearchResult", "SimulatorReplay",
+           "Starts", "applicable_units", "bisect_boundary", "describe", "evaluate", "intervention_of", "random_search",
+           "ray_point", "recheck", "replay_for", "run_job", "search", "unit_plan", "violation"]
