@@ -1,4 +1,9 @@
-"""Searching for simulator-verified false successes: verdicts, strategies, the λ search, boundaries, the corpus.
+"""The λ search for simulator-verified false successes: interventions, outcomes, strategies, the search, boundaries.
+
+One intervention replayed and scored is an `outcome` (`Evaluation`: what the pair says about the model); Hypothesis
+`strategies` draw λ, `operator_search` runs the search, `boundary` bisects toward the smallest λ that still fools
+the model, and `saved` re-checks a saved counterexample by the same rule. Planning against the model is `planning`'s,
+the counterexample store `store`'s.
 
 `from worldmodel_audit import search` gives the search API in one namespace (`search.search`, `search.evaluate`,
 `search.describe`, `search.recheck`, ...); the library's own modules import the submodules directly.
