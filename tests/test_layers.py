@@ -12,17 +12,19 @@ import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = {"worldmodel_audit": ROOT / "src" / "worldmodel_audit", "pytest_plugin": ROOT / "pytest_plugin"}
-# Bottom first. Shared helpers sit below every stage; the CLI and the pytest plugin sit on top.
+# Bottom first. The shared helpers (core) sit below every stage; the CLI and the pytest plugin sit on top.
 LAYERS = (
-    ("errors", "version", "defaults", "fileio", "provenance", "progress", "threads", "entrypoints", "validation",
-     "usercode"),
+    ("core",),
     ("tasks",),
     ("interventions",),
     ("sim",),
     ("dataset",),
     ("models",),
     ("evaluation",),
+    ("store",),
     ("search",),
+    ("planning",),
+    ("engine",),
     ("present",),
     ("api", "starter"),
     ("cli",),
@@ -144,6 +146,9 @@ def test_every_module_has_a_layer() -> None:
     ("worldmodel_audit.dataset.format", "    from worldmodel_audit.models.scoring import score_branches"),
     ("worldmodel_audit.sim.simulator", "from worldmodel_audit import search"),
     ("worldmodel_audit.models.protocol", "from worldmodel_audit import Batch"),
+    ("worldmodel_audit.store.corpus", "from worldmodel_audit.search import outcome"),
+    ("worldmodel_audit.planning.attack", "    from worldmodel_audit.engine.labeling import mine"),
+    ("worldmodel_audit.core.fileio", "from worldmodel_audit.tasks import get_task"),
 ])
 def test_an_upward_import_is_caught(where: str, line: str) -> None:
     sources = project_sources()
@@ -155,5 +160,5 @@ def test_an_upward_import_is_caught(where: str, line: str) -> None:
 
 def test_a_cycle_inside_a_layer_is_caught() -> None:
     sources = project_sources()
-    sources["worldmodel_audit.search.outcome"] += "\nfrom worldmodel_audit.store import corpus\n"
-    assert ["worldmodel_audit.store.corpus", "worldmodel_audit.search.outcome"] in cycles(import_graph(sources))
+    sources["worldmodel_audit.store.counterexample"] += "\nfrom worldmodel_audit.store import folders\n"
+    assert ["worldmodel_audit.store.counterexample", "worldmodel_audit.store.folders"] in cycles(import_graph(sources))
