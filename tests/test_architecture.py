@@ -1,10 +1,14 @@
-"""One home for each shared service: the public API, the plug-in loader, defaults, markers and report physics."""
+"""One home for each shared service (the public API, the plug-in loader, defaults, markers, report physics), and the
+package's stages: what the root holds, which stage each module lives in, one meaning per module name."""
 
 from __future__ import annotations
 
+import ast
 import inspect
 import subprocess
 import sys
+from collections import defaultdict
+from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
@@ -106,3 +110,53 @@ def test_report_renders_a_counterexample_on_its_own_physics(monkeypatch: pytest.
                          valid_actions_array=lambda: None, actions_array=lambda: None)
     report._counterexample_section([cx], filmstrips=True, bar=SimpleNamespace(update=lambda: None))
     assert seen == ["gpu"]
+
+
+PACKAGE = Path(wma.__file__).parent
+ROOT_MODULES = ("api", "cli", "starter")  # beside the facade at the root: the notebook API, `wmaudit`, `wmaudit init`
+STAGES = ("core", "tasks", "interventions", "sim", "dataset", "models", "evaluation", "store", "search", "planning",
+          "engine", "present")  # bottom first: the data flow
+PLACED = {  # where each module of the shared helpers and of the former search/ lives now
+    "core": ("errors", "version", "defaults", "fileio", "provenance", "progress", "threads", "entrypoints",
+             "validation", "usercode"),
+    "store": ("corpus", "counterexample", "counterexample_schema", "entries", "folders", "merge", "starts"),
+    "search": ("intervention", "outcome", "strategies", "operator_search", "boundary", "saved"),
+    "planning": ("planners", "attack", "closed_loop", "oracle", "plan_shrink"),
+    "engine": ("labeling", "mining", "dagger"),
+}
+LIGHT = ("core", "store", "planning", "engine")  # their __init__ imports nothing: one module never drags in the rest
+SHARED_NAMES = {"registry"}  # each stage's registry of its own plug-ins: one meaning in every stage
+
+
+def test_the_package_root_holds_the_stages_and_nothing_loose() -> None:
+    found = {p.stem for p in PACKAGE.glob("*.py")} | {p.name for p in PACKAGE.iterdir() if (p / "__init__.py").exists()}
+    assert found == {"__init__", *ROOT_MODULES, *STAGES}
+
+
+def test_the_stages_are_the_layers_bottom_first() -> None:
+    from test_layers import LAYERS
+
+    assert [name for names in LAYERS for name in names if name not in (*ROOT_MODULES, "pytest_plugin")] == list(STAGES)
+
+
+def test_each_module_lives_in_its_stage() -> None:
+    missing = [f"{stage}/{m}.py" for stage, modules in PLACED.items() for m in modules
+               if not (PACKAGE / stage / f"{m}.py").is_file()]
+    assert missing == []
+
+
+def test_the_new_stages_init_imports_nothing() -> None:
+    for stage in LIGHT:
+        tree = ast.parse((PACKAGE / stage / "__init__.py").read_text())
+        assert not [n for n in ast.walk(tree) if isinstance(n, ast.Import | ast.ImportFrom)], stage
+
+
+def test_no_two_modules_share_a_name() -> None:
+    """One name, one meaning: the λ search's replay-and-score module is `search.outcome`, so `verdict` is only the
+    run's gates (`evaluation.verdict`). The CLI's own modules are named after its subcommands and are left out."""
+    by_name: dict[str, list[str]] = defaultdict(list)
+    for p in sorted(PACKAGE.rglob("*.py")):
+        rel = p.relative_to(PACKAGE)
+        if p.name != "__init__.py" and rel.parts[0] != "cli":
+            by_name[p.stem].append(str(rel))
+    assert {name: where for name, where in by_name.items() if len(where) > 1 and name not in SHARED_NAMES} == {}
