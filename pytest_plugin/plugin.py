@@ -19,7 +19,6 @@ import pytest
 
 from pytest_plugin.options import YIELDED, add_command_line, add_ini, valued_flags
 from pytest_plugin.session import SESSION, Session, is_worker, marker_names, session_of
-from pytest_plugin.suites import GatesBack, pasted, with_suites
 
 pytest_plugins = ["pytest_plugin.suites", "pytest_plugin.parametrize", "pytest_plugin.fixtures",
                   "pytest_plugin.summary"]
@@ -49,6 +48,10 @@ def pytest_load_initial_conftests(early_config: pytest.Config, parser: pytest.Pa
 
 
 def pytest_configure(config: pytest.Config) -> None:
+    # Imported here, once pytest has registered (and assertion-rewritten) the modules in `pytest_plugins`: importing
+    # one of them before that makes pytest warn that it cannot rewrite it.
+    from pytest_plugin.suites import GatesBack, pasted, with_suites
+
     session = config.stash[SESSION] = Session(config)
     config.pluginmanager.register(session, "worldmodel-audit-session")
     config.pluginmanager.register(GatesBack(), "worldmodel-audit-gates")
