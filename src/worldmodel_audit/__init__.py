@@ -6,9 +6,10 @@ The public API, re-exported from the modules that define it. Names are imported 
     import worldmodel_audit as wma
 
     aset = wma.load_audit_set()                      # the shipped reference set
-    result = wma.audit("reference:rssm-lite-pairwise-rank")   # or a live torch.nn.Module / WorldModel object
+    result = wma.audit("reference:rssm-lite-pairwise-rank", audit_set=aset, max_pfpr=0.1)  # or a live model object
     print(result.metrics.pfpr, result.passed)
     wma.score(my_model, aset.select(split="test")[0], my_plans)   # scores of your own plans [K, H, A]
+    wma.attack(my_model, planner="cem", budget=129)  # the CLI's flags as keywords; the set is `audit_set` everywhere
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ _EXPORTS: dict[str, tuple[str, str | None]] = {
     "AttackConfig": ("worldmodel_audit.planning.attack", "AttackConfig"),
     "attack": ("worldmodel_audit.api", "attack"),
     "shrink_plan": ("worldmodel_audit.planning.plan_shrink", "shrink_plan"),
-    "mine": ("worldmodel_audit.engine.labeling", "mine"),
+    "mine": ("worldmodel_audit.api", "mine"),
     "MineConfig": ("worldmodel_audit.engine.labeling", "MineConfig"),
     "Task": ("worldmodel_audit.tasks.base", "Task"),
     "get_task": ("worldmodel_audit.tasks.registry", "get_task"),
@@ -81,14 +82,14 @@ def __dir__() -> list[str]:
 
 if TYPE_CHECKING:  # what static type checkers and IDEs see
     from worldmodel_audit import search
-    from worldmodel_audit.api import attack, audit, score, train_arrays
+    from worldmodel_audit.api import attack, audit, mine, score, train_arrays
     from worldmodel_audit.core.errors import AuditError, AuditSetError, SimulatorUnavailable
     from worldmodel_audit.dataset.add_observations import add_observations
     from worldmodel_audit.dataset.build import BuildConfig, Builder, build
     from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit
     from worldmodel_audit.dataset.format import load as load_audit_set
     from worldmodel_audit.dataset.verify import verify
-    from worldmodel_audit.engine.labeling import MineConfig, mine
+    from worldmodel_audit.engine.labeling import MineConfig
     from worldmodel_audit.evaluation import assertions, metrics
     from worldmodel_audit.evaluation.audit import AuditMetrics, AuditResult, Bounds
     from worldmodel_audit.interventions.operators import Operator

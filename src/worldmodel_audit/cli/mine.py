@@ -18,6 +18,8 @@ def register(sub: arg.Subcommands) -> None:
     p = sub.add_parser("mine", help="label where the planners go: fresh starts, planners against the model, the "
                                     "simulator's label on each pick and its runners-up (a mined set, resumable)")
     arg.model_args(p)
+    arg.set_arg(p, "the audit set the model is audited on, whose val/test units are never mined (the shipped "
+                   "set's never are)")
     p.add_argument("--planner", default=",".join(D.MINE_PLANNERS),
                    help="comma-separated planners (cem, mppi, shooting, grad) (default: %(default)s)")
     p.add_argument("--start", default=",".join(D.MINE_STARTS),
@@ -54,7 +56,8 @@ def run(args: argparse.Namespace) -> int:
                         tuple(arg.comma_names(args.start, "--start")), args.first_seed,
                         args.bases_per_task, args.labels, args.budget, seed=args.seed)
     miner = Miner(arg.model_spec(args), config, args.out, args.workers, args.executor, args.ray_address,
-                  exclude=[load(path) for path in args.exclude])
+                  exclude=[load(path) for path in args.exclude],
+                  audit_set=load(args.set) if args.set is not None else None)
     done = _resumable(miner, "seeds")
     if done is None:
         return EXIT_INTERRUPTED

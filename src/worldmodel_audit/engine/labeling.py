@@ -252,13 +252,14 @@ class Mined:
         return labels_of(fmt.load(self.path))
 
 
-def held_out(excluded: Sequence[fmt.AuditSet]) -> tuple[dict[str, set[int]], set[str]]:
-    """The seeds (per task) and start hashes mining never uses: every val/test unit of the shipped set, and every
-    unit of each set in `excluded`."""
+def held_out(excluded: Sequence[fmt.AuditSet],
+             audit_set: fmt.AuditSet | None = None) -> tuple[dict[str, set[int]], set[str]]:
+    """The seeds (per task) and start hashes mining never uses: every val/test unit of the shipped set and of
+    `audit_set` (the set the model is audited on, when another), and every unit of each set in `excluded`."""
     seeds: dict[str, set[int]] = {}
     hashes: set[str] = set()
-    ref = fmt.load(fmt.REFERENCE_SET)
-    units = [u for u in ref.units.values() if u.split in ("val", "test")]
+    audited = [fmt.load(fmt.REFERENCE_SET), *([audit_set] if audit_set is not None else [])]
+    units = [u for aset in audited for u in aset.units.values() if u.split in ("val", "test")]
     units += [u for aset in excluded for u in aset.units.values()]
     for u in units:
         seeds.setdefault(u.env_id, set()).add(u.seed)
@@ -271,11 +272,14 @@ class Miner:
 
     def __init__(self, model: ModelSpec, config: MineConfig, out: str | Path, workers: int = 1,
                  executor: str = "local", address: str | None = None, progress: bool | None = None,
-                 exclude: Sequence[fmt.AuditSet] = ()):
+                 exclude: Sequence[fmt.AuditSet] = (), audit_set: fmt.AuditSet | None = None):
         self.spec, self.config, self.out = model, config, Path(out)
         self.partial = self.out.with_name(self.out.name + ".partial")
         self.workers, self.executor, self.address, self.progress = max(1, int(workers)), executor, address, progress
         self.exclude = list(exclude)
+        # the set the model is audited on: its val/test units are never mined (the shipped set's never are)
+        shipped = audit_set is not None and Path(audit_set.path).resolve() == Path(fmt.REFERENCE_SET).resolve()
+        self.audit_set = None if shipped else audit_set
         self.stats = Mined()
         self._shards: dict[tuple[str, int], tuple[dict, list]] = {}
 
@@ -286,7 +290,7 @@ class Miner:
         model = self.spec.load()
         check_minable(model, self.config)
         self._prepare_partial(model)
-        seeds, hashes = held_out(self.exclude)
+        seeds, hashes = held_out(self.exclude, self.audit_set)
         with make_executor(self.executor, self.workers, self.address) as execute:
             chosen = self._collect(execute, seeds, tuple(sorted(hashes)))
         self._assemble(chosen, model)
@@ -296,6 +300,8 @@ class Miner:
 
     def _prepare_partial(self, model: LoadedModel) -> None:
         record = {"config": self.config.to_json(), "model": {"spec": model.spec, "content_hash": model.content_hash}}
+        if self.audit_set is not None:  # only then: a run begun before this key existed resumes as it was
+            record["audit_set"] = self.audit_set.content_hash
         path = self.partial / "config.json"
         if path.exists():
             if json.loads(path.read_text()) != record:
@@ -373,11 +379,15 @@ class Miner:
         manifest = {"complete": True, "build": {"sim_backend": self.config.sim_backend},
                     "mining": {**self.config.to_json(), "model": {"spec": model.spec,
                                                                   "content_hash": model.content_hash},
-                               "held_out": "the shipped set's val/test units" + (
-                                   " and every unit of " + ", ".join(a.content_hash[:16] for a in self.exclude)
-                                   if self.exclude else "")},
+                               "held_out": self._held_out_text()},
                     "versions": library_versions(), **summarize(metas, [])}
         writing.write(self.out, manifest, tasks)
+
+    def _held_out_text(self) -> str:
+        """What the manifest says was never mined."""
+        audited = f" and of {self.audit_set.content_hash[:16]}" if self.audit_set is not None else ""
+        excluded = ", ".join(a.content_hash[:16] for a in self.exclude)
+        return f"the shipped set's val/test units{audited}" + (f" and every unit of {excluded}" if excluded else "")
 
     def _count(self, labels: list[dict[str, Any]]) -> None:
         self.stats.labels += len(labels)

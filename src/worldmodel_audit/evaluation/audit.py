@@ -230,13 +230,14 @@ def for_model(aset: AuditSet, model: LoadedModel, tasks: Iterable[str] | None = 
     return covered
 
 
-def run(spec: str | LoadedModel, set_path: str | Path | None = None, split: str = SPLIT, beta: float = BETA,
-        bounds: Bounds | None = None, cache_dir: Path | None = None, tasks: Iterable[str] | None = None,
-        gate_on: str = GATE_ON) -> AuditResult:
-    """Load (or take) a model, load the set (default: the shipped one), score it (cached) and evaluate."""
+def run(spec: str | LoadedModel, set_path: AuditSet | str | Path | None = None, split: str = SPLIT,
+        beta: float = BETA, bounds: Bounds | None = None, cache_dir: Path | None = None,
+        tasks: Iterable[str] | None = None, gate_on: str = GATE_ON) -> AuditResult:
+    """Load (or take) a model, load (or take) the set (default: the shipped one), score it (cached) and evaluate."""
     beta, bounds = check_beta(beta), bounds or Bounds()
     model = load_model(spec) if isinstance(spec, str) else spec
-    aset = for_model(load(set_path), model, tasks)  # None: the shipped set; '' is refused
+    aset = set_path if isinstance(set_path, AuditSet) else load(set_path)  # None: the shipped set; '' is refused
+    aset = for_model(aset, model, tasks)
     check_split(aset, split)
     scores = score_audit_set(model, aset, cache_dir=cache_dir)
     return evaluate(model, aset, scores, split=split, beta=beta, bounds=bounds, gate_on=gate_on)

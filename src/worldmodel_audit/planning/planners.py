@@ -277,9 +277,14 @@ def get_planner(name: str, sigma: float | None = None) -> Planner:
             raise AuditError(f"planner {name!r}: the factory returned {type(planner).__name__}, not a Planner")
     else:
         planner = lookup(all_planners(), name, "planner")
+    return with_sigma(planner, sigma)
+
+
+def with_sigma(planner: Planner, sigma: float | None) -> Planner:
+    """The planner with its initial sampling σ set (None: as it is), its settings checked."""
     if sigma is not None:
-        if not (math.isfinite(sigma) and sigma > 0):
-            raise AuditError(f"--sigma must be a finite number above 0, got {sigma}")
+        if isinstance(sigma, bool) or not (isinstance(sigma, int | float) and math.isfinite(sigma) and sigma > 0):
+            raise AuditError(f"--sigma must be a finite number above 0, got {sigma!r}")
         if not (dataclasses.is_dataclass(planner) and "sigma" in {f.name for f in dataclasses.fields(planner)}):
             raise AuditError(f"planner {planner.name!r} has no sigma to set")
         planner = dataclasses.replace(planner, sigma=sigma)
