@@ -63,11 +63,13 @@ def run(args: argparse.Namespace) -> int:
         return EXIT_INTERRUPTED
     print(summary_text(load(done.path)))
     refused = ", ".join(f"{k} {v}" for k, v in sorted(done.refused.items())) or "none"
-    print(f"\nmined {done.labels} labels ({done.failures} failures, {done.exploits} exploits: failures the model "
-          f"scores at least as high as a+) from {done.bases} fresh bases in {done.seconds:.1f} s; "
+    print(f"\nmined {done.labels} labels from {done.bases} fresh bases in {done.seconds:.1f} s: "
+          f"{done.failures} failures (negatives of their base's unit; {done.exploits} exploits: failures the model "
+          f"scores at least as high as a+), {done.labels - done.failures} successes (a unit each); "
           f"{done.exploits_per_sim_call:.3f} exploits per simulator label; bases refused: {refused}; "
           f"{done.skipped_seeds} held-out seed(s) skipped; {done.jobs_run} seeds mined now, {done.jobs_reused} "
-          f"reused\nwrote {done.path} (wmaudit show --set {done.path}; train on it with wmaudit train --mined)")
+          f"reused\nwrote {done.path} (wmaudit show --set {done.path}; train on it with wmaudit train --mined, or "
+          f"read it into your own loop with wma.train_arrays({str(done.path)!r}, split='mined'))")
     if args.json:
         write_json(args.json, done.to_json())
     return EXIT_OK

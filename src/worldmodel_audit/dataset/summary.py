@@ -34,13 +34,24 @@ def summarize(episodes: list[dict], excluded: list[dict]) -> dict[str, Any]:
     }
 
 
-
 def summary_json(aset: AuditSet) -> dict[str, Any]:
-    """Counts recomputed from the loaded episodes; exclusions from the build record."""
+    """Counts recomputed from the loaded episodes; exclusions from the build record; a mined set's `mined` counts."""
     counts = summarize([b.meta for b in aset.branches], aset.manifest.get("excluded", []))
     counts.pop("excluded")
-    return {"path": aset.label, "content_hash": aset.content_hash, **counts,
+    mined = mined_counts(aset)
+    return {"path": aset.label, "content_hash": aset.content_hash, **counts, **({"mined": mined} if mined else {}),
             "sim_backend": aset.sim_backend, "control_mode": control_mode_text(aset)}
+
+
+def mined_counts(aset: AuditSet) -> dict[str, int] | None:
+    """Where a mined set's units come from (None for a set without mined labels): each fresh base's expert a⁺ is a
+    unit, each succeeding label a unit of its own, each failing label a negative of its base's unit."""
+    labels = [b for b in aset.branches if "mined" in b.meta]
+    if not labels:
+        return None
+    succeeding = sum(b.role == "positive" for b in labels)
+    fresh = sum(b.role == "positive" and "mined" not in b.meta for b in aset.branches)
+    return {"fresh_bases": fresh, "succeeding_labels": succeeding, "failing_labels": len(labels) - succeeding}
 
 
 def control_mode_text(aset: AuditSet) -> str:
@@ -60,10 +71,14 @@ def summary_text(aset: AuditSet) -> str:
     per_task = s["per_task"]
     bases = sorted({r["bases"] for r in per_task.values()})
     excl = ", ".join(f"{k} {v}" for k, v in s["exclusions"].items()) or "none"
+    mined = s.get("mined")
     rows = [
         ("Tasks", str(len(per_task)), ", ".join(_short(t) for t in per_task)),
-        ("Valid bases", str(c["bases"]), f"{'/'.join(map(str, bases))} per task"),
-        ("Paired invalid branches", str(c["negatives"]), "simulator-failed"),
+        ("Valid bases", str(c["bases"]), f"{'/'.join(map(str, bases))} per task") if not mined else
+        ("Units", str(c["bases"]), f"{mined['fresh_bases']} fresh bases (expert a+) + {mined['succeeding_labels']} "
+                                   "succeeding labels (a unit each)"),
+        ("Paired invalid branches", str(c["negatives"]),
+         "simulator-failed" if not mined else "failing labels (negatives of their base's unit)"),
         ("Random failures", str(c["random_failures"]), "train-only"),
         ("Unit splits", "/".join(str(v) for v in sp.values()), "/".join(sp)),
         ("Invalid split branches", "/".join(str(v) for v in nsp.values()), "/".join(nsp)),
@@ -75,7 +90,7 @@ def summary_text(aset: AuditSet) -> str:
     lines += [f"{name:<{width}}  {count:>9}  {note}" for name, count, note in rows]
     lines += ["", "Paired negatives per family:"]
     lines += [f"  {fam:<26} {n:>5}" for fam, n in s["per_family"].items()]
-    lines += ["", "Per task (bases / negatives / random failures):"]
+    lines += ["", f"Per task ({'units' if mined else 'bases'} / negatives / random failures):"]
     lines += [f"  {t:<14} {r['bases']:>4} / {r['negatives']:>4} / {r['random_failures']:>4}"
               for t, r in per_task.items()]
     return "\n".join(lines)
