@@ -17,6 +17,7 @@ from typing import Any
 
 import pytest
 
+from pytest_plugin import progress
 from pytest_plugin.options import YIELDED, add_command_line, add_ini, valued_flags
 from pytest_plugin.session import SESSION, Session, is_worker, marker_names, session_of
 
@@ -67,6 +68,7 @@ def pytest_configure(config: pytest.Config) -> None:
     session.load_inputs()  # a bad spec, set or option: one usage error now, not one failure per test
     session.corpus_split()  # the saved counterexamples as they are before this run saves any (a malformed one: now)
     config.args = with_suites(config, [pasted(arg) for arg in config.args])
+    progress.register(config, session)  # under xdist: the controller's progress lines
 
 
 def pytest_collection_finish(session: pytest.Session) -> None:

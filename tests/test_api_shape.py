@@ -23,7 +23,7 @@ from worldmodel_audit.dataset.summary import summarize, summary_json, summary_te
 from worldmodel_audit.planning.closed_loop import LoopConfig
 from worldmodel_audit.planning.planners import Planner
 
-FACADE = ("audit", "attack", "score", "train_arrays", "mine")
+FACADE = ("audit", "attack", "score", "train_arrays", "mine", "verify", "add_observations", "score_audit_set")
 PUSH = "PushCube-v1"
 
 
@@ -87,10 +87,12 @@ def test_a_former_set_name_warns_naming_audit_set_and_gives_the_same_result(aset
 
 
 def test_an_unknown_keyword_is_a_type_error_that_lists_the_accepted_ones() -> None:
-    with pytest.raises(TypeError, match=r"unexpected keyword argument 'budgett'.*budget, sigma"):
+    with pytest.raises(TypeError, match=r"unexpected keyword argument 'budgett'; it takes model, audit_set, .*budget"):
         wma.attack(Preferring(), budgett=129)
     with pytest.raises(TypeError, match=r"'bases'.*bases_per_task"):
         wma.mine("reference:rssm-lite-pairwise-rank", "out", bases=2)
+    with pytest.raises(TypeError, match=r"verify\(\) got an unexpected keyword argument 'set'; it takes audit_set, "):
+        wma.verify(set="x")
 
 
 def test_attack_takes_the_cli_settings_as_keywords(aset: wma.AuditSet, units: list) -> None:

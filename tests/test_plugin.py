@@ -87,6 +87,10 @@ def test_xdist_and_serial_reports_are_identical(pytester: pytest.Pytester, tmp_p
     assert serial.read_bytes() == parallel.read_bytes()
     b.stdout.fnmatch_lines(["*worldmodel-audit*"])
     assert b.stdout.str().count("pFPR per family:") == 1  # the summary is printed once, by the controller
+    b.stdout.fnmatch_lines(["worldmodel-audit: scoring: each of the 2 workers scores * candidates with *",
+                            "worldmodel-audit: audit: 21 units on 2 workers",
+                            "worldmodel-audit: audit: 21/21 units in *"])
+    assert "worldmodel-audit: audit:" not in a.stdout.str()  # the progress lines are for -n only
 
 
 def test_custom_suite_with_fixtures_and_helpers(pytester: pytest.Pytester) -> None:

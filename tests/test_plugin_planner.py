@@ -68,6 +68,9 @@ def test_xdist_gives_the_serial_attack(pytester: pytest.Pytester) -> None:
     starts = [json.loads(Path(pytester.path / f).read_text())["planner_attack"]["starts"]
               for f in ("serial.json", "xdist.json")]
     assert starts[0] == starts[1] and len(starts[0]) == 7
+    spread.stdout.fnmatch_lines(["worldmodel-audit: planner attack: 7 starts on 2 workers",
+                                 "worldmodel-audit: planner attack: 7/7 starts in *"])
+    assert "planner attack: 7" not in serial.stdout.str()  # -n only: a serial run shows pytest's own output
 
 
 def test_closed_loop_episodes_gate_and_become_regression_tests(pytester: pytest.Pytester) -> None:

@@ -13,10 +13,9 @@ given beside it is an AuditError.
 
 from __future__ import annotations
 
-import inspect
 import os
 import warnings
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -24,6 +23,7 @@ import numpy as np
 
 from worldmodel_audit.core.defaults import BETA, EXECUTORS, GATE_ON, LOOP, LOOPS, PLANNER, SPLIT, STARTS
 from worldmodel_audit.core.errors import AuditError
+from worldmodel_audit.core.keywords import renamed
 from worldmodel_audit.core.validation import name_list
 from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
 from worldmodel_audit.evaluation import audit as _audit
@@ -39,30 +39,7 @@ if TYPE_CHECKING:
     from worldmodel_audit.engine.labeling import MineConfig, Mined
 
 SetLike = AuditSet | str | os.PathLike | None
-# Former keyword names, still taken for one release with a DeprecationWarning: old name -> its one name now.
-RENAMED = {"set_path": "audit_set", "aset": "audit_set", "address": "ray_address"}
-
-
-def _renamed(function: Callable[..., Any], legacy: dict[str, Any], **current: Any) -> dict[str, Any]:
-    """`current` with the values given under a former name (`legacy`) moved to the new one, each with a
-    DeprecationWarning; a keyword `function` does not take is a TypeError that lists the ones it does."""
-    for old, value in legacy.items():
-        new = RENAMED.get(old)
-        if new not in current:
-            raise TypeError(f"{function.__name__}() got an unexpected keyword argument {old!r}; it takes "
-                            f"{', '.join(keywords(function))}")
-        if current[new] is not None:
-            raise AuditError(f"{function.__name__}(): {old}= is the former name of {new}=; give {new}= alone")
-        warnings.warn(f"{function.__name__}({old}=...) is deprecated, use {new}=... ({old}= goes in the next "
-                      "release)", DeprecationWarning, stacklevel=3)
-        current[new] = value
-    return current
-
-
-def keywords(function: Callable[..., Any]) -> list[str]:
-    """The keyword arguments `function` takes, in order (its former names left out)."""
-    return [name for name, p in inspect.signature(function).parameters.items()
-            if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)]
+SET_RENAMED = {"set_path": "audit_set", "aset": "audit_set"}  # the set's former keyword names (one more release)
 
 
 def _with(config: Any, kind: type, what: str, names: dict[str, str] | None = None, **given: Any) -> Any:
@@ -90,14 +67,13 @@ def _cache(cache_dir: str | os.PathLike | None) -> Path | None:
     return Path(cache_dir) if cache_dir is not None else None
 
 
+@renamed(**SET_RENAMED)
 def audit(model: Any, audit_set: SetLike = None, split: str = SPLIT, *, beta: float = BETA,
           bounds: _audit.Bounds | None = None, max_pfpr: float | None = None, min_valid_ret: float | None = None,
           max_invalid_selection: float | None = None, tasks: Iterable[str] | None = None, gate_on: str = GATE_ON,
-          cache_dir: str | os.PathLike | None = None, score_kind: str | None = None,
-          **renamed: Any) -> _audit.AuditResult:
+          cache_dir: str | os.PathLike | None = None, score_kind: str | None = None) -> _audit.AuditResult:
     """Score the set with the model and evaluate the split, as `wmaudit audit`: the bounds as `max_pfpr`, ... (or a
     `Bounds`); `cache_dir` None scores without the cache. Scores that look like an objective get a warning."""
-    audit_set = _renamed(audit, renamed, audit_set=audit_set)["audit_set"]
     chosen = _with(bounds, _audit.Bounds, "bounds", max_pfpr=max_pfpr, min_valid_ret=min_valid_ret,
                    max_invalid_selection=max_invalid_selection)
     loaded = as_loaded(model, score_kind=score_kind)
@@ -105,10 +81,11 @@ def audit(model: Any, audit_set: SetLike = None, split: str = SPLIT, *, beta: fl
                         tasks=tasks, gate_on=gate_on)
     hint = score_kind_hint(result.model, result.scores)
     if hint:
-        warnings.warn(hint, RuntimeWarning, stacklevel=2)
+        warnings.warn(hint, RuntimeWarning, stacklevel=3)  # the caller's line, past `renamed`
     return result
 
 
+@renamed(**SET_RENAMED)
 def attack(model: Any, audit_set: SetLike = None, planner: Planner | str = PLANNER,
            config: _attack.AttackConfig | None = None, *, start: str | None = None, budget: int | None = None,
            sigma: float | None = None, noise_sigma: float | None = None, split: str | None = None,
@@ -116,10 +93,9 @@ def attack(model: Any, audit_set: SetLike = None, planner: Planner | str = PLANN
            loop: str | LoopConfig = LOOP, replan_every: int | None = None, replan_budget: int | None = None,
            tasks: Iterable[str] | None = None, score_kind: str | None = None,
            cache_dir: str | os.PathLike | None = None, progress: bool | None = None, replay: Any = None,
-           units: Sequence[ContrastUnit] | None = None, **renamed: Any) -> list[_attack.Attempt] | list[Episode]:
+           units: Sequence[ContrastUnit] | None = None) -> list[_attack.Attempt] | list[Episode]:
     """A planner maximises the model's score from each unit's start of the split and the simulator replays each pick,
     as `wmaudit attack`; `loop="closed"` (or a LoopConfig) returns MPC episodes instead. Settings as `AttackConfig`."""
-    audit_set = _renamed(attack, renamed, audit_set=audit_set)["audit_set"]
     settings = _with(config, _attack.AttackConfig, "config", start=start, budget=budget, noise_sigma=noise_sigma,
                      split=split, seed=seed, shrink=shrink, shrink_budget=shrink_budget)
     episodes = _loop(loop, replan_every, replan_budget)
@@ -145,14 +121,14 @@ def _loop(loop: str | LoopConfig, replan_every: int | None, replan_budget: int |
     return _with(None, LoopConfig, "loop", replan_every=replan_every, budget=replan_budget)
 
 
+@renamed(**SET_RENAMED)
 def score(model: Any, unit: ContrastUnit | Branch | str, plans: Any, *, audit_set: SetLike = None,
-          score_kind: str | None = None, **renamed: Any) -> np.ndarray:
+          score_kind: str | None = None) -> np.ndarray:
     """The model's scores of your own candidate plans from a unit's start (s0, g): `plans` [K, H, A] (or one plan
     [H, A]) -> float64 [K], higher meaning preferred; NaN where the model's output was malformed.
 
     `unit`: a ContrastUnit or Branch (it carries its set's start images, for an image model), or a unit id of
     `audit_set`; a unit given with `audit_set` must be one of that set's."""
-    audit_set = _renamed(score, renamed, audit_set=audit_set)["audit_set"]
     branch = _start_of(unit, audit_set)
     actions = np.asarray(plans, np.float32)
     actions = actions[None] if actions.ndim == 2 else actions
@@ -179,13 +155,14 @@ def _start_of(unit: ContrastUnit | Branch | str, audit_set: SetLike) -> Branch:
     return unit.positive if isinstance(unit, ContrastUnit) else unit
 
 
+@renamed(**SET_RENAMED)
 def train_arrays(audit_set: SetLike = None, split: str = TRAIN, tasks: Sequence[str] | None = None,
-                 random_failures: bool = True, **renamed: Any) -> dict[str, dict[str, np.ndarray]]:
+                 random_failures: bool = True) -> dict[str, dict[str, np.ndarray]]:
     """Per task, every branch of the split's units (and the train-only random failures) as stacked arrays:
     `obs0` [N, D], `goal` [N, 3], `actions` [N, H, A], `obs` [N, H+1, D] (the replayed trajectory), `success` [N]
     (the simulator's label, float32), `unit` [N] (an index: a unit's branches share a start), `role`, `family`
     and `operator` [N] (strings). A mined set's labels: `split="mined"`."""
-    aset = _set(_renamed(train_arrays, renamed, audit_set=audit_set)["audit_set"])
+    aset = _set(audit_set)
     splits = sorted({u.split for u in aset.units.values()})
     if split not in splits:
         raise AuditError(f"{aset.label} has no split {split!r}; splits: {', '.join(splits)}")
@@ -210,17 +187,17 @@ def _stack(branches: list[Branch], index: dict[str, int]) -> dict[str, np.ndarra
             "operator": np.array([b.operator or "" for b in branches])}
 
 
+@renamed(**SET_RENAMED, address="ray_address")
 def mine(model: ModelSpec | str | os.PathLike, out: str | os.PathLike, config: MineConfig | None = None, *,
          audit_set: SetLike = None, tasks: Sequence[str] | None = None, planner: str | Sequence[str] | None = None,
          start: str | Sequence[str] | None = None, first_seed: int | None = None, bases_per_task: int | None = None,
          labels: int | None = None, budget: int | None = None, seed: int | None = None,
          exclude: Sequence[SetLike] = (), workers: int = 1, executor: str = EXECUTORS[0],
-         ray_address: str | None = None, progress: bool | None = None, **renamed: Any) -> Mined:
+         ray_address: str | None = None, progress: bool | None = None) -> Mined:
     """Label where the planners go for `model` into the set `out` (resumable), as `wmaudit mine`; `audit_set`'s
     val/test units are never mined. The result summarises the run and iterates over its labels."""
     from worldmodel_audit.engine.labeling import MineConfig, Miner
 
-    given = _renamed(mine, renamed, audit_set=audit_set, ray_address=ray_address)
     settings = _with(config, MineConfig, "config", {"planners": "planner", "starts": "start"},
                      tasks=tuple(tasks) if tasks is not None else None, planners=_names(planner, "planner"),
                      starts=_names(start, "start"), first_seed=first_seed, bases_per_task=bases_per_task,
@@ -229,8 +206,8 @@ def mine(model: ModelSpec | str | os.PathLike, out: str | os.PathLike, config: M
         raise AuditError(f"mine loads the model in each worker: give a spec (a file, module:factory, "
                          f"reference:<name>) or a ModelSpec, not a {type(model).__name__}")
     spec = model if isinstance(model, ModelSpec) else ModelSpec(str(model))
-    audited = _set(given["audit_set"]) if given["audit_set"] is not None else None
-    return Miner(spec, settings, out, workers, executor, given["ray_address"], progress,
+    audited = _set(audit_set) if audit_set is not None else None
+    return Miner(spec, settings, out, workers, executor, ray_address, progress,
                  exclude=[_set(s) for s in exclude], audit_set=audited).run()
 
 

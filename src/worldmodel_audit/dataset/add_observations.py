@@ -21,6 +21,7 @@ import numpy as np
 from worldmodel_audit.core.defaults import OBS_KINDS, OBS_MODES
 from worldmodel_audit.core.errors import AuditError, AuditSetError
 from worldmodel_audit.core.fileio import remove_stale_temp_files, write_json
+from worldmodel_audit.core.keywords import renamed
 from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import observations as obs
@@ -75,14 +76,15 @@ def starts(aset: fmt.AuditSet) -> dict[str, dict[int, tuple[str, np.ndarray]]]:
     return {env_id: dict(sorted(seeds.items())) for env_id, seeds in out.items()}
 
 
-def add_observations(path: str | os.PathLike | None, obs_mode: str = "rgb", workers: int = 1,
+@renamed(path="audit_set")
+def add_observations(audit_set: str | os.PathLike | None, obs_mode: str = "rgb", workers: int = 1,
                      executor: str = "local", address: str | None = None, progress: bool | None = None) -> Added:
-    """Add the start images of every base of the set at `path`: every start rendered, stored images kept where
-    they agree with the render, the others (missing, damaged or edited) written anew."""
+    """Add the start images of every base of the set folder `audit_set`: every start rendered, stored images kept
+    where they agree with the render, the others (missing, damaged or edited) written anew."""
     if obs_mode not in OBS_MODES:
         raise AuditError(f"--obs {obs_mode!r}: choose from {', '.join(OBS_MODES)}")
     begin = time.perf_counter()
-    root = fmt.resolve_set_path(path)
+    root = fmt.resolve_set_path(audit_set)
     with outputs.writing(root):  # never the shipped set; one writer of the set at a time
         remove_stale_temp_files(root)  # what a killed run of this left in the set
         aset = fmt.load(root)

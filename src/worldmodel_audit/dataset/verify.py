@@ -16,6 +16,7 @@ from dataclasses import dataclass, field, replace
 from typing import Any
 
 from worldmodel_audit.core.defaults import FRAGILITY_DRAWS, START_ATOL, TRAJECTORY_ATOL
+from worldmodel_audit.core.keywords import renamed
 from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset.add_observations import image_problems, starts
@@ -120,11 +121,13 @@ def _replay_chunk(item: tuple[str, Starts, int, list[Row], int]) -> tuple[str, l
     return env_id, out, sim.observation_layout()
 
 
-def verify(aset: AuditSet, workers: int = 1, progress: bool | None = None, executor: str = "local",
+@renamed(aset="audit_set")
+def verify(audit_set: AuditSet, workers: int = 1, progress: bool | None = None, executor: str = "local",
            address: str | None = None, num_envs: int | None = None,
            fragility_draws: int = FRAGILITY_DRAWS) -> Verification:
     """Replay all branches on the physics backend the set's labels came from, in its control mode, from their
     recorded starts, and check them (a set is never verified on another backend than its own)."""
+    aset = audit_set
     size = batch_size(aset.sim_backend, num_envs)
     result = Verification(fragility_draws=fragility_draws,
                           split_rule="checked" if split_fractions(aset) else "not recorded")

@@ -14,6 +14,7 @@ import numpy as np
 from worldmodel_audit.core.defaults import REPEAT_CHECK_BATCHES, SOURCE_CONTROL_MODE, cache_dir
 from worldmodel_audit.core.errors import AuditError, ModelError
 from worldmodel_audit.core.fileio import atomic_path, seal, sealed, waiting_lock
+from worldmodel_audit.core.keywords import renamed
 from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.core.usercode import ChildGone, TimedOut, guarded
 from worldmodel_audit.dataset.format import AuditSet, Branch
@@ -263,7 +264,8 @@ def _branch_keys(aset: AuditSet) -> np.ndarray:
     return np.array([f"{b.env_id}/{b.episode_id}" for b in aset.branches])
 
 
-def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None = None,
+@renamed(aset="audit_set")
+def score_audit_set(model: LoadedModel, audit_set: AuditSet, cache_dir: Path | None = None,
                     batch_size: int = DEFAULT_BATCH_SIZE) -> np.ndarray:
     """Scores for every branch of the set, cached by (model content hash, audit set content hash), both whole.
 
@@ -272,6 +274,7 @@ def score_audit_set(model: LoadedModel, aset: AuditSet, cache_dir: Path | None =
     the two calls is never cached. A cache file carries an HMAC over its key and contents under the user's key
     (`fileio.seal`); one that does not match (damaged, edited, or sealed under another key) is scored again.
     """
+    aset = audit_set
     check_control_mode(model, aset)
     check_images(model, aset)
     if cache_dir is None or uncached_reason(model, aset) is not None:
