@@ -195,3 +195,17 @@ def test_a_mined_sets_summary_says_what_each_count_counts(tmp_path: Path, aset: 
     assert "Paired invalid branches          3  failing labels (negatives of their base's unit)" in text
     assert summary_json(mined)["mined"] == {"fresh_bases": 2, "succeeding_labels": 3, "failing_labels": 3}
     assert "mined" not in summary_json(aset) and "Valid bases" in summary_text(aset)  # a built set's, as it was
+
+
+def test_mining_never_uses_the_audit_sets_val_and_test_units(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from types import SimpleNamespace
+
+    from conftest import synthetic_set
+
+    from worldmodel_audit.engine.labeling import held_out
+
+    own = fmt.load(synthetic_set(tmp_path / "own"))  # Fake-v1 seeds 0, 1, 2: train, val, test
+    monkeypatch.setattr(fmt, "load", lambda *args, **kw: SimpleNamespace(units={}))  # the shipped set, as none
+    seeds, hashes = held_out([], own)
+    assert seeds == {"Fake-v1": {1, 2}} and hashes == {f"{1:064d}", f"{2:064d}"}  # not the train unit's seed 0
+    assert held_out([]) == ({}, set())  # without it: the shipped set's val/test units only

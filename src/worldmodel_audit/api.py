@@ -25,7 +25,7 @@ from worldmodel_audit.core.defaults import BETA, EXECUTORS, GATE_ON, LOOP, LOOPS
 from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.core.keywords import renamed
 from worldmodel_audit.core.validation import name_list
-from worldmodel_audit.dataset.format import REFERENCE_SET, AuditSet, Branch, ContrastUnit, load
+from worldmodel_audit.dataset.format import AuditSet, Branch, ContrastUnit, load
 from worldmodel_audit.evaluation import audit as _audit
 from worldmodel_audit.evaluation.calibration import TRAIN
 from worldmodel_audit.models.protocol import LoadedModel
@@ -59,8 +59,8 @@ def _with(config: Any, kind: type, what: str, names: dict[str, str] | None = Non
 
 
 def _set(audit_set: SetLike) -> AuditSet:
-    """An AuditSet as given, or loaded (verified) from a path; None: the shipped reference set."""
-    return audit_set if isinstance(audit_set, AuditSet) else load(audit_set or REFERENCE_SET)
+    """An AuditSet as given, or loaded (verified) from a path; None: the shipped reference set ('' is refused)."""
+    return audit_set if isinstance(audit_set, AuditSet) else load(audit_set)
 
 
 def _cache(cache_dir: str | os.PathLike | None) -> Path | None:
