@@ -38,7 +38,7 @@ def test_build_rejects_unknown_task(tmp_path: Path) -> None:
 def test_every_option_has_help_and_there_is_a_version() -> None:
     import argparse
 
-    from worldmodel_audit.cli.app import _parser
+    from worldmodel_audit.cli.app import build_parser
 
     def missing(p: argparse.ArgumentParser, path: str) -> list[str]:
         out = []
@@ -50,7 +50,7 @@ def test_every_option_has_help_and_there_is_a_version() -> None:
                 out.append(f"{path} {action.option_strings or action.dest}")
         return out
 
-    assert missing(_parser(), "wmaudit") == []
+    assert missing(build_parser(), "wmaudit") == []
     res = wmaudit("--version")
     assert res.returncode == 0 and res.stdout.startswith("wmaudit (worldmodel-audit) ")
 

@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from worldmodel_audit.cli import main
-from worldmodel_audit.cli.app import _parser
+from worldmodel_audit.cli.app import build_parser
 
 GOLDEN = Path(__file__).parent / "data" / "cli_help"
 UPDATE = os.environ.get("WMAUDIT_UPDATE_HELP") == "1"
@@ -35,7 +35,7 @@ def golden_name(path: tuple[str, ...]) -> str:
     return "-".join(path or ("wmaudit",)) + ".txt"
 
 
-PATHS = command_paths(_parser())
+PATHS = command_paths(build_parser())
 
 
 def help_text(path: tuple[str, ...], monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture) -> str:

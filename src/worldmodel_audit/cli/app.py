@@ -34,7 +34,7 @@ COMMANDS = (build, add_observations, show, verify, convert, audit, train, reprod
             shrink, corpus, init, render, replay)
 
 
-def _parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     """The parser of `wmaudit`: each command module registers its subcommand (and its handler)."""
     p = argparse.ArgumentParser(prog="wmaudit", description=__doc__)
     p.add_argument("--version", action="version", version=f"wmaudit (worldmodel-audit) {__version__}")
@@ -46,7 +46,7 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Run the subcommand `argv` names; an `AuditError` or a refusal of the machine is one line and exit 2."""
-    args = _parser().parse_args(argv)
+    args = build_parser().parse_args(argv)
     try:
         return args.handler(args)
     except AuditError as exc:
