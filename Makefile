@@ -1,5 +1,5 @@
 # The two commands of the README. Each runs the idempotent setup first.
-.PHONY: audit test setup setup-test lint bench
+.PHONY: audit test docs setup setup-test lint bench
 
 AUDIT = -p no:cacheprovider --audit-planner cem --audit-planner-shrink-budget 8
 
@@ -11,8 +11,12 @@ audit: setup  ## the main job on the embedded default: the shipped set's counts,
 
 # --dist worksteal: a worker that runs out of tests takes half of the other's queued ones, so no long test waits in
 # a busy worker's queue while the other worker idles (plain `-n 2` hands out tests in chunks it never takes back).
-test: setup-test  ## the test suite (simulator and browser tests included; 2 xdist workers)
-	.venv/bin/python -m pytest -n 2 --dist worksteal --durations=30 tests
+test: setup-test  ## the test suite (simulator and browser tests included; 2 xdist workers) and every docs page's code
+	.venv/bin/python -m pytest -n 2 --dist worksteal --durations=30 tests docs
+
+# The docs site, offline: every warning, broken cross-reference or internal link is an error.
+docs: setup  ## the docs site into docs/_build/html
+	.venv/bin/python -m sphinx -W -n --keep-going -b html docs docs/_build/html
 
 setup:
 	@scripts/setup.sh
@@ -21,7 +25,7 @@ setup-test:  ## the same, plus chromium for the report's browser test
 	@scripts/setup.sh --with-browser
 
 lint: setup
-	.venv/bin/ruff check src pytest_plugin tests benchmarks
+	.venv/bin/ruff check src pytest_plugin tests benchmarks docs
 
 bench: setup
 	.venv/bin/python benchmarks/bench_build.py

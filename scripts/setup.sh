@@ -26,6 +26,6 @@ if ! "$VENV/bin/python" -c "import torch" 2>/dev/null; then
     pip install "torch==2.13.0"       # the CPU build; a bare `torch` would pull a multi-GB CUDA build
   fi
 fi
-pip install -e ".[sim,test,ray,onnx]"
+pip install -e ".[sim,test,ray,onnx,docs]"
 pip install -e example_suites/extra_tasks   # the example plug-in: PullCube-v1 and StackPyramid-v1 via entry points
 echo "$want" > "$stamp"
