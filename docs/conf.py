@@ -24,10 +24,10 @@ version = release = __version__
 extensions = [
     "myst_parser",
     "sphinx.ext.autodoc",
-    "sphinxarg.ext",
     "wma_reference",
 ]
 source_suffix = {".md": "markdown"}
+smartquotes = False  # `--flag` stays two hyphens, not a dash
 root_doc = "index"
 exclude_patterns = ["_build", "CONTRIBUTING-docs.md", "**/.pytest_cache"]
 

@@ -158,7 +158,7 @@ def command_lines(path: tuple[str, ...], summary: str, parser: argparse.Argument
     program = " ".join(("wmaudit", *path))
     formatter = parser._get_formatter()
     underline = "=-~^"[min(level, 3)]
-    out = [f".. _cli-{'-'.join(path) or 'wmaudit'}:", "", f"``{program}``", underline * (len(program) + 4), ""]
+    out = [f"``{program}``", underline * (len(program) + 4), ""]
     for text in (summary, parser.description if parser.description != summary else None):
         if text:
             out += [rst_text(text), ""]
@@ -186,7 +186,7 @@ class Cli(Generated):
         os.environ["COLUMNS"] = "100"  # the usage lines, wrapped as tests/test_cli_help.py's goldens are
         try:
             parser = build_parser()
-            out = command_lines((), "", parser, 0)[5:]  # the page's own title stands for `wmaudit`'s
+            out = command_lines((), "", parser, 0)[3:]  # the page's own title stands for `wmaudit`'s
         finally:
             if previous is None:
                 del os.environ["COLUMNS"]

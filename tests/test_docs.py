@@ -1,0 +1,117 @@
+"""The docs site builds offline with every warning an error (`sphinx-build -W -n`), and its generated reference
+names every `wmaudit` command and option, every pytest option and ini name, every default and every facade name,
+so a new one cannot be left out of it (the pages' own code runs in `pytest docs`: docs/conftest.py)."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import posixpath
+import subprocess
+import sys
+from pathlib import Path
+from typing import Any
+
+import pytest
+from conftest import REPO
+
+import worldmodel_audit as wma
+from worldmodel_audit.cli.app import build_parser
+from worldmodel_audit.core import defaults
+
+pytest.importorskip("sphinx", reason="the docs extra is not installed (scripts/setup.sh installs it)")
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The site, built as `make docs` builds it, into a temporary folder."""
+    out = tmp_path_factory.mktemp("site")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join((str(REPO / "src"), str(REPO))), "PYTHONWARNINGS": "ignore"}
+    res = subprocess.run([sys.executable, "-m", "sphinx", "-W", "-n", "--keep-going", "-q", "-b", "html",
+                          "-d", str(out / "doctrees"), str(REPO / "docs"), str(out / "html")],
+                         capture_output=True, text=True, cwd=REPO, env=env)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-6000:]
+    return out / "html"
+
+
+def inventory(site: Path) -> dict[str, dict[str, Any]]:
+    """The site's objects.inv: {role: {name: entry}} of every object the pages define."""
+    from sphinx.util.inventory import InventoryFile
+
+    with (site / "objects.inv").open("rb") as f:
+        inv = InventoryFile.load(f, "", posixpath.join)
+    return getattr(inv, "data", inv)
+
+
+def commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> list[tuple[tuple[str, ...], Any]]:
+    """(command path, parser) of `wmaudit` and every subcommand of it, nested ones too."""
+    out = [(path, parser)]
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction):
+            for name, sub in action.choices.items():
+                out += commands(sub, (*path, name))
+    return out
+
+
+def test_the_site_builds_with_warnings_as_errors(site: Path) -> None:
+    assert (site / "index.html").is_file() and (site / "tutorial" / "first-audit.html").is_file()
+
+
+def test_the_cli_reference_has_every_command_and_option(site: Path) -> None:
+    page = (site / "reference" / "cli.html").read_text()
+    options = inventory(site)["std:cmdoption"]  # named `<program, dashed>.<option>`
+    missing = []
+    for path, parser in commands(build_parser()):
+        program = "-".join(("wmaudit", *path))
+        if path and f'<section id="{program}"' not in page:
+            missing.append(program)
+        for action in parser._actions:
+            if isinstance(action, argparse._HelpAction | argparse._SubParsersAction):
+                continue
+            missing += [f"{program}.{name}" for name in action.option_strings or [action.metavar or action.dest]
+                        if f"{program}.{name}" not in options]
+    assert not missing
+
+
+class _Recorder:
+    """pytest's Parser as the plugin sees it: what it registers."""
+
+    def __init__(self) -> None:
+        self.ini: list[str] = []
+        self.flags: list[str] = []
+
+    def addini(self, name: str, *args: Any, **kwargs: Any) -> None:
+        self.ini.append(name)
+
+    def getgroup(self, *args: Any) -> _Recorder:
+        return self
+
+    def addoption(self, flag: str, **kwargs: Any) -> None:
+        self.flags.append(flag)
+
+
+def test_the_pytest_reference_has_every_option_and_ini_name(site: Path) -> None:
+    from pytest_plugin import options, plugin
+
+    rec = _Recorder()
+    plugin.pytest_addoption(rec)  # the ini names, as pytest registers them
+    options.add_command_line(rec)  # the command-line options, after the initial conftests
+    inv = inventory(site)
+    assert rec.flags and rec.ini
+    assert [f for f in rec.flags if f"pytest.{f}" not in inv["std:cmdoption"]] == []
+    assert [n for n in rec.ini if n not in inv["std:confval"]] == []
+
+
+def test_the_defaults_reference_has_every_default(site: Path) -> None:
+    names = [n for n in vars(defaults) if n.isupper()]
+    data = inventory(site)["py:data"]
+    assert names and [n for n in names if f"worldmodel_audit.core.defaults.{n}" not in data] == []
+
+
+def test_the_api_reference_has_every_facade_name(site: Path) -> None:
+    inv = inventory(site)
+    documented = {name for role in ("py:function", "py:class", "py:exception", "py:data", "py:module")
+                  for name in inv.get(role, {})}
+    missing = [name for name, (module, attribute) in wma._EXPORTS.items()
+               if (module if attribute is None else f"{module}.{attribute}") not in documented]
+    assert not missing
