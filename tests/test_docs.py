@@ -22,10 +22,8 @@ from worldmodel_audit.core import defaults
 pytest.importorskip("sphinx", reason="the docs extra is not installed (scripts/setup.sh installs it)")
 
 
-@pytest.fixture(scope="module")
-def site(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The site, built as `make docs` builds it, into a temporary folder."""
-    out = tmp_path_factory.mktemp("site")
+def build_site(out: Path) -> Path:
+    """The site, built as `make docs` builds it, into `out`."""
     env = {**os.environ, "PYTHONPATH": os.pathsep.join((str(REPO / "src"), str(REPO))), "PYTHONWARNINGS": "ignore"}
     res = subprocess.run([sys.executable, "-m", "sphinx", "-W", "-n", "--keep-going", "-q", "-b", "html",
                           "-d", str(out / "doctrees"), str(REPO / "docs"), str(out / "html")],
@@ -53,11 +51,8 @@ def commands(parser: argparse.ArgumentParser, path: tuple[str, ...] = ()) -> lis
     return out
 
 
-def test_the_site_builds_with_warnings_as_errors(site: Path) -> None:
-    assert (site / "index.html").is_file() and (site / "tutorial" / "first-audit.html").is_file()
-
-
-def test_the_cli_reference_has_every_command_and_option(site: Path) -> None:
+def missing_cli(site: Path) -> list[str]:
+    """The commands and options of `wmaudit` the CLI reference lacks."""
     page = (site / "reference" / "cli.html").read_text()
     options = inventory(site)["std:cmdoption"]  # named `<program, dashed>.<option>`
     missing = []
@@ -70,7 +65,7 @@ def test_the_cli_reference_has_every_command_and_option(site: Path) -> None:
                 continue
             missing += [f"{program}.{name}" for name in action.option_strings or [action.metavar or action.dest]
                         if f"{program}.{name}" not in options]
-    assert not missing
+    return missing
 
 
 class _Recorder:
@@ -90,7 +85,8 @@ class _Recorder:
         self.flags.append(flag)
 
 
-def test_the_pytest_reference_has_every_option_and_ini_name(site: Path) -> None:
+def missing_pytest(site: Path) -> list[str]:
+    """The plugin's options and ini names the pytest reference lacks."""
     from pytest_plugin import options, plugin
 
     rec = _Recorder()
@@ -98,20 +94,42 @@ def test_the_pytest_reference_has_every_option_and_ini_name(site: Path) -> None:
     options.add_command_line(rec)  # the command-line options, after the initial conftests
     inv = inventory(site)
     assert rec.flags and rec.ini
-    assert [f for f in rec.flags if f"pytest.{f}" not in inv["std:cmdoption"]] == []
-    assert [n for n in rec.ini if n not in inv["std:confval"]] == []
+    return ([f for f in rec.flags if f"pytest.{f}" not in inv["std:cmdoption"]] +
+            [n for n in rec.ini if n not in inv["std:confval"]])
 
 
-def test_the_defaults_reference_has_every_default(site: Path) -> None:
+def missing_defaults(site: Path) -> list[str]:
+    """The constants of `core.defaults` the defaults reference lacks."""
     names = [n for n in vars(defaults) if n.isupper()]
     data = inventory(site)["py:data"]
-    assert names and [n for n in names if f"worldmodel_audit.core.defaults.{n}" not in data] == []
+    assert names
+    return [n for n in names if f"worldmodel_audit.core.defaults.{n}" not in data]
 
 
-def test_the_api_reference_has_every_facade_name(site: Path) -> None:
+def missing_facade(site: Path) -> list[str]:
+    """The facade names the API reference lacks (each under the name of its defining module)."""
     inv = inventory(site)
     documented = {name for role in ("py:function", "py:class", "py:exception", "py:data", "py:module")
                   for name in inv.get(role, {})}
-    missing = [name for name, (module, attribute) in wma._EXPORTS.items()
-               if (module if attribute is None else f"{module}.{attribute}") not in documented]
-    assert not missing
+    return [name for name, (module, attribute) in wma._EXPORTS.items()
+            if (module if attribute is None else f"{module}.{attribute}") not in documented]
+
+
+def test_the_site_builds_and_its_reference_names_everything(tmp_path: Path) -> None:
+    """One test (so xdist never builds the site twice): the build, then what its generated reference holds."""
+    site = build_site(tmp_path)
+    assert (site / "index.html").is_file() and (site / "tutorial" / "first-audit.html").is_file()
+    missing = {"wmaudit": missing_cli(site), "pytest": missing_pytest(site), "defaults": missing_defaults(site),
+               "facade": missing_facade(site)}
+    assert missing == {"wmaudit": [], "pytest": [], "defaults": [], "facade": []}
+
+
+def test_a_page_that_would_leave_a_block_unrun_is_refused(tmp_path: Path) -> None:
+    from docs.conftest import check_conventions
+
+    page = tmp_path / "page.md"
+    page.write_text("# P\n\n```sh\nls\n```\n\n```\nplain\n```\n\n<!-- skip: next -->\n```bash\nmake audit\n```\n\n"
+                    "<!-- skip: start -->\n\n<!-- skip: next -->\n<!-- why: takes minutes; test_x runs it -->\n"
+                    "```bash\nmake audit\n```\n\n```{toctree}\nx\n```\n\n```text\nout\n```\n")
+    problems = check_conventions(page)
+    assert [p.split(":")[0] for p in problems] == ["line 3", "line 7", "line 11", "line 16"], problems
