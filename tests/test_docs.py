@@ -133,3 +133,21 @@ def test_a_page_that_would_leave_a_block_unrun_is_refused(tmp_path: Path) -> Non
                     "```bash\nmake audit\n```\n\n```{toctree}\nx\n```\n\n```text\nout\n```\n")
     problems = check_conventions(page)
     assert [p.split(":")[0] for p in problems] == ["line 3", "line 7", "line 11", "line 16"], problems
+
+
+def test_a_real_audit_report_matches_its_documented_schema() -> None:
+    import toy_models
+
+    from worldmodel_audit.core.validation import check_document
+    from worldmodel_audit.dataset import format as fmt
+    from worldmodel_audit.evaluation import audit
+    from worldmodel_audit.evaluation.report_schema import REPORT
+    from worldmodel_audit.models.protocol import LoadedModel
+    from worldmodel_audit.models.scoring import score_audit_set
+
+    model = "ActionBlind"  # scores that differ per unit: every part of the report is filled in
+    aset = fmt.load(fmt.REFERENCE_SET, verify=False)
+    loaded = LoadedModel(getattr(toy_models, model)(), f"tests/toy_models.py:{model}", model)
+    doc = audit.report_json(audit.evaluate(loaded, aset, score_audit_set(loaded, aset, None)))
+    check_document(doc, REPORT, f"{model}'s report")  # an AuditError naming the first field that differs
+    assert set(REPORT["required"]) <= set(doc)

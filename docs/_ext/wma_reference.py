@@ -22,8 +22,9 @@ import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
+from docutils.parsers.rst import directives
 from docutils.statemachine import StringList
 from sphinx.application import Sphinx
 from sphinx.util.docutils import SphinxDirective
@@ -412,26 +413,33 @@ def _constraints(schema: dict[str, Any]) -> str:
     return ", ".join(parts)
 
 
-def schema_rows(schema: dict[str, Any], path: str = "") -> Iterator[tuple[str, str, bool, str]]:
-    """(field path, type, required, constraints) of every field of `schema`, nested ones with dotted paths:
-    `[]` for an array's items, `<key>` for an object's free-named entries."""
+Row = tuple[str, str, bool, str, str]  # field path, type, required, constraints, description
+
+
+def _row(here: str, sub: dict[str, Any], required: bool) -> Row:
+    return here, _type_of(sub), required, _constraints(sub), sub.get("description", "")
+
+
+def schema_rows(schema: dict[str, Any], path: str = "") -> Iterator[Row]:
+    """Every field of `schema`, nested ones with dotted paths: `[]` for an array's items, `<key>` for an object's
+    free-named entries."""
     required = set(schema.get("required", ()))
     for name, sub in schema.get("properties", {}).items():
         here = f"{path}.{name}" if path else name
-        yield here, _type_of(sub), name in required, _constraints(sub)
+        yield _row(here, sub, name in required)
         yield from _children(sub, here)
     extra = schema.get("additionalProperties")
     if isinstance(extra, dict) and not schema.get("properties"):
         here = f"{path}.<key>" if path else "<key>"
-        yield here, _type_of(extra), False, _constraints(extra)
+        yield _row(here, extra, False)
         yield from _children(extra, here)
 
 
-def _children(sub: dict[str, Any], here: str) -> Iterator[tuple[str, str, bool, str]]:
+def _children(sub: dict[str, Any], here: str) -> Iterator[Row]:
     if isinstance(sub.get("items"), dict):
         items = sub["items"]
         if "properties" in items or "additionalProperties" in items or "items" in items:
-            yield f"{here}[]", _type_of(items), False, _constraints(items)
+            yield _row(f"{here}[]", items, False)
             yield from _children(items, f"{here}[]")
     if "properties" in sub or isinstance(sub.get("additionalProperties"), dict):
         yield from schema_rows(sub, here)
@@ -447,15 +455,21 @@ class Schema(Generated):
     """One JSON Schema of the library: its fields as a table, then the schema as the library checks it."""
 
     required_arguments = 1
+    option_spec: ClassVar[dict[str, Any]] = {"intro": directives.unchanged}
 
     def lines(self) -> list[str]:
         schema, qualified = load_schema(self.arguments[0])
-        out = [f"Checked against ``{qualified}`` when it is read.", "",
-               ".. list-table::", "   :header-rows: 1", "   :widths: 30 30 10 30", "",
+        rows = list(schema_rows(schema))
+        described = any(row[4] for row in rows)
+        widths = "26 18 8 20 28" if described else "30 30 10 30"
+        out = [self.options.get("intro", f"Checked against ``{qualified}`` when it is read."), "",
+               ".. list-table::", "   :header-rows: 1", f"   :widths: {widths}", "",
                "   * - field", "     - type", "     - required", "     - constraints"]
-        for field, kind, required, constraints in schema_rows(schema):
+        out += ["     - meaning"] if described else []
+        for field, kind, required, constraints, description in rows:
             out += [f"   * - ``{field}``", f"     - {kind}", f"     - {'yes' if required else ''}",
                     f"     - {constraints}"]
+            out += [f"     - {rst_text(description)}"] if described else []
         out += ["", ".. code-block:: json", "   :caption: the JSON Schema", "",
                 *indent(json.dumps(schema, indent=2, ensure_ascii=False).splitlines()), ""]
         return out
