@@ -11,8 +11,12 @@ audit: setup  ## the main job on the embedded default: the shipped set's counts,
 
 # --dist worksteal: a worker that runs out of tests takes half of the other's queued ones, so no long test waits in
 # a busy worker's queue while the other worker idles (plain `-n 2` hands out tests in chunks it never takes back).
+# env -u PYTHONDONTWRITEBYTECODE: the suite starts hundreds of Python processes (xdist workers, pytest and wmaudit
+# runs, pool workers, scoring children); where the environment forbids bytecode caches (as Docker images often do),
+# each of them recompiled the package and pytest re-rewrote the asserts of every plug-in's modules (Hypothesis' 78):
+# 24 % of the CPU of tests/test_plugin_ci.py. The caches go to the git-ignored __pycache__/ folders and .venv/.
 test: setup-test  ## the test suite (simulator and browser tests included; 2 xdist workers)
-	.venv/bin/python -m pytest -n 2 --dist worksteal --durations=30 tests
+	env -u PYTHONDONTWRITEBYTECODE .venv/bin/python -m pytest -n 2 --dist worksteal --durations=30 tests
 
 setup:
 	@scripts/setup.sh
