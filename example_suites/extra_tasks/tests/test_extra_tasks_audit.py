@@ -50,8 +50,9 @@ class Constant:
 @pytest.fixture(scope="session")
 def extra_set(tmp_path_factory: pytest.TempPathFactory) -> AuditSet:
     out = tmp_path_factory.mktemp("extra") / "set"
-    # one perturbed-start draw per branch: the default draws' logic is the core suite's to test (test_admission)
-    Builder(BuildConfig(tasks=TASKS, bases_per_task=6, fragility_draws=1), out, workers=2, progress=False).run()
+    # no perturbed-start draws: fragility is the core suite's to test (test_admission, test_build); a draw per
+    # branch doubled this build's and the verify's replays
+    Builder(BuildConfig(tasks=TASKS, bases_per_task=6, fragility_draws=0), out, workers=2, progress=False).run()
     return load(out)
 
 
@@ -74,7 +75,7 @@ def test_build_admits_units_with_verified_negatives(extra_set: AuditSet) -> None
 
 
 def test_verify_replays_every_branch_bitwise(extra_set: AuditSet) -> None:
-    result = verify(extra_set, workers=2, progress=False, fragility_draws=1)
+    result = verify(extra_set, workers=2, progress=False, fragility_draws=0)
     assert result.label_agreement == 1.0 and result.data_agreement == 1.0
 
 
