@@ -138,6 +138,22 @@ def test_a_unit_crossing_splits_is_refused(tmp_path: Path, monkeypatch) -> None:
         fmt.load(path)
 
 
+def test_verify_takes_a_mined_sets_split_layout_and_still_refuses_a_built_sets(tmp_path: Path) -> None:
+    """A set `wmaudit mine` wrote holds only split `mined`, from fresh seeds: no split problem. Mined units without
+    a train unit of their seed in a built set, and a train unit in a mined set, still are."""
+    from worldmodel_audit.dataset.verify import split_problems, split_rule
+
+    mining = {"first_seed": 100000}
+    mined = fmt.load(synthetic_set(tmp_path / "mined", splits=("mined",), mining=mining))
+    assert split_problems(mined) == [] and split_rule(mined) == "mined"
+    built = fmt.load(synthetic_set(tmp_path / "built", splits=("train", "mined", "mined")))
+    assert split_rule(built) == "not recorded"
+    assert [p["unit_id"] for p in split_problems(built)] == ["Fake-v1-seed0001", "Fake-v1-seed0002"]
+    edited = fmt.load(synthetic_set(tmp_path / "edited", splits=("mined", "train"), mining=mining))
+    assert [p["detail"] for p in split_problems(edited)] == [
+        "split: a train unit in a mined set (its units are all of split mined)"]
+
+
 def test_lazy_load_reads_the_rest_on_first_use(fake_set: Path) -> None:
     lazy, full = fmt.load(fake_set, verify=False), fmt.load(fake_set)
     a, b = lazy.units["Fake-v1-seed0002"].negatives[1], full.units["Fake-v1-seed0002"].negatives[1]

@@ -48,7 +48,7 @@ class Verification:
     fragile: list[dict[str, Any]] = field(default_factory=list)
     fragility_draws: int = 0
     drifted: list[dict[str, Any]] = field(default_factory=list)  # trajectories beyond the tolerance (reported)
-    split_rule: str = "checked"  # or "not recorded": the manifest records no split fractions to check against
+    split_rule: str = "checked"  # or "not recorded" (no split fractions to check against), or "mined" (a mined set)
     images: int = 0  # starts whose stored camera images were compared with a fresh render
     completeness: str = "checked"  # or "not recorded": the manifest records no build plan to check against
     exclusions_replayed: int = 0  # exclusions standing in for planned bases and branches, re-derived by replay
@@ -129,8 +129,7 @@ def verify(audit_set: AuditSet, workers: int = 1, progress: bool | None = None, 
     recorded starts, and check them (a set is never verified on another backend than its own)."""
     aset = audit_set
     size = batch_size(aset.sim_backend, num_envs)
-    result = Verification(fragility_draws=fragility_draws,
-                          split_rule="checked" if split_fractions(aset) else "not recorded")
+    result = Verification(fragility_draws=fragility_draws, split_rule=split_rule(aset))
     result.problems += split_problems(aset) + start_problems(aset) + completeness_problems(aset, result)
     by_key = {(b.env_id, b.episode_id): b for b in aset.branches}
     items = []
@@ -165,9 +164,25 @@ def completeness_problems(aset: AuditSet, result: Verification) -> list[dict[str
     return problems + rederive(aset, claims, int(plan.get("fragility_draws", FRAGILITY_DRAWS)))
 
 
+def is_mined_set(aset: AuditSet) -> bool:
+    """A set `wmaudit mine` wrote (its manifest records the mining run): every unit is of split `mined`, from a
+    fresh seed, so no train/val/test unit stands behind it."""
+    return isinstance(aset.manifest.get("mining"), dict)
+
+
+def split_rule(aset: AuditSet) -> str:
+    """How `verify` checks the set's splits: against the recorded split rule, as a mined set's, or not at all."""
+    return "mined" if is_mined_set(aset) else "checked" if split_fractions(aset) else "not recorded"
+
+
 def split_problems(aset: AuditSet) -> list[dict[str, Any]]:
     """Units whose split is not the one the split rule gives (a salted permutation of each task's bases, cut by
-    the build's fractions), and derived units (`found`, `mined`) without a base of their seed."""
+    the build's fractions), and derived units (`found`, `mined`) without a base of their seed; in a mined set,
+    units of any split but `mined`."""
+    if is_mined_set(aset):
+        return [{"unit_id": u.unit_id, "env_id": u.env_id, "check": "split",
+                 "detail": f"split: a {u.split} unit in a mined set (its units are all of split mined)"}
+                for u in aset.units.values() if u.split != fmt.MINED_SPLIT]
     fractions = split_fractions(aset)
     units = list(aset.units.values())
     built = {(u.env_id, u.seed): u for u in units if u.split in BUILT_SPLITS}
@@ -228,7 +243,9 @@ def summary_lines(result: Verification) -> list[str]:
         lines.append(f"  {env_id} max |Δ| per slice: {parts}")
     if result.images:
         lines.append(f"camera images: {result.images} starts re-rendered and compared with the stored images")
-    if result.split_rule != "checked":
+    if result.split_rule == "mined":
+        lines.append("splits: a mined set, every unit of split mined (fresh seeds: no split rule to check)")
+    elif result.split_rule != "checked":
         lines.append("split rule: not checked (the manifest records no split fractions)")
     if result.completeness != "checked":
         lines.append("completeness: not checked (the manifest records no build plan)")
