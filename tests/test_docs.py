@@ -7,6 +7,7 @@ from __future__ import annotations
 import argparse
 import os
 import posixpath
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -133,6 +134,21 @@ def test_a_page_that_would_leave_a_block_unrun_is_refused(tmp_path: Path) -> Non
                     "```bash\nmake audit\n```\n\n```{toctree}\nx\n```\n\n```text\nout\n```\n")
     problems = check_conventions(page)
     assert [p.split(":")[0] for p in problems] == ["line 3", "line 7", "line 11", "line 16"], problems
+
+
+def test_the_hints_point_at_docs_sections_that_exist() -> None:
+    """A refusal's hint names the docs page and section that hold the next step (the README no longer holds the
+    how-tos): every page the code names exists, and each hint's section is a heading of its page."""
+    from worldmodel_audit.models.checkpoint import WEIGHTS_ONLY_HINT
+    from worldmodel_audit.models.exported import SIGNATURE_HINT
+
+    for hint in (SIGNATURE_HINT, WEIGHTS_ONLY_HINT):
+        page, section = re.search(r"(docs/[\w/.-]+\.md), '([^']+)'", hint).groups()
+        assert f"\n## {section}\n" in (REPO / page).read_text(), hint
+    sources = [p for folder in ("src", "pytest_plugin") for p in (REPO / folder).rglob("*.py")]
+    assert not [str(p) for p in sources if "README" in p.read_text()]
+    named = {m for p in sources for m in re.findall(r"docs/[\w/.-]+\.md", p.read_text())}
+    assert named and not [m for m in named if not (REPO / m).is_file()]
 
 
 def test_a_real_audit_report_matches_its_documented_schema() -> None:

@@ -21,7 +21,8 @@ from worldmodel_audit.models.registry import all_architectures
 SUFFIXES = (".safetensors", ".pt", ".pth")
 WEIGHTS_ONLY_HINT = ("this file holds only weights: pass the class they belong to with "
                      "--world-model-class my_pkg.models:MyWorldModel (or path/to/file.py:MyWorldModel), or write "
-                     "path/to/file.py:factory returning a model (template: README, 'Audit your own model')")
+                     "path/to/file.py:factory returning a model (template: docs/how-to/model-formats.md, "
+                     "'Your own code: a factory')")
 PICKLED_MODEL_HINT = ("save model.state_dict() and pass --world-model-class, or export the model with "
                       "torch.jit.save, torch.export.save or torch.onnx.export")
 METADATA_KEY = "worldmodel_audit"

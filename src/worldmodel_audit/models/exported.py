@@ -38,7 +38,7 @@ RECORD_SCHEMA = {"type": "object", "properties": {
     "tasks": {"type": ["array", "null"], "items": {"type": "string"}}, "score_kind": {"type": "string"},
     "content_hash": _TEXT, "control_mode": _TEXT}}
 SIGNATURE_HINT = ("the calling convention is forward(obs0, goal, actions[, task_index]) -> scores [B] or [B, 1]; "
-                  "see the README's 'Audit your own model'")
+                  "see docs/how-to/model-formats.md, 'The calling convention'")
 
 
 class NamedInputModel:
