@@ -106,6 +106,29 @@ def test_a_state_dict_without_its_class_names_the_next_step(tmp_path: Path) -> N
     assert "holds only weights: pass the class" in res.stderr and "file.py:factory" in res.stderr
 
 
+def test_a_fixed_batch_onnx_file_gets_the_fixed_batch_hint(tmp_path: Path) -> None:
+    """An ONNX file exported without a dynamic batch axis gets the fixed-batch hint a `.pt2` gets, not the
+    input-width one."""
+    pytest.importorskip("onnxruntime")
+    import warnings
+
+    from worldmodel_audit.core.errors import FIXED_BATCH_HINT, ModelError, with_hint
+    from worldmodel_audit.models.scoring import score_candidates
+    from worldmodel_audit.models.spec import load_model
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the legacy exporter's deprecation warning
+        torch.onnx.export(_model(), EXAMPLE, str(tmp_path / "fixed.onnx"), input_names=["obs0", "goal", "actions"],
+                          output_names=["score"], dynamo=False)
+    model = load_model(str(tmp_path / "fixed.onnx"))
+    with pytest.raises(ModelError) as raised:  # 3 plans from one PickCube start, to a file exported for 2
+        score_candidates(model, "PickCube-v1", 0, np.zeros(42, np.float32), np.zeros(3, np.float32),
+                         np.zeros((3, 50, 4), np.float32))
+    message = with_hint(str(raised.value))
+    assert "index: 0 Got: 3 Expected: 2" in message and FIXED_BATCH_HINT in message, message
+    assert "wmaudit show --layout" not in message, message
+
+
 def test_an_objective_model_is_audited_without_raw_fsr(tmp_path: Path) -> None:
     suite = REPO / "example_suites" / "adapters" / "tdmpc2_style.py"
     report, res = audit([f"--world-model={suite}:make"], tmp_path, "objective")

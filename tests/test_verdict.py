@@ -334,6 +334,9 @@ def test_hints_name_the_common_causes_and_nothing_else() -> None:
     from worldmodel_audit.core.errors import hint
 
     assert "dynamic batch dimension" in hint("Guard failed: obs0.size()[0] == 5")
+    onnx = "Got invalid dimensions for input: obs0 for the following indices\n index: {} Got: {} Expected: {}\n"
+    assert hint(onnx.format(0, 256, 2)) == hint("Guard failed: obs0.size()[0] == 2")  # ONNX: the same hint
+    assert "wmaudit show --layout" in hint(onnx.format(1, 42, 35)) and "batch" not in hint(onnx.format(1, 42, 35))
     assert "wmaudit show --layout" in hint("mat1 and mat2 shapes cannot be multiplied (256x49 and 55x1)")
     assert "float32" in hint("expected scalar type Double but found Float")
     assert "its device" in hint("Expected all tensors to be on the same device, cuda:0 and cpu")

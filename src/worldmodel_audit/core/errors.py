@@ -1,5 +1,7 @@
 """Exceptions the CLI and the pytest plugin turn into one readable line."""
 
+import re
+
 
 class AuditError(Exception):
     """Base class for user-facing errors (bad input, bad configuration)."""
@@ -17,12 +19,19 @@ class ModelError(AuditError):
     """The model's own code raised while scoring: a broken model (a usage error), not a failed audit."""
 
 
-# (phrases any of which marks a common cause, what to do about it); matched against an error's text
-HINTS = (
-    (("Guard failed", "size()[0] ==", "Dynamic batch"),
-     "the model seems to be exported for one fixed batch size; export it with a dynamic batch dimension "
-     "(torch.export.export(..., dynamic_shapes=...) with torch.export.Dim('batch') on dimension 0 of every input)"),
-    (("mat1 and mat2 shapes cannot be multiplied", "size mismatch", "shapes cannot be", "Got invalid dimensions",
+FIXED_BATCH_HINT = (
+    "the model seems to be exported for one fixed batch size; export it with a dynamic batch dimension "
+    "(torch.export.export(..., dynamic_shapes=...) with torch.export.Dim('batch') on dimension 0 of every input; "
+    "torch.onnx.export(..., dynamic_axes=...) with dimension 0 of every input and output named 'batch')")
+
+# onnxruntime names each wrong dimension of an input: `index: I Got: N Expected: M` (I = 0 is the batch)
+ONNX_BATCH_DIM = re.compile(r"\bindex: 0 Got: \d+ Expected: \d+")
+ONNX_OTHER_DIM = re.compile(r"\bindex: [1-9]\d* Got: \d+ Expected: \d+")
+
+# (phrases or patterns any of which marks a common cause, what to do about it); matched against an error's text
+HINTS: tuple[tuple[tuple[str | re.Pattern[str], ...], str], ...] = (
+    (("Guard failed", "size()[0] ==", "Dynamic batch", ONNX_BATCH_DIM), FIXED_BATCH_HINT),  # .pt2, ONNX
+    (("mat1 and mat2 shapes cannot be multiplied", "size mismatch", "shapes cannot be", ONNX_OTHER_DIM,
       "must match the size of tensor", "input width"),
      "the model's input width does not match this set's inputs: compare it with `wmaudit show --layout` (obs0 and "
      "goal widths differ per task); a model made for some tasks only should declare `tasks`, or run with "
@@ -34,10 +43,14 @@ HINTS = (
 )
 
 
+def _names(phrase: str | re.Pattern[str], message: str) -> bool:
+    return bool(phrase.search(message)) if isinstance(phrase, re.Pattern) else phrase in message
+
+
 def hint(message: str) -> str | None:
     """What to try for an error whose text names a common cause (fixed export batch size, input width, dtype,
     device), or None."""
-    found = [advice for phrases, advice in HINTS if any(p in message for p in phrases)]
+    found = [advice for phrases, advice in HINTS if any(_names(p, message) for p in phrases)]
     return "; ".join(found) if found else None
 
 
