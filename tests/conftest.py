@@ -80,13 +80,14 @@ def make_rollout(seed: int = 0, success: bool = True, digest: str = "a" * 64, go
 
 
 def synthetic_set(out: Path, units: int = 3, negatives: int = 2, backend: str = "cpu",
-                  splits: tuple[str, ...] = ("train", "val", "test"), mining: dict | None = None) -> Path:
-    """Write a small, valid audit set with one synthetic task, labelled on `backend` physics; unit u in
-    `splits[u % len(splits)]`, and `mining` recorded in the manifest as a mined set's run."""
+                  splits: tuple[str, ...] = ("train", "val", "test"), mining: dict | None = None,
+                  env_id: str = "Fake-v1") -> Path:
+    """Write a small, valid audit set with one task of synthetic trajectories, labelled on `backend` physics; unit
+    u in `splits[u % len(splits)]`, and `mining` recorded in the manifest as a mined set's run."""
     items = []
     for u in range(units):
         split = splits[u % len(splits)]
-        uid = f"Fake-v1-seed{u:04d}"
+        uid = f"{env_id}-seed{u:04d}"
         base = {"episode_seed": u, "control_mode": "pd_ee_delta_pos", "elapsed_steps": 5,
                 "reset_kwargs": {"seed": u, "options": None}, "unit_id": uid, "split": split,
                 "init_state_sha256": f"{u:064d}", "goal": [0.1, 0.2, 0.3], "phases": None}
@@ -96,11 +97,11 @@ def synthetic_set(out: Path, units: int = 3, negatives: int = 2, backend: str = 
             items.append(({**base, "episode_id": len(items), "success": False, "role": "negative",
                            "operator": f"op{k}", "family": "contact", "params": {"x": k + 1}},
                           fmt.rollout_arrays(make_rollout(u, False, value=u + 0.5 * k))))
-    doc = writing.trajectory_json("Fake-v1", {"obs_mode": "state"}, 5, [])
+    doc = writing.trajectory_json(env_id, {"obs_mode": "state"}, 5, [])
     manifest = {"complete": True, "build": {"sim_backend": backend}, "versions": {},
                 "counts": {"bases": units, "negatives": units * negatives, "random_failures": 0},
                 **({"mining": mining} if mining is not None else {})}
-    return writing.write(out, manifest, {"Fake-v1": (doc, items)})
+    return writing.write(out, manifest, {env_id: (doc, items)})
 
 
 @pytest.fixture

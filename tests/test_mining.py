@@ -105,3 +105,37 @@ def test_the_stored_mined_split_can_be_audited_and_replayed_like_any_set(mined, 
 
     res = wmaudit("show", "--set", str(mined.mined_set.path), "--json")
     assert res.returncode == 0 and '"mined"' in res.stdout
+
+
+def test_the_engine_rounds_never_mine_their_own_sets_val_or_test_units(tmp_path: Path, monkeypatch) -> None:
+    """`engine_rounds` hands its set to the miner, so the set's val/test seeds and starts are held out beside the
+    shipped set's (its train units may be mined from)."""
+    from conftest import synthetic_set
+
+    from worldmodel_audit.engine import dagger, labeling
+
+    aset = fmt.load(synthetic_set(tmp_path / "set", env_id="PushCube-v1"))  # train, val, test: seeds 0, 1, 2
+    shipped = synthetic_set(tmp_path / "shipped", units=1, env_id="PushCube-v1")  # its one unit: train
+    monkeypatch.setattr(fmt, "REFERENCE_SET", shipped)  # a small stand-in for the shipped set (quick to load)
+    held: dict[str, set] = {}
+
+    class Stop(Exception):
+        pass
+
+    class Recorder(labeling.Miner):
+        def run(self) -> labeling.Mined:  # what this run would hold out, and no mining
+            seeds, held["hashes"] = labeling.held_out(self.exclude, self.audit_set)
+            held["seeds"] = seeds["PushCube-v1"]
+            raise Stop
+
+    monkeypatch.setattr(dagger, "Miner", Recorder)
+    out = tmp_path / "engine"
+    out.mkdir()
+    (out / "round0.safetensors").write_bytes(b"")  # round 0 done: the next call mines round 1
+    (out / "round0.val.json").write_text('{"score": 0.0}')
+    cfg = dagger.EngineConfig(schedule=(1,), planners=("cem",), starts=("warm",))
+    with pytest.raises(Stop):
+        dagger.engine_rounds(aset, tr.TrainConfig(model="gru"), cfg, out, progress=False)
+    start = {u.split: u.positive.init_state_sha256 for u in aset.units.values()}
+    assert {start["val"], start["test"]} <= held["hashes"] and start["train"] not in held["hashes"]
+    assert {1, 2} <= held["seeds"]

@@ -1,9 +1,9 @@
 """The data engine in rounds (data aggregation for the scorer): train, mine fresh starts where the planners go
 against the current model, retrain on everything mined so far, repeat; choose the round on the val split.
 
-Every round mines *new* seeds (never a val/test seed or start), so the labels cover new starts instead of
-overfitting the train units' (the planner-adversarial loop's limit). The schedule below was declared before any
-test figure was seen; rounds are chosen on val only.
+Every round mines *new* seeds (never a val/test seed or start, of the shipped set or of the set the rounds train
+on), so the labels cover new starts instead of overfitting the train units' (the planner-adversarial loop's
+limit). The schedule below was declared before any test figure was seen; rounds are chosen on val only.
 """
 
 from __future__ import annotations
@@ -95,7 +95,7 @@ def engine_rounds(aset: fmt.AuditSet, train_cfg: TrainConfig, cfg: EngineConfig,
             mined_path = out / f"mined-r{r}"
             if not is_audit_set(mined_path):
                 Miner(ModelSpec(str(run.checkpoints[-1])), cfg.mining(r, first_seed, aset.env_ids), mined_path,
-                      workers, progress=progress).run()
+                      workers, progress=progress, audit_set=aset).run()  # never its own val/test units
             run.mined.append(fmt.load(mined_path))
             first_seed = 1 + max(b.seed for b in run.mined[-1].branches)
         ckpt = out / f"round{r}.safetensors"
