@@ -150,8 +150,10 @@ def _start_of(unit: ContrastUnit | Branch | str, audit_set: SetLike) -> Branch:
         return aset.units[unit].positive
     if not isinstance(unit, ContrastUnit | Branch):
         raise AuditError(f"unit must be a ContrastUnit, a Branch or a unit id, got {type(unit).__name__}")
-    if audit_set is not None and unit.unit_id not in _set(audit_set).units:
-        raise AuditError(f"unit {unit.unit_id} is not a unit of {_set(audit_set).label}")
+    if audit_set is not None:
+        aset = _set(audit_set)  # loaded (and verified) once
+        if unit.unit_id not in aset.units:
+            raise AuditError(f"unit {unit.unit_id} is not a unit of {aset.label}")
     return unit.positive if isinstance(unit, ContrastUnit) else unit
 
 
