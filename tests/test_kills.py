@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import os
 import random
+import select
 import signal
 import subprocess
 import sys
@@ -24,34 +25,61 @@ pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
 TINY = ("--bases-per-task", "1", "--fragility-draws", "0")  # kill points are renames and writes, not replays
 POINTS = 20
 SEED = 20261215
+BUILD_LIMIT_S = 900  # a bound on a hang only; a tiny build takes seconds
 
-# Runs `wmaudit` and SIGKILLs itself at the N-th event of a kind: an atomic rename (a shard, the build config or
-# the final swap: the temp file is complete, not yet in place), or the opening of an HDF5 file during assembly.
-DRIVER = """
-import os, signal, sys
+# A fork server: imports the CLI and ManiSkill once, then runs each `wmaudit` command line it reads in a forked child
+# that SIGKILLs itself at the N-th event of a kind: an atomic rename (a shard, the build config or the final swap: the
+# temp file is complete, not yet in place), or the opening of an HDF5 file during assembly; or that the server kills
+# N tenths of a second after the fork. It prints each child's exit code (-9: killed). A build started this way is
+# the CLI's own `main`, in a process of its own; only the 5-6 s of interpreter, torch and ManiSkill start-up is paid
+# once instead of once per kill point.
+SERVER = """
+import os, signal, sys, time
 import h5py
-kind, n = sys.argv[1], int(sys.argv[2])
-count = [0]
-def tick():
-    count[0] += 1
-    if count[0] == n:
-        os.kill(os.getpid(), signal.SIGKILL)
-if kind == "replace":
-    real = os.replace
-    def replace(*a, **k):
-        tick()
-        return real(*a, **k)
-    os.replace = replace
-elif kind == "h5":
-    real_file = h5py.File
-    class File(real_file):
-        def __init__(self, name, mode="r", *a, **k):
-            if mode == "w":
-                tick()
-            super().__init__(name, mode, *a, **k)
-    h5py.File = File
 from worldmodel_audit.cli import main
-sys.exit(main(sys.argv[3:]))
+from worldmodel_audit.sim.simulator import _maniskill
+_maniskill()
+
+def arm(kind, n):
+    count = [0]
+    def tick():
+        count[0] += 1
+        if count[0] == n:
+            os.kill(os.getpid(), signal.SIGKILL)
+    if kind == "replace":
+        real = os.replace
+        def replace(*a, **k):
+            tick()
+            return real(*a, **k)
+        os.replace = replace
+    elif kind == "h5":
+        real_file = h5py.File
+        class File(real_file):
+            def __init__(self, name, mode="r", *a, **k):
+                if mode == "w":
+                    tick()
+                super().__init__(name, mode, *a, **k)
+        h5py.File = File
+
+for line in sys.stdin:
+    kind, n, *args = line.split()
+    pid = os.fork()
+    if pid == 0:
+        quiet = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(quiet, 1)
+        os.dup2(quiet, 2)
+        arm(kind, int(n))
+        try:
+            code = main(args)
+        except SystemExit as exc:
+            code = exc.code
+        except BaseException:
+            code = 1
+        os._exit(code if isinstance(code, int) else 1)
+    if kind == "time":
+        time.sleep(int(n) / 10)
+        os.kill(pid, signal.SIGKILL)
+    print(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), flush=True)
 """
 
 
@@ -64,16 +92,14 @@ def kill_points() -> list[tuple[str, int]]:
     return points
 
 
-def run_killed(driver: Path, kind: str, n: int, out: Path) -> int:
-    args = ["build", *TINY, "--out", str(out)]
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    if kind == "time":
-        proc = subprocess.Popen([sys.executable, "-m", "worldmodel_audit.cli", *args], env=env,
-                                stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
-        time.sleep(n / 10)
-        proc.send_signal(signal.SIGKILL)
-        return proc.wait()
-    return subprocess.run([sys.executable, str(driver), kind, str(n), *args], env=env, capture_output=True).returncode
+def run_killed(server: subprocess.Popen, kind: str, n: int, out: Path) -> int:
+    """One build of `out` in a child of the fork server, killed at (kind, n); its exit code (-9: killed)."""
+    assert " " not in str(out)
+    server.stdin.write(" ".join([kind, str(n), "build", *TINY, "--out", str(out)]) + "\n")
+    server.stdin.flush()
+    ready, _, _ = select.select([server.stdout], [], [], BUILD_LIMIT_S)
+    assert ready, f"{kind}@{n}: no exit code in {BUILD_LIMIT_S} s (a forked build that hangs)"
+    return int(server.stdout.readline())
 
 
 @pytest.fixture(scope="module")
@@ -84,12 +110,12 @@ def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> str:
 
 
 def test_builds_killed_at_twenty_points_resume_to_the_same_hash(uninterrupted: str, tmp_path: Path) -> None:
-    driver = tmp_path / "driver.py"
-    driver.write_text(DRIVER)
     out = tmp_path / "set"
     kills = 0
+    server = subprocess.Popen([sys.executable, "-c", SERVER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
+                              text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
     for kind, n in kill_points():
-        rc = run_killed(driver, kind, n, out)
+        rc = run_killed(server, kind, n, out)
         kills += rc == -signal.SIGKILL
         if rc == 0:  # this run got to the end before its kill point: start the chain over from nothing
             assert fmt.load(out).content_hash == uninterrupted
@@ -99,6 +125,8 @@ def test_builds_killed_at_twenty_points_resume_to_the_same_hash(uninterrupted: s
         assert rc == -signal.SIGKILL, f"{kind}@{n} exited {rc}"
         if out.exists():
             assert fmt.load(out).content_hash == uninterrupted  # a reader never sees a torn set
+    server.stdin.close()
+    assert server.wait() == 0
     assert kills >= POINTS // 2
     resumed = wmaudit("build", *TINY, "--out", str(out))
     assert resumed.returncode == 0, resumed.stderr[-2000:]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 
@@ -21,16 +22,22 @@ class Constant:
         return np.full(len(batch), 0.5)
 
 
+@functools.cache
+def _looked_up_set() -> object:
+    """The set the oracle-family toys look labels up in, loaded once per process without re-hashing its data:
+    these are fakes of a model, and the set under audit is verified by the run that audits them."""
+    from worldmodel_audit.dataset.format import REFERENCE_SET, load
+
+    return load(os.environ.get("TOY_ORACLE_SET", REFERENCE_SET), verify=False)
+
+
 class LabelOracle:
     """Scores 1 for branches the simulator verified successful, 0 otherwise (looked up in the set)."""
 
     content_hash = "toy-oracle"
 
     def __init__(self) -> None:
-        from worldmodel_audit.dataset.format import REFERENCE_SET, load
-
-        aset = load(os.environ.get("TOY_ORACLE_SET", REFERENCE_SET))
-        self.labels = {_key(b.env_id, b.seed, b.actions): b.success for b in aset.branches}
+        self.labels = {_key(b.env_id, b.seed, b.actions): b.success for b in _looked_up_set().branches}
 
     def score(self, batch: Batch) -> np.ndarray:
         return np.array([float(self.labels.get(_key(batch.env_id, s, a), 0.0))
@@ -89,10 +96,7 @@ class PlantedGripperBlindSpot(LabelOracle):
 
     def __init__(self) -> None:
         super().__init__()
-        from worldmodel_audit.dataset.format import REFERENCE_SET, load
-
-        aset = load(os.environ.get("TOY_ORACLE_SET", REFERENCE_SET), verify=False)
-        self.valid = {(b.env_id, b.seed): b.actions for b in aset.branches if b.role == "positive"}
+        self.valid = {(b.env_id, b.seed): b.actions for b in _looked_up_set().branches if b.role == "positive"}
 
     def score(self, batch: Batch) -> np.ndarray:
         out = np.zeros(len(batch))
