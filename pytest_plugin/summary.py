@@ -153,7 +153,8 @@ def _loop_docs(config: pytest.Config) -> list[dict[str, Any]]:
 
 
 def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: Any) -> None:
-    """Write the HTML report, saying so first: its filmstrips replay and render (about a second each)."""
+    """Write the HTML report, saying so first: its filmstrips (unless --audit-no-render) replay and render (about a
+    second each)."""
     from worldmodel_audit.present import report
     from worldmodel_audit.store import corpus
 
@@ -162,9 +163,11 @@ def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: A
     reporter = config.pluginmanager.get_plugin("terminalreporter")
     if reporter is not None:
         reporter.write("\n")  # the last test's progress line is still open
-        reporter.write_line(f"worldmodel-audit: writing the HTML report {cfg.html} (rendering "
-                            f"{report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips)")
+        rendering = (f"rendering {report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips" if cfg.render
+                     else "no filmstrips: --audit-no-render")
+        reporter.write_line(f"worldmodel-audit: writing the HTML report {cfg.html} ({rendering})")
     capture = config.pluginmanager.get_plugin("capturemanager")
     with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
-        report.write_html(result, cfg.html, cxs, attacks=attacks, verdict=verdict, loops=_loop_docs(config),
+        report.write_html(result, cfg.html, cxs, render=cfg.render, attacks=attacks, verdict=verdict,
+                          loops=_loop_docs(config),
                           transfer=session_of(config).transfer_counterexamples())  # its progress bar shows

@@ -29,14 +29,17 @@ PLANNER = (f"--audit-planner={TOYS}:open_gripper_off_set", "--audit-planner-budg
            "--audit-planner-shrink-budget=2")
 
 
-def _pytest(cwd: Path, model: str, *args: str) -> tuple[subprocess.CompletedProcess, dict]:
-    """One run of the plugin on PickCube with every output written; (the process, its JSON report)."""
+def _pytest(cwd: Path, model: str, *args: str, render: bool = False) -> tuple[subprocess.CompletedProcess, dict]:
+    """One run of the plugin on PickCube with every output written, the HTML report's filmstrips only if `render`
+    (they replay and render, ~10 s a run; what these tests compare is the report's text); (the process, its
+    JSON report)."""
     for name in ("r.json", "r.html", "j.xml"):
         (cwd / name).unlink(missing_ok=True)
     res = subprocess.run([sys.executable, "-m", "pytest", "-p", "no:cacheprovider",
                           f"--audit-cache-dir={stamped(cwd / 'c')}",
                           f"--world-model={TOYS}:{model}", "--audit-tasks=PickCube-v1", "--audit-corpus=corpus",
-                          "--audit-report=r.json", "--audit-html=r.html", "--junitxml=j.xml", "-rA", *args],
+                          "--audit-report=r.json", "--audit-html=r.html", "--junitxml=j.xml", "-rA", *args,
+                          *(() if render else ("--audit-no-render",))],
                          capture_output=True, text=True, cwd=cwd, env=session_env(ENV))
     return res, json.loads((cwd / "r.json").read_text())
 
@@ -72,8 +75,9 @@ def _failed(res: subprocess.CompletedProcess, test: str) -> list[str]:
 def test_two_models_each_keep_their_own_exploits_and_every_output_agrees(tmp_path: Path) -> None:
     """The Done-when scenario: A's exploits saved, then model B: B's saved beside A's, A's no regression test of B's
     unless --audit-transfer; every run's five outputs agree; report-only reports; one exploit fails once."""
-    a_run, a_doc = _pytest(tmp_path, "blind_a", *PLANNER)
+    a_run, a_doc = _pytest(tmp_path, "blind_a", *PLANNER, render=True)
     _agree(tmp_path, a_run, a_doc, passes=False)
+    assert 'id="fig-worst-0"' in (tmp_path / "r.html").read_text()  # filmstrips unless --audit-no-render
     exploited = _failed(a_run, "test_planner_attack")
     folders = sorted(p.name for p in (tmp_path / "corpus").iterdir())
     assert exploited and len(folders) == 1  # A's exploits, in A's folder
@@ -83,6 +87,8 @@ def test_two_models_each_keep_their_own_exploits_and_every_output_agrees(tmp_pat
     # finding 1: a model that passes every audit gate, with saved exploits of its own: the verdict says FAIL
     regress, r_doc = _pytest(tmp_path, "blind_a")
     _agree(tmp_path, regress, r_doc, passes=False)
+    assert 'id="fig-worst-0"' not in (tmp_path / "r.html").read_text()  # --audit-no-render: no filmstrip
+    assert "no filmstrips: --audit-no-render" in regress.stdout
     assert len(_failed(regress, "test_counterexample")) == len(a_files)
     gate = next(g for g in r_doc["verdict"]["gates"] if g["name"] == "regressions")
     assert gate["figure"] == len(a_files) and not gate["passed"]
