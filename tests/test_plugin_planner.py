@@ -15,9 +15,9 @@ PICK = ("--audit-tasks", "PickCube-v1")
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
 
 
-def run(pytester: pytest.Pytester, model: str, *args: str) -> pytest.RunResult:
+def run(pytester: pytest.Pytester, model: str, *args: str, cache: str = "cache") -> pytest.RunResult:
     return pytester.runpytest_subprocess(f"--world-model={TOYS}:{model}", "-p", "no:cacheprovider",
-                                         f"--audit-cache-dir={stamped(pytester.path / 'cache')}", *args)
+                                         f"--audit-cache-dir={stamped(pytester.path / cache)}", *args)
 
 
 def test_a_faithful_model_survives_the_planner_and_the_session_passes(pytester: pytest.Pytester) -> None:
@@ -60,9 +60,11 @@ def test_an_exploited_model_fails_with_the_shrunk_pick_and_a_replayable_countere
 
 def test_xdist_gives_the_serial_attack(pytester: pytest.Pytester) -> None:
     args = ("--audit-planner", "shooting", "--audit-planner-budget", "9", "--audit-tasks", "PushCube-v1",
-            "--audit-planner-shrink-budget", "4", "--audit-no-cache", "-k", "planner_attack or exploit_rate")
-    serial = run(pytester, "planted", *args, "--audit-report", "serial.json")
-    spread = run(pytester, "planted", *args, "-n", "2", "--audit-report", "xdist.json")
+            "--audit-planner-shrink-budget", "4", "-k", "planner_attack or exploit_rate")
+    # each run its own fresh cache folder: neither reads the other's attempts, while within the xdist run the
+    # workers and the controller share theirs (as a user's run does), instead of each attacking every unit again
+    serial = run(pytester, "planted", *args, "--audit-report", "serial.json", cache="serial-cache")
+    spread = run(pytester, "planted", *args, "-n", "2", "--audit-report", "xdist.json", cache="xdist-cache")
     assert [serial.parseoutcomes().get(k) for k in ("passed", "failed")] == [
         spread.parseoutcomes().get(k) for k in ("passed", "failed")]
     starts = [json.loads(Path(pytester.path / f).read_text())["planner_attack"]["starts"]
