@@ -85,6 +85,8 @@ FLAGS = (
      "no gating: the audit is reported (summary, --audit-report, --audit-html) and its failures are xfailed, so "
      "the session passes"),
     ("--audit-no-cache", "audit_no_cache", True, "neither read nor write the score cache"),
+    ("--audit-no-render", "audit_no_render", True,
+     "--audit-html without filmstrips, which replay and render in the simulator (same as wmaudit audit --no-render)"),
     ("--audit-transfer", "audit_transfer", True,
      "also replay other models' saved counterexamples from the corpus as the transfer suite "
      "(test_transfer_counterexample and the transfer gate); by default only the model's own are regression tests"),
@@ -212,6 +214,7 @@ class AuditConfig:
     max_planning_gap: float | None = None
     oracle_budget: int = 0
     transfer: bool = False  # --audit-transfer: other models' counterexamples replayed too, as their own suite
+    render: bool = True  # --audit-html with filmstrips (--audit-no-render: without)
 
     @classmethod
     def from_pytest(cls, config: pytest.Config) -> AuditConfig:
@@ -240,7 +243,8 @@ class AuditConfig:
                       check_timeout(float(v["audit_timeout"]) if v["audit_timeout"] else None),
                       v["world_model_score_kind"], _names(v["world_model_tasks"]) or None,
                       check_gate_on(v["audit_gate_on"]))
-            cfg = replace(cfg.with_loop(v), transfer=bool(flag("audit_transfer")))
+            cfg = replace(cfg.with_loop(v), transfer=bool(flag("audit_transfer")),
+                          render=not flag("audit_no_render"))
             cfg.bounds()
             cfg.check_attack_configs()
             if not 0 <= cfg.max_exploit_rate <= 1:

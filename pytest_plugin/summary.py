@@ -162,9 +162,10 @@ def _write_html(config: pytest.Config, result: Any, cfg: AuditConfig, verdict: A
     reporter = config.pluginmanager.get_plugin("terminalreporter")
     if reporter is not None:
         reporter.write("\n")  # the last test's progress line is still open
-        reporter.write_line(f"worldmodel-audit: writing the HTML report {cfg.html} (rendering "
-                            f"{report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips)")
+        reporter.write_line(f"worldmodel-audit: writing the HTML report {cfg.html} " + (
+            f"(rendering {report.filmstrip_count(result, cxs, attacks=attacks)} filmstrips)" if cfg.render
+            else "(no filmstrips: --audit-no-render)"))
     capture = config.pluginmanager.get_plugin("capturemanager")
     with capture.global_and_fixture_disabled() if capture else contextlib.nullcontext():
-        report.write_html(result, cfg.html, cxs, attacks=attacks, verdict=verdict, loops=_loop_docs(config),
-                          transfer=session_of(config).transfer_counterexamples())  # its progress bar shows
+        report.write_html(result, cfg.html, cxs, cfg.render, attacks=attacks, verdict=verdict,  # its progress bar
+                          loops=_loop_docs(config), transfer=session_of(config).transfer_counterexamples())  # shows

@@ -312,9 +312,10 @@ def test_pytest_audit_and_attack_tell_one_verdict_in_all_five_outputs(tmp_path: 
     res = _pytest(tmp_path, "test_agree.py", f"--world-model={spec}", "-k", "units_exist",
                   "--audit-tasks=PickCube-v1", f"--audit-planner={TOYS}:open_gripper", "--audit-planner-budget=2",
                   "--audit-planner-shrink-budget=2", "--junitxml=junit.xml", "--audit-report=pytest.json",
-                  "--audit-html=pytest.html")
+                  "--audit-html=pytest.html", "--audit-no-render")  # as the CLI's below: the status line, no filmstrips
     doc = json.loads((tmp_path / "pytest.json").read_text())
     gates = _agrees(res, doc, tmp_path / "pytest.html", passes)
+    assert 'id="fig-worst-' not in (tmp_path / "pytest.html").read_text()  # --audit-no-render: no filmstrips
     failures, junit_gates, failing = _junit(tmp_path / "junit.xml")
     assert set(junit_gates) == {g["name"] for g in gates}  # every gate a JUnit case, whatever -k selected
     assert failing == {g["name"] for g in gates if not g["passed"]} and failures == len(failing)
