@@ -93,21 +93,30 @@ def test_every_branch_converted_to_joint_targets_replays_bitwise_with_its_label(
             assert fmt.data_sha256(state_arrays(here)) == fmt.data_sha256(state_arrays(b.arrays))
 
 
-def test_the_converted_set_verifies_in_its_own_control_mode_and_shows_its_table(joint_pos: fmt.AuditSet) -> None:
-    res = wmaudit("verify", "--set", str(joint_pos.path), "--json")
+def test_the_converted_set_verifies_in_its_own_control_mode_and_shows_its_table(push_joint: fmt.AuditSet) -> None:
+    # the module's smallest converted set (its every branch replayed 1 + 3 times): `verify` is what it checks
+    res = wmaudit("verify", "--set", str(push_joint.path), "--json")
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads(res.stdout)
+    assert report["branches"] == len(push_joint.branches) and report["sim_backend"] == "cpu"
     assert report["ok"] and report["label_agreement"] == 1.0 and report["data_agreement"] == 1.0  # converted here
     assert report["fragility_draws"] == 3 and report["fragile"] == [] and report["split_rule"] == "not recorded"
-    shown = wmaudit("show", "--set", str(joint_pos.path))
+    shown = wmaudit("show", "--set", str(push_joint.path))
     assert shown.returncode == 0, shown.stderr[-2000:]
     assert "control mode pd_joint_pos (converted from" in shown.stdout and "Valid bases" in shown.stdout
 
 
+@pytest.fixture(scope="module")
+def push_train(tmp_path_factory: pytest.TempPathFactory) -> fmt.AuditSet:
+    """PushCube's train unit with the fewest negatives (seed 2): its positive still succeeds in the other modes."""
+    return fmt.load(reference_subset(tmp_path_factory.mktemp("push-train") / "small", tasks=("PushCube-v1",),
+                                     splits=("train",)))
+
+
 @pytest.mark.parametrize("mode", ["pd_joint_delta_pos", "pd_ee_delta_pose"])
-def test_other_modes_keep_only_branches_whose_label_and_start_hold_in_them(mode: str, tmp_path: Path) -> None:
-    # PushCube's train unit with the fewest negatives (seed 2): its positive still succeeds in both modes
-    small = fmt.load(reference_subset(tmp_path / "small", tasks=("PushCube-v1",), splits=("train",)))
+def test_other_modes_keep_only_branches_whose_label_and_start_hold_in_them(mode: str, push_train: fmt.AuditSet,
+                                                                           tmp_path: Path) -> None:
+    small = push_train
     out, conv = convert(small, mode, tmp_path / mode)
     converted = fmt.load(out)
     sim = simulator_for("PushCube-v1", control_mode=mode)
