@@ -72,3 +72,16 @@ def test_ctrl_c_in_a_resumable_run_says_where_its_finished_work_is_kept(capsys, 
     said = capsys.readouterr().err
     assert f"finished seeds are kept in {tmp_path / 'out.partial'}" in said and "re-run the same command" in said
     assert cli._resumable(Finished(), "units") == "done" and capsys.readouterr().err == ""
+
+
+def test_the_command_line_starts_without_torch_or_the_simulator() -> None:
+    """Building the parser imports no command's heavy dependencies (torch alone is ~3 s of every `wmaudit` start):
+    a usage error, `--help` or `show` never pays for them."""
+    import subprocess
+    import sys
+
+    probe = ("import sys; from worldmodel_audit.cli.app import build_parser; build_parser(); "
+             "print(sorted(m for m in ('torch', 'mani_skill', 'sapien') if m in sys.modules))")
+    res = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True)
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert res.stdout.split() == ["[]"]

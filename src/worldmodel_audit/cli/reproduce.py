@@ -9,8 +9,6 @@ import time
 from worldmodel_audit.cli import arguments as arg
 from worldmodel_audit.cli.common import EXIT_INTERRUPTED, EXIT_OK
 from worldmodel_audit.core import defaults as D
-from worldmodel_audit.present import reproduce as rp
-from worldmodel_audit.present.reproduce import QUICK_STEPS
 
 
 def register(sub: arg.Subcommands) -> None:
@@ -18,7 +16,8 @@ def register(sub: arg.Subcommands) -> None:
     p = sub.add_parser("reproduce", help="train 2 models x 4 regimes x N seeds, audit each: Table I, Fig. 1, held-out")
     p.add_argument("--seeds", type=arg.positive_int, default=D.REPRODUCE_SEEDS,
                    help="seeds per model and regime (default: %(default)s)")
-    p.add_argument("--quick", action="store_true", help=f"one seed, {QUICK_STEPS} steps per run: a pipeline check")
+    p.add_argument("--quick", action="store_true",
+                   help=f"one seed, {D.REPRODUCE_QUICK_STEPS} steps per run: a pipeline check")
     arg.workers_arg(p, arg.TRAINERS, default=2)
     arg.set_arg(p)
     p.add_argument("--out", required=True, help="output dir (finished runs in OUT/runs are reused on re-run)")
@@ -27,6 +26,8 @@ def register(sub: arg.Subcommands) -> None:
 
 def run(args: argparse.Namespace) -> int:
     """Train and audit every run (finished ones reused), print the tables; exit 130 on Ctrl-C."""
+    from worldmodel_audit.present import reproduce as rp  # torch: only when this command runs
+
     arg.outputs(args, folders=("out",))
     start = time.perf_counter()
     try:

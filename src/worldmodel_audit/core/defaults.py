@@ -138,6 +138,7 @@ MINE_STARTS = ("warm", "cold")
 MODEL = "rssm-lite"
 REGIME = "pairwise-rank"
 REPRODUCE_SEEDS = 5
+REPRODUCE_QUICK_STEPS = 25  # training steps per run of `wmaudit reproduce --quick` (a pipeline check)
 
 
 def beta_label(beta: float) -> str:

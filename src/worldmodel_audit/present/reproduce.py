@@ -22,7 +22,7 @@ from typing import Any
 
 import numpy as np
 
-from worldmodel_audit.core.defaults import ADVERSARIAL_REGIME, BETA, MODELS, REGIMES, beta_label
+from worldmodel_audit.core.defaults import ADVERSARIAL_REGIME, BETA, MODELS, REGIMES, REPRODUCE_QUICK_STEPS, beta_label
 from worldmodel_audit.core.fileio import atomic_path, write_json, write_text
 from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.core.threads import one_torch_thread
@@ -51,7 +51,7 @@ TABLE_HEADERS = ("MSE ↓", f"ValidRet@{PCT}Val ↑", f"pFPR@{PCT}ValTPR ↓", "
                    for k in ("exploit", "success")))
 CORRELATED = ("pfpr", "pair_auc", "gap", "invalid_selection", "raw_fsr", "mse")  # against each exploit rate
 TABLE_ROWS = (*((m, r) for m in MODELS for r in REGIMES), ("rssm-lite", ADVERSARIAL_REGIME))
-QUICK_STEPS = 25
+QUICK_STEPS = REPRODUCE_QUICK_STEPS
 QUICK_UNITS = 2  # a quick pipeline check attacks and mines this many units per split
 ROW_FORMAT = 3  # run rows of an older format (no planner columns, 2: no train-split column) are re-run
 
