@@ -6,7 +6,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
 from conftest import REPO, stamped
 
 SUITES = sorted((REPO / "example_suites").glob("test_*.py"))
@@ -17,13 +16,23 @@ def test_there_are_at_least_three_suites() -> None:
     assert len(SUITES) >= 3
 
 
-@pytest.mark.parametrize("suite", SUITES, ids=[s.name for s in SUITES])
-def test_example_suite_passes_with_the_label_oracle(suite: Path, tmp_path: Path) -> None:
-    res = subprocess.run([sys.executable, "-m", "pytest", str(suite), f"--world-model={ORACLE}", "-q",
-                          "-p", "no:cacheprovider", f"--audit-cache-dir={stamped(tmp_path)}"],
-                         capture_output=True, text=True, cwd=REPO)
+def test_every_example_suite_passes_with_the_label_oracle(tmp_path: Path) -> None:
+    """Every suite passes against the label oracle, each judged on its own test cases: one pytest run over all of
+    them, as a user runs several suites at once (one interpreter, torch and simulator start, one scoring of the set,
+    instead of one per suite)."""
+    import xml.etree.ElementTree as ET
+
+    junit = tmp_path / "suites.xml"
+    res = subprocess.run([sys.executable, "-m", "pytest", *map(str, SUITES), f"--world-model={ORACLE}", "-q",
+                          "-p", "no:cacheprovider", f"--audit-cache-dir={stamped(tmp_path / 'cache')}",
+                          f"--junitxml={junit}"], capture_output=True, text=True, cwd=REPO)
     assert res.returncode == 0, res.stdout[-3000:]
-    assert " passed" in res.stdout
+    cases = list(ET.parse(junit).getroot().iter("testcase"))
+    for suite in SUITES:
+        own = [c for c in cases if c.get("classname", "").split(".")[-1] == suite.stem]
+        failed = [c.get("name") for c in own if c.find("failure") is not None or c.find("error") is not None]
+        passed = [c for c in own if c.find("skipped") is None and c.get("name") not in failed]
+        assert passed and not failed, (suite.name, failed, res.stdout[-3000:])
 
 
 def test_family_bounds_suite_catches_a_constant_scorer(tmp_path: Path) -> None:
