@@ -51,8 +51,12 @@ class Constant:
 def extra_set(tmp_path_factory: pytest.TempPathFactory) -> AuditSet:
     out = tmp_path_factory.mktemp("extra") / "set"
     # no perturbed-start draws: fragility is the core suite's to test (test_admission, test_build); a draw per
-    # branch doubled this build's and the verify's replays
-    Builder(BuildConfig(tasks=TASKS, bases_per_task=6, fragility_draws=0), out, workers=2, progress=False).run()
+    # branch doubled this build's and the verify's replays. Five bases a task (the fewest the test below asks for;
+    # 3/1/1 over train, val, test) and one random failure a task, not one per base: every stage of a build on the
+    # plug-in's tasks with the fewest replays (each a full horizon: 130 steps on StackPyramid), which the verify
+    # below replays again.
+    config = BuildConfig(tasks=TASKS, bases_per_task=5, random_failures_per_task=1, fragility_draws=0)
+    Builder(config, out, workers=2, progress=False).run()  # spawned workers: the tasks resolve by entry point there
     return load(out)
 
 
@@ -75,7 +79,8 @@ def test_build_admits_units_with_verified_negatives(extra_set: AuditSet) -> None
 
 
 def test_verify_replays_every_branch_bitwise(extra_set: AuditSet) -> None:
-    result = verify(extra_set, workers=2, progress=False, fragility_draws=0)
+    # in this process (the build ran in spawned workers): no second pool importing ManiSkill and making both envs
+    result = verify(extra_set, workers=1, progress=False, fragility_draws=0)
     assert result.label_agreement == 1.0 and result.data_agreement == 1.0
 
 
