@@ -98,8 +98,15 @@ def test_partial_build_with_other_settings_is_refused(tmp_path: Path) -> None:
     assert res.returncode == 2 and "unfinished build with other settings" in res.stderr
 
 
-def test_verify_reports_full_agreement(tiny: fmt.AuditSet) -> None:
-    res = wmaudit("verify", "--set", str(tiny.path), "--json", "--fragility-draws", "1")
+@pytest.fixture(scope="module")
+def verified(tiny: fmt.AuditSet) -> subprocess.CompletedProcess:
+    """One `verify --json` of the tiny set, with its fragility draws: the completeness check (the build plan and its
+    exclusions, re-derived with the draws the plan records) does not depend on `--fragility-draws`."""
+    return wmaudit("verify", "--set", str(tiny.path), "--json", "--fragility-draws", "1")
+
+
+def test_verify_reports_full_agreement(tiny: fmt.AuditSet, verified: subprocess.CompletedProcess) -> None:
+    res = verified
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads(res.stdout)
     assert report["branches"] == len(tiny.branches) and report["ok"] and report["fragile"] == []
@@ -108,9 +115,9 @@ def test_verify_reports_full_agreement(tiny: fmt.AuditSet) -> None:
     assert tiny.manifest["build"]["fragility_draws"] == 1
 
 
-def test_the_build_plan_is_complete_and_every_exclusion_is_replayed(tiny: fmt.AuditSet) -> None:
-    res = wmaudit("verify", "--set", str(tiny.path), "--json", "--fragility-draws", "0")
-    report = json.loads(res.stdout)
+def test_the_build_plan_is_complete_and_every_exclusion_is_replayed(tiny: fmt.AuditSet,
+                                                                   verified: subprocess.CompletedProcess) -> None:
+    report = json.loads(verified.stdout)
     assert report["completeness"] == "checked" and report["ok"], report["problems"]
     assert report["exclusions_replayed"] == len(tiny.manifest["excluded"])
     assert set(tiny.manifest["build"]["task_operators"]) == set(tiny.env_ids)
@@ -144,8 +151,9 @@ def test_a_job_group_gives_the_shards_of_single_jobs(tmp_path: Path) -> None:
 
     from worldmodel_audit.dataset import build as b
 
-    units = (b.Job("unit", "PushCube-v1", 0), b.Job("unit", "PushCube-v1", 1))
-    randoms = (b.Job("random", "PushCube-v1", 0, 0), b.Job("random", "PushCube-v1", 0, 1))
+    # one fragility draw: grouped and single jobs still run the perturbed-start replays, a third of the default's
+    units = tuple(b.Job("unit", "PushCube-v1", seed, fragility_draws=1) for seed in (0, 1))
+    randoms = tuple(b.Job("random", "PushCube-v1", 0, index, fragility_draws=1) for index in (0, 1))
     for group in (units, randoms):
         b._run_jobs(group, tmp_path / "grouped")
         for job in group:
