@@ -190,6 +190,24 @@ def set_copy(tmp: Path, name: str = "copy") -> Path:
     return Path(shutil.copytree(fmt.REFERENCE_SET, tmp / name))
 
 
+def merge_set(tmp: Path, name: str = "copy") -> Path:
+    """The shipped set cut down to its PickCube unit that `counterexample` names and one unit of each other split,
+    written as any set is (no start images): what a merge needs of a set, at a fiftieth of the bytes to rewrite."""
+    from worldmodel_audit.dataset import writing
+    from worldmodel_audit.dataset.summary import summarize
+
+    unit = pick_unit()
+    keep = {unit.unit_id} | {next(u.unit_id for u in REF.select(split=s, task=unit.env_id)) for s in ("train", "val")}
+    doc = json.loads((REF.path / REF.manifest["files"][unit.env_id]["json"]).read_text())
+    doc.pop("episodes")
+    items = [({**b.meta, "episode_id": i}, b.arrays)
+             for i, b in enumerate(b for b in REF.branches if b.env_id == unit.env_id and b.unit_id in keep)]
+    excluded = [e for e in REF.manifest.get("excluded", []) if e["env_id"] == unit.env_id]
+    manifest = {k: v for k, v in REF.manifest.items() if k not in ("files", "content_hash", "schema", "observations")}
+    manifest |= {"excluded": excluded, **summarize([m for m, _ in items], excluded)}
+    return writing.write(tmp / name, manifest, {unit.env_id: (doc, items)})
+
+
 def rehash(root: Path) -> None:
     """Recompute every data hash and the content hash (what an attacker who edits a set can do)."""
     manifest = json.loads((root / fmt.MANIFEST).read_text())

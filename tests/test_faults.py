@@ -508,7 +508,7 @@ def _shipped(tmp: Path, how: str) -> str:
 
 
 def _with_other_files(tmp: Path) -> Path:
-    copy = _set_copy(tmp)
+    copy = hostile.merge_set(tmp)
     for name, text in OTHER_FILES.items():
         (copy / name).parent.mkdir(exist_ok=True)
         (copy / name).write_text(text)
@@ -1072,7 +1072,7 @@ def test_a_regression_test_scores_the_replayed_start_not_the_stored_obs0() -> No
 def test_a_second_merge_into_a_unit_adds_to_its_found_unit(tmp_path: Path, capsys, monkeypatch) -> None:
     monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
     hostile.fake_sim(monkeypatch)
-    copy = _set_copy(tmp_path)
+    copy = hostile.merge_set(tmp_path)
     for steps in (20, 15):
         merged = hostile.corpus_of(tmp_path, hostile.counterexample(steps).to_json(), name=f"corpus{steps}")
         assert cli.main(["corpus", "merge", str(merged), "--set", str(copy)]) == 0, capsys.readouterr().err
@@ -1098,8 +1098,9 @@ def test_merging_the_same_corpus_from_two_folders_gives_one_hash(tmp_path: Path)
     (tmp_path / "a").mkdir()
     a = _corpus(tmp_path / "a")
     b = Path(shutil.copytree(a, tmp_path / "elsewhere" / "b"))
-    first, _ = corpus.merge(a, fmt.REFERENCE_SET, out=tmp_path / "one", replay=replay)
-    second, _ = corpus.merge(b, fmt.REFERENCE_SET, out=tmp_path / "two", replay=replay)
+    into = hostile.merge_set(tmp_path, "set")  # the shipped set cut down to the unit's task, three units
+    first, _ = corpus.merge(a, into, out=tmp_path / "one", replay=replay)
+    second, _ = corpus.merge(b, into, out=tmp_path / "two", replay=replay)
     assert fmt.load(first).content_hash == fmt.load(second).content_hash
 
 

@@ -2,7 +2,8 @@
 two merges into one set at once keep every unit either reports, a writer killed between the swap's two renames
 leaves a set the next run restores, temp files of a killed `add-observations` are removed, and a full disk during a
 merge is one line with the set as it was. Replays run on the stand-in simulator (`hostile.fake_replay`), in-process
-or in `fault_driver.py` subprocesses.
+or in `fault_driver.py` subprocesses; merges write into `hostile.merge_set` (the shipped set cut down to three units),
+so each rewrite of the set is of a few hundred kB, not of the shipped set's 25 MB.
 """
 
 from __future__ import annotations
@@ -55,7 +56,7 @@ def test_a_second_writer_is_refused_while_the_first_holds_the_output(command: st
     monkeypatch.setenv("WMAUDIT_CACHE_DIR", str(tmp_path / "cache"))
     hostile.fake_sim(monkeypatch)
     if command == "merge":
-        out = hostile.set_copy(tmp_path)
+        out = hostile.merge_set(tmp_path)
         args = _merge(hostile.corpus_of(tmp_path, hostile.counterexample().to_json()), out)
     else:
         out = tmp_path / "built"
@@ -76,7 +77,7 @@ def _wait_for(proc: subprocess.Popen, marker: Path) -> None:
 
 def test_two_merges_into_one_set_at_once_lose_no_units(tmp_path: Path) -> None:
     """Both merges load the set; the first holds it while it waits before writing, the second then tries."""
-    target, sync = hostile.set_copy(tmp_path), tmp_path / "sync"
+    target, sync = hostile.merge_set(tmp_path), tmp_path / "sync"
     sync.mkdir()
     first = _driver(tmp_path, "pause", *_merge(hostile.corpus_of(tmp_path, hostile.counterexample(20).to_json(),
                                                                 name="a"), target), options=(str(sync),))
@@ -95,7 +96,7 @@ def test_two_merges_into_one_set_at_once_lose_no_units(tmp_path: Path) -> None:
 
 def test_a_writer_killed_between_the_swaps_renames_leaves_a_set_the_next_run_restores(tmp_path: Path, capsys,
                                                                                        monkeypatch) -> None:
-    target = hostile.set_copy(tmp_path)
+    target = hostile.merge_set(tmp_path)
     before = fmt.load(target).content_hash
     corpus = hostile.corpus_of(tmp_path, hostile.counterexample().to_json())
     killed = _driver(tmp_path, "kill-at-swap", *_merge(corpus, target))
@@ -125,11 +126,11 @@ def test_temp_files_of_a_killed_add_observations_are_removed(tmp_path: Path, mon
 
 
 def test_a_full_disk_during_a_merge_is_one_line_and_keeps_the_set(tmp_path: Path) -> None:
-    source = hostile.set_copy(tmp_path)
+    source = hostile.merge_set(tmp_path)
     before = fmt.load(source).content_hash
     corpus = hostile.corpus_of(tmp_path, hostile.counterexample().to_json())
     full = _driver(tmp_path, "max-bytes", "corpus", "merge", str(corpus), "--set", str(source), "--out",
-                   str(tmp_path / "merged"), options=(str(1 << 20),))
+                   str(tmp_path / "merged"), options=(str(1 << 16),))
     _, err = full.communicate()
     lines = err.strip().splitlines()
     assert full.returncode == 2 and len(lines) == 1, lines[-5:]
