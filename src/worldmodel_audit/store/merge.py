@@ -16,6 +16,7 @@ from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.dataset import outputs
 from worldmodel_audit.dataset.extend import extend
 from worldmodel_audit.dataset.format import Branch
+from worldmodel_audit.dataset.summary import summarize
 from worldmodel_audit.sim.replay import replay_for
 from worldmodel_audit.sim.rollout import Rollout, same_start
 from worldmodel_audit.store.counterexample import PLANNER_FAMILY, Counterexample, actions_digest
@@ -67,11 +68,22 @@ def _merge(corpus_dir: str | os.PathLike, source: Path, target: Path, elsewhere:
                          f") than {aset.label} ({aset.control_mode or 'the tasks own'}); merge each into its own set")
     known = {_branch_identity(b) for b in aset.branches if b.split == FOUND_SPLIT}
     cxs = [cx for cx in cxs if cx.identity not in known]
+    if not cxs and not elsewhere and _unchanged(aset):
+        return target, 0  # every counterexample is in the set already: a rewrite would write the same content
     new = {env_id: _found_items(aset, [cx for cx in cxs if cx.env_id == env_id], replay) for env_id in aset.env_ids}
     found = sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in
                 [*(b.meta for b in aset.branches), *(m for items in new.values() for m, _ in items)])
     # content only: where the corpus lay on this machine is not part of the set (it would change the hash)
     return extend(aset, new, target, {"found": {"branches": found}}), len(cxs)
+
+
+def _unchanged(aset: Any) -> bool:
+    """The set's manifest already says what `extend` would recompute for it with nothing added (its summary and
+    the count of found branches)."""
+    metas = [b.meta for b in aset.branches]
+    found = sum(m["role"] == "negative" and m["split"] == FOUND_SPLIT for m in metas)
+    record = {**summarize(metas, aset.manifest.get("excluded", [])), "found": {"branches": found}}
+    return all(aset.manifest.get(key) == value for key, value in record.items())
 
 
 def _branch_identity(b: Branch) -> tuple:
