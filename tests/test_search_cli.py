@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from conftest import REPO, requires_sim, wmaudit
 
+from worldmodel_audit import cli
 from worldmodel_audit.dataset import format as fmt
 from worldmodel_audit.evaluation import audit
 from worldmodel_audit.models.scoring import score_audit_set
@@ -20,7 +21,7 @@ TOYS = Path(__file__).with_name("toy_models.py")
 pytestmark = [requires_sim, pytest.mark.sim, pytest.mark.slow]
 
 
-def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
+def test_search_shrink_replay_and_merge(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     root, report = tmp_path / "corpus", tmp_path / "found.json"
     out = wmaudit("search", "--world-model", f"{TOYS}:planted", "--task", "PickCube-v1", "--operator", "open-lift",
                   "--budget", "8", "--corpus", str(root), "--json", str(report))
@@ -55,11 +56,12 @@ def test_search_shrink_replay_and_merge(tmp_path: Path) -> None:
     assert rescored.returncode == 0 and "still a false success" in rescored.stdout, rescored.stderr
     fixed = wmaudit("replay", str(path), "--world-model", f"{TOYS}:oracle")
     assert fixed.returncode == 0 and "no longer a false success" in fixed.stdout, fixed.stderr
-    assert "needs --world-model" in wmaudit("shrink", str(path), "--save").stderr
+    # usage errors, in-process: they stop before any simulator or model is loaded, so a process start is all they cost
+    assert cli.main(["shrink", str(path), "--save"]) == 2 and "needs --world-model" in capsys.readouterr().err
 
     bad = tmp_path / "bad.json"
     bad.write_text("{")
-    assert "corrupted or truncated" in wmaudit("shrink", str(bad)).stderr
+    assert cli.main(["shrink", str(bad)]) == 2 and "corrupted or truncated" in capsys.readouterr().err
 
     # Merge into a copy of the reference set: new units in split `found`, every other split unchanged.
     base = tmp_path / "set"
