@@ -334,10 +334,13 @@ class AuditConfig:
 
     def cache_path(self) -> Path | None:
         """The score cache folder, or None with --audit-no-cache."""
+        return None if self.no_cache else self.stamp_path()
+
+    def stamp_path(self) -> Path:
+        """The folder of the set's verification stamps: the cache folder, under --audit-no-cache too (that flag is
+        about scores, as the CLI's --no-cache is)."""
         from worldmodel_audit.models.scoring import default_cache_dir
 
-        if self.no_cache:
-            return None
         return Path(self.cache_dir) if self.cache_dir else default_cache_dir()
 
     def corpus_path(self) -> Path:

@@ -61,7 +61,7 @@ class Session:
             from worldmodel_audit.dataset.format import load
 
             # Content and data hashes checked; an unchanged set is hashed once (a stamp in the cache folder).
-            self._set = user_error(load, self.cfg.set_path(), True, self.cfg.cache_path())
+            self._set = user_error(load, self.cfg.set_path(), True, self.cfg.stamp_path())
         return self._set
 
     def load_inputs(self) -> None:

@@ -34,6 +34,7 @@ from worldmodel_audit.core.defaults import KEY_ENV
 from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.core.fileio import sha256_file
 from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.dataset import stamps
 from worldmodel_audit.dataset.stamps import _stat
 from worldmodel_audit.interventions import get_operator
 from worldmodel_audit.models import scoring
@@ -1187,6 +1188,7 @@ def test_plugin_no_cache_option(pytester: pytest.Pytester, tmp_path: Path) -> No
                                            f"--audit-cache-dir={tmp_path / 'cache'}", "-p", "no:cacheprovider")
     assert result.ret == pytest.ExitCode.OK
     assert not list((tmp_path / "cache").glob("*.npz"))
+    assert list((tmp_path / "cache" / stamps.STAMP_DIR).glob("*.json"))  # the set's verification stamp is kept
 
 
 def test_a_replay_that_did_not_reach_its_recorded_start_exits_1(tmp_path: Path, capsys, monkeypatch) -> None:
