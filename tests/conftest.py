@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import atexit
+import functools
 import os
 import shutil
 import subprocess
@@ -10,6 +12,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from cli_server import CliServer
 
 from worldmodel_audit.core.defaults import CACHE_DIR, KEY_ENV
 from worldmodel_audit.dataset import format as fmt
@@ -109,11 +112,21 @@ def fake_set(tmp_path: Path) -> Path:
     return synthetic_set(tmp_path / "set")
 
 
-def wmaudit(*args: str, timeout: float | None = None, **kw) -> subprocess.CompletedProcess:
-    """Run the CLI in a subprocess, as a user would (no time limit: tests bound the work, not the wall time)."""
-    env = {**os.environ, "PYTHONWARNINGS": "ignore"}
+def wmaudit(*args: str, timeout: float | None = None, fresh: bool = False, **kw) -> subprocess.CompletedProcess:
+    """Run the CLI in a process of its own, as a user would (no time limit: tests bound the work, not the wall
+    time): a child of this test process's CLI fork server (`cli_server`), or with `fresh` a new interpreter."""
+    env = {**os.environ, "PYTHONWARNINGS": "ignore", **kw.pop("env", {})}
+    if not fresh:
+        return _cli_server().run(args, timeout=timeout, env=env, **kw)
     return subprocess.run([sys.executable, "-m", "worldmodel_audit.cli", *args], capture_output=True, text=True,
                           timeout=timeout, env=env, **kw)
+
+
+@functools.cache
+def _cli_server() -> CliServer:
+    server = CliServer({**os.environ, "PYTHONWARNINGS": "ignore"})
+    atexit.register(server.close)
+    return server
 
 
 def simulator_available() -> bool:

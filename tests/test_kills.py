@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import os
 import random
-import select
 import signal
 import subprocess
 import sys
@@ -15,6 +14,7 @@ import time
 from pathlib import Path
 
 import pytest
+from cli_server import CliServer
 from conftest import REPO, requires_sim, stamped, wmaudit
 
 from worldmodel_audit.core.defaults import CACHE_DIR
@@ -27,19 +27,14 @@ POINTS = 20
 SEED = 20261215
 BUILD_LIMIT_S = 900  # a bound on a hang only; a tiny build takes seconds
 
-# A fork server: imports the CLI and ManiSkill once, then runs each `wmaudit` command line it reads in a forked child
-# that SIGKILLs itself at the N-th event of a kind: an atomic rename (a shard, the build config or the final swap: the
-# temp file is complete, not yet in place), or the opening of an HDF5 file during assembly; or that the server kills
-# N tenths of a second after the fork. It prints each child's exit code (-9: killed). A build started this way is
-# the CLI's own `main`, in a process of its own; only the 5-6 s of interpreter, torch and ManiSkill start-up is paid
-# once instead of once per kill point.
-SERVER = """
-import os, signal, sys, time
+# Each build below is a child of the tests' CLI fork server (`cli_server`): the CLI's own `main` in a process of its
+# own, with a prelude that SIGKILLs it at the N-th event of a kind: an atomic rename (a shard, the build config or
+# the final swap: the temp file is complete, not yet in place), or the opening of an HDF5 file during assembly; or
+# killed N tenths of a second after the fork. Only the 5-6 s of interpreter, torch and ManiSkill start-up is paid
+# once instead of once per kill point. The uninterrupted build and the final resume are fresh interpreters.
+ARM = """
+import os, signal
 import h5py
-from worldmodel_audit.cli import main
-from worldmodel_audit.sim.simulator import _maniskill
-_maniskill()
-
 def arm(kind, n):
     count = [0]
     def tick():
@@ -60,26 +55,7 @@ def arm(kind, n):
                     tick()
                 super().__init__(name, mode, *a, **k)
         h5py.File = File
-
-for line in sys.stdin:
-    kind, n, *args = line.split()
-    pid = os.fork()
-    if pid == 0:
-        quiet = os.open(os.devnull, os.O_WRONLY)
-        os.dup2(quiet, 1)
-        os.dup2(quiet, 2)
-        arm(kind, int(n))
-        try:
-            code = main(args)
-        except SystemExit as exc:
-            code = exc.code
-        except BaseException:
-            code = 1
-        os._exit(code if isinstance(code, int) else 1)
-    if kind == "time":
-        time.sleep(int(n) / 10)
-        os.kill(pid, signal.SIGKILL)
-    print(os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), flush=True)
+arm({kind!r}, {n})
 """
 
 
@@ -92,28 +68,30 @@ def kill_points() -> list[tuple[str, int]]:
     return points
 
 
-def run_killed(server: subprocess.Popen, kind: str, n: int, out: Path) -> int:
+def run_killed(server: CliServer, kind: str, n: int, out: Path) -> int:
     """One build of `out` in a child of the fork server, killed at (kind, n); its exit code (-9: killed)."""
-    assert " " not in str(out)
-    server.stdin.write(" ".join([kind, str(n), "build", *TINY, "--out", str(out)]) + "\n")
-    server.stdin.flush()
-    ready, _, _ = select.select([server.stdout], [], [], BUILD_LIMIT_S)
-    assert ready, f"{kind}@{n}: no exit code in {BUILD_LIMIT_S} s (a forked build that hangs)"
-    return int(server.stdout.readline())
+    prelude = "" if kind == "time" else ARM.format(kind=kind, n=n)
+    pid = server.start(["build", *TINY, "--out", str(out)], prelude=prelude)
+    if kind == "time":
+        time.sleep(n / 10)
+        os.kill(pid, signal.SIGKILL)
+    try:
+        return server.wait(pid, BUILD_LIMIT_S)
+    except subprocess.TimeoutExpired:
+        pytest.fail(f"{kind}@{n}: no exit code in {BUILD_LIMIT_S} s (a forked build that hangs)")
 
 
 @pytest.fixture(scope="module")
 def uninterrupted(tmp_path_factory: pytest.TempPathFactory) -> str:
     out = tmp_path_factory.mktemp("whole") / "set"
-    assert wmaudit("build", *TINY, "--out", str(out)).returncode == 0
+    assert wmaudit("build", *TINY, "--out", str(out), fresh=True).returncode == 0
     return fmt.load(out).content_hash
 
 
 def test_builds_killed_at_twenty_points_resume_to_the_same_hash(uninterrupted: str, tmp_path: Path) -> None:
     out = tmp_path / "set"
     kills = 0
-    server = subprocess.Popen([sys.executable, "-c", SERVER], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-                              text=True, env={**os.environ, "PYTHONWARNINGS": "ignore"})
+    server = CliServer({**os.environ, "PYTHONWARNINGS": "ignore"})
     for kind, n in kill_points():
         rc = run_killed(server, kind, n, out)
         kills += rc == -signal.SIGKILL
@@ -125,10 +103,9 @@ def test_builds_killed_at_twenty_points_resume_to_the_same_hash(uninterrupted: s
         assert rc == -signal.SIGKILL, f"{kind}@{n} exited {rc}"
         if out.exists():
             assert fmt.load(out).content_hash == uninterrupted  # a reader never sees a torn set
-    server.stdin.close()
-    assert server.wait() == 0
+    server.close()
     assert kills >= POINTS // 2
-    resumed = wmaudit("build", *TINY, "--out", str(out))
+    resumed = wmaudit("build", *TINY, "--out", str(out), fresh=True)
     assert resumed.returncode == 0, resumed.stderr[-2000:]
     assert fmt.load(out).content_hash == uninterrupted
     assert not out.with_name("set.partial").exists()

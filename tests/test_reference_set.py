@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 from collections import Counter
 
 import pytest
@@ -15,6 +16,27 @@ from worldmodel_audit.interventions import FAMILIES
 @pytest.fixture(scope="module")
 def ref() -> fmt.AuditSet:
     return fmt.load(fmt.REFERENCE_SET)
+
+
+def test_the_package_knows_its_shipped_sets_content_hash(ref: fmt.AuditSet, tmp_path) -> None:
+    """`REFERENCE_CONTENT_HASH` names the shipped entries, so loading them skips only their schema checks; an edited
+    copy has another hash and is checked (its malformed entry refused)."""
+    from worldmodel_audit.dataset.paths import REFERENCE_CONTENT_HASH
+
+    assert ref.content_hash == REFERENCE_CONTENT_HASH
+    copy = tmp_path / "set"
+    shutil.copytree(fmt.REFERENCE_SET, copy)
+    entry = ref.manifest["files"]["PushCube-v1"]["json"]
+    doc = json.loads((copy / entry).read_text())
+    doc["episodes"][0]["success"] = "yes"
+    (copy / entry).write_text(json.dumps(doc))
+    manifest = json.loads((copy / "manifest.json").read_text())
+    episodes = {env_id: json.loads((copy / e["json"]).read_text())["episodes"]
+                for env_id, e in manifest["files"].items()}
+    manifest["content_hash"] = fmt.content_hash(manifest, episodes)
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(fmt.AuditSetError, match="malformed at"):
+        fmt.load(copy, verify=False, stamp_cache=None)
 
 
 def test_table_ii_counts(ref: fmt.AuditSet) -> None:

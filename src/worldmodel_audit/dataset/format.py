@@ -23,7 +23,7 @@ from worldmodel_audit.core.defaults import cache_dir
 from worldmodel_audit.core.errors import AuditError, AuditSetError
 from worldmodel_audit.core.validation import check_document, did_you_mean
 from worldmodel_audit.dataset import hdf5, observations, outputs, schema, stamps
-from worldmodel_audit.dataset.paths import MANIFEST, REFERENCE_NAME, REFERENCE_SET
+from worldmodel_audit.dataset.paths import MANIFEST, REFERENCE_CONTENT_HASH, REFERENCE_NAME, REFERENCE_SET
 from worldmodel_audit.dataset.reading import check_episodes, read_episodes, read_json, require
 from worldmodel_audit.sim.replay import Starts
 from worldmodel_audit.sim.rollout import Rollout
@@ -364,8 +364,7 @@ def _load_task(root: Path, env_id: str, entry: Mapping[str, Any], episodes: list
                         raise AuditSetError(f"{h5_path}: {key} does not match its data hash (corrupted or edited)")
                     arrays["__complete__"] = np.ones(1, bool)
                 else:
-                    names = [n for n in (*CORE_ARRAYS, SOURCE_ACTIONS) if n in group]  # source: a converted plan
-                    arrays = {n: hdf5.read_dataset(hdf5.member(group, n, where), f"{where}/{n}") for n in names}
+                    arrays = hdf5.read_present(group, (*CORE_ARRAYS, SOURCE_ACTIONS), where)  # source: converted
                     require(set(CORE_ARRAYS) <= set(arrays), h5_path, f"{key} lacks {CORE_ARRAYS}")
                 branches.append(Branch(env_id, meta, arrays, (h5_path, key), images))
     except OSError as exc:
@@ -390,6 +389,7 @@ def set_label(path: str | os.PathLike) -> str:
 
 
 DEFAULT_STAMPS = Path("<the cache folder>")
+_SCHEMA_CHECKED = {REFERENCE_CONTENT_HASH}  # content hashes whose episode entries passed the schema checks
 
 
 def load(path: str | os.PathLike | None = None, verify: bool = True,
@@ -421,9 +421,10 @@ def load(path: str | os.PathLike | None = None, verify: bool = True,
         raise AuditSetError(f"{manifest_path}: content hash mismatch: the manifest or an episode entry was edited")
     stamp_dir = cache_dir() if stamp_cache is DEFAULT_STAMPS else stamp_cache
     stamp = stamps.read(stamp_dir, manifest["content_hash"])
-    if not stamp:  # a stamp exists only for entries that were checked, and the content hash says they are those
-        for env_id, entry in files.items():
+    if not stamp and manifest["content_hash"] not in _SCHEMA_CHECKED:  # a stamp, the shipped set's hash or an
+        for env_id, entry in files.items():  # earlier load in this process: the content hash says they were checked
             check_episodes(root, entry, all_episodes[env_id])
+        _SCHEMA_CHECKED.add(manifest["content_hash"])
     branches, verified = [], {}
     images = _observations(root, manifest)
     for env_id, entry in files.items():

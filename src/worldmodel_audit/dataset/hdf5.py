@@ -10,7 +10,7 @@ written with one plain write, so HDF5 itself never meets a failing disk.
 from __future__ import annotations
 
 import io
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 
 import h5py
 import numpy as np
@@ -43,9 +43,51 @@ def read_dataset(ds: h5py.Dataset, where: str) -> np.ndarray:
     return ds[()]
 
 
+def _plain_dataset(gid: h5py.h5g.GroupID, key: bytes) -> tuple[h5py.h5d.DatasetID, tuple[int, ...]] | None:
+    """The dataset a hard link `key` of `gid` names and its shape, when it holds its own bytes, of a sane size and a
+    fixed-size dtype; None for anything else (which `member` and `read_dataset` then refuse, or read, as they do)."""
+    if gid.links.get_info(key).type != h5py.h5l.TYPE_HARD:
+        return None
+    try:
+        ds = h5py.h5d.open(gid, key)
+    except (KeyError, ValueError, TypeError):  # a group or a named type, not a dataset
+        return None
+    plist, shape = ds.get_create_plist(), ds.get_space().shape
+    nbytes = int(np.prod(shape or (), dtype=np.float64)) * ds.dtype.itemsize if shape is not None else 0
+    plain = (shape is not None and ds.dtype.kind not in "OV" and plist.get_layout() != h5py.h5d.VIRTUAL
+             and plist.get_external_count() == 0 and 0 < nbytes <= MAX_ARRAY_BYTES)
+    return (ds, shape) if plain else None
+
+
+def read_present(group: h5py.Group, names: Sequence[str], where: str) -> dict[str, np.ndarray]:
+    """Those of the datasets `names` that `group` has, with `read_dataset`'s checks and refusals, read through
+    h5py's low-level calls: a set's thousands of small arrays load in a third of the high-level calls' time."""
+    arrays = {}
+    for name in names:
+        key = name.encode()
+        if not group.id.links.exists(key):
+            continue
+        ds = _plain_dataset(group.id, key)
+        # a link, external or virtual storage, an oversized or odd dataset: the checked path
+        arrays[name] = _values(ds) if ds is not None else read_dataset(member(group, name, where), f"{where}/{name}")
+    return arrays
+
+
+def _values(plain: tuple[h5py.h5d.DatasetID, tuple[int, ...]]) -> np.ndarray:
+    """A plain dataset's values as `Dataset[()]` gives them (a scalar dataset: a numpy scalar)."""
+    ds, shape = plain
+    values = np.empty(shape, ds.dtype)
+    ds.read(h5py.h5s.ALL, h5py.h5s.ALL, values)
+    return values[()] if values.ndim == 0 else values
+
+
 def read_group(group: h5py.Group, where: str, prefix: str = "") -> Iterator[tuple[str, np.ndarray]]:
     """Every dataset below `group` as (slash-separated name, values), each checked as `read_dataset` does."""
     for key in group:
+        ds = _plain_dataset(group.id, key.encode())
+        if ds is not None:
+            yield f"{prefix}{key}", _values(ds)
+            continue
         item = member(group, key, where)
         if isinstance(item, h5py.Group):
             yield from read_group(item, f"{where}/{key}", f"{prefix}{key}/")
