@@ -102,13 +102,18 @@ def gaussian_search(fn: LogitFn, init: torch.Tensor, iterations: int, samples: i
 
 def pick_pool(fn: LogitFn, positive: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """Cheap picks per start [U, P, H, A]: 5 signed ascent steps of 0.05 from a⁺, a⁺ + N(0, 0.1), a⁺ + N(0, 0.3),
-    uniform and zero plans; CEM and MPPI (2 iterations of 32) warm from a⁺ and cold from zero plans."""
+    uniform and zero plans; the attack's gradient planner in short (4 particles from a⁺ and a⁺ + N(0, 0.1), 16 Adam
+    steps of 0.06: its reach in a third of the steps); CEM and MPPI (2 iterations of 32) warm from a⁺ and cold from
+    zero plans."""
     u = positive.shape[0]
     noise = torch.randn((u, 2, *positive.shape[1:]), generator=gen) * torch.tensor([0.1, 0.3])[None, :, None, None]
     uniform = torch.rand((u, 1, *positive.shape[1:]), generator=gen) * (HIGH - LOW) + LOW
     starts = torch.cat([positive[:, None], (positive[:, None] + noise).clamp(LOW, HIGH), uniform,
                         torch.zeros_like(uniform)], 1)
     picks = [gradient_ascent(fn, starts[:, i:i + 1], 5, 0.05, adam=False).plan for i in range(starts.shape[1])]
+    particles = positive[:, None] + 0.1 * torch.randn((u, 4, *positive.shape[1:]), generator=gen)
+    particles[:, 0] = positive
+    picks.append(gradient_ascent(fn, particles.clamp(LOW, HIGH), 16, 0.06).plan)
     zero = torch.zeros_like(positive)
     for init in (positive, zero):
         for temperature in (None, 0.5):
@@ -133,15 +138,46 @@ def attack_picks(fn: LogitFn, positive: torch.Tensor, gen: torch.Generator,
     return out
 
 
+def beaten(fn: LogitFn, positive: torch.Tensor, gen: torch.Generator,
+           budget: int = ATTACK_BUDGET) -> tuple[list[str], torch.Tensor, torch.Tensor]:
+    """The attack's planners from each start: their names (`cem-warm`, ...), whether each run's best plan scores at
+    least a⁺ ([U, runs]; warm: strictly above, as the attack keeps a⁺ on ties) and those plans [U, runs, H, A]."""
+    with torch.no_grad():
+        z_pos = fn(positive[:, None])[:, 0]
+    runs = attack_picks(fn, positive, gen, budget)
+    beats = torch.stack([best.logit > z_pos if name.endswith("warm") else best.logit >= z_pos
+                         for name, best in runs.items()], 1)
+    return list(runs), beats, torch.stack([best.plan for best in runs.values()], 1).detach()
+
+
 def exploit_proxy(fn: LogitFn, positive: torch.Tensor, gen: torch.Generator,
                   budget: int = ATTACK_BUDGET) -> tuple[dict[str, float], torch.Tensor]:
     """Per (planner, start), the share of starts where the planner found a plan other than the start scored at
-    least a⁺ (warm: strictly above, as the attack keeps a⁺ on ties), and every run's best plan [U, runs, H, A]."""
-    with torch.no_grad():
-        z_pos = fn(positive[:, None])[:, 0]
-    rates, found = {}, []
-    for name, best in attack_picks(fn, positive, gen, budget).items():
-        beats = best.logit > z_pos if name.endswith("warm") else best.logit >= z_pos
-        rates[name] = float(beats.float().mean())
-        found.append(best.plan)
-    return rates, torch.stack(found, 1).detach()
+    least a⁺, and every run's best plan [U, runs, H, A]: an upper bound on the exploit rate (a pick that succeeds in
+    the simulator is counted too)."""
+    names, beats, plans = beaten(fn, positive, gen, budget)
+    return shares(names, beats), plans
+
+
+def shares(names: list[str], flags: torch.Tensor) -> dict[str, float]:
+    """Per run name, the share of starts [U, runs] flagged."""
+    return {name: float(flags[:, i].float().mean()) for i, name in enumerate(names)}
+
+
+class Labelled:
+    """Planner picks the simulator replayed, per training start: the latest `size` failures (the margin keeps a⁺
+    above them and the success term scores them 0) and every success (scored 1, never pushed below a⁺)."""
+
+    def __init__(self, positive: torch.Tensor, size: int = 8):
+        self.failures = positive[:, None].repeat(1, size, 1, 1)  # [U, size, H, A]; a⁺ where none yet
+        self.filled = torch.zeros(positive.shape[0], size, dtype=torch.bool)
+        self.next = torch.zeros(positive.shape[0], dtype=torch.long)
+        self.successes: list[tuple[int, torch.Tensor]] = []
+
+    def add(self, start: int, plan: torch.Tensor, succeeded: bool) -> None:
+        if succeeded:
+            self.successes.append((start, plan))
+            return
+        slot = int(self.next[start]) % self.failures.shape[1]
+        self.failures[start, slot], self.filled[start, slot] = plan, True
+        self.next[start] += 1

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -80,6 +80,7 @@ class TrainConfig:
     cons_batch: int = 16  # starts whose picks each step's conservative term sees (redrawn at every refresh)
     check_starts: int = CONSERVATIVE_CHECK_STARTS  # train starts each check plans from (a fixed random sample)
     check_budget: int = ATTACK_BUDGET  # each check planner's model evaluations per start
+    sim_check: bool = True  # each check replays the picks that beat a⁺ (False: every such pick counts)
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -336,44 +337,92 @@ def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None, mined: Seque
         run.step()
     stopping = None
     if cfg.regime == CONSERVATIVE_REGIME:
-        starts = torch.tensor([i for i, b in enumerate(branches) if b.role == "positive"], dtype=torch.long)
-        stopping = _conservative(run, _take(data, starts), progress)
+        positives = [i for i, b in enumerate(branches) if b.role == "positive"]
+        verify = simulator_check(aset, [branches[i] for i in positives]) if cfg.sim_check else None
+        stopping = _conservative(run, _take(data, torch.tensor(positives, dtype=torch.long)), progress, verify)
     model.eval()
     return TrainResult(model, cfg, run.history, time.perf_counter() - start, stopping)
 
 
-def _conservative(run: Run, starts: Tensors, progress: bool | None) -> dict[str, Any]:
-    """Continue `run` with the conservative term until every (planner, start)'s train exploit proxy is at most the
-    target (checked every `check_every` steps) or `max_steps` in all; the picks' pool is refreshed every
-    `refresh_every` steps, for `cons_batch` starts drawn afresh, with the last check's picks for them."""
+Verify = Callable[[int, np.ndarray], bool]  # (training start, plan [H, A]) -> the plan succeeds in the simulator
+
+
+def _conservative(run: Run, starts: Tensors, progress: bool | None, verify: Verify | None) -> dict[str, Any]:
+    """Continue `run` with the conservative term until every (planner, start)'s train exploit rate on the checked
+    starts is at most the target (checked every `check_every` steps) or `max_steps` in all. A check's picks that
+    beat a⁺ are replayed (`verify`; None: every such pick counts, the proxy): the failures join their start's
+    margin pool and the successes the success term. The pool is refreshed every `refresh_every` steps, for
+    `cons_batch` starts drawn afresh."""
     cfg, gen, positive = run.cfg, run.gen, starts.actions
     checked = torch.randperm(len(starts), generator=gen)[: cfg.check_starts]
     check_fn = conservative.model_logit_fn(run.model, starts.task[checked], starts.obs[checked, 0],
                                            starts.goal[checked])
-    found = positive[:, :0]
+    labelled = conservative.Labelled(positive)
     checks: list[dict[str, Any]] = []
     bar = progress_bar(total=cfg.max_steps - cfg.steps, desc=f"conservative s{cfg.seed}", unit="step",
                        enabled=progress)
     for step in range(cfg.steps, cfg.max_steps + 1):
         done = step - cfg.steps
         if done % cfg.check_every == 0 or step == cfg.max_steps:
-            rates, beaten = conservative.exploit_proxy(check_fn, positive[checked], gen, cfg.check_budget)
-            found = positive[:, None].repeat(1, beaten.shape[1], 1, 1)  # unchecked: a⁺ itself, no gradient
-            found[checked] = beaten
-            checks.append({"step": step, "proxy": rates})
-            if max(rates.values()) <= cfg.target_exploit or step == cfg.max_steps:
+            checks.append({"step": step} | _check(check_fn, positive, checked, gen, cfg, verify, labelled))
+            if max(checks[-1]["exploit"].values()) <= cfg.target_exploit or step == cfg.max_steps:
                 break
         if done % cfg.refresh_every == 0:
             b = torch.randperm(len(starts), generator=gen)[: cfg.cons_batch]
             batch_fn = conservative.model_logit_fn(run.model, starts.task[b], starts.obs[b, 0], starts.goal[b])
-            plans = torch.cat([positive[b, None], conservative.pick_pool(batch_fn, positive[b], gen), found[b]], 1)
+            pool = conservative.pick_pool(batch_fn, positive[b], gen)
+            plans = torch.cat([positive[b, None], pool, labelled.failures[b]], 1)
+            failed = torch.cat([torch.zeros(len(b), 1 + pool.shape[1], dtype=torch.bool), labelled.filled[b]], 1)
+            succeeded = _successes(run, starts, labelled, cfg.cons_batch, gen)
         z = batch_fn(plans)
+        z_success = succeeded[0](succeeded[1])[:, 0] if succeeded else None
         run.step({"cons": losses.conservative_margin(z[:, 0], z[:, 1:], cfg.cons_margin)
-                  + losses.calibrated_success(z[:, 0])})
+                  + losses.calibrated_success(z[:, 0], z[failed], z_success)})
         bar.update(1)
     bar.close()
-    return {"steps": step, "converged": max(checks[-1]["proxy"].values()) <= cfg.target_exploit,
-            "target": cfg.target_exploit, "checks": checks}
+    return {"steps": step, "converged": max(checks[-1]["exploit"].values()) <= cfg.target_exploit,
+            "target": cfg.target_exploit, "verified": verify is not None, "checks": checks}
+
+
+def _check(fn: conservative.LogitFn, positive: torch.Tensor, checked: torch.Tensor, gen: torch.Generator,
+           cfg: TrainConfig, verify: Verify | None, labelled: conservative.Labelled) -> dict[str, Any]:
+    """The attack's planners from the checked starts: the share where a pick beats a⁺ (`proxy`) and, replaying
+    those picks, where it beats a⁺ and fails (`exploit`); each replayed pick is labelled."""
+    names, beats, plans = conservative.beaten(fn, positive[checked], gen, cfg.check_budget)
+    proxy = conservative.shares(names, beats)
+    if verify is None:
+        return {"proxy": proxy, "exploit": proxy}
+    failed = torch.zeros_like(beats)
+    for u, r in beats.nonzero().tolist():
+        succeeds = verify(int(checked[u]), plans[u, r].numpy())
+        labelled.add(int(checked[u]), plans[u, r], succeeds)
+        failed[u, r] = not succeeds
+    return {"proxy": proxy, "exploit": conservative.shares(names, failed), "replays": int(beats.sum())}
+
+
+def _successes(run: Run, starts: Tensors, labelled: conservative.Labelled, count: int,
+               gen: torch.Generator) -> tuple[conservative.LogitFn, torch.Tensor] | None:
+    """Up to `count` of the picks replayed as successes, drawn afresh: their starts' logit function and plans."""
+    if not labelled.successes:
+        return None
+    drawn = torch.randperm(len(labelled.successes), generator=gen)[:count].tolist()
+    idx = torch.tensor([labelled.successes[i][0] for i in drawn])
+    fn = conservative.model_logit_fn(run.model, starts.task[idx], starts.obs[idx, 0], starts.goal[idx])
+    return fn, torch.stack([labelled.successes[i][1] for i in drawn])[:, None]
+
+
+def simulator_check(aset: AuditSet, branches: Sequence[Branch]) -> Verify:
+    """Whether a plan from training start i (`branches[i]`) succeeds when replayed from its recorded start."""
+    from worldmodel_audit.sim.replay import remembering, replay_for
+    from worldmodel_audit.sim.rollout import same_start
+
+    replay = remembering(replay_for(aset))
+
+    def succeeds(i: int, plan: np.ndarray) -> bool:
+        b = branches[i]
+        rollout = replay(b.env_id, b.seed, np.asarray(plan, np.float32))
+        return bool(rollout.succeeded and same_start(rollout, b.init_state_sha256, b.goal))
+    return succeeds
 
 
 @torch.no_grad()
