@@ -18,7 +18,7 @@ from worldmodel_audit.models import train as tr
 from worldmodel_audit.models.checkpoint import load as load_checkpoint
 
 TINY = {"steps": 2, "hidden": 16, "latent": 4, "batch_size": 8, "cons_batch": 2, "check_starts": 2,
-        "check_budget": 20, "refresh_every": 2, "check_every": 2}
+        "check_budget": 20, "refresh_every": 2, "check_every": 2, "sim_check": False}
 
 
 def test_conservative_margin_penalises_a_pick_above_a_plus_and_vanishes_with_a_lead() -> None:
@@ -75,6 +75,44 @@ def test_the_exploit_proxy_is_zero_where_a_plus_is_the_maximum_and_one_where_it_
     assert picks.shape == (3, 6, 5, 4)
     rates, _ = cons.exploit_proxy(_peaked_at(torch.full((3, 5, 4), 0.6)), positive, gen, budget=40)
     assert rates["cem-warm"] == rates["grad-warm"] == rates["mppi-warm"] == 1.0
+
+
+def test_a_check_replays_the_picks_that_beat_a_plus_and_labels_each_one() -> None:
+    """Where every planner beats a⁺, the verified exploit rate counts only the starts whose picks fail: their picks
+    join the start's margin pool, the successes the success term; the proxy counts both."""
+    gen = torch.Generator().manual_seed(0)
+    positive = torch.full((2, 5, 4), 0.3)
+    fn = _peaked_at(torch.full((2, 5, 4), 0.6))
+    labelled = cons.Labelled(positive, size=3)
+    cfg = tr.TrainConfig(regime=CONSERVATIVE_REGIME, check_budget=40)
+    replayed: list[int] = []
+
+    def start_0_succeeds(start: int, plan) -> bool:
+        replayed.append(start)
+        assert plan.shape == (5, 4)
+        return start == 0
+
+    check = tr._check(fn, positive, torch.tensor([0, 1]), gen, cfg, start_0_succeeds, labelled)
+    warm = [k for k in check["proxy"] if k.endswith("warm")]
+    assert all(check["proxy"][k] == 1.0 for k in warm)  # every warm run's pick scores above a⁺, at both starts
+    assert all(check["exploit"][k] == 0.5 for k in warm)  # only start 1's picks fail
+    assert all(check["exploit"][k] == check["proxy"][k] / 2 for k in check["proxy"])
+    beats = round(sum(check["proxy"].values()) * 2)
+    assert check["replays"] == len(replayed) == beats and sorted(set(replayed)) == [0, 1]
+    assert {start for start, _ in labelled.successes} == {0} and len(labelled.successes) == beats // 2
+    assert labelled.filled[1].all() and not labelled.filled[0].any()  # 3 or more failures in a pool of 3: the latest
+    assert not torch.equal(labelled.failures[1, 0], positive[1])
+
+
+@pytest.mark.sim
+def test_the_regime_replays_its_checks_in_the_simulator(ref: fmt.AuditSet) -> None:
+    cfg = tr.TrainConfig(model="rssm-lite", regime=CONSERVATIVE_REGIME, max_steps=4, target_exploit=0.0,
+                         **TINY | {"sim_check": True})
+    stopping = tr.train(ref, cfg, progress=False).stopping
+    assert stopping["verified"] is True and len(stopping["checks"]) == 2
+    for check in stopping["checks"]:
+        assert all(check["exploit"][k] <= check["proxy"][k] for k in check["proxy"])
+        assert check["replays"] == round(sum(check["proxy"].values()) * cfg.check_starts)
 
 
 @pytest.fixture(scope="module")

@@ -26,13 +26,17 @@ def register(sub: arg.Subcommands) -> None:
     p.add_argument("--seed", type=int, default=0, help="training seed (default: 0)")
     p.add_argument("--steps", type=arg.positive_int, default=None, help="optimiser steps (default: the model's)")
     p.add_argument("--max-steps", type=arg.positive_int, default=D.CONSERVATIVE_MAX_STEPS,
-                   help=f"{D.CONSERVATIVE_REGIME}: the cap on all steps; the regime stops earlier once every attack "
-                        f"planner beats a⁺ on at most {D.CONSERVATIVE_TARGET} of the checked train starts "
-                        f"(default: %(default)s)")
+                   help=f"{D.CONSERVATIVE_REGIME}: the cap on all steps; the regime stops earlier once no attack "
+                        f"planner's pick beats a⁺ and fails in the simulator on more than {D.CONSERVATIVE_TARGET} of "
+                        f"the checked train starts (default: %(default)s)")
     arg.set_arg(p)
     _data_args(p)
     p.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
     p.set_defaults(handler=run)
+
+
+def _shares(rates: dict[str, float]) -> str:
+    return ", ".join(f"{k} {v:.3f}" for k, v in rates.items())
 
 
 def _adversarial_args(p: argparse.ArgumentParser) -> None:
@@ -85,8 +89,9 @@ def run(args: argparse.Namespace) -> int:
     if result.stopping:
         last = result.stopping["checks"][-1]
         print(f"{'converged' if result.stopping['converged'] else 'NOT converged (max steps reached)'} after "
-              f"{result.steps} steps; last check at step {last['step']}, share of checked train starts where a planner "
-              f"beat a⁺: {', '.join(f'{k} {v:.3f}' for k, v in last['proxy'].items())}")
+              f"{result.steps} steps; last check at step {last['step']}, share of checked train starts where a "
+              f"planner's pick beat a⁺ and failed in the simulator: {_shares(last['exploit'])} (beat a⁺: "
+              f"{_shares(last['proxy'])})")
     print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {result.steps} steps in {result.seconds:.1f} s, "
           f"final loss {result.history[-1]['loss']:.4f}; open-loop rollout MSE on test positives "
           f"{tr.rollout_mse(result.model, aset):.4f}; wrote {path}")

@@ -113,8 +113,8 @@ REGIMES = ("success-only", "random-fail", "action-interv", "pairwise-rank")
 ADVERSARIAL_REGIME = "planner-adversarial"
 # The planner-conservative regime: pairwise-rank's terms for the model's steps, then planners run against the current
 # model and a margin keeps q(a⁺) above their picks, checked every CONSERVATIVE_CHECK_EVERY steps by the attack's
-# planners on the train starts (no simulator) until each (planner, start) beats a⁺ on at most CONSERVATIVE_TARGET of
-# them, or CONSERVATIVE_MAX_STEPS (then: not converged).
+# planners on the train starts, each pick that beats a⁺ replayed, until no (planner, start)'s pick beats a⁺ and fails
+# on more than CONSERVATIVE_TARGET of them, or CONSERVATIVE_MAX_STEPS (then: not converged).
 CONSERVATIVE_REGIME = "planner-conservative"
 TRAIN_REGIMES = (*REGIMES, ADVERSARIAL_REGIME, CONSERVATIVE_REGIME)
 CONSERVATIVE_TARGET = 0.05
