@@ -140,6 +140,15 @@ def test_the_regime_stops_once_the_proxy_meets_its_target(ref: fmt.AuditSet) -> 
     assert result.stopping["converged"] is True and result.steps == 2 and len(result.history) == 2
 
 
+def test_a_trained_model_continues_its_conservative_phase_alone(ref: fmt.AuditSet) -> None:
+    first = tr.train(ref, tr.TrainConfig(model="rssm-lite", regime="pairwise-rank", **TINY), progress=False)
+    cfg = tr.TrainConfig(model="rssm-lite", regime=CONSERVATIVE_REGIME, max_steps=3, target_exploit=0.0, **TINY)
+    result = tr.continue_conservative(first.model, ref, cfg, progress=False)
+    assert result.model is first.model and len(result.history) == 3
+    assert all("cons" in h for h in result.history)  # no paired-terms warm-up: the model is trained already
+    assert [c["step"] for c in result.stopping["checks"]] == [0, 2, 3] and not result.stopping["converged"]
+
+
 def test_the_regime_refuses_a_schedule_that_cannot_run() -> None:
     with pytest.raises(AuditError, match="max_steps"):
         tr.TrainConfig(regime=CONSERVATIVE_REGIME, steps=10, max_steps=5)

@@ -8,6 +8,7 @@ thresholds are chosen later, on validation positives only.
 
 from __future__ import annotations
 
+import dataclasses
 import random
 import time
 from collections.abc import Callable, Sequence
@@ -331,6 +332,24 @@ def _train(aset: AuditSet, cfg: TrainConfig, progress: bool | None, mined: Seque
                     **({"control_mode": aset.control_mode} if aset.control_mode else {})}
     model = all_architectures()[cfg.model](model_config)
     model.adapter.set_statistics(*_obs_statistics(data, layout))
+    return _fit(model, aset, cfg, branches, data, pairs, gen, progress)
+
+
+def continue_conservative(model: Any, aset: AuditSet, cfg: TrainConfig, progress: bool | None = None) -> TrainResult:
+    """The planner-conservative phase alone, on an already trained reference `model` (e.g. a checkpoint of this
+    regime that stopped at its cap): up to `cfg.max_steps` steps of the conservative term and its checks, with a
+    fresh optimiser (`cfg.steps` is not used)."""
+    gen = seed_everything(cfg.seed)
+    branches = regime_branches(aset, CONSERVATIVE_REGIME, cfg.holdout_operators)
+    data = tensors(branches, model.adapter.layout)
+    model.train()
+    return _fit(model, aset, dataclasses.replace(cfg, regime=CONSERVATIVE_REGIME, steps=0), branches, data,
+                pair_indices(branches), gen, progress)
+
+
+def _fit(model: Any, aset: AuditSet, cfg: TrainConfig, branches: Sequence[Branch], data: Tensors,
+         pairs: torch.Tensor, gen: torch.Generator, progress: bool | None) -> TrainResult:
+    """`cfg.steps` of the regime's terms, then for planner-conservative its conservative phase."""
     run, start = Run(model, torch.optim.Adam(model.parameters(), lr=cfg.lr), cfg, data, pairs, gen), time.perf_counter()
     for _ in progress_bar(range(cfg.steps), desc=f"train {cfg.model} {cfg.regime} s{cfg.seed}", unit="step",
                           enabled=progress):
