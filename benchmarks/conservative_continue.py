@@ -2,6 +2,7 @@
 train starts where a planner's pick beats a⁺ (`proxy`) and where it beats a⁺ and fails in the simulator (`exploit`).
 
   python benchmarks/conservative_continue.py CHECKPOINT --steps 600 [--check-every 200] [--out OUT.safetensors]
+      [--config cons_margin=3 ...]
 """
 
 from __future__ import annotations
@@ -16,6 +17,18 @@ from worldmodel_audit.models import checkpoint
 from worldmodel_audit.models import train as tr
 
 
+def overrides(pairs: list[str]) -> dict[str, float]:
+    """`FIELD=VALUE` pairs as TrainConfig keywords (numbers)."""
+    fields = {f.name: f.type for f in dataclasses.fields(tr.TrainConfig)}
+    out = {}
+    for pair in pairs:
+        name, _, value = pair.partition("=")
+        if name not in fields:
+            raise SystemExit(f"--config {pair}: TrainConfig has no field {name!r}")
+        out[name] = int(value) if value.isdigit() else float(value)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("checkpoint")
@@ -23,11 +36,13 @@ def main() -> None:
     parser.add_argument("--check-every", type=int, default=200)
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--out", default=None, help="where the continued checkpoint is written")
+    parser.add_argument("--config", action="append", default=[], metavar="FIELD=VALUE",
+                        help="a TrainConfig field, e.g. cons_margin=3 (repeatable)")
     args = parser.parse_args()
     aset = load(REFERENCE_SET)
     model = checkpoint.load(args.checkpoint)
     cfg = dataclasses.replace(tr.default_config("rssm-lite", "planner-conservative"), seed=args.seed, steps=0,
-                              max_steps=args.steps, check_every=args.check_every)
+                              max_steps=args.steps, check_every=args.check_every, **overrides(args.config))
     start = time.perf_counter()
     with one_torch_thread():
         result = tr.continue_conservative(model, aset, cfg, progress=False)
