@@ -17,15 +17,16 @@ from worldmodel_audit.models import checkpoint
 from worldmodel_audit.models import train as tr
 
 
-def overrides(pairs: list[str]) -> dict[str, float]:
-    """`FIELD=VALUE` pairs as TrainConfig keywords (numbers)."""
+def overrides(pairs: list[str]) -> dict[str, float | bool]:
+    """`FIELD=VALUE` pairs as TrainConfig keywords: numbers, or true/false (e.g. sim_check=false)."""
     fields = {f.name: f.type for f in dataclasses.fields(tr.TrainConfig)}
     out = {}
     for pair in pairs:
         name, _, value = pair.partition("=")
         if name not in fields:
             raise SystemExit(f"--config {pair}: TrainConfig has no field {name!r}")
-        out[name] = int(value) if value.isdigit() else float(value)
+        flags = {"true": True, "false": False}
+        out[name] = flags[value.lower()] if value.lower() in flags else int(value) if value.isdigit() else float(value)
     return out
 
 

@@ -36,11 +36,16 @@ def read_dataset(ds: h5py.Dataset, where: str) -> np.ndarray:
         raise AuditSetError(f"{where}: refused: a virtual dataset reads other files")
     if ds.external:
         raise AuditSetError(f"{where}: refused: its external storage reads {ds.external[0][0]!r}, not this file")
-    nbytes = int(np.prod(ds.shape or (), dtype=np.float64)) * ds.dtype.itemsize
+    nbytes = _nbytes(ds.shape, ds.dtype)
     if nbytes > MAX_ARRAY_BYTES:
         raise AuditSetError(f"{where}: declares shape {ds.shape} ({nbytes / 2**30:.3g} GiB), more than the "
                             f"{MAX_ARRAY_BYTES / 2**30:.3g} GiB a set's dataset may hold (corrupted or crafted)")
     return ds[()]
+
+
+def _nbytes(shape: tuple[int, ...] | None, dtype: np.dtype) -> int:
+    """The bytes a dataset of `shape` declares (a float product: a crafted shape cannot overflow it)."""
+    return int(np.prod(shape or (), dtype=np.float64)) * dtype.itemsize
 
 
 def _plain_dataset(gid: h5py.h5g.GroupID, key: bytes) -> tuple[h5py.h5d.DatasetID, tuple[int, ...]] | None:
@@ -53,7 +58,7 @@ def _plain_dataset(gid: h5py.h5g.GroupID, key: bytes) -> tuple[h5py.h5d.DatasetI
     except (KeyError, ValueError, TypeError):  # a group or a named type, not a dataset
         return None
     plist, shape = ds.get_create_plist(), ds.get_space().shape
-    nbytes = int(np.prod(shape or (), dtype=np.float64)) * ds.dtype.itemsize if shape is not None else 0
+    nbytes = _nbytes(shape, ds.dtype) if shape is not None else 0
     plain = (shape is not None and ds.dtype.kind not in "OV" and plist.get_layout() != h5py.h5d.VIRTUAL
              and plist.get_external_count() == 0 and 0 < nbytes <= MAX_ARRAY_BYTES)
     return (ds, shape) if plain else None

@@ -392,9 +392,9 @@ def _conservative(run: Run, starts: Tensors, progress: bool | None, verify: Veri
             pool = conservative.pick_pool(batch_fn, positive[b], gen)
             plans = torch.cat([positive[b, None], pool, labelled.failures[b]], 1)
             failed = torch.cat([torch.zeros(len(b), 1 + pool.shape[1], dtype=torch.bool), labelled.filled[b]], 1)
-            succeeded = _successes(run, starts, labelled, cfg.cons_batch, gen)
+            successes = _successes(run, starts, labelled, cfg.cons_batch, gen)
         z = batch_fn(plans)
-        z_success = succeeded[0](succeeded[1])[:, 0] if succeeded else None
+        z_success = successes[0](successes[1])[:, 0] if successes else None
         run.step({"cons": losses.conservative_margin(z[:, 0], z[:, 1:], cfg.cons_margin)
                   + losses.calibrated_success(z[:, 0], z[failed], z_success)})
         bar.update(1)
