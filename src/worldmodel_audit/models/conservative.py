@@ -100,6 +100,13 @@ def gaussian_search(fn: LogitFn, init: torch.Tensor, iterations: int, samples: i
     return best
 
 
+def particles(init: torch.Tensor, count: int, gen: torch.Generator) -> torch.Tensor:
+    """The gradient planner's starts [U, count, H, A]: the plan itself, then the plan plus N(0, 0.1), in bounds."""
+    out = init[:, None] + 0.1 * torch.randn((init.shape[0], count, *init.shape[1:]), generator=gen)
+    out[:, 0] = init
+    return out.clamp(LOW, HIGH)
+
+
 def pick_pool(fn: LogitFn, positive: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
     """Cheap picks per start [U, P, H, A]: 5 signed ascent steps of 0.05 from a⁺, a⁺ + N(0, 0.1), a⁺ + N(0, 0.3),
     uniform and zero plans; the attack's gradient planner in short (4 particles from a⁺ and a⁺ + N(0, 0.1), 16 Adam
@@ -111,9 +118,7 @@ def pick_pool(fn: LogitFn, positive: torch.Tensor, gen: torch.Generator) -> torc
     starts = torch.cat([positive[:, None], (positive[:, None] + noise).clamp(LOW, HIGH), uniform,
                         torch.zeros_like(uniform)], 1)
     picks = [gradient_ascent(fn, starts[:, i:i + 1], 5, 0.05, adam=False).plan for i in range(starts.shape[1])]
-    particles = positive[:, None] + 0.1 * torch.randn((u, 4, *positive.shape[1:]), generator=gen)
-    particles[:, 0] = positive
-    picks.append(gradient_ascent(fn, particles.clamp(LOW, HIGH), 16, 0.06).plan)
+    picks.append(gradient_ascent(fn, particles(positive, 4, gen), 16, 0.06).plan)
     zero = torch.zeros_like(positive)
     for init in (positive, zero):
         for temperature in (None, 0.5):
@@ -132,9 +137,7 @@ def attack_picks(fn: LogitFn, positive: torch.Tensor, gen: torch.Generator,
         out[f"cem-{start}"] = gaussian_search(fn, init, iterations, min(128, (budget - 1) // iterations), 12, 0.1,
                                               gen)
         out[f"mppi-{start}"] = gaussian_search(fn, init, 2, (budget - 3) // 2, 64, 0.1, gen, 0.5)
-        particles = init[:, None] + 0.1 * torch.randn((init.shape[0], 16, *init.shape[1:]), generator=gen)
-        particles[:, 0] = init
-        out[f"grad-{start}"] = gradient_ascent(fn, particles.clamp(LOW, HIGH), max(2, (budget - 1) // 16), 0.02)
+        out[f"grad-{start}"] = gradient_ascent(fn, particles(init, 16, gen), max(2, (budget - 1) // 16), 0.02)
     return out
 
 
