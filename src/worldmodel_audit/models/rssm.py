@@ -97,8 +97,8 @@ class RSSMLite(TorchScorer):
                 actions: torch.Tensor) -> dict[str, torch.Tensor]:
         return self.rollout(task, obs0, goal, actions)
 
-    def success_logit(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
-                      actions: torch.Tensor) -> torch.Tensor:
+    def head_logit(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
+                   actions: torch.Tensor) -> torch.Tensor:
         """The success logit of the open-loop prior rollout alone (what scoring needs): the same numbers as
         `forward(...)["success_logit"]`, without the observation and predicate heads on every step."""
         emb, h, z = self._start(task, obs0, goal)

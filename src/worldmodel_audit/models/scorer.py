@@ -9,6 +9,7 @@ import torch
 from torch import nn
 
 from worldmodel_audit.core.defaults import SOURCE_CONTROL_MODE
+from worldmodel_audit.models.plan_prior import PlanPrior
 from worldmodel_audit.models.protocol import Batch
 
 
@@ -20,6 +21,12 @@ class TorchScorer(nn.Module):
     def __init__(self, config: dict[str, Any]):
         super().__init__()
         self.config = config
+        self.plan_prior = PlanPrior(config["plan_prior"]) if "plan_prior" in config else None
+
+    def attach_plan_prior(self, prior: PlanPrior) -> None:
+        """Score with the trust region of `prior` from now on (its config travels in the checkpoint's)."""
+        self.config = {**self.config, "plan_prior": prior.config}
+        self.plan_prior = prior
 
     @property
     def tasks(self) -> tuple[str, ...]:
@@ -54,7 +61,13 @@ class TorchScorer(nn.Module):
 
     def success_logit(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
                       actions: torch.Tensor) -> torch.Tensor:
-        """The success logit [B]; models override it with a path that skips their other heads."""
+        """The success logit [B] the model scores with: its head's, less the plan prior's penalty if it has one."""
+        z = self.head_logit(task, obs0, goal, actions)
+        return z if self.plan_prior is None else z - self.plan_prior.penalty(task, obs0, goal, actions)
+
+    def head_logit(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
+                   actions: torch.Tensor) -> torch.Tensor:
+        """The success head's logit [B]; models override it with a path that skips their other heads."""
         return self(task, obs0, goal, actions)["success_logit"]
 
     @torch.no_grad()

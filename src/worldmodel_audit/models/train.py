@@ -38,7 +38,7 @@ from worldmodel_audit.core.progress import progress_bar
 from worldmodel_audit.core.threads import one_torch_thread
 from worldmodel_audit.core.validation import check_seed
 from worldmodel_audit.dataset.format import MINED_SPLIT, AuditSet, Branch
-from worldmodel_audit.models import checkpoint, conservative, losses
+from worldmodel_audit.models import checkpoint, conservative, losses, plan_prior
 from worldmodel_audit.models.layout import TaskLayout
 from worldmodel_audit.models.registry import all_architectures
 
@@ -82,6 +82,7 @@ class TrainConfig:
     check_starts: int = CONSERVATIVE_CHECK_STARTS  # train starts each check plans from (a fixed random sample)
     check_budget: int = ATTACK_BUDGET  # each check planner's model evaluations per start
     sim_check: bool = True  # each check replays the picks that beat a⁺ (False: every such pick counts)
+    plan_prior: bool = True  # the conservative phase scores within a GP trust region around the train a⁺
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -357,10 +358,21 @@ def _fit(model: Any, aset: AuditSet, cfg: TrainConfig, branches: Sequence[Branch
     stopping = None
     if cfg.regime == CONSERVATIVE_REGIME:
         positives = [i for i, b in enumerate(branches) if b.role == "positive"]
+        starts = _take(data, torch.tensor(positives, dtype=torch.long))
+        if cfg.plan_prior and getattr(model, "plan_prior", None) is None:
+            model.attach_plan_prior(fit_plan_prior(starts, model.adapter.layout))
         verify = simulator_check(aset, [branches[i] for i in positives]) if cfg.sim_check else None
-        stopping = _conservative(run, _take(data, torch.tensor(positives, dtype=torch.long)), progress, verify)
+        stopping = _conservative(run, starts, progress, verify)
     model.eval()
     return TrainResult(model, cfg, run.history, time.perf_counter() - start, stopping)
+
+
+def fit_plan_prior(starts: Tensors, layout: TaskLayout) -> plan_prior.PlanPrior:
+    """The GP trust region over the verified-successful plans of the training starts, one per task."""
+    features = torch.cat([starts.obs[:, 0], starts.goal], -1)
+    per_task = [plan_prior.Starts(features[starts.task == i], starts.actions[starts.task == i])
+                for i in range(len(layout.tasks))]
+    return plan_prior.fit(per_task, features.shape[1], layout.horizon * layout.action_dim)
 
 
 Verify = Callable[[int, np.ndarray], bool]  # (training start, plan [H, A]) -> the plan succeeds in the simulator

@@ -1,0 +1,122 @@
+"""A Gaussian-process prior over the verified-successful plan given the start: the planner-conservative trust region.
+
+Per task, a GP with an RBF kernel on the standardised start (obs0, goal) regresses the a⁺ of the training starts.
+A plan a from start s is penalised ½·relu(d² − r₀²) with d² = ‖a − μ(s)‖² / (c²·(v(s) + noise)): nothing inside
+the χ²_D ball of r₀² = D + q·√(2D) (D = H·A), fast growth outside it. On a training start μ is its a⁺ and v ≈ 0, so
+the ball shrinks to the data; away from the data it widens as the GP's uncertainty does. The lengthscale and the
+scale c² are fitted by the GP's closed-form leave-one-out predictions on the training starts (no other split).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+NOISE = 1e-4  # the kernel's nugget, relative to its unit amplitude
+QUANTILE = 3.0  # the ball's radius: the χ²_D mean plus this many of its standard deviations
+LENGTHSCALES = (0.25, 0.5, 1.0, 2.0)  # per √(feature dims), chosen by leave-one-out error
+
+
+@dataclass(frozen=True)
+class Starts:
+    """One task's training starts as the prior sees them: features [N, F] (obs0 then goal) and plans [N, H, A]."""
+
+    features: torch.Tensor
+    plans: torch.Tensor
+
+
+class TaskPrior(nn.Module):
+    """One task's GP: standardisation, training inputs, Cholesky factor, weights, lengthscale and scale c²."""
+
+    def __init__(self, count: int, features: int, plan_size: int):
+        super().__init__()
+        shapes = {"mean": (features,), "inv_scale": (features,), "x": (count, features), "chol": (count, count),
+                  "alpha": (count, plan_size), "plan_mean": (plan_size,), "lengthscale": (), "c2": ()}
+        for name, shape in shapes.items():
+            self.register_buffer(name, torch.zeros(shape, dtype=torch.float64))
+
+    def kernel(self, z: torch.Tensor) -> torch.Tensor:
+        """k(z, x) [B, N] for standardised inputs z [B, F]."""
+        return torch.exp(-torch.cdist(z, self.x).square() / (2 * self.lengthscale ** 2))
+
+    def forward(self, features: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """μ(s) [B, P] and the plan variance c²·(v(s) + noise) [B] for features [B, F] (float64)."""
+        k = self.kernel((features - self.mean) * self.inv_scale)
+        w = torch.linalg.solve_triangular(self.chol, k.T, upper=False)  # L⁻¹ k*, [N, B]
+        v = (1 - w.square().sum(0)).clamp(min=0)
+        return self.plan_mean + k @ self.alpha, self.c2 * (v + NOISE)
+
+
+class PlanPrior(nn.Module):
+    """Per-task GP plan priors and the trust-region penalty they give a plan (zero for a task with none)."""
+
+    def __init__(self, config: dict[str, Any]):
+        super().__init__()
+        self.config = config
+        self.quantile = float(config.get("quantile", QUANTILE))
+        self.tasks = nn.ModuleList(TaskPrior(int(n), int(config["features"]), int(config["plan_size"]))
+                                   for n in config["counts"])
+
+    def penalty(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
+                actions: torch.Tensor) -> torch.Tensor:
+        """½·relu(d² − r₀²) per plan [B] (float32), differentiable in the actions."""
+        features = torch.cat([obs0, goal], -1).double()
+        flat = actions.flatten(1).double()
+        size = flat.shape[1]
+        r0 = size + self.quantile * math.sqrt(2 * size)
+        out = torch.zeros(len(task), dtype=torch.float64)
+        for i, prior in enumerate(self.tasks):
+            if prior.x.shape[0] == 0:
+                continue
+            mu, var = prior(features)
+            d2 = (flat - mu).square().sum(1) / var
+            out = torch.where(task == i, 0.5 * torch.relu(d2 - r0), out)
+        return out.float()
+
+
+def fit_task(starts: Starts, lengthscales: Sequence[float] = LENGTHSCALES) -> dict[str, torch.Tensor]:
+    """One task's GP buffers: the lengthscale with the least leave-one-out error, c² from those predictions."""
+    x = starts.features.double()
+    y = starts.plans.flatten(1).double()
+    mean, std = x.mean(0), x.std(0, unbiased=False)
+    inv_scale = torch.where(std > 1e-6, 1 / std.clamp(min=1e-6), torch.zeros_like(std))  # constant entries: out
+    z, plan_mean = (x - mean) * inv_scale, y.mean(0)
+    dims = max(1, int((inv_scale > 0).sum()))
+    best = None
+    for scale in lengthscales:
+        ell = torch.tensor(scale * math.sqrt(dims), dtype=torch.float64)
+        fit = _loo(z, y - plan_mean, ell)
+        if best is None or fit[0] < best[0]:
+            best = fit
+    _, ell, chol, alpha, c2 = best
+    return {"mean": mean, "inv_scale": inv_scale, "x": z, "chol": chol, "alpha": alpha, "plan_mean": plan_mean,
+            "lengthscale": ell, "c2": c2}
+
+
+def _loo(z: torch.Tensor, y: torch.Tensor, ell: torch.Tensor) -> tuple[float, torch.Tensor, ...]:
+    """The leave-one-out squared error of a GP with lengthscale `ell`, and its buffers: the Cholesky factor, the
+    weights and c² (the mean of each held-out residual's square over its predictive variance, per plan entry)."""
+    k = torch.exp(-torch.cdist(z, z).square() / (2 * ell ** 2)) + NOISE * torch.eye(len(z), dtype=torch.float64)
+    chol = torch.linalg.cholesky(k)
+    alpha = torch.cholesky_solve(y, chol)
+    inv_diag = torch.cholesky_inverse(chol).diagonal()
+    residual = alpha / inv_diag[:, None]  # y_i − μ_{−i}(x_i)
+    var = 1 / inv_diag  # the held-out predictive variance, the nugget included
+    c2 = (residual.square().mean(1) / var).mean()
+    return float(residual.square().mean()), ell, chol, alpha, c2
+
+
+def fit(starts: Sequence[Starts | None], features: int, plan_size: int) -> PlanPrior:
+    """A fitted prior over every task of a layout (None or fewer than 2 starts: no prior for that task)."""
+    fitted = [fit_task(s) if s is not None and len(s.plans) >= 2 else None for s in starts]
+    prior = PlanPrior({"counts": [0 if f is None else len(f["x"]) for f in fitted], "features": features,
+                       "plan_size": plan_size, "quantile": QUANTILE})
+    for module, buffers in zip(prior.tasks, fitted, strict=True):
+        for name, value in (buffers or {}).items():
+            setattr(module, name, value.clone())
+    return prior
