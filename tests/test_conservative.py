@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from pathlib import Path
 
@@ -18,7 +19,8 @@ from worldmodel_audit.models import train as tr
 from worldmodel_audit.models.checkpoint import load as load_checkpoint
 
 TINY = {"steps": 2, "hidden": 16, "latent": 4, "batch_size": 8, "cons_batch": 2, "check_starts": 2,
-        "check_budget": 20, "refresh_every": 2, "check_every": 2, "sim_check": False}
+        "check_budget": 20, "refresh_every": 2, "check_every": 2, "sim_check": False,
+        "plan_prior": False}  # the schedule's mechanics: a prior would meet any target at the first check
 
 
 def test_conservative_margin_penalises_a_pick_above_a_plus_and_vanishes_with_a_lead() -> None:
@@ -163,3 +165,18 @@ def test_cli_train_takes_the_regime_and_its_step_cap(tmp_path: Path) -> None:
     assert out.returncode == 2, out.stderr
     assert out.stderr.strip().count("\n") == 0 and "max_steps (4) at least steps (10)" in out.stderr
     assert not (tmp_path / "c.safetensors").exists()
+
+
+def test_the_regime_scores_within_a_plan_prior_fitted_on_the_train_starts(ref: fmt.AuditSet, tmp_path: Path) -> None:
+    cfg = tr.TrainConfig(model="rssm-lite", regime=CONSERVATIVE_REGIME, max_steps=2, target_exploit=1.0,
+                         **TINY | {"plan_prior": True})
+    loaded = load_checkpoint(tr.save(tr.train(ref, cfg, progress=False), tmp_path / "c.safetensors"))
+    positives = [b for b in ref.branches if b.split == "train" and b.role == "positive"]
+    assert [p.x.shape[0] for p in loaded.plan_prior.tasks] == [
+        sum(b.env_id == task for b in positives) for task in loaded.adapter.layout.tasks]
+    t = tr.tensors(positives, loaded.adapter.layout)
+    args = (t.task, t.obs[:, 0], t.goal)
+    assert float(loaded.plan_prior.penalty(*args, t.actions).max()) == 0.0  # each train a⁺ inside its own ball
+    assert float(loaded.plan_prior.penalty(*args, (t.actions + 0.3).clamp(-1, 1)).min()) > 0.0
+    plain = tr.train(ref, dataclasses.replace(cfg, plan_prior=False), progress=False).model
+    assert plain.plan_prior is None and "plan_prior" not in plain.config
