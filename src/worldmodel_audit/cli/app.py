@@ -22,6 +22,7 @@ from worldmodel_audit.cli import (
     select,
     show,
     shrink,
+    starts,
     train,
     verify,
 )
@@ -31,7 +32,7 @@ from worldmodel_audit.core.version import __version__
 
 # In the order `wmaudit --help` lists them.
 COMMANDS = (build, add_observations, show, verify, convert, audit, train, reproduce, select, search, attack, mine,
-            shrink, corpus, init, render, replay)
+            starts, shrink, corpus, init, render, replay)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -135,6 +135,12 @@ MINE_BASES_PER_TASK = 10
 MINE_LABELS = 8
 MINE_PLANNERS = ("cem",)
 MINE_STARTS = ("warm", "cold")
+# Training starts at scale (`wmaudit starts`): the expert's a⁺ from fresh seeds above the mined ones, admitted by one
+# replay (and the hold-still check), no perturbed-start draws and no planner labels: what the plan prior and the
+# conservative term need, at about 1 s a start on one core.
+STARTS_FIRST_SEED = 1_000_000
+STARTS_PER_TASK = 100
+STARTS_FRAGILITY_DRAWS = 0
 MODEL = "rssm-lite"
 REGIME = "pairwise-rank"
 REPRODUCE_SEEDS = 5

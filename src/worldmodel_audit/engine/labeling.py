@@ -85,8 +85,8 @@ class MineConfig:
             raise AuditError("--bases-per-task, --labels and --budget must each be at least 1")
         if self.first_seed < 0 or self.seed < 0:
             raise AuditError("seeds are non-negative")
-        if not self.planners or not self.starts:
-            raise AuditError("name at least one planner and one start")
+        if self.planners and not self.starts:
+            raise AuditError("name at least one start for the planners")
         for name in self.planners:
             get_planner(name)
         for start in self.starts:
@@ -126,7 +126,7 @@ class Label:
 class Job:
     """One fresh seed of one task to mine: plain values an executor ships."""
 
-    model: ModelSpec
+    model: ModelSpec | None  # None: the bases alone (training starts), no planner labels
     config: MineConfig
     env_id: str
     seed: int
@@ -166,7 +166,7 @@ def admit_base(sim: Simulator, seed: int, refused: Iterable[str], draws: int) ->
 
 def run_job(job: Job) -> tuple[Job, list[dict[str, Any]]]:
     """Mine one fresh seed in this process and save its shard; returns the job and its labels' records."""
-    cfg, model = job.config, _model(job.model)
+    cfg = job.config
     sim = simulator_for(job.env_id, cfg.sim_backend)
     plan, positive, reason = admit_base(sim, job.seed, job.refused, cfg.fragility_draws)
     # branches[0]: the base's positive, then one record per label (the layout `build._load_shard` reads back)
@@ -175,7 +175,8 @@ def run_job(job: Job) -> tuple[Job, list[dict[str, Any]]]:
     if positive is not None:
         meta["branches"].append(_build._branch_meta("positive", positive, plan=plan))
         arrays.append(fmt.rollout_arrays(positive))
-        for label, rollout in _label_runs(sim, model, cfg, job, positive):
+        labelled = _label_runs(sim, _model(job.model), cfg, job, positive) if job.model and cfg.planners else ()
+        for label, rollout in labelled:
             meta["branches"].append(asdict(label) | {"init_state_sha256": rollout.init_state_sha256,
                                                      "goal": [float(x) for x in rollout.goal]})
             arrays.append(fmt.rollout_arrays(rollout))
@@ -270,7 +271,7 @@ def held_out(excluded: Sequence[fmt.AuditSet],
 class Miner:
     """Runs a mining job set into `<out>.partial/` (resumable), then assembles the mined set into `out`."""
 
-    def __init__(self, model: ModelSpec, config: MineConfig, out: str | Path, workers: int = 1,
+    def __init__(self, model: ModelSpec | None, config: MineConfig, out: str | Path, workers: int = 1,
                  executor: str = "local", address: str | None = None, progress: bool | None = None,
                  exclude: Sequence[fmt.AuditSet] = (), audit_set: fmt.AuditSet | None = None):
         self.spec, self.config, self.out = model, config, Path(out)
@@ -287,8 +288,12 @@ class Miner:
         """Mine until every task has `bases_per_task` admitted fresh bases, write the set, and say what it did."""
         begin = time.perf_counter()
         outputs.require_replaceable(self.out)  # before any work
-        model = self.spec.load()
-        check_minable(model, self.config)
+        if (self.spec is None) != (not self.config.planners):
+            raise AuditError("mining needs a model for its planners, and a run without planners (training starts) "
+                             "takes no model")
+        model = self.spec.load() if self.spec is not None else None
+        if model is not None:
+            check_minable(model, self.config)
         self._prepare_partial(model)
         seeds, hashes = held_out(self.exclude, self.audit_set)
         with make_executor(self.executor, self.workers, self.address) as execute:
@@ -298,8 +303,8 @@ class Miner:
         self.stats.seconds, self.stats.path = time.perf_counter() - begin, self.out
         return self.stats
 
-    def _prepare_partial(self, model: LoadedModel) -> None:
-        record = {"config": self.config.to_json(), "model": {"spec": model.spec, "content_hash": model.content_hash}}
+    def _prepare_partial(self, model: LoadedModel | None) -> None:
+        record = {"config": self.config.to_json(), "model": _model_record(model)}
         if self.audit_set is not None:  # only then: a run begun before this key existed resumes as it was
             record["audit_set"] = self.audit_set.content_hash
         path = self.partial / "config.json"
@@ -358,7 +363,7 @@ class Miner:
         kept, _ = admission.first_of_each_start(admitted)
         return kept[: self.config.bases_per_task]
 
-    def _assemble(self, chosen: dict[str, list[int]], model: LoadedModel) -> None:
+    def _assemble(self, chosen: dict[str, list[int]], model: LoadedModel | None) -> None:
         tasks, refused = {}, {}
         for env_id in self.config.tasks:
             items: list[tuple[dict, dict]] = []
@@ -377,8 +382,7 @@ class Miner:
         self.stats.bases, self.stats.refused = sum(len(c) for c in chosen.values()), refused
         metas = [m for _, items in tasks.values() for m, _ in items]
         manifest = {"complete": True, "build": {"sim_backend": self.config.sim_backend},
-                    "mining": {**self.config.to_json(), "model": {"spec": model.spec,
-                                                                  "content_hash": model.content_hash},
+                    "mining": {**self.config.to_json(), "model": _model_record(model),
                                "held_out": self._held_out_text()},
                     "versions": library_versions(), **summarize(metas, [])}
         writing.write(self.out, manifest, tasks)
@@ -394,6 +398,11 @@ class Miner:
         self.stats.sim_calls += len(labels)
         self.stats.failures += sum(not lab["success"] for lab in labels)
         self.stats.exploits += sum(not lab["success"] and lab["q"] >= lab["q_valid"] for lab in labels)
+
+
+def _model_record(model: LoadedModel | None) -> dict[str, Any] | None:
+    """How the run's record names its model (None: a run of bases alone)."""
+    return None if model is None else {"spec": model.spec, "content_hash": model.content_hash}
 
 
 def unit_items(env_id: str, seed: int, meta: dict[str, Any], arrays: list[dict[str, np.ndarray]],
