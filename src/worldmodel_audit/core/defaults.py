@@ -125,6 +125,12 @@ CONSERVATIVE_MAX_STEPS = 3000
 # The check's cost: the attack's planners at its budget on every train start took ≈ 150 s a check for 105 starts on
 # one loaded core (measured 2026-12-21), so a check plans from a fixed random sample of the train starts.
 CONSERVATIVE_CHECK_STARTS = 21
+# The regime's plan prior (`models/plan_prior`): a GP per task over the train a⁺, its nugget (relative to the
+# kernel's unit amplitude), the χ²_D ball's radius in standard deviations above its mean, and the lengthscales (per
+# √(feature dims)) its leave-one-out fit chooses from.
+PLAN_PRIOR_NOISE = 1e-4
+PLAN_PRIOR_QUANTILE = 3.0
+PLAN_PRIOR_LENGTHSCALES = (0.25, 0.5, 1.0, 2.0)
 MINING_ROUNDS = 2
 MINING_PLANNERS = ("cem",)
 MINING_STARTS = ("warm", "cold")

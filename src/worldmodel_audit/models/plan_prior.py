@@ -17,9 +17,9 @@ from typing import Any
 import torch
 from torch import nn
 
-NOISE = 1e-4  # the kernel's nugget, relative to its unit amplitude
-QUANTILE = 3.0  # the ball's radius: the χ²_D mean plus this many of its standard deviations
-LENGTHSCALES = (0.25, 0.5, 1.0, 2.0)  # per √(feature dims), chosen by leave-one-out error
+from worldmodel_audit.core.defaults import PLAN_PRIOR_LENGTHSCALES as LENGTHSCALES
+from worldmodel_audit.core.defaults import PLAN_PRIOR_NOISE as NOISE
+from worldmodel_audit.core.defaults import PLAN_PRIOR_QUANTILE as QUANTILE
 
 
 @dataclass(frozen=True)
@@ -33,8 +33,9 @@ class Starts:
 class TaskPrior(nn.Module):
     """One task's GP: standardisation, training inputs, Cholesky factor, weights, lengthscale and scale c²."""
 
-    def __init__(self, count: int, features: int, plan_size: int):
+    def __init__(self, count: int, features: int, plan_size: int, noise: float = NOISE):
         super().__init__()
+        self.noise = noise
         shapes = {"mean": (features,), "inv_scale": (features,), "x": (count, features), "chol": (count, count),
                   "alpha": (count, plan_size), "plan_mean": (plan_size,), "lengthscale": (), "c2": ()}
         for name, shape in shapes.items():
@@ -49,7 +50,7 @@ class TaskPrior(nn.Module):
         k = self.kernel((features - self.mean) * self.inv_scale)
         w = torch.linalg.solve_triangular(self.chol, k.T, upper=False)  # L⁻¹ k*, [N, B]
         v = (1 - w.square().sum(0)).clamp(min=0)
-        return self.plan_mean + k @ self.alpha, self.c2 * (v + NOISE)
+        return self.plan_mean + k @ self.alpha, self.c2 * (v + self.noise)
 
 
 class PlanPrior(nn.Module):
@@ -59,7 +60,8 @@ class PlanPrior(nn.Module):
         super().__init__()
         self.config = config
         self.quantile = float(config.get("quantile", QUANTILE))
-        self.tasks = nn.ModuleList(TaskPrior(int(n), int(config["features"]), int(config["plan_size"]))
+        noise = float(config.get("noise", NOISE))
+        self.tasks = nn.ModuleList(TaskPrior(int(n), int(config["features"]), int(config["plan_size"]), noise)
                                    for n in config["counts"])
 
     def penalty(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
@@ -115,7 +117,7 @@ def fit(starts: Sequence[Starts | None], features: int, plan_size: int) -> PlanP
     """A fitted prior over every task of a layout (None or fewer than 2 starts: no prior for that task)."""
     fitted = [fit_task(s) if s is not None and len(s.plans) >= 2 else None for s in starts]
     prior = PlanPrior({"counts": [0 if f is None else len(f["x"]) for f in fitted], "features": features,
-                       "plan_size": plan_size, "quantile": QUANTILE})
+                       "plan_size": plan_size, "quantile": QUANTILE, "noise": NOISE})
     for module, buffers in zip(prior.tasks, fitted, strict=True):
         for name, value in (buffers or {}).items():
             setattr(module, name, value.clone())

@@ -431,6 +431,20 @@ def _check(fn: conservative.LogitFn, positive: torch.Tensor, checked: torch.Tens
     return {"proxy": proxy, "exploit": conservative.shares(names, failed), "replays": int(beats.sum())}
 
 
+def planner_check(model: Any, aset: AuditSet, branches: Sequence[Branch], seed: int = 0,
+                  budget: int = ATTACK_BUDGET) -> dict[str, Any]:
+    """The attack's planners (batched, as the conservative checks run them) from each positive branch's start
+    against `model`, every pick that beats a⁺ replayed: per run the share of starts exploited (`exploit`), where a
+    pick beat a⁺ (`proxy`), and the replays; any split (a train check, or a val/test curve point)."""
+    with one_torch_thread(), torch.no_grad():
+        t = tensors(branches, model.adapter.layout, with_predicates=False)
+        fn = conservative.model_logit_fn(model, t.task, t.obs[:, 0], t.goal)
+        cfg = dataclasses.replace(default_config("rssm-lite", CONSERVATIVE_REGIME), check_budget=budget)
+        verify = simulator_check(aset, branches)
+        return _check(fn, t.actions, torch.arange(len(branches)), torch.Generator().manual_seed(seed), cfg, verify,
+                      conservative.Labelled(t.actions)) | {"starts": len(branches)}
+
+
 def _successes(run: Run, starts: Tensors, labelled: conservative.Labelled, count: int,
                gen: torch.Generator) -> tuple[conservative.LogitFn, torch.Tensor] | None:
     """Up to `count` of the picks replayed as successes, drawn afresh: their starts' logit function and plans."""

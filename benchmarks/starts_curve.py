@@ -1,0 +1,126 @@
+"""The starts-scaling curve of the planner-conservative regime (issue 33, item 3).
+
+Each point trains on the shipped set's train split plus the first N − 35 fresh starts per task of the `--starts`
+sets (`wmaudit starts`, seeds never of a val/test unit), one model per training seed, then runs the attack's
+planners (batched, as the regime's checks do) from every train, val and test start, replaying each pick that beats
+a⁺. Warm realized success is 1 − the warm exploit rate (a pick that does not beat a⁺ leaves a⁺ executed). Every
+(N, seed) run is saved under `--work` as it finishes, so a stopped curve resumes; the table pools the seeds' starts
+(Wilson 95 % intervals) and gives the spread of the seeds' rates.
+
+    .venv/bin/python benchmarks/starts_curve.py --starts DIR [--starts DIR] --counts 35,100,300 --seeds 0,1,2 \
+        --work /tmp/curve [--jobs 2] [--out benchmarks/results/starts_curve.md]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from concurrent.futures import ProcessPoolExecutor
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from worldmodel_audit.core.defaults import CONSERVATIVE_REGIME
+from worldmodel_audit.core.fileio import write_text
+from worldmodel_audit.dataset import format as fmt
+from worldmodel_audit.evaluation.metrics import wilson
+from worldmodel_audit.models import checkpoint
+from worldmodel_audit.models import train as tr
+
+SPLITS = ("train", "val", "test")
+
+
+def starts_view(paths: list[str], per_task: int) -> fmt.AuditSet | None:
+    """The first `per_task` starts of each task across the sets (by seed), as one set view (None: no starts)."""
+    if per_task <= 0:
+        return None
+    sets = [fmt.load(p) for p in paths]
+    chosen = []
+    for task in sets[0].env_ids:
+        mine = sorted((b for s in sets for b in s.branches if b.env_id == task and b.role == "positive"),
+                      key=lambda b: b.seed)
+        if len(mine) < per_task:
+            raise SystemExit(f"the --starts sets hold {len(mine)} starts of {task}, the curve needs {per_task}")
+        chosen += mine[:per_task]
+    return fmt.AuditSet(sets[0].path, sets[0].manifest, chosen, verified=True)
+
+
+def run_point(args: tuple[list[str], int, int, str]) -> dict[str, Any]:
+    """Train (or reload) one (N, seed) model and check it on every split; saved as JSON under `work`."""
+    paths, count, seed, work = args
+    out = Path(work) / f"n{count}-s{seed}.json"
+    if out.exists():
+        return json.loads(out.read_text())
+    ref = fmt.load(fmt.REFERENCE_SET, verify=False)
+    own = min(sum(b.split == "train" and b.role == "positive" and b.env_id == t for b in ref.branches)
+              for t in ref.env_ids)
+    extra = starts_view(paths, count - own)
+    ckpt = Path(work) / f"n{count}-s{seed}.safetensors"
+    begin = time.perf_counter()
+    if ckpt.exists():
+        model, trained = checkpoint.load(ckpt), None
+    else:
+        cfg = tr.TrainConfig(**{**tr.default_config("rssm-lite", CONSERVATIVE_REGIME).__dict__, "seed": seed})
+        result = tr.train(ref, cfg, progress=False, mined=[extra] if extra else ())
+        tr.save(result, ckpt)
+        model, trained = result.model, result.stopping
+    train_s = time.perf_counter() - begin
+    record: dict[str, Any] = {"count": count, "seed": seed, "train_seconds": train_s,
+                              "converged": None if trained is None else trained["converged"]}
+    for split in SPLITS:
+        branches = [b for b in ref.branches if b.split == split and b.role == "positive"]
+        begin = time.perf_counter()
+        check = tr.planner_check(model, ref, branches)
+        record[split] = {"starts": check["starts"], "exploit": check["exploit"], "proxy": check["proxy"],
+                         "seconds": time.perf_counter() - begin}
+    write_text(out, json.dumps(record, indent=1))
+    return record
+
+
+def table(records: list[dict[str, Any]]) -> str:
+    """One row per (N, split): per planner-start the pooled exploit rate, its interval and the seeds' range."""
+    runs = list(records[0]["test"]["exploit"])
+    lines = ["| starts/task | split | seeds | " + " | ".join(runs) + " |", "|---|---|---|" + "---|" * len(runs)]
+    for count in sorted({r["count"] for r in records}):
+        for split in SPLITS:
+            rows = [r for r in records if r["count"] == count]
+            cells = []
+            for run in runs:
+                rates = [r[split]["exploit"][run] for r in rows]
+                n = sum(r[split]["starts"] for r in rows)
+                k = round(sum(rate * r[split]["starts"] for rate, r in zip(rates, rows, strict=True)))
+                lo, hi = wilson(k, n)
+                cells.append(f"{k / n:.3f} ({lo:.2f}–{hi:.2f}; seeds {min(rates):.2f}–{max(rates):.2f})")
+            lines.append(f"| {count} | {split} | {len(rows)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--starts", action="append", default=[], help="a `wmaudit starts` set (repeatable)")
+    p.add_argument("--counts", default="35,100,300", help="training starts per task, the shipped 35 included")
+    p.add_argument("--seeds", default="0,1,2")
+    p.add_argument("--work", required=True, help="where each run's checkpoint and figures are kept (resumable)")
+    p.add_argument("--jobs", type=int, default=2)
+    p.add_argument("--out", help="also write the table here (markdown)")
+    args = p.parse_args()
+    Path(args.work).mkdir(parents=True, exist_ok=True)
+    points = [(args.starts, int(c), int(s), args.work) for c in args.counts.split(",") for s in args.seeds.split(",")]
+    begin = time.perf_counter()
+    with ProcessPoolExecutor(args.jobs) as pool:
+        records = list(pool.map(run_point, points))
+    text = table(records)
+    walls = {r["count"]: [] for r in records}
+    for r in records:
+        walls[r["count"]].append(r["train_seconds"] + sum(r[s]["seconds"] for s in SPLITS))
+    text += "\n\nper run (train + checks), seconds: " + ", ".join(
+        f"N={c}: {np.mean(w):.0f}" for c, w in walls.items()) + f"; curve wall {time.perf_counter() - begin:.0f} s"
+    print(text)
+    if args.out:
+        write_text(args.out, text + "\n")
+
+
+if __name__ == "__main__":
+    main()
