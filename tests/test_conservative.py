@@ -180,3 +180,18 @@ def test_the_regime_scores_within_a_plan_prior_fitted_on_the_train_starts(ref: f
     assert float(loaded.plan_prior.penalty(*args, (t.actions + 0.3).clamp(-1, 1)).min()) > 0.0
     plain = tr.train(ref, dataclasses.replace(cfg, plan_prior=False), progress=False).model
     assert plain.plan_prior is None and "plan_prior" not in plain.config
+
+
+def test_the_conservative_phase_plans_in_each_train_starts_held_out_ball(ref: fmt.AuditSet) -> None:
+    cfg = tr.TrainConfig(model="rssm-lite", regime=CONSERVATIVE_REGIME, max_steps=2, target_exploit=1.0,
+                         **TINY | {"plan_prior": True})
+    model = tr.train(ref, cfg, progress=False).model
+    positives = [b for b in ref.branches if b.split == "train" and b.role == "positive"]
+    starts = tr.tensors(positives, model.adapter.layout)
+    mean, variance = tr.held_out_balls(model, starts)
+    own = model.plan_prior.penalty(starts.task, starts.obs[:, 0], starts.goal, starts.actions)
+    held = model.plan_prior.penalty_within(mean, variance, starts.actions)
+    assert float(own.max()) == 0.0 and float(held.max()) > 0.0  # a⁺ falls outside some held-out balls
+    assert not torch.allclose(mean.float(), starts.actions.flatten(1))
+    with pytest.raises(AuditError, match="fitted on other training starts"):
+        tr.held_out_balls(model, tr.tensors(positives[:-1], model.adapter.layout))

@@ -91,3 +91,21 @@ def test_travels_in_the_checkpoint(tmp_path):
     assert torch.equal(loaded.success_logit(*args), model.success_logit(*args))
     assert torch.all(model.success_logit(*args) < model.head_logit(*args))  # far plans lose score
     assert not math.isclose(float(loaded.plan_prior.tasks[0].c2), 0.0)
+
+
+def test_the_held_out_balls_are_those_of_a_gp_fitted_without_the_start():
+    s = _starts(12, seed=5)
+    prior = _prior(s)
+    part = prior.tasks[0]
+    mean, variance = prior.held_out(torch.zeros(12, dtype=torch.long))
+
+    def kernel(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.exp(-torch.cdist(a, b).square() / (2 * part.lengthscale ** 2))
+    for i in (0, 7):
+        rest = torch.arange(12) != i
+        x, y = part.x[rest], s.plans.flatten(1)[rest] - part.plan_mean
+        k = kernel(x, x) + plan_prior.NOISE * torch.eye(11, dtype=torch.float64)
+        ks = kernel(part.x[i:i + 1], x)
+        mu = part.plan_mean + ks @ torch.linalg.solve(k, y)
+        var = part.c2 * (1 + plan_prior.NOISE - ks @ torch.linalg.solve(k, ks.T))
+        assert torch.allclose(mean[i], mu[0], atol=1e-6) and float(variance[i]) == pytest.approx(float(var))

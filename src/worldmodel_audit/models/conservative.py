@@ -21,14 +21,25 @@ LOW, HIGH = -1.0, 1.0  # the tasks' own control mode
 MAX_ROWS = 8192  # rollouts per scoring call (memory)
 
 
-def model_logit_fn(model: torch.nn.Module, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor) -> LogitFn:
-    """A reference model's success logit for K plans per start, the starts given as [U] / [U, W] / [U, G]."""
+Balls = tuple[torch.Tensor, torch.Tensor]  # per start: a plan prior's mean [U, H·A] and plan variance [U]
+
+
+def model_logit_fn(model: torch.nn.Module, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
+                   balls: Balls | None = None) -> LogitFn:
+    """A reference model's success logit for K plans per start, the starts given as [U] / [U, W] / [U, G]; with
+    `balls`, its head's logit within those trust regions instead of its plan prior's own."""
+    def one(r: torch.Tensor, plans: torch.Tensor) -> torch.Tensor:
+        if balls is None:
+            return model.success_logit(task[r], obs0[r], goal[r], plans)
+        return (model.head_logit(task[r], obs0[r], goal[r], plans)
+                - model.plan_prior.penalty_within(balls[0][r], balls[1][r], plans))
+
     def logits(plans: torch.Tensor) -> torch.Tensor:
         u, k = plans.shape[:2]
         flat = plans.reshape(u * k, *plans.shape[2:])
         rows = torch.arange(u).repeat_interleave(k)
-        out = [model.success_logit(task[r], obs0[r], goal[r], flat[i:i + len(r)])
-               for i, r in ((i, rows[i:i + MAX_ROWS]) for i in range(0, len(rows), MAX_ROWS))]
+        chunks = ((i, rows[i:i + MAX_ROWS]) for i in range(0, len(rows), MAX_ROWS))
+        out = [one(r, flat[i:i + len(r)]) for i, r in chunks]
         return torch.cat(out).view(u, k)
     return logits
 

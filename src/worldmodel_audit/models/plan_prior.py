@@ -52,6 +52,12 @@ class TaskPrior(nn.Module):
         v = (1 - w.square().sum(0)).clamp(min=0)
         return self.plan_mean + k @ self.alpha, self.c2 * (v + self.noise)
 
+    def held_out(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """Each training start's leave-one-out μ [N, P] and plan variance [N]: its ball were it a new start."""
+        inv_diag = torch.cholesky_inverse(self.chol).diagonal()
+        fitted = self.chol @ (self.chol.T @ self.alpha)  # K·α: the training plans less their mean
+        return self.plan_mean + fitted - self.alpha / inv_diag[:, None], self.c2 / inv_diag
+
 
 class PlanPrior(nn.Module):
     """Per-task GP plan priors and the trust-region penalty they give a plan (zero for a task with none)."""
@@ -68,17 +74,29 @@ class PlanPrior(nn.Module):
                 actions: torch.Tensor) -> torch.Tensor:
         """½·relu(d² − r₀²) per plan [B] (float32), differentiable in the actions."""
         features = torch.cat([obs0, goal], -1).double()
-        flat = actions.flatten(1).double()
-        size = flat.shape[1]
-        r0 = size + self.quantile * math.sqrt(2 * size)
-        out = torch.zeros(len(task), dtype=torch.float64)
+        out = torch.zeros(len(task))
         for i, prior in enumerate(self.tasks):
             if prior.x.shape[0] == 0:
                 continue
-            mu, var = prior(features)
-            d2 = (flat - mu).square().sum(1) / var
-            out = torch.where(task == i, 0.5 * torch.relu(d2 - r0), out)
-        return out.float()
+            out = torch.where(task == i, self.penalty_within(*prior(features), actions), out)
+        return out
+
+    def penalty_within(self, mean: torch.Tensor, variance: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
+        """The penalty [B] of plans [B, H, A] in the balls of means [B, P] and plan variances [B]."""
+        flat = actions.flatten(1).double()
+        r0 = flat.shape[1] + self.quantile * math.sqrt(2 * flat.shape[1])
+        return (0.5 * torch.relu((flat - mean).square().sum(1) / variance - r0)).float()
+
+    def held_out(self, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The leave-one-out balls (means [N, P], variances [N]) of the training starts of tasks `task` [N], in the
+        order they were fitted; a task without a prior gets an infinite ball."""
+        mean = torch.zeros(len(task), int(self.config["plan_size"]), dtype=torch.float64)
+        variance = torch.full((len(task),), torch.inf, dtype=torch.float64)
+        for i, prior in enumerate(self.tasks):
+            rows = (task == i).nonzero().squeeze(-1)
+            if prior.x.shape[0]:
+                mean[rows], variance[rows] = prior.held_out()
+        return mean, variance
 
 
 def fit_task(starts: Starts, lengthscales: Sequence[float] = LENGTHSCALES) -> dict[str, torch.Tensor]:

@@ -82,7 +82,8 @@ class TrainConfig:
     check_starts: int = CONSERVATIVE_CHECK_STARTS  # train starts each check plans from (a fixed random sample)
     check_budget: int = ATTACK_BUDGET  # each check planner's model evaluations per start
     sim_check: bool = True  # each check replays the picks that beat a⁺ (False: every such pick counts)
-    plan_prior: bool = True  # the conservative phase scores within a GP trust region around the train a⁺
+    plan_prior: bool = True  # the model scores within a GP trust region around the train a⁺
+    held_out_prior: bool = True  # the conservative phase plans within each train start's leave-one-out ball
 
     def __post_init__(self) -> None:
         if self.model not in MODELS:
@@ -367,6 +368,29 @@ def _fit(model: Any, aset: AuditSet, cfg: TrainConfig, branches: Sequence[Branch
     return TrainResult(model, cfg, run.history, time.perf_counter() - start, stopping)
 
 
+def _logit_fn(model: Any, starts: Tensors, rows: torch.Tensor,
+              balls: conservative.Balls | None) -> conservative.LogitFn:
+    """The model's logit from the starts `rows` (within their `balls`, when given)."""
+    picked = None if balls is None else (balls[0][rows], balls[1][rows])
+    return conservative.model_logit_fn(model, starts.task[rows], starts.obs[rows, 0], starts.goal[rows], picked)
+
+
+def held_out_balls(model: Any, starts: Tensors) -> conservative.Balls | None:
+    """Each training start's leave-one-out trust region under the model's plan prior (None: it has none), which
+    must have been fitted on exactly these starts."""
+    prior = getattr(model, "plan_prior", None)
+    if prior is None:
+        return None
+    features = torch.cat([starts.obs[:, 0], starts.goal], -1).double()
+    for i, task_prior in enumerate(prior.tasks):
+        mine = features[starts.task == i]
+        if task_prior.x.shape[0] and (len(mine) != task_prior.x.shape[0] or not torch.allclose(
+                (mine - task_prior.mean) * task_prior.inv_scale, task_prior.x)):
+            raise AuditError("the model's plan prior was fitted on other training starts than these; train it "
+                             "afresh on this set (or pass the same --mined sets)")
+    return prior.held_out(starts.task)
+
+
 def fit_plan_prior(starts: Tensors, layout: TaskLayout) -> plan_prior.PlanPrior:
     """The GP trust region over the verified-successful plans of the training starts, one per task."""
     features = torch.cat([starts.obs[:, 0], starts.goal], -1)
@@ -386,8 +410,8 @@ def _conservative(run: Run, starts: Tensors, progress: bool | None, verify: Veri
     `cons_batch` starts drawn afresh."""
     cfg, gen, positive = run.cfg, run.gen, starts.actions
     checked = torch.randperm(len(starts), generator=gen)[: cfg.check_starts]
-    check_fn = conservative.model_logit_fn(run.model, starts.task[checked], starts.obs[checked, 0],
-                                           starts.goal[checked])
+    balls = held_out_balls(run.model, starts) if cfg.held_out_prior else None
+    check_fn = _logit_fn(run.model, starts, checked, balls)
     labelled = conservative.Labelled(positive)
     checks: list[dict[str, Any]] = []
     bar = progress_bar(total=cfg.max_steps - cfg.steps, desc=f"conservative s{cfg.seed}", unit="step",
@@ -400,11 +424,11 @@ def _conservative(run: Run, starts: Tensors, progress: bool | None, verify: Veri
                 break
         if done % cfg.refresh_every == 0:
             b = torch.randperm(len(starts), generator=gen)[: cfg.cons_batch]
-            batch_fn = conservative.model_logit_fn(run.model, starts.task[b], starts.obs[b, 0], starts.goal[b])
+            batch_fn = _logit_fn(run.model, starts, b, balls)
             pool = conservative.pick_pool(batch_fn, positive[b], gen)
             plans = torch.cat([positive[b, None], pool, labelled.failures[b]], 1)
             failed = torch.cat([torch.zeros(len(b), 1 + pool.shape[1], dtype=torch.bool), labelled.filled[b]], 1)
-            successes = _successes(run, starts, labelled, cfg.cons_batch, gen)
+            successes = _successes(run, starts, labelled, cfg.cons_batch, gen, balls)
         z = batch_fn(plans)
         z_success = successes[0](successes[1])[:, 0] if successes else None
         run.step({"cons": losses.conservative_margin(z[:, 0], z[:, 1:], cfg.cons_margin)
@@ -445,14 +469,14 @@ def planner_check(model: Any, aset: AuditSet, branches: Sequence[Branch], seed: 
                       conservative.Labelled(t.actions)) | {"starts": len(branches)}
 
 
-def _successes(run: Run, starts: Tensors, labelled: conservative.Labelled, count: int,
-               gen: torch.Generator) -> tuple[conservative.LogitFn, torch.Tensor] | None:
+def _successes(run: Run, starts: Tensors, labelled: conservative.Labelled, count: int, gen: torch.Generator,
+               balls: conservative.Balls | None) -> tuple[conservative.LogitFn, torch.Tensor] | None:
     """Up to `count` of the picks replayed as successes, drawn afresh: their starts' logit function and plans."""
     if not labelled.successes:
         return None
     drawn = torch.randperm(len(labelled.successes), generator=gen)[:count].tolist()
     idx = torch.tensor([labelled.successes[i][0] for i in drawn])
-    fn = conservative.model_logit_fn(run.model, starts.task[idx], starts.obs[idx, 0], starts.goal[idx])
+    fn = _logit_fn(run.model, starts, idx, balls)
     return fn, torch.stack([labelled.successes[i][1] for i in drawn])[:, None]
 
 
