@@ -28,7 +28,8 @@ def register(sub: arg.Subcommands) -> None:
     p.add_argument("--max-steps", type=arg.positive_int, default=D.CONSERVATIVE_MAX_STEPS,
                    help=f"{D.CONSERVATIVE_REGIME}: the cap on all steps; the regime stops earlier once no attack "
                         f"planner's pick beats a⁺ and fails in the simulator on more than {D.CONSERVATIVE_TARGET} of "
-                        f"the checked train starts (default: %(default)s)")
+                        f"the checked train starts, each planned within its leave-one-out plan-prior ball, as a new "
+                        f"start would be (default: %(default)s)")
     arg.set_arg(p)
     _data_args(p)
     p.add_argument("--out", required=True, help="checkpoint path (.safetensors)")
@@ -89,7 +90,8 @@ def run(args: argparse.Namespace) -> int:
     if result.stopping:
         last = result.stopping["checks"][-1]
         print(f"{'converged' if result.stopping['converged'] else 'NOT converged (max steps reached)'} after "
-              f"{result.steps} steps; last check at step {last['step']}, share of checked train starts where a "
+              f"{result.steps} steps; last check at step {last['step']}, share of checked train starts"
+              f"{' (each within its held-out ball)' if result.stopping.get('held_out') else ''} where a "
               f"planner's pick beat a⁺ and failed in the simulator: {_shares(last['exploit'])} (beat a⁺: "
               f"{_shares(last['proxy'])})")
     print(f"{cfg.model} {cfg.regime} seed {cfg.seed}: {result.steps} steps in {result.seconds:.1f} s, "

@@ -407,7 +407,8 @@ def _conservative(run: Run, starts: Tensors, progress: bool | None, verify: Veri
     starts is at most the target (checked every `check_every` steps) or `max_steps` in all. A check's picks that
     beat a⁺ are replayed (`verify`; None: every such pick counts, the proxy): the failures join their start's
     margin pool and the successes the success term. The pool is refreshed every `refresh_every` steps, for
-    `cons_batch` starts drawn afresh."""
+    `cons_batch` starts drawn afresh. With `held_out_prior` and a plan prior, picks and checks are planned within
+    each start's leave-one-out ball, as the model would score it were it a new start."""
     cfg, gen, positive = run.cfg, run.gen, starts.actions
     checked = torch.randperm(len(starts), generator=gen)[: cfg.check_starts]
     balls = held_out_balls(run.model, starts) if cfg.held_out_prior else None
@@ -436,7 +437,8 @@ def _conservative(run: Run, starts: Tensors, progress: bool | None, verify: Veri
         bar.update(1)
     bar.close()
     return {"steps": step, "converged": max(checks[-1]["exploit"].values()) <= cfg.target_exploit,
-            "target": cfg.target_exploit, "verified": verify is not None, "checks": checks}
+            "target": cfg.target_exploit, "verified": verify is not None, "held_out": balls is not None,
+            "checks": checks}
 
 
 def _check(fn: conservative.LogitFn, positive: torch.Tensor, checked: torch.Tensor, gen: torch.Generator,
