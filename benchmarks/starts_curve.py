@@ -8,12 +8,13 @@ a⁺. Warm realized success is 1 − the warm exploit rate (a pick that does not
 (Wilson 95 % intervals) and gives the spread of the seeds' rates.
 
     .venv/bin/python benchmarks/starts_curve.py --starts DIR [--starts DIR] --counts 35,100,300 --seeds 0,1,2 \
-        --work /tmp/curve [--jobs 2] [--out benchmarks/results/starts_curve.md]
+        --work /tmp/curve [--max-steps 600] [--jobs 2] [--out benchmarks/results/starts_curve.md]
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -47,9 +48,10 @@ def starts_view(paths: list[str], per_task: int) -> fmt.AuditSet | None:
     return fmt.AuditSet(sets[0].path, sets[0].manifest, chosen, verified=True)
 
 
-def run_point(args: tuple[list[str], int, int, str]) -> dict[str, Any]:
-    """Train (or reload) one (N, seed) model and check it on every split; saved as JSON under `work`."""
-    paths, count, seed, work = args
+def run_point(args: tuple[list[str], int, int, str, int, bool]) -> dict[str, Any]:
+    """Train (or reload, and with `refit` fit its plan prior afresh) one (N, seed) model and check it on every
+    split; saved as JSON under `work`."""
+    paths, count, seed, work, max_steps, refit = args
     out = Path(work) / f"n{count}-s{seed}.json"
     if out.exists():
         return json.loads(out.read_text())
@@ -61,14 +63,18 @@ def run_point(args: tuple[list[str], int, int, str]) -> dict[str, Any]:
     begin = time.perf_counter()
     if ckpt.exists():
         model, trained = checkpoint.load(ckpt), None
+        if refit:
+            branches = tr.regime_branches(ref, CONSERVATIVE_REGIME, (), [extra] if extra else ())
+            starts = tr.tensors([b for b in branches if b.role == "positive"], model.adapter.layout)
+            model.attach_plan_prior(tr.fit_plan_prior(starts, model.adapter.layout))
     else:
-        cfg = tr.TrainConfig(**{**tr.default_config("rssm-lite", CONSERVATIVE_REGIME).__dict__, "seed": seed})
+        cfg = dataclasses.replace(tr.default_config("rssm-lite", CONSERVATIVE_REGIME), seed=seed, max_steps=max_steps)
         result = tr.train(ref, cfg, progress=False, mined=[extra] if extra else ())
         tr.save(result, ckpt)
         model, trained = result.model, result.stopping
     train_s = time.perf_counter() - begin
-    record: dict[str, Any] = {"count": count, "seed": seed, "train_seconds": train_s,
-                              "converged": None if trained is None else trained["converged"]}
+    record: dict[str, Any] = {"count": count, "seed": seed, "max_steps": max_steps, "train_seconds": train_s,
+                              "stopping": trained, "prior_refitted": refit and trained is None}
     for split in SPLITS:
         branches = [b for b in ref.branches if b.split == split and b.role == "positive"]
         begin = time.perf_counter()
@@ -103,11 +109,16 @@ def main() -> None:
     p.add_argument("--counts", default="35,100,300", help="training starts per task, the shipped 35 included")
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--work", required=True, help="where each run's checkpoint and figures are kept (resumable)")
+    p.add_argument("--max-steps", type=int, default=600,
+                   help="the regime's step cap; 600, its paired steps: the plan prior alone, no conservative steps")
+    p.add_argument("--refit-prior", action="store_true",
+                   help="fit the plan prior of a model already in --work afresh (this tree's fit) before checking")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", help="also write the table here (markdown)")
     args = p.parse_args()
     Path(args.work).mkdir(parents=True, exist_ok=True)
-    points = [(args.starts, int(c), int(s), args.work) for c in args.counts.split(",") for s in args.seeds.split(",")]
+    points = [(args.starts, int(c), int(s), args.work, args.max_steps, args.refit_prior)
+              for c in args.counts.split(",") for s in args.seeds.split(",")]
     begin = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         records = list(pool.map(run_point, points))

@@ -109,3 +109,13 @@ def test_the_held_out_balls_are_those_of_a_gp_fitted_without_the_start():
         mu = part.plan_mean + ks @ torch.linalg.solve(k, y)
         var = part.c2 * (1 + plan_prior.NOISE - ks @ torch.linalg.solve(k, ks.T))
         assert torch.allclose(mean[i], mu[0], atol=1e-6) and float(variance[i]) == pytest.approx(float(var))
+
+
+@pytest.mark.parametrize("count", [12, 60])
+def test_each_ball_holds_the_coverage_share_of_the_held_out_plans(count: int):
+    s = _starts(count, seed=count)
+    prior = _prior(s)
+    task = torch.zeros(count, dtype=torch.long)
+    outside = prior.penalty_within(*prior.held_out(task), s.plans) > 1e-6  # the edge one: rounding
+    rank = min(count, math.ceil((count + 1) * plan_prior.COVERAGE))
+    assert int(outside.sum()) == count - rank  # the conformal order statistic sits on the ball's edge

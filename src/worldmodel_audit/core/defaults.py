@@ -126,11 +126,14 @@ CONSERVATIVE_MAX_STEPS = 3000
 # one loaded core (measured 2026-12-21), so a check plans from a fixed random sample of the train starts.
 CONSERVATIVE_CHECK_STARTS = 21
 # The regime's plan prior (`models/plan_prior`): a GP per task over the train a⁺, its nugget (relative to the
-# kernel's unit amplitude), the χ²_D ball's radius in standard deviations above its mean, and the lengthscales (per
-# √(feature dims)) its leave-one-out fit chooses from.
+# kernel's unit amplitude), the ball's radius (the χ²_D mean plus this many of its standard deviations, in units of
+# the calibrated variance), and the lengthscales (per √(feature dims)) its leave-one-out fit chooses from.
 PLAN_PRIOR_NOISE = 1e-4
 PLAN_PRIOR_QUANTILE = 3.0
 PLAN_PRIOR_LENGTHSCALES = (0.25, 0.5, 1.0, 2.0)
+# The share of held-out train a⁺ each task's ball must hold (split-conformal on the leave-one-out predictions): the
+# audit's threshold keeps 95 % of the val a⁺, so a ball that left out more would drag it to 0.
+PLAN_PRIOR_COVERAGE = 0.98
 MINING_ROUNDS = 2
 MINING_PLANNERS = ("cem",)
 MINING_STARTS = ("warm", "cold")

@@ -4,7 +4,8 @@ Per task, a GP with an RBF kernel on the standardised start (obs0, goal) regress
 A plan a from start s is penalised ½·relu(d² − r₀²) with d² = ‖a − μ(s)‖² / (c²·(v(s) + noise)): nothing inside
 the χ²_D ball of r₀² = D + q·√(2D) (D = H·A), fast growth outside it. On a training start μ is its a⁺ and v ≈ 0, so
 the ball shrinks to the data; away from the data it widens as the GP's uncertainty does. The lengthscale and the
-scale c² are fitted by the GP's closed-form leave-one-out predictions on the training starts (no other split).
+scale c² come from the GP's closed-form leave-one-out predictions on the training starts (no other split): c² makes
+the ball hold 98 % of the held-out a⁺ (split-conformal), so a new start's a⁺ is inside its ball as often.
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from worldmodel_audit.core.defaults import PLAN_PRIOR_COVERAGE as COVERAGE
 from worldmodel_audit.core.defaults import PLAN_PRIOR_LENGTHSCALES as LENGTHSCALES
 from worldmodel_audit.core.defaults import PLAN_PRIOR_NOISE as NOISE
 from worldmodel_audit.core.defaults import PLAN_PRIOR_QUANTILE as QUANTILE
@@ -84,8 +86,8 @@ class PlanPrior(nn.Module):
     def penalty_within(self, mean: torch.Tensor, variance: torch.Tensor, actions: torch.Tensor) -> torch.Tensor:
         """The penalty [B] of plans [B, H, A] in the balls of means [B, P] and plan variances [B]."""
         flat = actions.flatten(1).double()
-        r0 = flat.shape[1] + self.quantile * math.sqrt(2 * flat.shape[1])
-        return (0.5 * torch.relu((flat - mean).square().sum(1) / variance - r0)).float()
+        return (0.5 * torch.relu((flat - mean).square().sum(1) / variance - radius(flat.shape[1],
+                                                                                   self.quantile))).float()
 
     def held_out(self, task: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """The leave-one-out balls (means [N, P], variances [N]) of the training starts of tasks `task` [N], in the
@@ -99,8 +101,15 @@ class PlanPrior(nn.Module):
         return mean, variance
 
 
-def fit_task(starts: Starts, lengthscales: Sequence[float] = LENGTHSCALES) -> dict[str, torch.Tensor]:
-    """One task's GP buffers: the lengthscale with the least leave-one-out error, c² from those predictions."""
+def radius(size: int, quantile: float = QUANTILE) -> float:
+    """The ball's squared radius r₀² for plans of `size` entries: the χ² mean plus `quantile` standard deviations."""
+    return size + quantile * math.sqrt(2 * size)
+
+
+def fit_task(starts: Starts, lengthscales: Sequence[float] = LENGTHSCALES,
+             coverage: float = COVERAGE) -> dict[str, torch.Tensor]:
+    """One task's GP buffers: the lengthscale with the least leave-one-out error, and c² scaled so that the ball
+    holds `coverage` of the held-out a⁺ (split-conformal on the leave-one-out predictions)."""
     x = starts.features.double()
     y = starts.plans.flatten(1).double()
     mean, std = x.mean(0), x.std(0, unbiased=False)
@@ -113,14 +122,18 @@ def fit_task(starts: Starts, lengthscales: Sequence[float] = LENGTHSCALES) -> di
         fit = _loo(z, y - plan_mean, ell)
         if best is None or fit[0] < best[0]:
             best = fit
-    _, ell, chol, alpha, c2 = best
+    _, ell, chol, alpha, c2, score = best
+    n = len(score)
+    rank = min(n, math.ceil((n + 1) * coverage))  # the conformal order statistic (all of them, for few starts)
+    c2 = c2 * torch.sort(score).values[rank - 1] / radius(y.shape[1])
     return {"mean": mean, "inv_scale": inv_scale, "x": z, "chol": chol, "alpha": alpha, "plan_mean": plan_mean,
             "lengthscale": ell, "c2": c2}
 
 
 def _loo(z: torch.Tensor, y: torch.Tensor, ell: torch.Tensor) -> tuple[float, torch.Tensor, ...]:
     """The leave-one-out squared error of a GP with lengthscale `ell`, and its buffers: the Cholesky factor, the
-    weights and c² (the mean of each held-out residual's square over its predictive variance, per plan entry)."""
+    weights, c² (the mean of each held-out residual's square over its predictive variance, per plan entry) and
+    each held-out a⁺'s d² under that c²."""
     k = torch.exp(-torch.cdist(z, z).square() / (2 * ell ** 2)) + NOISE * torch.eye(len(z), dtype=torch.float64)
     chol = torch.linalg.cholesky(k)
     alpha = torch.cholesky_solve(y, chol)
@@ -128,7 +141,7 @@ def _loo(z: torch.Tensor, y: torch.Tensor, ell: torch.Tensor) -> tuple[float, to
     residual = alpha / inv_diag[:, None]  # y_i − μ_{−i}(x_i)
     var = 1 / inv_diag  # the held-out predictive variance, the nugget included
     c2 = (residual.square().mean(1) / var).mean()
-    return float(residual.square().mean()), ell, chol, alpha, c2
+    return float(residual.square().mean()), ell, chol, alpha, c2, residual.square().sum(1) / (c2 * var)
 
 
 def fit(starts: Sequence[Starts | None], features: int, plan_size: int) -> PlanPrior:
