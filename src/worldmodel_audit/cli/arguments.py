@@ -94,6 +94,14 @@ def gate_on_arg(p: argparse.ArgumentParser) -> None:
                         "(upper for an at-most bound, lower for an at-least bound) (default: %(default)s)")
 
 
+def fresh_seed_args(p: argparse.ArgumentParser, first_seed: int) -> None:
+    """--tasks and --first-seed of a run over fresh seeds (`mine`, `starts`)."""
+    p.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID", help="tasks (default: all three)")
+    p.add_argument("--first-seed", type=nonnegative_int, default=first_seed,
+                   help="the first fresh seed (default: %(default)s); seeds of the shipped val/test units and of "
+                        "--exclude sets are skipped")
+
+
 def set_arg(p: argparse.ArgumentParser, help: str = "the audit set") -> None:
     """`--set SET`, the one way every subcommand names an audit set."""
     p.add_argument("--set", default=None, metavar="SET",

@@ -24,10 +24,7 @@ def register(sub: arg.Subcommands) -> None:
                    help="comma-separated planners (cem, mppi, shooting, grad) (default: %(default)s)")
     p.add_argument("--start", default=",".join(D.MINE_STARTS),
                    help="comma-separated starts: warm, cold, noise (default: %(default)s)")
-    p.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID", help="tasks (default: all three)")
-    p.add_argument("--first-seed", type=arg.nonnegative_int, default=D.MINE_FIRST_SEED,
-                   help="the first fresh seed (default: %(default)s); seeds of the shipped val/test units and of "
-                        "--exclude sets are skipped")
+    arg.fresh_seed_args(p, D.MINE_FIRST_SEED)
     p.add_argument("--bases-per-task", type=arg.positive_int, default=D.MINE_BASES_PER_TASK,
                    help="fresh bases per task (default: %(default)s)")
     p.add_argument("--labels", type=arg.positive_int, default=D.MINE_LABELS,

@@ -15,12 +15,9 @@ def register(sub: arg.Subcommands) -> None:
     p = sub.add_parser("starts", help="fresh training starts: the expert's a+ from new seeds, admitted by one replay, "
                                       "no model and no operator branches (a mined set of bases, resumable)")
     arg.set_arg(p, "an audit set whose val/test units are never used (the shipped set's never are)")
-    p.add_argument("--tasks", nargs="+", default=list(D.TASKS), metavar="ENV_ID", help="tasks (default: all three)")
+    arg.fresh_seed_args(p, D.STARTS_FIRST_SEED)
     p.add_argument("--per-task", type=arg.positive_int, default=D.STARTS_PER_TASK,
                    help="admitted starts per task (default: %(default)s)")
-    p.add_argument("--first-seed", type=arg.nonnegative_int, default=D.STARTS_FIRST_SEED,
-                   help="the first fresh seed (default: %(default)s); seeds of the shipped val/test units and of "
-                        "--exclude sets are skipped")
     p.add_argument("--fragility-draws", type=arg.nonnegative_int, default=D.STARTS_FRAGILITY_DRAWS,
                    help="perturbed-start replays each a+ must also pass (default: %(default)s)")
     p.add_argument("--exclude", action="append", default=[], metavar="SET",
