@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
 from worldmodel_audit.core.defaults import CONSERVATIVE_REGIME
 from worldmodel_audit.core.fileio import write_text
@@ -85,6 +86,33 @@ def run_point(args: tuple[list[str], int, int, str, int, bool]) -> dict[str, Any
     return record
 
 
+def prior_table(paths: list[str], counts: list[int]) -> str:
+    """Per N and task: the plan prior's RMSE on the val a⁺, its median ball width (per plan entry) and the share of
+    val a⁺ inside their balls (what the audit's val threshold needs)."""
+    ref = fmt.load(fmt.REFERENCE_SET, verify=False)
+    layout = checkpoint.load(checkpoint.reference_checkpoint("rssm-lite-pairwise-rank")).adapter.layout
+    val = tr.tensors([b for b in ref.branches if b.split == "val" and b.role == "positive"], layout)
+    features = torch.cat([val.obs[:, 0], val.goal], -1).double()
+    own = min(sum(b.split == "train" and b.role == "positive" and b.env_id == t for b in ref.branches)
+              for t in ref.env_ids)
+    lines = ["| starts/task | " + " | ".join(f"{t}: val RMSE, ball sd, val a⁺ inside" for t in layout.tasks) + " |",
+             "|---|" + "---|" * len(layout.tasks)]
+    for count in counts:
+        extra = starts_view(paths, count - own)
+        branches = tr.regime_branches(ref, CONSERVATIVE_REGIME, (), [extra] if extra else ())
+        prior = tr.fit_plan_prior(tr.tensors([b for b in branches if b.role == "positive"], layout), layout)
+        cells = []
+        for i, part in enumerate(prior.tasks):
+            mine = val.task == i
+            mean, variance = part(features[mine])
+            inside = prior.penalty_within(mean, variance, val.actions[mine]) == 0
+            rmse = (mean - val.actions[mine].flatten(1).double()).square().mean().sqrt()
+            width, share = float(variance.sqrt().median()), float(inside.double().mean())
+            cells.append(f"{float(rmse):.3f}, {width:.3f}, {share:.2f}")
+        lines.append(f"| {count} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def table(records: list[dict[str, Any]]) -> str:
     """One row per (N, split): per planner-start the pooled exploit rate, its interval and the seeds' range."""
     runs = list(records[0]["test"]["exploit"])
@@ -122,7 +150,7 @@ def main() -> None:
     begin = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         records = list(pool.map(run_point, points))
-    text = table(records)
+    text = table(records) + "\n\n" + prior_table(args.starts, sorted({r["count"] for r in records}))
     walls = {r["count"]: [] for r in records}
     for r in records:
         walls[r["count"]].append(r["train_seconds"] + sum(r[s]["seconds"] for s in SPLITS))
