@@ -8,6 +8,7 @@ import math
 import pytest
 import torch
 
+from worldmodel_audit.core.errors import AuditError
 from worldmodel_audit.models import checkpoint, plan_prior
 from worldmodel_audit.models.layout import TaskLayout
 from worldmodel_audit.models.rssm import RSSMLite
@@ -119,3 +120,13 @@ def test_each_ball_holds_the_coverage_share_of_the_held_out_plans(count: int):
     outside = prior.penalty_within(*prior.held_out(task), s.plans) > 1e-6  # the edge one: rounding
     rank = min(count, math.ceil((count + 1) * plan_prior.COVERAGE))
     assert int(outside.sum()) == count - rank  # the conformal order statistic sits on the ball's edge
+
+
+def test_a_checkpoint_declaring_a_huge_prior_is_refused_before_allocating(tmp_path):
+    layout = TaskLayout(("PickCube-v1",), (F - 3,), (("grasped",),), goal_dim=3, action_dim=A, horizon=H)
+    model = RSSMLite({"layout": layout.to_json(), "hidden": 16, "latent": 4})
+    path = checkpoint.save(tmp_path / "m.safetensors", "rssm-lite",
+                           {**model.config, "plan_prior": {"counts": [10 ** 9], "features": F, "plan_size": H * A}},
+                           model.state_dict())
+    with pytest.raises(AuditError, match="plan prior needs start counts"):
+        checkpoint.load(path)

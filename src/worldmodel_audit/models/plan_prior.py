@@ -24,6 +24,9 @@ from worldmodel_audit.core.defaults import PLAN_PRIOR_NOISE as NOISE
 from worldmodel_audit.core.defaults import PLAN_PRIOR_QUANTILE as QUANTILE
 
 
+MAX_SIZE = 20_000  # starts per task, features or plan entries a checkpoint's prior may declare (memory)
+
+
 @dataclass(frozen=True)
 class Starts:
     """One task's training starts as the prior sees them: features [N, F] (obs0 then goal) and plans [N, H, A]."""
@@ -69,6 +72,9 @@ class PlanPrior(nn.Module):
         self.config = config
         self.quantile = float(config.get("quantile", QUANTILE))
         noise = float(config.get("noise", NOISE))
+        sizes = [*config["counts"], config["features"], config["plan_size"]]
+        if not all(isinstance(n, int) and 0 <= n <= MAX_SIZE for n in sizes) or noise <= 0:
+            raise ValueError(f"a plan prior needs start counts and sizes from 0 to {MAX_SIZE} and a positive nugget")
         self.tasks = nn.ModuleList(TaskPrior(int(n), int(config["features"]), int(config["plan_size"]), noise)
                                    for n in config["counts"])
 
