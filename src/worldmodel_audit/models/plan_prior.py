@@ -23,7 +23,6 @@ from worldmodel_audit.core.defaults import PLAN_PRIOR_LENGTHSCALES as LENGTHSCAL
 from worldmodel_audit.core.defaults import PLAN_PRIOR_NOISE as NOISE
 from worldmodel_audit.core.defaults import PLAN_PRIOR_QUANTILE as QUANTILE
 
-
 MAX_SIZE = 20_000  # starts per task, features or plan entries a checkpoint's prior may declare (memory)
 
 
