@@ -3,6 +3,7 @@ never a val/test seed or start, resumes to the same set, and `wmaudit train --mi
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -52,7 +53,8 @@ def test_starts_skip_the_val_and_test_seeds_and_a_rerun_gives_the_same_set(start
     assert res.returncode == 0, res.stderr[-2000:]
     near = fmt.load(out)
     seeds = {b.seed for b in near.branches}
-    assert len(seeds) == 2 and not seeds & set(held) and "0 held-out" not in res.stdout
+    assert len(seeds) == 2 and not seeds & set(held)
+    assert re.search(r"; [1-9]\d* held-out seed\(s\) skipped", res.stdout), res.stdout
     assert not {b.init_state_sha256 for b in near.branches} & {
         u.positive.init_state_sha256 for u in ref.units.values() if u.split in ("val", "test")}
     again = wmaudit("starts", "--tasks", PUSH, "--per-task", "3", "--out", str(tmp_path / "again"))
