@@ -26,6 +26,11 @@ from worldmodel_audit.core.defaults import PLAN_PRIOR_QUANTILE as QUANTILE
 MAX_SIZE = 20_000  # starts per task, features or plan entries a checkpoint's prior may declare (memory)
 
 
+def start_features(obs0: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+    """What the prior reads of a start: obs0 (padded) then the goal, [B, F] in float64."""
+    return torch.cat([obs0, goal], -1).double()
+
+
 @dataclass(frozen=True)
 class Starts:
     """One task's training starts as the prior sees them: features [N, F] (obs0 then goal) and plans [N, H, A]."""
@@ -80,7 +85,7 @@ class PlanPrior(nn.Module):
     def penalty(self, task: torch.Tensor, obs0: torch.Tensor, goal: torch.Tensor,
                 actions: torch.Tensor) -> torch.Tensor:
         """½·relu(d² − r₀²) per plan [B] (float32), differentiable in the actions."""
-        features = torch.cat([obs0, goal], -1).double()
+        features = start_features(obs0, goal)
         out = torch.zeros(len(task))
         for i, prior in enumerate(self.tasks):
             if prior.x.shape[0] == 0:

@@ -381,7 +381,7 @@ def held_out_balls(model: Any, starts: Tensors) -> conservative.Balls | None:
     prior = getattr(model, "plan_prior", None)
     if prior is None:
         return None
-    features = torch.cat([starts.obs[:, 0], starts.goal], -1).double()
+    features = plan_prior.start_features(starts.obs[:, 0], starts.goal)
     for i, task_prior in enumerate(prior.tasks):
         mine = features[starts.task == i]
         if task_prior.x.shape[0] and (len(mine) != task_prior.x.shape[0] or not torch.allclose(
@@ -393,7 +393,7 @@ def held_out_balls(model: Any, starts: Tensors) -> conservative.Balls | None:
 
 def fit_plan_prior(starts: Tensors, layout: TaskLayout) -> plan_prior.PlanPrior:
     """The GP trust region over the verified-successful plans of the training starts, one per task."""
-    features = torch.cat([starts.obs[:, 0], starts.goal], -1)
+    features = plan_prior.start_features(starts.obs[:, 0], starts.goal)
     per_task = [plan_prior.Starts(features[starts.task == i], starts.actions[starts.task == i])
                 for i in range(len(layout.tasks))]
     return plan_prior.fit(per_task, features.shape[1], layout.horizon * layout.action_dim)
