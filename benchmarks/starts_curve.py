@@ -131,6 +131,29 @@ def table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def trend(records: list[dict[str, Any]], split: str = "test", target: float = 0.10) -> str:
+    """Per planner-start: the least-squares slope of the seeds' exploit rates against log10 N and, where it falls by
+    more than twice its standard error, the N at which the line reaches `target`."""
+    counts = np.log10([r["count"] for r in records])
+    if len(set(counts)) < 2 or len(records) < 4:
+        return f"{split} trend: needs at least two starts counts and four runs"
+    lines = [f"{split} trend (exploit rate against log10 starts/task, least squares over the seeds' runs):"]
+    for run in records[0][split]["exploit"]:
+        rates = np.array([r[split]["exploit"][run] for r in records])
+        if rates.max() <= target:
+            lines.append(f"- {run}: at most {target:.2f} at every point")
+            continue
+        (slope, intercept), cov = np.polyfit(counts, rates, 1, cov=True)
+        se = float(np.sqrt(cov[0, 0]))
+        text = f"- {run}: {slope:+.3f} per decade (se {se:.3f})"
+        if slope + 2 * se < 0:
+            text += f"; the line reaches {target:.2f} at about {10 ** ((target - intercept) / slope):,.0f} starts/task"
+        else:
+            text += "; no fall beyond twice its standard error, so no number of starts follows from it"
+        lines.append(text)
+    return "\n".join(lines)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--starts", action="append", default=[], help="a `wmaudit starts` set (repeatable)")
@@ -150,7 +173,8 @@ def main() -> None:
     begin = time.perf_counter()
     with ProcessPoolExecutor(args.jobs) as pool:
         records = list(pool.map(run_point, points))
-    text = table(records) + "\n\n" + prior_table(args.starts, sorted({r["count"] for r in records}))
+    counts = sorted({r["count"] for r in records})
+    text = "\n\n".join((table(records), trend(records), prior_table(args.starts, counts)))
     walls = {r["count"]: [] for r in records}
     for r in records:
         walls[r["count"]].append(r["train_seconds"] + sum(r[s]["seconds"] for s in SPLITS))
