@@ -3,11 +3,12 @@
 
 AUDIT = -p no:cacheprovider --audit-planner cem --audit-planner-shrink-budget 8
 
-audit: setup  ## the main job on the embedded default: the shipped set's counts, then the three shipped models audited
+audit: setup  ## the main job on the embedded default: the shipped set's counts, then the four shipped models audited
 	.venv/bin/wmaudit show
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-success-only
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-pairwise-rank
 	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-planner-robust
+	-.venv/bin/python -m pytest -q --tb=line $(AUDIT) --world-model=reference:rssm-lite-planner-conservative
 
 # --dist worksteal: a worker that runs out of tests takes half of the other's queued ones, so no long test waits in
 # a busy worker's queue while the other worker idles (plain `-n 2` hands out tests in chunks it never takes back).

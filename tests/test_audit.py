@@ -70,6 +70,9 @@ def test_shipped_reference_models_audit_as_documented(tmp_path: Path) -> None:
     robust = audit.run("reference:rssm-lite-planner-robust", cache_dir=tmp_path)
     assert robust.metrics["invalid_selection"] == 0.0 and robust.metrics["pair_auc"] == 1.0
     assert not robust.passed  # pFPR 0.363 > 0.10 on the test split: the targets are not met, as documented
+    conservative = audit.run("reference:rssm-lite-planner-conservative", cache_dir=tmp_path)
+    assert conservative.metrics["invalid_selection"] == 0.0 and conservative.metrics["pair_auc"] == 1.0
+    assert conservative.metrics["valid_ret"] >= 0.8 and not conservative.passed  # pFPR 0.504 > 0.10, as documented
 
 
 def test_the_planner_robust_reference_records_its_mining_loop_and_selected_settings() -> None:
@@ -81,3 +84,19 @@ def test_the_planner_robust_reference_records_its_mining_loop_and_selected_setti
     assert trained["regime"] == "planner-adversarial" and trained["seed"] == 0
     assert trained["rounds"] == 2 and trained["selected_round"] == 1 and trained["mining_planners"] == ["cem"]
     assert trained["steps"] == tr.SELECTED["steps"] and model.config["hidden"] == tr.SELECTED["hidden"]
+
+
+def test_the_planner_conservative_reference_is_the_default_regime_within_its_train_starts_prior() -> None:
+    from worldmodel_audit.core.defaults import CONSERVATIVE_MAX_STEPS, CONSERVATIVE_REGIME
+    from worldmodel_audit.models import checkpoint
+    from worldmodel_audit.models import train as tr
+
+    model = checkpoint.load(checkpoint.reference_checkpoint("rssm-lite-planner-conservative"))
+    trained = model.config["trained"]
+    assert trained["regime"] == CONSERVATIVE_REGIME and trained["seed"] == 0 and trained["holdout_operators"] == []
+    assert trained["steps"] == CONSERVATIVE_MAX_STEPS and trained["conservative"]["held_out"] is True
+    ref = fmt.load(fmt.REFERENCE_SET, verify=False)
+    positives = [b for b in ref.branches if b.split == "train" and b.role == "positive"]
+    t = tr.tensors(positives, model.adapter.layout)
+    assert [p.x.shape[0] for p in model.plan_prior.tasks] == [35, 35, 35]  # the shipped train starts, no others
+    assert float(model.plan_prior.penalty(t.task, t.obs[:, 0], t.goal, t.actions).max()) == 0.0
